@@ -1,0 +1,1 @@
+"""MAVLink I/O shared by planner and vehicles: georeference, missions, the mission protocol, MCAP recording."""
