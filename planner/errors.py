@@ -1,0 +1,13 @@
+"""The one error root of the planner package; the CLI turns any of these into one line and exit code 2."""
+
+
+class PlannerError(Exception):
+    """Root of every error the planner raises on purpose."""
+
+
+class ConfigError(PlannerError, ValueError):
+    """A configuration key is unknown or its value is invalid; the message names the key."""
+
+
+class MapError(PlannerError, ValueError):
+    """A map file is missing, unreadable, malformed or has no mission cells; the message names the file."""
