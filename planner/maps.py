@@ -1,0 +1,473 @@
+"""Map files -> mission mask, georeference and start cells: the map edge of the planner.
+
+This is the one planner module (besides the daemon) that reads files. The pure core consumes
+``MissionMap.mission`` only: a boolean array of shape (rows, cols), row 0 at the top (north),
+``True`` for a mission cell (DECSMU.md Sec. 1 and 6).
+
+Two kinds of map file are accepted, chosen by suffix.
+
+PNG raster (``.png``), any mode Pillow opens (1-bit, grey, grey+alpha, RGB, RGBA, palette with
+or without transparency, 16-bit grey). One pixel is one cell. A pixel is mission when it is dark,
+grey level < ``threshold`` (default 128; RGB and palette colours are reduced to grey with
+Pillow's ITU-R 601 luma, 16-bit grey is scaled to 0..255 first), and opaque, alpha >= 128.
+``invert=True`` makes the light pixels the mission instead; transparent pixels are never mission.
+An optional georeference sidecar lies beside it with the same stem (``island.png`` ->
+``island.yaml``)::
+
+    north_west_corner_lat_deg: 21.829324   # required together with the next two
+    north_west_corner_lon_deg: -158.366117
+    cell_size_m: 800.0
+    altitude_m: 120.0                      # optional, default 120
+    starts:                                # optional
+      - {cell: [0, 0], heading: SE}        # cell [col, row]; heading a name or index 0..7
+      - {cell: [99, 0], heading: 1}
+
+A sidecar may hold ``starts`` alone (a map with starts but no place on Earth).
+
+Shape map (``.yaml`` / ``.yml``), in grid units (1 unit = 1 cell, x east, y south, origin at the
+raster's north-west corner); the same georeference and ``starts`` keys live in the file itself::
+
+    grid_size_cells: [100, 100]            # [cols, rows]
+    region: {type: circle, centre: [50, 50], radius: 40}
+    # or {type: rectangle, min: [15, 20], max: [85, 80]}          (type "box" is an alias)
+    # or {type: polygon, points: [[x, y], ...], holes: [[[x, y], ...], ...]}   (holes optional)
+    # or {type: multipolygon, polygons: [{points: ..., holes: ...}, ...]}
+    starts: [{cell: [30, 30], heading: E}]
+
+A cell is mission when its centre (col + 0.5, row + 0.5) lies strictly inside the region (a
+centre exactly on the boundary is not mission). These semantics give the canonical counts of
+DECSMU.md Sec. 6: circle 5,024, rectangle 4,200, nonconvex 4,983 (six of the nonconvex
+polygon's cell centres lie exactly on its edges; counting them would give 4,989). The circle
+is an exact distance test, not a buffered polygon. ``invert=True`` makes the cells outside the
+region the mission; ``threshold`` applies to PNG maps only (it is still validated).
+
+``grid_size=(cols, rows)`` resamples either kind to that grid. A PNG's mask is area-averaged: a
+new cell is mission when at least half of the area it covers is mission. A shape is sampled
+afresh at the new cell centres. Start cells move to the new cell holding their old centre, and a
+georeference's ``cell_size_m`` scales with the cells, so a georeferenced map must keep its
+aspect ratio (cells stay square).
+
+Every problem with a map file raises ``MapError`` (also a ``ValueError``) with a one-line
+message that names the file at fault.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import shapely
+import yaml
+from PIL import Image
+
+from mission_io.georef import HEADING_NAMES, Georef, parse_heading
+from planner.errors import MapError
+
+__all__ = ["DEFAULT_THRESHOLD", "MissionMap", "Start", "load_map"]
+
+DEFAULT_THRESHOLD = 128
+_OPAQUE_ALPHA = 128
+_PNG_SUFFIXES = (".png",)
+_YAML_SUFFIXES = (".yaml", ".yml")
+_GEOREF_KEYS = ("north_west_corner_lat_deg", "north_west_corner_lon_deg", "cell_size_m")
+_SIDECAR_KEYS = frozenset(_GEOREF_KEYS) | {"altitude_m", "starts"}
+_SHAPE_MAP_KEYS = _SIDECAR_KEYS | {"grid_size_cells", "region"}
+_SIXTEEN_BIT_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")
+_REGION_KEYS = {
+    "circle": ({"centre", "radius"}, set()),
+    "rectangle": ({"min", "max"}, set()),
+    "polygon": ({"points"}, {"holes"}),
+    "multipolygon": ({"polygons"}, set()),
+}
+_REGION_ALIASES = {"box": "rectangle"}
+
+
+@dataclass(frozen=True)
+class Start:
+    """A vehicle's start: cell (col, row) and grid heading index 0..7 (0 E, counter-clockwise)."""
+
+    col: int
+    row: int
+    heading: int
+
+    @property
+    def heading_name(self) -> str:
+        return HEADING_NAMES[self.heading]
+
+
+@dataclass(frozen=True, eq=False)
+class MissionMap:
+    """A loaded map. ``mission`` is read-only bool (rows, cols), row 0 north; equality is identity."""
+
+    name: str
+    mission: np.ndarray
+    georef: Georef | None
+    starts: tuple[Start, ...]
+    source: str
+
+    @property
+    def n_mission_cells(self) -> int:
+        return int(np.count_nonzero(self.mission))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols), as numpy orders them."""
+        return self.mission.shape
+
+    @property
+    def grid_size_cells(self) -> tuple[int, int]:
+        """(cols, rows), as map files and ``load_map(grid_size=...)`` order them."""
+        rows, cols = self.mission.shape
+        return cols, rows
+
+    def corner_starts(self, n: int) -> tuple[Start, ...]:
+        """``n`` distinct starts on the raster's border, each heading into the map.
+
+        First the corners: NW heading SE, NE heading SW, SE heading NW, SW heading NE. Then,
+        while more are wanted, the midpoint of the longest stretch of border between cells
+        already taken (ties: the first clockwise from the NW corner), so the top edge's middle
+        comes fifth, the right edge's sixth, and so on. Edge cells head straight in. The result
+        for ``n`` is a prefix of the result for ``n + 1``. ``MapError`` when ``n`` is negative
+        or exceeds the number of border cells.
+        """
+        cols, rows = self.grid_size_cells
+        border = _border_cells(cols, rows)
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
+            raise MapError(f"map {self.source}: number of starts {n!r} must be an integer >= 0")
+        if n > len(border):
+            raise MapError(f"map {self.source}: {n} starts wanted but the border has only {len(border)} cells")
+        corners = dict.fromkeys([(0, 0), (cols - 1, 0), (cols - 1, rows - 1), (0, rows - 1)])
+        taken = [border.index(cell) for cell in corners][:n]
+        while len(taken) < n:
+            ordered = sorted(taken)
+            gaps = [((ordered[(i + 1) % len(ordered)] - pos - 1) % len(border), -pos) for i, pos in enumerate(ordered)]
+            gap, neg_pos = max(gaps)
+            taken.append((-neg_pos + 1 + gap // 2) % len(border))
+        return tuple(Start(col, row, _inward_heading(col, row, cols, rows)) for col, row in (border[i] for i in taken))
+
+    def default_starts(self, n: int) -> tuple[Start, ...]:
+        """The map file's first ``n`` starts when it gives at least ``n``, else ``corner_starts(n)``."""
+        if len(self.starts) >= n:
+            return self.starts[:n]
+        return self.corner_starts(n)
+
+
+def load_map(
+    path: str | Path,
+    *,
+    invert: bool = False,
+    threshold: int = DEFAULT_THRESHOLD,
+    grid_size: tuple[int, int] | None = None,
+) -> MissionMap:
+    """Load a PNG or shape-YAML map (see the module docstring); ``grid_size`` is (cols, rows)."""
+    path = Path(path)
+    where = f"map {path}"
+    if isinstance(threshold, bool) or not isinstance(threshold, int) or not 1 <= threshold <= 255:
+        raise MapError(f"{where}: threshold {threshold!r} must be an integer 1..255")
+    if grid_size is not None:
+        grid_size = _grid_size(grid_size, f"{where}: grid_size")
+    suffix = path.suffix.lower()
+    if suffix in _PNG_SUFFIXES:
+        native = _load_png(path, invert=invert, threshold=threshold)
+        native_size = (native.shape[1], native.shape[0])
+        mission = native if grid_size is None else _resample_mask(native, grid_size)
+        meta, meta_where = _read_sidecar(path)
+    elif suffix in _YAML_SUFFIXES:
+        meta, meta_where = _read_yaml(path), where
+        _check_keys(meta, _SHAPE_MAP_KEYS, {"grid_size_cells", "region"}, where, sidecar_hint=path)
+        native_size = _grid_size(meta["grid_size_cells"], f"{where}: grid_size_cells")
+        region = _parse_region(meta["region"], where)
+        mission = _rasterise(region, native_size, grid_size or native_size)
+        if invert:
+            mission = ~mission
+    else:
+        raise MapError(f"{where}: not a PNG or YAML map (suffix {path.suffix or 'missing'!r})")
+
+    cols, rows = grid_size or native_size
+    georef = _parse_georef(meta, meta_where, cell_scale=native_size[0] / cols)
+    if georef is not None and native_size[0] * rows != native_size[1] * cols:
+        raise MapError(
+            f"{where}: grid_size {cols}x{rows} would make the cells of a georeferenced "
+            f"{native_size[0]}x{native_size[1]} map non-square"
+        )
+    starts = _parse_starts(meta.get("starts", []), meta_where, native_size, (cols, rows))
+    if not mission.any():
+        raise MapError(f"{where}: no mission cells")
+    mission = np.array(mission, dtype=bool, order="C")
+    mission.flags.writeable = False
+    return MissionMap(name=path.stem, mission=mission, georef=georef, starts=starts, source=str(path))
+
+
+# --- PNG ---------------------------------------------------------------------------------------
+
+
+def _load_png(path: Path, *, invert: bool, threshold: int) -> np.ndarray:
+    where = f"map {path}"
+    try:
+        with Image.open(path) as image:
+            if image.format != "PNG":
+                raise MapError(f"{where}: not a PNG file (Pillow reads it as {image.format})")
+            image.load()
+            grey, opaque = _grey_and_opacity(image)
+    except MapError:
+        raise
+    except FileNotFoundError:
+        raise MapError(f"{where}: no such file") from None
+    except Image.UnidentifiedImageError:
+        raise MapError(f"{where}: not a PNG file, or corrupt") from None
+    except Exception as exc:  # noqa: BLE001 - Pillow and its codecs raise many types on bad data
+        raise MapError(f"{where}: unreadable PNG ({type(exc).__name__}: {_one_line(exc)})") from None
+    dark = grey < threshold
+    return (~dark if invert else dark) & opaque
+
+
+def _grey_and_opacity(image: Image.Image) -> tuple[np.ndarray, np.ndarray]:
+    """Grey level 0..255 (float) and opacity (bool) per pixel, whatever the PNG's mode."""
+    transparency = image.info.get("transparency")
+    if image.mode in _SIXTEEN_BIT_MODES:
+        raw = np.asarray(image).astype(np.float64)
+        opaque = np.ones(raw.shape, dtype=bool) if not isinstance(transparency, int) else raw != transparency
+        return np.clip(raw, 0, 65535) / 257.0, opaque
+    if image.mode in ("P", "PA") or transparency is not None or image.mode not in ("1", "L", "LA", "RGB", "RGBA"):
+        image = image.convert("RGBA")
+    grey_alpha = np.asarray(image.convert("LA"))
+    return grey_alpha[..., 0].astype(np.float64), grey_alpha[..., 1] >= _OPAQUE_ALPHA
+
+
+def _resample_mask(mask: np.ndarray, grid_size: tuple[int, int]) -> np.ndarray:
+    """Area-average the mask onto a (cols, rows) grid; a cell is mission when >= half of it is."""
+    as_float = Image.fromarray(mask.astype(np.float32), mode="F")
+    return np.asarray(as_float.resize(grid_size, Image.Resampling.BOX)) >= 0.5 - 1e-6
+
+
+def _read_sidecar(png_path: Path) -> tuple[dict, str]:
+    for suffix in _YAML_SUFFIXES:
+        sidecar = png_path.with_suffix(suffix)
+        if sidecar.is_file():
+            where = f"georeference {sidecar}"
+            meta = _read_yaml(sidecar, where)
+            _check_keys(meta, _SIDECAR_KEYS, set(), where)
+            return meta, where
+    return {}, f"map {png_path}"
+
+
+# --- shape maps --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Circle:
+    centre_x: float
+    centre_y: float
+    radius: float
+
+
+def _parse_region(region: Any, where: str) -> _Circle | shapely.Geometry:
+    if not isinstance(region, dict):
+        raise MapError(f"{where}: region must be a mapping with a 'type', not {_kind(region)}")
+    if "type" not in region:
+        raise MapError(f"{where}: region has no 'type'")
+    kind = region["type"]
+    kind = _REGION_ALIASES.get(kind, kind) if isinstance(kind, str) else kind
+    if kind not in _REGION_KEYS:
+        known = ", ".join(sorted([*_REGION_KEYS, *_REGION_ALIASES]))
+        raise MapError(f"{where}: region type {region.get('type')!r} is unknown (known: {known})")
+    required, optional = _REGION_KEYS[kind]
+    here = f"{where}: region ({region['type']})"
+    _check_keys({k: v for k, v in region.items() if k != "type"}, required | optional, required, here)
+    if kind == "circle":
+        centre_x, centre_y = _point(region["centre"], f"{here} centre")
+        radius = _number(region["radius"], f"{here} radius")
+        if radius <= 0:
+            raise MapError(f"{here} radius {radius} must be > 0")
+        return _Circle(centre_x, centre_y, radius)
+    if kind == "rectangle":
+        min_x, min_y = _point(region["min"], f"{here} min")
+        max_x, max_y = _point(region["max"], f"{here} max")
+        if not (max_x > min_x and max_y > min_y):
+            raise MapError(f"{here}: max {[max_x, max_y]} must exceed min {[min_x, min_y]} in both x and y")
+        return shapely.box(min_x, min_y, max_x, max_y)
+    if kind == "polygon":
+        geometry = _polygon(region, here)
+    else:
+        polygons = region["polygons"]
+        if not isinstance(polygons, list) or not polygons:
+            raise MapError(f"{here} polygons must be a non-empty list of {{points, holes}}")
+        parts = []
+        for i, part in enumerate(polygons):
+            part_where = f"{here} polygons[{i}]"
+            if not isinstance(part, dict):
+                raise MapError(f"{part_where} must be a mapping with points (and holes), not {_kind(part)}")
+            _check_keys(part, {"points", "holes"}, {"points"}, part_where)
+            parts.append(_polygon(part, part_where))
+        geometry = shapely.MultiPolygon(parts)
+    if not geometry.is_valid:
+        raise MapError(f"{here} is not a valid shape ({shapely.is_valid_reason(geometry)})")
+    return geometry
+
+
+def _polygon(spec: dict, where: str) -> shapely.Polygon:
+    shell = _ring(spec["points"], f"{where} points")
+    holes = spec.get("holes", [])
+    if not isinstance(holes, list):
+        raise MapError(f"{where} holes must be a list of point lists, not {_kind(holes)}")
+    return shapely.Polygon(shell, [_ring(hole, f"{where} holes[{i}]") for i, hole in enumerate(holes)])
+
+
+def _ring(points: Any, where: str) -> list[tuple[float, float]]:
+    if not isinstance(points, list) or len(points) < 3:
+        raise MapError(f"{where} must be a list of at least 3 [x, y] points")
+    return [_point(p, f"{where}[{i}]") for i, p in enumerate(points)]
+
+
+def _rasterise(region: _Circle | shapely.Geometry, native_size: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
+    """Mission where a cell centre, in the native grid's units, is strictly inside the region."""
+    (native_cols, native_rows), (cols, rows) = native_size, size
+    x = (np.arange(cols) + 0.5) * (native_cols / cols)
+    y = (np.arange(rows) + 0.5) * (native_rows / rows)
+    xx, yy = np.meshgrid(x, y)
+    if isinstance(region, _Circle):
+        return (xx - region.centre_x) ** 2 + (yy - region.centre_y) ** 2 < region.radius**2
+    return shapely.contains_xy(region, xx, yy)
+
+
+# --- georeference and starts -------------------------------------------------------------------
+
+
+def _parse_georef(meta: dict, where: str, *, cell_scale: float) -> Georef | None:
+    present = [key for key in _GEOREF_KEYS if key in meta]
+    if not present:
+        if "altitude_m" in meta:
+            raise MapError(f"{where}: altitude_m given without {', '.join(_GEOREF_KEYS)}")
+        return None
+    missing = [key for key in _GEOREF_KEYS if key not in meta]
+    if missing:
+        raise MapError(f"{where}: georeference is missing {', '.join(missing)}")
+    values = {key: _number(meta[key], f"{where}: {key}") for key in (*_GEOREF_KEYS, "altitude_m") if key in meta}
+    values["cell_size_m"] *= cell_scale
+    try:
+        return Georef(**values)
+    except ValueError as exc:
+        raise MapError(f"{where}: {exc}") from None
+
+
+def _parse_starts(
+    starts: Any, where: str, native_size: tuple[int, int], size: tuple[int, int]
+) -> tuple[Start, ...]:
+    if not isinstance(starts, list):
+        raise MapError(f"{where}: starts must be a list of {{cell: [col, row], heading: ...}}, not {_kind(starts)}")
+    (native_cols, native_rows), (cols, rows) = native_size, size
+    parsed = []
+    for i, start in enumerate(starts):
+        here = f"{where}: starts[{i}]"
+        if not isinstance(start, dict):
+            raise MapError(f"{here} must be a mapping {{cell: [col, row], heading: ...}}, not {_kind(start)}")
+        _check_keys(start, {"cell", "heading"}, {"cell", "heading"}, here)
+        cell = start["cell"]
+        if (
+            not isinstance(cell, list)
+            or len(cell) != 2
+            or not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in cell)
+        ):
+            raise MapError(f"{here} cell must be [col, row] integers, not {cell!r}")
+        col, row = cell
+        if not (0 <= col < native_cols and 0 <= row < native_rows):
+            raise MapError(f"{here} cell {cell} is outside the {native_cols}x{native_rows} raster")
+        try:
+            heading = parse_heading(start["heading"])
+        except ValueError as exc:
+            raise MapError(f"{here}: {exc}") from None
+        col = math.floor((col + 0.5) * cols / native_cols)
+        row = math.floor((row + 0.5) * rows / native_rows)
+        parsed.append(Start(col, row, heading))
+    return tuple(parsed)
+
+
+def _border_cells(cols: int, rows: int) -> list[tuple[int, int]]:
+    """The raster's border cells once each, clockwise from the NW corner."""
+    ring = [(c, 0) for c in range(cols)]
+    ring += [(cols - 1, r) for r in range(1, rows)]
+    ring += [(c, rows - 1) for c in range(cols - 2, -1, -1)]
+    ring += [(0, r) for r in range(rows - 2, 0, -1)]
+    return list(dict.fromkeys(ring))
+
+
+def _inward_heading(col: int, row: int, cols: int, rows: int) -> int:
+    """Diagonal inward at a corner, straight inward on an edge (E on a 1x1 raster)."""
+    east = (col == 0) - (col == cols - 1)
+    north = (row == rows - 1) - (row == 0)
+    if east == 0 and north == 0:
+        return 0
+    return round(math.degrees(math.atan2(north, east)) / 45.0) % 8
+
+
+# --- YAML and value checks ---------------------------------------------------------------------
+
+
+def _read_yaml(path: Path, where: str | None = None) -> dict:
+    where = where or f"map {path}"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MapError(f"{where}: no such file") from None
+    except UnicodeDecodeError:
+        raise MapError(f"{where}: not UTF-8 text, so not a YAML map") from None
+    except OSError as exc:
+        raise MapError(f"{where}: cannot be read ({exc.strerror or type(exc).__name__})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or type(exc).__name__
+        raise MapError(f"{where}: bad YAML{at}: {_one_line(problem)}") from None
+    if not isinstance(data, dict):
+        raise MapError(f"{where}: must be a YAML mapping of keys, not {_kind(data)}")
+    return data
+
+
+def _check_keys(
+    data: dict, allowed: set | frozenset, required: set, where: str, sidecar_hint: Path | None = None
+) -> None:
+    unknown = sorted(str(key) for key in data if key not in allowed)
+    if unknown:
+        raise MapError(f"{where}: unknown key {', '.join(map(repr, unknown))} (known: {', '.join(sorted(allowed))})")
+    missing = sorted(key for key in required if key not in data)
+    if missing:
+        hint = ""
+        if sidecar_hint is not None and sidecar_hint.with_suffix(".png").is_file():
+            hint = f" (it looks like the georeference of {sidecar_hint.with_suffix('.png').name}: load that)"
+        raise MapError(f"{where}: missing key {', '.join(map(repr, missing))}{hint}")
+
+
+def _grid_size(value: Any, where: str) -> tuple[int, int]:
+    if (
+        not isinstance(value, (list, tuple))
+        or len(value) != 2
+        or not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) and v > 0 for v in value)
+    ):
+        raise MapError(f"{where} must be [cols, rows], two positive integers, not {value!r}")
+    return int(value[0]), int(value[1])
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise MapError(f"{where} must be a finite number, not {value!r}")
+    return float(value)
+
+
+def _point(value: Any, where: str) -> tuple[float, float]:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise MapError(f"{where} must be [x, y], not {value!r}")
+    return _number(value[0], where), _number(value[1], where)
+
+
+def _kind(value: Any) -> str:
+    return "nothing" if value is None else type(value).__name__
+
+
+def _one_line(value: Any) -> str:
+    return " ".join(str(value).split())
