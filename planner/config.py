@@ -1,0 +1,140 @@
+"""The one configuration object: the paper's parameters as defaults, loaded from YAML, validated.
+
+Every key of a YAML config file must be a field of `PlannerConfig`; an unknown key or an invalid
+value raises `ConfigError` naming the key. Defaults are the paper's (Sec. 5.2): NU=4, NP=100,
+T=100, H=7, r=1, F=0.5, CR=0.1, w1=0.6, w2=0.4, w3=1.0, w4=0, 100 stages. The paper does not give
+cd and sd; ours are documented beside their fields.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from planner.errors import ConfigError
+
+__all__ = ["EXACT_MAX_HORIZON_STEPS", "FITNESSES", "OPTIMIZERS", "PlannerConfig", "load_config"]
+
+OPTIMIZERS = ("exact", "de")
+FITNESSES = ("guided", "paper")
+# 3^9 = 19,683 paths; beyond that the precomputed tables outgrow the memory budget, so use DE.
+EXACT_MAX_HORIZON_STEPS = 9
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """DECSMU parameters. Field names carry units where there are any (cells, steps)."""
+
+    n_uavs: int = 4  # NU
+    stages: int = 100  # planning stages of a run
+    horizon_steps: int = 7  # H: moves planned (and flown) per stage
+    view_radius_cells: int = 1  # r: the view window is (2r+1) x (2r+1) cells
+    population_size: int = 100  # NP
+    generations: int = 100  # T
+    mutation_factor: float = 0.5  # F, Eq. 10
+    crossover_rate: float = 0.1  # CR, Eq. 11
+    crossover_forced_gene: bool = False  # standard DE's j_rand; the paper has none
+    w1: float = 0.6  # coverage weight, UAV on a mission cell (Eq. 19)
+    w2: float = 0.4  # straightness weight (R2), UAV on a mission cell
+    w3: float = 1.0  # coverage weight, UAV outside the mission area
+    w4: float = 0.0  # turning weight (R3), UAV outside the mission area
+    # The paper leaves cd and sd open. cd = 20 cells keeps neighbours sharing maps without making
+    # the swarm one mind; sd = 1.5 cells forbids two UAVs in the same or adjacent cells.
+    comm_distance_cells: float = 20.0  # cd, Eq. 6
+    safety_distance_cells: float = 1.5  # sd: planned positions closer than this are a conflict
+    margin_cells: int | None = None  # flyable band around the raster; None means H cells
+    multi_hop_fusion: bool = False  # relay maps through chains of neighbours (the paper: single hop)
+    optimizer: str = "exact"  # "exact" (all 3^H paths) or "de" (the paper's DE/rand/1)
+    fitness: str = "guided"  # "guided" (paper + frontier attraction) or "paper" (Eq. 19 exactly)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        def need(key: str, ok: bool, what: str) -> None:
+            if not ok:
+                raise ConfigError(f"config key {key!r}: {what} (got {getattr(self, key)!r})")
+
+        for f in fields(self):
+            value = getattr(self, f.name)
+            expected = _FIELD_TYPES[f.name]
+            if f.name == "margin_cells" and value is None:
+                continue
+            if expected is float and isinstance(value, int) and not isinstance(value, bool):
+                object.__setattr__(self, f.name, float(value))
+                continue
+            if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
+                raise ConfigError(f"config key {f.name!r}: expected {expected.__name__}, got {value!r}")
+        need("n_uavs", self.n_uavs >= 1, "must be >= 1")
+        need("stages", self.stages >= 1, "must be >= 1")
+        need("horizon_steps", self.horizon_steps >= 1, "H must be >= 1")
+        need("view_radius_cells", self.view_radius_cells >= 0, "must be >= 0")
+        need("population_size", self.population_size >= 4, "NP must be >= 4 for DE/rand/1 (r1, r2, r3 distinct from n)")
+        need("generations", self.generations >= 1, "T must be >= 1")
+        need("mutation_factor", 0.0 < self.mutation_factor <= 1.0, "F must be in (0, 1]")
+        need("crossover_rate", 0.0 < self.crossover_rate <= 1.0, "CR must be in (0, 1]")
+        for key in ("w1", "w2", "w3", "w4"):
+            need(key, getattr(self, key) >= 0.0, "weights must be >= 0")
+        need("comm_distance_cells", self.comm_distance_cells >= 0.0, "must be >= 0")
+        need("safety_distance_cells", self.safety_distance_cells >= 0.0, "must be >= 0")
+        if self.margin_cells is not None:
+            need("margin_cells", self.margin_cells >= 0, "must be >= 0")
+        need("optimizer", self.optimizer in OPTIMIZERS, f"must be one of {', '.join(OPTIMIZERS)}")
+        need("fitness", self.fitness in FITNESSES, f"must be one of {', '.join(FITNESSES)}")
+        need("seed", self.seed >= 0, "must be >= 0")
+        need(
+            "horizon_steps",
+            self.optimizer != "exact" or self.horizon_steps <= EXACT_MAX_HORIZON_STEPS,
+            f"the exact optimiser enumerates 3^H paths and stops at H = {EXACT_MAX_HORIZON_STEPS}; use optimizer: de",
+        )
+
+    @property
+    def flyable_margin_cells(self) -> int:
+        return self.horizon_steps if self.margin_cells is None else self.margin_cells
+
+    def replace(self, **changes: Any) -> "PlannerConfig":
+        """A copy with some keys changed (validated like a file), ignoring None values."""
+        unknown = sorted(set(changes) - set(_FIELD_TYPES))
+        if unknown:
+            raise ConfigError(f"unknown config key {unknown[0]!r}")
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+_FIELD_TYPES: dict[str, type] = {
+    "n_uavs": int, "stages": int, "horizon_steps": int, "view_radius_cells": int,
+    "population_size": int, "generations": int, "mutation_factor": float, "crossover_rate": float,
+    "crossover_forced_gene": bool, "w1": float, "w2": float, "w3": float, "w4": float,
+    "comm_distance_cells": float, "safety_distance_cells": float, "margin_cells": int,
+    "multi_hop_fusion": bool, "optimizer": str, "fitness": str, "seed": int,
+}
+assert set(_FIELD_TYPES) == {f.name for f in fields(PlannerConfig)}
+
+
+def load_config(path: str | Path | None, **overrides: Any) -> PlannerConfig:
+    """Read a YAML config (None: defaults only) and apply command-line overrides (None = not given)."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"config file {path}: cannot read ({exc.strerror or exc})") from None
+        try:
+            loaded = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"config file {path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"config file {path}: expected a mapping of keys to values")
+        data = loaded
+    unknown = sorted(set(data) - set(_FIELD_TYPES))
+    if unknown:
+        raise ConfigError(f"unknown config key {unknown[0]!r}" + (f" in {path}" if path else ""))
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    return PlannerConfig(**data)

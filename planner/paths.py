@@ -1,0 +1,103 @@
+"""H-step paths as turn sequences: gene decoding (Eq. 12), geometry, and the 3^H tables.
+
+A path is a sequence in {-1, 0, +1}^H. Its geometry relative to its start is what fitness needs:
+the step positions, and the de-duplicated cells its H view windows cover (dCov counts each cell
+once, Eq. 14-15). `path_geometry` computes it for any batch of sequences (DE's population when H
+is too large for tables); `path_table` computes it once for all 3^H sequences per heading, so a
+stage only gathers the map at precomputed offsets (DECSMU.md Sec. 5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from planner.motion import HEADING_VECTORS, window_offsets
+
+__all__ = ["PAD_OFFSET", "PathGeometry", "all_sequences", "decode_genes", "gene_index", "path_geometry", "path_table", "sequence_index"]
+
+
+# Beyond any grid: np.take(..., mode="clip") maps it to the last element, a 0 sentinel.
+PAD_OFFSET = 2**40
+
+
+def decode_genes(genes: np.ndarray, x_max: float = 1.0) -> np.ndarray:
+    """Eq. 12: gene > x_max/3 -> +1 (left), gene < -x_max/3 -> -1 (right), else 0 (straight)."""
+    genes = np.asarray(genes)
+    return (genes > x_max / 3.0).astype(np.int8) - (genes < -x_max / 3.0).astype(np.int8)
+
+
+def gene_index(genes: np.ndarray, x_max: float = 1.0) -> np.ndarray:
+    """sequence_index(decode_genes(genes)) in one pass: DE's hot path."""
+    genes = np.asarray(genes)
+    digits = (genes > x_max / 3.0).view(np.uint8) + (genes >= -x_max / 3.0).view(np.uint8)
+    return digits @ 3 ** np.arange(genes.shape[-1], dtype=np.int64)
+
+
+def sequence_index(turns: np.ndarray) -> np.ndarray:
+    """Index of each turn sequence (..., H) in `all_sequences(H)`: base 3, gene h is digit h."""
+    turns = np.asarray(turns, dtype=np.int64)
+    return ((turns + 1) * 3 ** np.arange(turns.shape[-1], dtype=np.int64)).sum(axis=-1)
+
+
+@lru_cache(maxsize=16)
+def all_sequences(horizon_steps: int) -> np.ndarray:
+    """All 3^H turn sequences (3^H, H) as int8, ordered so that row k has sequence_index k."""
+    index = np.arange(3**horizon_steps, dtype=np.int64)
+    digits = (index[:, None] // 3 ** np.arange(horizon_steps, dtype=np.int64)) % 3
+    seqs = (digits - 1).astype(np.int8)
+    seqs.setflags(write=False)
+    return seqs
+
+
+@dataclass(frozen=True)
+class PathGeometry:
+    """Geometry of n paths from one start and heading, in cells relative to the start.
+
+    steps: (n, H, 2) (dcol, drow) after each step; end_heading: (n,); n_turns: (n,);
+    window_flat: (n, K) flat offsets (drow * width + dcol) of each path's distinct window cells,
+    padded to K with PAD_OFFSET (gather with mode="clip" from a grid ending in a 0 sentinel);
+    end_flat: (n,) flat offset of the end cell.
+    """
+
+    steps: np.ndarray
+    end_heading: np.ndarray
+    n_turns: np.ndarray
+    window_flat: np.ndarray
+    end_flat: np.ndarray
+
+
+def path_geometry(turns: np.ndarray, heading: int, radius_cells: int, width: int) -> PathGeometry:
+    """Geometry of the sequences `turns` (n, H) flown from heading `heading` on a grid `width` cells wide."""
+    turns = np.asarray(turns, dtype=np.int64)
+    n, horizon = turns.shape
+    headings = (heading + np.cumsum(turns, axis=1)) % 8
+    steps = np.cumsum(HEADING_VECTORS[headings], axis=1)  # (n, H, 2)
+    cells = steps[:, :, None, :] + window_offsets(radius_cells)[None, None, :, :]
+    flat = (cells[..., 1] * width + cells[..., 0]).reshape(n, -1)
+    flat.sort(axis=1)
+    first = np.ones_like(flat, dtype=bool)
+    first[:, 1:] = flat[:, 1:] != flat[:, :-1]
+    k = int(first.sum(axis=1).max())
+    # Move each row's distinct cells to the front (stable keeps them sorted), then cut at K.
+    order = np.argsort(~first, axis=1, kind="stable")[:, :k]
+    window_flat = np.take_along_axis(flat, order, axis=1)
+    window_flat[~np.take_along_axis(first, order, axis=1)] = PAD_OFFSET
+    return PathGeometry(
+        steps=steps,
+        end_heading=headings[:, -1],
+        n_turns=np.count_nonzero(turns, axis=1),
+        window_flat=window_flat,
+        end_flat=steps[:, -1, 1] * width + steps[:, -1, 0],
+    )
+
+
+@lru_cache(maxsize=64)
+def path_table(horizon_steps: int, radius_cells: int, width: int, heading: int) -> PathGeometry:
+    """Geometry of all 3^H sequences from `heading` (row k = sequence_index k), computed once."""
+    geom = path_geometry(all_sequences(horizon_steps), heading, radius_cells, width)
+    for arr in (geom.steps, geom.end_heading, geom.n_turns, geom.window_flat, geom.end_flat):
+        arr.setflags(write=False)
+    return geom
