@@ -194,12 +194,15 @@ def _json_default(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON serializable")
 
 
+_STRICT_ENCODER = json.JSONEncoder(separators=_SEPARATORS, allow_nan=False, default=_json_default)
+_LENIENT_ENCODER = json.JSONEncoder(separators=_SEPARATORS, default=_json_default)
+
+
 def _dumps(body: Any) -> bytes:
     try:
-        text = json.dumps(body, separators=_SEPARATORS, allow_nan=False, default=_json_default)
-    except ValueError:
-        plain = json.loads(json.dumps(body, separators=_SEPARATORS, default=_json_default))
-        text = json.dumps(_finite(plain), separators=_SEPARATORS, allow_nan=False)
+        text = _STRICT_ENCODER.encode(body)
+    except ValueError:  # a NaN or inf somewhere: rare, so the fast path stays strict
+        text = _STRICT_ENCODER.encode(_finite(json.loads(_LENIENT_ENCODER.encode(body))))
     return text.encode("utf-8")
 
 
@@ -458,7 +461,7 @@ class Recorder:
 
     def record_geojson(self, topic: str, geojson: Mapping[str, Any] | str, log_time_ns: int | None = None) -> None:
         """Record a GeoJSON object (or its text) as ``foxglove.GeoJSON``, e.g. on ``/map/area``."""
-        text = geojson if isinstance(geojson, str) else json.dumps(_finite(dict(geojson)), separators=_SEPARATORS)
+        text = geojson if isinstance(geojson, str) else _dumps(dict(geojson)).decode("utf-8")
         self._write_topic(topic, GEOJSON_SCHEMA, None, {"geojson": text}, log_time_ns)
 
     def record_event(
