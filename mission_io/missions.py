@@ -1,0 +1,201 @@
+"""Mission items: grid path <-> MISSION_ITEM_INT list, and QGC WPL 110 text files.
+
+A grid path (the planner's H cells, each (col, row)) becomes one NAV_WAYPOINT (command 16) per
+cell, at the cell centre (`Georef.cell_to_latlon`), frame 6 (GLOBAL_RELATIVE_ALT_INT),
+x = lat * 1e7, y = lon * 1e7, z = altitude_m, seq 0..H-1, autocontinue 1, mission_type 0.
+`items_to_cells` goes back with `Georef.latlon_to_cell`.
+
+QGC WPL 110 (QGC, Mission Planner, MAVProxy `wp load/save`): a first line ``QGC WPL 110``, then
+one tab-separated line per item: seq, current, frame, command, param1..4, lat_deg, lon_deg, alt,
+autocontinue. Coordinates are degrees in the file and 1e7-scaled integers in `MissionItem`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import yaml
+
+from mission_io.errors import MissionIoError
+from mission_io.georef import Georef
+
+__all__ = [
+    "FRAME_GLOBAL",
+    "FRAME_GLOBAL_RELATIVE_ALT",
+    "FRAME_GLOBAL_RELATIVE_ALT_INT",
+    "MAV_CMD_NAV_WAYPOINT",
+    "MissionFileError",
+    "MissionItem",
+    "items_to_cells",
+    "load_georef",
+    "path_to_items",
+    "read_wpl",
+    "wpl_text",
+    "parse_wpl",
+    "write_wpl",
+]
+
+FRAME_GLOBAL = 0
+FRAME_GLOBAL_RELATIVE_ALT = 3
+FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+MAV_CMD_NAV_WAYPOINT = 16
+WPL_HEADER = "QGC WPL 110"
+
+
+class MissionFileError(MissionIoError, ValueError):
+    """A mission or georeference file that cannot be read: names the file and the line."""
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """One MISSION_ITEM_INT, field for field (x, y: degrees * 1e7 for global frames)."""
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: int
+    y: int
+    z: float
+    mission_type: int = 0
+
+    @property
+    def lat_deg(self) -> float:
+        return self.x / 1e7
+
+    @property
+    def lon_deg(self) -> float:
+        return self.y / 1e7
+
+    @classmethod
+    def waypoint(cls, seq: int, lat_deg: float, lon_deg: float, altitude_m: float,
+                 frame: int = FRAME_GLOBAL_RELATIVE_ALT_INT) -> MissionItem:
+        return cls(seq, frame, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
+                   round(lat_deg * 1e7), round(lon_deg * 1e7), float(altitude_m))
+
+    @classmethod
+    def from_message(cls, msg: object) -> MissionItem:
+        """From a MISSION_ITEM_INT, or a legacy MISSION_ITEM whose x/y are float degrees."""
+        x, y = msg.x, msg.y  # type: ignore[attr-defined]
+        if msg.get_type() == "MISSION_ITEM":  # type: ignore[attr-defined]
+            x, y = round(x * 1e7), round(y * 1e7)
+        return cls(msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue,  # type: ignore[attr-defined]
+                   float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4),  # type: ignore[attr-defined]
+                   int(x), int(y), float(msg.z), getattr(msg, "mission_type", 0))  # type: ignore[attr-defined]
+
+    def same_as(self, other: MissionItem) -> bool:
+        """Equal up to float32 rounding (MAVLink carries params and z as float32)."""
+        def close(a: float, b: float) -> bool:
+            return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-4)
+        return (
+            (self.seq, self.frame, self.command, self.autocontinue, self.x, self.y, self.mission_type)
+            == (other.seq, other.frame, other.command, other.autocontinue, other.x, other.y, other.mission_type)
+            and all(close(a, b) for a, b in zip(
+                (self.param1, self.param2, self.param3, self.param4, self.z),
+                (other.param1, other.param2, other.param3, other.param4, other.z)))
+        )
+
+
+def path_to_items(path: Iterable[Sequence[int]], georef: Georef,
+                  altitude_m: float | None = None) -> list[MissionItem]:
+    """Grid cells (col, row) -> one NAV_WAYPOINT per cell at its centre (see module docstring)."""
+    alt = georef.altitude_m if altitude_m is None else altitude_m
+    items = []
+    for seq, cell in enumerate(path):
+        col, row = int(cell[0]), int(cell[1])
+        lat, lon = georef.cell_to_latlon(col, row)
+        items.append(MissionItem.waypoint(seq, lat, lon, alt))
+    return items
+
+
+def items_to_cells(items: Iterable[MissionItem], georef: Georef) -> list[tuple[int, int]]:
+    """Mission items -> the (col, row) cell that holds each item's position."""
+    return [georef.latlon_to_cell(item.lat_deg, item.lon_deg) for item in items]
+
+
+def wpl_text(items: Sequence[MissionItem]) -> str:
+    """Items -> QGC WPL 110 text (coordinates with 7 decimals, the 1e7 integers exactly)."""
+    lines = [WPL_HEADER]
+    for item in items:
+        lines.append("\t".join([
+            str(item.seq), str(item.current), str(item.frame), str(item.command),
+            *(f"{p:.8g}" for p in (item.param1, item.param2, item.param3, item.param4)),
+            f"{item.x / 1e7:.7f}", f"{item.y / 1e7:.7f}", f"{item.z:.6f}", str(item.autocontinue),
+        ]))
+    return "\n".join(lines) + "\n"
+
+
+def parse_wpl(text: str, source: str = "<text>") -> list[MissionItem]:
+    """QGC WPL 110 text -> items; MissionFileError names the line that is wrong."""
+    lines = text.splitlines()
+    if not lines or not lines[0].strip().startswith("QGC WPL"):
+        raise MissionFileError(f"{source}: line 1 is not a 'QGC WPL 110' header")
+    version = lines[0].split()[-1]
+    if version != "110":
+        raise MissionFileError(f"{source}: QGC WPL version {version!r} is not 110")
+    items = []
+    for number, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        fields = line.split()
+        if len(fields) != 12:
+            raise MissionFileError(f"{source}: line {number} has {len(fields)} fields, expected 12")
+        try:
+            seq, current, frame, command = (int(f) for f in fields[:4])
+            p1, p2, p3, p4, lat, lon, alt = (float(f) for f in fields[4:11])
+            autocontinue = int(fields[11])
+        except ValueError:
+            raise MissionFileError(f"{source}: line {number} has a field that is not a number") from None
+        if not (math.isfinite(lat) and math.isfinite(lon) and abs(lat) <= 90.0 and abs(lon) <= 180.0):
+            raise MissionFileError(f"{source}: line {number}: lat/lon {lat}, {lon} out of range")
+        items.append(MissionItem(seq, frame, command, current, autocontinue, p1, p2, p3, p4,
+                                 round(lat * 1e7), round(lon * 1e7), alt))
+    for index, item in enumerate(items):
+        if item.seq != index:
+            raise MissionFileError(f"{source}: item {index} has seq {item.seq}; seqs must run 0, 1, 2, ...")
+    return items
+
+
+def write_wpl(path: str | Path, items: Sequence[MissionItem]) -> None:
+    Path(path).write_text(wpl_text(items))
+
+
+def read_wpl(path: str | Path) -> list[MissionItem]:
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MissionFileError(f"{path}: cannot read: {exc}") from None
+    return parse_wpl(text, str(path))
+
+
+def load_georef(path: str | Path) -> Georef:
+    """A map's georeference YAML (keys north_west_corner_lat_deg, north_west_corner_lon_deg,
+    cell_size_m, optional altitude_m; other keys such as `starts` are ignored) -> Georef."""
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise MissionFileError(f"{path}: cannot read georeference: {exc}".splitlines()[0]) from None
+    if not isinstance(data, dict):
+        raise MissionFileError(f"{path}: georeference is not a YAML mapping")
+    keys = ("north_west_corner_lat_deg", "north_west_corner_lon_deg", "cell_size_m")
+    missing = [k for k in keys if k not in data]
+    if missing:
+        raise MissionFileError(f"{path}: georeference lacks {', '.join(missing)}")
+    try:
+        values = {k: float(data[k]) for k in (*keys, "altitude_m") if k in data}
+        return Georef(**values)
+    except (TypeError, ValueError) as exc:
+        raise MissionFileError(f"{path}: {exc}") from None
+
+
+def renumbered(items: Sequence[MissionItem]) -> list[MissionItem]:
+    """The same items with seq 0..n-1 (after concatenating or slicing missions)."""
+    return [replace(item, seq=i) for i, item in enumerate(items)]

@@ -1,0 +1,117 @@
+"""`sim_vehicle`: one simulated fixed-wing vehicle per process, SITL-style.
+
+    sim_vehicle --instance N                      # sysid N+1, UDP 127.0.0.1:14560+10N
+    sim_vehicle --instance 2 --lat 21.5 --lon -158.0 --heading-deg 135 --speedup 20
+    sim_vehicle --cell 0 0 --map-georef maps/island.yaml --heading-deg 135
+    sim_vehicle --out udpout:127.0.0.1:14550       # also send to a listening ground station
+
+Any value a user can get wrong is reported in one line on stderr with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+from mission_io.errors import MissionIoError
+from mission_io.missions import load_georef
+from sim_vehicle.errors import SimVehicleError
+from sim_vehicle.vehicle import DEFAULT_PORT_BASE, PORT_STRIDE, SimVehicle, VehicleConfig, main_loop
+
+__all__ = ["build_parser", "config_from_args", "main"]
+
+PROG = "sim_vehicle"
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        print(f"{PROG}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = VehicleConfig()
+    p = _OneLineParser(prog=PROG, description="A SITL-style simulated non-hoverable (fixed-wing) "
+                       "vehicle flying Eq. 4 kinematics, speaking MAVLink 2 over UDP.")
+    p.add_argument("--instance", type=int, default=0,
+                   help="instance number N: sysid N+1, UDP port %d + %d*N (default 0)" % (DEFAULT_PORT_BASE, PORT_STRIDE))
+    p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (default instance+1)")
+    p.add_argument("--host", default=d.host, help="address to bind (default %(default)s, loopback)")
+    p.add_argument("--port", type=int, default=None,
+                   help="UDP port to listen on (default %d + %d*instance)" % (DEFAULT_PORT_BASE, PORT_STRIDE))
+    p.add_argument("--out", default=None, metavar="URL",
+                   help="also send to a listening ground station, e.g. udpout:127.0.0.1:14550 (as SITL --out)")
+    p.add_argument("--lat", type=float, default=None, help=f"start latitude, deg (default {d.lat_deg})")
+    p.add_argument("--lon", type=float, default=None, help=f"start longitude, deg (default {d.lon_deg})")
+    p.add_argument("--cell", type=int, nargs=2, metavar=("COL", "ROW"), default=None,
+                   help="start at this map cell's centre (needs --map-georef)")
+    p.add_argument("--map-georef", default=None, metavar="PATH.yaml",
+                   help="map georeference YAML (north_west_corner_lat_deg, north_west_corner_lon_deg, cell_size_m, altitude_m)")
+    p.add_argument("--heading-deg", type=float, default=d.heading_deg, help="start compass heading, deg (default %(default)s)")
+    p.add_argument("--altitude-m", type=float, default=None,
+                   help=f"start altitude above home, m (default the georef's altitude_m, else {d.altitude_m})")
+    p.add_argument("--airspeed-m-s", type=float, default=d.airspeed_m_s, help="constant airspeed, m/s (default %(default)s)")
+    p.add_argument("--max-turn-rate-deg-s", type=float, default=d.max_turn_rate_deg_s,
+                   help="maximum turn rate, deg/s (default %(default)s)")
+    p.add_argument("--acceptance-radius-m", type=float, default=None,
+                   help="waypoint acceptance radius, m (default 1.5 turn radii = 1.5*airspeed/turn rate: 215 m)")
+    p.add_argument("--sim-rate-hz", type=float, default=d.sim_rate_hz, help="simulation steps per simulated second (default %(default)s)")
+    p.add_argument("--speedup", type=float, default=d.speedup, help="simulated time / wall time (default %(default)s)")
+    p.add_argument("--position-rate-hz", type=float, default=d.position_rate_hz,
+                   help="GLOBAL_POSITION_INT rate in simulated time, 0 = off (default %(default)s)")
+    p.add_argument("--attitude-rate-hz", type=float, default=d.attitude_rate_hz,
+                   help="ATTITUDE rate in simulated time, 0 = off (default %(default)s)")
+    p.add_argument("--duration-s", type=float, default=None, help="exit after this many wall seconds (default: run until killed)")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> VehicleConfig:
+    """Parsed arguments -> a validated VehicleConfig; SimVehicleError / MissionIoError on bad values."""
+    if args.instance < 0:
+        raise SimVehicleError(f"--instance {args.instance} must be >= 0")
+    sysid = args.instance + 1 if args.sysid is None else args.sysid
+    port = DEFAULT_PORT_BASE + PORT_STRIDE * args.instance if args.port is None else args.port
+    defaults = VehicleConfig()
+    lat, lon, altitude = defaults.lat_deg, defaults.lon_deg, defaults.altitude_m
+    if args.cell is not None:
+        if args.map_georef is None:
+            raise SimVehicleError("--cell needs --map-georef")
+        if args.lat is not None or args.lon is not None:
+            raise SimVehicleError("give either --cell or --lat/--lon, not both")
+        georef = load_georef(args.map_georef)
+        lat, lon = georef.cell_to_latlon(*args.cell)
+        altitude = georef.altitude_m
+    elif args.map_georef is not None:
+        raise SimVehicleError("--map-georef is used only with --cell")
+    elif (args.lat is None) != (args.lon is None):
+        raise SimVehicleError("--lat and --lon go together")
+    elif args.lat is not None:
+        lat, lon = args.lat, args.lon
+    return VehicleConfig(
+        sysid=sysid, host=args.host, port=port, out=args.out, lat_deg=lat, lon_deg=lon,
+        heading_deg=args.heading_deg, altitude_m=altitude if args.altitude_m is None else args.altitude_m,
+        airspeed_m_s=args.airspeed_m_s, max_turn_rate_deg_s=args.max_turn_rate_deg_s,
+        acceptance_radius_m=args.acceptance_radius_m, sim_rate_hz=args.sim_rate_hz, speedup=args.speedup,
+        position_rate_hz=args.position_rate_hz, attitude_rate_hz=args.attitude_rate_hz, duration_s=args.duration_s,
+    ).validate()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        vehicle = SimVehicle(config_from_args(args))
+    except (SimVehicleError, MissionIoError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    c = vehicle.config
+    where = f"UDP {c.host}:{c.port}" + (f", sending to {c.out}" if c.out else "")
+    print(f"{PROG}: sysid {c.sysid} at {c.lat_deg:.7f}, {c.lon_deg:.7f} heading {c.heading_deg:g} deg, "
+          f"{where}, speedup {c.speedup:g}", file=sys.stderr, flush=True)
+    main_loop(vehicle)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

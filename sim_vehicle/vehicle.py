@@ -1,0 +1,418 @@
+"""One simulated fixed-wing vehicle: Eq. 4 dynamics, waypoint guidance, a MAVLink 2 UDP endpoint.
+
+Network (SITL-style): the vehicle binds UDP host:port (default 127.0.0.1, port 14560 + 10 * instance)
+and sends to every address it has heard from (a ground station connects with
+``udpout:127.0.0.1:PORT``; MAVSDK with ``udpout://127.0.0.1:PORT``). With ``out`` it also sends,
+from the same socket, to a listening ground station (``udpin`` on its side), as SITL's --out.
+
+Clocks: simulated time = speedup * wall time since start, advanced in fixed steps of
+1 / sim_rate_hz simulated seconds. GLOBAL_POSITION_INT and ATTITUDE rates are in simulated time
+(position_rate_hz, attitude_rate_hz; at 50x a 5 Hz stream is 250 msgs/s of wall time) and
+time_boot_ms is simulated milliseconds. HEARTBEAT, SYS_STATUS and MISSION_CURRENT go out at
+1 Hz of WALL time, because ground stations judge liveness on their own clock (MAVSDK drops a
+system after ~3 s without heartbeats). Mission protocol timeouts are wall time too.
+
+Sent: HEARTBEAT (component 1, MAV_TYPE_FIXED_WING, MAV_AUTOPILOT_GENERIC), GLOBAL_POSITION_INT,
+ATTITUDE (roll = the coordinated-turn bank angle), SYS_STATUS (errors_comm = bad frames seen),
+MISSION_CURRENT (seq = count, mission_state COMPLETE after the last waypoint),
+MISSION_ITEM_REACHED. COMMAND_LONG / COMMAND_INT: REQUEST_MESSAGE (AUTOPILOT_VERSION,
+HOME_POSITION and every message above), REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION,
+SET_MESSAGE_INTERVAL (GLOBAL_POSITION_INT, ATTITUDE; simulated time), DO_SET_MISSION_CURRENT,
+MISSION_START; anything else gets MAV_RESULT_UNSUPPORTED.
+
+Flight: constant airspeed, turn rate limited; toward the current mission item; an item is
+reached inside acceptance_radius_m (MISSION_ITEM_REACHED, then the next). After the last item,
+or with no mission, the vehicle flies straight on along its heading until a new mission arrives
+(a completed upload restarts at item 0). autocontinue is not honoured: a fixed-wing cannot wait.
+Altitude follows the current item's z at up to climb_rate_m_s (frames 0, 3 and 6 all read as
+metres above home; home is at sea level).
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import signal
+import socket
+import sys
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+from mission_io.georef import Georef
+from mission_io.link import LinkError, mavlink2, new_codec, parse_datagram, parse_endpoint
+from mission_io.protocol import MissionServer
+from sim_vehicle.dynamics import State, compass_deg_to_theta, step, theta_to_compass_deg
+from sim_vehicle.errors import VehicleConfigError
+from sim_vehicle.guidance import default_acceptance_radius_m, distance_m, turn_rate_command
+
+__all__ = ["DEFAULT_PORT_BASE", "PORT_STRIDE", "SimVehicle", "VehicleConfig"]
+
+DEFAULT_PORT_BASE = 14560
+PORT_STRIDE = 10
+COMPONENT_ID = 1
+GRAVITY_M_S2 = 9.80665
+MAX_PEERS = 8
+# Timers closer together than this are batched, so a vehicle at high speed-up wakes at most
+# ~100 times a second instead of once per simulation step.
+MIN_WAKE_S = 0.01
+# Catch-up is bounded per wake so the socket is served even when the CPU cannot keep up.
+MAX_STEPS_PER_WAKE = 2000
+
+_REQUESTABLE = {
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_SYS_STATUS,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+    mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
+}
+
+
+@dataclass
+class VehicleConfig:
+    """Everything one vehicle needs; `validate()` raises VehicleConfigError naming the option."""
+
+    sysid: int = 1
+    host: str = "127.0.0.1"
+    port: int = DEFAULT_PORT_BASE
+    out: str | None = None
+    lat_deg: float = -35.363262
+    lon_deg: float = 149.165237
+    heading_deg: float = 0.0
+    altitude_m: float = 120.0
+    airspeed_m_s: float = 25.0
+    max_turn_rate_deg_s: float = 10.0
+    acceptance_radius_m: float | None = None
+    climb_rate_m_s: float = 5.0
+    sim_rate_hz: float = 50.0
+    speedup: float = 1.0
+    position_rate_hz: float = 5.0
+    attitude_rate_hz: float = 5.0
+    duration_s: float | None = None
+    max_mission_items: int = 1000
+
+    def validate(self) -> VehicleConfig:
+        def need(ok: bool, option: str, text: str) -> None:
+            if not ok:
+                raise VehicleConfigError(f"{option} {text}")
+        need(1 <= self.sysid <= 255, "--sysid", f"{self.sysid} is outside 1..255")
+        need(1 <= self.port <= 65535, "--port", f"{self.port} is outside 1..65535")
+        need(math.isfinite(self.lat_deg) and -89.0 <= self.lat_deg <= 89.0, "--lat", f"{self.lat_deg} is outside [-89, 89]")
+        need(math.isfinite(self.lon_deg) and -180.0 <= self.lon_deg <= 180.0, "--lon", f"{self.lon_deg} is outside [-180, 180]")
+        need(math.isfinite(self.heading_deg), "--heading-deg", f"{self.heading_deg} is not a number")
+        need(math.isfinite(self.altitude_m) and -500.0 <= self.altitude_m <= 20000.0, "--altitude-m", f"{self.altitude_m} is outside [-500, 20000]")
+        need(math.isfinite(self.airspeed_m_s) and 0.0 < self.airspeed_m_s <= 400.0, "--airspeed-m-s", f"{self.airspeed_m_s} must be in (0, 400]")
+        need(math.isfinite(self.max_turn_rate_deg_s) and 0.0 < self.max_turn_rate_deg_s <= 360.0, "--max-turn-rate-deg-s", f"{self.max_turn_rate_deg_s} must be in (0, 360]")
+        need(self.acceptance_radius_m is None or (math.isfinite(self.acceptance_radius_m) and self.acceptance_radius_m > 0),
+             "--acceptance-radius-m", f"{self.acceptance_radius_m} must be > 0")
+        need(math.isfinite(self.sim_rate_hz) and 1.0 <= self.sim_rate_hz <= 1000.0, "--sim-rate-hz", f"{self.sim_rate_hz} must be in [1, 1000]")
+        need(math.isfinite(self.speedup) and 0.0 < self.speedup <= 1000.0, "--speedup", f"{self.speedup} must be in (0, 1000]")
+        need(math.isfinite(self.position_rate_hz) and 0.0 <= self.position_rate_hz <= 100.0, "--position-rate-hz", f"{self.position_rate_hz} must be in [0, 100]")
+        need(math.isfinite(self.attitude_rate_hz) and 0.0 <= self.attitude_rate_hz <= 100.0, "--attitude-rate-hz", f"{self.attitude_rate_hz} must be in [0, 100]")
+        need(self.duration_s is None or (math.isfinite(self.duration_s) and self.duration_s > 0), "--duration-s", f"{self.duration_s} must be > 0")
+        if self.out is not None:
+            try:
+                parse_endpoint(self.out)
+            except LinkError as exc:
+                raise VehicleConfigError(f"--out {exc}") from None
+        return self
+
+    @property
+    def effective_acceptance_radius_m(self) -> float:
+        if self.acceptance_radius_m is not None:
+            return self.acceptance_radius_m
+        return default_acceptance_radius_m(self.airspeed_m_s, self.max_turn_rate_deg_s)
+
+
+def _out_address(url: str) -> tuple[str, int]:
+    """--out accepts udp:H:P, udpout:H:P, udpin:H:P and their :// forms: all mean 'send there'."""
+    endpoint = parse_endpoint(url)
+    return socket.gethostbyname(endpoint.host), endpoint.port
+
+
+class SimVehicle:
+    """The vehicle process body; `run()` loops until duration_s (wall) or SIGINT / SIGTERM."""
+
+    def __init__(self, config: VehicleConfig) -> None:
+        self.config = config.validate()
+        c = self.config
+        self.codec = new_codec(c.sysid, COMPONENT_ID)
+        self.server = MissionServer(c.sysid, COMPONENT_ID, max_items=c.max_mission_items)
+        self.home = Georef(c.lat_deg, c.lon_deg, 1.0, c.altitude_m)
+        self.state = State(0.0, 0.0, compass_deg_to_theta(c.heading_deg))
+        self.altitude_m = c.altitude_m
+        self.turn_rate_rad_s = 0.0
+        self.climb_m_s = 0.0
+        self.dt_s = 1.0 / c.sim_rate_hz
+        self.max_turn_rate_rad_s = math.radians(c.max_turn_rate_deg_s)
+        self.acceptance_radius_m = c.effective_acceptance_radius_m
+        self.steps = 0
+        self.bad_frames = 0
+        self.max_lag_s = 0.0
+        self.position_interval_s = 1.0 / c.position_rate_hz if c.position_rate_hz > 0 else math.inf
+        self.attitude_interval_s = 1.0 / c.attitude_rate_hz if c.attitude_rate_hz > 0 else math.inf
+        self._next_position_s = 0.0
+        self._next_attitude_s = 0.0
+        self._mission_version = -1
+        self._targets: list[tuple[float, float, float]] = []
+        self._peers: OrderedDict[tuple[str, int], None] = OrderedDict()
+        try:
+            self._fixed_peer = _out_address(c.out) if c.out else None
+        except OSError as exc:
+            raise VehicleConfigError(f"--out {c.out}: cannot resolve: {exc}") from None
+        self._running = True
+        self._wall0 = time.monotonic()
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((c.host, c.port))
+        except OSError as exc:
+            self.sock.close()
+            raise VehicleConfigError(f"--port cannot bind UDP {c.host}:{c.port}: {exc.strerror or exc}") from None
+        self.sock.setblocking(False)
+
+    # -- time ------------------------------------------------------------------------------
+
+    @property
+    def sim_time_s(self) -> float:
+        return self.steps * self.dt_s
+
+    def _time_boot_ms(self) -> int:
+        return int(self.sim_time_s * 1000.0) & 0xFFFFFFFF
+
+    # -- sending ---------------------------------------------------------------------------
+
+    def send(self, msg: mavlink2.MAVLink_message) -> None:
+        raw = msg.pack(self.codec)
+        self.codec.seq = (self.codec.seq + 1) % 256
+        targets = list(self._peers)
+        if self._fixed_peer is not None and self._fixed_peer not in self._peers:
+            targets.append(self._fixed_peer)
+        for addr in targets:
+            try:
+                self.sock.sendto(raw, addr)
+            except OSError:
+                pass  # UDP: a peer that went away is a lost frame, never a reason to stop flying
+
+    def latlon(self) -> tuple[float, float]:
+        return self.home.xy_m_to_latlon(self.state.x_m, -self.state.y_m)
+
+    def heartbeat(self) -> mavlink2.MAVLink_message:
+        base_mode = (mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+                     | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED)
+        return mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_GENERIC,
+                                                  base_mode, 0, mavlink2.MAV_STATE_ACTIVE, 3)
+
+    def global_position_int(self) -> mavlink2.MAVLink_message:
+        lat, lon = self.latlon()
+        v = self.config.airspeed_m_s
+        theta = self.state.theta_rad
+        hdg = int(round(theta_to_compass_deg(theta) * 100)) % 36000
+        alt_mm = int(round(self.altitude_m * 1000))
+        return mavlink2.MAVLink_global_position_int_message(
+            self._time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), alt_mm, alt_mm,
+            int(round(v * math.sin(theta) * 100)), int(round(v * math.cos(theta) * 100)),
+            int(round(-self.climb_m_s * 100)), hdg)
+
+    def attitude(self) -> mavlink2.MAVLink_message:
+        yaw = math.radians(theta_to_compass_deg(self.state.theta_rad))
+        yaw = yaw - 2 * math.pi if yaw > math.pi else yaw
+        # Compass yaw turns clockwise, Eq. 4 theta counter-clockwise: a left turn is negative yaw rate.
+        yaw_rate = -self.turn_rate_rad_s
+        roll = math.atan(self.config.airspeed_m_s * yaw_rate / GRAVITY_M_S2)
+        return mavlink2.MAVLink_attitude_message(self._time_boot_ms(), roll, 0.0, yaw, 0.0, 0.0, yaw_rate)
+
+    def sys_status(self) -> mavlink2.MAVLink_message:
+        return mavlink2.MAVLink_sys_status_message(0, 0, 0, 0, 12600, -1, -1, 0, min(self.bad_frames, 65535), 0, 0, 0, 0)
+
+    def autopilot_version(self) -> mavlink2.MAVLink_message:
+        caps = (mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+        return mavlink2.MAVLink_autopilot_version_message(
+            caps, 0x00010000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.config.sysid)
+
+    def home_position(self) -> mavlink2.MAVLink_message:
+        c = self.config
+        return mavlink2.MAVLink_home_position_message(
+            int(round(c.lat_deg * 1e7)), int(round(c.lon_deg * 1e7)), 0, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+            0.0, 0.0, 0.0, 0)
+
+    def _message_by_id(self, msg_id: int) -> mavlink2.MAVLink_message:
+        return {
+            mavlink2.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
+            mavlink2.MAVLINK_MSG_ID_SYS_STATUS: self.sys_status,
+            mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.global_position_int,
+            mavlink2.MAVLINK_MSG_ID_ATTITUDE: self.attitude,
+            mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT: self.server.mission_current,
+            mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
+            mavlink2.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
+        }[msg_id]()
+
+    # -- receiving -------------------------------------------------------------------------
+
+    def _remember_peer(self, addr: tuple[str, int]) -> None:
+        self._peers[addr] = None
+        self._peers.move_to_end(addr)
+        while len(self._peers) > MAX_PEERS:
+            self._peers.popitem(last=False)
+
+    def _receive(self, now_s: float) -> None:
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            self._remember_peer(addr)
+            msgs, bad = parse_datagram(self.codec, data)
+            self.bad_frames += bad
+            for msg in msgs:
+                try:
+                    self._dispatch(msg, now_s)
+                except Exception:  # a message pymavlink decoded but we cannot use must not stop the flight
+                    self.bad_frames += 1
+
+    def _dispatch(self, msg: mavlink2.MAVLink_message, now_s: float) -> None:
+        if msg.get_srcSystem() == self.config.sysid:
+            return
+        kind = msg.get_type()
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            self._on_command(msg)
+            return
+        for out in self.server.handle(msg, now_s):
+            self.send(out)
+        self._sync_mission()
+
+    def _on_command(self, msg: mavlink2.MAVLink_message) -> None:
+        if msg.target_system not in (0, self.config.sysid) or msg.target_component not in (0, COMPONENT_ID):
+            return
+        replies: list[mavlink2.MAVLink_message] = []
+        command = msg.command
+        result = mavlink2.MAV_RESULT_UNSUPPORTED
+        if command == mavlink2.MAV_CMD_REQUEST_MESSAGE:
+            msg_id = int(msg.param1)
+            if msg_id in _REQUESTABLE:
+                result, replies = mavlink2.MAV_RESULT_ACCEPTED, [self._message_by_id(msg_id)]
+        elif command == mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            result, replies = mavlink2.MAV_RESULT_ACCEPTED, [self.autopilot_version()]
+        elif command == mavlink2.MAV_CMD_GET_HOME_POSITION:
+            result, replies = mavlink2.MAV_RESULT_ACCEPTED, [self.home_position()]
+        elif command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(int(msg.param1), msg.param2)
+        elif command in (mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT, mavlink2.MAV_CMD_MISSION_START):
+            seq = int(msg.param1)
+            if command == mavlink2.MAV_CMD_MISSION_START and seq == 0 and not self.server.items:
+                result = mavlink2.MAV_RESULT_ACCEPTED
+            elif self.server.set_current(seq):
+                result, replies = mavlink2.MAV_RESULT_ACCEPTED, [self.server.mission_current()]
+            else:
+                result = mavlink2.MAV_RESULT_DENIED
+        self.send(mavlink2.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        for reply in replies:
+            self.send(reply)
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> int:
+        defaults = {mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.config.position_rate_hz,
+                    mavlink2.MAVLINK_MSG_ID_ATTITUDE: self.config.attitude_rate_hz}
+        if msg_id not in defaults or not math.isfinite(interval_us):
+            return mavlink2.MAV_RESULT_UNSUPPORTED
+        if interval_us < 0:
+            interval_s = math.inf
+        elif interval_us == 0:
+            interval_s = 1.0 / defaults[msg_id] if defaults[msg_id] > 0 else math.inf
+        else:
+            interval_s = max(interval_us / 1e6, 0.01)
+        if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            self.position_interval_s = interval_s
+            self._next_position_s = self.sim_time_s
+        else:
+            self.attitude_interval_s = interval_s
+            self._next_attitude_s = self.sim_time_s
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _sync_mission(self) -> None:
+        if self.server.version == self._mission_version:
+            return
+        self._mission_version = self.server.version
+        self._targets = []
+        for item in self.server.items:
+            east_m, south_m = self.home.latlon_to_xy_m(item.x / 1e7, item.y / 1e7)
+            self._targets.append((east_m, -south_m, item.z))
+
+    # -- flying ----------------------------------------------------------------------------
+
+    def _step(self) -> None:
+        seq = self.server.current_seq
+        s = self.state
+        if seq < len(self._targets):
+            tx, ty, tz = self._targets[seq]
+            self.turn_rate_rad_s = turn_rate_command(s.x_m, s.y_m, s.theta_rad, tx, ty, self.max_turn_rate_rad_s)
+            climb = max(-self.config.climb_rate_m_s, min(self.config.climb_rate_m_s, (tz - self.altitude_m) / self.dt_s))
+        else:
+            self.turn_rate_rad_s = 0.0
+            climb = 0.0
+        self.state = step(s, self.turn_rate_rad_s, self.dt_s, self.config.airspeed_m_s, self.max_turn_rate_rad_s)
+        self.climb_m_s = climb
+        self.altitude_m += climb * self.dt_s
+        self.steps += 1
+        if seq < len(self._targets):
+            tx, ty, _ = self._targets[seq]
+            if distance_m(self.state.x_m, self.state.y_m, tx, ty) <= self.acceptance_radius_m:
+                self.send(mavlink2.MAVLink_mission_item_reached_message(seq))
+                self.server.current_seq = seq + 1
+                self.send(self.server.mission_current())
+        t = self.sim_time_s
+        if t >= self._next_position_s:
+            self.send(self.global_position_int())
+            self._next_position_s = max(self._next_position_s + self.position_interval_s, t - self.position_interval_s)
+        if t >= self._next_attitude_s:
+            self.send(self.attitude())
+            self._next_attitude_s = max(self._next_attitude_s + self.attitude_interval_s, t - self.attitude_interval_s)
+
+    def stop(self, *_args: object) -> None:
+        self._running = False
+
+    def run(self) -> None:
+        c = self.config
+        self._wall0 = wall0 = time.monotonic()
+        next_beat = wall0
+        end = wall0 + c.duration_s if c.duration_s is not None else math.inf
+        self._sync_mission()
+        while self._running:
+            now = time.monotonic()
+            if now >= end:
+                break
+            target_steps = int(c.speedup * (now - wall0) / self.dt_s)
+            for _ in range(min(target_steps - self.steps, MAX_STEPS_PER_WAKE)):
+                self._step()
+            self.max_lag_s = max(self.max_lag_s, (target_steps - self.steps) * self.dt_s)
+            if now >= next_beat:
+                self.send(self.heartbeat())
+                self.send(self.sys_status())
+                self.send(self.server.mission_current())
+                next_beat = max(next_beat + 1.0, now + 0.5)
+            for out in self.server.poll(now):
+                self.send(out)
+            due = min(wall0 + (self.steps + 1) * self.dt_s / c.speedup, next_beat, end)
+            wait = max(0.0, due - time.monotonic())
+            if 0.0 < wait < MIN_WAKE_S:
+                wait = MIN_WAKE_S
+            ready, _, _ = select.select([self.sock], [], [], wait)
+            if ready:
+                self._receive(time.monotonic())
+        self.sock.close()
+
+    def summary(self) -> str:
+        wall = time.monotonic() - self._wall0
+        return (f"sim_vehicle: sysid {self.config.sysid} stopped after {wall:.1f} s wall, {self.sim_time_s:.1f} s "
+                f"simulated, max lag {self.max_lag_s:.3f} s simulated, {self.bad_frames} bad frames")
+
+
+def install_signal_handlers(vehicle: SimVehicle) -> None:
+    signal.signal(signal.SIGTERM, vehicle.stop)
+    signal.signal(signal.SIGINT, vehicle.stop)
+
+
+def main_loop(vehicle: SimVehicle) -> None:
+    install_signal_handlers(vehicle)
+    vehicle.run()
+    print(vehicle.summary(), file=sys.stderr, flush=True)
