@@ -130,11 +130,11 @@ def mavlink_message_schema(message_class: type[mavlink2.MAVLink_message]) -> dic
     """The jsonschema of the recorded JSON body of one pymavlink message class."""
     units = getattr(message_class, "fieldunits_by_name", {})
     enums = getattr(message_class, "fieldenums_by_name", {})
+    # pymavlink lists array_lengths in wire order (ordered_fieldnames), fieldtypes in fieldnames order.
+    array_lengths = dict(zip(message_class.ordered_fieldnames, message_class.array_lengths))
     properties: dict[str, Any] = {}
-    for name, fieldtype, array_length in zip(
-        message_class.fieldnames, message_class.fieldtypes, message_class.array_lengths
-    ):
-        properties[name] = _field_schema(fieldtype, array_length, units.get(name, ""), enums.get(name, ""))
+    for name, fieldtype in zip(message_class.fieldnames, message_class.fieldtypes):
+        properties[name] = _field_schema(fieldtype, array_lengths[name], units.get(name, ""), enums.get(name, ""))
     properties.update(_ENVELOPE_PROPERTIES)
     doc = " ".join((message_class.__doc__ or "").split())
     return {
