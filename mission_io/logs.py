@@ -10,7 +10,7 @@ Examples
 >>> for topic, schema_name, log_time_ns, data in log:             # doctest: +SKIP
 ...     ...
 >>> log.complete, log.message_count, log.damage                   # doctest: +SKIP
-(False, 41230, 'truncated: the file ends inside a record (readable up to byte 3932160 of 3941017)')
+(False, 41230, 'truncated: the file ends early (readable up to byte 3932160 of 3941017)')
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import json
 import os
 import struct
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, NamedTuple
@@ -155,7 +155,7 @@ class _RecordScan:
     def _describe(error: Exception, at_end: bool, readable_to: int, size: int) -> str:
         where = f"readable up to byte {readable_to} of {size}"
         if isinstance(error, EndOfFile) or at_end:
-            return f"truncated: the file ends inside a record ({where})"
+            return f"truncated: the file ends early ({where})"
         return f"damaged: {type(error).__name__}: {error} ({where})"
 
 
