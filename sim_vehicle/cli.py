@@ -63,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="GLOBAL_POSITION_INT rate in simulated time, 0 = off (default %(default)s)")
     p.add_argument("--attitude-rate-hz", type=float, default=d.attitude_rate_hz,
                    help="ATTITUDE rate in simulated time, 0 = off (default %(default)s)")
+    p.add_argument("--mission-item-timeout-s", type=float, default=1.5,
+                   help="mission upload: wait per item before re-requesting, wall s (default %(default)s)")
+    p.add_argument("--mission-retries", type=int, default=5,
+                   help="mission upload: re-requests before the upload is cancelled (default %(default)s)")
     p.add_argument("--duration-s", type=float, default=None, help="exit after this many wall seconds (default: run until killed)")
     return p
 
@@ -95,6 +99,7 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         airspeed_m_s=args.airspeed_m_s, max_turn_rate_deg_s=args.max_turn_rate_deg_s,
         acceptance_radius_m=args.acceptance_radius_m, sim_rate_hz=args.sim_rate_hz, speedup=args.speedup,
         position_rate_hz=args.position_rate_hz, attitude_rate_hz=args.attitude_rate_hz, duration_s=args.duration_s,
+        mission_item_timeout_s=args.mission_item_timeout_s, mission_retries=args.mission_retries,
     ).validate()
 
 

@@ -89,6 +89,8 @@ class VehicleConfig:
     attitude_rate_hz: float = 5.0
     duration_s: float | None = None
     max_mission_items: int = 1000
+    mission_item_timeout_s: float = 1.5
+    mission_retries: int = 5
 
     def validate(self) -> VehicleConfig:
         def need(ok: bool, option: str, text: str) -> None:
@@ -108,6 +110,9 @@ class VehicleConfig:
         need(math.isfinite(self.speedup) and 0.0 < self.speedup <= 1000.0, "--speedup", f"{self.speedup} must be in (0, 1000]")
         need(math.isfinite(self.position_rate_hz) and 0.0 <= self.position_rate_hz <= 100.0, "--position-rate-hz", f"{self.position_rate_hz} must be in [0, 100]")
         need(math.isfinite(self.attitude_rate_hz) and 0.0 <= self.attitude_rate_hz <= 100.0, "--attitude-rate-hz", f"{self.attitude_rate_hz} must be in [0, 100]")
+        need(math.isfinite(self.mission_item_timeout_s) and 0.01 <= self.mission_item_timeout_s <= 60.0,
+             "--mission-item-timeout-s", f"{self.mission_item_timeout_s} must be in [0.01, 60]")
+        need(0 <= self.mission_retries <= 100, "--mission-retries", f"{self.mission_retries} must be in 0..100")
         need(self.duration_s is None or (math.isfinite(self.duration_s) and self.duration_s > 0), "--duration-s", f"{self.duration_s} must be > 0")
         if self.out is not None:
             try:
@@ -136,7 +141,8 @@ class SimVehicle:
         self.config = config.validate()
         c = self.config
         self.codec = new_codec(c.sysid, COMPONENT_ID)
-        self.server = MissionServer(c.sysid, COMPONENT_ID, max_items=c.max_mission_items)
+        self.server = MissionServer(c.sysid, COMPONENT_ID, item_timeout_s=c.mission_item_timeout_s,
+                                    retries=c.mission_retries, max_items=c.max_mission_items)
         self.home = Georef(c.lat_deg, c.lon_deg, 1.0, c.altitude_m)
         self.state = State(0.0, 0.0, compass_deg_to_theta(c.heading_deg))
         self.altitude_m = c.altitude_m

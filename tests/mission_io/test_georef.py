@@ -1,0 +1,71 @@
+import math
+
+import pytest
+
+from mission_io.georef import (
+    HEADING_NAMES,
+    Georef,
+    compass_deg_to_heading,
+    heading_to_compass_deg,
+    parse_heading,
+)
+
+OAHU = Georef(21.829324, -158.366117, 800.0, 120.0)
+
+
+@pytest.mark.parametrize("col,row", [(0, 0), (99, 0), (99, 99), (0, 99), (50, 37), (-3, 105)])
+def test_cell_centre_round_trips_to_the_same_cell(col, row):
+    lat, lon = OAHU.cell_to_latlon(col, row)
+    assert OAHU.latlon_to_cell(lat, lon) == (col, row)
+    frac_col, frac_row = OAHU.latlon_to_cell_frac(lat, lon)
+    assert frac_col == pytest.approx(col + 0.5, abs=1e-9)
+    assert frac_row == pytest.approx(row + 0.5, abs=1e-9)
+
+
+def test_rows_run_south_and_columns_east():
+    lat0, lon0 = OAHU.cell_to_latlon(10, 10)
+    lat_s, lon_s = OAHU.cell_to_latlon(10, 11)
+    lat_e, lon_e = OAHU.cell_to_latlon(11, 10)
+    assert lat_s < lat0 and lon_s == pytest.approx(lon0)
+    assert lon_e > lon0 and lat_e == pytest.approx(lat0)
+
+
+def test_adjacent_cells_are_one_cell_size_apart_on_the_ground():
+    lat0, lon0 = OAHU.cell_to_latlon(40, 40)
+    lat1, lon1 = OAHU.cell_to_latlon(41, 40)
+    # The projection is equirectangular about the north-west corner, so east-west scale is that latitude's.
+    east_m = math.radians(lon1 - lon0) * 6_371_008.8 * math.cos(math.radians(OAHU.north_west_corner_lat_deg))
+    assert east_m == pytest.approx(800.0, rel=1e-9)
+    lat2, _ = OAHU.cell_to_latlon(40, 41)
+    assert math.radians(lat0 - lat2) * 6_371_008.8 == pytest.approx(800.0, rel=1e-9)
+
+
+def test_north_west_corner_is_the_corner_of_cell_zero():
+    assert OAHU.latlon_to_cell(21.829324 - 1e-7, -158.366117 + 1e-7) == (0, 0)
+    assert OAHU.latlon_to_cell(21.829324 + 1e-6, -158.366117 + 1e-7) == (0, -1)
+
+
+@pytest.mark.parametrize("heading,compass", [(0, 90.0), (1, 45.0), (2, 0.0), (3, 315.0), (4, 270.0),
+                                             (5, 225.0), (6, 180.0), (7, 135.0)])
+def test_grid_heading_compass_conversion(heading, compass):
+    assert heading_to_compass_deg(heading) == compass
+    assert compass_deg_to_heading(compass) == heading
+    assert compass_deg_to_heading(compass + 20.0) == heading
+
+
+def test_parse_heading_accepts_names_and_indices_only():
+    assert [parse_heading(n) for n in HEADING_NAMES] == list(range(8))
+    assert parse_heading(" ne ") == 1
+    assert parse_heading(7) == 7
+    for bad in ("NNE", 8, -1, True, 2.0):
+        with pytest.raises(ValueError):
+            parse_heading(bad)
+
+
+@pytest.mark.parametrize("kwargs", [dict(north_west_corner_lat_deg=90.0), dict(north_west_corner_lon_deg=181.0),
+                                    dict(cell_size_m=0.0), dict(cell_size_m=-5.0)])
+def test_georef_rejects_out_of_range_values(kwargs):
+    base = dict(north_west_corner_lat_deg=10.0, north_west_corner_lon_deg=20.0, cell_size_m=100.0)
+    base.update(kwargs)
+    with pytest.raises(ValueError):
+        Georef(**base)
