@@ -28,7 +28,7 @@ import time
 from importlib import resources
 from pathlib import Path
 from types import TracebackType
-from typing import Any, BinaryIO, Mapping
+from typing import Any, BinaryIO, Literal, Mapping
 
 from mcap.writer import CompressionType, Writer
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -37,6 +37,7 @@ from mission_io.errors import MissionIoError
 
 __all__ = [
     "BAD_DATA_TOPIC",
+    "Compression",
     "DEFAULT_CHUNK_SIZE_BYTES",
     "GEOJSON_SCHEMA",
     "LOCATION_FIX_SCHEMA",
@@ -59,6 +60,7 @@ BAD_DATA_SCHEMA = "mavlink.BAD_DATA"
 UNKNOWN_SCHEMA = "mavlink.UNKNOWN"
 GENERIC_EVENT_SCHEMA = "decsmu.Event"
 
+Compression = Literal["zstd", "lz4", "none"]
 _DIRECTIONS = frozenset(("rx", "tx"))
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _SEPARATORS = (",", ":")
@@ -269,7 +271,7 @@ class Recorder:
         *,
         chunk_size_bytes: int = DEFAULT_CHUNK_SIZE_BYTES,
         flush_interval_s: float | None = 1.0,
-        compression: str = "zstd",
+        compression: Compression = "zstd",
         profile: str = "",
     ) -> None:
         if compression not in _COMPRESSION:
