@@ -10,6 +10,7 @@ import numpy as np
 
 from planner.config import PlannerConfig
 from planner.decsmu import Grid, coverage, fly_stage, initial_state, plan_stage
+from planner.errors import PlannerError
 
 __all__ = ["RunResult", "run_offline"]
 
@@ -58,8 +59,6 @@ def run_offline(
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 3)
     for col, row, _ in starts:
         if not grid.is_flyable(int(col), int(row)):
-            from planner.errors import PlannerError
-
             raise PlannerError(f"start cell ({col}, {row}) is outside the flyable area")
     rng = np.random.default_rng(cfg.seed)
     state = initial_state(grid, starts, cfg)

@@ -1,0 +1,70 @@
+"""Pictures in the paper's Fig. 8-10 style: flown paths on the map, and coverage over stages."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import ListedColormap  # noqa: E402
+
+__all__ = ["plot_mission"]
+
+# Non-mission white, unsearched mission light blue (the paper's Fig. 7), searched black.
+_CELLS = ListedColormap(["#ffffff", "#9ecae1", "#252525"])
+
+
+def plot_mission(
+    out_path: str | Path,
+    mission: np.ndarray,
+    covered: np.ndarray,
+    paths: Sequence[np.ndarray],
+    coverage_per_stage: Sequence[float],
+    turns_per_uav: Sequence[int] | None = None,
+    title: str = "",
+) -> Path:
+    """Write a PNG: left, each UAV's path (N x (k, 2) cells) in its own colour with start '*' and
+    end star over the searched area; right, coverage per stage (and turns per UAV when given)."""
+    out_path = Path(out_path)
+    panels = 3 if turns_per_uav is not None else 2
+    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 5.0), gridspec_kw={"width_ratios": [1.4] + [1] * (panels - 1)})
+    ax = axes[0]
+    cells = np.where(mission, np.where(covered, 2, 1), 0)
+    rows, cols = mission.shape
+    ax.imshow(cells, cmap=_CELLS, vmin=0, vmax=2, extent=(0, cols, rows, 0), interpolation="nearest")
+    colours = plt.get_cmap("tab10")
+    for i, path in enumerate(paths):
+        path = np.asarray(path, dtype=float) + 0.5
+        colour = colours(i % 10)
+        ax.plot(path[:, 0], path[:, 1], "-", color=colour, linewidth=1.0, label=f"UAV{i + 1}")
+        ax.plot(path[0, 0], path[0, 1], marker=(6, 2, 0), color=colour, markersize=12, markeredgewidth=2)
+        ax.plot(path[-1, 0], path[-1, 1], marker="*", color=colour, markersize=15, markeredgecolor="k")
+    ax.set_xlim(-2, cols + 2)
+    ax.set_ylim(rows + 2, -2)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (cells)")
+    ax.set_ylabel("y (cells)")
+    ax.set_title(title or "flown paths ('*' start, star end), searched area black")
+    ax.legend(loc="upper right", fontsize=7)
+    ax = axes[1]
+    stages = np.arange(1, len(coverage_per_stage) + 1)
+    ax.plot(stages, 100.0 * np.asarray(coverage_per_stage), "-", color="tab:blue")
+    ax.set_xlabel("stage")
+    ax.set_ylabel("coverage (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(True, alpha=0.3)
+    final = 100.0 * coverage_per_stage[-1] if len(coverage_per_stage) else 0.0
+    ax.set_title(f"coverage per stage (final {final:.2f} %)")
+    if turns_per_uav is not None:
+        ax = axes[2]
+        ax.bar([f"UAV{i + 1}" for i in range(len(turns_per_uav))], turns_per_uav, color=[colours(i % 10) for i in range(len(turns_per_uav))])
+        ax.set_ylabel("turns")
+        ax.set_title("turns per UAV")
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+    return out_path
