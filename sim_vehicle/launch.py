@@ -33,6 +33,7 @@ class VehicleProcess:
     sysid: int
     port: int
     host: str = "127.0.0.1"
+    _stderr: str | None = None
 
     @property
     def url(self) -> str:
@@ -47,6 +48,9 @@ class VehicleProcess:
         return self.process.poll() is None
 
     def stop(self, timeout_s: float = 5.0) -> str:
+        """Stop the process (idempotent) -> what it wrote on stderr."""
+        if self._stderr is not None:
+            return self._stderr
         if self.process.poll() is None:
             self.process.terminate()
             try:
@@ -55,7 +59,8 @@ class VehicleProcess:
                 self.process.kill()
                 self.process.wait(timeout_s)
         _, err = self.process.communicate()
-        return err or ""
+        self._stderr = err or ""
+        return self._stderr
 
     def __enter__(self) -> VehicleProcess:
         return self

@@ -169,6 +169,8 @@ class SimVehicle:
         self._wall0 = time.monotonic()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
+            # A burst from a ground station (or a fuzzer) must not drop the frames behind it.
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
             self.sock.bind((c.host, c.port))
         except OSError as exc:
             self.sock.close()
