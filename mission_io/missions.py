@@ -121,14 +121,21 @@ def items_to_cells(items: Iterable[MissionItem], georef: Georef) -> list[tuple[i
     return [georef.latlon_to_cell(item.lat_deg, item.lon_deg) for item in items]
 
 
+def _wpl_degrees(scaled: int) -> str:
+    # MAVProxy reads a WPL coordinate with int(deg * 1e7), truncating toward zero, where others
+    # round; a quarter-unit bias away from zero makes both recover exactly our integer.
+    biased = scaled + (0.25 if scaled >= 0 else -0.25)
+    return f"{biased / 1e7:.9f}"
+
+
 def wpl_text(items: Sequence[MissionItem]) -> str:
-    """Items -> QGC WPL 110 text (coordinates with 7 decimals, the 1e7 integers exactly)."""
+    """Items -> QGC WPL 110 text; whether a reader rounds or truncates deg * 1e7, it gets item.x/y back."""
     lines = [WPL_HEADER]
     for item in items:
         lines.append("\t".join([
             str(item.seq), str(item.current), str(item.frame), str(item.command),
             *(f"{p:.8g}" for p in (item.param1, item.param2, item.param3, item.param4)),
-            f"{item.x / 1e7:.7f}", f"{item.y / 1e7:.7f}", f"{item.z:.6f}", str(item.autocontinue),
+            _wpl_degrees(item.x), _wpl_degrees(item.y), f"{item.z:.6f}", str(item.autocontinue),
         ]))
     return "\n".join(lines) + "\n"
 

@@ -99,3 +99,13 @@ def test_load_georef_errors(tmp_path, content, fragment):
     path.write_text(content)
     with pytest.raises(MissionFileError, match=fragment):
         load_georef(path)
+
+
+def test_wpl_coordinates_survive_readers_that_truncate_and_readers_that_round():
+    import random
+    rng = random.Random(3)
+    items = [MissionItem.waypoint(i, rng.uniform(-89, 89), rng.uniform(-180, 180), 100.0) for i in range(500)]
+    for line, item in zip(wpl_text(items).splitlines()[1:], items):
+        lat, lon = (float(f) for f in line.split("\t")[8:10])
+        assert int(lat * 1e7) == item.x and int(lon * 1e7) == item.y          # MAVProxy
+        assert round(lat * 1e7) == item.x and round(lon * 1e7) == item.y      # QGC, Mission Planner, us

@@ -1,0 +1,79 @@
+"""MAVProxy (headless) loads a QGC WPL file written by mission_io into sim_vehicle and lists it back.
+
+Marked `mavproxy` (excluded by default: MAVProxy pulls in opencv and friends). Run with
+    pip install -e '.[interop]' && pytest -m mavproxy tests/mission_io/test_interop_mavproxy.py
+"""
+
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.mavproxy
+pexpect = pytest.importorskip("pexpect")
+
+from mission_io.georef import Georef  # noqa: E402
+from mission_io.link import Link  # noqa: E402
+from mission_io.missions import items_to_cells, path_to_items, read_wpl, write_wpl  # noqa: E402
+from mission_io.protocol import MissionClient  # noqa: E402
+from sim_vehicle.launch import free_udp_port, spawn_vehicle  # noqa: E402
+
+OAHU = Georef(21.829324, -158.366117, 800.0, 120.0)
+PATH = [(10, 10), (11, 11), (12, 12), (13, 12), (14, 12), (15, 11), (16, 10)]
+LIST_LINE = re.compile(r"^(\d+) (\d+) (-?\d+\.\d+) (-?\d+\.\d+) (-?\d+\.\d+) p1=.* cur=(\d) auto=(\d)", re.M)
+
+
+def _mavproxy() -> str:
+    found = shutil.which("mavproxy.py") or str(Path(sys.executable).with_name("mavproxy.py"))
+    if not Path(found).exists():
+        pytest.skip("MAVProxy is not installed (pip install -e '.[interop]')")
+    return found
+
+
+def test_mavproxy_wp_load_of_our_wpl_then_wp_list_shows_the_same_items(tmp_path):
+    mavproxy = _mavproxy()
+    items = path_to_items(PATH, OAHU)
+    wpl = tmp_path / "stage.waypoints"
+    write_wpl(wpl, items)
+    station_port = free_udp_port()
+    vehicle = spawn_vehicle(sysid=1, port=free_udp_port(), lat_deg=21.5, lon_deg=-158.0, speedup=5.0,
+                            extra_args=["--out", f"udpout:127.0.0.1:{station_port}"])
+    child = pexpect.spawn(mavproxy, [f"--master=udpin:127.0.0.1:{station_port}", "--no-state",
+                                     "--default-modules=wp,param,mode,link,cmdlong"],
+                          cwd=str(tmp_path), encoding="utf-8", timeout=30)
+    try:
+        child.expect("online system 1")
+        child.sendline(f"wp load {wpl}")
+        child.expect(r"Sent all (\d+) waypoints")
+        assert int(child.match.group(1)) == len(items)
+        child.expect("ACCEPTED")
+        child.sendline("wp list")
+        child.expect(r"Requesting (\d+) waypoints")
+        assert int(child.match.group(1)) == len(items)
+        text = ""
+        while len(LIST_LINE.findall(text)) < len(items):
+            child.expect(r"auto=\d")
+            text += child.before + child.after
+        listed = LIST_LINE.findall(text)
+        assert [(int(c), int(f)) for c, f, *_ in listed] == [(16, 6)] * len(items)
+        for (_, _, lat, lon, alt, _, auto), item in zip(listed, items):
+            assert round(float(lat) * 1e7) == item.x and round(float(lon) * 1e7) == item.y
+            assert float(alt) == item.z and int(auto) == 1
+        saved = tmp_path / "listed.waypoints"
+        child.sendline(f"wp save {saved}")
+        child.expect(r"Saved (\d+) waypoints")
+        back = read_wpl(saved)
+        # pymavlink's mavwp.save writes degrees with %f: 6 decimals, so 1e-6 deg is all it keeps.
+        assert [(b.seq, b.frame, b.command, b.z) for b in back] == [(i.seq, i.frame, i.command, i.z) for i in items]
+        assert all(abs(b.x - i.x) <= 5 and abs(b.y - i.y) <= 5 for b, i in zip(back, items))
+        assert items_to_cells(back, OAHU) == PATH
+        with Link(vehicle.url) as link:  # and the vehicle itself holds exactly our items
+            assert link.wait_heartbeat(1, 10.0) is not None
+            held = MissionClient(link, 1).download()
+        assert [(h.x, h.y, h.z, h.frame) for h in held] == [(i.x, i.y, i.z, i.frame) for i in items]
+        child.sendline("exit")
+    finally:
+        child.close(force=True)
+        vehicle.stop()

@@ -1,0 +1,80 @@
+"""MAVSDK 4.1 (a ground station we did not write) against sim_vehicle on UDP loopback."""
+
+import time
+
+import pytest
+
+mavsdk = pytest.importorskip("mavsdk")
+from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
+from mavsdk.plugins.mission_raw.mission_raw import MissionItem as RawItem  # noqa: E402
+from mavsdk.plugins.mission_raw.mission_raw import MissionRaw  # noqa: E402
+from mavsdk.plugins.telemetry.telemetry import Telemetry  # noqa: E402
+
+from mission_io.georef import Georef  # noqa: E402
+from mission_io.missions import path_to_items  # noqa: E402
+from sim_vehicle.launch import free_udp_port, spawn_vehicle  # noqa: E402
+
+START_LAT, START_LON = 21.5, -158.0
+HOME = Georef(START_LAT, START_LON, 1.0)
+
+
+@pytest.fixture
+def station():
+    port = free_udp_port()
+    vehicle = spawn_vehicle(sysid=1, port=port, lat_deg=START_LAT, lon_deg=START_LON, heading_deg=90.0,
+                            speedup=10.0)
+    gcs = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        assert int(gcs.add_any_connection(f"udpout://127.0.0.1:{port}")) == 0  # ConnectionResult.SUCCESS
+        system = gcs.first_autopilot(10.0)
+        assert system is not None, "MAVSDK did not discover sim_vehicle"
+        yield system, vehicle
+    finally:
+        gcs.destroy()
+        vehicle.stop()
+
+
+def test_mavsdk_streams_positions_that_match_the_simulation(station):
+    system, vehicle = station
+    telemetry = Telemetry(system)
+    samples = []
+    end = time.monotonic() + 6.0
+    while time.monotonic() < end and len(samples) < 4:
+        p = telemetry.position()
+        if p.latitude_deg == p.latitude_deg:  # not NaN: the first position has arrived
+            samples.append((time.monotonic(), p))
+        time.sleep(0.3)
+    assert len(samples) >= 3
+    for _, p in samples:
+        east_m, south_m = HOME.latlon_to_xy_m(p.latitude_deg, p.longitude_deg)
+        assert south_m == pytest.approx(0.0, abs=0.05)  # Eq. 4 with heading east: y stays 0
+        assert east_m > 0
+        assert p.relative_altitude_m == pytest.approx(120.0, abs=0.01)
+    (w0, p0), (w1, p1) = samples[0], samples[-1]
+    e0, _ = HOME.latlon_to_xy_m(p0.latitude_deg, p0.longitude_deg)
+    e1, _ = HOME.latlon_to_xy_m(p1.latitude_deg, p1.longitude_deg)
+    # 25 m/s of simulated time at 10x; MAVSDK's sampling adds up to a position period of jitter.
+    assert (e1 - e0) / (w1 - w0) == pytest.approx(250.0, rel=0.25)
+
+
+def _raw(item):
+    return RawItem(seq=item.seq, frame=item.frame, command=item.command, current=1 if item.seq == 0 else 0,
+                   autocontinue=item.autocontinue, param1=0.0, param2=0.0, param3=0.0, param4=0.0,
+                   x=item.x, y=item.y, z=item.z, mission_type=0)
+
+
+def _fields(raw):
+    return (raw.seq, raw.frame, raw.command, raw.current, raw.autocontinue, raw.param1, raw.param2, raw.param3,
+            raw.param4, raw.x, raw.y, raw.z, raw.mission_type)
+
+
+def test_mavsdk_mission_raw_upload_download_identical_then_clear(station):
+    system, _ = station
+    mission_raw = MissionRaw(system)
+    georef = Georef(START_LAT + 0.01, START_LON, 800.0, 120.0)
+    items = [_raw(it) for it in path_to_items([(0, 0), (1, 1), (2, 2), (3, 2), (4, 2), (5, 1), (6, 0)], georef)]
+    mission_raw.upload_mission(items)
+    downloaded = mission_raw.download_mission()
+    assert [_fields(d) for d in downloaded] == [_fields(i) for i in items]
+    mission_raw.clear_mission()
+    assert mission_raw.download_mission() == []
