@@ -22,7 +22,7 @@ from planner.fusion import comm_matrix, fuse_maps
 from planner.motion import fly, mark_windows, straight_positions
 from planner.paths import all_sequences, decode_genes, gene_index, path_geometry, path_table, sequence_index
 
-__all__ = ["Grid", "StagePlan", "SwarmState", "coverage", "fly_stage", "initial_state", "plan_stage", "plan_uav"]
+__all__ = ["Grid", "StagePlan", "SwarmState", "UavPlan", "coverage", "fly_stage", "initial_state", "plan_one", "plan_stage", "plan_uav"]
 
 
 @dataclass(frozen=True)
@@ -154,33 +154,66 @@ def plan_uav(grid: Grid, ctx: PlanContext, heading: int, cfg: PlannerConfig, rng
     return result.turns.astype(np.int64), int(dcov[0]), int(violations[0]), None
 
 
+@dataclass(frozen=True)
+class UavPlan:
+    """One UAV's decision: turns (H,), positions (H, 2), headings (H,), planned new cells,
+    violations (0: feasible), and whether DE found the exact optimum (None: not checked)."""
+
+    turns: np.ndarray
+    positions: np.ndarray
+    headings: np.ndarray
+    new_cells: int
+    violations: int
+    de_found_optimum: bool | None
+
+
+def plan_one(
+    grid: Grid,
+    local_searched: np.ndarray,
+    col: int,
+    row: int,
+    heading: int,
+    published_paths: list[np.ndarray],
+    neighbour_tracks: np.ndarray,
+    cfg: PlannerConfig,
+    rng: np.random.Generator,
+) -> UavPlan:
+    """Plan one UAV from (col, row, heading) with its own map. The cells of `published_paths`
+    (each (k, 2)) count as searched (the prediction step); `neighbour_tracks` (m, H, 2) are the
+    predicted positions of the UAVs in range, kept farther than sd step by step."""
+    predicted = local_searched.copy()
+    for cells in published_paths:
+        mark_windows(predicted, grid.mission, cells, cfg.view_radius_cells)
+    ctx = _context(grid, predicted, col, row, neighbour_tracks, cfg)
+    turns, new_cells, violations, de_ok = plan_uav(grid, ctx, heading, cfg, rng)
+    positions, headings = fly(col, row, heading, turns)
+    return UavPlan(turns, positions, headings, new_cells, violations, de_ok)
+
+
 def plan_stage(grid: Grid, state: SwarmState, cfg: PlannerConfig, rng: np.random.Generator) -> StagePlan:
     """Plan every UAV's H-step path for one stage (Algorithm 1 with the prediction step)."""
-    n, horizon, radius = len(state.positions), cfg.horizon_steps, cfg.view_radius_cells
+    n, horizon = len(state.positions), cfg.horizon_steps
     linked = comm_matrix(state.positions, cfg.comm_distance_cells)
-    turns = np.zeros((n, horizon), dtype=np.int64)
-    positions = np.zeros((n, horizon, 2), dtype=np.int64)
-    headings = np.zeros((n, horizon), dtype=np.int64)
-    new_cells = np.zeros(n, dtype=np.int64)
-    violations = np.zeros(n, dtype=np.int64)
-    found = np.zeros(n, dtype=bool) if cfg.optimizer == "de" and horizon <= EXACT_MAX_HORIZON_STEPS else None
+    plans: list[UavPlan] = []
     for i in range(n):
+        in_range = np.flatnonzero(linked[i])
+        published = [plans[j].positions for j in in_range if j < i]
+        tracks = [plans[j].positions if j < i else straight_positions(*(int(v) for v in state.positions[j]), int(state.headings[j]), horizon)
+                  for j in in_range]
         col, row = (int(v) for v in state.positions[i])
-        predicted = state.local_searched[i].copy()
-        others = []
-        for j in np.flatnonzero(linked[i]):
-            if j < i:
-                mark_windows(predicted, grid.mission, positions[j], radius)
-                others.append(positions[j])
-            else:
-                others.append(straight_positions(*(int(v) for v in state.positions[j]), int(state.headings[j]), horizon))
-        others_arr = np.array(others, dtype=np.int64).reshape(-1, horizon, 2)
-        ctx = _context(grid, predicted, col, row, others_arr, cfg)
-        turns[i], new_cells[i], violations[i], de_ok = plan_uav(grid, ctx, int(state.headings[i]), cfg, rng)
-        if found is not None:
-            found[i] = de_ok
-        positions[i], headings[i] = fly(col, row, int(state.headings[i]), turns[i])
-    return StagePlan(turns, positions, headings, new_cells, violations, found)
+        plans.append(plan_one(grid, state.local_searched[i], col, row, int(state.headings[i]), published,
+                              np.array(tracks, dtype=np.int64).reshape(-1, horizon, 2), cfg, rng))
+    found = None
+    if cfg.optimizer == "de" and horizon <= EXACT_MAX_HORIZON_STEPS:
+        found = np.array([bool(p.de_found_optimum) for p in plans])
+    return StagePlan(
+        turns=np.array([p.turns for p in plans]),
+        positions=np.array([p.positions for p in plans]),
+        headings=np.array([p.headings for p in plans]),
+        new_cells=np.array([p.new_cells for p in plans]),
+        violations=np.array([p.violations for p in plans]),
+        de_found_optimum=found,
+    )
 
 
 def fly_stage(grid: Grid, state: SwarmState, flown_positions: np.ndarray, end_headings: np.ndarray, cfg: PlannerConfig) -> SwarmState:
