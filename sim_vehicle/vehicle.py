@@ -184,7 +184,7 @@ class SimVehicle:
         return self.steps * self.dt_s
 
     def _time_boot_ms(self) -> int:
-        return int(self.sim_time_s * 1000.0) & 0xFFFFFFFF
+        return round(self.sim_time_s * 1000.0) & 0xFFFFFFFF
 
     # -- sending ---------------------------------------------------------------------------
 
