@@ -3,10 +3,11 @@
 grid_size_cells: [100, 100]
 region: {type: circle, centre: [50, 50], radius: 40}
 # Georeference: an arbitrary place (not a surveyed or cleared flying site), only so that the
-# serve daemon and the simulated vehicles can fly the map: a 5 km square of 50 m cells.
+# serve daemon and the simulated vehicles can fly the map: a 20 km square of 200 m cells (large enough that a
+# 25 m/s fixed-wing turning at 45 deg/s follows a 45-degree turn within one cell).
 north_west_corner_lat_deg: 47.0
 north_west_corner_lon_deg: 8.0
-cell_size_m: 50.0
+cell_size_m: 200.0
 altitude_m: 120.0
 # Paper-protocol starts (DECSMU.md Sec. 6, paper Fig. 8): UAV1-3 inside the region, UAV4 outside.
 starts:

@@ -6,10 +6,11 @@ region:
   points: [[12, 22], [30, 10], [52, 18], [68, 6], [88, 20], [80, 40], [96, 58], [84, 90],
            [62, 78], [50, 94], [36, 74], [16, 86], [20, 62], [6, 46], [26, 40]]
 # Georeference: an arbitrary place (not a surveyed or cleared flying site), only so that the
-# serve daemon and the simulated vehicles can fly the map: a 5 km square of 50 m cells.
+# serve daemon and the simulated vehicles can fly the map: a 20 km square of 200 m cells (large enough that a
+# 25 m/s fixed-wing turning at 45 deg/s follows a 45-degree turn within one cell).
 north_west_corner_lat_deg: 47.0
 north_west_corner_lon_deg: 8.0
-cell_size_m: 50.0
+cell_size_m: 200.0
 altitude_m: 120.0
 # Paper-protocol starts (DECSMU.md Sec. 6, paper Fig. 8): UAV1-3 inside the region, UAV4 outside.
 starts:

@@ -51,6 +51,17 @@ class PlannerConfig:
     optimizer: str = "exact"  # "exact" (all 3^H paths) or "de" (the paper's DE/rand/1)
     fitness: str = "guided"  # "guided" (paper + frontier attraction) or "paper" (Eq. 19 exactly)
     seed: int = 0
+    # planner serve: the simulated vehicles and the link (wall-clock seconds unless said otherwise)
+    speedup: float | None = None  # simulated / wall time; None: one cell of flight takes 50 ms of wall time
+    airspeed_m_s: float = 25.0
+    max_turn_rate_deg_s: float = 45.0
+    acceptance_radius_cells: float = 0.35  # a waypoint is reached within this fraction of a cell
+    sim_rate_hz: float = 10.0  # vehicle simulation steps per simulated second
+    positions_per_cell: float = 5.0  # GLOBAL_POSITION_INT samples per cell flown (coverage from telemetry)
+    upload_lead_waypoints: int = 2  # upload the next stage when this many waypoints are left
+    upload_item_timeout_s: float = 1.5  # mission protocol, per step (the spec's default)
+    upload_retries: int = 5
+    vehicle_timeout_s: float = 5.0  # a vehicle silent this long is dead
 
     def __post_init__(self) -> None:
         def need(key: str, ok: bool, what: str) -> None:
@@ -60,7 +71,7 @@ class PlannerConfig:
         for f in fields(self):
             value = getattr(self, f.name)
             expected = _FIELD_TYPES[f.name]
-            if f.name == "margin_cells" and value is None:
+            if f.name in ("margin_cells", "speedup") and value is None:
                 continue
             if expected is float and isinstance(value, int) and not isinstance(value, bool):
                 object.__setattr__(self, f.name, float(value))
@@ -84,6 +95,13 @@ class PlannerConfig:
         need("optimizer", self.optimizer in OPTIMIZERS, f"must be one of {', '.join(OPTIMIZERS)}")
         need("fitness", self.fitness in FITNESSES, f"must be one of {', '.join(FITNESSES)}")
         need("seed", self.seed >= 0, "must be >= 0")
+        if self.speedup is not None:
+            need("speedup", self.speedup > 0, "must be > 0")
+        for key in ("airspeed_m_s", "max_turn_rate_deg_s", "acceptance_radius_cells", "sim_rate_hz",
+                    "positions_per_cell", "upload_item_timeout_s", "vehicle_timeout_s"):
+            need(key, getattr(self, key) > 0, "must be > 0")
+        need("upload_lead_waypoints", 1 <= self.upload_lead_waypoints <= self.horizon_steps, "must be in 1..H")
+        need("upload_retries", self.upload_retries >= 0, "must be >= 0")
         need(
             "horizon_steps",
             self.optimizer != "exact" or self.horizon_steps <= EXACT_MAX_HORIZON_STEPS,
@@ -111,6 +129,9 @@ _FIELD_TYPES: dict[str, type] = {
     "crossover_forced_gene": bool, "w1": float, "w2": float, "w3": float, "w4": float,
     "comm_distance_cells": float, "safety_distance_cells": float, "margin_cells": int,
     "multi_hop_fusion": bool, "optimizer": str, "fitness": str, "seed": int,
+    "speedup": float, "airspeed_m_s": float, "max_turn_rate_deg_s": float, "acceptance_radius_cells": float,
+    "sim_rate_hz": float, "positions_per_cell": float, "upload_lead_waypoints": int,
+    "upload_item_timeout_s": float, "upload_retries": int, "vehicle_timeout_s": float,
 }
 assert set(_FIELD_TYPES) == {f.name for f in fields(PlannerConfig)}
 

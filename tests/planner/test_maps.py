@@ -67,7 +67,7 @@ def test_canonical_shape_maps_have_the_paper_counts_starts_and_a_georeference(na
     assert mission_map.name == name
     assert mission_map.starts == PAPER_STARTS
     assert [bool(mission_map.mission[s.row, s.col]) for s in mission_map.starts] == [True, True, True, False]
-    assert mission_map.georef == Georef(47.0, 8.0, 50.0, 120.0)
+    assert mission_map.georef == Georef(47.0, 8.0, 200.0, 120.0)
 
 
 def test_rectangle_is_exactly_cols_15_to_84_and_rows_20_to_79():
@@ -182,7 +182,7 @@ def test_resampling_scales_starts_and_cell_size():
     half = load_map(MAPS / "circle.yaml", grid_size=(50, 50))
     assert half.shape == (50, 50)
     assert half.starts == (Start(15, 15, 0), Start(35, 15, 6), Start(35, 35, 4), Start(1, 48, 1))
-    assert half.georef.cell_size_m == 100.0
+    assert half.georef.cell_size_m == 400.0
     assert abs(half.n_mission_cells - 5024 / 4) < 20
     double = load_map(MAPS / "island.png", grid_size=(200, 200))
     assert double.n_mission_cells == 4 * 2562
