@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from planner.config import FITNESSES, OPTIMIZERS, PlannerConfig, load_config
+from mission_io.errors import MissionIoError
 from planner.errors import PlannerError
 from planner.maps import DEFAULT_THRESHOLD, MissionMap, load_map
 
@@ -104,6 +105,50 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from planner.daemon import serve
+
+    cfg = _config(args).replace(speedup=args.speedup)
+    mission_map = _map(args)
+    log_path = Path(args.log) if args.log else Path("logs") / f"{mission_map.name}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.mcap"
+    who = f"{len(args.vehicle)} vehicles at {', '.join(args.vehicle)}" if args.vehicle else f"{cfg.n_uavs} simulated vehicles"
+    print(f"planner serve: map {mission_map.source} ({mission_map.n_mission_cells} mission cells), {who}, "
+          f"{cfg.stages} stages, log {log_path}", flush=True)
+    with tqdm(total=cfg.stages, desc="stage", unit="stage", file=sys.stderr, disable=args.quiet) as bar:
+        def on_status(text: str, stage: int) -> None:
+            bar.set_postfix_str(text, refresh=False)
+            bar.update(stage - bar.n)
+
+        result = serve(mission_map, cfg, log_path=log_path, vehicle_urls=args.vehicle or None, on_status=on_status, verbose=args.verbose)
+    times_ms = 1000.0 * np.asarray(result.planning_time_per_stage_s or [0.0])
+    gaps = np.asarray(result.gaps_s or [0.0])
+    latency_ms = 1000.0 * np.asarray(result.upload_latency_s or [0.0])
+    print(("interrupted after" if result.interrupted else "finished") + f" {len(result.coverage_per_stage)} of {cfg.stages} stages")
+    print(f"coverage        {100 * result.coverage:.2f} % (from the positions the vehicles reported)")
+    print(f"turns per UAV   {' '.join(str(t) for t in result.turns_per_uav)}")
+    print(f"planning time   median {np.median(times_ms):.2f} ms per stage")
+    print(f"missions        {result.uploads} uploaded, {result.upload_retries} retries, {result.upload_failures} failed; "
+          f"upload median {np.median(latency_ms):.1f} ms")
+    print(f"gaps            median {np.median(gaps):.2f} s, max {gaps.max():.2f} s (simulated) between a stage's last waypoint and the next")
+    if result.vehicles_lost:
+        print(f"vehicles lost   {result.vehicles_lost}")
+    print(f"log             {result.log_path}")
+    if args.json:
+        data = result.to_json()
+        data["map"] = mission_map.source
+        write_json(args.json, data)
+    if args.plot:
+        from planner.plot import plot_mission
+
+        plot_mission(args.plot, mission_map.mission, result.covered, [t - 0.5 for t in result.tracks], result.coverage_per_stage,
+                     result.turns_per_uav, title=f"{mission_map.name}: flown by the vehicles (serve)")
+    return 130 if result.interrupted else 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from planner import bench
 
@@ -124,6 +169,19 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     run.set_defaults(func=_cmd_run)
 
+    srv = sub.add_parser("serve", help="closed loop over MAVLink with simulated (or given) vehicles, recorded to MCAP")
+    _add_map_options(srv)
+    _add_config_options(srv)
+    srv.add_argument("--speedup", type=float, help="simulated time / wall time (default: a cell of flight takes 50 ms)")
+    srv.add_argument("--log", help="MCAP log path (default logs/<map>-<UTC time>.mcap)")
+    srv.add_argument("--vehicle", action="append", metavar="URL",
+                     help="connect to a running vehicle instead of starting one (repeatable), e.g. udpout:127.0.0.1:14560")
+    srv.add_argument("--json", help="write coverage, per-stage figures, turns, uploads, retries and gaps to this JSON file")
+    srv.add_argument("--plot", help="write a Fig. 8-style PNG of what the vehicles flew")
+    srv.add_argument("-q", "--quiet", action="store_true", help="no status line")
+    srv.add_argument("-v", "--verbose", action="store_true", help="report upload failures and retries as they happen")
+    srv.set_defaults(func=_cmd_serve)
+
     bench = sub.add_parser("bench", help="the paper's Table 1 protocol (or --speed: timing and scaling)")
     bench.add_argument("--runs", type=int, default=30, help="seeds 0..runs-1 per map and variant (default 30)")
     bench.add_argument("--maps", nargs="+", default=["circle", "rectangle", "nonconvex", "island", "malta"],
@@ -139,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except PlannerError as exc:
+    except (PlannerError, MissionIoError) as exc:
         print(f"planner: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
