@@ -157,18 +157,17 @@ def resolve_speedup(cfg: PlannerConfig, cell_size_m: float) -> float:
 def _area_geojson(mission_map: MissionMap) -> dict[str, Any]:
     """The mission area's outline as a GeoJSON FeatureCollection (lon/lat), for Foxglove's Map."""
     import shapely
-    from shapely.ops import transform
 
     georef = mission_map.georef
     rows, cols = np.nonzero(mission_map.mission)
     cells = shapely.union_all(shapely.box(cols, rows, cols + 1, rows + 1))
     size = georef.cell_size_m
 
-    def to_lonlat(x, y):
-        lat, lon = georef.xy_m_to_latlon(np.asarray(x) * size, np.asarray(y) * size)
-        return lon, lat
+    def to_lonlat(xy: np.ndarray) -> np.ndarray:
+        lat, lon = georef.xy_m_to_latlon(xy[:, 0] * size, xy[:, 1] * size)
+        return np.column_stack([lon, lat])
 
-    area = transform(to_lonlat, cells)
+    area = shapely.transform(cells, to_lonlat)
     return {"type": "FeatureCollection", "features": [
         {"type": "Feature", "properties": {"name": f"{mission_map.name} mission area"}, "geometry": shapely.geometry.mapping(area)}]}
 
@@ -230,7 +229,9 @@ class Daemon:
                                     heading_deg=heading_to_compass_deg(start.heading), speedup=self.speedup, extra_args=extra)
             name = f"vehicle{i + 1}"
             rx, tx = self._hooks(name)
-            self.vehicles.append(_Vehicle(i, Link(process.url, on_receive=rx, on_send=tx), name, process=process))
+            vehicle = _Vehicle(i, Link(process.url, on_receive=rx, on_send=tx), name, process=process)
+            self._identify(vehicle, i + 1)
+            self.vehicles.append(vehicle)
 
     def _connect_vehicles(self) -> None:
         for i, url in enumerate(self.vehicle_urls):
@@ -268,12 +269,16 @@ class Daemon:
             for msg in v.link.poll():
                 self._handle(v, msg, now)
 
+    def _identify(self, v: _Vehicle, sysid: int) -> None:
+        v.sysid = sysid
+        v.client = MissionClient(v.link, sysid, item_timeout_s=self.cfg.upload_item_timeout_s, retries=self.cfg.upload_retries)
+        v.last_heard_s = time.monotonic()
+
     def _handle(self, v: _Vehicle, msg: mavlink2.MAVLink_message, now: float) -> None:
         kind = msg.get_type()
         if kind == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.type != mavlink2.MAV_TYPE_GCS:
             if v.sysid is None:
-                v.sysid = msg.get_srcSystem()
-                v.client = MissionClient(v.link, v.sysid, item_timeout_s=self.cfg.upload_item_timeout_s, retries=self.cfg.upload_retries)
+                self._identify(v, msg.get_srcSystem())
             if msg.get_srcSystem() == v.sysid:
                 v.last_heard_s = now
                 v.alive = True

@@ -1,0 +1,135 @@
+"""`planner serve` end to end: real sim_vehicle processes, real UDP on loopback, a real MCAP log."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from mission_io.georef import heading_to_compass_deg
+from mission_io.logs import iter_log
+from planner.config import PlannerConfig
+from planner.daemon import resolve_speedup, serve
+from planner.maps import load_map
+from sim_vehicle.launch import free_udp_port, spawn_vehicle
+
+MAPS = Path(__file__).resolve().parents[2] / "maps"
+
+
+def read_log(path):
+    log = iter_log(path)
+    messages = list(log)
+    assert log.complete, log.damage
+    return messages
+
+
+def uploads_from_frames(messages):
+    """Per target sysid, the item lists our client sent, one list per MISSION_COUNT."""
+    uploads = defaultdict(list)
+    for m in messages:
+        if m.data.get("_direction") != "tx" if isinstance(m.data, dict) else True:
+            continue
+        name = m.topic.rsplit("/", 1)[-1]
+        if name == "MISSION_COUNT":
+            uploads[m.data["target_system"]].append({})
+        elif name == "MISSION_ITEM_INT":
+            uploads[m.data["target_system"]][-1][m.data["seq"]] = (m.data["x"], m.data["y"])
+    return uploads
+
+
+def test_serve_few_stages_plans_uploads_and_records(tmp_path):
+    mission_map = load_map(MAPS / "circle.yaml")
+    cfg = PlannerConfig(stages=4, n_uavs=3)
+    log_path = tmp_path / "run.mcap"
+    result = serve(mission_map, cfg, log_path=log_path)
+    assert not result.interrupted
+    assert len(result.coverage_per_stage) == 4 and len(result.planning_time_per_stage_s) == 4
+    assert result.uploads >= 12 and result.upload_failures == 0
+    # 3 vehicles x 4 stages x 7 cells with 3x3 windows: clearly more than the start windows
+    assert 0.03 < result.coverage <= 1.0
+    assert result.coverage_per_stage == sorted(result.coverage_per_stage)
+
+    messages = read_log(log_path)
+    topics = Counter(m.topic for m in messages)
+    for sysid in (1, 2, 3):
+        assert topics[f"/mavlink/{sysid}/1/HEARTBEAT"] > 0
+        assert topics[f"/mavlink/{sysid}/1/GLOBAL_POSITION_INT"] > 10
+        assert topics[f"/mavlink/{sysid}/1/MISSION_ITEM_REACHED"] > 0
+        assert topics[f"/vehicle/{sysid}/location"] == topics[f"/mavlink/{sysid}/1/GLOBAL_POSITION_INT"]
+    assert topics["/map/area"] == 1 and topics["/plan/paths"] == result.uploads
+    assert topics["/planner/stage"] == 4 and topics["/planner/summary"] == 1
+    upload_events = [m.data for m in messages if m.topic == "/planner/upload"]
+    assert sum(e["ok"] for e in upload_events) == result.uploads
+
+    # every uploaded mission is exactly its plan: the frames sent hold the plan's cells
+    georef = mission_map.georef
+    plans = defaultdict(list)
+    for m in messages:
+        if m.topic == "/planner/plan":
+            plans[m.data["sysid"]].append(m.data["cells"])
+    sent = uploads_from_frames(messages)
+    for sysid, plan_cells in plans.items():
+        assert len(sent[sysid]) == len(plan_cells)
+        for items, cells in zip(sent[sysid], plan_cells):
+            got = [georef.latlon_to_cell(items[s][0] / 1e7, items[s][1] / 1e7) for s in sorted(items)]
+            assert got == [tuple(c) for c in cells]
+
+    # the summary section agrees with what a linear read found, topic by topic
+    with open(log_path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    by_channel = {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+    assert by_channel == dict(topics)
+    scan = iter_log(log_path).scan()
+    metadata = dict(scan.metadata)
+    assert metadata["config"]["stages"] == "4" and metadata["map"]["mission_cells"] == "5024"
+    assert [a.name for a in scan.attachments] == ["circle.yaml"]
+    assert scan.counts == dict(topics)
+
+
+def test_serve_connects_to_vehicles_started_elsewhere(tmp_path):
+    mission_map = load_map(MAPS / "rectangle.yaml")
+    cfg = PlannerConfig(stages=3)
+    speedup = resolve_speedup(cfg, mission_map.georef.cell_size_m)
+    vehicles = []
+    try:
+        for sysid, start in ((7, mission_map.starts[0]), (9, mission_map.starts[2])):
+            lat, lon = mission_map.georef.cell_to_latlon(start.col, start.row)
+            vehicles.append(spawn_vehicle(sysid=sysid, port=free_udp_port(), lat_deg=lat, lon_deg=lon,
+                                          heading_deg=heading_to_compass_deg(start.heading), speedup=speedup,
+                                          extra_args=["--acceptance-radius-m", "70", "--max-turn-rate-deg-s", "45",
+                                                      "--position-rate-hz", "0.6"]))
+        result = serve(mission_map, cfg, log_path=tmp_path / "ext.mcap", vehicle_urls=[v.url for v in vehicles])
+        assert len(result.coverage_per_stage) == 3 and result.uploads >= 6
+        assert result.coverage > 0.01
+        assert all(v.alive() for v in vehicles)  # not ours: left flying
+        topics = Counter(m.topic for m in read_log(tmp_path / "ext.mcap"))
+        assert topics["/mavlink/7/1/MISSION_ACK"] >= 3 and topics["/mavlink/9/1/MISSION_ACK"] >= 3
+    finally:
+        for v in vehicles:
+            v.stop()
+
+
+def test_sigint_mid_run_leaves_a_complete_log(tmp_path):
+    log_path = tmp_path / "cut.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "serve", "--map", str(MAPS / "island.png"),
+                             "--log", str(log_path), "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (not log_path.exists() or log_path.stat().st_size < 200_000):
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted after" in out and str(log_path) in out
+    messages = read_log(log_path)
+    assert any(m.topic == "/planner/summary" for m in messages)
+    assert sum(m.topic.endswith("GLOBAL_POSITION_INT") for m in messages) > 20
