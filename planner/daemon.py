@@ -50,9 +50,10 @@ from planner.fusion import comm_matrix, fuse_maps
 from planner.maps import MissionMap
 from planner.motion import HEADING_VECTORS, mark_windows, straight_positions
 
-__all__ = ["ServeResult", "serve"]
+__all__ = ["MASK_ATTACHMENT", "ServeResult", "serve"]
 
 OFF_PLAN_CELLS = 3
+MASK_ATTACHMENT = "mission_mask.png"
 HEARTBEAT_PERIOD_S = 1.0
 SITL_PORT_BASE, SITL_PORT_STRIDE = 14560, 10
 
@@ -460,6 +461,7 @@ class Daemon:
                                                "rows": str(self.map.shape[0]), "cols": str(self.map.shape[1]),
                                                **{k: str(v) for k, v in vars(self.georef).items()}})
             self.recorder.add_attachment(Path(self.map.source).name, _media_type(self.map.source), Path(self.map.source).read_bytes())
+            self.recorder.add_attachment(MASK_ATTACHMENT, "image/png", _mask_png(self.map.mission))
             self.recorder.record_geojson("/map/area", _area_geojson(self.map), time.time_ns())
             if self.vehicle_urls:
                 self._connect_vehicles()
@@ -518,6 +520,17 @@ def _main_thread() -> bool:
     import threading
 
     return threading.current_thread() is threading.main_thread()
+
+
+def _mask_png(mission: np.ndarray) -> bytes:
+    """The mission mask exactly as planned on (after threshold, invert, resampling): black = mission."""
+    import io
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.where(mission, 0, 255).astype(np.uint8)).save(buffer, format="PNG")
+    return buffer.getvalue()
 
 
 def _media_type(path: str) -> str:

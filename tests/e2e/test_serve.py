@@ -87,7 +87,7 @@ def test_serve_few_stages_plans_uploads_and_records(tmp_path):
     scan = iter_log(log_path).scan()
     metadata = dict(scan.metadata)
     assert metadata["config"]["stages"] == "4" and metadata["map"]["mission_cells"] == "5024"
-    assert [a.name for a in scan.attachments] == ["circle.yaml"]
+    assert [a.name for a in scan.attachments] == ["circle.yaml", "mission_mask.png"]
     assert scan.counts == dict(topics)
 
 
