@@ -32,9 +32,10 @@ __all__ = [
     "items_to_cells",
     "load_georef",
     "path_to_items",
-    "read_wpl",
-    "wpl_text",
     "parse_wpl",
+    "read_wpl",
+    "renumbered",
+    "wpl_text",
     "write_wpl",
 ]
 

@@ -8,8 +8,9 @@
 3. CPU cost (from /proc/PID/stat) of one vehicle at 1x, and the highest speed-up that N = 4 and
    N = 16 vehicles sustain: pinned to one core, and free on every core. A run sustains a speed-up
    when, over the measuring window, each vehicle's simulated clock (time_boot_ms of its position
-   stream) advances at >= 99 % of speedup x wall time and never drifts more than 2 s (simulated)
-   behind. Each vehicle streams to the benchmark, which reads the frames without decoding
+   stream) advances at >= 99 % of speedup x wall time and never drifts more than 0.1 s of wall
+   time behind (a vehicle batches steps into wakes of >= 10 ms wall, so at 200x its clock
+   legitimately jumps by 2 s simulated). Each vehicle streams to the benchmark, which reads the frames without decoding
    all of them (a 4-byte read of time_boot_ms) so the measurer costs little.
 """
 
@@ -153,11 +154,11 @@ def upload_latency(runs: int) -> None:
 class FleetResult:
     cpu_per_vehicle_pct: float
     worst_rate_ratio: float
-    worst_drift_s: float
+    worst_drift_wall_s: float
 
     @property
     def sustained(self) -> bool:
-        return self.worst_rate_ratio >= 0.99 and self.worst_drift_s <= 2.0
+        return self.worst_rate_ratio >= 0.99 and self.worst_drift_wall_s <= 0.1
 
 
 _GPI_ID = mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
@@ -224,7 +225,7 @@ def run_fleet(n: int, speedup: float, *, pin_core: int | None, warmup_s: float, 
         (w0, b0), (w1, b1) = samples[0], samples[-1]
         ratios.append((b1 - b0) / 1000 / (speedup * (w1 - w0)))
         lags = [speedup * (w - w0) - (b - b0) / 1000 for w, b in samples]
-        drifts.append(max(lags))
+        drifts.append(max(lags) / speedup)
     cpu = statistics.fmean((c1 - c0) / elapsed * 100 for c0, c1 in zip(cpu0 or cpu1, cpu1))
     return FleetResult(cpu, min(ratios), max(drifts))
 
@@ -241,7 +242,7 @@ def scaling(speedups: Sequence[float], warmup_s: float, window_s: float) -> None
                 result = run_fleet(n, speedup, pin_core=pin, warmup_s=warmup_s, window_s=window_s)
                 mark = "ok" if result.sustained else "FALLS BEHIND"
                 print(f"  {n:2d} vehicles {label}, {speedup:g}x: {result.cpu_per_vehicle_pct:.1f} % core per vehicle, "
-                      f"clock rate {result.worst_rate_ratio * 100:.1f} % of target, worst drift {result.worst_drift_s:.2f} s sim: {mark}")
+                      f"clock rate {result.worst_rate_ratio * 100:.1f} % of target, worst drift {result.worst_drift_wall_s * 1000:.0f} ms wall: {mark}")
                 if not result.sustained:
                     break
                 best = speedup
@@ -252,7 +253,7 @@ def scaling(speedups: Sequence[float], warmup_s: float, window_s: float) -> None
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_vehicle.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--uploads", type=int, default=200, help="uploads to time (default %(default)s)")
-    parser.add_argument("--speedups", type=float, nargs="+", default=[10, 20, 50, 100, 200, 400],
+    parser.add_argument("--speedups", type=float, nargs="+", default=[10, 20, 50, 100, 200, 500, 1000],
                         help="speed-ups to try, ascending (default %(default)s)")
     parser.add_argument("--window-s", type=float, default=5.0, help="measuring window per run, wall s (default %(default)s)")
     parser.add_argument("--skip", choices=["kinematics", "upload", "scaling"], nargs="*", default=[])
