@@ -132,6 +132,42 @@ def _median_stage_ms(map_path: Path, n_uavs: int, stages: int, **cfg_keys) -> fl
     return 1000.0 * float(np.median(result.planning_time_per_stage_s))
 
 
+def serve_main(args: argparse.Namespace) -> int:
+    """Closed loop vs offline on each map, with the same seed and config; throughput; the log read back."""
+    import tempfile
+    from collections import Counter
+
+    from mission_io.logs import iter_log
+    from planner.daemon import resolve_speedup, serve
+
+    from planner.cli import table1_default_maps
+
+    maps = [m for m in args.maps if m != "malta"] if args.maps == table1_default_maps() else args.maps
+    print(f"serve vs run: {_machine()}; {time.strftime('%Y-%m-%d')}; default config (guided + exact), seed 0, 4 UAVs, 100 stages")
+    print("| map | run coverage % | serve coverage % | diff (points) | serve wall s | speed-up | stage gap median / max s (sim) | uploads | retries | log messages | log == sent+received |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for name in maps:
+        path = resolve_map(name)
+        mission_map = load_map(path)
+        cfg = PlannerConfig()
+        offline = run_offline(mission_map.mission, _starts(path, cfg.n_uavs), cfg)
+        with tempfile.TemporaryDirectory() as tmp:
+            log_path = Path(tmp) / f"{name}.mcap"
+            t0 = time.perf_counter()
+            result = serve(mission_map, cfg, log_path=log_path)
+            wall = time.perf_counter() - t0
+            log = iter_log(log_path)
+            counts = Counter(m.topic for m in log)
+            speedup = resolve_speedup(cfg, mission_map.georef.cell_size_m)
+        mavlink = {t: n for t, n in counts.items() if t.startswith("/mavlink/")}
+        same = mavlink == dict(result.frames) and log.complete
+        gaps = np.asarray(result.gaps_s or [0.0])
+        print(f"| {name} | {100 * offline.coverage:.2f} | {100 * result.coverage:.2f} | {100 * (result.coverage - offline.coverage):+.2f} | "
+              f"{wall:.1f} | {speedup:.0f} | {np.median(gaps):.2f} / {gaps.max():.2f} | {result.uploads} | {result.upload_retries} | "
+              f"{sum(counts.values())} ({sum(counts.values()) / wall:.0f}/s) | {'yes' if same else 'NO'} |", flush=True)
+    return 0
+
+
 def speed_main(args: argparse.Namespace) -> int:
     circle = resolve_map("circle")
     island = resolve_map("island")

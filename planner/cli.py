@@ -149,11 +149,17 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 130 if result.interrupted else 0
 
 
+def table1_default_maps() -> list[str]:
+    return ["circle", "rectangle", "nonconvex", "island", "malta"]
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from planner import bench
 
     if args.speed:
         return bench.speed_main(args)
+    if args.serve:
+        return bench.serve_main(args)
     return bench.table1_main(args)
 
 
@@ -184,11 +190,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="the paper's Table 1 protocol (or --speed: timing and scaling)")
     bench.add_argument("--runs", type=int, default=30, help="seeds 0..runs-1 per map and variant (default 30)")
-    bench.add_argument("--maps", nargs="+", default=["circle", "rectangle", "nonconvex", "island", "malta"],
+    bench.add_argument("--maps", nargs="+", default=table1_default_maps(),
                        help="map names in maps/ or paths (default: the three canonical maps and both islands)")
     bench.add_argument("--jobs", type=int, default=0, help="worker processes (default: every core)")
     bench.add_argument("--out", default="bench-table1.md", help="write the table here too (default bench-table1.md)")
     bench.add_argument("--speed", action="store_true", help="timing: stage time, run time, memory, growth with H and NU")
+    bench.add_argument("--serve", action="store_true",
+                       help="closed loop: serve vs run coverage, wall time, gaps, the log read back (islands: Oahu only)")
     bench.set_defaults(func=_cmd_bench)
     return parser
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import select
 import signal
+from collections import Counter
 import socket
 import sys
 import time
@@ -42,7 +43,7 @@ from mission_io.georef import compass_deg_to_heading, heading_to_compass_deg
 from mission_io.link import Link, mavlink2
 from mission_io.missions import path_to_items
 from mission_io.protocol import MissionClient, UploadTransfer
-from mission_io.recorder import Recorder
+from mission_io.recorder import Recorder, mavlink_topic
 from planner.config import PlannerConfig
 from planner.decsmu import Grid, UavPlan, plan_one
 from planner.errors import PlannerError
@@ -120,6 +121,7 @@ class ServeResult:
     coverage: float = 0.0
     tracks: list[np.ndarray] = field(default_factory=list)  # (k, 2) fractional cells flown
     covered: np.ndarray | None = None
+    frames: Counter = field(default_factory=Counter)  # MAVLink frames sent and received, by topic
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -201,12 +203,14 @@ class Daemon:
     # --- start-up ---------------------------------------------------------------------------
 
     def _hooks(self, name: str) -> tuple[Callable, Callable]:
-        rec = self.recorder
+        rec, frames = self.recorder, self.result.frames
 
         def on_rx(msg: mavlink2.MAVLink_message, raw: bytes) -> None:
+            frames[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type())] += 1
             rec.record_mavlink(msg, direction="rx", link=name, log_time_ns=time.time_ns(), raw=raw)
 
         def on_tx(msg: mavlink2.MAVLink_message, raw: bytes) -> None:
+            frames[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type())] += 1
             rec.record_mavlink(msg, direction="tx", link=name, log_time_ns=time.time_ns(), raw=raw)
 
         return on_rx, on_tx
