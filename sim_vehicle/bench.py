@@ -81,7 +81,7 @@ def kinematics() -> None:
     finally:
         vehicle.stop()
     times = sorted(t for t, s in samples.items() if not any(math.isnan(v) for v in s))
-    # Start the reference one sample after the upload so the vehicle is already on item 0's leg.
+    # Samples are recorded only once the upload has completed, so the reference starts on item 0.
     t0 = times[0]
     lat, lon, _, yaw, _ = samples[t0]
     x, y = home.latlon_to_xy_m(lat, lon)

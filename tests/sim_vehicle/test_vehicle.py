@@ -246,3 +246,16 @@ def test_hooks_see_every_frame_in_and_out(vehicles):
     sent_kinds = [m.get_type() for m, _ in sent]
     assert sent_kinds.count("MISSION_ITEM_INT") == 2 and sent_kinds.count("MISSION_REQUEST_INT") == 2  # + verify
     assert all(raw[0] == 0xFD for _, raw in sent)
+
+
+def test_set_current_skips_ahead_in_flight(vehicles):
+    vehicle, link = vehicles(speedup=50.0, extra_args=["--attitude-rate-hz", "0"])
+    client = MissionClient(link, 1)
+    _, items = grid_near_start([(0, 0), (1, 0), (2, 0), (3, 0), (4, 0)])
+    client.upload(items)
+    client.set_current(3)
+    reached = link.wait_for(lambda m: m.get_type() == "MISSION_ITEM_REACHED", 15.0)
+    assert reached is not None and reached.seq == 3
+    link.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MISSION_CURRENT, 0, 99, 0, 0, 0, 0, 0, 0))
+    ack = link.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 2.0)
+    assert (ack.command, ack.result) == (M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_RESULT_DENIED)
