@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from planner.config import PlannerConfig
+from planner.config import PlannerConfig, load_config
 from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.offline import run_offline
@@ -35,11 +35,11 @@ PAPER_TABLE1 = {
     "rectangle": (97.5, 0.12, 98.1, 1.3),
     "nonconvex": (94.4, 0.15, 95.6, 1.4),
 }
-# The paper gives no communication distance. cd = 5 cells reproduces its Table 1 (a sweep is in
-# BENCHMARKS.md); our default cd = 20 is shown beside it, and is what the guided variants use.
+# The paper's UAVs fly inside its 100 x 100 map, so its protocol has no flyable margin; ours
+# (margin H, the default) is shown beside it. The paper gives no cd: both use our default.
 VARIANTS = {
-    "paper+DE": {"fitness": "paper", "optimizer": "de", "comm_distance_cells": 5.0},
-    "paper+DE cd=20": {"fitness": "paper", "optimizer": "de"},
+    "paper+DE": {"fitness": "paper", "optimizer": "de", "margin_cells": 0},
+    "paper+DE margin=H": {"fitness": "paper", "optimizer": "de"},
     "guided+exact": {"fitness": "guided", "optimizer": "exact"},
     "guided+DE": {"fitness": "guided", "optimizer": "de"},
 }
@@ -73,10 +73,10 @@ class _Outcome:
     de_checked: int
 
 
-def _one_run(task: tuple[str, str, int]) -> _Outcome:
-    map_name, variant, seed = task
+def _one_run(task: tuple[str, str, int, PlannerConfig]) -> _Outcome:
+    map_name, variant, seed, base = task
     path = resolve_map(map_name)
-    cfg = PlannerConfig(seed=seed, **VARIANTS[variant])
+    cfg = base.replace(seed=seed, **VARIANTS[variant])
     result = run_offline(load_map(path).mission, _starts(path, cfg.n_uavs), cfg)
     return _Outcome(map_name, variant, seed, result.coverage, float(np.mean(result.planning_time_per_stage_s)),
                     result.de_optimum_stages, result.de_checked_stages)
@@ -92,7 +92,8 @@ def table1_main(args: argparse.Namespace) -> int:
     for name in args.maps:
         resolve_map(name)
     jobs = args.jobs or os.cpu_count() or 1
-    tasks = [(m, v, seed) for m in args.maps for v in VARIANTS for seed in range(args.runs)]
+    base = load_config(args.config)
+    tasks = [(m, v, seed, base) for m in args.maps for v in VARIANTS for seed in range(args.runs)]
     outcomes: list[_Outcome] = []
     started = time.perf_counter()
     with ProcessPoolExecutor(max_workers=jobs) as pool:
@@ -101,7 +102,8 @@ def table1_main(args: argparse.Namespace) -> int:
     wall_s = time.perf_counter() - started
     lines = [
         f"Table 1 protocol: {args.runs} runs (seeds 0-{args.runs - 1}) x 100 stages, 4 UAVs, NP=100, T=100, H=7; "
-        f"{jobs} worker processes; {_machine()}; {time.strftime('%Y-%m-%d')}; wall {wall_s:.0f} s",
+        f"{jobs} worker processes; {_machine()}; {time.strftime('%Y-%m-%d')}; wall {wall_s:.0f} s"
+        + (f"; config {args.config}" if args.config else ""),
         "",
         "| map | variant | mean % | std | best % | planning ms/stage | DE = exact optimum | paper mean / std / best / s per stage |",
         "|---|---|---|---|---|---|---|---|",

@@ -189,6 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     srv.set_defaults(func=_cmd_serve)
 
     bench = sub.add_parser("bench", help="the paper's Table 1 protocol (or --speed: timing and scaling)")
+    bench.add_argument("--config", help="YAML config the variants start from (default: the defaults)")
     bench.add_argument("--runs", type=int, default=30, help="seeds 0..runs-1 per map and variant (default 30)")
     bench.add_argument("--maps", nargs="+", default=table1_default_maps(),
                        help="map names in maps/ or paths (default: the three canonical maps and both islands)")
