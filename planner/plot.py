@@ -49,7 +49,7 @@ def plot_mission(
     ax.set_xlabel("x (cells)")
     ax.set_ylabel("y (cells)")
     ax.set_title(title or "flown paths ('*' start, star end), searched area black")
-    ax.legend(loc="upper right", fontsize=7)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.11), ncol=min(len(paths), 6), fontsize=7, frameon=False)
     ax = axes[1]
     stages = np.arange(1, len(coverage_per_stage) + 1)
     ax.plot(stages, 100.0 * np.asarray(coverage_per_stage), "-", color="tab:blue")
