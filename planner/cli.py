@@ -163,6 +163,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench.table1_main(args)
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from planner.replay import run_cli
+
+    return run_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="planner", description="DECSMU multi-UAV coverage-search mission planner")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -199,6 +205,19 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--serve", action="store_true",
                        help="closed loop: serve vs run coverage, wall time, gaps, the log read back (islands: Oahu only)")
     bench.set_defaults(func=_cmd_bench)
+
+    rep = sub.add_parser("replay", help="summarise, plot, export, compare or recover MCAP logs recorded by serve")
+    rep.add_argument("logs", nargs="+", metavar="LOG", help="a log; two logs to compare them; with --recover: IN OUT")
+    rep.add_argument("--plot", help="write a Fig. 8-10-style PNG (flown paths, searched area, coverage, turns)")
+    rep.add_argument("--json", help="write the summary and the plot's figures as JSON")
+    rep.add_argument("--csv", metavar="DIR", help="write one CSV per MAVLink message type into DIR")
+    rep.add_argument("--geojson", help="write flown tracks and planned paths as a GeoJSON FeatureCollection")
+    rep.add_argument("--tlog", help="write the recorded MAVLink frames as a tlog (mavlogdump, MAVExplorer)")
+    rep.add_argument("--at", type=int, metavar="STAGE", help="analyse the log up to the end of this stage")
+    rep.add_argument("--from-s", type=float, help="analyse from this many seconds after the log start")
+    rep.add_argument("--to-s", type=float, help="analyse up to this many seconds after the log start")
+    rep.add_argument("--recover", action="store_true", help="write a valid MCAP (OUT) from what can be read of IN")
+    rep.set_defaults(func=_cmd_replay)
     return parser
 
 
