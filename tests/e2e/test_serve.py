@@ -133,3 +133,33 @@ def test_sigint_mid_run_leaves_a_complete_log(tmp_path):
     messages = read_log(log_path)
     assert any(m.topic == "/planner/summary" for m in messages)
     assert sum(m.topic.endswith("GLOBAL_POSITION_INT") for m in messages) > 20
+
+
+def test_a_dead_vehicle_and_garbage_packets_do_not_stop_the_daemon(tmp_path):
+    import os as _os
+    import socket
+
+    from planner.daemon import Daemon
+
+    mission_map = load_map(MAPS / "circle.yaml")
+    cfg = PlannerConfig(stages=5, n_uavs=2)
+    daemon = None
+
+    def on_status(text, stage):
+        if stage == 1:
+            with socket.fromfd(daemon.vehicles[0].link.fileno(), socket.AF_INET, socket.SOCK_DGRAM) as ours:
+                port = ours.getsockname()[1]
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                for size in (1, 7, 280, 2000):
+                    sock.sendto(_os.urandom(size), ("127.0.0.1", port))
+                sock.sendto(b"\xfd\x09\x00\x00", ("127.0.0.1", port))  # a truncated MAVLink 2 frame
+        if stage == 2:
+            daemon.vehicles[1].process.process.kill()
+
+    daemon = Daemon(mission_map, cfg, log_path=tmp_path / "lost.mcap", on_status=on_status)
+    result = daemon.run()
+    assert result.vehicles_lost == 1
+    assert len(result.coverage_per_stage) == 5  # the survivor finished the mission
+    assert daemon.vehicles[0].link.bad_frames >= 1
+    topics = Counter(m.topic for m in read_log(tmp_path / "lost.mcap"))
+    assert topics["/planner/vehicle_lost"] == 1
