@@ -111,7 +111,7 @@ class StreamLoss:
 @dataclass
 class ReplaySummary:
     path: str
-    complete: bool
+    complete: bool | None  # None: the cut ended the pass before the end of the file
     damage: str | None
     messages_read: int
     start_ns: int = 0  # the first message of the log
@@ -128,6 +128,7 @@ class ReplaySummary:
     coverage_per_stage: list[float] = field(default_factory=list)  # rebuilt from positions
     planner_coverage_per_stage: list[float] = field(default_factory=list)  # the planner's /planner/stage
     coverage: float = 0.0
+    positions_marked: int = 0
     planner_summary: dict[str, Any] | None = None
     uploads: int = 0
     upload_retries: int = 0
@@ -242,6 +243,8 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
     view_radius = 1
     horizon = 0
     pending_turns: dict[tuple[int, int], int] = {}
+    turns_per_sysid: dict[int, int] = {}
+    senders: dict[tuple[str, int], VehicleStats] = {}
     from_ns = to_ns = None
     with log:
         for topic, _schema, ns, data in log:
@@ -291,27 +294,32 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                             stream.lost += (seq - stream.last_seq - 1) % 256
                         stream.last_seq = seq
                         stream.received += 1
-                if sysid != link_sysid[link]:
-                    continue
-                vehicle = s.vehicles.get(sysid)
-                if vehicle is None:
-                    vehicle = s.vehicles[sysid] = VehicleStats(sysid, link)
+                # Counted per (link, source) from the first frame: which source is the link's vehicle
+                # may be known only at its first heartbeat; the others are dropped at the end.
+                sender = senders.get((link, sysid))
+                if sender is None:
+                    sender = senders[(link, sysid)] = VehicleStats(sysid, link)
                 if counting:
-                    vehicle.messages += 1
-                    vehicle.first_ns = vehicle.first_ns or ns
-                    vehicle.last_ns = ns
-                if kind == "GLOBAL_POSITION_INT":
-                    lat, lon = data["lat"] / 1e7, data["lon"] / 1e7
+                    sender.messages += 1
+                    sender.first_ns = sender.first_ns or ns
+                    sender.last_ns = ns
+                if kind != "GLOBAL_POSITION_INT":
+                    continue
+                lat, lon = data["lat"] / 1e7, data["lon"] / 1e7
+                if counting:
+                    sender.positions += 1
+                    sender.first_position = sender.first_position or (lat, lon)
+                    sender.last_position = (lat, lon)
+                    if keep_tracks:
+                        sender.track.extend((lat, lon))
+                # The daemon marks only the positions of a vehicle it knows (by sysid, any compid).
+                if sysid == link_sysid[link]:
                     if covered is None:
                         raise PlannerError(f"{path}: the log has positions but no map metadata (not recorded by planner serve?)")
                     col_f, row_f = georef.latlon_to_cell_frac(lat, lon)
                     mark_windows(covered, mission, np.array([[math.floor(col_f), math.floor(row_f)]]), view_radius)
                     if counting:
-                        vehicle.positions += 1
-                        vehicle.first_position = vehicle.first_position or (lat, lon)
-                        vehicle.last_position = (lat, lon)
-                        if keep_tracks:
-                            vehicle.track.extend((lat, lon))
+                        s.positions_marked += 1
             elif topic == "/planner/stage":
                 if counting:
                     s.stage_numbers.append(int(data["stage"]))
@@ -327,8 +335,7 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
             elif topic == "/planner/upload":
                 turns = pending_turns.pop((data["sysid"], data["stage"]), 0)
                 if data.get("ok"):
-                    if data["sysid"] in s.vehicles:
-                        s.vehicles[data["sysid"]].turns += turns
+                    turns_per_sysid[data["sysid"]] = turns_per_sysid.get(data["sysid"], 0) + turns
                     if counting:
                         s.uploads += 1
                         s.upload_retries += int(data.get("retries", 0))
@@ -345,7 +352,11 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 s.area_geojson = data.get("geojson")
     if s is None:
         raise PlannerError(f"{path}: the log holds no messages" + (f" ({log.damage})" if log.damage else ""))
-    s.complete, s.damage, s.messages_read = log.complete, log.damage, log.message_count
+    s.messages_read = log.message_count
+    s.complete, s.damage = (log.complete, log.damage) if log.finished else (None, None)
+    s.vehicles = {sysid: senders[(link, sysid)] for link, sysid in link_sysid.items() if (link, sysid) in senders}
+    for sysid, vehicle in s.vehicles.items():
+        vehicle.turns = turns_per_sysid.get(sysid, 0)
     if not s.vehicles:
         raise PlannerError(f"{path}: no vehicles in the log (no HEARTBEAT from a vehicle on any link)")
     if cut.at_stage is not None and (not s.stage_numbers or s.stage_numbers[-1] < cut.at_stage):
@@ -383,7 +394,9 @@ def _sampled(n: int, k: int = 10) -> list[int]:
 def summary_text(s: ReplaySummary) -> str:
     size = Path(s.path).stat().st_size
     lines = [f"log            {s.path} ({size / 1e6:.1f} MB, {s.messages_read} messages)"]
-    if not s.complete:
+    if s.complete is None:
+        lines.append("               read up to the cut only")
+    elif not s.complete:
         lines.append(f"DAMAGED        {s.damage}")
         lines.append(f"               recovered {s.messages_read} messages from every complete chunk; analysing those")
     lines.append(f"map            {s.map_name} ({s.map_source}), {s.mission_cells} mission cells")
@@ -401,7 +414,7 @@ def summary_text(s: ReplaySummary) -> str:
     planner_final = s.planner_summary.get("coverage") if s.planner_summary else None
     stages_same = sum(a == b for a, b in zip(s.coverage_per_stage, s.planner_coverage_per_stage))
     verdict = "agree exactly" if s.coverage_agrees else "DISAGREE"
-    lines.append(f"coverage       {_pct(s.coverage)} from {sum(v.positions for v in s.vehicles.values())} reported positions; "
+    lines.append(f"coverage       {_pct(s.coverage)} from {s.positions_marked} reported positions; "
                  f"planner {_pct(planner_final)}; per stage {stages_same}/{len(s.coverage_per_stage)} equal: {verdict}")
     if s.coverage_per_stage:
         picks = _sampled(len(s.coverage_per_stage))
@@ -585,7 +598,7 @@ def run_cli(args: argparse.Namespace) -> int:
             raise PlannerError(f"--{exports[0]} exports one log; compare two logs without it")
         a, b = (replay(p, cut) for p in logs)
         for s in (a, b):
-            if not s.complete:
+            if s.complete is False:
                 print(f"{s.path}: DAMAGED ({s.damage}); recovered {s.messages_read} messages, comparing those")
         print(compare_text(a, b))
         if args.plot:
