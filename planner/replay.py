@@ -215,6 +215,50 @@ def _load_mission(log: LogReader, meta: dict[str, str]) -> np.ndarray:
     return mission
 
 
+class _CoverageGrid:
+    """The searched map, rebuilt in the order the daemon applied the positions, not the order it recorded them.
+
+    Link.poll() records a whole batch of received frames before the daemon handles any of them,
+    and a MISSION_ITEM_REACHED in the batch can end a stage (the /planner/stage event is written
+    while it is handled). Positions after that REACHED in the same batch were recorded before the
+    event but applied after it, so they are held back until the batch is over: until the next
+    REACHED, a frame from another link, a lost vehicle, or the end of the log.
+    """
+
+    def __init__(self, mission: np.ndarray, view_radius_cells: int) -> None:
+        self.mission = mission
+        self.covered = np.zeros_like(mission)
+        self.mission_cells = int(np.count_nonzero(mission))
+        self.view_radius_cells = view_radius_cells
+        self._held: list[tuple[int, int]] = []
+        self._batch_link: str | None = None  # the link whose batch has seen a REACHED
+
+    def received(self, link: str, kind: str) -> None:
+        if link != self._batch_link:
+            self.apply_held()
+        if kind == "MISSION_ITEM_REACHED":
+            self.apply_held()
+            self._batch_link = link
+
+    def position(self, link: str, cell: tuple[int, int]) -> None:
+        if link == self._batch_link:
+            self._held.append(cell)
+        else:
+            self._mark([cell])
+
+    def apply_held(self) -> None:
+        self._mark(self._held)
+        self._held, self._batch_link = [], None
+
+    def _mark(self, cells: list[tuple[int, int]]) -> None:
+        if cells:
+            mark_windows(self.covered, self.mission, np.array(cells), self.view_radius_cells)
+
+    def coverage(self) -> float:
+        # The daemon's own formula, so equal grids give bit-equal floats.
+        return float(np.count_nonzero(self.covered & self.mission)) / self.mission_cells
+
+
 def _vehicle_of_link(link: str, has_mask: bool) -> int | None:
     """The sysid a link is known to carry before any heartbeat, as the daemon that wrote the log knew it.
 
@@ -239,7 +283,9 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
     log = iter_log(path)
     s: ReplaySummary | None = None
     link_sysid: dict[str, int | None] = {}
-    covered = mission = georef = None
+    grid: _CoverageGrid | None = None
+    georef: Georef | None = None
+    stopped_at_stage = False
     view_radius = 1
     horizon = 0
     pending_turns: dict[tuple[int, int], int] = {}
@@ -261,9 +307,8 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                     s.speedup = float(map_meta["speedup"]) if "speedup" in map_meta else None
                     georef = Georef(*(float(map_meta[k]) for k in ("north_west_corner_lat_deg", "north_west_corner_lon_deg",
                                                                     "cell_size_m", "altitude_m")))
-                    mission = _load_mission(log, map_meta)
-                    covered = np.zeros_like(mission)
-                    s.mission_cells = int(np.count_nonzero(mission))
+                    grid = _CoverageGrid(_load_mission(log, map_meta), view_radius)
+                    s.mission_cells = grid.mission_cells
                 from_ns = ns + int(cut.from_s * 1e9) if cut.from_s is not None else None
                 to_ns = ns + int(cut.to_s * 1e9) if cut.to_s is not None else None
             if to_ns is not None and ns > to_ns:
@@ -284,6 +329,8 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                     link_sysid[link] = _vehicle_of_link(link, has_mask)
                 if link_sysid[link] is None and kind == "HEARTBEAT" and compid == 1 and data.get("type") != MAV_TYPE_GCS:
                     link_sysid[link] = sysid
+                if grid is not None:
+                    grid.received(link, kind)
                 if counting and (sysid, compid) != RADIO_SOURCE:
                     seq = _frame_seq(data.get("_raw_base64", ""))
                     if seq is not None:
@@ -314,18 +361,19 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                         sender.track.extend((lat, lon))
                 # The daemon marks only the positions of a vehicle it knows (by sysid, any compid).
                 if sysid == link_sysid[link]:
-                    if covered is None:
+                    if grid is None:
                         raise PlannerError(f"{path}: the log has positions but no map metadata (not recorded by planner serve?)")
                     col_f, row_f = georef.latlon_to_cell_frac(lat, lon)
-                    mark_windows(covered, mission, np.array([[math.floor(col_f), math.floor(row_f)]]), view_radius)
+                    grid.position(link, (math.floor(col_f), math.floor(row_f)))
                     if counting:
                         s.positions_marked += 1
             elif topic == "/planner/stage":
                 if counting:
                     s.stage_numbers.append(int(data["stage"]))
                     s.planner_coverage_per_stage.append(float(data["coverage"]))
-                    s.coverage_per_stage.append(_coverage(covered, mission, s.mission_cells))
+                    s.coverage_per_stage.append(grid.coverage() if grid is not None else 0.0)
                 if cut.at_stage is not None and data["stage"] >= cut.at_stage:
+                    stopped_at_stage = True
                     break
             elif topic == "/planner/plan":
                 # The daemon counts a plan's turns when its upload succeeds.
@@ -344,8 +392,11 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                             s.gaps_s.append(float(data["gap_s"]))
                 elif counting:
                     s.upload_failures += 1
-            elif topic == "/planner/vehicle_lost" and counting:
-                s.vehicles_lost.append(int(data["sysid"]))
+            elif topic == "/planner/vehicle_lost":
+                if grid is not None:  # written outside any batch: the batch before it was applied
+                    grid.apply_held()
+                if counting:
+                    s.vehicles_lost.append(int(data["sysid"]))
             elif topic == "/planner/summary" and counting:
                 s.planner_summary = data
             elif topic == "/map/area" and keep_tracks:
@@ -361,16 +412,13 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
         raise PlannerError(f"{path}: no vehicles in the log (no HEARTBEAT from a vehicle on any link)")
     if cut.at_stage is not None and (not s.stage_numbers or s.stage_numbers[-1] < cut.at_stage):
         raise PlannerError(f"{path}: --at {cut.at_stage}, but the log has {s.stage_numbers[-1] if s.stage_numbers else 0} stages")
-    s.coverage = _coverage(covered, mission, s.mission_cells)
-    s.mission, s.covered, s.georef = mission, covered, georef
+    if grid is not None:
+        if not stopped_at_stage:
+            grid.apply_held()
+        s.coverage = grid.coverage()
+        s.mission, s.covered = grid.mission, grid.covered
+    s.georef = georef
     return s
-
-
-def _coverage(covered: np.ndarray | None, mission: np.ndarray | None, mission_cells: int) -> float:
-    # The daemon's own formula, so equal grids give bit-equal floats.
-    if covered is None or not mission_cells:
-        return 0.0
-    return float(np.count_nonzero(covered & mission)) / mission_cells
 
 
 # --- text -----------------------------------------------------------------------------------------
