@@ -47,6 +47,7 @@ import math
 import select
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 
 from mission_io.errors import MissionIoError
 from mission_io.link import Link, mavlink2
@@ -67,9 +68,11 @@ __all__ = [
     "MissionProtocolError",
     "MissionServer",
     "MissionTimeoutError",
+    "MissionTransfer",
     "MissionUploadError",
     "MissionVerifyError",
     "SetCurrentTransfer",
+    "TransferSettings",
     "UploadTransfer",
     "mission_result_name",
     "upload_missions",
@@ -338,17 +341,28 @@ _SERVER_HANDLERS: dict[str, Callable[[MissionServer, Message, float], list[Messa
 # Ground side
 
 
-class _Transfer:
+@dataclass(frozen=True)
+class TransferSettings:
+    """Who talks to whom in a transfer, and how patiently."""
+
+    own_system: int
+    own_component: int
+    target_system: int
+    target_component: int = 1
+    item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S
+    retries: int = DEFAULT_RETRIES
+
+
+class MissionTransfer:
     """One client-side exchange with one vehicle: start, then handle/poll until done."""
 
     operation = "transfer"
 
-    def __init__(self, own_system: int, own_component: int, target_system: int, target_component: int,
-                 item_timeout_s: float, retries: int) -> None:
-        self.own = (own_system, own_component)
-        self.target = (target_system, target_component)
-        self.item_timeout_s = item_timeout_s
-        self.retries = retries
+    def __init__(self, settings: TransferSettings) -> None:
+        self.own = (settings.own_system, settings.own_component)
+        self.target = (settings.target_system, settings.target_component)
+        self.item_timeout_s = settings.item_timeout_s
+        self.retries = settings.retries
         self.done = False
         self.error: MissionProtocolError | None = None
         self._last: list[Message] = []
@@ -389,11 +403,11 @@ class _Transfer:
         return self._finish(MissionUploadError(msg.type, self.operation, self.target[0]))
 
 
-class UploadTransfer(_Transfer):
+class UploadTransfer(MissionTransfer):
     operation = "upload"
 
-    def __init__(self, items: Sequence[MissionItem], *args: int | float) -> None:
-        super().__init__(*args)  # type: ignore[arg-type]
+    def __init__(self, items: Sequence[MissionItem], settings: TransferSettings) -> None:
+        super().__init__(settings)
         self.items = [MissionItem(i, it.frame, it.command, it.current, it.autocontinue, it.param1, it.param2,
                                   it.param3, it.param4, it.x, it.y, it.z, it.mission_type)
                       for i, it in enumerate(items)]
@@ -424,11 +438,11 @@ class UploadTransfer(_Transfer):
         return []
 
 
-class DownloadTransfer(_Transfer):
+class DownloadTransfer(MissionTransfer):
     operation = "download"
 
-    def __init__(self, *args: int | float) -> None:
-        super().__init__(*args)  # type: ignore[arg-type]
+    def __init__(self, settings: TransferSettings) -> None:
+        super().__init__(settings)
         self.count: int | None = None
         self.items: list[MissionItem] = []
 
@@ -458,7 +472,7 @@ class DownloadTransfer(_Transfer):
         return []
 
 
-class ClearTransfer(_Transfer):
+class ClearTransfer(MissionTransfer):
     operation = "clear"
 
     def start(self, now_s: float) -> list[Message]:
@@ -472,11 +486,11 @@ class ClearTransfer(_Transfer):
         return self._finish()
 
 
-class SetCurrentTransfer(_Transfer):
+class SetCurrentTransfer(MissionTransfer):
     operation = "set_current"
 
-    def __init__(self, seq: int, *args: int | float) -> None:
-        super().__init__(*args)  # type: ignore[arg-type]
+    def __init__(self, seq: int, settings: TransferSettings) -> None:
+        super().__init__(settings)
         self.seq = seq
 
     def start(self, now_s: float) -> list[Message]:
@@ -506,24 +520,27 @@ class MissionClient:
         self.retries = retries
         self.on_message = on_message
 
-    def _args(self) -> tuple[int, int, int, int, float, int]:
-        return (self.link.source_system, self.link.codec.srcComponent, self.target_system,
-                self.target_component, self.item_timeout_s, self.retries)
+    def settings(self) -> TransferSettings:
+        return TransferSettings(self.link.source_system, self.link.codec.srcComponent, self.target_system,
+                                self.target_component, self.item_timeout_s, self.retries)
 
     def begin_upload(self, items: Sequence[MissionItem]) -> UploadTransfer:
-        return UploadTransfer(items, *self._args())
+        return UploadTransfer(items, self.settings())
 
     def begin_download(self) -> DownloadTransfer:
-        return DownloadTransfer(*self._args())
+        return DownloadTransfer(self.settings())
 
     def begin_clear(self) -> ClearTransfer:
-        return ClearTransfer(*self._args())
+        return ClearTransfer(self.settings())
 
     def send_all(self, msgs: Sequence[Message]) -> None:
         for msg in msgs:
             self.link.send(msg)
 
-    def run(self, transfer: _Transfer) -> None:
+    def begin_set_current(self, seq: int) -> SetCurrentTransfer:
+        return SetCurrentTransfer(seq, self.settings())
+
+    def run(self, transfer: MissionTransfer) -> None:
         """Drive one transfer to its end; raises its error."""
         _run_all([(self, transfer)])
         if transfer.error is not None:
@@ -552,10 +569,10 @@ class MissionClient:
         self.run(self.begin_clear())
 
     def set_current(self, seq: int) -> None:
-        self.run(SetCurrentTransfer(seq, *self._args()))
+        self.run(self.begin_set_current(seq))
 
 
-def _run_all(jobs: Sequence[tuple[MissionClient, _Transfer]]) -> None:
+def _run_all(jobs: Sequence[tuple[MissionClient, MissionTransfer]]) -> None:
     now = time.monotonic()
     for client, transfer in jobs:
         client.send_all(transfer.start(now))

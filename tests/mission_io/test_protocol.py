@@ -14,6 +14,7 @@ from mission_io.protocol import (
     MissionServer,
     MissionTimeoutError,
     MissionUploadError,
+    TransferSettings,
     UploadTransfer,
 )
 
@@ -91,7 +92,7 @@ def exchange(transfer, server, *, drop=0.0, dup=0.0, seed=0, dt=0.05, max_s=120.
 
 
 def upload(server, items, **kw):
-    return exchange(UploadTransfer(items, 255, 190, 1, 1, 1.5, kw.pop("retries", 5)), server, **kw)
+    return exchange(UploadTransfer(items, TransferSettings(255, 190, 1, 1, 1.5, kw.pop("retries", 5))), server, **kw)
 
 
 def test_upload_replaces_the_mission_and_restarts_at_item_zero():
@@ -109,10 +110,10 @@ def test_upload_download_clear_survive_loss_and_duplicates(seed):
     server = server_with(OLD)
     up = upload(server, ITEMS, drop=0.25, dup=0.2, seed=seed, retries=12)
     assert up.error is None and list(server.items) == ITEMS
-    down = exchange(DownloadTransfer(255, 190, 1, 1, 1.5, 12), server, drop=0.25, dup=0.2, seed=seed + 100)
+    down = exchange(DownloadTransfer(TransferSettings(255, 190, 1, 1, 1.5, 12)), server, drop=0.25, dup=0.2, seed=seed + 100)
     assert down.error is None
     assert all(a.same_as(b) for a, b in zip(down.items, ITEMS)) and len(down.items) == len(ITEMS)
-    clear = exchange(ClearTransfer(255, 190, 1, 1, 1.5, 12), server, drop=0.25, dup=0.2, seed=seed + 200)
+    clear = exchange(ClearTransfer(TransferSettings(255, 190, 1, 1, 1.5, 12)), server, drop=0.25, dup=0.2, seed=seed + 200)
     assert clear.error is None and server.items == ()
 
 
@@ -243,7 +244,7 @@ def test_set_current_moves_only_within_the_mission():
 
 
 def test_client_times_out_after_its_retries_with_a_timeout_error():
-    transfer = UploadTransfer(ITEMS, 255, 190, 1, 1, 1.5, 5)
+    transfer = UploadTransfer(ITEMS, TransferSettings(255, 190, 1, 1, 1.5, 5))
     sends = [transfer.start(0.0)]
     now = 0.0
     while not transfer.done:
@@ -257,7 +258,7 @@ def test_client_times_out_after_its_retries_with_a_timeout_error():
 
 
 def test_client_ignores_a_stale_accept_and_messages_from_other_vehicles():
-    transfer = UploadTransfer(ITEMS, 255, 190, 1, 1, 1.5, 5)
+    transfer = UploadTransfer(ITEMS, TransferSettings(255, 190, 1, 1, 1.5, 5))
     transfer.start(0.0)
     assert transfer.handle(VEHICLE([M.MAVLink_mission_ack_message(255, 190, 0, 0)])[0], 0.1) == []
     assert not transfer.done
