@@ -71,6 +71,18 @@ def write_json(path: str | Path, data: Any) -> None:
         raise PlannerError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
+def _write_outputs(args: argparse.Namespace, mission_map: MissionMap, result: Any, paths: list[np.ndarray], title: str) -> None:
+    """--json and --plot, shared by run and serve (their results have the same core fields)."""
+    if args.json:
+        data = result.to_json()
+        data["map"] = mission_map.source
+        write_json(args.json, data)
+    if args.plot:
+        from planner.plot import plot_mission
+
+        plot_mission(args.plot, mission_map.mission, result.covered, paths, result.coverage_per_stage, result.turns_per_uav, title=title)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -93,15 +105,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(f"planning time   median {np.median(times_ms):.2f} ms, mean {times_ms.mean():.2f} ms, max {times_ms.max():.2f} ms per stage")
     if result.de_checked_stages:
         print(f"DE exact optimum {result.de_optimum_stages}/{result.de_checked_stages} UAV-stages")
-    if args.json:
-        data = result.to_json()
-        data["map"] = mission_map.source
-        write_json(args.json, data)
-    if args.plot:
-        from planner.plot import plot_mission
-
-        plot_mission(args.plot, mission_map.mission, result.covered, list(result.paths), result.coverage_per_stage,
-                     result.turns_per_uav, title=f"{mission_map.name}: {cfg.fitness} + {cfg.optimizer}, seed {cfg.seed}")
+    _write_outputs(args, mission_map, result, list(result.paths), f"{mission_map.name}: {cfg.fitness} + {cfg.optimizer}, seed {cfg.seed}")
     return 0
 
 
@@ -137,15 +141,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if result.vehicles_lost:
         print(f"vehicles lost   {result.vehicles_lost}")
     print(f"log             {result.log_path}")
-    if args.json:
-        data = result.to_json()
-        data["map"] = mission_map.source
-        write_json(args.json, data)
-    if args.plot:
-        from planner.plot import plot_mission
-
-        plot_mission(args.plot, mission_map.mission, result.covered, [t - 0.5 for t in result.tracks], result.coverage_per_stage,
-                     result.turns_per_uav, title=f"{mission_map.name}: flown by the vehicles (serve)")
+    # tracks are continuous cell coordinates; the plot puts cell (c, r) at c + 0.5
+    _write_outputs(args, mission_map, result, [t - 0.5 for t in result.tracks], f"{mission_map.name}: flown by the vehicles (serve)")
     return 130 if result.interrupted else 0
 
 
