@@ -1,0 +1,219 @@
+"""`planner replay` on a real log recorded by a short `planner serve` run (one run per module)."""
+
+import csv
+import json
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from PIL import Image
+
+from mission_io.logs import iter_log
+from planner.cli import main
+from planner.config import PlannerConfig
+from planner.daemon import serve
+from planner.maps import load_map
+from planner.replay import Cut, replay
+
+MAPS = Path(__file__).resolve().parents[2] / "maps"
+MAVLOGDUMP = Path(sys.executable).parent / "mavlogdump.py"
+# An MCAP file ends with a Footer record (opcode, length, summary_start, summary_offset_start, crc) and the magic.
+FOOTER_BYTES = 1 + 8 + 8 + 8 + 4
+MAGIC_BYTES = 8
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    log_path = tmp_path_factory.mktemp("replay") / "run.mcap"
+    result = serve(load_map(MAPS / "circle.yaml"), PlannerConfig(stages=4, n_uavs=3), log_path=log_path)
+    assert not result.interrupted
+    return log_path, result
+
+
+@pytest.fixture(scope="module")
+def summary(served):
+    return replay(served[0], keep_tracks=True)
+
+
+def run_cli(argv, capsys):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def cut_copy(log_path, tmp_path, size, name):
+    cut = tmp_path / name
+    cut.write_bytes(log_path.read_bytes()[:size])
+    return cut
+
+
+def test_coverage_rebuilt_from_positions_equals_the_planners(served, summary):
+    _, result = served
+    assert summary.complete and summary.damage is None
+    assert summary.stage_numbers == [1, 2, 3, 4]
+    assert summary.coverage_per_stage == result.coverage_per_stage  # exactly, per stage
+    assert summary.planner_coverage_per_stage == result.coverage_per_stage
+    assert summary.coverage == result.coverage
+    assert summary.coverage_agrees
+    assert summary.turns_per_uav == result.turns_per_uav
+    assert summary.uploads == result.uploads and summary.upload_retries == result.upload_retries
+    assert summary.gaps_s == result.gaps_s
+    assert sorted(summary.vehicles) == [1, 2, 3]
+    for vehicle in summary.vehicles.values():
+        assert vehicle.positions > 0 and vehicle.rate_hz > 0 and vehicle.first_position and vehicle.last_position
+    assert {(st.sysid, st.compid) for st in summary.streams.values()} >= {(1, 1), (2, 1), (3, 1)}
+    assert all(st.lost == 0 for st in summary.streams.values())  # loopback loses nothing
+
+
+def test_summary_text_reads_at_a_glance(served, capsys):
+    code, out, _ = run_cli(["replay", served[0]], capsys)
+    assert code == 0
+    for heading in ("duration", "vehicles", "stages         4 of 4", "agree exactly", "turns per UAV", "missions",
+                    "gaps", "lost packets"):
+        assert heading in out
+    assert "DAMAGED" not in out
+
+
+def test_cut_at_a_stage_and_a_time_window(served, summary):
+    at2 = replay(served[0], Cut(at_stage=2))
+    assert at2.stage_numbers == [1, 2] and at2.coverage == summary.coverage_per_stage[1]
+    assert at2.complete is None  # the cut ended the pass; that is not damage
+    length_s = (summary.window_end_ns - summary.start_ns) / 1e9
+    window = replay(served[0], Cut(from_s=length_s / 2))
+    assert 0 < window.duration_s < length_s
+    assert window.coverage == summary.coverage  # the searched map is state, kept from before the window
+    assert sum(v.messages for v in window.vehicles.values()) < sum(v.messages for v in summary.vehicles.values())
+
+
+def test_plot_and_json(served, tmp_path, capsys):
+    png, data = tmp_path / "fig.png", tmp_path / "fig.json"
+    code, _, _ = run_cli(["replay", served[0], "--plot", png, "--json", data], capsys)
+    assert code == 0
+    with Image.open(png) as image:
+        assert image.format == "PNG" and image.size[0] > 500
+    figures = json.loads(data.read_text())
+    assert figures["coverage_per_stage"] == served[1].coverage_per_stage
+    assert figures["turns_per_uav"] == served[1].turns_per_uav
+    assert all(len(v["track_lat_lon_deg"]) == v["positions"] for v in figures["vehicles"])
+
+
+def test_csv_one_table_per_message_type(served, tmp_path, capsys):
+    code, _, _ = run_cli(["replay", served[0], "--csv", tmp_path / "csv"], capsys)
+    assert code == 0
+    tables = {p.stem: p for p in (tmp_path / "csv").glob("*.csv")}
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "MISSION_ITEM_INT", "MISSION_COUNT"} <= set(tables)
+    with open(tables["GLOBAL_POSITION_INT"], newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0][:4] == ["timestamp", "sysid", "compid", "direction"] and "lat" in rows[0]
+    assert len(rows) - 1 == sum(v.positions for v in replay(served[0]).vehicles.values())
+    assert all(len(row) == len(rows[0]) for row in rows)
+
+
+def test_geojson_tracks_and_planned_paths(served, summary, tmp_path, capsys):
+    out = tmp_path / "run.geojson"
+    code, _, _ = run_cli(["replay", served[0], "--geojson", out], capsys)
+    assert code == 0
+    collection = json.loads(out.read_text())
+    assert collection["type"] == "FeatureCollection"
+    lines = [f for f in collection["features"] if f["geometry"]["type"] == "LineString"]
+    kinds = {f["properties"]["kind"] for f in lines}
+    assert kinds == {"flown", "planned"}
+    first = summary.vehicles[1].first_position
+    flown = next(f for f in lines if f["properties"] == {"kind": "flown", "sysid": 1})
+    assert flown["geometry"]["coordinates"][0] == [first[1], first[0]]  # [lon, lat]
+    for feature in lines:
+        assert all(-180 <= lon <= 180 and -90 <= lat <= 90 for lon, lat in feature["geometry"]["coordinates"])
+
+
+def test_tlog_reads_in_mavlogdump(served, tmp_path, capsys):
+    tlog = tmp_path / "run.tlog"
+    code, out, _ = run_cli(["replay", served[0], "--tlog", tlog], capsys)
+    assert code == 0
+    frames = int(out.split("tlog")[-1].split(":")[1].split()[0])
+    dump = subprocess.run([sys.executable, str(MAVLOGDUMP), str(tlog)], capture_output=True, text=True, timeout=60, check=True)
+    lines = dump.stdout.splitlines()
+    assert len(lines) == frames
+    assert any("GLOBAL_POSITION_INT" in line for line in lines) and any("MISSION_ITEM_INT" in line for line in lines)
+
+
+def test_two_logs_side_by_side(served, tmp_path, capsys):
+    cut = cut_copy(served[0], tmp_path, served[0].stat().st_size // 2, "half.mcap")
+    png = tmp_path / "compare.png"
+    code, out, _ = run_cli(["replay", served[0], cut, "--plot", png], capsys)
+    assert code == 0
+    assert "B - A" in out and "final" in out and "turns per UAV" in out
+    with Image.open(png) as image:
+        assert image.format == "PNG"
+
+
+def _summary_start(log_path):
+    tail = log_path.read_bytes()[-(FOOTER_BYTES + MAGIC_BYTES):]
+    return struct.unpack_from("<Q", tail, 1 + 8)[0]
+
+
+@pytest.mark.parametrize("where", ["inside a chunk", "inside the summary", "one byte short"])
+def test_a_cut_log_still_replays_and_recovers(served, summary, tmp_path, capsys, where):
+    log_path = served[0]
+    size = {"inside a chunk": log_path.stat().st_size // 2,
+            "inside the summary": _summary_start(log_path) + 10,
+            "one byte short": log_path.stat().st_size - 1}[where]
+    cut = cut_copy(log_path, tmp_path, size, "cut.mcap")
+    damaged = replay(cut)
+    assert damaged.complete is False and damaged.damage
+    assert 0 < damaged.messages_read <= summary.messages_read
+    if where != "inside a chunk":  # every chunk is whole: nothing is lost
+        assert damaged.messages_read == summary.messages_read and damaged.coverage == summary.coverage
+    code, out, _ = run_cli(["replay", cut], capsys)
+    assert code == 0 and "DAMAGED" in out and f"recovered {damaged.messages_read} messages" in out
+
+    recovered = tmp_path / "recovered.mcap"
+    code, out, _ = run_cli(["replay", "--recover", cut, recovered], capsys)
+    assert code == 0 and "was damaged" in out
+    with open(recovered, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary() is not None
+        assert sum(1 for _ in reader.iter_messages()) == damaged.messages_read
+    assert replay(recovered).complete
+
+
+@pytest.mark.parametrize("content", [b"", b"this is not an MCAP file\n"], ids=["empty", "not mcap"])
+def test_bad_files_one_line_exit_2(tmp_path, capsys, content):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(content)
+    code, out, err = run_cli(["replay", bad], capsys)
+    assert code == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and err.startswith("planner: error:")
+
+
+def test_missing_file_one_line_exit_2(tmp_path, capsys):
+    code, _, err = run_cli(["replay", tmp_path / "missing.mcap"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_log_without_vehicles_one_line_exit_2(tmp_path, capsys):
+    from mission_io.recorder import Recorder
+
+    empty = tmp_path / "no-vehicles.mcap"
+    with Recorder(empty) as recorder:
+        recorder.record_event("/planner/stage", {"stage": 1, "coverage": 0.0}, 1)
+    code, _, err = run_cli(["replay", empty], capsys)
+    assert code == 2 and "no vehicles" in err and len(err.strip().splitlines()) == 1
+
+
+def test_bad_arguments_one_line_exit_2(served, tmp_path, capsys):
+    for argv in (["replay", served[0], "--at", "9"], ["replay", served[0], "--at", "0"],
+                 ["replay", served[0], "--from-s", "5", "--to-s", "1"],
+                 ["replay", served[0], served[0], "--csv", tmp_path / "csv"],
+                 ["replay", "--recover", served[0]]):
+        code, _, err = run_cli(argv, capsys)
+        assert code == 2 and len(err.strip().splitlines()) == 1, argv
+
+
+def test_recover_of_a_whole_log_copies_every_message(served, tmp_path, capsys):
+    out = tmp_path / "copy.mcap"
+    code, stdout, _ = run_cli(["replay", "--recover", served[0], out], capsys)
+    assert code == 0 and "was complete" in stdout
+    assert iter_log(out).scan().message_count == iter_log(served[0]).scan().message_count
