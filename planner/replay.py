@@ -26,7 +26,7 @@ import sys
 import tempfile
 import time
 from array import array
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -513,9 +513,12 @@ def compare_text(a: ReplaySummary, b: ReplaySummary) -> str:
 def plot_summary(s: ReplaySummary, out: str | Path) -> Path:
     from planner.plot import plot_mission
 
-    # plot_mission draws cell (c, r) at its centre c + 0.5; a fractional track is already there.
-    return plot_mission(out, s.mission, s.covered, [t - 0.5 for t in s.tracks_cells()], s.coverage_per_stage,
-                        s.turns_per_uav, title=f"{s.map_name}: flown by the vehicles (replay of {Path(s.path).name})")
+    try:
+        # plot_mission draws cell (c, r) at its centre c + 0.5; a fractional track is already there.
+        return plot_mission(out, s.mission, s.covered, [t - 0.5 for t in s.tracks_cells()], s.coverage_per_stage,
+                            s.turns_per_uav, title=f"{s.map_name}: flown by the vehicles (replay of {Path(s.path).name})")
+    except OSError as error:
+        raise PlannerError(f"cannot write {out}: {error.strerror or error}") from None
 
 
 def plot_compare(a: ReplaySummary, b: ReplaySummary, out: str | Path) -> Path:
