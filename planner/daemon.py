@@ -202,18 +202,14 @@ class Daemon:
 
     # --- start-up ---------------------------------------------------------------------------
 
-    def _hooks(self, name: str) -> tuple[Callable, Callable]:
-        rec, frames = self.recorder, self.result.frames
+    def _record(self, msg: mavlink2.MAVLink_message, direction: str, link: str, raw: bytes) -> None:
+        self.result.frames[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type())] += 1
+        self.recorder.record_mavlink(msg, direction=direction, link=link, log_time_ns=time.time_ns(), raw=raw)
 
-        def on_rx(msg: mavlink2.MAVLink_message, raw: bytes) -> None:
-            frames[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type())] += 1
-            rec.record_mavlink(msg, direction="rx", link=name, log_time_ns=time.time_ns(), raw=raw)
-
-        def on_tx(msg: mavlink2.MAVLink_message, raw: bytes) -> None:
-            frames[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type())] += 1
-            rec.record_mavlink(msg, direction="tx", link=name, log_time_ns=time.time_ns(), raw=raw)
-
-        return on_rx, on_tx
+    def _open_link(self, url: str, name: str) -> Link:
+        # Received frames are recorded as they are handled (in _pump), sent ones as they go out,
+        # so the log's order is the order the planner saw and did things.
+        return Link(url, on_send=lambda msg, raw: self._record(msg, "tx", name, raw))
 
     def _start_vehicles(self) -> None:
         from sim_vehicle.launch import free_udp_port, spawn_vehicle
@@ -233,16 +229,14 @@ class Daemon:
             process = spawn_vehicle(sysid=i + 1, port=port, lat_deg=lat, lon_deg=lon,
                                     heading_deg=heading_to_compass_deg(start.heading), speedup=self.speedup, extra_args=extra)
             name = f"vehicle{i + 1}"
-            rx, tx = self._hooks(name)
-            vehicle = _Vehicle(i, Link(process.url, on_receive=rx, on_send=tx), name, process=process)
+            vehicle = _Vehicle(i, self._open_link(process.url, name), name, process=process)
             self._identify(vehicle, i + 1)
             self.vehicles.append(vehicle)
 
     def _connect_vehicles(self) -> None:
         for i, url in enumerate(self.vehicle_urls):
             name = f"link{i + 1}"
-            rx, tx = self._hooks(name)
-            self.vehicles.append(_Vehicle(i, Link(url, on_receive=rx, on_send=tx), name))
+            self.vehicles.append(_Vehicle(i, self._open_link(url, name), name))
 
     def _wait_for_vehicles(self, timeout_s: float = 15.0) -> None:
         deadline = time.monotonic() + timeout_s
@@ -272,6 +266,7 @@ class Daemon:
         now = time.monotonic()
         for v in self.vehicles:
             for msg in v.link.poll():
+                self._record(msg, "rx", v.name, bytes(msg.get_msgbuf()))
                 self._handle(v, msg, now)
 
     def _identify(self, v: _Vehicle, sysid: int) -> None:

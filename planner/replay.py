@@ -198,74 +198,39 @@ def _frame_seq(raw_base64: str) -> int | None:
 
 
 def _load_mission(log: LogReader, meta: dict[str, str]) -> np.ndarray:
-    """The mask planned on: the daemon's mask attachment, else (older logs) the map file it recorded."""
-    by_name = {a.name: a for a in log.attachments}
-    attachment = by_name.get(MASK_ATTACHMENT) or by_name.get(Path(meta.get("source", "")).name)
+    """The mask planned on: the daemon's mask attachment (after threshold, invert, resampling)."""
+    attachment = next((a for a in log.attachments if a.name == MASK_ATTACHMENT), None)
     if attachment is None:
-        raise PlannerError(f"{log.path}: the log holds neither the mission mask nor the map file")
+        raise PlannerError(f"{log.path}: the log holds no mission mask (not recorded by planner serve?)")
     with tempfile.TemporaryDirectory() as tmp:
         # load_map knows a file by its suffix, so the attachment keeps its name.
         map_file = Path(tmp) / attachment.name
         map_file.write_bytes(attachment.data)
         mission = load_map(map_file).mission
-    shape = (int(meta["rows"]), int(meta["cols"]))
-    if mission.shape != shape:
-        raise PlannerError(f"{log.path}: the recorded map is {mission.shape[1]}x{mission.shape[0]} cells, "
-                           f"the log says {shape[1]}x{shape[0]} (a resampled map without its mask)")
     return mission
 
 
 class _CoverageGrid:
-    """The searched map, rebuilt in the order the daemon applied the positions, not the order it recorded them.
-
-    Link.poll() records a whole batch of received frames before the daemon handles any of them,
-    and a MISSION_ITEM_REACHED in the batch can end a stage (the /planner/stage event is written
-    while it is handled). Positions after that REACHED in the same batch were recorded before the
-    event but applied after it, so they are held back until the batch is over: until the next
-    REACHED, a frame from another link, a lost vehicle, or the end of the log.
-    """
+    """The searched map, rebuilt from positions in the order the daemon recorded and applied them."""
 
     def __init__(self, mission: np.ndarray, view_radius_cells: int) -> None:
         self.mission = mission
         self.covered = np.zeros_like(mission)
         self.mission_cells = int(np.count_nonzero(mission))
         self.view_radius_cells = view_radius_cells
-        self._held: list[tuple[int, int]] = []
-        self._batch_link: str | None = None  # the link whose batch has seen a REACHED
 
-    def received(self, link: str, kind: str) -> None:
-        if link != self._batch_link:
-            self.apply_held()
-        if kind == "MISSION_ITEM_REACHED":
-            self.apply_held()
-            self._batch_link = link
-
-    def position(self, link: str, cell: tuple[int, int]) -> None:
-        if link == self._batch_link:
-            self._held.append(cell)
-        else:
-            self._mark([cell])
-
-    def apply_held(self) -> None:
-        self._mark(self._held)
-        self._held, self._batch_link = [], None
-
-    def _mark(self, cells: list[tuple[int, int]]) -> None:
-        if cells:
-            mark_windows(self.covered, self.mission, np.array(cells), self.view_radius_cells)
+    def position(self, cell: tuple[int, int]) -> None:
+        mark_windows(self.covered, self.mission, np.array([cell]), self.view_radius_cells)
 
     def coverage(self) -> float:
         # The daemon's own formula, so equal grids give bit-equal floats.
         return float(np.count_nonzero(self.covered & self.mission)) / self.mission_cells
 
 
-def _vehicle_of_link(link: str, has_mask: bool) -> int | None:
-    """The sysid a link is known to carry before any heartbeat, as the daemon that wrote the log knew it.
-
-    The daemon that records the mask knows a vehicle it started ("vehicleN") as sysid N from the start;
-    older ones, and vehicles it connected to ("linkN"), were known from their first heartbeat only.
-    """
-    if has_mask and link.startswith("vehicle") and link[len("vehicle"):].isdigit():
+def _vehicle_of_link(link: str) -> int | None:
+    """The sysid a link carries before any heartbeat: the daemon knows a vehicle it started
+    ("vehicleN") as sysid N from the start, one it connected to ("linkN") from its first heartbeat."""
+    if link.startswith("vehicle") and link[len("vehicle"):].isdigit():
         return int(link[len("vehicle"):])
     return None
 
@@ -285,7 +250,6 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
     link_sysid: dict[str, int | None] = {}
     grid: _CoverageGrid | None = None
     georef: Georef | None = None
-    stopped_at_stage = False
     view_radius = 1
     horizon = 0
     pending_turns: dict[tuple[int, int], int] = {}
@@ -301,7 +265,6 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 view_radius = int(config.get("view_radius_cells", 1))
                 horizon = int(config.get("horizon_steps", 0))
                 s.stages_planned = int(config["stages"]) if "stages" in config else None
-                has_mask = any(a.name == MASK_ATTACHMENT for a in log.attachments)
                 if map_meta is not None:
                     s.map_name, s.map_source = map_meta.get("name", ""), map_meta.get("source", "")
                     s.speedup = float(map_meta["speedup"]) if "speedup" in map_meta else None
@@ -326,11 +289,9 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 sysid, compid = int(sys_text), int(comp_text)
                 link = data.get("_link", "")
                 if link not in link_sysid:
-                    link_sysid[link] = _vehicle_of_link(link, has_mask)
+                    link_sysid[link] = _vehicle_of_link(link)
                 if link_sysid[link] is None and kind == "HEARTBEAT" and compid == 1 and data.get("type") != MAV_TYPE_GCS:
                     link_sysid[link] = sysid
-                if grid is not None:
-                    grid.received(link, kind)
                 if counting and (sysid, compid) != RADIO_SOURCE:
                     seq = _frame_seq(data.get("_raw_base64", ""))
                     if seq is not None:
@@ -364,7 +325,7 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                     if grid is None:
                         raise PlannerError(f"{path}: the log has positions but no map metadata (not recorded by planner serve?)")
                     col_f, row_f = georef.latlon_to_cell_frac(lat, lon)
-                    grid.position(link, (math.floor(col_f), math.floor(row_f)))
+                    grid.position((math.floor(col_f), math.floor(row_f)))
                     if counting:
                         s.positions_marked += 1
             elif topic == "/planner/stage":
@@ -373,7 +334,6 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                     s.planner_coverage_per_stage.append(float(data["coverage"]))
                     s.coverage_per_stage.append(grid.coverage() if grid is not None else 0.0)
                 if cut.at_stage is not None and data["stage"] >= cut.at_stage:
-                    stopped_at_stage = True
                     break
             elif topic == "/planner/plan":
                 # The daemon counts a plan's turns when its upload succeeds.
@@ -393,8 +353,6 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 elif counting:
                     s.upload_failures += 1
             elif topic == "/planner/vehicle_lost":
-                if grid is not None:  # written outside any batch: the batch before it was applied
-                    grid.apply_held()
                 if counting:
                     s.vehicles_lost.append(int(data["sysid"]))
             elif topic == "/planner/summary" and counting:
@@ -413,8 +371,6 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
     if cut.at_stage is not None and (not s.stage_numbers or s.stage_numbers[-1] < cut.at_stage):
         raise PlannerError(f"{path}: --at {cut.at_stage}, but the log has {s.stage_numbers[-1] if s.stage_numbers else 0} stages")
     if grid is not None:
-        if not stopped_at_stage:
-            grid.apply_held()
         s.coverage = grid.coverage()
         s.mission, s.covered = grid.mission, grid.covered
     s.georef = georef

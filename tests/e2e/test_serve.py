@@ -8,7 +8,6 @@ import time
 from collections import Counter, defaultdict
 from pathlib import Path
 
-import pytest
 from mcap.reader import make_reader
 
 from mission_io.georef import heading_to_compass_deg
