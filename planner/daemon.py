@@ -225,7 +225,7 @@ class Daemon:
                      "--acceptance-radius-m", repr(cfg.acceptance_radius_cells * georef.cell_size_m),
                      "--sim-rate-hz", repr(cfg.sim_rate_hz), "--altitude-m", repr(georef.altitude_m),
                      "--position-rate-hz", repr(cfg.positions_per_cell * cfg.airspeed_m_s / georef.cell_size_m),
-                     "--attitude-rate-hz", "0"]
+                     "--attitude-rate-hz", "0", "--wait-for-gcs"]
             process = spawn_vehicle(sysid=i + 1, port=port, lat_deg=lat, lon_deg=lon,
                                     heading_deg=heading_to_compass_deg(start.heading), speedup=self.speedup, extra_args=extra)
             name = f"vehicle{i + 1}"
@@ -252,7 +252,7 @@ class Daemon:
             if now >= next_beat:
                 for v in self.vehicles:
                     v.link.send_heartbeat()
-                next_beat = now + 0.25
+                next_beat = now + 0.05  # vehicles start their clocks when they first hear us
             self._pump(0.05)
         sysids = [v.sysid for v in self.vehicles]
         if len(set(sysids)) != len(sysids):

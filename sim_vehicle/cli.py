@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mission-retries", type=int, default=5,
                    help="mission upload: re-requests before the upload is cancelled (default %(default)s)")
     p.add_argument("--duration-s", type=float, default=None, help="exit after this many wall seconds (default: run until killed)")
+    p.add_argument("--wait-for-gcs", action="store_true",
+                   help="hold the simulation clock at 0 until a ground station first talks to it (as SITL waits for its connection)")
     return p
 
 
@@ -100,6 +102,7 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         acceptance_radius_m=args.acceptance_radius_m, sim_rate_hz=args.sim_rate_hz, speedup=args.speedup,
         position_rate_hz=args.position_rate_hz, attitude_rate_hz=args.attitude_rate_hz, duration_s=args.duration_s,
         mission_item_timeout_s=args.mission_item_timeout_s, mission_retries=args.mission_retries,
+        wait_for_gcs=args.wait_for_gcs,
     ).validate()
 
 

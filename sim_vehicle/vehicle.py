@@ -91,6 +91,7 @@ class VehicleConfig:
     max_mission_items: int = 1000
     mission_item_timeout_s: float = 1.5
     mission_retries: int = 5
+    wait_for_gcs: bool = False  # hold the clock until the first datagram (a planner starting many vehicles)
 
     def validate(self) -> VehicleConfig:
         def need(ok: bool, option: str, text: str) -> None:
@@ -379,8 +380,18 @@ class SimVehicle:
     def stop(self, *_args: object) -> None:
         self._running = False
 
+    def _wait_for_gcs(self) -> None:
+        """Block until someone talks to us, so a vehicle does not fly off before its planner is there."""
+        while self._running:
+            ready, _, _ = select.select([self.sock], [], [], 0.1)
+            if ready:
+                self._receive(time.monotonic())
+                return
+
     def run(self) -> None:
         c = self.config
+        if c.wait_for_gcs:
+            self._wait_for_gcs()
         self._wall0 = wall0 = time.monotonic()
         next_beat = wall0
         end = wall0 + c.duration_s if c.duration_s is not None else math.inf

@@ -259,3 +259,17 @@ def test_set_current_skips_ahead_in_flight(vehicles):
     link.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MISSION_CURRENT, 0, 99, 0, 0, 0, 0, 0, 0))
     ack = link.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 2.0)
     assert (ack.command, ack.result) == (M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_RESULT_DENIED)
+
+
+def test_wait_for_gcs_holds_the_clock_until_first_contact():
+    port = free_udp_port()
+    with spawn_vehicle(sysid=3, port=port, lat_deg=START_LAT, lon_deg=START_LON, heading_deg=90.0, speedup=100.0,
+                       extra_args=["--wait-for-gcs", "--position-rate-hz", "2"]) as vehicle:
+        time.sleep(1.5)  # at 100x an unheld vehicle would be 3.7 km away by now
+        link = Link(vehicle.url)
+        link.send_heartbeat()
+        first = link.wait_for(lambda m: m.get_type() == "GLOBAL_POSITION_INT", 5.0)
+        assert first is not None
+        east_m, south_m = HOME.latlon_to_xy_m(first.lat / 1e7, first.lon / 1e7)
+        assert math.hypot(east_m, south_m) < 100.0 and first.time_boot_ms < 5000
+        link.close()
