@@ -29,6 +29,7 @@ from planner.offline import run_offline
 __all__ = ["PAPER_TABLE1", "VARIANTS", "speed_main", "table1_main"]
 
 MAPS_DIR = Path(__file__).resolve().parent.parent / "maps"
+DEFAULT_MAPS = ("circle", "rectangle", "nonconvex", "island", "malta")
 # Paper Table 1 (Matlab, i7-7700K): mean %, std, best %, planning time per stage (s).
 PAPER_TABLE1 = {
     "circle": (98.9, 0.11, 99.3, 1.1),
@@ -142,9 +143,8 @@ def serve_main(args: argparse.Namespace) -> int:
     from mission_io.logs import iter_log
     from planner.daemon import resolve_speedup, serve
 
-    from planner.cli import table1_default_maps
-
-    maps = [m for m in args.maps if m != "malta"] if args.maps == table1_default_maps() else args.maps
+    # The closed-loop maps: the canonical three and Oahu.
+    maps = [m for m in args.maps if m != "malta"] if tuple(args.maps) == DEFAULT_MAPS else args.maps
     print(f"serve vs run: {_machine()}; {time.strftime('%Y-%m-%d')}; default config (guided + exact), seed 0, 4 UAVs, 100 stages")
     print("| map | run coverage % | serve coverage % | diff (points) | serve wall s | speed-up | stage gap median / max s (sim) | uploads | retries | log messages | log == sent+received |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from planner.bench import DEFAULT_MAPS
 from planner.config import FITNESSES, OPTIMIZERS, PlannerConfig, load_config
 from mission_io.errors import MissionIoError
 from planner.errors import PlannerError
@@ -146,10 +147,6 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 130 if result.interrupted else 0
 
 
-def table1_default_maps() -> list[str]:
-    return ["circle", "rectangle", "nonconvex", "island", "malta"]
-
-
 def _cmd_bench(args: argparse.Namespace) -> int:
     from planner import bench
 
@@ -194,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="the paper's Table 1 protocol (or --speed: timing and scaling)")
     bench.add_argument("--config", help="YAML config the variants start from (default: the defaults)")
     bench.add_argument("--runs", type=int, default=30, help="seeds 0..runs-1 per map and variant (default 30)")
-    bench.add_argument("--maps", nargs="+", default=table1_default_maps(),
+    bench.add_argument("--maps", nargs="+", default=list(DEFAULT_MAPS),
                        help="map names in maps/ or paths (default: the three canonical maps and both islands)")
     bench.add_argument("--jobs", type=int, default=0, help="worker processes (default: every core)")
     bench.add_argument("--out", default="bench-table1.md", help="write the table here too (default bench-table1.md)")

@@ -29,7 +29,6 @@ from __future__ import annotations
 import select
 import signal
 from collections import Counter
-import socket
 import sys
 import time
 from collections.abc import Callable
@@ -143,15 +142,6 @@ class ServeResult:
         }
 
 
-def _port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        try:
-            sock.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def resolve_speedup(cfg: PlannerConfig, cell_size_m: float) -> float:
     """The configured speed-up, or (None) the one that makes a cell of flight take 50 ms of wall time."""
     return cfg.speedup if cfg.speedup is not None else cell_size_m / cfg.airspeed_m_s / 0.05
@@ -212,13 +202,13 @@ class Daemon:
         return Link(url, on_send=lambda msg, raw: self._record(msg, "tx", name, raw))
 
     def _start_vehicles(self) -> None:
-        from sim_vehicle.launch import free_udp_port, spawn_vehicle
+        from sim_vehicle.launch import free_udp_port, spawn_vehicle, udp_port_is_free
 
         cfg, georef = self.cfg, self.georef
         starts = self.map.default_starts(cfg.n_uavs)
         for i, start in enumerate(starts):
             port = SITL_PORT_BASE + SITL_PORT_STRIDE * i
-            if not _port_free(port):
+            if not udp_port_is_free(port):
                 port = free_udp_port()
             lat, lon = georef.cell_to_latlon(start.col, start.row)
             extra = ["--airspeed-m-s", repr(cfg.airspeed_m_s), "--max-turn-rate-deg-s", repr(cfg.max_turn_rate_deg_s),

@@ -17,7 +17,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-__all__ = ["VehicleProcess", "free_udp_port", "spawn_vehicle"]
+__all__ = ["VehicleProcess", "free_udp_port", "udp_port_is_free", "spawn_vehicle"]
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -25,6 +25,16 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind((host, 0))
         return int(sock.getsockname()[1])
+
+
+def udp_port_is_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether UDP `port` can be bound right now (SITL-style fixed ports may be taken)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        try:
+            sock.bind((host, port))
+        except OSError:
+            return False
+    return True
 
 
 @dataclass

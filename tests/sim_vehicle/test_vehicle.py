@@ -10,7 +10,7 @@ from mission_io.georef import Georef
 from mission_io.link import Link, mavlink2 as M
 from mission_io.missions import MissionItem, path_to_items
 from mission_io.protocol import MissionClient, MissionUploadError, upload_missions
-from sim_vehicle.launch import free_udp_port, spawn_vehicle
+from sim_vehicle.launch import free_udp_port, spawn_vehicle, udp_port_is_free
 
 from conftest import START_LAT, START_LON
 
@@ -44,20 +44,10 @@ def test_identity_and_wall_clock_heartbeat(vehicles):
     assert msg.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
 
 
-def _port_is_free(port):
-    import socket
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        try:
-            sock.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
 def test_instance_alone_gives_sysid_and_port():
     import subprocess
     import sys
-    instance = next(i for i in range(137, 250) if _port_is_free(14560 + 10 * i))
+    instance = next(i for i in range(137, 250) if udp_port_is_free(14560 + 10 * i))
     process = subprocess.Popen([sys.executable, "-m", "sim_vehicle", "--instance", str(instance), "--speedup", "5"],
                                stderr=subprocess.PIPE, text=True)
     try:
