@@ -36,19 +36,45 @@ def message_pool(size: int = _POOL_SIZE, vehicles: int = _VEHICLES, seed: int = 
         kind = rng.random()
         if kind < 0.4:
             msg = mavlink2.MAVLink_global_position_int_message(
-                i * 100, 473977000 + rng.randrange(100000), 85456000 + rng.randrange(100000),
-                120000, 100000, 1500, -300, 10, rng.randrange(36000),
+                i * 100,
+                473977000 + rng.randrange(100000),
+                85456000 + rng.randrange(100000),
+                120000,
+                100000,
+                1500,
+                -300,
+                10,
+                rng.randrange(36000),
             )
         elif kind < 0.8:
             msg = mavlink2.MAVLink_attitude_message(
-                i * 100, rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(-math.pi, math.pi), 0.01, 0.02, 0.03
+                i * 100,
+                rng.uniform(-0.5, 0.5),
+                rng.uniform(-0.3, 0.3),
+                rng.uniform(-math.pi, math.pi),
+                0.01,
+                0.02,
+                0.03,
             )
         elif kind < 0.9:
             msg = mavlink2.MAVLink_heartbeat_message(1, 3, 0x59, 10, 4, 3)
         else:
             msg = mavlink2.MAVLink_mission_item_int_message(
-                0, 0, i % 50, 6, 16, 0, 1, 0.0, 5.0, 0.0, math.nan,
-                473977000 + rng.randrange(100000), 85456000 + rng.randrange(100000), 100.0, 0,
+                0,
+                0,
+                i % 50,
+                6,
+                16,
+                0,
+                1,
+                0.0,
+                5.0,
+                0.0,
+                math.nan,
+                473977000 + rng.randrange(100000),
+                85456000 + rng.randrange(100000),
+                100.0,
+                0,
             )
         frame = msg.pack(sender)
         pool.append(parser.decode(bytearray(frame)))
@@ -68,8 +94,10 @@ def run(messages: int, path: Path, compression: str, chunk_size_bytes: int) -> b
         written = recorder.counts
     elapsed = time.perf_counter() - t0
     size = path.stat().st_size
-    print(f"recorded {messages} messages in {elapsed:.2f} s: {messages / elapsed:,.0f} messages/s "
-          f"({compression}, chunks of {chunk_size_bytes // 1024} KiB)")
+    print(
+        f"recorded {messages} messages in {elapsed:.2f} s: {messages / elapsed:,.0f} messages/s "
+        f"({compression}, chunks of {chunk_size_bytes // 1024} KiB)"
+    )
     print(f"file {path}: {size / 1e6:.1f} MB, {size / messages:.0f} bytes/message")
 
     t0 = time.perf_counter()

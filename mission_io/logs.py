@@ -293,7 +293,9 @@ def raw_frames(path: str | Path, *, include_bad_data: bool = False) -> Iterator[
                 continue
             raw = data.get("_raw_base64")
             if isinstance(raw, str):
-                yield RawFrame(log_time_ns, str(data.get("_direction", "")), str(data.get("_link", "")), base64.b64decode(raw))
+                yield RawFrame(
+                    log_time_ns, str(data.get("_direction", "")), str(data.get("_link", "")), base64.b64decode(raw)
+                )
 
 
 def write_tlog(

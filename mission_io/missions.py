@@ -77,10 +77,23 @@ class MissionItem:
         return self.y / 1e7
 
     @classmethod
-    def waypoint(cls, seq: int, lat_deg: float, lon_deg: float, altitude_m: float,
-                 frame: int = FRAME_GLOBAL_RELATIVE_ALT_INT) -> MissionItem:
-        return cls(seq, frame, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
-                   round(lat_deg * 1e7), round(lon_deg * 1e7), float(altitude_m))
+    def waypoint(
+        cls, seq: int, lat_deg: float, lon_deg: float, altitude_m: float, frame: int = FRAME_GLOBAL_RELATIVE_ALT_INT
+    ) -> MissionItem:
+        return cls(
+            seq,
+            frame,
+            MAV_CMD_NAV_WAYPOINT,
+            0,
+            1,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            round(lat_deg * 1e7),
+            round(lon_deg * 1e7),
+            float(altitude_m),
+        )
 
     @classmethod
     def from_message(cls, msg: object) -> MissionItem:
@@ -88,25 +101,46 @@ class MissionItem:
         x, y = msg.x, msg.y  # type: ignore[attr-defined]
         if msg.get_type() == "MISSION_ITEM":  # type: ignore[attr-defined]
             x, y = round(x * 1e7), round(y * 1e7)
-        return cls(msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue,  # type: ignore[attr-defined]
-                   float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4),  # type: ignore[attr-defined]
-                   int(x), int(y), float(msg.z), getattr(msg, "mission_type", 0))  # type: ignore[attr-defined]
+        return cls(
+            msg.seq,
+            msg.frame,
+            msg.command,
+            msg.current,
+            msg.autocontinue,  # type: ignore[attr-defined]
+            float(msg.param1),
+            float(msg.param2),
+            float(msg.param3),
+            float(msg.param4),  # type: ignore[attr-defined]
+            int(x),
+            int(y),
+            float(msg.z),
+            getattr(msg, "mission_type", 0),
+        )  # type: ignore[attr-defined]
 
     def same_as(self, other: MissionItem) -> bool:
         """Equal up to float32 rounding (MAVLink carries params and z as float32)."""
+
         def close(a: float, b: float) -> bool:
             return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-4)
-        return (
-            (self.seq, self.frame, self.command, self.autocontinue, self.x, self.y, self.mission_type)
-            == (other.seq, other.frame, other.command, other.autocontinue, other.x, other.y, other.mission_type)
-            and all(close(a, b) for a, b in zip(
+
+        return (self.seq, self.frame, self.command, self.autocontinue, self.x, self.y, self.mission_type) == (
+            other.seq,
+            other.frame,
+            other.command,
+            other.autocontinue,
+            other.x,
+            other.y,
+            other.mission_type,
+        ) and all(
+            close(a, b)
+            for a, b in zip(
                 (self.param1, self.param2, self.param3, self.param4, self.z),
-                (other.param1, other.param2, other.param3, other.param4, other.z)))
+                (other.param1, other.param2, other.param3, other.param4, other.z),
+            )
         )
 
 
-def path_to_items(path: Iterable[Sequence[int]], georef: Georef,
-                  altitude_m: float | None = None) -> list[MissionItem]:
+def path_to_items(path: Iterable[Sequence[int]], georef: Georef, altitude_m: float | None = None) -> list[MissionItem]:
     """Grid cells (col, row) -> one NAV_WAYPOINT per cell at its centre (see module docstring)."""
     alt = georef.altitude_m if altitude_m is None else altitude_m
     items = []
@@ -133,11 +167,21 @@ def wpl_text(items: Sequence[MissionItem]) -> str:
     """Items -> QGC WPL 110 text; whether a reader rounds or truncates deg * 1e7, it gets item.x/y back."""
     lines = [WPL_HEADER]
     for item in items:
-        lines.append("\t".join([
-            str(item.seq), str(item.current), str(item.frame), str(item.command),
-            *(f"{p:.8g}" for p in (item.param1, item.param2, item.param3, item.param4)),
-            _wpl_degrees(item.x), _wpl_degrees(item.y), f"{item.z:.6f}", str(item.autocontinue),
-        ]))
+        lines.append(
+            "\t".join(
+                [
+                    str(item.seq),
+                    str(item.current),
+                    str(item.frame),
+                    str(item.command),
+                    *(f"{p:.8g}" for p in (item.param1, item.param2, item.param3, item.param4)),
+                    _wpl_degrees(item.x),
+                    _wpl_degrees(item.y),
+                    f"{item.z:.6f}",
+                    str(item.autocontinue),
+                ]
+            )
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -164,8 +208,11 @@ def parse_wpl(text: str, source: str = "<text>") -> list[MissionItem]:
             raise MissionFileError(f"{source}: line {number} has a field that is not a number") from None
         if not (math.isfinite(lat) and math.isfinite(lon) and abs(lat) <= 90.0 and abs(lon) <= 180.0):
             raise MissionFileError(f"{source}: line {number}: lat/lon {lat}, {lon} out of range")
-        items.append(MissionItem(seq, frame, command, current, autocontinue, p1, p2, p3, p4,
-                                 round(lat * 1e7), round(lon * 1e7), alt))
+        items.append(
+            MissionItem(
+                seq, frame, command, current, autocontinue, p1, p2, p3, p4, round(lat * 1e7), round(lon * 1e7), alt
+            )
+        )
     for index, item in enumerate(items):
         if item.seq != index:
             raise MissionFileError(f"{source}: item {index} has seq {item.seq}; seqs must run 0, 1, 2, ...")

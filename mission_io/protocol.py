@@ -129,17 +129,41 @@ def _addressed_to(msg: Message, sysid: int, compid: int | None = None) -> bool:
 
 def _item_message(item: MissionItem, target_system: int, target_component: int) -> Message:
     return mavlink2.MAVLink_mission_item_int_message(
-        target_system, target_component, item.seq, item.frame, item.command, item.current,
-        item.autocontinue, item.param1, item.param2, item.param3, item.param4,
-        item.x, item.y, item.z, item.mission_type,
+        target_system,
+        target_component,
+        item.seq,
+        item.frame,
+        item.command,
+        item.current,
+        item.autocontinue,
+        item.param1,
+        item.param2,
+        item.param3,
+        item.param4,
+        item.x,
+        item.y,
+        item.z,
+        item.mission_type,
     )
 
 
 def _legacy_item_message(item: MissionItem, target_system: int, target_component: int) -> Message:
     return mavlink2.MAVLink_mission_item_message(
-        target_system, target_component, item.seq, item.frame, item.command, item.current,
-        item.autocontinue, item.param1, item.param2, item.param3, item.param4,
-        item.x / 1e7, item.y / 1e7, item.z, item.mission_type,
+        target_system,
+        target_component,
+        item.seq,
+        item.frame,
+        item.command,
+        item.current,
+        item.autocontinue,
+        item.param1,
+        item.param2,
+        item.param3,
+        item.param4,
+        item.x / 1e7,
+        item.y / 1e7,
+        item.z,
+        item.mission_type,
     )
 
 
@@ -159,8 +183,15 @@ class MissionServer:
     Time is wall time in seconds: the ground station's timeouts run on the wall clock.
     """
 
-    def __init__(self, sysid: int, compid: int = 1, *, item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S,
-                 retries: int = DEFAULT_RETRIES, max_items: int = 1000) -> None:
+    def __init__(
+        self,
+        sysid: int,
+        compid: int = 1,
+        *,
+        item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S,
+        retries: int = DEFAULT_RETRIES,
+        max_items: int = 1000,
+    ) -> None:
         self.sysid = sysid
         self.compid = compid
         self.item_timeout_s = item_timeout_s
@@ -190,9 +221,13 @@ class MissionServer:
 
     def mission_current(self) -> Message:
         total = len(self.items)
-        state = (mavlink2.MISSION_STATE_NO_MISSION if total == 0
-                 else mavlink2.MISSION_STATE_COMPLETE if self.current_seq >= total
-                 else mavlink2.MISSION_STATE_ACTIVE)
+        state = (
+            mavlink2.MISSION_STATE_NO_MISSION
+            if total == 0
+            else mavlink2.MISSION_STATE_COMPLETE
+            if self.current_seq >= total
+            else mavlink2.MISSION_STATE_ACTIVE
+        )
         return mavlink2.MAVLink_mission_current_message(min(self.current_seq, 65535), total, state, 0)
 
     def _commit(self, items: Sequence[MissionItem]) -> None:
@@ -301,9 +336,21 @@ class MissionServer:
         if not 0 <= msg.seq < len(self.items):
             return [_ack(*partner, mavlink2.MAV_MISSION_INVALID_SEQUENCE)]
         item = self.items[msg.seq]
-        item = MissionItem(item.seq, item.frame, item.command, int(msg.seq == self.current_seq),
-                           item.autocontinue, item.param1, item.param2, item.param3, item.param4,
-                           item.x, item.y, item.z, item.mission_type)
+        item = MissionItem(
+            item.seq,
+            item.frame,
+            item.command,
+            int(msg.seq == self.current_seq),
+            item.autocontinue,
+            item.param1,
+            item.param2,
+            item.param3,
+            item.param4,
+            item.x,
+            item.y,
+            item.z,
+            item.mission_type,
+        )
         if msg.get_type() == "MISSION_REQUEST":
             return [_legacy_item_message(item, *partner)]
         return [_item_message(item, *partner)]
@@ -393,9 +440,14 @@ class MissionTransfer:
         if self.done or now_s - self._last_s < self.item_timeout_s:
             return []
         if self._tries >= self.retries:
-            return self._finish(MissionTimeoutError(
-                f"sysid {self.target[0]}: {self.operation} timed out after {self.retries} retries "
-                f"of {self.item_timeout_s * 1000:.0f} ms", self.operation, self.target[0]))
+            return self._finish(
+                MissionTimeoutError(
+                    f"sysid {self.target[0]}: {self.operation} timed out after {self.retries} retries "
+                    f"of {self.item_timeout_s * 1000:.0f} ms",
+                    self.operation,
+                    self.target[0],
+                )
+            )
         self._tries += 1
         return self._emit(self._last, now_s, progress=False)
 
@@ -408,9 +460,24 @@ class UploadTransfer(MissionTransfer):
 
     def __init__(self, items: Sequence[MissionItem], settings: TransferSettings) -> None:
         super().__init__(settings)
-        self.items = [MissionItem(i, it.frame, it.command, it.current, it.autocontinue, it.param1, it.param2,
-                                  it.param3, it.param4, it.x, it.y, it.z, it.mission_type)
-                      for i, it in enumerate(items)]
+        self.items = [
+            MissionItem(
+                i,
+                it.frame,
+                it.command,
+                it.current,
+                it.autocontinue,
+                it.param1,
+                it.param2,
+                it.param3,
+                it.param4,
+                it.x,
+                it.y,
+                it.z,
+                it.mission_type,
+            )
+            for i, it in enumerate(items)
+        ]
         self._highest_sent = -1
 
     def start(self, now_s: float) -> list[Message]:
@@ -426,8 +493,11 @@ class UploadTransfer(MissionTransfer):
             progress = msg.seq > self._highest_sent
             self._highest_sent = max(self._highest_sent, msg.seq)
             item = self.items[msg.seq]
-            out = (_item_message(item, *self.target) if kind == "MISSION_REQUEST_INT"
-                   else _legacy_item_message(item, *self.target))
+            out = (
+                _item_message(item, *self.target)
+                if kind == "MISSION_REQUEST_INT"
+                else _legacy_item_message(item, *self.target)
+            )
             return self._emit([out], now_s, progress)
         if kind == "MISSION_ACK" and msg.mission_type == 0:
             if msg.type != mavlink2.MAV_MISSION_ACCEPTED:
@@ -497,8 +567,12 @@ class SetCurrentTransfer(MissionTransfer):
         return self._emit([mavlink2.MAVLink_mission_set_current_message(*self.target, self.seq)], now_s)
 
     def handle(self, msg: Message, now_s: float) -> list[Message]:
-        if not self.done and msg.get_srcSystem() == self.target[0] and msg.get_type() == "MISSION_CURRENT" \
-                and msg.seq == self.seq:
+        if (
+            not self.done
+            and msg.get_srcSystem() == self.target[0]
+            and msg.get_type() == "MISSION_CURRENT"
+            and msg.seq == self.seq
+        ):
             return self._finish()
         return []
 
@@ -510,9 +584,16 @@ class MissionClient:
     to the Link's own `on_receive` hook.
     """
 
-    def __init__(self, link: Link, target_system: int, target_component: int = 1, *,
-                 item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S, retries: int = DEFAULT_RETRIES,
-                 on_message: Callable[[Message], None] | None = None) -> None:
+    def __init__(
+        self,
+        link: Link,
+        target_system: int,
+        target_component: int = 1,
+        *,
+        item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S,
+        retries: int = DEFAULT_RETRIES,
+        on_message: Callable[[Message], None] | None = None,
+    ) -> None:
         self.link = link
         self.target_system = target_system
         self.target_component = target_component
@@ -521,8 +602,14 @@ class MissionClient:
         self.on_message = on_message
 
     def settings(self) -> TransferSettings:
-        return TransferSettings(self.link.source_system, self.link.codec.srcComponent, self.target_system,
-                                self.target_component, self.item_timeout_s, self.retries)
+        return TransferSettings(
+            self.link.source_system,
+            self.link.codec.srcComponent,
+            self.target_system,
+            self.target_component,
+            self.item_timeout_s,
+            self.retries,
+        )
 
     def begin_upload(self, items: Sequence[MissionItem]) -> UploadTransfer:
         return UploadTransfer(items, self.settings())
@@ -558,7 +645,10 @@ class MissionClient:
         if len(held) != len(items) or not all(a.same_as(b) for a, b in zip(held, items)):
             raise MissionVerifyError(
                 f"sysid {self.target_system}: the vehicle holds {len(held)} items that differ from the "
-                f"{len(items)} uploaded", "verify", self.target_system)
+                f"{len(items)} uploaded",
+                "verify",
+                self.target_system,
+            )
 
     def download(self) -> list[MissionItem]:
         transfer = self.begin_download()
@@ -588,8 +678,9 @@ def _run_all(jobs: Sequence[tuple[MissionClient, MissionTransfer]]) -> None:
             client.send_all(transfer.poll(now))
 
 
-def upload_missions(jobs: Mapping[MissionClient, Sequence[MissionItem]], *,
-                    verify: bool = True) -> dict[int, MissionProtocolError | None]:
+def upload_missions(
+    jobs: Mapping[MissionClient, Sequence[MissionItem]], *, verify: bool = True
+) -> dict[int, MissionProtocolError | None]:
     """Upload to many vehicles concurrently -> {sysid: None or the error}; never raises for one."""
     uploads = [(client, client.begin_upload(items)) for client, items in jobs.items()]
     _run_all(uploads)
@@ -603,8 +694,11 @@ def upload_missions(jobs: Mapping[MissionClient, Sequence[MissionItem]], *,
             if download.error is not None:
                 results[client.target_system] = download.error
             elif len(download.items) != len(upload.items) or not all(
-                    a.same_as(b) for a, b in zip(download.items, upload.items)):
+                a.same_as(b) for a, b in zip(download.items, upload.items)
+            ):
                 results[client.target_system] = MissionVerifyError(
-                    f"sysid {client.target_system}: the vehicle holds a different mission", "verify",
-                    client.target_system)
+                    f"sysid {client.target_system}: the vehicle holds a different mission",
+                    "verify",
+                    client.target_system,
+                )
     return results

@@ -403,7 +403,9 @@ class Recorder:
             kind = msg.get_type()
             if kind == "BAD_DATA":
                 body: dict[str, Any] = {"reason": str(getattr(msg, "reason", ""))}
-                self._write_raw_kind(BAD_DATA_TOPIC, BAD_DATA_SCHEMA, _BAD_DATA_JSON_SCHEMA, body, envelope, log_time_ns)
+                self._write_raw_kind(
+                    BAD_DATA_TOPIC, BAD_DATA_SCHEMA, _BAD_DATA_JSON_SCHEMA, body, envelope, log_time_ns
+                )
                 return
             if kind.startswith("UNKNOWN_"):
                 sysid, compid = _source_ids(msg, frame)
@@ -493,9 +495,7 @@ class Recorder:
             self._writer.add_metadata(name, dict(data))
             self._dirty = True
 
-    def add_attachment(
-        self, name: str, media_type: str, data: bytes, log_time_ns: int | None = None
-    ) -> None:
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int | None = None) -> None:
         """Add an attachment, e.g. the map image (``"image/png"``) or the YAML configuration."""
         now = time.time_ns()
         with self._lock:

@@ -79,8 +79,15 @@ def _one_run(task: tuple[str, str, int, PlannerConfig]) -> _Outcome:
     path = resolve_map(map_name)
     cfg = base.replace(seed=seed, **VARIANTS[variant])
     result = run_offline(load_map(path).mission, _starts(path, cfg.n_uavs), cfg)
-    return _Outcome(map_name, variant, seed, result.coverage, float(np.mean(result.planning_time_per_stage_s)),
-                    result.de_optimum_stages, result.de_checked_stages)
+    return _Outcome(
+        map_name,
+        variant,
+        seed,
+        result.coverage,
+        float(np.mean(result.planning_time_per_stage_s)),
+        result.de_optimum_stages,
+        result.de_checked_stages,
+    )
 
 
 def _machine() -> str:
@@ -98,7 +105,9 @@ def table1_main(args: argparse.Namespace) -> int:
     outcomes: list[_Outcome] = []
     started = time.perf_counter()
     with ProcessPoolExecutor(max_workers=jobs) as pool:
-        for outcome in tqdm(pool.map(_one_run, tasks, chunksize=2), total=len(tasks), desc="bench", unit="run", file=sys.stderr):
+        for outcome in tqdm(
+            pool.map(_one_run, tasks, chunksize=2), total=len(tasks), desc="bench", unit="run", file=sys.stderr
+        ):
             outcomes.append(outcome)
     wall_s = time.perf_counter() - started
     lines = [
@@ -117,8 +126,10 @@ def table1_main(args: argparse.Namespace) -> int:
             share = f"{100.0 * sum(o.de_optimum for o in rows) / checked:.1f} %" if checked else "-"
             paper = PAPER_TABLE1.get(m)
             paper_text = f"{paper[0]} / {paper[1]} / {paper[2]} / {paper[3]}" if paper and v == "paper+DE" else ""
-            lines.append(f"| {m} | {v} | {cov.mean():.2f} | {cov.std(ddof=1) if len(cov) > 1 else 0.0:.2f} | {cov.max():.2f} | "
-                         f"{1000.0 * np.mean([o.stage_time_s for o in rows]):.2f} | {share} | {paper_text} |")
+            lines.append(
+                f"| {m} | {v} | {cov.mean():.2f} | {cov.std(ddof=1) if len(cov) > 1 else 0.0:.2f} | {cov.max():.2f} | "
+                f"{1000.0 * np.mean([o.stage_time_s for o in rows]):.2f} | {share} | {paper_text} |"
+            )
     text = "\n".join(lines) + "\n"
     print(text)
     try:
@@ -145,8 +156,12 @@ def serve_main(args: argparse.Namespace) -> int:
 
     # The closed-loop maps: the canonical three and Oahu.
     maps = [m for m in args.maps if m != "malta"] if tuple(args.maps) == DEFAULT_MAPS else args.maps
-    print(f"serve vs run: {_machine()}; {time.strftime('%Y-%m-%d')}; default config (guided + exact), seed 0, 4 UAVs, 100 stages")
-    print("| map | run coverage % | serve coverage % | diff (points) | serve wall s | speed-up | stage gap median / max s (sim) | uploads | retries | log messages | log == sent+received |")
+    print(
+        f"serve vs run: {_machine()}; {time.strftime('%Y-%m-%d')}; default config (guided + exact), seed 0, 4 UAVs, 100 stages"
+    )
+    print(
+        "| map | run coverage % | serve coverage % | diff (points) | serve wall s | speed-up | stage gap median / max s (sim) | uploads | retries | log messages | log == sent+received |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in maps:
         path = resolve_map(name)
@@ -164,9 +179,12 @@ def serve_main(args: argparse.Namespace) -> int:
         mavlink = {t: n for t, n in counts.items() if t.startswith("/mavlink/")}
         same = mavlink == dict(result.frames) and log.complete
         gaps = np.asarray(result.gaps_s or [0.0])
-        print(f"| {name} | {100 * offline.coverage:.2f} | {100 * result.coverage:.2f} | {100 * (result.coverage - offline.coverage):+.2f} | "
-              f"{wall:.1f} | {speedup:.0f} | {np.median(gaps):.2f} / {gaps.max():.2f} | {result.uploads} | {result.upload_retries} | "
-              f"{sum(counts.values())} ({sum(counts.values()) / wall:.0f}/s) | {'yes' if same else 'NO'} |", flush=True)
+        print(
+            f"| {name} | {100 * offline.coverage:.2f} | {100 * result.coverage:.2f} | {100 * (result.coverage - offline.coverage):+.2f} | "
+            f"{wall:.1f} | {speedup:.0f} | {np.median(gaps):.2f} / {gaps.max():.2f} | {result.uploads} | {result.upload_retries} | "
+            f"{sum(counts.values())} ({sum(counts.values()) / wall:.0f}/s) | {'yes' if same else 'NO'} |",
+            flush=True,
+        )
     return 0
 
 
@@ -174,10 +192,14 @@ def speed_main(args: argparse.Namespace) -> int:
     circle = resolve_map("circle")
     island = resolve_map("island")
     print(f"speed: {_machine()}; {time.strftime('%Y-%m-%d')}; one process")
-    print("stage = planning all 4 UAVs once (NP=100, T=100, H=7), circle map, paper-protocol starts, 100 stages, seed 0")
+    print(
+        "stage = planning all 4 UAVs once (NP=100, T=100, H=7), circle map, paper-protocol starts, 100 stages, seed 0"
+    )
     for optimizer in ("exact", "de"):
         for fitness in ("guided", "paper"):
-            print(f"  median stage time {optimizer:5s} {fitness:6s}: {_median_stage_ms(circle, 4, 100, optimizer=optimizer, fitness=fitness):7.2f} ms")
+            print(
+                f"  median stage time {optimizer:5s} {fitness:6s}: {_median_stage_ms(circle, 4, 100, optimizer=optimizer, fitness=fitness):7.2f} ms"
+            )
     for optimizer in ("exact", "de"):
         cfg = PlannerConfig(optimizer=optimizer)
         mission = load_map(island).mission
@@ -188,16 +210,25 @@ def speed_main(args: argparse.Namespace) -> int:
     for optimizer in ("exact", "de"):
         t0 = time.perf_counter()
         before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-        proc = subprocess.run([sys.executable, "-m", "planner.cli", "run", "--map", str(island), "--optimizer", optimizer, "-q"],
-                              capture_output=True, text=True)
+        proc = subprocess.run(
+            [sys.executable, "-m", "planner.cli", "run", "--map", str(island), "--optimizer", optimizer, "-q"],
+            capture_output=True,
+            text=True,
+        )
         wall = time.perf_counter() - t0
         peak_mb = max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024.0
         if proc.returncode:
             raise PlannerError(f"planner run failed: {proc.stderr.strip()}")
-        print(f"  `planner run --map maps/island.png --optimizer {optimizer}`: {wall:.2f} s wall including start-up, peak RSS {peak_mb:.0f} MB")
+        print(
+            f"  `planner run --map maps/island.png --optimizer {optimizer}`: {wall:.2f} s wall including start-up, peak RSS {peak_mb:.0f} MB"
+        )
     print("growth with H (4 UAVs, circle, 30 stages), median stage ms:")
     for horizon in range(3, 12):
-        exact = f"{_median_stage_ms(circle, 4, 30, horizon_steps=horizon, optimizer='exact'):8.2f}" if horizon <= 9 else "       -"
+        exact = (
+            f"{_median_stage_ms(circle, 4, 30, horizon_steps=horizon, optimizer='exact'):8.2f}"
+            if horizon <= 9
+            else "       -"
+        )
         de = _median_stage_ms(circle, 4, 30, horizon_steps=horizon, optimizer="de")
         print(f"  H={horizon:2d}  exact {exact}   de {de:8.2f}")
     print("growth with the number of UAVs (H=7, circle, corner starts beyond 4, 30 stages), median stage ms:")

@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
+from mission_io.errors import MissionIoError
 from planner.bench import DEFAULT_MAPS
 from planner.config import FITNESSES, OPTIMIZERS, PlannerConfig, load_config
-from mission_io.errors import MissionIoError
 from planner.errors import PlannerError
 from planner.maps import DEFAULT_THRESHOLD, MissionMap, load_map
 
@@ -37,7 +37,12 @@ def _grid_size(text: str) -> tuple[int, int]:
 def _add_map_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map", required=True, help="PNG raster or shape YAML (maps/island.png, maps/circle.yaml)")
     p.add_argument("--invert", action="store_true", help="PNG: light pixels are the mission area")
-    p.add_argument("--threshold", type=int, default=DEFAULT_THRESHOLD, help="PNG: grey level below which a pixel is mission (default 128)")
+    p.add_argument(
+        "--threshold",
+        type=int,
+        default=DEFAULT_THRESHOLD,
+        help="PNG: grey level below which a pixel is mission (default 128)",
+    )
     p.add_argument("--grid-size", type=_grid_size, help="resample the map to COLSxROWS cells")
 
 
@@ -52,7 +57,12 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
 
 def _config(args: argparse.Namespace) -> PlannerConfig:
     return load_config(
-        args.config, seed=args.seed, optimizer=args.optimizer, fitness=args.fitness, n_uavs=args.n_uavs, stages=args.stages
+        args.config,
+        seed=args.seed,
+        optimizer=args.optimizer,
+        fitness=args.fitness,
+        n_uavs=args.n_uavs,
+        stages=args.stages,
     )
 
 
@@ -72,7 +82,9 @@ def write_json(path: str | Path, data: Any) -> None:
         raise PlannerError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
-def _write_outputs(args: argparse.Namespace, mission_map: MissionMap, result: Any, paths: list[np.ndarray], title: str) -> None:
+def _write_outputs(
+    args: argparse.Namespace, mission_map: MissionMap, result: Any, paths: list[np.ndarray], title: str
+) -> None:
     """--json and --plot, shared by run and serve (their results have the same core fields)."""
     if args.json:
         data = result.to_json()
@@ -81,7 +93,15 @@ def _write_outputs(args: argparse.Namespace, mission_map: MissionMap, result: An
     if args.plot:
         from planner.plot import plot_mission
 
-        plot_mission(args.plot, mission_map.mission, result.covered, paths, result.coverage_per_stage, result.turns_per_uav, title=title)
+        plot_mission(
+            args.plot,
+            mission_map.mission,
+            result.covered,
+            paths,
+            result.coverage_per_stage,
+            result.turns_per_uav,
+            title=title,
+        )
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -92,21 +112,34 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = _config(args)
     mission_map = _map(args)
     starts = starts_array(mission_map, cfg.n_uavs)
-    with tqdm(total=cfg.stages, desc=f"{mission_map.name}", unit="stage", file=sys.stderr, disable=args.quiet, leave=False) as bar:
+    with tqdm(
+        total=cfg.stages, desc=f"{mission_map.name}", unit="stage", file=sys.stderr, disable=args.quiet, leave=False
+    ) as bar:
+
         def on_stage(k: int, cov: float) -> None:
             bar.set_postfix_str(f"coverage {100 * cov:.2f} %", refresh=False)
             bar.update(1)
 
         result = run_offline(mission_map.mission, starts, cfg, on_stage)
     times_ms = 1000.0 * np.asarray(result.planning_time_per_stage_s)
-    print(f"map {mission_map.source}: {result.mission_cells} mission cells, {cfg.n_uavs} UAVs, {cfg.stages} stages, "
-          f"optimizer {cfg.optimizer}, fitness {cfg.fitness}, seed {cfg.seed}")
+    print(
+        f"map {mission_map.source}: {result.mission_cells} mission cells, {cfg.n_uavs} UAVs, {cfg.stages} stages, "
+        f"optimizer {cfg.optimizer}, fitness {cfg.fitness}, seed {cfg.seed}"
+    )
     print(f"coverage        {100 * result.coverage:.2f} %")
     print(f"turns per UAV   {' '.join(str(t) for t in result.turns_per_uav)}")
-    print(f"planning time   median {np.median(times_ms):.2f} ms, mean {times_ms.mean():.2f} ms, max {times_ms.max():.2f} ms per stage")
+    print(
+        f"planning time   median {np.median(times_ms):.2f} ms, mean {times_ms.mean():.2f} ms, max {times_ms.max():.2f} ms per stage"
+    )
     if result.de_checked_stages:
         print(f"DE exact optimum {result.de_optimum_stages}/{result.de_checked_stages} UAV-stages")
-    _write_outputs(args, mission_map, result, list(result.paths), f"{mission_map.name}: {cfg.fitness} + {cfg.optimizer}, seed {cfg.seed}")
+    _write_outputs(
+        args,
+        mission_map,
+        result,
+        list(result.paths),
+        f"{mission_map.name}: {cfg.fitness} + {cfg.optimizer}, seed {cfg.seed}",
+    )
     return 0
 
 
@@ -119,31 +152,63 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     cfg = _config(args).replace(speedup=args.speedup)
     mission_map = _map(args)
-    log_path = Path(args.log) if args.log else Path("logs") / f"{mission_map.name}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.mcap"
-    who = f"{len(args.vehicle)} vehicles at {', '.join(args.vehicle)}" if args.vehicle else f"{cfg.n_uavs} simulated vehicles"
-    print(f"planner serve: map {mission_map.source} ({mission_map.n_mission_cells} mission cells), {who}, "
-          f"{cfg.stages} stages, log {log_path}", flush=True)
+    log_path = (
+        Path(args.log)
+        if args.log
+        else Path("logs") / f"{mission_map.name}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.mcap"
+    )
+    who = (
+        f"{len(args.vehicle)} vehicles at {', '.join(args.vehicle)}"
+        if args.vehicle
+        else f"{cfg.n_uavs} simulated vehicles"
+    )
+    print(
+        f"planner serve: map {mission_map.source} ({mission_map.n_mission_cells} mission cells), {who}, "
+        f"{cfg.stages} stages, log {log_path}",
+        flush=True,
+    )
     with tqdm(total=cfg.stages, desc="stage", unit="stage", file=sys.stderr, disable=args.quiet) as bar:
+
         def on_status(text: str, stage: int) -> None:
             bar.set_postfix_str(text, refresh=False)
             bar.update(stage - bar.n)
 
-        result = serve(mission_map, cfg, log_path=log_path, vehicle_urls=args.vehicle or None, on_status=on_status, verbose=args.verbose)
+        result = serve(
+            mission_map,
+            cfg,
+            log_path=log_path,
+            vehicle_urls=args.vehicle or None,
+            on_status=on_status,
+            verbose=args.verbose,
+        )
     times_ms = 1000.0 * np.asarray(result.planning_time_per_stage_s or [0.0])
     gaps = np.asarray(result.gaps_s or [0.0])
     latency_ms = 1000.0 * np.asarray(result.upload_latency_s or [0.0])
-    print(("interrupted after" if result.interrupted else "finished") + f" {len(result.coverage_per_stage)} of {cfg.stages} stages")
+    print(
+        ("interrupted after" if result.interrupted else "finished")
+        + f" {len(result.coverage_per_stage)} of {cfg.stages} stages"
+    )
     print(f"coverage        {100 * result.coverage:.2f} % (from the positions the vehicles reported)")
     print(f"turns per UAV   {' '.join(str(t) for t in result.turns_per_uav)}")
     print(f"planning time   median {np.median(times_ms):.2f} ms per stage")
-    print(f"missions        {result.uploads} uploaded, {result.upload_retries} retries, {result.upload_failures} failed; "
-          f"upload median {np.median(latency_ms):.1f} ms")
-    print(f"gaps            median {np.median(gaps):.2f} s, max {gaps.max():.2f} s (simulated) between a stage's last waypoint and the next")
+    print(
+        f"missions        {result.uploads} uploaded, {result.upload_retries} retries, {result.upload_failures} failed; "
+        f"upload median {np.median(latency_ms):.1f} ms"
+    )
+    print(
+        f"gaps            median {np.median(gaps):.2f} s, max {gaps.max():.2f} s (simulated) between a stage's last waypoint and the next"
+    )
     if result.vehicles_lost:
         print(f"vehicles lost   {result.vehicles_lost}")
     print(f"log             {result.log_path}")
     # tracks are continuous cell coordinates; the plot puts cell (c, r) at c + 0.5
-    _write_outputs(args, mission_map, result, [t - 0.5 for t in result.tracks], f"{mission_map.name}: flown by the vehicles (serve)")
+    _write_outputs(
+        args,
+        mission_map,
+        result,
+        [t - 0.5 for t in result.tracks],
+        f"{mission_map.name}: flown by the vehicles (serve)",
+    )
     return 130 if result.interrupted else 0
 
 
@@ -180,9 +245,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_options(srv)
     srv.add_argument("--speedup", type=float, help="simulated time / wall time (default: a cell of flight takes 50 ms)")
     srv.add_argument("--log", help="MCAP log path (default logs/<map>-<UTC time>.mcap)")
-    srv.add_argument("--vehicle", action="append", metavar="URL",
-                     help="connect to a running vehicle instead of starting one (repeatable), e.g. udpout:127.0.0.1:14560")
-    srv.add_argument("--json", help="write coverage, per-stage figures, turns, uploads, retries and gaps to this JSON file")
+    srv.add_argument(
+        "--vehicle",
+        action="append",
+        metavar="URL",
+        help="connect to a running vehicle instead of starting one (repeatable), e.g. udpout:127.0.0.1:14560",
+    )
+    srv.add_argument(
+        "--json", help="write coverage, per-stage figures, turns, uploads, retries and gaps to this JSON file"
+    )
     srv.add_argument("--plot", help="write a Fig. 8-style PNG of what the vehicles flew")
     srv.add_argument("-q", "--quiet", action="store_true", help="no status line")
     srv.add_argument("-v", "--verbose", action="store_true", help="report upload failures and retries as they happen")
@@ -191,13 +262,22 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="the paper's Table 1 protocol (or --speed: timing and scaling)")
     bench.add_argument("--config", help="YAML config the variants start from (default: the defaults)")
     bench.add_argument("--runs", type=int, default=30, help="seeds 0..runs-1 per map and variant (default 30)")
-    bench.add_argument("--maps", nargs="+", default=list(DEFAULT_MAPS),
-                       help="map names in maps/ or paths (default: the three canonical maps and both islands)")
+    bench.add_argument(
+        "--maps",
+        nargs="+",
+        default=list(DEFAULT_MAPS),
+        help="map names in maps/ or paths (default: the three canonical maps and both islands)",
+    )
     bench.add_argument("--jobs", type=int, default=0, help="worker processes (default: every core)")
     bench.add_argument("--out", default="bench-table1.md", help="write the table here too (default bench-table1.md)")
-    bench.add_argument("--speed", action="store_true", help="timing: stage time, run time, memory, growth with H and NU")
-    bench.add_argument("--serve", action="store_true",
-                       help="closed loop: serve vs run coverage, wall time, gaps, the log read back (islands: Oahu only)")
+    bench.add_argument(
+        "--speed", action="store_true", help="timing: stage time, run time, memory, growth with H and NU"
+    )
+    bench.add_argument(
+        "--serve",
+        action="store_true",
+        help="closed loop: serve vs run coverage, wall time, gaps, the log read back (islands: Oahu only)",
+    )
     bench.set_defaults(func=_cmd_bench)
 
     rep = sub.add_parser("replay", help="summarise, plot, export, compare or recover MCAP logs recorded by serve")

@@ -97,8 +97,15 @@ class PlannerConfig:
         need("seed", self.seed >= 0, "must be >= 0")
         if self.speedup is not None:
             need("speedup", self.speedup > 0, "must be > 0")
-        for key in ("airspeed_m_s", "max_turn_rate_deg_s", "acceptance_radius_cells", "sim_rate_hz",
-                    "positions_per_cell", "upload_item_timeout_s", "vehicle_timeout_s"):
+        for key in (
+            "airspeed_m_s",
+            "max_turn_rate_deg_s",
+            "acceptance_radius_cells",
+            "sim_rate_hz",
+            "positions_per_cell",
+            "upload_item_timeout_s",
+            "vehicle_timeout_s",
+        ):
             need(key, getattr(self, key) > 0, "must be > 0")
         need("upload_lead_waypoints", self.upload_lead_waypoints >= 1, "must be >= 1")
         need("upload_retries", self.upload_retries >= 0, "must be >= 0")
@@ -124,14 +131,36 @@ class PlannerConfig:
 
 
 _FIELD_TYPES: dict[str, type] = {
-    "n_uavs": int, "stages": int, "horizon_steps": int, "view_radius_cells": int,
-    "population_size": int, "generations": int, "mutation_factor": float, "crossover_rate": float,
-    "crossover_forced_gene": bool, "w1": float, "w2": float, "w3": float, "w4": float,
-    "comm_distance_cells": float, "safety_distance_cells": float, "margin_cells": int,
-    "multi_hop_fusion": bool, "optimizer": str, "fitness": str, "seed": int,
-    "speedup": float, "airspeed_m_s": float, "max_turn_rate_deg_s": float, "acceptance_radius_cells": float,
-    "sim_rate_hz": float, "positions_per_cell": float, "upload_lead_waypoints": int,
-    "upload_item_timeout_s": float, "upload_retries": int, "vehicle_timeout_s": float,
+    "n_uavs": int,
+    "stages": int,
+    "horizon_steps": int,
+    "view_radius_cells": int,
+    "population_size": int,
+    "generations": int,
+    "mutation_factor": float,
+    "crossover_rate": float,
+    "crossover_forced_gene": bool,
+    "w1": float,
+    "w2": float,
+    "w3": float,
+    "w4": float,
+    "comm_distance_cells": float,
+    "safety_distance_cells": float,
+    "margin_cells": int,
+    "multi_hop_fusion": bool,
+    "optimizer": str,
+    "fitness": str,
+    "seed": int,
+    "speedup": float,
+    "airspeed_m_s": float,
+    "max_turn_rate_deg_s": float,
+    "acceptance_radius_cells": float,
+    "sim_rate_hz": float,
+    "positions_per_cell": float,
+    "upload_lead_waypoints": int,
+    "upload_item_timeout_s": float,
+    "upload_retries": int,
+    "vehicle_timeout_s": float,
 }
 assert set(_FIELD_TYPES) == {f.name for f in fields(PlannerConfig)}
 

@@ -28,9 +28,9 @@ from __future__ import annotations
 
 import select
 import signal
-from collections import Counter
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -161,18 +161,35 @@ def _area_geojson(mission_map: MissionMap) -> dict[str, Any]:
         return np.column_stack([lon, lat])
 
     area = shapely.transform(cells, to_lonlat)
-    return {"type": "FeatureCollection", "features": [
-        {"type": "Feature", "properties": {"name": f"{mission_map.name} mission area"}, "geometry": shapely.geometry.mapping(area)}]}
+    return {
+        "type": "FeatureCollection",
+        "features": [
+            {
+                "type": "Feature",
+                "properties": {"name": f"{mission_map.name} mission area"},
+                "geometry": shapely.geometry.mapping(area),
+            }
+        ],
+    }
 
 
 class Daemon:
     """The closed loop. `run()` returns a ServeResult; vehicles we started are stopped at the end."""
 
-    def __init__(self, mission_map: MissionMap, cfg: PlannerConfig, *, log_path: Path,
-                 vehicle_urls: list[str] | None = None, on_status: Callable[[str, int], None] | None = None,
-                 verbose: bool = False) -> None:
+    def __init__(
+        self,
+        mission_map: MissionMap,
+        cfg: PlannerConfig,
+        *,
+        log_path: Path,
+        vehicle_urls: list[str] | None = None,
+        on_status: Callable[[str, int], None] | None = None,
+        verbose: bool = False,
+    ) -> None:
         if mission_map.georef is None:
-            raise PlannerError(f"map {mission_map.source}: serve needs a georeference (a YAML beside the map, see README)")
+            raise PlannerError(
+                f"map {mission_map.source}: serve needs a georeference (a YAML beside the map, see README)"
+            )
         self.map = mission_map
         self.georef = mission_map.georef
         self.cfg = cfg
@@ -211,13 +228,32 @@ class Daemon:
             if not udp_port_is_free(port):
                 port = free_udp_port()
             lat, lon = georef.cell_to_latlon(start.col, start.row)
-            extra = ["--airspeed-m-s", repr(cfg.airspeed_m_s), "--max-turn-rate-deg-s", repr(cfg.max_turn_rate_deg_s),
-                     "--acceptance-radius-m", repr(cfg.acceptance_radius_cells * georef.cell_size_m),
-                     "--sim-rate-hz", repr(cfg.sim_rate_hz), "--altitude-m", repr(georef.altitude_m),
-                     "--position-rate-hz", repr(cfg.positions_per_cell * cfg.airspeed_m_s / georef.cell_size_m),
-                     "--attitude-rate-hz", "0", "--wait-for-gcs"]
-            process = spawn_vehicle(sysid=i + 1, port=port, lat_deg=lat, lon_deg=lon,
-                                    heading_deg=heading_to_compass_deg(start.heading), speedup=self.speedup, extra_args=extra)
+            extra = [
+                "--airspeed-m-s",
+                repr(cfg.airspeed_m_s),
+                "--max-turn-rate-deg-s",
+                repr(cfg.max_turn_rate_deg_s),
+                "--acceptance-radius-m",
+                repr(cfg.acceptance_radius_cells * georef.cell_size_m),
+                "--sim-rate-hz",
+                repr(cfg.sim_rate_hz),
+                "--altitude-m",
+                repr(georef.altitude_m),
+                "--position-rate-hz",
+                repr(cfg.positions_per_cell * cfg.airspeed_m_s / georef.cell_size_m),
+                "--attitude-rate-hz",
+                "0",
+                "--wait-for-gcs",
+            ]
+            process = spawn_vehicle(
+                sysid=i + 1,
+                port=port,
+                lat_deg=lat,
+                lon_deg=lon,
+                heading_deg=heading_to_compass_deg(start.heading),
+                speedup=self.speedup,
+                extra_args=extra,
+            )
             name = f"vehicle{i + 1}"
             vehicle = _Vehicle(i, self._open_link(process.url, name), name, process=process)
             self._identify(vehicle, i + 1)
@@ -261,7 +297,9 @@ class Daemon:
 
     def _identify(self, v: _Vehicle, sysid: int) -> None:
         v.sysid = sysid
-        v.client = MissionClient(v.link, sysid, item_timeout_s=self.cfg.upload_item_timeout_s, retries=self.cfg.upload_retries)
+        v.client = MissionClient(
+            v.link, sysid, item_timeout_s=self.cfg.upload_item_timeout_s, retries=self.cfg.upload_retries
+        )
         v.last_heard_s = time.monotonic()
 
     def _handle(self, v: _Vehicle, msg: mavlink2.MAVLink_message, now: float) -> None:
@@ -311,7 +349,7 @@ class Daemon:
 
     def _tracks_of(self, j: _Vehicle) -> tuple[np.ndarray, np.ndarray]:
         """Vehicle j's not-yet-flown cells (its next stage too, if being uploaded), and its next H positions."""
-        cells = j.pending.cells if j.pending is not None else j.cells[j.target:]
+        cells = j.pending.cells if j.pending is not None else j.cells[j.target :]
         heading = j.pending.plan.headings[-1] if j.pending is not None else j.end_heading
         remaining = np.array(cells, dtype=np.int64).reshape(-1, 2)
         horizon = self.cfg.horizon_steps
@@ -332,8 +370,8 @@ class Daemon:
             return
         on_plan = remaining > 0 and max(abs(a - b) for a, b in zip(v.cells[v.target], v.cell)) <= OFF_PLAN_CELLS
         if on_plan:
-            prefix = v.cells[v.target:]
-            prefix_stage, prefix_ends = v.item_stage[v.target:], v.item_ends_stage[v.target:]
+            prefix = v.cells[v.target :]
+            prefix_stage, prefix_ends = v.item_stage[v.target :], v.item_ends_stage[v.target :]
             (col, row), heading = prefix[-1], v.end_heading
         else:  # first stage, late, or blown off course: from the cell ahead of where it is
             heading = compass_deg_to_heading(v.heading_deg)
@@ -351,20 +389,49 @@ class Daemon:
             published.append(remaining_cells)
             tracks.append(track)
         t0 = time.perf_counter()
-        plan = plan_one(self.grid, self.local[v.index], int(col), int(row), int(heading), published,
-                        np.array(tracks, dtype=np.int64).reshape(-1, cfg.horizon_steps, 2), cfg, self.rng)
+        plan = plan_one(
+            self.grid,
+            self.local[v.index],
+            int(col),
+            int(row),
+            int(heading),
+            published,
+            np.array(tracks, dtype=np.int64).reshape(-1, cfg.horizon_steps, 2),
+            cfg,
+            self.rng,
+        )
         stage = v.stages_planned + 1
         self._stage_plan_time[stage] = self._stage_plan_time.get(stage, 0.0) + time.perf_counter() - t0
         cells = [tuple(int(x) for x in c) for c in prefix] + [tuple(int(x) for x in p) for p in plan.positions]
         transfer = v.client.begin_upload(path_to_items(cells, self.georef))
-        v.pending = _Pending(cells, list(prefix_stage) + [stage] * cfg.horizon_steps,
-                             list(prefix_ends) + [False] * (cfg.horizon_steps - 1) + [True], plan, stage, v.target, transfer, now)
+        v.pending = _Pending(
+            cells,
+            list(prefix_stage) + [stage] * cfg.horizon_steps,
+            list(prefix_ends) + [False] * (cfg.horizon_steps - 1) + [True],
+            plan,
+            stage,
+            v.target,
+            transfer,
+            now,
+        )
         v.client.send_all(transfer.start(now))
-        self.recorder.record_event("/planner/plan", {
-            "sysid": v.sysid, "stage": stage, "start_cell": [int(col), int(row)], "start_heading": int(heading),
-            "on_plan": on_plan, "turns": plan.turns.tolist(), "cells": [list(c) for c in cells],
-            "new_cells": plan.new_cells, "violations": plan.violations, "planning_time_s": time.perf_counter() - t0,
-        }, time.time_ns(), schema_name="decsmu.Plan")
+        self.recorder.record_event(
+            "/planner/plan",
+            {
+                "sysid": v.sysid,
+                "stage": stage,
+                "start_cell": [int(col), int(row)],
+                "start_heading": int(heading),
+                "on_plan": on_plan,
+                "turns": plan.turns.tolist(),
+                "cells": [list(c) for c in cells],
+                "new_cells": plan.new_cells,
+                "violations": plan.violations,
+                "planning_time_s": time.perf_counter() - t0,
+            },
+            time.time_ns(),
+            schema_name="decsmu.Plan",
+        )
 
     def _upload_done(self, v: _Vehicle, now: float) -> None:
         pending, v.pending = v.pending, None
@@ -372,8 +439,12 @@ class Daemon:
         self.result.upload_retries += pending.retries
         if transfer.error is not None:
             self.result.upload_failures += 1
-            self.recorder.record_event("/planner/upload", {"sysid": v.sysid, "stage": pending.stage, "ok": False,
-                                                           "error": str(transfer.error)}, time.time_ns(), schema_name="decsmu.Upload")
+            self.recorder.record_event(
+                "/planner/upload",
+                {"sysid": v.sysid, "stage": pending.stage, "ok": False, "error": str(transfer.error)},
+                time.time_ns(),
+                schema_name="decsmu.Upload",
+            )
             if self.verbose:
                 print(f"\n{v.name}: upload of stage {pending.stage} failed: {transfer.error}", file=sys.stderr)
             return
@@ -390,10 +461,21 @@ class Daemon:
         v.turns += int(np.count_nonzero(pending.plan.turns))
         self.result.uploads += 1
         self.result.upload_latency_s.append(now - pending.started_s)
-        self.recorder.record_event("/planner/upload", {
-            "sysid": v.sysid, "stage": pending.stage, "ok": True, "items": len(pending.cells),
-            "latency_s": now - pending.started_s, "retries": pending.retries, "skipped": skipped, "gap_s": gap_s,
-        }, time.time_ns(), schema_name="decsmu.Upload")
+        self.recorder.record_event(
+            "/planner/upload",
+            {
+                "sysid": v.sysid,
+                "stage": pending.stage,
+                "ok": True,
+                "items": len(pending.cells),
+                "latency_s": now - pending.started_s,
+                "retries": pending.retries,
+                "skipped": skipped,
+                "gap_s": gap_s,
+            },
+            time.time_ns(),
+            schema_name="decsmu.Upload",
+        )
         self._record_paths()
 
     def _record_paths(self) -> None:
@@ -402,8 +484,13 @@ class Daemon:
             if len(u.cells) < 2:
                 continue
             coords = [list(reversed(self.georef.cell_to_latlon(c, r))) for c, r in u.cells]
-            features.append({"type": "Feature", "properties": {"sysid": u.sysid, "stage": u.stages_planned},
-                             "geometry": {"type": "LineString", "coordinates": coords}})
+            features.append(
+                {
+                    "type": "Feature",
+                    "properties": {"sysid": u.sysid, "stage": u.stages_planned},
+                    "geometry": {"type": "LineString", "coordinates": coords},
+                }
+            )
         self.recorder.record_geojson("/plan/paths", {"type": "FeatureCollection", "features": features}, time.time_ns())
 
     # --- stages, liveness, the loop -----------------------------------------------------------
@@ -419,24 +506,40 @@ class Daemon:
             coverage = self._coverage()
             self.result.coverage_per_stage.append(coverage)
             self.result.planning_time_per_stage_s.append(self._stage_plan_time.get(k, 0.0))
-            self.recorder.record_event("/planner/stage", {
-                "stage": k, "coverage": coverage, "vehicles_alive": len(alive),
-                "stages_done": {str(v.sysid): v.stages_done for v in self.vehicles},
-                "planning_time_s": self._stage_plan_time.get(k, 0.0),
-            }, time.time_ns(), schema_name="decsmu.Stage")
+            self.recorder.record_event(
+                "/planner/stage",
+                {
+                    "stage": k,
+                    "coverage": coverage,
+                    "vehicles_alive": len(alive),
+                    "stages_done": {str(v.sysid): v.stages_done for v in self.vehicles},
+                    "planning_time_s": self._stage_plan_time.get(k, 0.0),
+                },
+                time.time_ns(),
+                schema_name="decsmu.Stage",
+            )
             if self.on_status is not None:
                 last = self.result.upload_latency_s[-1] * 1000 if self.result.upload_latency_s else 0.0
-                self.on_status(f"coverage {100 * coverage:.2f} %, vehicles alive {len(alive)}/{len(self.vehicles)}, "
-                               f"last upload {last:.0f} ms", k)
+                self.on_status(
+                    f"coverage {100 * coverage:.2f} %, vehicles alive {len(alive)}/{len(self.vehicles)}, "
+                    f"last upload {last:.0f} ms",
+                    k,
+                )
 
     def _check_liveness(self, now: float) -> None:
         for v in self.vehicles:
-            dead = (v.process is not None and not v.process.alive()) or now - v.last_heard_s > self.cfg.vehicle_timeout_s
+            dead = (
+                v.process is not None and not v.process.alive()
+            ) or now - v.last_heard_s > self.cfg.vehicle_timeout_s
             if v.alive and dead:
                 v.alive, v.pending = False, None
                 self.result.vehicles_lost += 1
-                print(f"\n{v.name} (sysid {v.sysid}) lost: no heartbeat for {now - v.last_heard_s:.1f} s", file=sys.stderr)
-                self.recorder.record_event("/planner/vehicle_lost", {"sysid": v.sysid}, time.time_ns(), schema_name="decsmu.Event")
+                print(
+                    f"\n{v.name} (sysid {v.sysid}) lost: no heartbeat for {now - v.last_heard_s:.1f} s", file=sys.stderr
+                )
+                self.recorder.record_event(
+                    "/planner/vehicle_lost", {"sysid": v.sysid}, time.time_ns(), schema_name="decsmu.Event"
+                )
                 self._stage_progress()
         if not any(v.alive for v in self.vehicles):
             raise PlannerError("every vehicle is lost")
@@ -445,11 +548,21 @@ class Daemon:
         previous = signal.signal(signal.SIGTERM, self._on_sigterm) if _main_thread() else None
         try:
             self.recorder.add_metadata("config", {k: str(v) for k, v in self.cfg.to_dict().items()})
-            self.recorder.add_metadata("map", {"source": self.map.source, "name": self.map.name,
-                                               "mission_cells": str(self.map.n_mission_cells), "speedup": str(self.speedup),
-                                               "rows": str(self.map.shape[0]), "cols": str(self.map.shape[1]),
-                                               **{k: str(v) for k, v in vars(self.georef).items()}})
-            self.recorder.add_attachment(Path(self.map.source).name, _media_type(self.map.source), Path(self.map.source).read_bytes())
+            self.recorder.add_metadata(
+                "map",
+                {
+                    "source": self.map.source,
+                    "name": self.map.name,
+                    "mission_cells": str(self.map.n_mission_cells),
+                    "speedup": str(self.speedup),
+                    "rows": str(self.map.shape[0]),
+                    "cols": str(self.map.shape[1]),
+                    **{k: str(v) for k, v in vars(self.georef).items()},
+                },
+            )
+            self.recorder.add_attachment(
+                Path(self.map.source).name, _media_type(self.map.source), Path(self.map.source).read_bytes()
+            )
             self.recorder.add_attachment(MASK_ATTACHMENT, "image/png", _mask_png(self.map.mission))
             self.recorder.record_geojson("/map/area", _area_geojson(self.map), time.time_ns())
             if self.vehicle_urls:
@@ -500,8 +613,12 @@ class Daemon:
             if v.process is not None:
                 v.process.stop()
             v.link.close()
-        self.recorder.record_event("/planner/summary", {k: val for k, val in r.to_json().items() if k != "config"},
-                                   time.time_ns(), schema_name="decsmu.Summary")
+        self.recorder.record_event(
+            "/planner/summary",
+            {k: val for k, val in r.to_json().items() if k != "config"},
+            time.time_ns(),
+            schema_name="decsmu.Summary",
+        )
         self.recorder.close()
 
 
@@ -526,7 +643,16 @@ def _media_type(path: str) -> str:
     return "image/png" if path.lower().endswith(".png") else "application/yaml"
 
 
-def serve(mission_map: MissionMap, cfg: PlannerConfig, *, log_path: Path, vehicle_urls: list[str] | None = None,
-          on_status: Callable[[str, int], None] | None = None, verbose: bool = False) -> ServeResult:
+def serve(
+    mission_map: MissionMap,
+    cfg: PlannerConfig,
+    *,
+    log_path: Path,
+    vehicle_urls: list[str] | None = None,
+    on_status: Callable[[str, int], None] | None = None,
+    verbose: bool = False,
+) -> ServeResult:
     """Run the closed loop (see the module docstring) and return what happened."""
-    return Daemon(mission_map, cfg, log_path=log_path, vehicle_urls=vehicle_urls, on_status=on_status, verbose=verbose).run()
+    return Daemon(
+        mission_map, cfg, log_path=log_path, vehicle_urls=vehicle_urls, on_status=on_status, verbose=verbose
+    ).run()

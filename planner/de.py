@@ -33,7 +33,11 @@ def distinct_donors(rng: np.random.Generator, generations: int, population_size:
     """(T, NP, 3) indices r1, r2, r3 for each generation and individual n: distinct and != n."""
     offsets = rng.integers(1, population_size, size=(generations, population_size, 3))
     while True:
-        clash = (offsets[..., 0] == offsets[..., 1]) | (offsets[..., 0] == offsets[..., 2]) | (offsets[..., 1] == offsets[..., 2])
+        clash = (
+            (offsets[..., 0] == offsets[..., 1])
+            | (offsets[..., 0] == offsets[..., 2])
+            | (offsets[..., 1] == offsets[..., 2])
+        )
         if not clash.any():
             break
         offsets[clash] = rng.integers(1, population_size, size=(int(clash.sum()), 3))

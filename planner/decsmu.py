@@ -22,7 +22,18 @@ from planner.fusion import comm_matrix, fuse_maps
 from planner.motion import fly, mark_windows, straight_positions
 from planner.paths import all_sequences, decode_genes, gene_index, path_geometry, path_table, sequence_index
 
-__all__ = ["Grid", "StagePlan", "SwarmState", "UavPlan", "coverage", "fly_stage", "initial_state", "plan_one", "plan_stage", "plan_uav"]
+__all__ = [
+    "Grid",
+    "StagePlan",
+    "SwarmState",
+    "UavPlan",
+    "coverage",
+    "fly_stage",
+    "initial_state",
+    "plan_one",
+    "plan_stage",
+    "plan_uav",
+]
 
 
 @dataclass(frozen=True)
@@ -113,7 +124,9 @@ def initial_state(grid: Grid, starts: np.ndarray, cfg: PlannerConfig) -> SwarmSt
     return SwarmState(positions, headings, local, covered)
 
 
-def _context(grid: Grid, predicted: np.ndarray, col: int, row: int, others: np.ndarray, cfg: PlannerConfig) -> PlanContext:
+def _context(
+    grid: Grid, predicted: np.ndarray, col: int, row: int, others: np.ndarray, cfg: PlannerConfig
+) -> PlanContext:
     unsearched = grid.padded(grid.mission & ~predicted)
     distance = None
     if cfg.fitness == "guided" and unsearched.any():
@@ -133,7 +146,9 @@ def _context(grid: Grid, predicted: np.ndarray, col: int, row: int, others: np.n
     )
 
 
-def plan_uav(grid: Grid, ctx: PlanContext, heading: int, cfg: PlannerConfig, rng: np.random.Generator) -> tuple[np.ndarray, int, int, bool | None]:
+def plan_uav(
+    grid: Grid, ctx: PlanContext, heading: int, cfg: PlannerConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, int, int, bool | None]:
     """One UAV's decision: (turns (H,), dcov, violations, DE found the exact optimum or None)."""
     horizon, radius = cfg.horizon_steps, cfg.view_radius_cells
     if horizon <= EXACT_MAX_HORIZON_STEPS:
@@ -198,11 +213,26 @@ def plan_stage(grid: Grid, state: SwarmState, cfg: PlannerConfig, rng: np.random
     for i in range(n):
         in_range = np.flatnonzero(linked[i])
         published = [plans[j].positions for j in in_range if j < i]
-        tracks = [plans[j].positions if j < i else straight_positions(*(int(v) for v in state.positions[j]), int(state.headings[j]), horizon)
-                  for j in in_range]
+        tracks = [
+            plans[j].positions
+            if j < i
+            else straight_positions(*(int(v) for v in state.positions[j]), int(state.headings[j]), horizon)
+            for j in in_range
+        ]
         col, row = (int(v) for v in state.positions[i])
-        plans.append(plan_one(grid, state.local_searched[i], col, row, int(state.headings[i]), published,
-                              np.array(tracks, dtype=np.int64).reshape(-1, horizon, 2), cfg, rng))
+        plans.append(
+            plan_one(
+                grid,
+                state.local_searched[i],
+                col,
+                row,
+                int(state.headings[i]),
+                published,
+                np.array(tracks, dtype=np.int64).reshape(-1, horizon, 2),
+                cfg,
+                rng,
+            )
+        )
     found = None
     if cfg.optimizer == "de" and horizon <= EXACT_MAX_HORIZON_STEPS:
         found = np.array([bool(p.de_found_optimum) for p in plans])
@@ -216,7 +246,9 @@ def plan_stage(grid: Grid, state: SwarmState, cfg: PlannerConfig, rng: np.random
     )
 
 
-def fly_stage(grid: Grid, state: SwarmState, flown_positions: np.ndarray, end_headings: np.ndarray, cfg: PlannerConfig) -> SwarmState:
+def fly_stage(
+    grid: Grid, state: SwarmState, flown_positions: np.ndarray, end_headings: np.ndarray, cfg: PlannerConfig
+) -> SwarmState:
     """Every UAV has flown `flown_positions` (N, k, 2): mark its windows, move it, fuse the maps.
 
     The offline run passes the plan's positions; the daemon passes the cells the vehicles reported.
@@ -227,6 +259,14 @@ def fly_stage(grid: Grid, state: SwarmState, flown_positions: np.ndarray, end_he
         if len(cells):
             mark_windows(local[i], grid.mission, np.asarray(cells), cfg.view_radius_cells)
             mark_windows(covered, grid.mission, np.asarray(cells), cfg.view_radius_cells)
-    ends = np.array([cells[-1] if len(cells) else p for cells, p in zip(flown_positions, state.positions)], dtype=np.int64)
+    ends = np.array(
+        [cells[-1] if len(cells) else p for cells, p in zip(flown_positions, state.positions)], dtype=np.int64
+    )
     local = fuse_maps(local, comm_matrix(ends, cfg.comm_distance_cells), cfg.multi_hop_fusion)
-    return replace(state, positions=ends, headings=np.asarray(end_headings, dtype=np.int64) % 8, local_searched=local, covered=covered)
+    return replace(
+        state,
+        positions=ends,
+        headings=np.asarray(end_headings, dtype=np.int64) % 8,
+        local_searched=local,
+        covered=covered,
+    )

@@ -354,9 +354,7 @@ def _parse_georef(meta: dict, where: str, *, cell_scale: float) -> Georef | None
         raise MapError(f"{where}: {exc}") from None
 
 
-def _parse_starts(
-    starts: Any, where: str, native_size: tuple[int, int], size: tuple[int, int]
-) -> tuple[Start, ...]:
+def _parse_starts(starts: Any, where: str, native_size: tuple[int, int], size: tuple[int, int]) -> tuple[Start, ...]:
     if not isinstance(starts, list):
         raise MapError(f"{where}: starts must be a list of {{cell: [col, row], heading: ...}}, not {_kind(starts)}")
     (native_cols, native_rows), (cols, rows) = native_size, size

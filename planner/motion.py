@@ -12,9 +12,7 @@ import numpy as np
 __all__ = ["HEADING_VECTORS", "fly", "mark_windows", "straight_positions", "window_offsets"]
 
 # (dcol, drow) per heading: E, NE, N, NW, W, SW, S, SE (north is row - 1).
-HEADING_VECTORS = np.array(
-    [(1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1)], dtype=np.int64
-)
+HEADING_VECTORS = np.array([(1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1)], dtype=np.int64)
 
 
 def fly(col: int, row: int, heading: int, turns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,16 @@ import numpy as np
 
 from planner.motion import HEADING_VECTORS, window_offsets
 
-__all__ = ["PAD_OFFSET", "PathGeometry", "all_sequences", "decode_genes", "gene_index", "path_geometry", "path_table", "sequence_index"]
+__all__ = [
+    "PAD_OFFSET",
+    "PathGeometry",
+    "all_sequences",
+    "decode_genes",
+    "gene_index",
+    "path_geometry",
+    "path_table",
+    "sequence_index",
+]
 
 
 # Beyond any grid: np.take(..., mode="clip") maps it to the last element, a 0 sentinel.

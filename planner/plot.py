@@ -31,7 +31,9 @@ def plot_mission(
     end star over the searched area; right, coverage per stage (and turns per UAV when given)."""
     out_path = Path(out_path)
     panels = 3 if turns_per_uav is not None else 2
-    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 5.0), gridspec_kw={"width_ratios": [1.4] + [1] * (panels - 1)})
+    fig, axes = plt.subplots(
+        1, panels, figsize=(5.2 * panels, 5.0), gridspec_kw={"width_ratios": [1.4] + [1] * (panels - 1)}
+    )
     ax = axes[0]
     cells = np.where(mission, np.where(covered, 2, 1), 0)
     rows, cols = mission.shape
@@ -61,7 +63,11 @@ def plot_mission(
     ax.set_title(f"coverage per stage (final {final:.2f} %)")
     if turns_per_uav is not None:
         ax = axes[2]
-        ax.bar([f"UAV{i + 1}" for i in range(len(turns_per_uav))], turns_per_uav, color=[colours(i % 10) for i in range(len(turns_per_uav))])
+        ax.bar(
+            [f"UAV{i + 1}" for i in range(len(turns_per_uav))],
+            turns_per_uav,
+            color=[colours(i % 10) for i in range(len(turns_per_uav))],
+        )
         ax.set_ylabel("turns")
         ax.set_title("turns per UAV")
     fig.tight_layout()

@@ -40,8 +40,20 @@ from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.motion import mark_windows
 
-__all__ = ["Cut", "ReplaySummary", "StreamLoss", "VehicleStats", "bench", "compare_text", "export_csv",
-           "export_geojson", "export_tlog", "replay", "run_cli", "summary_text"]
+__all__ = [
+    "Cut",
+    "ReplaySummary",
+    "StreamLoss",
+    "VehicleStats",
+    "bench",
+    "compare_text",
+    "export_csv",
+    "export_geojson",
+    "export_tlog",
+    "replay",
+    "run_cli",
+    "summary_text",
+]
 
 MAV_TYPE_GCS = 6
 MASK_ATTACHMENT = "mission_mask.png"  # planner.daemon.MASK_ATTACHMENT; not imported, the daemon pulls in sockets
@@ -167,23 +179,54 @@ class ReplaySummary:
     def to_json(self) -> dict[str, Any]:
         """The figures of the summary and of the plot, as data."""
         return {
-            "log": self.path, "complete": self.complete, "damage": self.damage, "messages_read": self.messages_read,
+            "log": self.path,
+            "complete": self.complete,
+            "damage": self.damage,
+            "messages_read": self.messages_read,
             "window_s": [(self.window_start_ns - self.start_ns) / 1e9, (self.window_end_ns - self.start_ns) / 1e9],
-            "duration_s": self.duration_s, "map": self.map_source, "mission_cells": self.mission_cells,
-            "vehicles": [{"sysid": v.sysid, "link": v.link, "messages": v.messages, "rate_hz": v.rate_hz,
-                          "positions": v.positions, "position_rate_hz": v.position_rate_hz,
-                          "first_position_deg": v.first_position, "last_position_deg": v.last_position, "turns": v.turns,
-                          "track_lat_lon_deg": np.frombuffer(v.track, dtype=float).reshape(-1, 2).tolist()}
-                         for _, v in sorted(self.vehicles.items())],
-            "stages": self.stage_numbers, "coverage_per_stage": self.coverage_per_stage,
-            "planner_coverage_per_stage": self.planner_coverage_per_stage, "coverage": self.coverage,
+            "duration_s": self.duration_s,
+            "map": self.map_source,
+            "mission_cells": self.mission_cells,
+            "vehicles": [
+                {
+                    "sysid": v.sysid,
+                    "link": v.link,
+                    "messages": v.messages,
+                    "rate_hz": v.rate_hz,
+                    "positions": v.positions,
+                    "position_rate_hz": v.position_rate_hz,
+                    "first_position_deg": v.first_position,
+                    "last_position_deg": v.last_position,
+                    "turns": v.turns,
+                    "track_lat_lon_deg": np.frombuffer(v.track, dtype=float).reshape(-1, 2).tolist(),
+                }
+                for _, v in sorted(self.vehicles.items())
+            ],
+            "stages": self.stage_numbers,
+            "coverage_per_stage": self.coverage_per_stage,
+            "planner_coverage_per_stage": self.planner_coverage_per_stage,
+            "coverage": self.coverage,
             "planner_coverage": self.planner_summary.get("coverage") if self.planner_summary else None,
-            "coverage_agrees": self.coverage_agrees, "turns_per_uav": self.turns_per_uav,
+            "coverage_agrees": self.coverage_agrees,
+            "turns_per_uav": self.turns_per_uav,
             "planner_turns_per_uav": self.planner_summary.get("turns_per_uav") if self.planner_summary else None,
-            "uploads": self.uploads, "upload_retries": self.upload_retries, "upload_failures": self.upload_failures,
-            "gaps_s": self.gaps_s, "upload_latency_s": self.upload_latency_s, "vehicles_lost": self.vehicles_lost,
-            "lost_packets": [{"link": s.link, "sysid": s.sysid, "compid": s.compid, "received": s.received,
-                              "lost": s.lost, "loss_pct": s.loss_pct} for _, s in sorted(self.streams.items())],
+            "uploads": self.uploads,
+            "upload_retries": self.upload_retries,
+            "upload_failures": self.upload_failures,
+            "gaps_s": self.gaps_s,
+            "upload_latency_s": self.upload_latency_s,
+            "vehicles_lost": self.vehicles_lost,
+            "lost_packets": [
+                {
+                    "link": s.link,
+                    "sysid": s.sysid,
+                    "compid": s.compid,
+                    "received": s.received,
+                    "lost": s.lost,
+                    "loss_pct": s.loss_pct,
+                }
+                for _, s in sorted(self.streams.items())
+            ],
         }
 
 
@@ -230,8 +273,8 @@ class _CoverageGrid:
 def _vehicle_of_link(link: str) -> int | None:
     """The sysid a link carries before any heartbeat: the daemon knows a vehicle it started
     ("vehicleN") as sysid N from the start, one it connected to ("linkN") from its first heartbeat."""
-    if link.startswith("vehicle") and link[len("vehicle"):].isdigit():
-        return int(link[len("vehicle"):])
+    if link.startswith("vehicle") and link[len("vehicle") :].isdigit():
+        return int(link[len("vehicle") :])
     return None
 
 
@@ -268,8 +311,17 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 if map_meta is not None:
                     s.map_name, s.map_source = map_meta.get("name", ""), map_meta.get("source", "")
                     s.speedup = float(map_meta["speedup"]) if "speedup" in map_meta else None
-                    georef = Georef(*(float(map_meta[k]) for k in ("north_west_corner_lat_deg", "north_west_corner_lon_deg",
-                                                                    "cell_size_m", "altitude_m")))
+                    georef = Georef(
+                        *(
+                            float(map_meta[k])
+                            for k in (
+                                "north_west_corner_lat_deg",
+                                "north_west_corner_lon_deg",
+                                "cell_size_m",
+                                "altitude_m",
+                            )
+                        )
+                    )
                     grid = _CoverageGrid(_load_mission(log, map_meta), view_radius)
                     s.mission_cells = grid.mission_cells
                 from_ns = ns + int(cut.from_s * 1e9) if cut.from_s is not None else None
@@ -290,7 +342,12 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 link = data.get("_link", "")
                 if link not in link_sysid:
                     link_sysid[link] = _vehicle_of_link(link)
-                if link_sysid[link] is None and kind == "HEARTBEAT" and compid == 1 and data.get("type") != MAV_TYPE_GCS:
+                if (
+                    link_sysid[link] is None
+                    and kind == "HEARTBEAT"
+                    and compid == 1
+                    and data.get("type") != MAV_TYPE_GCS
+                ):
                     link_sysid[link] = sysid
                 if counting and (sysid, compid) != RADIO_SOURCE:
                     seq = _frame_seq(data.get("_raw_base64", ""))
@@ -323,7 +380,9 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 # The daemon marks only the positions of a vehicle it knows (by sysid, any compid).
                 if sysid == link_sysid[link]:
                     if grid is None:
-                        raise PlannerError(f"{path}: the log has positions but no map metadata (not recorded by planner serve?)")
+                        raise PlannerError(
+                            f"{path}: the log has positions but no map metadata (not recorded by planner serve?)"
+                        )
                     col_f, row_f = georef.latlon_to_cell_frac(lat, lon)
                     grid.position((math.floor(col_f), math.floor(row_f)))
                     if counting:
@@ -339,7 +398,7 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 # The daemon counts a plan's turns when its upload succeeds.
                 pending_turns[(data["sysid"], data["stage"])] = sum(1 for t in data["turns"] if t)
                 if keep_tracks and counting:
-                    s.planned.append((data["sysid"], data["stage"], data["cells"][-(horizon + 1):]))
+                    s.planned.append((data["sysid"], data["stage"], data["cells"][-(horizon + 1) :]))
             elif topic == "/planner/upload":
                 turns = pending_turns.pop((data["sysid"], data["stage"]), 0)
                 if data.get("ok"):
@@ -369,7 +428,9 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
     if not s.vehicles:
         raise PlannerError(f"{path}: no vehicles in the log (no HEARTBEAT from a vehicle on any link)")
     if cut.at_stage is not None and (not s.stage_numbers or s.stage_numbers[-1] < cut.at_stage):
-        raise PlannerError(f"{path}: --at {cut.at_stage}, but the log has {s.stage_numbers[-1] if s.stage_numbers else 0} stages")
+        raise PlannerError(
+            f"{path}: --at {cut.at_stage}, but the log has {s.stage_numbers[-1] if s.stage_numbers else 0} stages"
+        )
     if grid is not None:
         s.coverage = grid.coverage()
         s.mission, s.covered = grid.mission, grid.covered
@@ -406,48 +467,71 @@ def summary_text(s: ReplaySummary) -> str:
     lines.append(f"map            {s.map_name} ({s.map_source}), {s.mission_cells} mission cells")
     start_s, end_s = (s.window_start_ns - s.start_ns) / 1e9, (s.window_end_ns - s.start_ns) / 1e9
     simulated = f" ({s.duration_s * s.speedup:.0f} s simulated at speed-up {s.speedup:g})" if s.speedup else ""
-    lines.append(f"duration       {s.duration_s:.1f} s of wall time{simulated}, from {start_s:.1f} s to {end_s:.1f} s of the log")
+    lines.append(
+        f"duration       {s.duration_s:.1f} s of wall time{simulated}, from {start_s:.1f} s to {end_s:.1f} s of the log"
+    )
     lines.append(f"vehicles       {len(s.vehicles)}")
-    lines.append(f"  {'sysid':>5}  {'link':<10} {'messages':>8} {'rate/s':>7} {'positions':>9} {'pos/s':>6}  "
-                 f"{'first position (lat, lon)':<25}  last position (lat, lon)")
+    lines.append(
+        f"  {'sysid':>5}  {'link':<10} {'messages':>8} {'rate/s':>7} {'positions':>9} {'pos/s':>6}  "
+        f"{'first position (lat, lon)':<25}  last position (lat, lon)"
+    )
     for _, v in sorted(s.vehicles.items()):
-        lines.append(f"  {v.sysid:>5}  {v.link:<10} {v.messages:>8} {v.rate_hz:>7.1f} {v.positions:>9} {v.position_rate_hz:>6.1f}  "
-                     f"{_latlon(v.first_position):<25}  {_latlon(v.last_position)}")
+        lines.append(
+            f"  {v.sysid:>5}  {v.link:<10} {v.messages:>8} {v.rate_hz:>7.1f} {v.positions:>9} {v.position_rate_hz:>6.1f}  "
+            f"{_latlon(v.first_position):<25}  {_latlon(v.last_position)}"
+        )
     of = f" of {s.stages_planned}" if s.stages_planned else ""
     lines.append(f"stages         {s.stage_numbers[-1] if s.stage_numbers else 0}{of}")
     planner_final = s.planner_summary.get("coverage") if s.planner_summary else None
     stages_same = sum(a == b for a, b in zip(s.coverage_per_stage, s.planner_coverage_per_stage))
     verdict = "agree exactly" if s.coverage_agrees else "DISAGREE"
-    lines.append(f"coverage       {_pct(s.coverage)} from {s.positions_marked} reported positions; "
-                 f"planner {_pct(planner_final)}; per stage {stages_same}/{len(s.coverage_per_stage)} equal: {verdict}")
+    lines.append(
+        f"coverage       {_pct(s.coverage)} from {s.positions_marked} reported positions; "
+        f"planner {_pct(planner_final)}; per stage {stages_same}/{len(s.coverage_per_stage)} equal: {verdict}"
+    )
     if s.coverage_per_stage:
         picks = _sampled(len(s.coverage_per_stage))
         lines.append("  stage        " + " ".join(f"{s.stage_numbers[i]:>6}" for i in picks))
         lines.append("  replay %     " + " ".join(f"{100 * s.coverage_per_stage[i]:>6.2f}" for i in picks))
         lines.append("  planner %    " + " ".join(f"{100 * s.planner_coverage_per_stage[i]:>6.2f}" for i in picks))
     planner_turns = s.planner_summary.get("turns_per_uav") if s.planner_summary else None
-    turns_note = "" if planner_turns is None else ("; planner: the same" if planner_turns == s.turns_per_uav
-                                                   else f"; planner: {' '.join(map(str, planner_turns))}")
+    turns_note = (
+        ""
+        if planner_turns is None
+        else (
+            "; planner: the same"
+            if planner_turns == s.turns_per_uav
+            else f"; planner: {' '.join(map(str, planner_turns))}"
+        )
+    )
     lines.append(f"turns per UAV  {' '.join(map(str, s.turns_per_uav))}{turns_note}")
     latency = f"; upload median {1000 * float(np.median(s.upload_latency_s)):.1f} ms" if s.upload_latency_s else ""
-    lines.append(f"missions       {s.uploads} uploaded, {s.upload_retries} retries, {s.upload_failures} failed{latency}")
+    lines.append(
+        f"missions       {s.uploads} uploaded, {s.upload_retries} retries, {s.upload_failures} failed{latency}"
+    )
     if s.gaps_s:
         gaps = np.asarray(s.gaps_s)
-        lines.append(f"gaps           median {np.median(gaps):.2f} s, max {gaps.max():.2f} s (simulated), "
-                     f"{np.count_nonzero(gaps > 0)} of {len(gaps)} stage changes waited for their mission")
+        lines.append(
+            f"gaps           median {np.median(gaps):.2f} s, max {gaps.max():.2f} s (simulated), "
+            f"{np.count_nonzero(gaps > 0)} of {len(gaps)} stage changes waited for their mission"
+        )
     if s.vehicles_lost:
         lines.append(f"vehicles lost  {' '.join(map(str, s.vehicles_lost))}")
     lines.append("lost packets   (MAVLink sequence gaps of received frames, as mavloss counts them)")
     for _, st in sorted(s.streams.items()):
-        lines.append(f"  {st.link:<10} {st.sysid:>3}/{st.compid:<3} {st.lost:>6} lost of {st.received + st.lost:>7} ({st.loss_pct:.2f} %)")
+        lines.append(
+            f"  {st.link:<10} {st.sysid:>3}/{st.compid:<3} {st.lost:>6} lost of {st.received + st.lost:>7} ({st.loss_pct:.2f} %)"
+        )
     return "\n".join(lines)
 
 
 def compare_text(a: ReplaySummary, b: ReplaySummary) -> str:
     n = max(len(a.coverage_per_stage), len(b.coverage_per_stage))
-    lines = [f"A  {a.path}: {a.map_name}, {len(a.vehicles)} vehicles, {len(a.coverage_per_stage)} stages",
-             f"B  {b.path}: {b.map_name}, {len(b.vehicles)} vehicles, {len(b.coverage_per_stage)} stages",
-             f"{'stage':>6} {'A %':>8} {'B %':>8} {'B - A':>8}"]
+    lines = [
+        f"A  {a.path}: {a.map_name}, {len(a.vehicles)} vehicles, {len(a.coverage_per_stage)} stages",
+        f"B  {b.path}: {b.map_name}, {len(b.vehicles)} vehicles, {len(b.coverage_per_stage)} stages",
+        f"{'stage':>6} {'A %':>8} {'B %':>8} {'B - A':>8}",
+    ]
 
     def at(s: ReplaySummary, i: int) -> float | None:
         return s.coverage_per_stage[i] if i < len(s.coverage_per_stage) else None
@@ -455,11 +539,19 @@ def compare_text(a: ReplaySummary, b: ReplaySummary) -> str:
     for i in _sampled(n):
         ca, cb = at(a, i), at(b, i)
         diff = f"{100 * (cb - ca):>+8.2f}" if ca is not None and cb is not None else f"{'-':>8}"
-        lines.append(f"{i + 1:>6} {'-' if ca is None else f'{100 * ca:.2f}':>8} {'-' if cb is None else f'{100 * cb:.2f}':>8} {diff}")
-    lines.append(f"{'final':>6} {100 * a.coverage:>8.2f} {100 * b.coverage:>8.2f} {100 * (b.coverage - a.coverage):>+8.2f}")
-    lines.append(f"turns per UAV   A {' '.join(map(str, a.turns_per_uav))} (total {sum(a.turns_per_uav)}); "
-                 f"B {' '.join(map(str, b.turns_per_uav))} (total {sum(b.turns_per_uav)})")
-    lines.append(f"missions        A {a.uploads} uploaded, {a.upload_retries} retries; B {b.uploads} uploaded, {b.upload_retries} retries")
+        lines.append(
+            f"{i + 1:>6} {'-' if ca is None else f'{100 * ca:.2f}':>8} {'-' if cb is None else f'{100 * cb:.2f}':>8} {diff}"
+        )
+    lines.append(
+        f"{'final':>6} {100 * a.coverage:>8.2f} {100 * b.coverage:>8.2f} {100 * (b.coverage - a.coverage):>+8.2f}"
+    )
+    lines.append(
+        f"turns per UAV   A {' '.join(map(str, a.turns_per_uav))} (total {sum(a.turns_per_uav)}); "
+        f"B {' '.join(map(str, b.turns_per_uav))} (total {sum(b.turns_per_uav)})"
+    )
+    lines.append(
+        f"missions        A {a.uploads} uploaded, {a.upload_retries} retries; B {b.uploads} uploaded, {b.upload_retries} retries"
+    )
     return "\n".join(lines)
 
 
@@ -471,8 +563,15 @@ def plot_summary(s: ReplaySummary, out: str | Path) -> Path:
 
     try:
         # plot_mission draws cell (c, r) at its centre c + 0.5; a fractional track is already there.
-        return plot_mission(out, s.mission, s.covered, [t - 0.5 for t in s.tracks_cells()], s.coverage_per_stage,
-                            s.turns_per_uav, title=f"{s.map_name}: flown by the vehicles (replay of {Path(s.path).name})")
+        return plot_mission(
+            out,
+            s.mission,
+            s.covered,
+            [t - 0.5 for t in s.tracks_cells()],
+            s.coverage_per_stage,
+            s.turns_per_uav,
+            title=f"{s.map_name}: flown by the vehicles (replay of {Path(s.path).name})",
+        )
     except OSError as error:
         raise PlannerError(f"cannot write {out}: {error.strerror or error}") from None
 
@@ -492,7 +591,7 @@ def plot_compare(a: ReplaySummary, b: ReplaySummary, out: str | Path) -> Path:
     n = max(len(a.turns_per_uav), len(b.turns_per_uav))
     x = np.arange(n)
     for offset, label, s in ((-0.2, "A", a), (0.2, "B", b)):
-        axes[1].bar(x[:len(s.turns_per_uav)] + offset, s.turns_per_uav, width=0.4, label=label)
+        axes[1].bar(x[: len(s.turns_per_uav)] + offset, s.turns_per_uav, width=0.4, label=label)
     axes[1].set(xticks=x, xticklabels=[f"UAV{i + 1}" for i in x], ylabel="turns", title="turns per UAV")
     axes[1].legend(fontsize=8)
     fig.tight_layout()
@@ -532,8 +631,18 @@ def export_csv(s: ReplaySummary, out_dir: str | Path, cut: Cut = Cut()) -> dict[
                     writer.writerow(["timestamp", "sysid", "compid", "direction", *fields])
                     entry = files[kind] = (f, writer, fields)
                 _, writer, fields = entry
-                writer.writerow([f"{ns / 1e9:.6f}", sysid, compid, data.get("_direction", ""),
-                                 *(json.dumps(data.get(k)) if isinstance(data.get(k), (list, dict)) else data.get(k) for k in fields)])
+                writer.writerow(
+                    [
+                        f"{ns / 1e9:.6f}",
+                        sysid,
+                        compid,
+                        data.get("_direction", ""),
+                        *(
+                            json.dumps(data.get(k)) if isinstance(data.get(k), (list, dict)) else data.get(k)
+                            for k in fields
+                        ),
+                    ]
+                )
                 rows[kind] = rows.get(kind, 0) + 1
     except OSError as error:
         raise PlannerError(f"cannot write csv in {out_dir}: {error.strerror}") from None
@@ -551,13 +660,23 @@ def export_geojson(s: ReplaySummary, out: str | Path) -> dict[str, Any]:
     for _, v in sorted(s.vehicles.items()):
         latlon = np.frombuffer(v.track, dtype=float).reshape(-1, 2)
         if len(latlon) >= 2:
-            features.append({"type": "Feature", "properties": {"kind": "flown", "sysid": v.sysid},
-                             "geometry": {"type": "LineString", "coordinates": latlon[:, ::-1].tolist()}})
+            features.append(
+                {
+                    "type": "Feature",
+                    "properties": {"kind": "flown", "sysid": v.sysid},
+                    "geometry": {"type": "LineString", "coordinates": latlon[:, ::-1].tolist()},
+                }
+            )
     for sysid, stage, cells in s.planned:
         if len(cells) >= 2:
             coords = [list(reversed(s.georef.cell_to_latlon(c, r))) for c, r in cells]
-            features.append({"type": "Feature", "properties": {"kind": "planned", "sysid": sysid, "stage": stage},
-                             "geometry": {"type": "LineString", "coordinates": coords}})
+            features.append(
+                {
+                    "type": "Feature",
+                    "properties": {"kind": "planned", "sysid": sysid, "stage": stage},
+                    "geometry": {"type": "LineString", "coordinates": coords},
+                }
+            )
     collection = {"type": "FeatureCollection", "features": features}
     try:
         Path(out).write_text(json.dumps(collection) + "\n", encoding="utf-8")
@@ -593,8 +712,10 @@ def run_cli(args: argparse.Namespace) -> int:
             raise PlannerError("--recover takes IN OUT: the damaged log and the MCAP file to write")
         result = salvage(logs[0], logs[1])
         state = "was complete" if result.complete else f"was damaged ({result.damage})"
-        print(f"{logs[0]} {state}: wrote {logs[1]} with {result.messages} messages, {result.channels} channels, "
-              f"{result.metadata} metadata, {result.attachments} attachments")
+        print(
+            f"{logs[0]} {state}: wrote {logs[1]} with {result.messages} messages, {result.channels} channels, "
+            f"{result.metadata} metadata, {result.attachments} attachments"
+        )
         return 0
     if len(logs) > 2:
         raise PlannerError(f"replay takes one log, or two to compare, not {len(logs)}")
@@ -652,8 +773,10 @@ def bench(argv: Sequence[str] | None = None) -> int:
         s = replay(args.log)
         seconds.append(time.perf_counter() - t0)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"{args.log}: {s.messages_read} messages, {s.stage_numbers[-1] if s.stage_numbers else 0} stages, "
-          f"{len(s.vehicles)} vehicles, coverage {100 * s.coverage:.2f} % (agrees with planner: {s.coverage_agrees})")
+    print(
+        f"{args.log}: {s.messages_read} messages, {s.stage_numbers[-1] if s.stage_numbers else 0} stages, "
+        f"{len(s.vehicles)} vehicles, coverage {100 * s.coverage:.2f} % (agrees with planner: {s.coverage_agrees})"
+    )
     print(f"summary        {' '.join(f'{x:.2f}' for x in seconds)} s (best {min(seconds):.2f} s)")
     print(f"peak RSS       {peak_mb:.1f} MB (after imports, before the first summary: {rss_before_mb:.1f} MB)")
     return 0

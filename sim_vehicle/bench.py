@@ -53,13 +53,21 @@ def _cpu_s(pid: int) -> float:
 
 # -- 1. kinematics ----------------------------------------------------------------------------
 
+
 def kinematics() -> None:
     home = Georef(START_LAT, START_LON, 1.0)
     corner_lat, corner_lon = home.xy_m_to_latlon(600.0, 400.0)
     georef = Georef(corner_lat, corner_lon, 800.0, 120.0)
     items = path_to_items([(0, 0), (1, 1), (2, 2), (3, 2), (4, 2), (5, 1), (6, 0)], georef)
-    vehicle = spawn_vehicle(sysid=1, port=free_udp_port(), lat_deg=START_LAT, lon_deg=START_LON, heading_deg=135.0,
-                            speedup=50.0, extra_args=["--position-rate-hz", "10", "--attitude-rate-hz", "10"])
+    vehicle = spawn_vehicle(
+        sysid=1,
+        port=free_udp_port(),
+        lat_deg=START_LAT,
+        lon_deg=START_LON,
+        heading_deg=135.0,
+        speedup=50.0,
+        extra_args=["--position-rate-hz", "10", "--attitude-rate-hz", "10"],
+    )
     samples: dict[int, list[float]] = {}
     try:
         with Link(vehicle.url) as link:
@@ -72,8 +80,11 @@ def kinematics() -> None:
                 for msg in link.recv(0.2):
                     kind = msg.get_type()
                     if kind == "GLOBAL_POSITION_INT":
-                        samples.setdefault(msg.time_boot_ms, [math.nan] * 5)[0:3] = [msg.lat / 1e7, msg.lon / 1e7,
-                                                                                   math.hypot(msg.vx, msg.vy) / 100]
+                        samples.setdefault(msg.time_boot_ms, [math.nan] * 5)[0:3] = [
+                            msg.lat / 1e7,
+                            msg.lon / 1e7,
+                            math.hypot(msg.vx, msg.vy) / 100,
+                        ]
                     elif kind == "ATTITUDE":
                         samples.setdefault(msg.time_boot_ms, [math.nan] * 5)[3:5] = [msg.yaw, msg.yawspeed]
                     elif kind == "MISSION_ITEM_REACHED":
@@ -107,24 +118,31 @@ def kinematics() -> None:
         errors.append(math.hypot(e - x, -s - y))
     speeds = [samples[t][2] for t in times]
     yaws = [samples[t][3] for t in times]
-    rates = [abs(math.remainder(b - a, 2 * math.pi)) / ((tb - ta) / 1000) for a, b, ta, tb in
-             zip(yaws, yaws[1:], times, times[1:])]
+    rates = [
+        abs(math.remainder(b - a, 2 * math.pi)) / ((tb - ta) / 1000)
+        for a, b, ta, tb in zip(yaws, yaws[1:], times, times[1:])
+    ]
     track = []
     for ta, tb in zip(times, times[1:]):
         ea, sa = home.latlon_to_xy_m(*samples[ta][:2])
         eb, sb = home.latlon_to_xy_m(*samples[tb][:2])
         track.append(math.hypot(eb - ea, sb - sa) / ((tb - ta) / 1000))
-    print(f"kinematics: {len(times)} samples over {(times[-1] - t0) / 1000:.0f} s simulated, "
-          f"{len(items)} waypoints reached: {seq == len(items)}")
-    print(f"  position error vs direct Eq. 4 integration: max {max(errors):.3f} m, "
-          f"mean {statistics.fmean(errors):.3f} m")
-    print(f"  speed (GLOBAL_POSITION_INT vx, vy): min {min(speeds):.2f} max {max(speeds):.2f} m/s "
-          f"(airspeed {AIRSPEED_M_S:g}); along-track between samples: min {min(track):.2f} max {max(track):.2f} m/s")
-    print(f"  turn rate between samples: max {math.degrees(max(rates)):.3f} deg/s "
-          f"(limit {MAX_TURN_RATE_DEG_S:g})")
+    print(
+        f"kinematics: {len(times)} samples over {(times[-1] - t0) / 1000:.0f} s simulated, "
+        f"{len(items)} waypoints reached: {seq == len(items)}"
+    )
+    print(
+        f"  position error vs direct Eq. 4 integration: max {max(errors):.3f} m, mean {statistics.fmean(errors):.3f} m"
+    )
+    print(
+        f"  speed (GLOBAL_POSITION_INT vx, vy): min {min(speeds):.2f} max {max(speeds):.2f} m/s "
+        f"(airspeed {AIRSPEED_M_S:g}); along-track between samples: min {min(track):.2f} max {max(track):.2f} m/s"
+    )
+    print(f"  turn rate between samples: max {math.degrees(max(rates)):.3f} deg/s (limit {MAX_TURN_RATE_DEG_S:g})")
 
 
 # -- 2. upload latency ------------------------------------------------------------------------
+
 
 def upload_latency(runs: int) -> None:
     georef = Georef(START_LAT, START_LON, 800.0, 120.0)
@@ -142,13 +160,16 @@ def upload_latency(runs: int) -> None:
                     latencies.append((time.perf_counter() - started) * 1000)
                 latencies.sort()
                 p99 = latencies[min(len(latencies) - 1, math.ceil(0.99 * len(latencies)) - 1)]
-                print(f"mission {label}, 7 items, loopback, {runs} runs: median {statistics.median(latencies):.2f} ms, "
-                      f"p99 {p99:.2f} ms, max {latencies[-1]:.2f} ms")
+                print(
+                    f"mission {label}, 7 items, loopback, {runs} runs: median {statistics.median(latencies):.2f} ms, "
+                    f"p99 {p99:.2f} ms, max {latencies[-1]:.2f} ms"
+                )
     finally:
         vehicle.stop()
 
 
 # -- 3. CPU cost and sustainable speed-up -------------------------------------------------------
+
 
 @dataclass
 class FleetResult:
@@ -168,12 +189,21 @@ def run_fleet(n: int, speedup: float, *, pin_core: int | None, warmup_s: float, 
     fleet: list[VehicleProcess] = []
     socks: list[socket.socket] = []
     codec = mavlink2.MAVLink(None, 255, 190)
-    hello = bytes(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID,
-                                                     0, 0, 0, 3).pack(codec))
+    hello = bytes(
+        mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3).pack(
+            codec
+        )
+    )
     try:
         for i in range(n):
-            vehicle = spawn_vehicle(sysid=i + 1, port=free_udp_port(), lat_deg=START_LAT, lon_deg=START_LON + 0.01 * i,
-                                    heading_deg=90.0, speedup=speedup)
+            vehicle = spawn_vehicle(
+                sysid=i + 1,
+                port=free_udp_port(),
+                lat_deg=START_LAT,
+                lon_deg=START_LON + 0.01 * i,
+                heading_deg=90.0,
+                speedup=speedup,
+            )
             if pin_core is not None:
                 os.sched_setaffinity(vehicle.pid, {pin_core})
             fleet.append(vehicle)
@@ -232,8 +262,10 @@ def run_fleet(n: int, speedup: float, *, pin_core: int | None, warmup_s: float, 
 
 def scaling(speedups: Sequence[float], warmup_s: float, window_s: float) -> None:
     one = run_fleet(1, 1.0, pin_core=None, warmup_s=warmup_s, window_s=window_s * 2)
-    print(f"cpu: one vehicle at 1x (50 Hz steps, 5 Hz position + 5 Hz attitude, 1 Hz heartbeat): "
-          f"{one.cpu_per_vehicle_pct:.2f} % of one core")
+    print(
+        f"cpu: one vehicle at 1x (50 Hz steps, 5 Hz position + 5 Hz attitude, 1 Hz heartbeat): "
+        f"{one.cpu_per_vehicle_pct:.2f} % of one core"
+    )
     cores = len(os.sched_getaffinity(0))
     for pin, label in ((0, "pinned to one core"), (None, f"free on {cores} cores")):
         for n in (4, 16):
@@ -241,25 +273,39 @@ def scaling(speedups: Sequence[float], warmup_s: float, window_s: float) -> None
             for speedup in speedups:
                 result = run_fleet(n, speedup, pin_core=pin, warmup_s=warmup_s, window_s=window_s)
                 mark = "ok" if result.sustained else "FALLS BEHIND"
-                print(f"  {n:2d} vehicles {label}, {speedup:g}x: {result.cpu_per_vehicle_pct:.1f} % core per vehicle, "
-                      f"clock rate {result.worst_rate_ratio * 100:.1f} % of target, worst drift {result.worst_drift_wall_s * 1000:.0f} ms wall: {mark}")
+                print(
+                    f"  {n:2d} vehicles {label}, {speedup:g}x: {result.cpu_per_vehicle_pct:.1f} % core per vehicle, "
+                    f"clock rate {result.worst_rate_ratio * 100:.1f} % of target, worst drift {result.worst_drift_wall_s * 1000:.0f} ms wall: {mark}"
+                )
                 if not result.sustained:
                     break
                 best = speedup
-            print(f"max sustained speed-up, {n} vehicles {label}: {best:g}x" if best else
-                  f"max sustained speed-up, {n} vehicles {label}: below {speedups[0]:g}x")
+            print(
+                f"max sustained speed-up, {n} vehicles {label}: {best:g}x"
+                if best
+                else f"max sustained speed-up, {n} vehicles {label}: below {speedups[0]:g}x"
+            )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_vehicle.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--uploads", type=int, default=200, help="uploads to time (default %(default)s)")
-    parser.add_argument("--speedups", type=float, nargs="+", default=[10, 20, 50, 100, 200, 500, 1000],
-                        help="speed-ups to try, ascending (default %(default)s)")
-    parser.add_argument("--window-s", type=float, default=5.0, help="measuring window per run, wall s (default %(default)s)")
+    parser.add_argument(
+        "--speedups",
+        type=float,
+        nargs="+",
+        default=[10, 20, 50, 100, 200, 500, 1000],
+        help="speed-ups to try, ascending (default %(default)s)",
+    )
+    parser.add_argument(
+        "--window-s", type=float, default=5.0, help="measuring window per run, wall s (default %(default)s)"
+    )
     parser.add_argument("--skip", choices=["kinematics", "upload", "scaling"], nargs="*", default=[])
     args = parser.parse_args(argv)
-    print(f"sim_vehicle benchmark: python {sys.version.split()[0]}, {os.cpu_count()} CPUs, "
-          f"load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"sim_vehicle benchmark: python {sys.version.split()[0]}, {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.2f}"
+    )
     if "kinematics" not in args.skip:
         kinematics()
     if "upload" not in args.skip:

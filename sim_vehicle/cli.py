@@ -33,43 +33,110 @@ class _OneLineParser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     d = VehicleConfig()
-    p = _OneLineParser(prog=PROG, description="A SITL-style simulated non-hoverable (fixed-wing) "
-                       "vehicle flying Eq. 4 kinematics, speaking MAVLink 2 over UDP.")
-    p.add_argument("--instance", type=int, default=0,
-                   help="instance number N: sysid N+1, UDP port %d + %d*N (default 0)" % (DEFAULT_PORT_BASE, PORT_STRIDE))
+    p = _OneLineParser(
+        prog=PROG,
+        description="A SITL-style simulated non-hoverable (fixed-wing) "
+        "vehicle flying Eq. 4 kinematics, speaking MAVLink 2 over UDP.",
+    )
+    p.add_argument(
+        "--instance",
+        type=int,
+        default=0,
+        help="instance number N: sysid N+1, UDP port %d + %d*N (default 0)" % (DEFAULT_PORT_BASE, PORT_STRIDE),
+    )
     p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (default instance+1)")
     p.add_argument("--host", default=d.host, help="address to bind (default %(default)s, loopback)")
-    p.add_argument("--port", type=int, default=None,
-                   help="UDP port to listen on (default %d + %d*instance)" % (DEFAULT_PORT_BASE, PORT_STRIDE))
-    p.add_argument("--out", default=None, metavar="URL",
-                   help="also send to a listening ground station, e.g. udpout:127.0.0.1:14550 (as SITL --out)")
+    p.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        help="UDP port to listen on (default %d + %d*instance)" % (DEFAULT_PORT_BASE, PORT_STRIDE),
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="URL",
+        help="also send to a listening ground station, e.g. udpout:127.0.0.1:14550 (as SITL --out)",
+    )
     p.add_argument("--lat", type=float, default=None, help=f"start latitude, deg (default {d.lat_deg})")
     p.add_argument("--lon", type=float, default=None, help=f"start longitude, deg (default {d.lon_deg})")
-    p.add_argument("--cell", type=int, nargs=2, metavar=("COL", "ROW"), default=None,
-                   help="start at this map cell's centre (needs --map-georef)")
-    p.add_argument("--map-georef", default=None, metavar="PATH.yaml",
-                   help="map georeference YAML (north_west_corner_lat_deg, north_west_corner_lon_deg, cell_size_m, altitude_m)")
-    p.add_argument("--heading-deg", type=float, default=d.heading_deg, help="start compass heading, deg (default %(default)s)")
-    p.add_argument("--altitude-m", type=float, default=None,
-                   help=f"start altitude above home, m (default the georef's altitude_m, else {d.altitude_m})")
-    p.add_argument("--airspeed-m-s", type=float, default=d.airspeed_m_s, help="constant airspeed, m/s (default %(default)s)")
-    p.add_argument("--max-turn-rate-deg-s", type=float, default=d.max_turn_rate_deg_s,
-                   help="maximum turn rate, deg/s (default %(default)s)")
-    p.add_argument("--acceptance-radius-m", type=float, default=None,
-                   help="waypoint acceptance radius, m (default 1.5 turn radii = 1.5*airspeed/turn rate: 215 m)")
-    p.add_argument("--sim-rate-hz", type=float, default=d.sim_rate_hz, help="simulation steps per simulated second (default %(default)s)")
+    p.add_argument(
+        "--cell",
+        type=int,
+        nargs=2,
+        metavar=("COL", "ROW"),
+        default=None,
+        help="start at this map cell's centre (needs --map-georef)",
+    )
+    p.add_argument(
+        "--map-georef",
+        default=None,
+        metavar="PATH.yaml",
+        help="map georeference YAML (north_west_corner_lat_deg, north_west_corner_lon_deg, cell_size_m, altitude_m)",
+    )
+    p.add_argument(
+        "--heading-deg", type=float, default=d.heading_deg, help="start compass heading, deg (default %(default)s)"
+    )
+    p.add_argument(
+        "--altitude-m",
+        type=float,
+        default=None,
+        help=f"start altitude above home, m (default the georef's altitude_m, else {d.altitude_m})",
+    )
+    p.add_argument(
+        "--airspeed-m-s", type=float, default=d.airspeed_m_s, help="constant airspeed, m/s (default %(default)s)"
+    )
+    p.add_argument(
+        "--max-turn-rate-deg-s",
+        type=float,
+        default=d.max_turn_rate_deg_s,
+        help="maximum turn rate, deg/s (default %(default)s)",
+    )
+    p.add_argument(
+        "--acceptance-radius-m",
+        type=float,
+        default=None,
+        help="waypoint acceptance radius, m (default 1.5 turn radii = 1.5*airspeed/turn rate: 215 m)",
+    )
+    p.add_argument(
+        "--sim-rate-hz",
+        type=float,
+        default=d.sim_rate_hz,
+        help="simulation steps per simulated second (default %(default)s)",
+    )
     p.add_argument("--speedup", type=float, default=d.speedup, help="simulated time / wall time (default %(default)s)")
-    p.add_argument("--position-rate-hz", type=float, default=d.position_rate_hz,
-                   help="GLOBAL_POSITION_INT rate in simulated time, 0 = off (default %(default)s)")
-    p.add_argument("--attitude-rate-hz", type=float, default=d.attitude_rate_hz,
-                   help="ATTITUDE rate in simulated time, 0 = off (default %(default)s)")
-    p.add_argument("--mission-item-timeout-s", type=float, default=1.5,
-                   help="mission upload: wait per item before re-requesting, wall s (default %(default)s)")
-    p.add_argument("--mission-retries", type=int, default=5,
-                   help="mission upload: re-requests before the upload is cancelled (default %(default)s)")
-    p.add_argument("--duration-s", type=float, default=None, help="exit after this many wall seconds (default: run until killed)")
-    p.add_argument("--wait-for-gcs", action="store_true",
-                   help="hold the simulation clock at 0 until a ground station first talks to it (as SITL waits for its connection)")
+    p.add_argument(
+        "--position-rate-hz",
+        type=float,
+        default=d.position_rate_hz,
+        help="GLOBAL_POSITION_INT rate in simulated time, 0 = off (default %(default)s)",
+    )
+    p.add_argument(
+        "--attitude-rate-hz",
+        type=float,
+        default=d.attitude_rate_hz,
+        help="ATTITUDE rate in simulated time, 0 = off (default %(default)s)",
+    )
+    p.add_argument(
+        "--mission-item-timeout-s",
+        type=float,
+        default=1.5,
+        help="mission upload: wait per item before re-requesting, wall s (default %(default)s)",
+    )
+    p.add_argument(
+        "--mission-retries",
+        type=int,
+        default=5,
+        help="mission upload: re-requests before the upload is cancelled (default %(default)s)",
+    )
+    p.add_argument(
+        "--duration-s", type=float, default=None, help="exit after this many wall seconds (default: run until killed)"
+    )
+    p.add_argument(
+        "--wait-for-gcs",
+        action="store_true",
+        help="hold the simulation clock at 0 until a ground station first talks to it (as SITL waits for its connection)",
+    )
     return p
 
 
@@ -96,12 +163,24 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
     elif args.lat is not None:
         lat, lon = args.lat, args.lon
     return VehicleConfig(
-        sysid=sysid, host=args.host, port=port, out=args.out, lat_deg=lat, lon_deg=lon,
-        heading_deg=args.heading_deg, altitude_m=altitude if args.altitude_m is None else args.altitude_m,
-        airspeed_m_s=args.airspeed_m_s, max_turn_rate_deg_s=args.max_turn_rate_deg_s,
-        acceptance_radius_m=args.acceptance_radius_m, sim_rate_hz=args.sim_rate_hz, speedup=args.speedup,
-        position_rate_hz=args.position_rate_hz, attitude_rate_hz=args.attitude_rate_hz, duration_s=args.duration_s,
-        mission_item_timeout_s=args.mission_item_timeout_s, mission_retries=args.mission_retries,
+        sysid=sysid,
+        host=args.host,
+        port=port,
+        out=args.out,
+        lat_deg=lat,
+        lon_deg=lon,
+        heading_deg=args.heading_deg,
+        altitude_m=altitude if args.altitude_m is None else args.altitude_m,
+        airspeed_m_s=args.airspeed_m_s,
+        max_turn_rate_deg_s=args.max_turn_rate_deg_s,
+        acceptance_radius_m=args.acceptance_radius_m,
+        sim_rate_hz=args.sim_rate_hz,
+        speedup=args.speedup,
+        position_rate_hz=args.position_rate_hz,
+        attitude_rate_hz=args.attitude_rate_hz,
+        duration_s=args.duration_s,
+        mission_item_timeout_s=args.mission_item_timeout_s,
+        mission_retries=args.mission_retries,
         wait_for_gcs=args.wait_for_gcs,
     ).validate()
 
@@ -115,8 +194,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     c = vehicle.config
     where = f"UDP {c.host}:{c.port}" + (f", sending to {c.out}" if c.out else "")
-    print(f"{PROG}: sysid {c.sysid} at {c.lat_deg:.7f}, {c.lon_deg:.7f} heading {c.heading_deg:g} deg, "
-          f"{where}, speedup {c.speedup:g}", file=sys.stderr, flush=True)
+    print(
+        f"{PROG}: sysid {c.sysid} at {c.lat_deg:.7f}, {c.lon_deg:.7f} heading {c.heading_deg:g} deg, "
+        f"{where}, speedup {c.speedup:g}",
+        file=sys.stderr,
+        flush=True,
+    )
     main_loop(vehicle)
     return 0
 

@@ -35,8 +35,7 @@ def theta_to_compass_deg(theta_rad: float) -> float:
     return (90.0 - math.degrees(theta_rad)) % 360.0
 
 
-def step(state: State, turn_rate_rad_s: float, dt_s: float, airspeed_m_s: float,
-         max_turn_rate_rad_s: float) -> State:
+def step(state: State, turn_rate_rad_s: float, dt_s: float, airspeed_m_s: float, max_turn_rate_rad_s: float) -> State:
     """One Eq. 4 step; the commanded turn rate is clipped to +-max_turn_rate_rad_s."""
     rate = max(-max_turn_rate_rad_s, min(max_turn_rate_rad_s, turn_rate_rad_s))
     return State(

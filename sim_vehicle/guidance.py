@@ -15,7 +15,13 @@ import math
 
 from sim_vehicle.dynamics import wrap_pi
 
-__all__ = ["ACCEPTANCE_TURN_RADII", "GUIDANCE_GAIN_PER_S", "default_acceptance_radius_m", "turn_rate_command", "distance_m"]
+__all__ = [
+    "ACCEPTANCE_TURN_RADII",
+    "GUIDANCE_GAIN_PER_S",
+    "default_acceptance_radius_m",
+    "turn_rate_command",
+    "distance_m",
+]
 
 GUIDANCE_GAIN_PER_S = 2.0
 ACCEPTANCE_TURN_RADII = 1.5
@@ -29,8 +35,9 @@ def distance_m(x_m: float, y_m: float, target_x_m: float, target_y_m: float) -> 
     return math.hypot(target_x_m - x_m, target_y_m - y_m)
 
 
-def turn_rate_command(x_m: float, y_m: float, theta_rad: float, target_x_m: float, target_y_m: float,
-                      max_turn_rate_rad_s: float) -> float:
+def turn_rate_command(
+    x_m: float, y_m: float, theta_rad: float, target_x_m: float, target_y_m: float, max_turn_rate_rad_s: float
+) -> float:
     """Turn rate (rad/s, positive = left) that steers toward the target, within the limit."""
     error = wrap_pi(math.atan2(target_y_m - y_m, target_x_m - x_m) - theta_rad)
     return max(-max_turn_rate_rad_s, min(max_turn_rate_rad_s, GUIDANCE_GAIN_PER_S * error))

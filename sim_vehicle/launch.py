@@ -79,12 +79,33 @@ class VehicleProcess:
         self.stop()
 
 
-def spawn_vehicle(*, sysid: int, port: int, lat_deg: float | None = None, lon_deg: float | None = None,
-                  heading_deg: float = 0.0, speedup: float = 1.0, extra_args: Sequence[str] = (),
-                  host: str = "127.0.0.1") -> VehicleProcess:
+def spawn_vehicle(
+    *,
+    sysid: int,
+    port: int,
+    lat_deg: float | None = None,
+    lon_deg: float | None = None,
+    heading_deg: float = 0.0,
+    speedup: float = 1.0,
+    extra_args: Sequence[str] = (),
+    host: str = "127.0.0.1",
+) -> VehicleProcess:
     """Start one `python -m sim_vehicle` with these options (see `sim_vehicle --help` for the rest)."""
-    args = [sys.executable, "-m", "sim_vehicle", "--sysid", str(sysid), "--port", str(port), "--host", host,
-            "--heading-deg", repr(heading_deg), "--speedup", repr(speedup)]
+    args = [
+        sys.executable,
+        "-m",
+        "sim_vehicle",
+        "--sysid",
+        str(sysid),
+        "--port",
+        str(port),
+        "--host",
+        host,
+        "--heading-deg",
+        repr(heading_deg),
+        "--speedup",
+        repr(speedup),
+    ]
     if lat_deg is not None and lon_deg is not None:
         args += ["--lat", repr(lat_deg), "--lon", repr(lon_deg)]
     args += list(extra_args)

@@ -60,9 +60,12 @@ MIN_WAKE_S = 0.01
 MAX_STEPS_PER_WAKE = 2000
 
 _REQUESTABLE = {
-    mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_SYS_STATUS,
-    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink2.MAVLINK_MSG_ID_ATTITUDE,
-    mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT, mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink2.MAVLINK_MSG_ID_SYS_STATUS,
+    mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink2.MAVLINK_MSG_ID_MISSION_CURRENT,
+    mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
     mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
 }
 
@@ -97,24 +100,72 @@ class VehicleConfig:
         def need(ok: bool, option: str, text: str) -> None:
             if not ok:
                 raise VehicleConfigError(f"{option} {text}")
+
         need(1 <= self.sysid <= 255, "--sysid", f"{self.sysid} is outside 1..255")
         need(1 <= self.port <= 65535, "--port", f"{self.port} is outside 1..65535")
-        need(math.isfinite(self.lat_deg) and -89.0 <= self.lat_deg <= 89.0, "--lat", f"{self.lat_deg} is outside [-89, 89]")
-        need(math.isfinite(self.lon_deg) and -180.0 <= self.lon_deg <= 180.0, "--lon", f"{self.lon_deg} is outside [-180, 180]")
+        need(
+            math.isfinite(self.lat_deg) and -89.0 <= self.lat_deg <= 89.0,
+            "--lat",
+            f"{self.lat_deg} is outside [-89, 89]",
+        )
+        need(
+            math.isfinite(self.lon_deg) and -180.0 <= self.lon_deg <= 180.0,
+            "--lon",
+            f"{self.lon_deg} is outside [-180, 180]",
+        )
         need(math.isfinite(self.heading_deg), "--heading-deg", f"{self.heading_deg} is not a number")
-        need(math.isfinite(self.altitude_m) and -500.0 <= self.altitude_m <= 20000.0, "--altitude-m", f"{self.altitude_m} is outside [-500, 20000]")
-        need(math.isfinite(self.airspeed_m_s) and 0.0 < self.airspeed_m_s <= 400.0, "--airspeed-m-s", f"{self.airspeed_m_s} must be in (0, 400]")
-        need(math.isfinite(self.max_turn_rate_deg_s) and 0.0 < self.max_turn_rate_deg_s <= 360.0, "--max-turn-rate-deg-s", f"{self.max_turn_rate_deg_s} must be in (0, 360]")
-        need(self.acceptance_radius_m is None or (math.isfinite(self.acceptance_radius_m) and self.acceptance_radius_m > 0),
-             "--acceptance-radius-m", f"{self.acceptance_radius_m} must be > 0")
-        need(math.isfinite(self.sim_rate_hz) and 1.0 <= self.sim_rate_hz <= 1000.0, "--sim-rate-hz", f"{self.sim_rate_hz} must be in [1, 1000]")
-        need(math.isfinite(self.speedup) and 0.0 < self.speedup <= 1000.0, "--speedup", f"{self.speedup} must be in (0, 1000]")
-        need(math.isfinite(self.position_rate_hz) and 0.0 <= self.position_rate_hz <= 100.0, "--position-rate-hz", f"{self.position_rate_hz} must be in [0, 100]")
-        need(math.isfinite(self.attitude_rate_hz) and 0.0 <= self.attitude_rate_hz <= 100.0, "--attitude-rate-hz", f"{self.attitude_rate_hz} must be in [0, 100]")
-        need(math.isfinite(self.mission_item_timeout_s) and 0.01 <= self.mission_item_timeout_s <= 60.0,
-             "--mission-item-timeout-s", f"{self.mission_item_timeout_s} must be in [0.01, 60]")
+        need(
+            math.isfinite(self.altitude_m) and -500.0 <= self.altitude_m <= 20000.0,
+            "--altitude-m",
+            f"{self.altitude_m} is outside [-500, 20000]",
+        )
+        need(
+            math.isfinite(self.airspeed_m_s) and 0.0 < self.airspeed_m_s <= 400.0,
+            "--airspeed-m-s",
+            f"{self.airspeed_m_s} must be in (0, 400]",
+        )
+        need(
+            math.isfinite(self.max_turn_rate_deg_s) and 0.0 < self.max_turn_rate_deg_s <= 360.0,
+            "--max-turn-rate-deg-s",
+            f"{self.max_turn_rate_deg_s} must be in (0, 360]",
+        )
+        need(
+            self.acceptance_radius_m is None
+            or (math.isfinite(self.acceptance_radius_m) and self.acceptance_radius_m > 0),
+            "--acceptance-radius-m",
+            f"{self.acceptance_radius_m} must be > 0",
+        )
+        need(
+            math.isfinite(self.sim_rate_hz) and 1.0 <= self.sim_rate_hz <= 1000.0,
+            "--sim-rate-hz",
+            f"{self.sim_rate_hz} must be in [1, 1000]",
+        )
+        need(
+            math.isfinite(self.speedup) and 0.0 < self.speedup <= 1000.0,
+            "--speedup",
+            f"{self.speedup} must be in (0, 1000]",
+        )
+        need(
+            math.isfinite(self.position_rate_hz) and 0.0 <= self.position_rate_hz <= 100.0,
+            "--position-rate-hz",
+            f"{self.position_rate_hz} must be in [0, 100]",
+        )
+        need(
+            math.isfinite(self.attitude_rate_hz) and 0.0 <= self.attitude_rate_hz <= 100.0,
+            "--attitude-rate-hz",
+            f"{self.attitude_rate_hz} must be in [0, 100]",
+        )
+        need(
+            math.isfinite(self.mission_item_timeout_s) and 0.01 <= self.mission_item_timeout_s <= 60.0,
+            "--mission-item-timeout-s",
+            f"{self.mission_item_timeout_s} must be in [0.01, 60]",
+        )
         need(0 <= self.mission_retries <= 100, "--mission-retries", f"{self.mission_retries} must be in 0..100")
-        need(self.duration_s is None or (math.isfinite(self.duration_s) and self.duration_s > 0), "--duration-s", f"{self.duration_s} must be > 0")
+        need(
+            self.duration_s is None or (math.isfinite(self.duration_s) and self.duration_s > 0),
+            "--duration-s",
+            f"{self.duration_s} must be > 0",
+        )
         if self.out is not None:
             try:
                 parse_endpoint(self.out)
@@ -142,8 +193,13 @@ class SimVehicle:
         self.config = config.validate()
         c = self.config
         self.codec = new_codec(c.sysid, COMPONENT_ID)
-        self.server = MissionServer(c.sysid, COMPONENT_ID, item_timeout_s=c.mission_item_timeout_s,
-                                    retries=c.mission_retries, max_items=c.max_mission_items)
+        self.server = MissionServer(
+            c.sysid,
+            COMPONENT_ID,
+            item_timeout_s=c.mission_item_timeout_s,
+            retries=c.mission_retries,
+            max_items=c.max_mission_items,
+        )
         self.home = Georef(c.lat_deg, c.lon_deg, 1.0, c.altitude_m)
         self.state = State(0.0, 0.0, compass_deg_to_theta(c.heading_deg))
         self.altitude_m = c.altitude_m
@@ -205,10 +261,14 @@ class SimVehicle:
         return self.home.xy_m_to_latlon(self.state.x_m, -self.state.y_m)
 
     def heartbeat(self) -> mavlink2.MAVLink_message:
-        base_mode = (mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
-                     | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED)
-        return mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_GENERIC,
-                                                  base_mode, 0, mavlink2.MAV_STATE_ACTIVE, 3)
+        base_mode = (
+            mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+            | mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+            | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+        )
+        return mavlink2.MAVLink_heartbeat_message(
+            mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_GENERIC, base_mode, 0, mavlink2.MAV_STATE_ACTIVE, 3
+        )
 
     def global_position_int(self) -> mavlink2.MAVLink_message:
         lat, lon = self.latlon()
@@ -217,9 +277,16 @@ class SimVehicle:
         hdg = int(round(theta_to_compass_deg(theta) * 100)) % 36000
         alt_mm = int(round(self.altitude_m * 1000))
         return mavlink2.MAVLink_global_position_int_message(
-            self._time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), alt_mm, alt_mm,
-            int(round(v * math.sin(theta) * 100)), int(round(v * math.cos(theta) * 100)),
-            int(round(-self.climb_m_s * 100)), hdg)
+            self._time_boot_ms(),
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            alt_mm,
+            alt_mm,
+            int(round(v * math.sin(theta) * 100)),
+            int(round(v * math.cos(theta) * 100)),
+            int(round(-self.climb_m_s * 100)),
+            hdg,
+        )
 
     def attitude(self) -> mavlink2.MAVLink_message:
         yaw = math.radians(theta_to_compass_deg(self.state.theta_rad))
@@ -230,19 +297,35 @@ class SimVehicle:
         return mavlink2.MAVLink_attitude_message(self._time_boot_ms(), roll, 0.0, yaw, 0.0, 0.0, yaw_rate)
 
     def sys_status(self) -> mavlink2.MAVLink_message:
-        return mavlink2.MAVLink_sys_status_message(0, 0, 0, 0, 12600, -1, -1, 0, min(self.bad_frames, 65535), 0, 0, 0, 0)
+        return mavlink2.MAVLink_sys_status_message(
+            0, 0, 0, 0, 12600, -1, -1, 0, min(self.bad_frames, 65535), 0, 0, 0, 0
+        )
 
     def autopilot_version(self) -> mavlink2.MAVLink_message:
-        caps = (mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+        caps = (
+            mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        )
         return mavlink2.MAVLink_autopilot_version_message(
-            caps, 0x00010000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.config.sysid)
+            caps, 0x00010000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.config.sysid
+        )
 
     def home_position(self) -> mavlink2.MAVLink_message:
         c = self.config
         return mavlink2.MAVLink_home_position_message(
-            int(round(c.lat_deg * 1e7)), int(round(c.lon_deg * 1e7)), 0, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
-            0.0, 0.0, 0.0, 0)
+            int(round(c.lat_deg * 1e7)),
+            int(round(c.lon_deg * 1e7)),
+            0,
+            0.0,
+            0.0,
+            0.0,
+            [1.0, 0.0, 0.0, 0.0],
+            0.0,
+            0.0,
+            0.0,
+            0,
+        )
 
     def _message_by_id(self, msg_id: int) -> mavlink2.MAVLink_message:
         return {
@@ -315,13 +398,17 @@ class SimVehicle:
                 result, replies = mavlink2.MAV_RESULT_ACCEPTED, [self.server.mission_current()]
             else:
                 result = mavlink2.MAV_RESULT_DENIED
-        self.send(mavlink2.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        self.send(
+            mavlink2.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        )
         for reply in replies:
             self.send(reply)
 
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
-        defaults = {mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.config.position_rate_hz,
-                    mavlink2.MAVLINK_MSG_ID_ATTITUDE: self.config.attitude_rate_hz}
+        defaults = {
+            mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.config.position_rate_hz,
+            mavlink2.MAVLINK_MSG_ID_ATTITUDE: self.config.attitude_rate_hz,
+        }
         if msg_id not in defaults or not math.isfinite(interval_us):
             return mavlink2.MAV_RESULT_UNSUPPORTED
         if interval_us < 0:
@@ -355,7 +442,9 @@ class SimVehicle:
         if seq < len(self._targets):
             tx, ty, tz = self._targets[seq]
             self.turn_rate_rad_s = turn_rate_command(s.x_m, s.y_m, s.theta_rad, tx, ty, self.max_turn_rate_rad_s)
-            climb = max(-self.config.climb_rate_m_s, min(self.config.climb_rate_m_s, (tz - self.altitude_m) / self.dt_s))
+            climb = max(
+                -self.config.climb_rate_m_s, min(self.config.climb_rate_m_s, (tz - self.altitude_m) / self.dt_s)
+            )
         else:
             self.turn_rate_rad_s = 0.0
             climb = 0.0
@@ -422,8 +511,10 @@ class SimVehicle:
 
     def summary(self) -> str:
         wall = time.monotonic() - self._wall0
-        return (f"sim_vehicle: sysid {self.config.sysid} stopped after {wall:.1f} s wall, {self.sim_time_s:.1f} s "
-                f"simulated, max lag {self.max_lag_s:.3f} s simulated, {self.bad_frames} bad frames")
+        return (
+            f"sim_vehicle: sysid {self.config.sysid} stopped after {wall:.1f} s wall, {self.sim_time_s:.1f} s "
+            f"simulated, max lag {self.max_lag_s:.3f} s simulated, {self.bad_frames} bad frames"
+        )
 
 
 def install_signal_handlers(vehicle: SimVehicle) -> None:

@@ -71,8 +71,16 @@ def test_coverage_rebuilt_from_positions_equals_the_planners(served, summary):
 def test_summary_text_reads_at_a_glance(served, capsys):
     code, out, _ = run_cli(["replay", served[0]], capsys)
     assert code == 0
-    for heading in ("duration", "vehicles", "stages         4 of 4", "agree exactly", "turns per UAV", "missions",
-                    "gaps", "lost packets"):
+    for heading in (
+        "duration",
+        "vehicles",
+        "stages         4 of 4",
+        "agree exactly",
+        "turns per UAV",
+        "missions",
+        "gaps",
+        "lost packets",
+    ):
         assert heading in out
     assert "DAMAGED" not in out
 
@@ -133,7 +141,9 @@ def test_tlog_reads_in_mavlogdump(served, tmp_path, capsys):
     code, out, _ = run_cli(["replay", served[0], "--tlog", tlog], capsys)
     assert code == 0
     frames = int(out.split("tlog")[-1].split(":")[1].split()[0])
-    dump = subprocess.run([sys.executable, str(MAVLOGDUMP), str(tlog)], capture_output=True, text=True, timeout=60, check=True)
+    dump = subprocess.run(
+        [sys.executable, str(MAVLOGDUMP), str(tlog)], capture_output=True, text=True, timeout=60, check=True
+    )
     lines = dump.stdout.splitlines()
     assert len(lines) == frames
     assert any("GLOBAL_POSITION_INT" in line for line in lines) and any("MISSION_ITEM_INT" in line for line in lines)
@@ -150,16 +160,18 @@ def test_two_logs_side_by_side(served, tmp_path, capsys):
 
 
 def _summary_start(log_path):
-    tail = log_path.read_bytes()[-(FOOTER_BYTES + MAGIC_BYTES):]
+    tail = log_path.read_bytes()[-(FOOTER_BYTES + MAGIC_BYTES) :]
     return struct.unpack_from("<Q", tail, 1 + 8)[0]
 
 
 @pytest.mark.parametrize("where", ["inside a chunk", "inside the summary", "one byte short"])
 def test_a_cut_log_still_replays_and_recovers(served, summary, tmp_path, capsys, where):
     log_path = served[0]
-    size = {"inside a chunk": log_path.stat().st_size // 2,
-            "inside the summary": _summary_start(log_path) + 10,
-            "one byte short": log_path.stat().st_size - 1}[where]
+    size = {
+        "inside a chunk": log_path.stat().st_size // 2,
+        "inside the summary": _summary_start(log_path) + 10,
+        "one byte short": log_path.stat().st_size - 1,
+    }[where]
     cut = cut_copy(log_path, tmp_path, size, "cut.mcap")
     damaged = replay(cut)
     assert damaged.complete is False and damaged.damage
@@ -204,10 +216,13 @@ def test_log_without_vehicles_one_line_exit_2(tmp_path, capsys):
 
 
 def test_bad_arguments_one_line_exit_2(served, tmp_path, capsys):
-    for argv in (["replay", served[0], "--at", "9"], ["replay", served[0], "--at", "0"],
-                 ["replay", served[0], "--from-s", "5", "--to-s", "1"],
-                 ["replay", served[0], served[0], "--csv", tmp_path / "csv"],
-                 ["replay", "--recover", served[0]]):
+    for argv in (
+        ["replay", served[0], "--at", "9"],
+        ["replay", served[0], "--at", "0"],
+        ["replay", served[0], "--from-s", "5", "--to-s", "1"],
+        ["replay", served[0], served[0], "--csv", tmp_path / "csv"],
+        ["replay", "--recover", served[0]],
+    ):
         code, _, err = run_cli(argv, capsys)
         assert code == 2 and len(err.strip().splitlines()) == 1, argv
 

@@ -98,10 +98,24 @@ def test_serve_connects_to_vehicles_started_elsewhere(tmp_path):
     try:
         for sysid, start in ((7, mission_map.starts[0]), (9, mission_map.starts[2])):
             lat, lon = mission_map.georef.cell_to_latlon(start.col, start.row)
-            vehicles.append(spawn_vehicle(sysid=sysid, port=free_udp_port(), lat_deg=lat, lon_deg=lon,
-                                          heading_deg=heading_to_compass_deg(start.heading), speedup=speedup,
-                                          extra_args=["--acceptance-radius-m", "70", "--max-turn-rate-deg-s", "45",
-                                                      "--position-rate-hz", "0.6"]))
+            vehicles.append(
+                spawn_vehicle(
+                    sysid=sysid,
+                    port=free_udp_port(),
+                    lat_deg=lat,
+                    lon_deg=lon,
+                    heading_deg=heading_to_compass_deg(start.heading),
+                    speedup=speedup,
+                    extra_args=[
+                        "--acceptance-radius-m",
+                        "70",
+                        "--max-turn-rate-deg-s",
+                        "45",
+                        "--position-rate-hz",
+                        "0.6",
+                    ],
+                )
+            )
         result = serve(mission_map, cfg, log_path=tmp_path / "ext.mcap", vehicle_urls=[v.url for v in vehicles])
         assert len(result.coverage_per_stage) == 3 and result.uploads >= 6
         assert result.coverage > 0.01
@@ -115,9 +129,13 @@ def test_serve_connects_to_vehicles_started_elsewhere(tmp_path):
 
 def test_sigint_mid_run_leaves_a_complete_log(tmp_path):
     log_path = tmp_path / "cut.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "serve", "--map", str(MAPS / "island.png"),
-                             "--log", str(log_path), "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "planner.cli", "serve", "--map", str(MAPS / "island.png"), "--log", str(log_path), "-q"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
     try:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and (not log_path.exists() or log_path.stat().st_size < 200_000):

@@ -45,8 +45,9 @@ def test_north_west_corner_is_the_corner_of_cell_zero():
     assert OAHU.latlon_to_cell(21.829324 + 1e-6, -158.366117 + 1e-7) == (0, -1)
 
 
-@pytest.mark.parametrize("heading,compass", [(0, 90.0), (1, 45.0), (2, 0.0), (3, 315.0), (4, 270.0),
-                                             (5, 225.0), (6, 180.0), (7, 135.0)])
+@pytest.mark.parametrize(
+    "heading,compass", [(0, 90.0), (1, 45.0), (2, 0.0), (3, 315.0), (4, 270.0), (5, 225.0), (6, 180.0), (7, 135.0)]
+)
 def test_grid_heading_compass_conversion(heading, compass):
     assert heading_to_compass_deg(heading) == compass
     assert compass_deg_to_heading(compass) == heading
@@ -62,8 +63,15 @@ def test_parse_heading_accepts_names_and_indices_only():
             parse_heading(bad)
 
 
-@pytest.mark.parametrize("kwargs", [dict(north_west_corner_lat_deg=90.0), dict(north_west_corner_lon_deg=181.0),
-                                    dict(cell_size_m=0.0), dict(cell_size_m=-5.0)])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(north_west_corner_lat_deg=90.0),
+        dict(north_west_corner_lon_deg=181.0),
+        dict(cell_size_m=0.0),
+        dict(cell_size_m=-5.0),
+    ],
+)
 def test_georef_rejects_out_of_range_values(kwargs):
     base = dict(north_west_corner_lat_deg=10.0, north_west_corner_lon_deg=20.0, cell_size_m=100.0)
     base.update(kwargs)

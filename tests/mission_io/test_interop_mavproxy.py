@@ -38,11 +38,21 @@ def test_mavproxy_wp_load_of_our_wpl_then_wp_list_shows_the_same_items(tmp_path)
     wpl = tmp_path / "stage.waypoints"
     write_wpl(wpl, items)
     station_port = free_udp_port()
-    vehicle = spawn_vehicle(sysid=1, port=free_udp_port(), lat_deg=21.5, lon_deg=-158.0, speedup=5.0,
-                            extra_args=["--out", f"udpout:127.0.0.1:{station_port}"])
-    child = pexpect.spawn(mavproxy, [f"--master=udpin:127.0.0.1:{station_port}", "--no-state",
-                                     "--default-modules=wp,param,mode,link,cmdlong"],
-                          cwd=str(tmp_path), encoding="utf-8", timeout=30)
+    vehicle = spawn_vehicle(
+        sysid=1,
+        port=free_udp_port(),
+        lat_deg=21.5,
+        lon_deg=-158.0,
+        speedup=5.0,
+        extra_args=["--out", f"udpout:127.0.0.1:{station_port}"],
+    )
+    child = pexpect.spawn(
+        mavproxy,
+        [f"--master=udpin:127.0.0.1:{station_port}", "--no-state", "--default-modules=wp,param,mode,link,cmdlong"],
+        cwd=str(tmp_path),
+        encoding="utf-8",
+        timeout=30,
+    )
     try:
         child.expect("online system 1")
         child.sendline(f"wp load {wpl}")

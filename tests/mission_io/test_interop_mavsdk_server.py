@@ -44,7 +44,8 @@ def test_our_client_uploads_exactly_our_items_to_mavsdk_mission_raw_server():
         assert arrived.wait(5.0)
         [(result, got)] = received
         assert result.name == "SUCCESS"
-        assert [(g.seq, g.frame, g.command, g.autocontinue, g.x, g.y, g.z, g.mission_type) for g in got] == \
-            [(i.seq, i.frame, i.command, i.autocontinue, i.x, i.y, i.z, i.mission_type) for i in items]
+        assert [(g.seq, g.frame, g.command, g.autocontinue, g.x, g.y, g.z, g.mission_type) for g in got] == [
+            (i.seq, i.frame, i.command, i.autocontinue, i.x, i.y, i.z, i.mission_type) for i in items
+        ]
     finally:
         vehicle.destroy()

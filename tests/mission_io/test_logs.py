@@ -10,12 +10,12 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mission_io.bench_recorder import message_pool
 from mission_io.errors import MissionIoError
 from mission_io.logs import LogError, LogReader, iter_log, raw_frames, salvage, scan_log, write_tlog
 from mission_io.recorder import Recorder
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
@@ -36,10 +36,15 @@ def recording(tmp_path_factory) -> Path:
             if i % 10 == 0:
                 recorder.record_location(1 + i % 3, 47.0 + i * 1e-6, 8.0, 100.0, T0 + i)
             else:
-                recorder.record_mavlink(pool[i % len(pool)], direction="rx" if i % 2 else "tx", link="vehicle1",
-                                        log_time_ns=T0 + i)
-        recorder.record_mavlink(mavlink2.MAVLink_bad_data(b"\x00\x01", "Bad prefix"), direction="rx", link="vehicle1",
-                                log_time_ns=T0 + MESSAGES)
+                recorder.record_mavlink(
+                    pool[i % len(pool)], direction="rx" if i % 2 else "tx", link="vehicle1", log_time_ns=T0 + i
+                )
+        recorder.record_mavlink(
+            mavlink2.MAVLink_bad_data(b"\x00\x01", "Bad prefix"),
+            direction="rx",
+            link="vehicle1",
+            log_time_ns=T0 + MESSAGES,
+        )
     return path
 
 
@@ -78,7 +83,10 @@ def test_whole_log_streams_every_message_in_file_order(recording):
     assert log.metadata == [("config", {"uav_count": "3"})]
     [attachment] = log.attachments
     assert (attachment.name, attachment.media_type, attachment.data, attachment.log_time_ns) == (
-        "island.png", "image/png", b"\x89PNG fake", T0
+        "island.png",
+        "image/png",
+        b"\x89PNG fake",
+        T0,
     )
     with open(recording, "rb") as f:
         statistics = make_reader(f).get_summary().statistics
@@ -100,8 +108,17 @@ def cut_points(path: Path) -> dict[str, int]:
     }
 
 
-@pytest.mark.parametrize("where", ["inside-a-chunk", "just-after-a-chunk", "inside-the-summary", "one-byte-short",
-                                   "only-the-header", "inside-the-header"])
+@pytest.mark.parametrize(
+    "where",
+    [
+        "inside-a-chunk",
+        "just-after-a-chunk",
+        "inside-the-summary",
+        "one-byte-short",
+        "only-the-header",
+        "inside-the-header",
+    ],
+)
 def test_cut_log_reads_up_to_the_last_complete_chunk(recording, tmp_path, where):
     cut = cut_points(recording)[where]
     path = cut_copy(recording, tmp_path, cut)
@@ -124,8 +141,7 @@ def test_cut_log_reads_up_to_the_last_complete_chunk(recording, tmp_path, where)
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary.statistics.message_count == len(recovered)
-        salvaged = [(c.topic, m.log_time, json.loads(m.data))
-                    for _, c, m in reader.iter_messages(log_time_order=False)]
+        salvaged = [(c.topic, m.log_time, json.loads(m.data)) for _, c, m in reader.iter_messages(log_time_order=False)]
         assert len(list(reader.iter_metadata())) == result.metadata
     assert salvaged == [(m.topic, m.log_time_ns, m.data) for m in recovered]
     again = scan_log(tmp_path / "salvaged.mcap")
@@ -162,8 +178,9 @@ def test_damaged_bytes_never_raise_foreign_errors(recording, tmp_path, seed):
             assert make_reader(f).get_summary().statistics.message_count == result.messages
 
 
-@pytest.mark.parametrize(("content", "reason"), [(b"", "empty"), (b"PK\x03\x04 not a log at all", "not an MCAP"),
-                                                 (b"\x89MC", "not an MCAP")])
+@pytest.mark.parametrize(
+    ("content", "reason"), [(b"", "empty"), (b"PK\x03\x04 not a log at all", "not an MCAP"), (b"\x89MC", "not an MCAP")]
+)
 def test_not_a_log_is_a_log_error(tmp_path, content, reason):
     path = tmp_path / "bad.mcap"
     path.write_bytes(content)

@@ -55,23 +55,28 @@ def test_wpl_round_trip_keeps_every_field(tmp_path):
 
 
 def test_wpl_written_by_hand_as_mavproxy_saves_it():
-    text = ("QGC WPL 110\n"
-            "0\t1\t0\t16\t0\t0\t0\t0\t-35.363262\t149.165237\t584.090027\t1\n"
-            "1 0 3 16 0.000000 0.000000 0.000000 0.000000 -35.361354 149.163033 100.000000 1\n")
+    text = (
+        "QGC WPL 110\n"
+        "0\t1\t0\t16\t0\t0\t0\t0\t-35.363262\t149.165237\t584.090027\t1\n"
+        "1 0 3 16 0.000000 0.000000 0.000000 0.000000 -35.361354 149.163033 100.000000 1\n"
+    )
     items = parse_wpl(text)
     assert [(it.seq, it.frame, it.current) for it in items] == [(0, 0, 1), (1, 3, 0)]
     assert items[1].x == -353613540 and items[1].y == 1491630330
     assert parse_wpl(wpl_text(items)) == items
 
 
-@pytest.mark.parametrize("text,fragment", [
-    ("", "line 1"),
-    ("QGC WPL 100\n", "110"),
-    ("QGC WPL 110\n0\t0\t6\t16\t0\t0\t0\n", "line 2 has 7 fields"),
-    ("QGC WPL 110\n0\t0\t6\t16\t0\t0\t0\t0\tx\t1\t1\t1\n", "line 2"),
-    ("QGC WPL 110\n0\t0\t6\t16\t0\t0\t0\t0\t91\t1\t1\t1\n", "out of range"),
-    ("QGC WPL 110\n1\t0\t6\t16\t0\t0\t0\t0\t1\t1\t1\t1\n", "seq"),
-])
+@pytest.mark.parametrize(
+    "text,fragment",
+    [
+        ("", "line 1"),
+        ("QGC WPL 100\n", "110"),
+        ("QGC WPL 110\n0\t0\t6\t16\t0\t0\t0\n", "line 2 has 7 fields"),
+        ("QGC WPL 110\n0\t0\t6\t16\t0\t0\t0\t0\tx\t1\t1\t1\n", "line 2"),
+        ("QGC WPL 110\n0\t0\t6\t16\t0\t0\t0\t0\t91\t1\t1\t1\n", "out of range"),
+        ("QGC WPL 110\n1\t0\t6\t16\t0\t0\t0\t0\t1\t1\t1\t1\n", "seq"),
+    ],
+)
 def test_bad_wpl_is_one_error_naming_the_problem(text, fragment):
     with pytest.raises(MissionFileError, match=fragment) as info:
         parse_wpl(text, "bad.txt")
@@ -88,12 +93,15 @@ def test_load_georef_reads_the_island_map():
     assert georef == Georef(21.829324, -158.366117, 800.0, 120.0)
 
 
-@pytest.mark.parametrize("content,fragment", [
-    ("- 1\n- 2\n", "mapping"),
-    ("north_west_corner_lat_deg: 1\n", "lacks"),
-    ("north_west_corner_lat_deg: 95\nnorth_west_corner_lon_deg: 1\ncell_size_m: 1\n", "outside"),
-    ("north_west_corner_lat_deg: [\n", "cannot read"),
-])
+@pytest.mark.parametrize(
+    "content,fragment",
+    [
+        ("- 1\n- 2\n", "mapping"),
+        ("north_west_corner_lat_deg: 1\n", "lacks"),
+        ("north_west_corner_lat_deg: 95\nnorth_west_corner_lon_deg: 1\ncell_size_m: 1\n", "outside"),
+        ("north_west_corner_lat_deg: [\n", "cannot read"),
+    ],
+)
 def test_load_georef_errors(tmp_path, content, fragment):
     path = tmp_path / "g.yaml"
     path.write_text(content)
@@ -103,9 +111,10 @@ def test_load_georef_errors(tmp_path, content, fragment):
 
 def test_wpl_coordinates_survive_readers_that_truncate_and_readers_that_round():
     import random
+
     rng = random.Random(3)
     items = [MissionItem.waypoint(i, rng.uniform(-89, 89), rng.uniform(-180, 180), 100.0) for i in range(500)]
     for line, item in zip(wpl_text(items).splitlines()[1:], items):
         lat, lon = (float(f) for f in line.split("\t")[8:10])
-        assert int(lat * 1e7) == item.x and int(lon * 1e7) == item.y          # MAVProxy
-        assert round(lat * 1e7) == item.x and round(lon * 1e7) == item.y      # QGC, Mission Planner, us
+        assert int(lat * 1e7) == item.x and int(lon * 1e7) == item.y  # MAVProxy
+        assert round(lat * 1e7) == item.x and round(lon * 1e7) == item.y  # QGC, Mission Planner, us

@@ -42,8 +42,8 @@ class Wire:
         return out
 
 
-GCS = Wire(255, 190, 1, 1)       # ground -> vehicle
-VEHICLE = Wire(1, 1, 255, 190)   # vehicle -> ground
+GCS = Wire(255, 190, 1, 1)  # ground -> vehicle
+VEHICLE = Wire(1, 1, 255, 190)  # vehicle -> ground
 OTHER_GCS = Wire(254, 190, 1, 1)
 
 
@@ -110,10 +110,14 @@ def test_upload_download_clear_survive_loss_and_duplicates(seed):
     server = server_with(OLD)
     up = upload(server, ITEMS, drop=0.25, dup=0.2, seed=seed, retries=12)
     assert up.error is None and list(server.items) == ITEMS
-    down = exchange(DownloadTransfer(TransferSettings(255, 190, 1, 1, 1.5, 12)), server, drop=0.25, dup=0.2, seed=seed + 100)
+    down = exchange(
+        DownloadTransfer(TransferSettings(255, 190, 1, 1, 1.5, 12)), server, drop=0.25, dup=0.2, seed=seed + 100
+    )
     assert down.error is None
     assert all(a.same_as(b) for a, b in zip(down.items, ITEMS)) and len(down.items) == len(ITEMS)
-    clear = exchange(ClearTransfer(TransferSettings(255, 190, 1, 1, 1.5, 12)), server, drop=0.25, dup=0.2, seed=seed + 200)
+    clear = exchange(
+        ClearTransfer(TransferSettings(255, 190, 1, 1, 1.5, 12)), server, drop=0.25, dup=0.2, seed=seed + 200
+    )
     assert clear.error is None and server.items == ()
 
 
@@ -131,20 +135,35 @@ def test_count_65535_is_no_space_and_the_old_mission_stays():
 
 
 def _bad(item_kw):
-    base = dict(seq=0, frame=6, command=16, current=0, autocontinue=1, param1=0.0, param2=0.0, param3=0.0,
-                param4=0.0, x=ITEMS[0].x, y=ITEMS[0].y, z=120.0)
+    base = dict(
+        seq=0,
+        frame=6,
+        command=16,
+        current=0,
+        autocontinue=1,
+        param1=0.0,
+        param2=0.0,
+        param3=0.0,
+        param4=0.0,
+        x=ITEMS[0].x,
+        y=ITEMS[0].y,
+        z=120.0,
+    )
     base.update(item_kw)
     return [MissionItem(**base)] + ITEMS[1:]
 
 
-@pytest.mark.parametrize("item_kw,result", [
-    (dict(frame=2), M.MAV_MISSION_UNSUPPORTED_FRAME),
-    (dict(frame=1), M.MAV_MISSION_UNSUPPORTED_FRAME),
-    (dict(command=22), M.MAV_MISSION_UNSUPPORTED),
-    (dict(x=910_000_000), M.MAV_MISSION_INVALID_PARAM5_X),
-    (dict(y=-1_800_000_001), M.MAV_MISSION_INVALID_PARAM6_Y),
-    (dict(z=float("nan")), M.MAV_MISSION_INVALID_PARAM7),
-])
+@pytest.mark.parametrize(
+    "item_kw,result",
+    [
+        (dict(frame=2), M.MAV_MISSION_UNSUPPORTED_FRAME),
+        (dict(frame=1), M.MAV_MISSION_UNSUPPORTED_FRAME),
+        (dict(command=22), M.MAV_MISSION_UNSUPPORTED),
+        (dict(x=910_000_000), M.MAV_MISSION_INVALID_PARAM5_X),
+        (dict(y=-1_800_000_001), M.MAV_MISSION_INVALID_PARAM6_Y),
+        (dict(z=float("nan")), M.MAV_MISSION_INVALID_PARAM7),
+    ],
+)
 def test_refused_items_carry_the_mission_result_and_keep_the_old_mission(item_kw, result):
     server = server_with(OLD)
     transfer = upload(server, _bad(item_kw))
@@ -162,8 +181,9 @@ def test_the_three_global_frames_are_accepted(frame):
 
 
 def _item_msg(item):
-    return M.MAVLink_mission_item_int_message(1, 1, item.seq, item.frame, item.command, item.current,
-                                              item.autocontinue, 0, 0, 0, 0, item.x, item.y, item.z, 0)
+    return M.MAVLink_mission_item_int_message(
+        1, 1, item.seq, item.frame, item.command, item.current, item.autocontinue, 0, 0, 0, 0, item.x, item.y, item.z, 0
+    )
 
 
 def test_duplicate_and_out_of_order_items_re_request_the_expected_one():
@@ -195,8 +215,12 @@ def test_stalled_upload_is_re_requested_then_cancelled_keeping_the_old_mission()
 
 def test_messages_for_another_system_are_ignored():
     server = server_with(OLD)
-    for msg in (M.MAVLink_mission_count_message(99, 1, 3, 0), M.MAVLink_mission_clear_all_message(99, 1, 0),
-                M.MAVLink_mission_request_list_message(2, 0, 0), M.MAVLink_mission_count_message(1, 42, 3, 0)):
+    for msg in (
+        M.MAVLink_mission_count_message(99, 1, 3, 0),
+        M.MAVLink_mission_clear_all_message(99, 1, 0),
+        M.MAVLink_mission_request_list_message(2, 0, 0),
+        M.MAVLink_mission_count_message(1, 42, 3, 0),
+    ):
         assert to_server(server, [msg]) == []
     assert list(server.items) == OLD
 

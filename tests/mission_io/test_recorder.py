@@ -38,8 +38,13 @@ def parsed(msg: mavlink2.MAVLink_message, sysid: int = 1, compid: int = 1) -> ma
 def odd_messages() -> list[mavlink2.MAVLink_message]:
     """Messages whose fields need care in JSON: NaN, chars, byte arrays, unknown ids, bad data."""
     return [
-        parsed(mavlink2.MAVLink_mission_item_int_message(
-            1, 1, 0, 6, 16, 0, 1, 0.0, 5.0, 0.0, math.nan, 473977000, 85456000, 100.0, 0), sysid=255, compid=190),
+        parsed(
+            mavlink2.MAVLink_mission_item_int_message(
+                1, 1, 0, 6, 16, 0, 1, 0.0, 5.0, 0.0, math.nan, 473977000, 85456000, 100.0, 0
+            ),
+            sysid=255,
+            compid=190,
+        ),
         parsed(mavlink2.MAVLink_statustext_message(6, b"hello \xff", 0, 0), sysid=2),
         parsed(mavlink2.MAVLink_file_transfer_protocol_message(0, 1, 1, bytes(range(251))), sysid=3),
         parsed(mavlink2.MAVLink_param_value_message(b"WPNAV_SPEED", 500.0, 9, 10, 1), sysid=1),
@@ -52,7 +57,9 @@ def read_all(path: Path):
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        messages = [(schema, channel, message) for schema, channel, message in reader.iter_messages(log_time_order=False)]
+        messages = [
+            (schema, channel, message) for schema, channel, message in reader.iter_messages(log_time_order=False)
+        ]
     return summary, messages
 
 
@@ -69,9 +76,10 @@ def recording(tmp_path: Path) -> tuple[Path, list[mavlink2.MAVLink_message]]:
 def test_mavlink_topics_channels_and_schemas(recording):
     path, pool = recording
     summary, messages = read_all(path)
-    expected_topics = {
-        f"/mavlink/{m.get_srcSystem()}/{m.get_srcComponent()}/{m.get_type()}" for m in pool[:-2]
-    } | {"/mavlink/5/7/UNKNOWN_39321", "/mavlink/unknown/BAD_DATA"}
+    expected_topics = {f"/mavlink/{m.get_srcSystem()}/{m.get_srcComponent()}/{m.get_type()}" for m in pool[:-2]} | {
+        "/mavlink/5/7/UNKNOWN_39321",
+        "/mavlink/unknown/BAD_DATA",
+    }
     topics = [channel.topic for channel in summary.channels.values()]
     assert sorted(topics) == sorted(expected_topics)  # one channel per topic
     for channel in summary.channels.values():
@@ -166,7 +174,10 @@ def test_location_fix_and_geojson_follow_the_foxglove_schemas(tmp_path):
         recorder.record_geojson("/plan/paths", json.dumps({"type": "FeatureCollection", "features": []}), T0)
     summary, messages = read_all(path)
     assert {c.topic for c in summary.channels.values()} == {
-        "/vehicle/1/location", "/vehicle/2/location", "/map/area", "/plan/paths"
+        "/vehicle/1/location",
+        "/vehicle/2/location",
+        "/map/area",
+        "/plan/paths",
     }
     location_schema, geojson_schema = vendored("LocationFix.json"), vendored("GeoJSON.json")
     for schema, channel, message in messages:
@@ -190,9 +201,12 @@ def test_location_fix_and_geojson_follow_the_foxglove_schemas(tmp_path):
 def test_events_metadata_and_attachments(tmp_path):
     path = tmp_path / "events.mcap"
     with Recorder(path) as recorder:
-        recorder.record_event("/planner/stage", {"stage": 1, "coverage": np.float64(0.25),
-                                                 "paths": np.array([[1, 2], [3, 4]]), "gap": math.nan},
-                              T0, schema_name="decsmu.StagePlan")
+        recorder.record_event(
+            "/planner/stage",
+            {"stage": 1, "coverage": np.float64(0.25), "paths": np.array([[1, 2], [3, 4]]), "gap": math.nan},
+            T0,
+            schema_name="decsmu.StagePlan",
+        )
         recorder.record_event("/planner/stage", {"stage": 2}, T0 + 1)
         recorder.record_event("/planner/log", {"text": "started"}, T0 + 2)
         with pytest.raises(RecorderError, match="another schema"):

@@ -8,17 +8,38 @@ from planner.errors import ConfigError, PlannerError
 
 def test_defaults_are_the_papers():
     cfg = PlannerConfig()
-    assert (cfg.n_uavs, cfg.population_size, cfg.generations, cfg.horizon_steps, cfg.view_radius_cells) == (4, 100, 100, 7, 1)
+    assert (cfg.n_uavs, cfg.population_size, cfg.generations, cfg.horizon_steps, cfg.view_radius_cells) == (
+        4,
+        100,
+        100,
+        7,
+        1,
+    )
     assert (cfg.mutation_factor, cfg.crossover_rate, cfg.w1, cfg.w2, cfg.w3, cfg.w4) == (0.5, 0.1, 0.6, 0.4, 1.0, 0.0)
     assert cfg.stages == 100 and not cfg.crossover_forced_gene and cfg.flyable_margin_cells == 7
 
 
 @pytest.mark.parametrize(
     "key, value",
-    [("population_size", 3), ("horizon_steps", 0), ("crossover_rate", 0.0), ("crossover_rate", 1.5),
-     ("mutation_factor", 0.0), ("mutation_factor", 2.0), ("n_uavs", 0), ("w2", -1.0), ("optimizer", "pso"),
-     ("fitness", "greedy"), ("stages", 0), ("view_radius_cells", -1), ("seed", -1), ("margin_cells", -2),
-     ("n_uavs", "four"), ("crossover_forced_gene", 1), ("population_size", 10.5)],
+    [
+        ("population_size", 3),
+        ("horizon_steps", 0),
+        ("crossover_rate", 0.0),
+        ("crossover_rate", 1.5),
+        ("mutation_factor", 0.0),
+        ("mutation_factor", 2.0),
+        ("n_uavs", 0),
+        ("w2", -1.0),
+        ("optimizer", "pso"),
+        ("fitness", "greedy"),
+        ("stages", 0),
+        ("view_radius_cells", -1),
+        ("seed", -1),
+        ("margin_cells", -2),
+        ("n_uavs", "four"),
+        ("crossover_forced_gene", 1),
+        ("population_size", 10.5),
+    ],
 )
 def test_invalid_values_name_the_key(key, value):
     with pytest.raises(ConfigError, match=key):
@@ -41,8 +62,12 @@ def test_yaml_file_and_overrides(tmp_path):
 
 @pytest.mark.parametrize(
     "text, message",
-    [("horizon: 5\n", "unknown config key 'horizon'"), ("- 1\n- 2\n", "expected a mapping"),
-     ("a: [1,\n", "not valid YAML"), ("population_size: 2\n", "population_size")],
+    [
+        ("horizon: 5\n", "unknown config key 'horizon'"),
+        ("- 1\n- 2\n", "expected a mapping"),
+        ("a: [1,\n", "not valid YAML"),
+        ("population_size: 2\n", "population_size"),
+    ],
 )
 def test_bad_config_files(tmp_path, text, message):
     path = tmp_path / "c.yaml"

@@ -210,8 +210,7 @@ def _write_yaml(path: Path, text: str) -> Path:
         ("{type: rectangle, min: [0.6, 0.6], max: [3.6, 2.6]}", 6),
         ("{type: circle, centre: [5, 5], radius: 1}", 4),
         (
-            "{type: polygon, points: [[0, 0], [10, 0], [10, 10], [0, 10]],"
-            " holes: [[[2, 2], [8, 2], [8, 8], [2, 8]]]}",
+            "{type: polygon, points: [[0, 0], [10, 0], [10, 10], [0, 10]], holes: [[[2, 2], [8, 2], [8, 8], [2, 8]]]}",
             64,
         ),
         (
@@ -390,8 +389,16 @@ def _write_bytes(path: Path, data: bytes) -> Path:
 @pytest.mark.parametrize(
     "case",
     [
-        "missing", "directory", "truncated", "garbage", "jpeg", "empty",
-        "white", "transparent", "wrong suffix", "yaml binary",
+        "missing",
+        "directory",
+        "truncated",
+        "garbage",
+        "jpeg",
+        "empty",
+        "white",
+        "transparent",
+        "wrong suffix",
+        "yaml binary",
     ],
 )
 def test_bad_files_raise_map_error_naming_the_file(tmp_path, case):

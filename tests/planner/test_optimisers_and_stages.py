@@ -53,8 +53,9 @@ def test_crossover_without_forced_gene_can_copy_the_parent_and_j_rand_forbids_it
                 population["first"] = genes.copy()
             return np.zeros(len(genes)) - 1.0  # parents always kept: trials never replace them
 
-        cfg = PlannerConfig(optimizer="de", population_size=10, generations=20, crossover_rate=0.01,
-                            crossover_forced_gene=forced)
+        cfg = PlannerConfig(
+            optimizer="de", population_size=10, generations=20, crossover_rate=0.01, crossover_forced_gene=forced
+        )
         run_de(evaluate, cfg, np.random.default_rng(2))
         assert any(copies) == expect_copies
 
@@ -94,7 +95,9 @@ def test_exact_optimiser_equals_brute_force(start, heading):
     grid = Grid.for_config(mission, cfg)
     ctx = _context(grid, searched, start[0], start[1], np.zeros((0, 4, 2), dtype=np.int64), cfg)
     turns, _, _, _ = plan_uav(grid, ctx, heading, cfg, np.random.default_rng(0))
-    brute = [naive_score(mission, searched, start, heading, seq, cfg, 1) for seq in itertools.product((-1, 0, 1), repeat=4)]
+    brute = [
+        naive_score(mission, searched, start, heading, seq, cfg, 1) for seq in itertools.product((-1, 0, 1), repeat=4)
+    ]
     assert naive_score(mission, searched, start, heading, list(turns), cfg, 1) == pytest.approx(max(brute))
 
 
@@ -168,4 +171,9 @@ def test_large_horizon_uses_direct_evaluation_with_de():
     cfg = PlannerConfig(optimizer="de", horizon_steps=11, population_size=20, generations=10, stages=2)
     result = run_offline(disc(), np.array([[20, 20, 0]]), cfg)
     assert result.paths.shape == (1, 23, 2) and result.de_checked_stages == 0
-    assert coverage(Grid.for_config(disc(), cfg), initial_state(Grid.for_config(disc(), cfg), np.array([[20, 20, 0]]), cfg)) < result.coverage
+    assert (
+        coverage(
+            Grid.for_config(disc(), cfg), initial_state(Grid.for_config(disc(), cfg), np.array([[20, 20, 0]]), cfg)
+        )
+        < result.coverage
+    )

@@ -16,8 +16,22 @@ MAPS = Path(__file__).resolve().parents[2] / "maps"
 
 def test_run_writes_json_and_a_real_png(tmp_path, capsys):
     out_json, out_png = tmp_path / "r.json", tmp_path / "r.png"
-    rc = main(["run", "--map", str(MAPS / "circle.yaml"), "--stages", "6", "--seed", "3", "-q",
-               "--json", str(out_json), "--plot", str(out_png)])
+    rc = main(
+        [
+            "run",
+            "--map",
+            str(MAPS / "circle.yaml"),
+            "--stages",
+            "6",
+            "--seed",
+            "3",
+            "-q",
+            "--json",
+            str(out_json),
+            "--plot",
+            str(out_png),
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     assert "coverage" in printed and "turns per UAV" in printed and "planning time" in printed
@@ -31,8 +45,25 @@ def test_run_writes_json_and_a_real_png(tmp_path, capsys):
 
 
 def test_run_de_paper_on_the_island(tmp_path, capsys):
-    assert main(["run", "--map", str(MAPS / "island.png"), "--stages", "3", "--optimizer", "de", "--fitness", "paper",
-                 "--uavs", "2", "-q"]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--map",
+                str(MAPS / "island.png"),
+                "--stages",
+                "3",
+                "--optimizer",
+                "de",
+                "--fitness",
+                "paper",
+                "--uavs",
+                "2",
+                "-q",
+            ]
+        )
+        == 0
+    )
     assert "DE exact optimum" in capsys.readouterr().out
 
 
@@ -48,8 +79,10 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys):
     empty = tmp_path / "sea.png"
     Image.fromarray(np.full((10, 10), 255, dtype=np.uint8)).save(empty)
     outside = tmp_path / "outside.yaml"
-    outside.write_text("grid_size_cells: [20, 20]\nregion: {type: circle, centre: [10, 10], radius: 5}\n"
-                       "starts: [{cell: [30, 3], heading: E}]\n")
+    outside.write_text(
+        "grid_size_cells: [20, 20]\nregion: {type: circle, centre: [10, 10], radius: 5}\n"
+        "starts: [{cell: [30, 3], heading: E}]\n"
+    )
     bad_cfg = tmp_path / "bad.yaml"
     bad_cfg.write_text("crossover_rate: 7\n")
     cases = [
@@ -71,6 +104,8 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys):
 
 
 def test_console_script_exit_code():
-    proc = subprocess.run([sys.executable, "-m", "planner.cli", "run", "--map", "nowhere.png"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "planner.cli", "run", "--map", "nowhere.png"], capture_output=True, text=True
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip() == "planner: error: map nowhere.png: no such file"

@@ -12,11 +12,26 @@ def vehicles():
     has answered a heartbeat; every process started is stopped at the end."""
     started = []
 
-    def start(*, sysid=1, speedup=20.0, heading_deg=90.0, lat_deg=START_LAT, lon_deg=START_LON,
-              extra_args=(), link_kwargs=None):
+    def start(
+        *,
+        sysid=1,
+        speedup=20.0,
+        heading_deg=90.0,
+        lat_deg=START_LAT,
+        lon_deg=START_LON,
+        extra_args=(),
+        link_kwargs=None,
+    ):
         port = free_udp_port()
-        vehicle = spawn_vehicle(sysid=sysid, port=port, lat_deg=lat_deg, lon_deg=lon_deg,
-                                heading_deg=heading_deg, speedup=speedup, extra_args=extra_args)
+        vehicle = spawn_vehicle(
+            sysid=sysid,
+            port=port,
+            lat_deg=lat_deg,
+            lon_deg=lon_deg,
+            heading_deg=heading_deg,
+            speedup=speedup,
+            extra_args=extra_args,
+        )
         link = Link(vehicle.url, **(link_kwargs or {}))
         started.append((vehicle, link))
         assert link.wait_heartbeat(sysid, timeout_s=10.0) is not None, vehicle.stop()

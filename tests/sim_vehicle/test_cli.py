@@ -20,7 +20,14 @@ def test_instance_gives_sysid_and_port_sitl_style():
 
 def test_defaults():
     c = config()
-    assert (c.sysid, c.port, c.speedup, c.sim_rate_hz, c.airspeed_m_s, c.max_turn_rate_deg_s) == (1, 14560, 1.0, 50.0, 25.0, 10.0)
+    assert (c.sysid, c.port, c.speedup, c.sim_rate_hz, c.airspeed_m_s, c.max_turn_rate_deg_s) == (
+        1,
+        14560,
+        1.0,
+        50.0,
+        25.0,
+        10.0,
+    )
     assert c.effective_acceptance_radius_m == pytest.approx(1.5 * 25.0 / 0.17453292519943295)
 
 
@@ -30,27 +37,31 @@ def test_cell_start_uses_the_georef():
     assert (c.lat_deg, c.lon_deg, c.altitude_m, c.heading_deg) == (pytest.approx(lat), pytest.approx(lon), 120.0, 225.0)
 
 
-@pytest.mark.parametrize("argv,fragment", [
-    (["--speedup", "0"], "--speedup"),
-    (["--speedup", "nan"], "--speedup"),
-    (["--sysid", "256"], "--sysid"),
-    (["--port", "70000"], "--port"),
-    (["--instance", "-1"], "--instance"),
-    (["--instance", "6600"], "--sysid"),
-    (["--instance", "6600", "--sysid", "5"], "--port"),
-    (["--lat", "95", "--lon", "0"], "--lat"),
-    (["--lat", "10"], "--lat and --lon"),
-    (["--cell", "1", "2"], "--map-georef"),
-    (["--cell", "1", "2", "--map-georef", "/nonexistent.yaml"], "nonexistent"),
-    (["--max-turn-rate-deg-s", "-3"], "--max-turn-rate-deg-s"),
-    (["--airspeed-m-s", "0"], "--airspeed-m-s"),
-    (["--out", "tcp:1.2.3.4:5"], "--out"),
-    (["--speedup", "fast"], "invalid float"),
-    (["--bogus"], "unrecognized"),
-])
+@pytest.mark.parametrize(
+    "argv,fragment",
+    [
+        (["--speedup", "0"], "--speedup"),
+        (["--speedup", "nan"], "--speedup"),
+        (["--sysid", "256"], "--sysid"),
+        (["--port", "70000"], "--port"),
+        (["--instance", "-1"], "--instance"),
+        (["--instance", "6600"], "--sysid"),
+        (["--instance", "6600", "--sysid", "5"], "--port"),
+        (["--lat", "95", "--lon", "0"], "--lat"),
+        (["--lat", "10"], "--lat and --lon"),
+        (["--cell", "1", "2"], "--map-georef"),
+        (["--cell", "1", "2", "--map-georef", "/nonexistent.yaml"], "nonexistent"),
+        (["--max-turn-rate-deg-s", "-3"], "--max-turn-rate-deg-s"),
+        (["--airspeed-m-s", "0"], "--airspeed-m-s"),
+        (["--out", "tcp:1.2.3.4:5"], "--out"),
+        (["--speedup", "fast"], "invalid float"),
+        (["--bogus"], "unrecognized"),
+    ],
+)
 def test_bad_values_are_one_line_and_exit_2(argv, fragment):
-    run = subprocess.run([sys.executable, "-m", "sim_vehicle", *argv, "--duration-s", "0.5"],
-                         capture_output=True, text=True, timeout=20)
+    run = subprocess.run(
+        [sys.executable, "-m", "sim_vehicle", *argv, "--duration-s", "0.5"], capture_output=True, text=True, timeout=20
+    )
     assert run.returncode == 2
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("sim_vehicle: error:") and fragment in lines[0]
@@ -59,9 +70,14 @@ def test_bad_values_are_one_line_and_exit_2(argv, fragment):
 
 def test_port_in_use_is_one_line_and_exit_2():
     import socket
+
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-        run = subprocess.run([sys.executable, "-m", "sim_vehicle", "--port", str(port), "--duration-s", "0.5"],
-                             capture_output=True, text=True, timeout=20)
+        run = subprocess.run(
+            [sys.executable, "-m", "sim_vehicle", "--port", str(port), "--duration-s", "0.5"],
+            capture_output=True,
+            text=True,
+            timeout=20,
+        )
     assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1 and str(port) in run.stderr

@@ -49,7 +49,9 @@ def test_full_turn_at_the_limit_is_a_circle_of_radius_v_over_omega():
     assert max_y == pytest.approx(2 * V / W, rel=1e-3)
 
 
-@pytest.mark.parametrize("compass,theta", [(0, math.pi / 2), (90, 0.0), (180, -math.pi / 2), (270, -math.pi), (45, math.pi / 4)])
+@pytest.mark.parametrize(
+    "compass,theta", [(0, math.pi / 2), (90, 0.0), (180, -math.pi / 2), (270, -math.pi), (45, math.pi / 4)]
+)
 def test_compass_and_theta(compass, theta):
     assert compass_deg_to_theta(compass) == pytest.approx(theta)
     assert theta_to_compass_deg(compass_deg_to_theta(compass)) == pytest.approx(compass % 360)

@@ -25,10 +25,10 @@ def fly(targets, state, acceptance_m, dt=0.02, max_s=2000.0):
 
 
 def test_turn_command_sign_and_saturation():
-    assert turn_rate_command(0, 0, 0.0, 100, 100, W) == pytest.approx(W)      # left, saturated
+    assert turn_rate_command(0, 0, 0.0, 100, 100, W) == pytest.approx(W)  # left, saturated
     assert turn_rate_command(0, 0, 0.0, 100, -100, W) == pytest.approx(-W)
     assert turn_rate_command(0, 0, 0.0, 1000, 1, W) == pytest.approx(2.0 * math.atan2(1, 1000))
-    assert turn_rate_command(0, 0, 0.0, -100, 1e-9, W) == pytest.approx(W)    # behind: turn, never reverse
+    assert turn_rate_command(0, 0, 0.0, -100, 1e-9, W) == pytest.approx(W)  # behind: turn, never reverse
 
 
 def test_default_acceptance_is_one_and_a_half_turn_radii():

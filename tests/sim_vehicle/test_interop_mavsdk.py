@@ -21,8 +21,7 @@ HOME = Georef(START_LAT, START_LON, 1.0)
 @pytest.fixture
 def station():
     port = free_udp_port()
-    vehicle = spawn_vehicle(sysid=1, port=port, lat_deg=START_LAT, lon_deg=START_LON, heading_deg=90.0,
-                            speedup=10.0)
+    vehicle = spawn_vehicle(sysid=1, port=port, lat_deg=START_LAT, lon_deg=START_LON, heading_deg=90.0, speedup=10.0)
     gcs = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
         assert int(gcs.add_any_connection(f"udpout://127.0.0.1:{port}")) == 0  # ConnectionResult.SUCCESS
@@ -58,14 +57,39 @@ def test_mavsdk_streams_positions_that_match_the_simulation(station):
 
 
 def _raw(item):
-    return RawItem(seq=item.seq, frame=item.frame, command=item.command, current=1 if item.seq == 0 else 0,
-                   autocontinue=item.autocontinue, param1=0.0, param2=0.0, param3=0.0, param4=0.0,
-                   x=item.x, y=item.y, z=item.z, mission_type=0)
+    return RawItem(
+        seq=item.seq,
+        frame=item.frame,
+        command=item.command,
+        current=1 if item.seq == 0 else 0,
+        autocontinue=item.autocontinue,
+        param1=0.0,
+        param2=0.0,
+        param3=0.0,
+        param4=0.0,
+        x=item.x,
+        y=item.y,
+        z=item.z,
+        mission_type=0,
+    )
 
 
 def _fields(raw):
-    return (raw.seq, raw.frame, raw.command, raw.current, raw.autocontinue, raw.param1, raw.param2, raw.param3,
-            raw.param4, raw.x, raw.y, raw.z, raw.mission_type)
+    return (
+        raw.seq,
+        raw.frame,
+        raw.command,
+        raw.current,
+        raw.autocontinue,
+        raw.param1,
+        raw.param2,
+        raw.param3,
+        raw.param4,
+        raw.x,
+        raw.y,
+        raw.z,
+        raw.mission_type,
+    )
 
 
 def test_mavsdk_mission_raw_upload_download_identical_then_clear(station):

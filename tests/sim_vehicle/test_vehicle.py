@@ -5,14 +5,14 @@ import random
 import time
 
 import pytest
+from conftest import START_LAT, START_LON
 
 from mission_io.georef import Georef
-from mission_io.link import Link, mavlink2 as M
+from mission_io.link import Link
+from mission_io.link import mavlink2 as M
 from mission_io.missions import MissionItem, path_to_items
 from mission_io.protocol import MissionClient, MissionUploadError, upload_missions
 from sim_vehicle.launch import free_udp_port, spawn_vehicle, udp_port_is_free
-
-from conftest import START_LAT, START_LON
 
 HOME = Georef(START_LAT, START_LON, 1.0)
 V = 25.0
@@ -47,9 +47,13 @@ def test_identity_and_wall_clock_heartbeat(vehicles):
 def test_instance_alone_gives_sysid_and_port():
     import subprocess
     import sys
+
     instance = next(i for i in range(137, 250) if udp_port_is_free(14560 + 10 * i))
-    process = subprocess.Popen([sys.executable, "-m", "sim_vehicle", "--instance", str(instance), "--speedup", "5"],
-                               stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "sim_vehicle", "--instance", str(instance), "--speedup", "5"],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         link = Link(f"udpout:127.0.0.1:{14560 + 10 * instance}")
         hb = link.wait_heartbeat(timeout_s=10.0)
@@ -81,16 +85,21 @@ def test_position_stream_is_eq4_straight_flight_in_simulated_time(vehicles):
 
 def test_commands_answer_with_command_ack(vehicles):
     vehicle, link = vehicles(speedup=5.0)
+
     def command(cmd, p1=0.0, target=1):
         link.send(M.MAVLink_command_long_message(target, 1, cmd, 0, p1, 0, 0, 0, 0, 0, 0))
+
     command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
     command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
     command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
     command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION, target=77)
     msgs = [m for _, m in collect(link, 1.0, {"COMMAND_ACK", "AUTOPILOT_VERSION", "HOME_POSITION"})]
     acks = [(m.command, m.result) for m in msgs if m.get_type() == "COMMAND_ACK"]
-    assert acks == [(M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED), (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED),
-                    (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_RESULT_UNSUPPORTED)]
+    assert acks == [
+        (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED),
+        (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_RESULT_ACCEPTED),
+        (M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_RESULT_UNSUPPORTED),
+    ]
     [version] = [m for m in msgs if m.get_type() == "AUTOPILOT_VERSION"]
     assert version.capabilities & M.MAV_PROTOCOL_CAPABILITY_MISSION_INT
     [home] = [m for m in msgs if m.get_type() == "HOME_POSITION"]
@@ -99,8 +108,11 @@ def test_commands_answer_with_command_ack(vehicles):
 
 def test_set_message_interval_changes_the_position_rate(vehicles):
     vehicle, link = vehicles(speedup=10.0)
-    link.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                             M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1e6, 0, 0, 0, 0, 0))
+    link.send(
+        M.MAVLink_command_long_message(
+            1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1e6, 0, 0, 0, 0, 0
+        )
+    )
     ack = link.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 2.0)
     assert ack.result == M.MAV_RESULT_ACCEPTED
     positions = collect(link, 2.0, {"GLOBAL_POSITION_INT"})
@@ -210,8 +222,9 @@ def test_many_vehicles_each_addressed_by_sysid_on_its_own_endpoint(vehicles):
 def test_out_sends_to_a_listening_ground_station():
     listen_port = free_udp_port()
     station = Link(f"udpin:127.0.0.1:{listen_port}")
-    vehicle = spawn_vehicle(sysid=9, port=free_udp_port(), speedup=10.0,
-                            extra_args=["--out", f"udpout:127.0.0.1:{listen_port}"])
+    vehicle = spawn_vehicle(
+        sysid=9, port=free_udp_port(), speedup=10.0, extra_args=["--out", f"udpout:127.0.0.1:{listen_port}"]
+    )
     try:
         hb = station.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
         assert hb is not None and hb.get_srcSystem() == 9
@@ -226,8 +239,12 @@ def test_out_sends_to_a_listening_ground_station():
 
 def test_hooks_see_every_frame_in_and_out(vehicles):
     received, sent = [], []
-    vehicle, link = vehicles(speedup=10.0, link_kwargs=dict(on_receive=lambda m, raw: received.append((m, raw)),
-                                                           on_send=lambda m, raw: sent.append((m, raw))))
+    vehicle, link = vehicles(
+        speedup=10.0,
+        link_kwargs=dict(
+            on_receive=lambda m, raw: received.append((m, raw)), on_send=lambda m, raw: sent.append((m, raw))
+        ),
+    )
     _, items = grid_near_start([(0, 0), (1, 1)])
     MissionClient(link, 1).upload(items)
     kinds = {m.get_type() for m, _ in received}
@@ -253,8 +270,15 @@ def test_set_current_skips_ahead_in_flight(vehicles):
 
 def test_wait_for_gcs_holds_the_clock_until_first_contact():
     port = free_udp_port()
-    with spawn_vehicle(sysid=3, port=port, lat_deg=START_LAT, lon_deg=START_LON, heading_deg=90.0, speedup=100.0,
-                       extra_args=["--wait-for-gcs", "--position-rate-hz", "2"]) as vehicle:
+    with spawn_vehicle(
+        sysid=3,
+        port=port,
+        lat_deg=START_LAT,
+        lon_deg=START_LON,
+        heading_deg=90.0,
+        speedup=100.0,
+        extra_args=["--wait-for-gcs", "--position-rate-hz", "2"],
+    ) as vehicle:
         time.sleep(1.5)  # at 100x an unheld vehicle would be 3.7 km away by now
         link = Link(vehicle.url)
         link.send_heartbeat()
