@@ -180,6 +180,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             vehicle_urls=args.vehicle or None,
             on_status=on_status,
             verbose=args.verbose,
+            on_message=bar.write,
         )
     times_ms = 1000.0 * np.asarray(result.planning_time_per_stage_s or [0.0])
     gaps = np.asarray(result.gaps_s or [0.0])
@@ -256,7 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     srv.add_argument("--plot", help="write a Fig. 8-style PNG of what the vehicles flew")
     srv.add_argument("-q", "--quiet", action="store_true", help="no status line")
-    srv.add_argument("-v", "--verbose", action="store_true", help="report upload failures and retries as they happen")
+    srv.add_argument(
+        "-v", "--verbose", action="store_true", help="also report each upload (latency, retries, gap) and every failure"
+    )
     srv.set_defaults(func=_cmd_serve)
 
     bench = sub.add_parser("bench", help="the paper's Table 1 protocol (or --speed: timing and scaling)")

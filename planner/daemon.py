@@ -185,6 +185,7 @@ class Daemon:
         vehicle_urls: list[str] | None = None,
         on_status: Callable[[str, int], None] | None = None,
         verbose: bool = False,
+        on_message: Callable[[str], None] | None = None,
     ) -> None:
         if mission_map.georef is None:
             raise PlannerError(
@@ -198,6 +199,7 @@ class Daemon:
         self.rng = np.random.default_rng(cfg.seed)
         self.on_status = on_status
         self.verbose = verbose
+        self.on_message = on_message
         self.vehicle_urls = vehicle_urls or []
         n = len(self.vehicle_urls) or cfg.n_uavs
         self.local = np.zeros((n,) + mission_map.mission.shape, dtype=bool)
@@ -445,8 +447,7 @@ class Daemon:
                 time.time_ns(),
                 schema_name="decsmu.Upload",
             )
-            if self.verbose:
-                print(f"\n{v.name}: upload of stage {pending.stage} failed: {transfer.error}", file=sys.stderr)
+            self._say(f"{v.name}: upload of stage {pending.stage} failed: {transfer.error}", detail=True)
             return
         skipped = min(max(0, v.target - pending.target_at_start), len(pending.cells) - 1)
         gap_s = 0.0 if v.final_reached_s is None else (now - v.final_reached_s) * self.speedup
@@ -461,6 +462,12 @@ class Daemon:
         v.turns += int(np.count_nonzero(pending.plan.turns))
         self.result.uploads += 1
         self.result.upload_latency_s.append(now - pending.started_s)
+        self._say(
+            f"{v.name} stage {pending.stage}: {len(pending.cells)} waypoints in {1000 * (now - pending.started_s):.1f} ms, "
+            f"{pending.retries} retries, gap {gap_s:.2f} s"
+            + (f", skipped {skipped} passed waypoints" if skipped else ""),
+            detail=True,
+        )
         self.recorder.record_event(
             "/planner/upload",
             {
@@ -477,6 +484,15 @@ class Daemon:
             schema_name="decsmu.Upload",
         )
         self._record_paths()
+
+    def _say(self, text: str, detail: bool = False) -> None:
+        """A line for the user: warnings always, details with -v."""
+        if detail and not self.verbose:
+            return
+        if self.on_message is not None:
+            self.on_message(text)
+        else:
+            print(text, file=sys.stderr)
 
     def _record_paths(self) -> None:
         features = []
@@ -534,9 +550,7 @@ class Daemon:
             if v.alive and dead:
                 v.alive, v.pending = False, None
                 self.result.vehicles_lost += 1
-                print(
-                    f"\n{v.name} (sysid {v.sysid}) lost: no heartbeat for {now - v.last_heard_s:.1f} s", file=sys.stderr
-                )
+                self._say(f"{v.name} (sysid {v.sysid}) lost: no heartbeat for {now - v.last_heard_s:.1f} s")
                 self.recorder.record_event(
                     "/planner/vehicle_lost", {"sysid": v.sysid}, time.time_ns(), schema_name="decsmu.Event"
                 )
@@ -651,8 +665,15 @@ def serve(
     vehicle_urls: list[str] | None = None,
     on_status: Callable[[str, int], None] | None = None,
     verbose: bool = False,
+    on_message: Callable[[str], None] | None = None,
 ) -> ServeResult:
     """Run the closed loop (see the module docstring) and return what happened."""
     return Daemon(
-        mission_map, cfg, log_path=log_path, vehicle_urls=vehicle_urls, on_status=on_status, verbose=verbose
+        mission_map,
+        cfg,
+        log_path=log_path,
+        vehicle_urls=vehicle_urls,
+        on_status=on_status,
+        verbose=verbose,
+        on_message=on_message,
     ).run()
