@@ -7,6 +7,8 @@ then advance one cell along the new heading; a diagonal heading moves to the dia
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 __all__ = ["HEADING_VECTORS", "fly", "mark_windows", "straight_positions", "window_offsets"]
@@ -27,11 +29,14 @@ def straight_positions(col: int, row: int, heading: int, steps: int) -> np.ndarr
     return fly(col, row, heading, np.zeros(steps, dtype=np.int64))[0]
 
 
+@lru_cache(maxsize=8)
 def window_offsets(radius_cells: int) -> np.ndarray:
-    """(dcol, drow) offsets of the view window: every cell within Chebyshev distance r."""
+    """(dcol, drow) offsets of the view window: every cell within Chebyshev distance r (read-only)."""
     span = np.arange(-radius_cells, radius_cells + 1)
     dc, dr = np.meshgrid(span, span)
-    return np.stack([dc.ravel(), dr.ravel()], axis=1)
+    offsets = np.stack([dc.ravel(), dr.ravel()], axis=1)
+    offsets.setflags(write=False)
+    return offsets
 
 
 def mark_windows(searched: np.ndarray, mission: np.ndarray, positions: np.ndarray, radius_cells: int) -> None:
