@@ -7,9 +7,10 @@ vehicle cannot wait for the others):
 
 1. When a vehicle has `upload_lead_waypoints` or fewer waypoints left, it plans its next stage
    from its predicted end state: the last waypoint of its mission and the heading it arrives
-   with. If it is off its plan (more than 3 cells from its next waypoint, or past its last one)
-   it plans from where it really is: the cell ahead of its reported position, along its
-   reported heading.
+   with. If it is off its plan (more than 3 cells from its next waypoint, past its last one, or
+   stuck: no waypoint reached within 8 diagonal cells of flight, e.g. its mission was cleared
+   by another ground station) it plans from where it really is: the cell ahead of its reported
+   position, along its reported heading.
 2. The planner (the pure core's `plan_one`) sees what this vehicle knows: its map, built from
    the positions it reported (the view window around each reported cell) and fused with the
    maps of vehicles within cd of its real position; the not-yet-flown waypoints of those
@@ -26,6 +27,7 @@ ends when every live vehicle has ended its stage k (coverage per stage is sample
 
 from __future__ import annotations
 
+import math
 import select
 import signal
 import sys
@@ -53,6 +55,7 @@ from planner.motion import HEADING_VECTORS, mark_windows, straight_positions
 __all__ = ["MASK_ATTACHMENT", "ServeResult", "serve"]
 
 OFF_PLAN_CELLS = 3
+STALL_CELLS = 8  # a vehicle that reaches no waypoint within 8 diagonal cells of flight is re-planned
 MASK_ATTACHMENT = "mission_mask.png"
 HEARTBEAT_PERIOD_S = 1.0
 SITL_PORT_BASE, SITL_PORT_STRIDE = 14560, 10
@@ -96,6 +99,7 @@ class _Vehicle:
     end_heading: int = 0
     target: int = 0  # index of the item it flies to
     final_reached_s: float | None = None
+    progress_s: float = 0.0  # when it last reached a waypoint or got a mission
     pending: _Pending | None = None
     stages_planned: int = 0
     stages_done: int = 0
@@ -196,6 +200,8 @@ class Daemon:
         self.cfg = cfg
         self.grid = Grid.for_config(mission_map.mission, cfg)
         self.speedup = resolve_speedup(cfg, self.georef.cell_size_m)
+        # No waypoint reached for this long (wall time) means the vehicle cannot follow its plan.
+        self.stall_s = STALL_CELLS * math.sqrt(2.0) * self.georef.cell_size_m / cfg.airspeed_m_s / self.speedup
         self.rng = np.random.default_rng(cfg.seed)
         self.on_status = on_status
         self.verbose = verbose
@@ -341,6 +347,7 @@ class Daemon:
         if not 0 <= seq < len(v.cells) or seq < v.target - 1:
             return  # a duplicate, or a report about a mission it no longer holds
         v.target = max(v.target, seq + 1)
+        v.progress_s = now
         if v.item_ends_stage[seq]:
             v.stages_done = max(v.stages_done, v.item_stage[seq])
             self._stage_progress()
@@ -368,14 +375,19 @@ class Daemon:
         if not v.alive or v.pending is not None or v.stages_planned >= cfg.stages or v.cell is None:
             return
         remaining = len(v.cells) - v.target
-        if v.stages_planned and remaining > min(cfg.upload_lead_waypoints, cfg.horizon_steps):
+        stalled = v.stages_planned and now - v.progress_s > self.stall_s
+        if v.stages_planned and remaining > min(cfg.upload_lead_waypoints, cfg.horizon_steps) and not stalled:
             return
-        on_plan = remaining > 0 and max(abs(a - b) for a, b in zip(v.cells[v.target], v.cell)) <= OFF_PLAN_CELLS
+        on_plan = (
+            not stalled
+            and remaining > 0
+            and max(abs(a - b) for a, b in zip(v.cells[v.target], v.cell)) <= OFF_PLAN_CELLS
+        )
         if on_plan:
             prefix = v.cells[v.target :]
             prefix_stage, prefix_ends = v.item_stage[v.target :], v.item_ends_stage[v.target :]
             (col, row), heading = prefix[-1], v.end_heading
-        else:  # first stage, late, or blown off course: from the cell ahead of where it is
+        else:  # first stage, late, blown off course or stuck: from the cell ahead of where it is
             heading = compass_deg_to_heading(v.heading_deg)
             col, row = self.grid.clamp_flyable(*(np.array(v.cell) + HEADING_VECTORS[heading]).tolist())
             prefix, prefix_stage, prefix_ends = [(col, row)], [v.stages_planned], [False]
@@ -455,7 +467,7 @@ class Daemon:
             self.result.gaps_s.append(gap_s)
         v.cells, v.item_stage, v.item_ends_stage = pending.cells, pending.item_stage, pending.item_ends_stage
         v.end_heading = int(pending.plan.headings[-1])
-        v.target, v.final_reached_s = skipped, None
+        v.target, v.final_reached_s, v.progress_s = skipped, None, now
         if skipped:
             v.link.send(mavlink2.MAVLink_mission_set_current_message(v.sysid, 1, skipped))
         v.stages_planned = pending.stage

@@ -180,3 +180,26 @@ def test_a_dead_vehicle_and_garbage_packets_do_not_stop_the_daemon(tmp_path):
     assert daemon.vehicles[0].link.bad_frames >= 1
     topics = Counter(m.topic for m in read_log(tmp_path / "lost.mcap"))
     assert topics["/planner/vehicle_lost"] == 1
+
+
+def test_a_vehicle_whose_mission_is_cleared_elsewhere_is_replanned_from_where_it_is(tmp_path):
+    from mission_io.link import Link, mavlink2
+    from planner.daemon import Daemon
+
+    mission_map = load_map(MAPS / "circle.yaml")
+    cfg = PlannerConfig(stages=6, n_uavs=2)
+    cleared = {}
+
+    def on_status(text, stage):
+        if stage == 2 and not cleared:
+            other_gcs = Link(daemon.vehicles[0].process.url, source_system=250)
+            other_gcs.send(mavlink2.MAVLink_mission_clear_all_message(1, 1, 0))
+            cleared["ack"] = other_gcs.wait_for(lambda m: m.get_type() == "MISSION_ACK", 2.0)
+            other_gcs.close()
+
+    daemon = Daemon(mission_map, cfg, log_path=tmp_path / "cleared.mcap", on_status=on_status)
+    result = daemon.run()
+    assert cleared["ack"] is not None and cleared["ack"].type == mavlink2.MAV_MISSION_ACCEPTED
+    assert len(result.coverage_per_stage) == 6 and result.vehicles_lost == 0
+    replans = [m.data for m in read_log(tmp_path / "cleared.mcap") if m.topic == "/planner/plan"]
+    assert any(p["sysid"] == 1 and p["stage"] > 2 and not p["on_plan"] for p in replans)
