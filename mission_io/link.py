@@ -15,12 +15,23 @@ Hooks, for recording (the planner daemon writes every frame to MCAP):
 ``on_receive(msg, raw_bytes)`` is called for every decoded message (raw = ``msg.get_msgbuf()``),
 ``on_send(msg, raw_bytes)`` for every transmitted one. Bad bytes never raise: they are counted in
 ``Link.bad_frames``.
+
+Sequence numbers: by default each Link numbers its frames 0, 1, 2, ... on its own. Links that
+speak as one system over several sockets (the planner daemon: one Link per vehicle, all as the
+ground station 255/190) pass one `SequenceCounter` as ``sequence=``, so the frames they send
+carry one consecutive seq series, as one ground station's would; otherwise a merged tlog looks
+like heavy packet loss to pymavlink's mavloss. Share a counter only between Links with the same
+source_system and source_component::
+
+    sequence = SequenceCounter()
+    links = [Link(url, sequence=sequence) for url in vehicle_urls]
 """
 
 from __future__ import annotations
 
 import select
 import socket
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -34,6 +45,7 @@ __all__ = [
     "Link",
     "LinkError",
     "MessageHook",
+    "SequenceCounter",
     "mavlink2",
     "new_codec",
     "parse_datagram",
@@ -61,6 +73,28 @@ class Endpoint:
 
     def __str__(self) -> str:
         return f"{self.mode}:{self.host}:{self.port}"
+
+
+class SequenceCounter:
+    """The MAVLink seq (0..255, wrapping) of one sender, shareable by several Links; thread-safe."""
+
+    def __init__(self, start: int = 0) -> None:
+        if isinstance(start, bool) or not isinstance(start, int) or not 0 <= start <= 255:
+            raise LinkError(f"sequence start {start!r} is not an integer in 0..255")
+        self._next = start
+        self._lock = threading.Lock()
+
+    @property
+    def next_seq(self) -> int:
+        """The seq the next frame will carry."""
+        return self._next
+
+    def take(self) -> int:
+        """The seq for one frame about to be sent; the counter moves on by one."""
+        with self._lock:
+            seq = self._next
+            self._next = (seq + 1) % 256
+            return seq
 
 
 def parse_endpoint(url: str) -> Endpoint:
@@ -118,7 +152,7 @@ def parse_datagram(codec: mavlink2.MAVLink, data: bytes) -> tuple[list[mavlink2.
 
 
 class Link:
-    """One UDP MAVLink 2 endpoint (see the module docstring for URLs and hooks)."""
+    """One UDP MAVLink 2 endpoint (see the module docstring for URLs, hooks and ``sequence``)."""
 
     def __init__(
         self,
@@ -128,9 +162,11 @@ class Link:
         source_component: int = GCS_COMPONENT_ID,
         on_receive: MessageHook | None = None,
         on_send: MessageHook | None = None,
+        sequence: SequenceCounter | None = None,
     ) -> None:
         self.endpoint = parse_endpoint(url)
         self.codec = new_codec(source_system, source_component)
+        self.sequence = SequenceCounter() if sequence is None else sequence
         self.on_receive = on_receive
         self.on_send = on_send
         self.bad_frames = 0
@@ -167,8 +203,8 @@ class Link:
 
     def send(self, msg: mavlink2.MAVLink_message) -> None:
         """Encode and send one message; silently dropped while a udpin Link has heard nobody."""
+        self.codec.seq = self.sequence.take()
         raw = bytes(msg.pack(self.codec))
-        self.codec.seq = (self.codec.seq + 1) % 256
         if self.on_send is not None:
             self.on_send(msg, raw)
         if self._peer is None:
