@@ -12,12 +12,16 @@ Grid headings are indices 0..7, 45 deg apart, counter-clockwise from east (0 E, 
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
+
+from mission_io.errors import MissionIoError
 
 __all__ = [
     "EARTH_RADIUS_M",
     "HEADING_NAMES",
     "Georef",
+    "GeorefError",
     "compass_deg_to_heading",
     "heading_to_compass_deg",
     "parse_heading",
@@ -25,6 +29,10 @@ __all__ = [
 
 EARTH_RADIUS_M = 6_371_008.8
 HEADING_NAMES = ("E", "NE", "N", "NW", "W", "SW", "S", "SE")
+
+
+class GeorefError(MissionIoError, ValueError):
+    """A georeference or heading value that is out of range or of the wrong kind."""
 
 
 def heading_to_compass_deg(heading: int) -> float:
@@ -38,14 +46,14 @@ def compass_deg_to_heading(compass_deg: float) -> int:
 
 
 def parse_heading(value: str | int) -> int:
-    """A heading given as a name ('NE'), a grid index (0..7) -> grid index; ValueError otherwise."""
+    """A heading given as a name ('NE'), a grid index (0..7) -> grid index; GeorefError otherwise."""
     if isinstance(value, str):
         name = value.strip().upper()
         if name in HEADING_NAMES:
             return HEADING_NAMES.index(name)
-        raise ValueError(f"heading {value!r} is not one of {', '.join(HEADING_NAMES)}")
+        raise GeorefError(f"heading {value!r} is not one of {', '.join(HEADING_NAMES)}")
     if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 8:
-        raise ValueError(f"heading {value!r} is not a name or an index 0..7")
+        raise GeorefError(f"heading {value!r} is not a name or an index 0..7")
     return value
 
 
@@ -59,12 +67,16 @@ class Georef:
     altitude_m: float = 120.0
 
     def __post_init__(self) -> None:
+        for name in ("north_west_corner_lat_deg", "north_west_corner_lon_deg", "cell_size_m", "altitude_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+                raise GeorefError(f"{name} {value!r} is not a finite number")
         if not -89.0 <= self.north_west_corner_lat_deg <= 89.0:
-            raise ValueError(f"north_west_corner_lat_deg {self.north_west_corner_lat_deg} is outside [-89, 89]")
+            raise GeorefError(f"north_west_corner_lat_deg {self.north_west_corner_lat_deg} is outside [-89, 89]")
         if not -180.0 <= self.north_west_corner_lon_deg <= 180.0:
-            raise ValueError(f"north_west_corner_lon_deg {self.north_west_corner_lon_deg} is outside [-180, 180]")
+            raise GeorefError(f"north_west_corner_lon_deg {self.north_west_corner_lon_deg} is outside [-180, 180]")
         if not self.cell_size_m > 0:
-            raise ValueError(f"cell_size_m {self.cell_size_m} must be > 0")
+            raise GeorefError(f"cell_size_m {self.cell_size_m} must be > 0")
 
     @property
     def _m_per_deg_lat(self) -> float:

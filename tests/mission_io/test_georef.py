@@ -2,9 +2,11 @@ import math
 
 import pytest
 
+from mission_io.errors import MissionIoError
 from mission_io.georef import (
     HEADING_NAMES,
     Georef,
+    GeorefError,
     compass_deg_to_heading,
     heading_to_compass_deg,
     parse_heading,
@@ -59,8 +61,9 @@ def test_parse_heading_accepts_names_and_indices_only():
     assert parse_heading(" ne ") == 1
     assert parse_heading(7) == 7
     for bad in ("NNE", 8, -1, True, 2.0):
-        with pytest.raises(ValueError):
+        with pytest.raises(GeorefError, match="heading") as caught:
             parse_heading(bad)
+        assert isinstance(caught.value, MissionIoError) and isinstance(caught.value, ValueError)
 
 
 @pytest.mark.parametrize(
@@ -70,10 +73,18 @@ def test_parse_heading_accepts_names_and_indices_only():
         dict(north_west_corner_lon_deg=181.0),
         dict(cell_size_m=0.0),
         dict(cell_size_m=-5.0),
+        dict(cell_size_m=math.inf),
+        dict(cell_size_m=math.nan),
+        dict(north_west_corner_lat_deg=math.nan),
+        dict(north_west_corner_lon_deg="20"),
+        dict(altitude_m=math.inf),
+        dict(altitude_m=None),
     ],
 )
-def test_georef_rejects_out_of_range_values(kwargs):
+def test_georef_rejects_out_of_range_values_with_an_error_naming_the_field(kwargs):
     base = dict(north_west_corner_lat_deg=10.0, north_west_corner_lon_deg=20.0, cell_size_m=100.0)
     base.update(kwargs)
-    with pytest.raises(ValueError):
+    (name,) = kwargs
+    with pytest.raises(GeorefError, match=name) as caught:
         Georef(**base)
+    assert isinstance(caught.value, MissionIoError) and isinstance(caught.value, ValueError)
