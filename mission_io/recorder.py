@@ -16,6 +16,11 @@ Topics and schemas (all channels are JSON with a jsonschema, as Foxglove reads t
 Crash safety: chunks are small and the file is flushed at least every ``flush_interval_s`` of
 wall time (checked on each write and by a background timer), so a killed process loses at most
 that much; ``close()`` writes the summary and indexes. All methods are thread-safe.
+
+Write failures (a full disk, a file that went away): every OSError becomes a `RecorderError`
+naming the file. The recording is then broken: every later ``record_*``, ``add_*`` and
+``flush()`` raises that error again, and ``close()`` releases the file, raising only if the
+error has not been raised yet (a failure of the background flush is raised by the next call).
 """
 
 from __future__ import annotations
@@ -25,6 +30,8 @@ import json
 import math
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
 from importlib import resources
 from pathlib import Path
 from types import TracebackType
@@ -91,6 +98,10 @@ _ENVELOPE_KEYS = list(_ENVELOPE_PROPERTIES)
 
 class RecorderError(MissionIoError, ValueError):
     """The recording cannot be created, or the recorder was used wrongly (closed, bad argument)."""
+
+
+def _write_failure(path: Path, error: OSError) -> str:
+    return f"cannot write recording {path}: {error.strerror or error}"
 
 
 def mavlink_topic(sysid: int, compid: int, msgname: str) -> str:
@@ -285,12 +296,20 @@ class Recorder:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._stream: BinaryIO = open(self.path, "wb")
         except OSError as error:
-            raise RecorderError(f"cannot create recording {self.path}: {error.strerror}") from error
+            raise RecorderError(f"cannot create recording {self.path}: {error.strerror or error}") from error
         self._writer = Writer(self._stream, chunk_size=chunk_size_bytes, compression=_COMPRESSION[compression])
-        self._writer.start(profile=profile, library="decsmu mission_io.recorder")
-        self._stream.flush()
+        try:
+            self._writer.start(profile=profile, library="decsmu mission_io.recorder")
+            self._stream.flush()
+        except OSError as error:
+            with suppress(OSError):
+                self._stream.close()
+            raise RecorderError(_write_failure(self.path, error)) from error
         self._lock = threading.Lock()
         self._closed = False
+        # The first write failure, and whether a caller has been told of it yet.
+        self._failure: str | None = None
+        self._failure_reported = False
         self._dirty = False
         self._flush_interval_s = flush_interval_s
         self._last_flush = time.monotonic()
@@ -325,25 +344,59 @@ class Recorder:
         """Close the open chunk and hand everything written so far to the operating system."""
         with self._lock:
             if not self._closed:
+                self._raise_failure_locked()
                 self._flush_locked()
 
     def close(self) -> None:
-        """Finish the file (summary, indexes, footer) and close it; calling it again does nothing."""
+        """Finish the file (summary, indexes, footer) and close it; calling it again does nothing.
+
+        After a write failure the file is closed as far as it was written (no summary),
+        and the failure is raised here only if no earlier call has raised it.
+        """
         with self._lock:
             if self._closed:
                 return
             self._closed = True
+            error: RecorderError | None = None
             try:
-                self._writer.finish()
+                if self._failure is None:
+                    with self._writing():
+                        self._writer.finish()
+                        self._stream.flush()
+                elif not self._failure_reported:
+                    error = RecorderError(self._failure)
+            except RecorderError as failure:
+                error = failure
             finally:
-                self._stream.close()
+                with suppress(OSError):  # its buffer cannot be written either; the descriptor is freed
+                    self._stream.close()
+            self._failure_reported = True
         self._stop_timer.set()
         if self._timer is not None and self._timer is not threading.current_thread():
             self._timer.join()
+        if error is not None:
+            raise error
+
+    @contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Turn an OSError of the file into the recording's one failure; call with the lock held."""
+        try:
+            yield
+        except OSError as error:
+            if self._failure is None:
+                self._failure = _write_failure(self.path, error)
+            self._failure_reported = True
+            raise RecorderError(self._failure) from error
+
+    def _raise_failure_locked(self) -> None:
+        if self._failure is not None:
+            self._failure_reported = True
+            raise RecorderError(self._failure)
 
     def _flush_locked(self) -> None:
         if self._dirty:
-            self._writer.flush()
+            with self._writing():
+                self._writer.flush()
             self._dirty = False
         self._last_flush = time.monotonic()
 
@@ -351,10 +404,14 @@ class Recorder:
         assert self._flush_interval_s is not None
         while not self._stop_timer.wait(self._flush_interval_s / 2):
             with self._lock:
-                if self._closed:
+                if self._closed or self._failure is not None:
                     return
                 if time.monotonic() - self._last_flush >= self._flush_interval_s:
-                    self._flush_locked()
+                    try:
+                        self._flush_locked()
+                    except RecorderError:
+                        self._failure_reported = False  # nobody has seen it: the next call raises it
+                        return
 
     # --- counters --------------------------------------------------------------------------
 
@@ -492,7 +549,8 @@ class Recorder:
             raise RecorderError(f"metadata {name!r}: keys and values must be strings")
         with self._lock:
             self._check_open()
-            self._writer.add_metadata(name, dict(data))
+            with self._writing():
+                self._writer.add_metadata(name, dict(data))
             self._dirty = True
 
     def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int | None = None) -> None:
@@ -500,13 +558,14 @@ class Recorder:
         now = time.time_ns()
         with self._lock:
             self._check_open()
-            self._writer.add_attachment(
-                create_time=now,
-                log_time=now if log_time_ns is None else log_time_ns,
-                name=name,
-                media_type=media_type,
-                data=bytes(data),
-            )
+            with self._writing():
+                self._writer.add_attachment(
+                    create_time=now,
+                    log_time=now if log_time_ns is None else log_time_ns,
+                    name=name,
+                    media_type=media_type,
+                    data=bytes(data),
+                )
             self._dirty = True
 
     # --- internals -------------------------------------------------------------------------
@@ -514,6 +573,7 @@ class Recorder:
     def _check_open(self) -> None:
         if self._closed:
             raise RecorderError(f"recording {self.path} is closed")
+        self._raise_failure_locked()
 
     def _register_message_type(self, message_class: type[mavlink2.MAVLink_message]) -> _MessageType:
         schema = mavlink_message_schema(message_class)
@@ -533,12 +593,14 @@ class Recorder:
                 data = _vendored_schema("GeoJSON.json")
             else:
                 data = json.dumps(schema if schema is not None else _event_schema(name), indent=1).encode()
-            schema_id = self._writer.register_schema(name=name, encoding="jsonschema", data=data)
+            with self._writing():
+                schema_id = self._writer.register_schema(name=name, encoding="jsonschema", data=data)
             self._schema_ids[name] = schema_id
         return schema_id
 
     def _channel_locked(self, topic: str, schema_id: int) -> int:
-        return self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
+        with self._writing():
+            return self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
 
     def _write_raw_kind(
         self,
@@ -576,7 +638,8 @@ class Recorder:
             self._add_locked(entry[0], topic, log_time_ns, data)
 
     def _add_locked(self, channel_id: int, topic: str, log_time_ns: int, data: bytes) -> None:
-        self._writer.add_message(channel_id=channel_id, log_time=log_time_ns, data=data, publish_time=log_time_ns)
+        with self._writing():
+            self._writer.add_message(channel_id=channel_id, log_time=log_time_ns, data=data, publish_time=log_time_ns)
         self._counts[topic] = self._counts.get(topic, 0) + 1
         self._message_count += 1
         self._message_bytes += len(data)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -324,6 +325,99 @@ def test_misuse_raises_recorder_error(tmp_path):
         recorder.record_event("/e", {}, T0)
     with open(tmp_path / "closed.mcap", "rb") as f:
         assert make_reader(f).get_summary().statistics.message_count == 0
+
+
+# --- write failures: /dev/full stands in for a full disk ------------------------------------
+
+DISK_FULL = "No space left on device"
+
+
+def fill_disk_under(recorder: Recorder) -> None:
+    """From now on every write of `recorder` reaches /dev/full, as if its disk had filled up."""
+    full = os.open("/dev/full", os.O_WRONLY)
+    try:
+        os.dup2(full, recorder._stream.fileno())
+    finally:
+        os.close(full)
+
+
+def only_line(error: BaseException) -> str:
+    text = str(error)
+    assert "\n" not in text
+    return text
+
+
+def test_recorder_on_a_full_disk_fails_at_open_with_a_recorder_error():
+    with pytest.raises(RecorderError) as caught:
+        Recorder("/dev/full", flush_interval_s=None)
+    assert only_line(caught.value) == f"cannot write recording /dev/full: {DISK_FULL}"
+    assert isinstance(caught.value, MissionIoError)
+
+
+def test_disk_full_while_recording_raises_one_recorder_error_then_close_is_quiet(tmp_path):
+    path = tmp_path / "full.mcap"
+    recorder = Recorder(path, chunk_size_bytes=1024, flush_interval_s=None)
+    recorder.record_event("/e", {"i": -1}, T0)
+    recorder.flush()
+    fill_disk_under(recorder)
+    with pytest.raises(RecorderError) as caught:
+        for i in range(1000):  # chunks close every ~1 KiB and soon overflow the stream buffer
+            recorder.record_event("/e", {"i": i, "pad": "x" * 100}, T0 + i)
+    assert only_line(caught.value) == f"cannot write recording {path}: {DISK_FULL}"
+    assert isinstance(caught.value.__cause__, OSError)
+    for call in (
+        lambda: recorder.record_event("/e", {}, T0),
+        lambda: recorder.record_location(1, 21.5, -158.0, 120.0, T0),
+        lambda: recorder.record_mavlink(message_pool(size=1)[0], direction="rx", link="v", log_time_ns=T0),
+        lambda: recorder.add_metadata("config", {"a": "b"}),
+        recorder.flush,
+    ):
+        with pytest.raises(RecorderError, match=DISK_FULL):
+            call()
+    recorder.close()
+    recorder.close()
+    assert recorder.closed
+    assert linear_scan_count(path) == 1  # what reached the disk before it filled
+
+
+def test_disk_full_at_flush_and_at_close_raise_recorder_error(tmp_path):
+    flushed = Recorder(tmp_path / "flush.mcap", flush_interval_s=None)
+    flushed.record_event("/e", {"i": 0}, T0)
+    fill_disk_under(flushed)
+    with pytest.raises(RecorderError, match=f"flush.mcap: {DISK_FULL}"):
+        flushed.flush()
+    flushed.close()
+
+    closed = Recorder(tmp_path / "close.mcap", flush_interval_s=None)
+    closed.record_event("/e", {"i": 0}, T0)
+    fill_disk_under(closed)
+    with pytest.raises(RecorderError, match=f"close.mcap: {DISK_FULL}"):
+        closed.close()
+    closed.close()
+    with pytest.raises(RecorderError, match="closed"):
+        closed.record_event("/e", {}, T0)
+
+
+@pytest.mark.parametrize("next_call", ["record", "flush", "close"])
+def test_disk_full_in_the_background_flush_is_raised_by_the_next_call(tmp_path, monkeypatch, next_call):
+    thread_errors = []
+    monkeypatch.setattr(threading, "excepthook", thread_errors.append)
+    path = tmp_path / "timer.mcap"
+    recorder = Recorder(path, flush_interval_s=0.05)
+    recorder.record_event("/e", {"i": 0}, T0)
+    fill_disk_under(recorder)
+    recorder._timer.join(timeout=5.0)
+    assert not recorder._timer.is_alive() and thread_errors == []
+    call = {
+        "record": lambda: recorder.record_event("/e", {"i": 1}, T0 + 1),
+        "flush": recorder.flush,
+        "close": recorder.close,
+    }[next_call]
+    with pytest.raises(RecorderError) as caught:
+        call()
+    assert only_line(caught.value) == f"cannot write recording {path}: {DISK_FULL}"
+    recorder.close()
+    assert recorder.closed
 
 
 KILLED_WRITER = """
