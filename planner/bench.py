@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -25,6 +24,7 @@ from planner.config import PlannerConfig, load_config
 from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.offline import run_offline
+from planner.outputs import check_output_path
 
 __all__ = ["PAPER_TABLE1", "VARIANTS", "speed_main", "table1_main"]
 
@@ -97,6 +97,9 @@ def _machine() -> str:
 def table1_main(args: argparse.Namespace) -> int:
     if args.runs < 1:
         raise PlannerError(f"--runs {args.runs} must be >= 1")
+    if args.jobs < 0:
+        raise PlannerError(f"--jobs {args.jobs} must be >= 1 (0: every core)")
+    check_output_path(args.out, option="--out")
     for name in args.maps:
         resolve_map(name)
     jobs = args.jobs or os.cpu_count() or 1
@@ -156,8 +159,10 @@ def serve_main(args: argparse.Namespace) -> int:
 
     # The closed-loop maps: the canonical three and Oahu.
     maps = [m for m in args.maps if m != "malta"] if tuple(args.maps) == DEFAULT_MAPS else args.maps
+    base = load_config(args.config)
     print(
-        f"serve vs run: {_machine()}; {time.strftime('%Y-%m-%d')}; default config (guided + exact), seed 0, 4 UAVs, 100 stages"
+        f"serve vs run: {_machine()}; {time.strftime('%Y-%m-%d')}; config {args.config or 'defaults'} "
+        f"({base.fitness} + {base.optimizer}), seed {base.seed}, {base.n_uavs} UAVs, {base.stages} stages"
     )
     print(
         "| map | run coverage % | serve coverage % | diff (points) | serve wall s | speed-up | stage gap median / max s (sim) | uploads | retries | log messages | log == sent+received |"
@@ -166,7 +171,7 @@ def serve_main(args: argparse.Namespace) -> int:
     for name in maps:
         path = resolve_map(name)
         mission_map = load_map(path)
-        cfg = PlannerConfig()
+        cfg = base
         offline = run_offline(mission_map.mission, _starts(path, cfg.n_uavs), cfg)
         with tempfile.TemporaryDirectory() as tmp:
             log_path = Path(tmp) / f"{name}.mcap"
@@ -209,16 +214,17 @@ def speed_main(args: argparse.Namespace) -> int:
         print(f"  whole 100-stage run, island, {optimizer:5s} guided: {time.perf_counter() - t0:6.2f} s (in process)")
     for optimizer in ("exact", "de"):
         t0 = time.perf_counter()
-        before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-        proc = subprocess.run(
+        proc = subprocess.Popen(
             [sys.executable, "-m", "planner.cli", "run", "--map", str(island), "--optimizer", optimizer, "-q"],
-            capture_output=True,
-            text=True,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
         )
+        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak, not the max over all children
+        proc.returncode = os.waitstatus_to_exitcode(status)
         wall = time.perf_counter() - t0
-        peak_mb = max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024.0
+        peak_mb = usage.ru_maxrss / 1024.0
         if proc.returncode:
-            raise PlannerError(f"planner run failed: {proc.stderr.strip()}")
+            raise PlannerError(f"planner run --optimizer {optimizer} failed with exit code {proc.returncode}")
         print(
             f"  `planner run --map maps/island.png --optimizer {optimizer}`: {wall:.2f} s wall including start-up, peak RSS {peak_mb:.0f} MB"
         )

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -15,6 +14,7 @@ from planner.bench import DEFAULT_MAPS
 from planner.config import FITNESSES, OPTIMIZERS, PlannerConfig, load_config
 from planner.errors import PlannerError
 from planner.maps import DEFAULT_THRESHOLD, MissionMap, load_map
+from planner.outputs import check_output_path, write_json
 
 __all__ = ["main"]
 
@@ -75,13 +75,6 @@ def starts_array(mission_map: MissionMap, n_uavs: int) -> np.ndarray:
     return np.array([(s.col, s.row, s.heading) for s in mission_map.default_starts(n_uavs)], dtype=np.int64)
 
 
-def write_json(path: str | Path, data: Any) -> None:
-    try:
-        Path(path).write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
-    except OSError as exc:
-        raise PlannerError(f"cannot write {path}: {exc.strerror or exc}") from None
-
-
 def _write_outputs(
     args: argparse.Namespace, mission_map: MissionMap, result: Any, paths: list[np.ndarray], title: str
 ) -> None:
@@ -104,11 +97,17 @@ def _write_outputs(
         )
 
 
+def _check_outputs(args: argparse.Namespace) -> None:
+    check_output_path(args.json, option="--json")
+    check_output_path(args.plot, option="--plot", suffix=".png")
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from planner.offline import run_offline
 
+    _check_outputs(args)
     cfg = _config(args)
     mission_map = _map(args)
     starts = starts_array(mission_map, cfg.n_uavs)
@@ -150,6 +149,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     from planner.daemon import serve
 
+    _check_outputs(args)
+    check_output_path(args.log, option="--log", suffix=".mcap")
     cfg = _config(args).replace(speedup=args.speedup)
     mission_map = _map(args)
     log_path = (
@@ -308,6 +309,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("planner: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `planner ... | head`: the reader has gone, which is not an error
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

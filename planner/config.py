@@ -9,6 +9,7 @@ cd and sd; ours are documented beside their fields.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,8 @@ __all__ = ["EXACT_MAX_HORIZON_STEPS", "FITNESSES", "OPTIMIZERS", "PlannerConfig"
 
 OPTIMIZERS = ("exact", "de")
 FITNESSES = ("guided", "paper")
+MAX_SPEEDUP = 1000.0  # sim_vehicle's own limit
+MIN_SPEEDUP = 0.1
 # 3^9 = 19,683 paths; beyond that the precomputed tables outgrow the memory budget, so use DE.
 EXACT_MAX_HORIZON_STEPS = 9
 
@@ -78,11 +81,24 @@ class PlannerConfig:
                 continue
             if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
                 raise ConfigError(f"config key {f.name!r}: expected {expected.__name__}, got {value!r}")
+            if expected is float and not math.isfinite(value):
+                raise ConfigError(f"config key {f.name!r}: must be a finite number (got {value!r})")
         need("n_uavs", self.n_uavs >= 1, "must be >= 1")
         need("stages", self.stages >= 1, "must be >= 1")
         need("horizon_steps", self.horizon_steps >= 1, "H must be >= 1")
         need("view_radius_cells", self.view_radius_cells >= 0, "must be >= 0")
         need("population_size", self.population_size >= 4, "NP must be >= 4 for DE/rand/1 (r1, r2, r3 distinct from n)")
+        # Upper bounds keep a typo from asking for gigabytes: DE draws its T x NP x H numbers up front.
+        need("horizon_steps", self.horizon_steps <= 50, "must be <= 50")
+        need("view_radius_cells", self.view_radius_cells <= 50, "must be <= 50")
+        need("population_size", self.population_size <= 10_000, "must be <= 10000")
+        need("generations", self.generations <= 100_000, "must be <= 100000")
+        need(
+            "generations",
+            self.generations * self.population_size * self.horizon_steps <= 50_000_000,
+            f"T x NP x H = {self.generations * self.population_size * self.horizon_steps:,} draws exceed 50,000,000",
+        )
+        need("stages", self.stages <= 1_000_000, "must be <= 1000000")
         need("generations", self.generations >= 1, "T must be >= 1")
         need("mutation_factor", 0.0 < self.mutation_factor <= 1.0, "F must be in (0, 1]")
         need("crossover_rate", 0.0 < self.crossover_rate <= 1.0, "CR must be in (0, 1]")
@@ -91,12 +107,18 @@ class PlannerConfig:
         need("comm_distance_cells", self.comm_distance_cells >= 0.0, "must be >= 0")
         need("safety_distance_cells", self.safety_distance_cells >= 0.0, "must be >= 0")
         if self.margin_cells is not None:
-            need("margin_cells", self.margin_cells >= 0, "must be >= 0")
+            need("margin_cells", 0 <= self.margin_cells <= 1000, "must be in 0..1000")
         need("optimizer", self.optimizer in OPTIMIZERS, f"must be one of {', '.join(OPTIMIZERS)}")
         need("fitness", self.fitness in FITNESSES, f"must be one of {', '.join(FITNESSES)}")
         need("seed", self.seed >= 0, "must be >= 0")
         if self.speedup is not None:
-            need("speedup", self.speedup > 0, "must be > 0")
+            need(
+                "speedup", MIN_SPEEDUP <= self.speedup <= MAX_SPEEDUP, f"must be in [{MIN_SPEEDUP:g}, {MAX_SPEEDUP:g}]"
+            )
+        need("airspeed_m_s", self.airspeed_m_s <= 400.0, "must be <= 400 (what sim_vehicle flies)")
+        need("max_turn_rate_deg_s", self.max_turn_rate_deg_s <= 360.0, "must be <= 360")
+        need("sim_rate_hz", 1.0 <= self.sim_rate_hz <= 1000.0, "must be in [1, 1000]")
+        need("n_uavs", self.n_uavs <= 250, "must be <= 250 (one MAVLink sysid each)")
         for key in (
             "airspeed_m_s",
             "max_turn_rate_deg_s",
@@ -174,6 +196,8 @@ def load_config(path: str | Path | None, **overrides: Any) -> PlannerConfig:
             text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError(f"config file {path}: cannot read ({exc.strerror or exc})") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"config file {path}: not UTF-8 text") from None
         try:
             loaded = yaml.safe_load(text)
         except yaml.YAMLError as exc:
@@ -183,7 +207,7 @@ def load_config(path: str | Path | None, **overrides: Any) -> PlannerConfig:
         if not isinstance(loaded, dict):
             raise ConfigError(f"config file {path}: expected a mapping of keys to values")
         data = loaded
-    unknown = sorted(set(data) - set(_FIELD_TYPES))
+    unknown = sorted((k for k in data if k not in _FIELD_TYPES), key=str)
     if unknown:
         raise ConfigError(f"unknown config key {unknown[0]!r}" + (f" in {path}" if path else ""))
     data.update({k: v for k, v in overrides.items() if v is not None})

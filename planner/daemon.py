@@ -45,7 +45,7 @@ from mission_io.link import Link, mavlink2
 from mission_io.missions import path_to_items
 from mission_io.protocol import MissionClient, UploadTransfer
 from mission_io.recorder import Recorder, mavlink_topic
-from planner.config import PlannerConfig
+from planner.config import MAX_SPEEDUP, PlannerConfig
 from planner.decsmu import Grid, UavPlan, plan_one
 from planner.errors import PlannerError
 from planner.fusion import comm_matrix, fuse_maps
@@ -147,8 +147,11 @@ class ServeResult:
 
 
 def resolve_speedup(cfg: PlannerConfig, cell_size_m: float) -> float:
-    """The configured speed-up, or (None) the one that makes a cell of flight take 50 ms of wall time."""
-    return cfg.speedup if cfg.speedup is not None else cell_size_m / cfg.airspeed_m_s / 0.05
+    """The configured speed-up, or (None) the one that makes a cell of flight take 50 ms of wall time
+    (at most what sim_vehicle runs)."""
+    if cfg.speedup is not None:
+        return cfg.speedup
+    return min(MAX_SPEEDUP, cell_size_m / cfg.airspeed_m_s / 0.05)
 
 
 def _area_geojson(mission_map: MissionMap) -> dict[str, Any]:
@@ -214,6 +217,7 @@ class Daemon:
         self.result = ServeResult(cfg, mission_map.n_mission_cells, str(log_path))
         self.vehicles: list[_Vehicle] = []
         self._stage_plan_time: dict[int, float] = {}
+        self._heard_any = False
 
     # --- start-up ---------------------------------------------------------------------------
 
@@ -236,6 +240,12 @@ class Daemon:
             if not udp_port_is_free(port):
                 port = free_udp_port()
             lat, lon = georef.cell_to_latlon(start.col, start.row)
+            position_rate_hz = cfg.positions_per_cell * cfg.airspeed_m_s / georef.cell_size_m
+            if position_rate_hz > 100.0:
+                raise PlannerError(
+                    f"config key 'positions_per_cell': {cfg.positions_per_cell:g} per {georef.cell_size_m:g} m cell at "
+                    f"{cfg.airspeed_m_s:g} m/s is {position_rate_hz:.0f} positions/s, over sim_vehicle's 100"
+                )
             extra = [
                 "--airspeed-m-s",
                 repr(cfg.airspeed_m_s),
@@ -248,10 +258,11 @@ class Daemon:
                 "--altitude-m",
                 repr(georef.altitude_m),
                 "--position-rate-hz",
-                repr(cfg.positions_per_cell * cfg.airspeed_m_s / georef.cell_size_m),
+                repr(position_rate_hz),
                 "--attitude-rate-hz",
                 "0",
                 "--wait-for-gcs",
+                "--exit-with-parent",
             ]
             process = spawn_vehicle(
                 sysid=i + 1,
@@ -273,6 +284,11 @@ class Daemon:
             self.vehicles.append(_Vehicle(i, self._open_link(url, name), name))
 
     def _wait_for_vehicles(self, timeout_s: float = 15.0) -> None:
+        # Our own vehicles report positions in simulated time: at a low speed-up they come slowly.
+        position_interval_s = (
+            self.georef.cell_size_m / self.cfg.airspeed_m_s / self.cfg.positions_per_cell / self.speedup
+        )
+        timeout_s = max(timeout_s, 5 * position_interval_s)
         deadline = time.monotonic() + timeout_s
         next_beat = 0.0
         while any(v.sysid is None or v.cell is None for v in self.vehicles):
@@ -291,6 +307,12 @@ class Daemon:
         sysids = [v.sysid for v in self.vehicles]
         if len(set(sysids)) != len(sysids):
             raise PlannerError(f"two vehicles share a sysid: {sysids}")
+        for v in self.vehicles:
+            if not self.grid.is_flyable(*v.cell):
+                raise PlannerError(
+                    f"{v.name} (sysid {v.sysid}) is at {v.lat_deg:.6f}, {v.lon_deg:.6f}, cell {v.cell}: outside the "
+                    f"map's flyable area (the raster plus {self.grid.margin_cells} cells); start it over the map"
+                )
 
     # --- messages ---------------------------------------------------------------------------
 
@@ -318,10 +340,12 @@ class Daemon:
             if msg.get_srcSystem() == v.sysid:
                 v.last_heard_s = now
                 v.alive = True
+                self._heard_any = True
             return
         if v.sysid is None or msg.get_srcSystem() != v.sysid:
             return
         v.last_heard_s = now
+        self._heard_any = True
         if v.pending is not None:
             v.client.send_all(v.pending.transfer.handle(msg, now))
             if v.pending.transfer.done:
@@ -571,7 +595,11 @@ class Daemon:
             raise PlannerError("every vehicle is lost")
 
     def run(self) -> ServeResult:
-        previous = signal.signal(signal.SIGTERM, self._on_sigterm) if _main_thread() else None
+        handlers = (
+            (signal.getsignal(signal.SIGINT), signal.signal(signal.SIGTERM, self._on_sigterm))
+            if _main_thread()
+            else None
+        )
         try:
             self.recorder.add_metadata("config", {k: str(v) for k, v in self.cfg.to_dict().items()})
             self.recorder.add_metadata(
@@ -601,8 +629,9 @@ class Daemon:
             self.result.interrupted = True
         finally:
             self._shutdown()
-            if previous is not None:
-                signal.signal(signal.SIGTERM, previous)
+            if handlers is not None:
+                signal.signal(signal.SIGINT, handlers[0])
+                signal.signal(signal.SIGTERM, handlers[1])
         return self.result
 
     def _on_sigterm(self, *_: object) -> None:
@@ -630,6 +659,9 @@ class Daemon:
             self._pump(0.005)
 
     def _shutdown(self) -> None:
+        if _main_thread():  # a second Ctrl-C must not leave vehicles running or the log unfinished
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         r = self.result
         r.coverage = self._coverage()
         r.turns_per_uav = [v.turns for v in self.vehicles]
@@ -646,6 +678,8 @@ class Daemon:
             schema_name="decsmu.Summary",
         )
         self.recorder.close()
+        if not self._heard_any:  # nobody ever answered: a log of our own heartbeats helps no one
+            Path(self.result.log_path).unlink(missing_ok=True)
 
 
 def _main_thread() -> bool:

@@ -70,6 +70,8 @@ from planner.errors import MapError
 __all__ = ["DEFAULT_THRESHOLD", "MissionMap", "Start", "load_map"]
 
 DEFAULT_THRESHOLD = 128
+# 4,000 x 4,000 cells: the planner keeps several maps of this size per UAV.
+MAX_GRID_CELLS = 16_000_000
 _OPAQUE_ALPHA = 128
 _PNG_SUFFIXES = (".png",)
 _YAML_SUFFIXES = (".yaml", ".yml")
@@ -448,7 +450,10 @@ def _grid_size(value: Any, where: str) -> tuple[int, int]:
         or not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) and v > 0 for v in value)
     ):
         raise MapError(f"{where} must be [cols, rows], two positive integers, not {value!r}")
-    return int(value[0]), int(value[1])
+    cols, rows = int(value[0]), int(value[1])
+    if cols * rows > MAX_GRID_CELLS:
+        raise MapError(f"{where} {cols}x{rows} is too large (at most {MAX_GRID_CELLS:,} cells)")
+    return cols, rows
 
 
 def _number(value: Any, where: str) -> float:

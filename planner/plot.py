@@ -12,6 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 
+from planner.errors import PlannerError  # noqa: E402
+
 __all__ = ["plot_mission"]
 
 # Non-mission white, unsearched mission light blue (the paper's Fig. 7), searched black.
@@ -71,6 +73,10 @@ def plot_mission(
         ax.set_ylabel("turns")
         ax.set_title("turns per UAV")
     fig.tight_layout()
-    fig.savefig(out_path, dpi=110)
-    plt.close(fig)
+    try:
+        fig.savefig(out_path, dpi=110)
+    except (OSError, ValueError) as exc:
+        raise PlannerError(f"cannot write plot {out_path}: {getattr(exc, 'strerror', None) or exc}") from None
+    finally:
+        plt.close(fig)
     return out_path

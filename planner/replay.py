@@ -39,6 +39,7 @@ from mission_io.recorder import BAD_DATA_TOPIC
 from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.motion import mark_windows
+from planner.outputs import check_output_path, write_json
 
 __all__ = [
     "Cut",
@@ -70,6 +71,9 @@ class Cut:
     to_s: float | None = None
 
     def __post_init__(self) -> None:
+        for option, value in (("--from-s", self.from_s), ("--to-s", self.to_s)):
+            if value is not None and not math.isfinite(value):
+                raise PlannerError(f"{option} {value} must be a finite number of seconds")
         if self.at_stage is not None and self.at_stage < 1:
             raise PlannerError(f"--at {self.at_stage}: a stage number is >= 1")
         if self.from_s is not None and self.to_s is not None and self.from_s >= self.to_s:
@@ -330,6 +334,7 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 break
             # Before the window only the state moves on (the searched map, who is who, turns so far).
             counting = from_ns is None or ns >= from_ns
+            last_ns = ns
             if counting:
                 if s.window_start_ns < (from_ns or 0):
                     s.window_start_ns = ns
@@ -427,6 +432,10 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
         vehicle.turns = turns_per_sysid.get(sysid, 0)
     if not s.vehicles:
         raise PlannerError(f"{path}: no vehicles in the log (no HEARTBEAT from a vehicle on any link)")
+    if from_ns is not None and s.window_end_ns < from_ns:
+        raise PlannerError(
+            f"--from-s {cut.from_s:g}: the log ends {(last_ns - s.start_ns) / 1e9:.1f} s after its start"
+        )
     if cut.at_stage is not None and (not s.stage_numbers or s.stage_numbers[-1] < cut.at_stage):
         raise PlannerError(
             f"{path}: --at {cut.at_stage}, but the log has {s.stage_numbers[-1] if s.stage_numbers else 0} stages"
@@ -710,6 +719,8 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.recover:
         if len(logs) != 2:
             raise PlannerError("--recover takes IN OUT: the damaged log and the MCAP file to write")
+        if Path(logs[1]).exists() and Path(logs[0]).exists() and Path(logs[1]).samefile(logs[0]):
+            raise PlannerError(f"--recover {logs[0]} {logs[1]}: OUT must be a new file, not the log being recovered")
         result = salvage(logs[0], logs[1])
         state = "was complete" if result.complete else f"was damaged ({result.damage})"
         print(
@@ -719,6 +730,12 @@ def run_cli(args: argparse.Namespace) -> int:
         return 0
     if len(logs) > 2:
         raise PlannerError(f"replay takes one log, or two to compare, not {len(logs)}")
+    check_output_path(args.plot, option="--plot", suffix=".png")
+    check_output_path(args.json, option="--json")
+    check_output_path(args.geojson, option="--geojson")
+    check_output_path(args.tlog, option="--tlog")
+    if args.csv and Path(args.csv).exists() and not Path(args.csv).is_dir():
+        raise PlannerError(f"--csv {args.csv}: exists and is not a folder")
     cut = Cut(args.at, args.from_s, args.to_s)
     exports = [flag for flag in ("csv", "geojson", "tlog") if getattr(args, flag)]
     if len(logs) == 2:
@@ -732,7 +749,7 @@ def run_cli(args: argparse.Namespace) -> int:
         if args.plot:
             plot_compare(a, b, args.plot)
         if args.json:
-            _write_json(args.json, {"a": a.to_json(), "b": b.to_json()})
+            write_json(args.json, {"a": a.to_json(), "b": b.to_json()})
         return 0
     s = replay(logs[0], cut, keep_tracks=bool(args.plot or args.json or args.geojson))
     print(summary_text(s))
@@ -740,7 +757,7 @@ def run_cli(args: argparse.Namespace) -> int:
         plot_summary(s, args.plot)
         print(f"plot           {args.plot}")
     if args.json:
-        _write_json(args.json, s.to_json())
+        write_json(args.json, s.to_json())
         print(f"json           {args.json}")
     if args.csv:
         rows = export_csv(s, args.csv, cut)
@@ -751,13 +768,6 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.tlog:
         print(f"tlog           {args.tlog}: {export_tlog(s, args.tlog, cut)} frames")
     return 0
-
-
-def _write_json(path: str | Path, data: Any) -> None:
-    try:
-        Path(path).write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
-    except OSError as error:
-        raise PlannerError(f"cannot write {path}: {error.strerror or error}") from None
 
 
 def bench(argv: Sequence[str] | None = None) -> int:

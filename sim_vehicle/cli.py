@@ -11,6 +11,8 @@ Any value a user can get wrong is reported in one line on stderr with exit code 
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -133,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--duration-s", type=float, default=None, help="exit after this many wall seconds (default: run until killed)"
     )
     p.add_argument(
+        "--exit-with-parent", action="store_true", help="stop when the process that started this one dies (Linux)"
+    )
+    p.add_argument(
         "--wait-for-gcs",
         action="store_true",
         help="hold the simulation clock at 0 until a ground station first talks to it (as SITL waits for its connection)",
@@ -185,6 +190,20 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
     ).validate()
 
 
+def _exit_with_parent() -> None:
+    """Ask Linux for SIGTERM when the process that started us dies, even by SIGKILL, so a killed
+    planner leaves no vehicles flying (elsewhere: a no-op)."""
+    parent = os.getppid()
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # it died before we asked
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -192,6 +211,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (SimVehicleError, MissionIoError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    if args.exit_with_parent:
+        _exit_with_parent()
     c = vehicle.config
     where = f"UDP {c.host}:{c.port}" + (f", sending to {c.out}" if c.out else "")
     print(

@@ -15,6 +15,7 @@ from mission_io.logs import iter_log
 from planner.config import PlannerConfig
 from planner.daemon import resolve_speedup, serve
 from planner.maps import load_map
+from planner.replay import replay
 from sim_vehicle.launch import free_udp_port, spawn_vehicle
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
@@ -52,6 +53,9 @@ def test_serve_few_stages_plans_uploads_and_records(tmp_path):
     # 3 vehicles x 4 stages x 7 cells with 3x3 windows: clearly more than the start windows
     assert 0.03 < result.coverage <= 1.0
     assert result.coverage_per_stage == sorted(result.coverage_per_stage)
+    # coverage comes from the reported positions: rebuilding it from the positions in the log gives it exactly
+    rebuilt = replay(log_path)
+    assert rebuilt.coverage == result.coverage and rebuilt.coverage_per_stage == result.coverage_per_stage
 
     messages = read_log(log_path)
     topics = Counter(m.topic for m in messages)
@@ -203,3 +207,53 @@ def test_a_vehicle_whose_mission_is_cleared_elsewhere_is_replanned_from_where_it
     assert len(result.coverage_per_stage) == 6 and result.vehicles_lost == 0
     replans = [m.data for m in read_log(tmp_path / "cleared.mcap") if m.topic == "/planner/plan"]
     assert any(p["sysid"] == 1 and p["stage"] > 2 and not p["on_plan"] for p in replans)
+
+
+def _children(pid):
+    kids = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        kids |= {int(k) for k in (task / "children").read_text().split()}
+    return kids
+
+
+def _running(pid):
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
+
+
+def test_a_killed_planner_leaves_no_vehicles_flying(tmp_path):
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "planner.cli",
+            "serve",
+            "--map",
+            str(MAPS / "circle.yaml"),
+            "--log",
+            str(tmp_path / "k.mcap"),
+            "-q",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        kids = set()
+        while time.monotonic() < deadline and len(kids) < 4:
+            time.sleep(0.2)
+            kids = _children(proc.pid)
+        assert len(kids) == 4
+        time.sleep(1.0)
+        proc.kill()  # SIGKILL: no chance to stop them itself
+        proc.wait(10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and any(_running(k) for k in kids):
+            time.sleep(0.1)
+        assert not any(_running(k) for k in kids)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
