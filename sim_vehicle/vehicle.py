@@ -1,9 +1,12 @@
 """One simulated fixed-wing vehicle: Eq. 4 dynamics, waypoint guidance, a MAVLink 2 UDP endpoint.
 
 Network (SITL-style): the vehicle binds UDP host:port (default 127.0.0.1, port 14560 + 10 * instance)
-and sends to every address it has heard from (a ground station connects with
-``udpout:127.0.0.1:PORT``; MAVSDK with ``udpout://127.0.0.1:PORT``). With ``out`` it also sends,
-from the same socket, to a listening ground station (``udpin`` on its side), as SITL's --out.
+and sends to the last MAX_PEERS addresses it has heard a valid MAVLink frame from (a ground
+station connects with ``udpout:127.0.0.1:PORT``; MAVSDK with ``udpout://127.0.0.1:PORT``); a
+sender of nothing but junk is never answered, so it cannot push a ground station out. With
+``out`` it also sends, from the same socket, to a listening ground station (``udpin`` on its
+side), as SITL's --out. At most MAX_DATAGRAMS_PER_WAKE datagrams are read per wake, so a flood
+delays the clock's catch-up by one batch, never stops it.
 
 Clocks: simulated time = speedup * wall time since start, advanced in fixed steps of
 1 / sim_rate_hz simulated seconds. GLOBAL_POSITION_INT and ATTITUDE rates are in simulated time
@@ -53,6 +56,8 @@ PORT_STRIDE = 10
 COMPONENT_ID = 1
 GRAVITY_M_S2 = 9.80665
 MAX_PEERS = 8
+# A flood of datagrams is read in batches, with simulation steps between them.
+MAX_DATAGRAMS_PER_WAKE = 200
 # Timers closer together than this are batched, so a vehicle at high speed-up wakes at most
 # ~100 times a second instead of once per simulation step.
 MIN_WAKE_S = 0.01
@@ -94,7 +99,7 @@ class VehicleConfig:
     max_mission_items: int = 1000
     mission_item_timeout_s: float = 1.5
     mission_retries: int = 5
-    wait_for_gcs: bool = False  # hold the clock until the first datagram (a planner starting many vehicles)
+    wait_for_gcs: bool = False  # hold the clock until the first MAVLink frame (a planner starting many vehicles)
 
     def validate(self) -> VehicleConfig:
         def need(ok: bool, option: str, text: str) -> None:
@@ -347,16 +352,17 @@ class SimVehicle:
             self._peers.popitem(last=False)
 
     def _receive(self, now_s: float) -> None:
-        while True:
+        for _ in range(MAX_DATAGRAMS_PER_WAKE):
             try:
                 data, addr = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
                 return
-            self._remember_peer(addr)
             msgs, bad = parse_datagram(self.codec, data)
             self.bad_frames += bad
+            if msgs:
+                self._remember_peer(addr)
             for msg in msgs:
                 try:
                     self._dispatch(msg, now_s)
@@ -470,12 +476,11 @@ class SimVehicle:
         self._running = False
 
     def _wait_for_gcs(self) -> None:
-        """Block until someone talks to us, so a vehicle does not fly off before its planner is there."""
-        while self._running:
+        """Block until someone speaks MAVLink to us, so a vehicle does not fly off before its planner is there."""
+        while self._running and not self._peers:
             ready, _, _ = select.select([self.sock], [], [], 0.1)
             if ready:
                 self._receive(time.monotonic())
-                return
 
     def run(self) -> None:
         c = self.config

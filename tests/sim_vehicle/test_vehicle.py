@@ -2,6 +2,9 @@
 
 import math
 import random
+import socket
+import subprocess
+import sys
 import time
 
 import pytest
@@ -45,9 +48,6 @@ def test_identity_and_wall_clock_heartbeat(vehicles):
 
 
 def test_instance_alone_gives_sysid_and_port():
-    import subprocess
-    import sys
-
     instance = next(i for i in range(137, 250) if udp_port_is_free(14560 + 10 * i))
     process = subprocess.Popen(
         [sys.executable, "-m", "sim_vehicle", "--instance", str(instance), "--speedup", "5"],
@@ -287,3 +287,74 @@ def test_wait_for_gcs_holds_the_clock_until_first_contact():
         east_m, south_m = HOME.latlon_to_xy_m(first.lat / 1e7, first.lon / 1e7)
         assert math.hypot(east_m, south_m) < 100.0 and first.time_boot_ms < 5000
         link.close()
+
+
+def junk(rng: random.Random, size: int) -> bytes:
+    """Bytes with no MAVLink start marker, so no frame can be found in them."""
+    return bytes(rng.choice([b for b in range(256) if b not in (0xFD, 0xFE)]) for _ in range(size))
+
+
+def test_junk_from_ten_ports_does_not_push_the_ground_station_out(vehicles):
+    vehicle, link = vehicles(speedup=20.0)
+    rng = random.Random(99)
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(10)]
+    try:
+        for sender in senders:  # each from its own ephemeral port, after the GCS was last heard
+            sender.sendto(junk(rng, 60), link._peer)
+            sender.setblocking(False)
+        time.sleep(0.3)
+        link.poll()
+        telemetry = collect(link, 1.5, {"HEARTBEAT", "GLOBAL_POSITION_INT"})
+        answered = []
+        for sender in senders:
+            try:
+                answered.append(sender.recv(65535))
+            except BlockingIOError:
+                pass
+    finally:
+        for sender in senders:
+            sender.close()
+    assert sum(m.get_type() == "GLOBAL_POSITION_INT" for _, m in telemetry) > 30  # 5 Hz at 20x: 150 in 1.5 s
+    assert any(m.get_type() == "HEARTBEAT" for _, m in telemetry)
+    assert answered == []  # a sender of junk is not a peer
+    status = link.wait_for(lambda m: m.get_type() == "SYS_STATUS", 3.0)
+    assert status is not None and status.errors_comm >= 10
+
+
+FLOODER = """
+import socket, sys, time
+from pymavlink.dialects.v20 import common as M
+port, seconds = int(sys.argv[1]), float(sys.argv[2])
+# Another ground station's heartbeat: a valid frame that needs no answer.
+frame = bytes(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(M.MAVLink(None, 200, 1)))
+sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+print("flooding", flush=True)
+end = time.monotonic() + seconds
+while time.monotonic() < end:
+    for _ in range(200):
+        try:
+            sock.sendto(frame, ("127.0.0.1", port))
+        except OSError:
+            pass
+"""
+
+
+def test_a_flood_of_valid_frames_does_not_stop_the_simulation_clock(vehicles):
+    vehicle, link = vehicles(speedup=20.0)
+    flooder = subprocess.Popen(
+        [sys.executable, "-c", FLOODER, str(link._peer[1]), "3.0"], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert flooder.stdout.readline().strip() == "flooding"
+        time.sleep(0.5)  # the vehicle's receive buffer is full by now
+        link.poll()
+        wall0 = time.monotonic()
+        positions = [m for _, m in collect(link, 1.5, {"GLOBAL_POSITION_INT"})]
+        wall_s = time.monotonic() - wall0
+    finally:
+        flooder.kill()
+        flooder.wait(timeout=10)
+    assert len(positions) >= 2
+    sim_s = (positions[-1].time_boot_ms - positions[0].time_boot_ms) / 1000.0
+    assert sim_s > 0.25 * 20.0 * wall_s  # without a bound per wake the clock stands still
+    assert vehicle.alive()
