@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from mission_io.georef import compass_deg_to_heading, heading_to_compass_deg
-from mission_io.link import Link, mavlink2
+from mission_io.link import Link, SequenceCounter, mavlink2
 from mission_io.missions import path_to_items
 from mission_io.protocol import MissionClient, UploadTransfer
 from mission_io.recorder import Recorder, mavlink_topic
@@ -218,6 +218,7 @@ class Daemon:
         self.vehicles: list[_Vehicle] = []
         self._stage_plan_time: dict[int, float] = {}
         self._heard_any = False
+        self._sequence = SequenceCounter()
 
     # --- start-up ---------------------------------------------------------------------------
 
@@ -228,7 +229,9 @@ class Daemon:
     def _open_link(self, url: str, name: str) -> Link:
         # Received frames are recorded as they are handled (in _pump), sent ones as they go out,
         # so the log's order is the order the planner saw and did things.
-        return Link(url, on_send=lambda msg, raw: self._record(msg, "tx", name, raw))
+        # One ground station: every link numbers its frames from one sequence, so a tlog of the
+        # whole run reads as one GCS stream to mavloss.
+        return Link(url, on_send=lambda msg, raw: self._record(msg, "tx", name, raw), sequence=self._sequence)
 
     def _start_vehicles(self) -> None:
         from sim_vehicle.launch import free_udp_port, spawn_vehicle, udp_port_is_free
