@@ -25,10 +25,16 @@ source_system and source_component::
 
     sequence = SequenceCounter()
     links = [Link(url, sequence=sequence) for url in vehicle_urls]
+
+Simulated loss (``loss_rate=p``, seeded by ``loss_seed``): every datagram, sent or received, is
+dropped with probability p, as on a lossy radio, to exercise the protocol's retries. A dropped
+outgoing frame still goes through ``on_send`` (it was sent; the wire lost it); a dropped incoming
+one is never seen. ``Link.frames_lost`` counts them.
 """
 
 from __future__ import annotations
 
+import random
 import select
 import socket
 import threading
@@ -163,8 +169,16 @@ class Link:
         on_receive: MessageHook | None = None,
         on_send: MessageHook | None = None,
         sequence: SequenceCounter | None = None,
+        loss_rate: float = 0.0,
+        loss_seed: int = 0,
     ) -> None:
+        if not 0.0 <= loss_rate < 1.0:
+            raise LinkError(f"loss rate {loss_rate!r} is not in [0, 1)")
         self.endpoint = parse_endpoint(url)
+        # A lossy radio, simulated: each datagram in either direction is lost with this probability.
+        self._loss = random.Random(loss_seed) if loss_rate > 0 else None
+        self.loss_rate = loss_rate
+        self.frames_lost = 0
         self.codec = new_codec(source_system, source_component)
         self.sequence = SequenceCounter() if sequence is None else sequence
         self.on_receive = on_receive
@@ -207,12 +221,18 @@ class Link:
         raw = bytes(msg.pack(self.codec))
         if self.on_send is not None:
             self.on_send(msg, raw)
-        if self._peer is None:
+        if self._peer is None or self._lost():
             return
         try:
             self._sock.sendto(raw, self._peer)
         except OSError:
             pass  # UDP: a send that fails is a lost frame, which the protocol already retries
+
+    def _lost(self) -> bool:
+        if self._loss is None or self._loss.random() >= self.loss_rate:
+            return False
+        self.frames_lost += 1
+        return True
 
     def send_heartbeat(self) -> None:
         self.send(
@@ -231,6 +251,8 @@ class Link:
                 return out
             except OSError:
                 return out  # e.g. ECONNREFUSED from an earlier send: nothing to read
+            if self._lost():
+                continue
             if self.endpoint.mode == "udpin":
                 self._peer = addr
             msgs, bad = parse_datagram(self.codec, data)

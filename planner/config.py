@@ -62,9 +62,12 @@ class PlannerConfig:
     sim_rate_hz: float = 10.0  # vehicle simulation steps per simulated second
     positions_per_cell: float = 5.0  # GLOBAL_POSITION_INT samples per cell flown (coverage from telemetry)
     upload_lead_waypoints: int = 2  # upload the next stage when this many waypoints are left (at most H)
-    upload_item_timeout_s: float = 1.5  # mission protocol, per step (the spec's default)
+    # mission protocol, per step; None: the spec's 1.5 s scaled to the speed-up (half a cell of
+    # flight, between 50 ms and 1.5 s), so a lost frame is retried before the vehicle runs out of waypoints
+    upload_item_timeout_s: float | None = None
     upload_retries: int = 5
     vehicle_timeout_s: float = 5.0  # a vehicle silent this long is dead
+    link_loss_rate: float = 0.0  # simulated loss of each planner link's datagrams, both ways (tests a lossy radio)
 
     def __post_init__(self) -> None:
         def need(key: str, ok: bool, what: str) -> None:
@@ -74,7 +77,7 @@ class PlannerConfig:
         for f in fields(self):
             value = getattr(self, f.name)
             expected = _FIELD_TYPES[f.name]
-            if f.name in ("margin_cells", "speedup") and value is None:
+            if f.name in ("margin_cells", "speedup", "upload_item_timeout_s") and value is None:
                 continue
             if expected is float and isinstance(value, int) and not isinstance(value, bool):
                 object.__setattr__(self, f.name, float(value))
@@ -125,12 +128,14 @@ class PlannerConfig:
             "acceptance_radius_cells",
             "sim_rate_hz",
             "positions_per_cell",
-            "upload_item_timeout_s",
             "vehicle_timeout_s",
         ):
             need(key, getattr(self, key) > 0, "must be > 0")
+        if self.upload_item_timeout_s is not None:
+            need("upload_item_timeout_s", self.upload_item_timeout_s > 0, "must be > 0")
         need("upload_lead_waypoints", self.upload_lead_waypoints >= 1, "must be >= 1")
         need("upload_retries", self.upload_retries >= 0, "must be >= 0")
+        need("link_loss_rate", 0.0 <= self.link_loss_rate <= 0.5, "must be in [0, 0.5]")
         need(
             "horizon_steps",
             self.optimizer != "exact" or self.horizon_steps <= EXACT_MAX_HORIZON_STEPS,
@@ -183,6 +188,7 @@ _FIELD_TYPES: dict[str, type] = {
     "upload_item_timeout_s": float,
     "upload_retries": int,
     "vehicle_timeout_s": float,
+    "link_loss_rate": float,
 }
 assert set(_FIELD_TYPES) == {f.name for f in fields(PlannerConfig)}
 

@@ -203,6 +203,8 @@ class Daemon:
         self.cfg = cfg
         self.grid = Grid.for_config(mission_map.mission, cfg)
         self.speedup = resolve_speedup(cfg, self.georef.cell_size_m)
+        cell_wall_s = self.georef.cell_size_m / cfg.airspeed_m_s / self.speedup
+        self.item_timeout_s = cfg.upload_item_timeout_s or min(1.5, max(0.05, 0.5 * cell_wall_s))
         # No waypoint reached for this long (wall time) means the vehicle cannot follow its plan.
         self.stall_s = STALL_CELLS * math.sqrt(2.0) * self.georef.cell_size_m / cfg.airspeed_m_s / self.speedup
         self.rng = np.random.default_rng(cfg.seed)
@@ -231,7 +233,13 @@ class Daemon:
         # so the log's order is the order the planner saw and did things.
         # One ground station: every link numbers its frames from one sequence, so a tlog of the
         # whole run reads as one GCS stream to mavloss.
-        return Link(url, on_send=lambda msg, raw: self._record(msg, "tx", name, raw), sequence=self._sequence)
+        return Link(
+            url,
+            on_send=lambda msg, raw: self._record(msg, "tx", name, raw),
+            sequence=self._sequence,
+            loss_rate=self.cfg.link_loss_rate,
+            loss_seed=self.cfg.seed * 1000 + len(self.vehicles),
+        )
 
     def _start_vehicles(self) -> None:
         from sim_vehicle.launch import free_udp_port, spawn_vehicle, udp_port_is_free
@@ -330,9 +338,7 @@ class Daemon:
 
     def _identify(self, v: _Vehicle, sysid: int) -> None:
         v.sysid = sysid
-        v.client = MissionClient(
-            v.link, sysid, item_timeout_s=self.cfg.upload_item_timeout_s, retries=self.cfg.upload_retries
-        )
+        v.client = MissionClient(v.link, sysid, item_timeout_s=self.item_timeout_s, retries=self.cfg.upload_retries)
         v.last_heard_s = time.monotonic()
 
     def _handle(self, v: _Vehicle, msg: mavlink2.MAVLink_message, now: float) -> None:
@@ -357,6 +363,8 @@ class Daemon:
             self._position(v, msg)
         elif kind == "MISSION_ITEM_REACHED":
             self._reached(v, msg.seq, now)
+        elif kind == "MISSION_CURRENT" and msg.seq > v.target:
+            self._reached(v, msg.seq - 1, now)  # it flies to seq: a lost MISSION_ITEM_REACHED
 
     def _position(self, v: _Vehicle, msg: mavlink2.MAVLink_message) -> None:
         v.lat_deg, v.lon_deg = msg.lat / 1e7, msg.lon / 1e7
@@ -373,10 +381,12 @@ class Daemon:
     def _reached(self, v: _Vehicle, seq: int, now: float) -> None:
         if not 0 <= seq < len(v.cells) or seq < v.target - 1:
             return  # a duplicate, or a report about a mission it no longer holds
+        # Every item up to seq is behind it, including those whose reports the link lost.
+        ends = [v.item_stage[k] for k in range(v.target, seq + 1) if v.item_ends_stage[k]]
         v.target = max(v.target, seq + 1)
         v.progress_s = now
-        if v.item_ends_stage[seq]:
-            v.stages_done = max(v.stages_done, v.item_stage[seq])
+        if ends:
+            v.stages_done = max(v.stages_done, *ends)
             self._stage_progress()
         if seq == len(v.cells) - 1 and v.final_reached_s is None:
             v.final_reached_s = now
@@ -482,7 +492,13 @@ class Daemon:
             self.result.upload_failures += 1
             self.recorder.record_event(
                 "/planner/upload",
-                {"sysid": v.sysid, "stage": pending.stage, "ok": False, "error": str(transfer.error)},
+                {
+                    "sysid": v.sysid,
+                    "stage": pending.stage,
+                    "ok": False,
+                    "retries": pending.retries,
+                    "error": str(transfer.error),
+                },
                 time.time_ns(),
                 schema_name="decsmu.Upload",
             )

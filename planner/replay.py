@@ -416,6 +416,7 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                             s.gaps_s.append(float(data["gap_s"]))
                 elif counting:
                     s.upload_failures += 1
+                    s.upload_retries += int(data.get("retries", 0))
             elif topic == "/planner/vehicle_lost":
                 if counting:
                     s.vehicles_lost.append(int(data["sysid"]))

@@ -257,3 +257,19 @@ def test_a_killed_planner_leaves_no_vehicles_flying(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_serve_survives_a_lossy_link(tmp_path):
+    # 20 % of the datagrams lost each way: uploads are retried, lost progress reports are recovered
+    # from MISSION_CURRENT, and every stage still completes.
+    mission_map = load_map(MAPS / "circle.yaml")
+    cfg = PlannerConfig(stages=5, n_uavs=2, link_loss_rate=0.2, upload_lead_waypoints=4)
+    log_path = tmp_path / "lossy.mcap"
+    result = serve(mission_map, cfg, log_path=log_path)
+    assert len(result.coverage_per_stage) == 5 and result.vehicles_lost == 0
+    assert result.upload_retries > 0 and result.uploads >= 10
+    rebuilt = replay(log_path)
+    assert rebuilt.coverage == result.coverage and rebuilt.upload_retries == result.upload_retries
+    lost = sum(stream.lost for stream in rebuilt.streams.values())
+    received = sum(stream.received for stream in rebuilt.streams.values())
+    assert 0.1 < lost / (lost + received) < 0.3  # the loss shows up as MAVLink sequence gaps

@@ -91,3 +91,31 @@ def test_shared_counter_starts_where_asked_and_is_validated():
         with pytest.raises(LinkError, match="0..255") as caught:
             SequenceCounter(bad)
         assert isinstance(caught.value, MissionIoError)
+
+
+def test_simulated_loss_drops_about_its_share_both_ways_and_is_seeded():
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+        peer.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        peer.bind(("127.0.0.1", 0))
+        peer.settimeout(0.5)
+        url = f"udpout:127.0.0.1:{peer.getsockname()[1]}"
+        counts = []
+        for _ in range(2):
+            link = Link(url, loss_rate=0.25, loss_seed=7)
+            for _ in range(200):
+                link.send_heartbeat()
+            counts.append(link.frames_lost)
+            arrived = 0
+            try:
+                while True:
+                    peer.recvfrom(65535)
+                    arrived += 1
+            except socket.timeout:
+                pass
+            assert arrived + link.frames_lost == 200
+            link.close()
+        assert counts[0] == counts[1] and 25 < counts[0] < 75
+    with pytest.raises(LinkError):
+        Link("udpout:127.0.0.1:9", loss_rate=1.0)
