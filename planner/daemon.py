@@ -722,23 +722,6 @@ def _media_type(path: str) -> str:
     return "image/png" if path.lower().endswith(".png") else "application/yaml"
 
 
-def serve(
-    mission_map: MissionMap,
-    cfg: PlannerConfig,
-    *,
-    log_path: Path,
-    vehicle_urls: list[str] | None = None,
-    on_status: Callable[[str, int], None] | None = None,
-    verbose: bool = False,
-    on_message: Callable[[str], None] | None = None,
-) -> ServeResult:
-    """Run the closed loop (see the module docstring) and return what happened."""
-    return Daemon(
-        mission_map,
-        cfg,
-        log_path=log_path,
-        vehicle_urls=vehicle_urls,
-        on_status=on_status,
-        verbose=verbose,
-        on_message=on_message,
-    ).run()
+def serve(mission_map: MissionMap, cfg: PlannerConfig, **options: Any) -> ServeResult:
+    """Run the closed loop (see the module docstring) and return what happened; `options` are Daemon's."""
+    return Daemon(mission_map, cfg, **options).run()
