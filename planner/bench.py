@@ -114,7 +114,8 @@ def table1_main(args: argparse.Namespace) -> int:
             outcomes.append(outcome)
     wall_s = time.perf_counter() - started
     lines = [
-        f"Table 1 protocol: {args.runs} runs (seeds 0-{args.runs - 1}) x 100 stages, 4 UAVs, NP=100, T=100, H=7; "
+        f"Table 1 protocol: {args.runs} runs (seeds 0-{args.runs - 1}) x {base.stages} stages, {base.n_uavs} UAVs, "
+        f"NP={base.population_size}, T={base.generations}, H={base.horizon_steps}; "
         f"{jobs} worker processes; {_machine()}; {time.strftime('%Y-%m-%d')}; wall {wall_s:.0f} s"
         + (f"; config {args.config}" if args.config else ""),
         "",
