@@ -72,7 +72,7 @@ class _Pending:
     item_ends_stage: list[bool]
     plan: UavPlan
     stage: int
-    target_at_start: int
+    target_at_start: int | None  # where the vehicle was in its mission, when the prefix is its remaining waypoints
     transfer: UploadTransfer
     started_s: float
     retries: int = 0
@@ -461,7 +461,7 @@ class Daemon:
             list(prefix_ends) + [False] * (cfg.horizon_steps - 1) + [True],
             plan,
             stage,
-            v.target,
+            v.target if on_plan else None,
             transfer,
             now,
         )
@@ -504,7 +504,10 @@ class Daemon:
             )
             self._say(f"{v.name}: upload of stage {pending.stage} failed: {transfer.error}", detail=True)
             return
-        skipped = min(max(0, v.target - pending.target_at_start), len(pending.cells) - 1)
+        # Waypoints of the prefix it reached while the upload ran are behind it now.
+        skipped = 0
+        if pending.target_at_start is not None:
+            skipped = min(max(0, v.target - pending.target_at_start), len(pending.cells) - 1)
         gap_s = 0.0 if v.final_reached_s is None else (now - v.final_reached_s) * self.speedup
         if v.stages_planned:
             self.result.gaps_s.append(gap_s)
