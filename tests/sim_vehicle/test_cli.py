@@ -51,6 +51,8 @@ def test_cell_start_uses_the_georef():
         (["--lat", "10"], "--lat and --lon"),
         (["--cell", "1", "2"], "--map-georef"),
         (["--cell", "1", "2", "--map-georef", "/nonexistent.yaml"], "nonexistent"),
+        (["--cell", "500", "5", "--map-georef", "maps/island.yaml"], "outside the 100x100 map"),
+        (["--cell", "-1", "5", "--map-georef", "maps/circle.yaml"], "outside the 100x100 map"),
         (["--max-turn-rate-deg-s", "-3"], "--max-turn-rate-deg-s"),
         (["--airspeed-m-s", "0"], "--airspeed-m-s"),
         (["--out", "tcp:1.2.3.4:5"], "--out"),
