@@ -58,11 +58,6 @@ def resolve_map(name: str) -> Path:
     raise PlannerError(f"map {name!r}: not a file and not a map in {MAPS_DIR}")
 
 
-def _starts(map_path: Path, n_uavs: int) -> np.ndarray:
-    m = load_map(map_path)
-    return np.array([(s.col, s.row, s.heading) for s in m.default_starts(n_uavs)], dtype=np.int64)
-
-
 @dataclass(frozen=True)
 class _Outcome:
     map_name: str
@@ -78,7 +73,8 @@ def _one_run(task: tuple[str, str, int, PlannerConfig]) -> _Outcome:
     map_name, variant, seed, base = task
     path = resolve_map(map_name)
     cfg = base.replace(seed=seed, **VARIANTS[variant])
-    result = run_offline(load_map(path).mission, _starts(path, cfg.n_uavs), cfg)
+    mission_map = load_map(path)
+    result = run_offline(mission_map.mission, mission_map.start_array(cfg.n_uavs), cfg)
     return _Outcome(
         map_name,
         variant,
@@ -146,7 +142,8 @@ def table1_main(args: argparse.Namespace) -> int:
 
 def _median_stage_ms(map_path: Path, n_uavs: int, stages: int, **cfg_keys) -> float:
     cfg = PlannerConfig(n_uavs=n_uavs, stages=stages, **cfg_keys)
-    result = run_offline(load_map(map_path).mission, _starts(map_path, n_uavs), cfg)
+    mission_map = load_map(map_path)
+    result = run_offline(mission_map.mission, mission_map.start_array(n_uavs), cfg)
     return 1000.0 * float(np.median(result.planning_time_per_stage_s))
 
 
@@ -173,7 +170,7 @@ def serve_main(args: argparse.Namespace) -> int:
         path = resolve_map(name)
         mission_map = load_map(path)
         cfg = base
-        offline = run_offline(mission_map.mission, _starts(path, cfg.n_uavs), cfg)
+        offline = run_offline(mission_map.mission, mission_map.start_array(cfg.n_uavs), cfg)
         with tempfile.TemporaryDirectory() as tmp:
             log_path = Path(tmp) / f"{name}.mcap"
             t0 = time.perf_counter()
@@ -208,8 +205,8 @@ def speed_main(args: argparse.Namespace) -> int:
             )
     for optimizer in ("exact", "de"):
         cfg = PlannerConfig(optimizer=optimizer)
-        mission = load_map(island).mission
-        starts = _starts(island, 4)
+        island_map = load_map(island)
+        mission, starts = island_map.mission, island_map.start_array(4)
         t0 = time.perf_counter()
         run_offline(mission, starts, cfg)
         print(f"  whole 100-stage run, island, {optimizer:5s} guided: {time.perf_counter() - t0:6.2f} s (in process)")

@@ -70,11 +70,6 @@ def _map(args: argparse.Namespace) -> MissionMap:
     return load_map(args.map, invert=args.invert, threshold=args.threshold, grid_size=args.grid_size)
 
 
-def starts_array(mission_map: MissionMap, n_uavs: int) -> np.ndarray:
-    """(N, 3) (col, row, heading) for the map's default starts (its own, else its corners)."""
-    return np.array([(s.col, s.row, s.heading) for s in mission_map.default_starts(n_uavs)], dtype=np.int64)
-
-
 def _write_outputs(
     args: argparse.Namespace, mission_map: MissionMap, result: Any, paths: list[np.ndarray], title: str
 ) -> None:
@@ -110,7 +105,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     _check_outputs(args)
     cfg = _config(args)
     mission_map = _map(args)
-    starts = starts_array(mission_map, cfg.n_uavs)
+    starts = mission_map.start_array(cfg.n_uavs)
     with tqdm(
         total=cfg.stages, desc=f"{mission_map.name}", unit="stage", file=sys.stderr, disable=args.quiet, leave=False
     ) as bar:

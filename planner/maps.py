@@ -151,6 +151,10 @@ class MissionMap:
             taken.append((-neg_pos + 1 + gap // 2) % len(border))
         return tuple(Start(col, row, _inward_heading(col, row, cols, rows)) for col, row in (border[i] for i in taken))
 
+    def start_array(self, n: int) -> np.ndarray:
+        """``default_starts(n)`` as the (n, 3) int array (col, row, heading) the planner core takes."""
+        return np.array([(s.col, s.row, s.heading) for s in self.default_starts(n)], dtype=np.int64).reshape(-1, 3)
+
     def default_starts(self, n: int) -> tuple[Start, ...]:
         """The map file's first ``n`` starts when it gives at least ``n``, else ``corner_starts(n)``."""
         if len(self.starts) >= n:
