@@ -26,12 +26,14 @@ __all__ = [
     "FRAME_GLOBAL",
     "FRAME_GLOBAL_RELATIVE_ALT",
     "FRAME_GLOBAL_RELATIVE_ALT_INT",
+    "MAV_CMD_NAV_LOITER_UNLIM",
     "MAV_CMD_NAV_WAYPOINT",
     "MissionFileError",
     "MissionItem",
     "items_to_cells",
     "load_georef",
     "path_to_items",
+    "path_to_mission",
     "parse_wpl",
     "read_wpl",
     "renumbered",
@@ -43,6 +45,7 @@ FRAME_GLOBAL = 0
 FRAME_GLOBAL_RELATIVE_ALT = 3
 FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 MAV_CMD_NAV_WAYPOINT = 16
+MAV_CMD_NAV_LOITER_UNLIM = 17
 WPL_HEADER = "QGC WPL 110"
 
 
@@ -89,6 +92,33 @@ class MissionItem:
             0.0,
             0.0,
             0.0,
+            0.0,
+            round(lat_deg * 1e7),
+            round(lon_deg * 1e7),
+            float(altitude_m),
+        )
+
+    @classmethod
+    def loiter_unlimited(
+        cls,
+        seq: int,
+        lat_deg: float,
+        lon_deg: float,
+        altitude_m: float,
+        radius_m: float = 0.0,
+        frame: int = FRAME_GLOBAL_RELATIVE_ALT_INT,
+    ) -> MissionItem:
+        """NAV_LOITER_UNLIM: orbit (lat, lon) until told otherwise; param3 = radius (m, > 0 clockwise,
+        0: the vehicle's default)."""
+        return cls(
+            seq,
+            frame,
+            MAV_CMD_NAV_LOITER_UNLIM,
+            0,
+            1,
+            0.0,
+            0.0,
+            float(radius_m),
             0.0,
             round(lat_deg * 1e7),
             round(lon_deg * 1e7),
@@ -148,6 +178,17 @@ def path_to_items(path: Iterable[Sequence[int]], georef: Georef, altitude_m: flo
         col, row = int(cell[0]), int(cell[1])
         lat, lon = georef.cell_to_latlon(col, row)
         items.append(MissionItem.waypoint(seq, lat, lon, alt))
+    return items
+
+
+def path_to_mission(
+    path: Sequence[Sequence[int]], georef: Georef, altitude_m: float | None = None
+) -> list[MissionItem]:
+    """The waypoints of `path_to_items`, then NAV_LOITER_UNLIM at the last cell: a vehicle whose next
+    mission does not come (a lost link, a dead planner) circles there instead of flying away."""
+    items = path_to_items(path, georef, altitude_m)
+    last = items[-1]
+    items.append(MissionItem.loiter_unlimited(len(items), last.lat_deg, last.lon_deg, last.z))
     return items
 
 

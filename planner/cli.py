@@ -174,6 +174,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             cfg,
             log_path=log_path,
             vehicle_urls=args.vehicle or None,
+            out_urls=args.out or None,
+            resume_log=args.resume,
+            log_errors=args.log_errors,
             on_status=on_status,
             verbose=args.verbose,
             on_message=bar.write,
@@ -196,8 +199,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         f"gaps            median {np.median(gaps):.2f} s, max {gaps.max():.2f} s (simulated) between a stage's last waypoint and the next"
     )
     if result.vehicles_lost:
-        print(f"vehicles lost   {result.vehicles_lost}")
-    print(f"log             {result.log_path}")
+        rejoined = f", {result.vehicles_rejoined} rejoined" if result.vehicles_rejoined else ""
+        print(f"vehicles lost   {result.vehicles_lost}{rejoined}")
+    if result.log_error:
+        print(f"log             {result.log_path} (recording stopped: {result.log_error})")
+    else:
+        print(f"log             {result.log_path}")
     # tracks are continuous cell coordinates; the plot puts cell (c, r) at c + 0.5
     _write_outputs(
         args,
@@ -246,7 +253,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--vehicle",
         action="append",
         metavar="URL",
-        help="connect to a running vehicle instead of starting one (repeatable), e.g. udpout:127.0.0.1:14560",
+        help="connect to running vehicles instead of starting them (repeatable): udpout:127.0.0.1:14560 (one vehicle), "
+        "udpin:0.0.0.0:14550 (every vehicle sending there, told apart by sysid; waits for --uavs), tcp:127.0.0.1:5760",
+    )
+    srv.add_argument(
+        "--out",
+        action="append",
+        metavar="URL",
+        help="forward the vehicles' traffic to a ground station (repeatable), e.g. udpout:127.0.0.1:14550 for "
+        "QGroundControl or MAVProxy; its commands reach the vehicles",
+    )
+    srv.add_argument(
+        "--resume",
+        metavar="LOG",
+        help="continue the mission of a crashed serve from its MCAP log (searched map and stages), with --vehicle",
+    )
+    srv.add_argument(
+        "--log-errors",
+        choices=("warn", "stop"),
+        default="warn",
+        help="when the log cannot be written (a full disk): warn once and fly on (default), or stop the mission",
     )
     srv.add_argument(
         "--json", help="write coverage, per-stage figures, turns, uploads, retries and gaps to this JSON file"

@@ -28,6 +28,7 @@ __all__ = [
     "SwarmState",
     "UavPlan",
     "coverage",
+    "covered_fraction",
     "fly_stage",
     "initial_state",
     "plan_one",
@@ -109,7 +110,12 @@ class StagePlan:
 
 def coverage(grid: Grid, state: SwarmState) -> float:
     """Coverage ratio: mission cells searched by the union of all windows / mission cells."""
-    return float(np.count_nonzero(state.covered & grid.mission)) / float(np.count_nonzero(grid.mission))
+    return covered_fraction(grid.mission, state.covered)
+
+
+def covered_fraction(mission: np.ndarray, covered: np.ndarray) -> float:
+    """Mission cells marked in `covered` / mission cells (the one coverage formula)."""
+    return float(np.count_nonzero(covered & mission)) / float(np.count_nonzero(mission))
 
 
 def initial_state(grid: Grid, starts: np.ndarray, cfg: PlannerConfig) -> SwarmState:

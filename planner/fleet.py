@@ -1,0 +1,214 @@
+"""The vehicles of `planner serve`: start them or connect to them, tell them apart, notice when they go.
+
+- Own vehicles: one `sim_vehicle` process per UAV, each binding an OS-assigned UDP port that it
+  reports on its stdout (no port races between planners on one machine), started with a random
+  uid that it reports in AUTOPILOT_VERSION; only that sysid, on that port, is taken for it.
+- Vehicles started elsewhere: ``udpout:HOST:PORT`` (one vehicle per URL, known by the sysid of the
+  first autopilot heartbeat), ``tcp:HOST:PORT`` (SITL's 5760) and ``udpin:HOST:PORT`` (one
+  listening port for every vehicle that sends to it, told apart by sysid: SITL's --out and the
+  ground-station convention).
+- Liveness: a vehicle whose process exited is lost with its exit code; the scheduler judges
+  silence (no heartbeat for vehicle_timeout_s).
+
+`Fleet.poll()` yields (vehicle index or None, link, message) for every frame received; frames
+of unknown systems on a udpin link become new vehicles while the fleet is still filling.
+"""
+
+from __future__ import annotations
+
+import random
+import select
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from mission_io.link import Link, mavlink2
+from planner.errors import PlannerError
+
+__all__ = ["Fleet", "FleetVehicle"]
+
+Message = mavlink2.MAVLink_message
+
+
+@dataclass
+class FleetVehicle:
+    index: int
+    name: str
+    link: Link
+    sysid: int | None = None  # None until its first heartbeat (connected vehicles)
+    expected_sysid: int | None = None  # own vehicles: the sysid we gave it
+    uid: int | None = None  # own vehicles: the uid we gave it (AUTOPILOT_VERSION.uid)
+    process: Any = None  # sim_vehicle.launch.VehicleProcess when we started it
+    first_position: Message | None = None
+    uid_confirmed: bool = False
+    warned: set[str] = field(default_factory=set)
+
+    @property
+    def own(self) -> bool:
+        return self.process is not None
+
+    def exit_code(self) -> int | None:
+        if self.process is None:
+            return None
+        return self.process.process.poll()
+
+
+def _is_autopilot_heartbeat(msg: Message) -> bool:
+    return msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.type != mavlink2.MAV_TYPE_GCS
+
+
+class Fleet:
+    """The links and the vehicles on them (see the module docstring)."""
+
+    def __init__(self, open_link: Callable[[str, str], Link], *, expected: int, warn: Callable[[str], None]) -> None:
+        self._open_link = open_link
+        self.expected = expected
+        self.warn = warn
+        self.vehicles: list[FleetVehicle] = []
+        self.links: list[Link] = []
+        self._multi: list[Link] = []  # udpin links: many vehicles each
+
+    # --- building -----------------------------------------------------------------------------
+
+    def start_own(self, specs: Sequence[dict[str, Any]]) -> None:
+        """Start one sim_vehicle per spec (spawn_vehicle keyword arguments, sysid included)."""
+        from sim_vehicle.launch import spawn_vehicle
+
+        rng = random.SystemRandom()
+        for spec in specs:
+            uid = rng.getrandbits(63) or 1
+            try:
+                process = spawn_vehicle(port=0, uid=uid, **spec)
+            except Exception as exc:  # a vehicle that could not start names itself
+                raise PlannerError(f"vehicle{spec['sysid']}: cannot start sim_vehicle: {exc}") from None
+            name = f"vehicle{spec['sysid']}"
+            vehicle = FleetVehicle(
+                len(self.vehicles),
+                name,
+                self._open_link(process.url, name),
+                expected_sysid=spec["sysid"],
+                uid=uid,
+                process=process,
+            )
+            self.vehicles.append(vehicle)
+            self.links.append(vehicle.link)
+
+    def connect(self, urls: Sequence[str]) -> None:
+        for i, url in enumerate(urls):
+            link = self._open_link(url, f"link{i + 1}")
+            self.links.append(link)
+            if link.endpoint.mode in ("udpin", "tcpin"):
+                self._multi.append(link)
+            else:
+                self.vehicles.append(FleetVehicle(len(self.vehicles), f"link{i + 1}", link))
+
+    # --- receiving ----------------------------------------------------------------------------
+
+    def select(self, timeout_s: float) -> None:
+        try:
+            select.select(self.links, [], [], timeout_s)
+        except (OSError, ValueError):  # a link that closed under us (tcp reconnecting): just wait
+            import time
+
+            time.sleep(timeout_s)
+
+    def poll(self) -> Iterator[tuple[FleetVehicle | None, Link, Message]]:
+        for link in self.links:
+            for msg in link.poll():
+                yield self._demux(link, msg), link, msg
+
+    def _demux(self, link: Link, msg: Message) -> FleetVehicle | None:
+        src = msg.get_srcSystem()
+        for v in self.vehicles:
+            if v.link is not link:
+                continue
+            if v.sysid == src:
+                return v
+            if v.sysid is None and _is_autopilot_heartbeat(msg) and link not in self._multi:
+                if v.expected_sysid is not None and src != v.expected_sysid:
+                    self._warn_once(
+                        v, f"sysid {src}", f"{v.name}: sysid {src} answered, expected {v.expected_sysid}: ignored"
+                    )
+                    return None
+                v.sysid = src
+                return v
+        if link in self._multi and _is_autopilot_heartbeat(msg) and len(self.vehicles) < self.expected:
+            if any(v.sysid == src for v in self.vehicles):
+                return None  # a known sysid claimed on another link: not this one
+            name = f"sysid{src}"
+            vehicle = FleetVehicle(len(self.vehicles), name, link, sysid=src)
+            self.vehicles.append(vehicle)
+            return vehicle
+        return None
+
+    def _warn_once(self, v: FleetVehicle, key: str, text: str) -> None:
+        if key not in v.warned:
+            v.warned.add(key)
+            self.warn(text)
+
+    # --- state --------------------------------------------------------------------------------
+
+    def complete(self) -> bool:
+        """Every expected vehicle identified and positioned."""
+        return len(self.vehicles) >= self.expected and all(
+            v.sysid is not None and v.first_position is not None and (v.uid_confirmed or not v.own)
+            for v in self.vehicles
+        )
+
+    def confirm_identity(self, v: FleetVehicle, msg: Message) -> None:
+        """AUTOPILOT_VERSION from an own vehicle: its uid must be the one we started it with."""
+        if v.own and msg.get_type() == "AUTOPILOT_VERSION" and msg.get_srcSystem() == v.sysid:
+            if msg.uid != v.uid:
+                raise PlannerError(
+                    f"{v.name}: the vehicle answering on {v.link.endpoint} has uid {msg.uid}, not the {v.uid} "
+                    "serve started it with: another program took its port"
+                )
+            v.uid_confirmed = True
+
+    def request_identity(self) -> None:
+        for v in self.vehicles:
+            if v.own and v.sysid is not None and not v.uid_confirmed:
+                v.link.send(
+                    mavlink2.MAVLink_command_long_message(
+                        v.sysid,
+                        1,
+                        mavlink2.MAV_CMD_REQUEST_MESSAGE,
+                        0,
+                        mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                    )
+                )
+
+    def missing(self) -> str:
+        names = [
+            v.name
+            for v in self.vehicles
+            if v.sysid is None or v.first_position is None or (v.own and not v.uid_confirmed)
+        ]
+        if len(self.vehicles) < self.expected:
+            names.append(
+                f"{self.expected - len(self.vehicles)} more on {', '.join(str(k.endpoint) for k in self._multi)}"
+            )
+        return ", ".join(names)
+
+    def exited(self) -> Iterator[tuple[FleetVehicle, int]]:
+        for v in self.vehicles:
+            code = v.exit_code()
+            if code is not None:
+                yield v, code
+
+    def heartbeat(self) -> None:
+        for link in self.links:
+            link.send_heartbeat()
+
+    def close(self) -> None:
+        for v in self.vehicles:
+            if v.process is not None:
+                v.process.stop()
+        for link in self.links:
+            link.close()

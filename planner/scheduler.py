@@ -1,0 +1,568 @@
+"""The brain of `planner serve`, without I/O: fed a vehicle, a message and the time, it returns actions.
+
+`Scheduler` holds what the planner knows of each vehicle (position, the mission it holds, its
+progress, its map) and decides, per vehicle and asynchronously (DMPC in its distributed form:
+vehicles drift apart in time since a diagonal cell is 1.41 times longer than a straight one, and
+a non-hoverable vehicle cannot wait for the others):
+
+1. When a vehicle has `upload_lead_waypoints` or fewer waypoints left, it plans its next stage
+   from its predicted end state: the last waypoint of its mission and the heading it arrives
+   with. If it is off its plan (more than 3 cells from its next waypoint, past its last one,
+   stuck: no waypoint reached within 8 diagonal cells of flight, or just rejoined) it plans from
+   where it really is: the cell ahead of its reported position, along its reported heading.
+2. The planner (the pure core's `plan_one`) sees what this vehicle knows: its map, built from
+   the positions it reported and fused (the core's `fuse_maps`) with the maps of vehicles within
+   cd of its real position; the not-yet-flown waypoints of those vehicles count as searched and
+   are kept farther than sd, step by step, at the same times: if the vehicle still has k
+   waypoints to fly before its new stage starts, a neighbour's track starts k waypoints later.
+3. The new mission is the not-yet-reached waypoints of the current one, the H new cells, and a
+   NAV_LOITER_UNLIM at the last cell (`Upload` action): a vehicle whose next mission does not
+   come circles instead of flying away. If it reached waypoints during the upload, a
+   `SetCurrent` action skips them. The gap of a stage is the time between reaching the previous
+   stage's last waypoint and the upload that continues it: 0 when the upload came in time.
+4. A failed upload is retried with a fresh plan after a back-off (0.25 s, doubling, at most 8 s
+   of wall time, scaled by `backoff_scale`), never in a tight loop.
+
+A vehicle's stage k ends when it reaches the last waypoint of its k-th plan; the swarm's stage k
+ends when every live vehicle has ended its stage k. Stage k's coverage is the coverage at the
+moment the last live vehicle ended it (`ended_s`), even when that is only known later (a stalled
+vehicle declared lost): such a stage is logged with `late: true`.
+
+A vehicle is lost once, with a cause (`vehicle_lost`), and rejoins when it is heard again: it is
+re-planned from the position it reports, and does not hold back the stages of the others.
+
+Time is wall time in seconds (monotonic); gaps are reported in simulated seconds (x speedup).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from array import array
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mission_io.georef import Georef, compass_deg_to_heading
+from mission_io.link import mavlink2
+from mission_io.missions import MissionItem, path_to_mission
+from planner.config import PlannerConfig
+from planner.decsmu import Grid, UavPlan, covered_fraction, plan_one
+from planner.fusion import comm_matrix, fuse_maps
+from planner.motion import HEADING_VECTORS, mark_windows, straight_positions
+
+__all__ = ["Record", "Say", "Scheduler", "SetCurrent", "Upload", "VehicleState"]
+
+OFF_PLAN_CELLS = 3
+STALL_CELLS = 8  # a vehicle that reaches no waypoint within 8 diagonal cells of flight is re-planned
+BACKOFF_FIRST_S, BACKOFF_MAX_S = 0.25, 8.0
+
+Message = mavlink2.MAVLink_message
+
+
+# --- actions ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Upload:
+    """Upload `items` to vehicle `index` (its stage `stage`); report the end with `upload_finished`."""
+
+    index: int
+    stage: int
+    items: list[MissionItem]
+
+
+@dataclass(frozen=True)
+class SetCurrent:
+    """Make item `seq` the vehicle's current one (it passed the ones before during the upload)."""
+
+    index: int
+    seq: int
+
+
+@dataclass(frozen=True)
+class Record:
+    """An event for the log."""
+
+    topic: str
+    data: dict[str, Any]
+    schema: str
+
+
+@dataclass(frozen=True)
+class Say:
+    """A line for the user: warnings always, details with -v."""
+
+    text: str
+    detail: bool = False
+
+
+Action = Upload | SetCurrent | Record | Say
+
+
+# --- state --------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Pending:
+    cells: list[tuple[int, int]]
+    item_stage: list[int]
+    item_ends_stage: list[bool]
+    plan: UavPlan
+    stage: int
+    target_at_start: int | None  # where the vehicle was in its mission, when the prefix is its remaining waypoints
+    started_s: float
+
+
+@dataclass
+class VehicleState:
+    index: int
+    name: str
+    sysid: int | None = None
+    alive: bool = True
+    lost_cause: str | None = None
+    last_heard_s: float = 0.0
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    heading_deg: float = 0.0
+    cell: tuple[int, int] | None = None
+    track: array = field(default_factory=lambda: array("d"))  # col, row, col, row, ... fractional cells
+    cells: list[tuple[int, int]] = field(default_factory=list)  # the waypoints of the mission it holds
+    item_stage: list[int] = field(default_factory=list)
+    item_ends_stage: list[bool] = field(default_factory=list)
+    end_heading: int = 0
+    target: int = 0  # index of the waypoint it flies to
+    final_reached_s: float | None = None
+    progress_s: float = 0.0  # when it last reached a waypoint or got a mission
+    pending: _Pending | None = None
+    next_attempt_s: float = 0.0  # no new upload before this (back-off after a failure)
+    failures_in_row: int = 0
+    replan_from_position: bool = False  # rejoined or resumed: its mission is unknown
+    stages_planned: int = 0
+    stages_done: int = 0
+    stage_ends: dict[int, tuple[float, int]] = field(default_factory=dict)  # stage -> (time, covered count)
+    turns: int = 0
+
+    def tracks_array(self) -> np.ndarray:
+        return np.frombuffer(self.track, dtype=np.float64).reshape(-1, 2).copy()
+
+
+@dataclass
+class StageRecord:
+    stage: int
+    coverage: float
+    ended_s: float
+    planning_time_s: float
+    late: bool
+
+
+class Scheduler:
+    """Per-vehicle DMPC over reported positions (see the module docstring). No sockets, no clock:
+    every method takes `now_s`; the caller performs the returned actions."""
+
+    def __init__(
+        self,
+        grid: Grid,
+        georef: Georef,
+        cfg: PlannerConfig,
+        n_vehicles: int,
+        *,
+        speedup: float,
+        names: list[str] | None = None,
+        backoff_scale: float = 1.0,
+    ) -> None:
+        self.grid = grid
+        self.georef = georef
+        self.cfg = cfg
+        self.speedup = speedup
+        self.backoff_scale = backoff_scale
+        self.rng = np.random.default_rng(cfg.seed)
+        shape = grid.mission.shape
+        self.local = np.zeros((n_vehicles,) + shape, dtype=bool)
+        self.covered = np.zeros(shape, dtype=bool)
+        self.vehicles = [
+            VehicleState(i, (names or [f"vehicle{k + 1}" for k in range(n_vehicles)])[i]) for i in range(n_vehicles)
+        ]
+        # No waypoint reached for this long (wall time) means the vehicle cannot follow its plan.
+        self.stall_s = STALL_CELLS * math.sqrt(2.0) * georef.cell_size_m / cfg.airspeed_m_s / speedup
+        self.stages: list[StageRecord] = []
+        self._stage_plan_time: dict[int, float] = {}
+        self.uploads = 0
+        self.upload_retries = 0
+        self.upload_failures = 0
+        self.upload_latency_s: list[float] = []
+        self.gaps_s: list[float] = []  # simulated seconds, one per vehicle-stage after its first
+        self.vehicles_lost: set[int] = set()
+        self.rejoins = 0
+        self.t0_s: float | None = None
+
+    # --- identity, liveness -------------------------------------------------------------------
+
+    def identify(self, index: int, sysid: int, now_s: float) -> None:
+        v = self.vehicles[index]
+        v.sysid, v.last_heard_s = sysid, now_s
+        if self.t0_s is None:
+            self.t0_s = now_s
+
+    def alive(self) -> list[VehicleState]:
+        return [v for v in self.vehicles if v.alive and v.sysid is not None]
+
+    def vehicle_lost(self, index: int, cause: str, now_s: float) -> list[Action]:
+        """The vehicle is gone (its process exited, or it was silent too long): once per loss."""
+        v = self.vehicles[index]
+        if not v.alive:
+            return []
+        v.alive, v.pending, v.lost_cause = False, None, cause
+        self.vehicles_lost.add(index)
+        actions: list[Action] = [
+            Say(f"{v.name} (sysid {v.sysid}) lost: {cause}"),
+            Record("/planner/vehicle_lost", {"sysid": v.sysid, "cause": cause}, "decsmu.Event"),
+        ]
+        return actions + self._stage_progress(now_s)
+
+    def check_silence(self, now_s: float) -> list[Action]:
+        actions: list[Action] = []
+        for v in self.vehicles:
+            silent = now_s - v.last_heard_s
+            if v.alive and v.sysid is not None and silent > self.cfg.vehicle_timeout_s:
+                actions += self.vehicle_lost(v.index, f"no heartbeat for {silent:.1f} s", now_s)
+        return actions
+
+    def _rejoin(self, v: VehicleState, now_s: float) -> list[Action]:
+        v.alive, cause, v.lost_cause = True, v.lost_cause, None
+        v.replan_from_position, v.progress_s, v.next_attempt_s, v.failures_in_row = True, now_s, now_s, 0
+        v.cells, v.item_stage, v.item_ends_stage, v.target, v.final_reached_s = [], [], [], 0, None
+        # It does not hold back the others: it joins at the swarm's stage.
+        swarm = len(self.stages)
+        v.stages_done = max(v.stages_done, swarm)
+        v.stages_planned = max(v.stages_planned, v.stages_done)
+        self.rejoins += 1
+        return [
+            Say(f"{v.name} (sysid {v.sysid}) rejoined (was lost: {cause}); re-planned from where it is"),
+            Record("/planner/vehicle_rejoined", {"sysid": v.sysid, "was": cause}, "decsmu.Event"),
+        ]
+
+    # --- messages -----------------------------------------------------------------------------
+
+    def on_message(self, index: int, msg: Message, now_s: float) -> list[Action]:
+        """One message from vehicle `index` (already identified by sysid)."""
+        v = self.vehicles[index]
+        if v.sysid is None or msg.get_srcSystem() != v.sysid:
+            return []
+        actions: list[Action] = []
+        kind = msg.get_type()
+        v.last_heard_s = now_s
+        if not v.alive:
+            if kind != "HEARTBEAT":
+                return []
+            actions += self._rejoin(v, now_s)
+        if kind == "GLOBAL_POSITION_INT":
+            self._position(v, msg)
+        elif kind == "MISSION_ITEM_REACHED":
+            actions += self._reached(v, msg.seq, now_s)
+        elif kind == "MISSION_CURRENT" and v.pending is None and msg.seq > v.target:
+            actions += self._reached(v, msg.seq - 1, now_s)  # it flies to seq: a lost MISSION_ITEM_REACHED
+        return actions
+
+    def see(self, index: int, col_f: float, row_f: float) -> None:
+        """Vehicle `index` was at this (fractional) cell: mark its view window (also used by --resume)."""
+        v = self.vehicles[index]
+        v.cell = (int(np.floor(col_f)), int(np.floor(row_f)))
+        v.track.extend((col_f, row_f))
+        cell = np.array([v.cell])
+        mark_windows(self.local[v.index], self.grid.mission, cell, self.cfg.view_radius_cells)
+        mark_windows(self.covered, self.grid.mission, cell, self.cfg.view_radius_cells)
+
+    def _position(self, v: VehicleState, msg: Message) -> None:
+        v.lat_deg, v.lon_deg = msg.lat / 1e7, msg.lon / 1e7
+        if msg.hdg != 65535:
+            v.heading_deg = msg.hdg / 100.0
+        col_f, row_f = self.georef.latlon_to_cell_frac(v.lat_deg, v.lon_deg)
+        self.see(v.index, col_f, row_f)
+
+    def _reached(self, v: VehicleState, seq: int, now_s: float) -> list[Action]:
+        if not 0 <= seq < len(v.cells) or seq < v.target - 1:
+            return []  # a duplicate, the loiter at the end, or a report about a mission it no longer holds
+        # Every item up to seq is behind it, including those whose reports the link lost.
+        ends = [v.item_stage[k] for k in range(v.target, seq + 1) if v.item_ends_stage[k]]
+        v.target = max(v.target, seq + 1)
+        v.progress_s = now_s
+        if seq == len(v.cells) - 1 and v.final_reached_s is None:
+            v.final_reached_s = now_s
+        if not ends:
+            return []
+        count = int(np.count_nonzero(self.covered & self.grid.mission))
+        for stage in ends:
+            v.stage_ends.setdefault(stage, (now_s, count))
+        v.stages_done = max(v.stages_done, *ends)
+        return self._stage_progress(now_s)
+
+    # --- stages -------------------------------------------------------------------------------
+
+    def coverage(self) -> float:
+        return covered_fraction(self.grid.mission, self.covered)
+
+    def _stage_progress(self, now_s: float) -> list[Action]:
+        alive = self.alive()
+        swarm_stage = min((v.stages_done for v in alive), default=0)
+        mission_cells = int(np.count_nonzero(self.grid.mission))
+        actions: list[Action] = []
+        while len(self.stages) < min(swarm_stage, self.cfg.stages):
+            k = len(self.stages) + 1
+            # The stage ended when its last live vehicle ended it: its coverage then.
+            ended_s, count = max((v.stage_ends.get(k, (now_s, None)) for v in alive), key=lambda e: e[0])
+            if count is None:
+                count = int(np.count_nonzero(self.covered & self.grid.mission))
+            for v in self.vehicles:
+                v.stage_ends.pop(k, None)  # memory stays flat over long runs
+            record = StageRecord(
+                k, count / mission_cells, ended_s, self._stage_plan_time.pop(k, 0.0), now_s - ended_s > 0.5
+            )
+            self.stages.append(record)
+            actions.append(
+                Record(
+                    "/planner/stage",
+                    {
+                        "stage": k,
+                        "coverage": record.coverage,
+                        "vehicles_alive": len(alive),
+                        "stages_done": {str(v.sysid): v.stages_done for v in self.vehicles},
+                        "planning_time_s": record.planning_time_s,
+                        "ended_s": ended_s - (ended_s if self.t0_s is None else self.t0_s),
+                        "late": record.late,
+                    },
+                    "decsmu.Stage",
+                )
+            )
+        return actions
+
+    @property
+    def finished(self) -> bool:
+        return len(self.stages) >= self.cfg.stages
+
+    # --- planning -----------------------------------------------------------------------------
+
+    def _track_of(self, j: VehicleState, offset: int) -> tuple[np.ndarray, np.ndarray]:
+        """Vehicle j's not-yet-flown cells (its next stage too, if being uploaded), and its H positions
+        after `offset` more waypoints (the own vehicle's remaining waypoints before its new stage)."""
+        cells = j.pending.cells if j.pending is not None else j.cells[j.target :]
+        heading = j.pending.plan.headings[-1] if j.pending is not None else j.end_heading
+        if not cells:
+            heading = compass_deg_to_heading(j.heading_deg)
+        remaining = np.array(cells, dtype=np.int64).reshape(-1, 2)
+        horizon = self.cfg.horizon_steps
+        need = offset + horizon
+        if len(remaining) < need:
+            last = remaining[-1] if len(remaining) else np.array(j.cell)
+            more = straight_positions(int(last[0]), int(last[1]), int(heading), need - len(remaining))
+            track = np.vstack([remaining, more])
+        else:
+            track = remaining
+        return remaining, track[offset : offset + horizon]
+
+    def tick(self, now_s: float) -> list[Action]:
+        """Plan whoever is due (see the module docstring)."""
+        actions: list[Action] = []
+        for v in self.vehicles:
+            actions += self._maybe_plan(v, now_s)
+        return actions
+
+    def _maybe_plan(self, v: VehicleState, now_s: float) -> list[Action]:
+        cfg = self.cfg
+        if (
+            not v.alive
+            or v.sysid is None
+            or v.pending is not None
+            or v.stages_planned >= cfg.stages
+            or v.cell is None
+            or now_s < v.next_attempt_s
+        ):
+            return []
+        remaining = len(v.cells) - v.target
+        stalled = v.stages_planned and now_s - v.progress_s > self.stall_s
+        if (
+            v.stages_planned
+            and not v.replan_from_position
+            and remaining > min(cfg.upload_lead_waypoints, cfg.horizon_steps)
+            and not stalled
+        ):
+            return []
+        on_plan = (
+            not stalled
+            and not v.replan_from_position
+            and remaining > 0
+            and max(abs(a - b) for a, b in zip(v.cells[v.target], v.cell)) <= OFF_PLAN_CELLS
+        )
+        if on_plan:
+            prefix = v.cells[v.target :]
+            prefix_stage, prefix_ends = v.item_stage[v.target :], v.item_ends_stage[v.target :]
+            (col, row), heading = prefix[-1], v.end_heading
+        else:  # first stage, late, blown off course, stuck or rejoined: from the cell ahead of where it is
+            heading = compass_deg_to_heading(v.heading_deg)
+            col, row = self.grid.clamp_flyable(*(np.array(v.cell) + HEADING_VECTORS[heading]).tolist())
+            prefix, prefix_stage, prefix_ends = [(col, row)], [v.stages_planned], [False]
+        alive = [u for u in self.alive() if u.cell is not None]
+        linked = comm_matrix(np.array([u.cell for u in alive]), cfg.comm_distance_cells)
+        indices = [u.index for u in alive]
+        self.local[indices] = fuse_maps(self.local[indices], linked, cfg.multi_hop_fusion)
+        me = alive.index(v)
+        published = [np.array(prefix, dtype=np.int64)]
+        tracks = []
+        # Our new stage starts after the prefix: the neighbours' positions at those same times.
+        offset = len(prefix) if on_plan else 1
+        for k in np.flatnonzero(linked[me]):
+            remaining_cells, track = self._track_of(alive[k], offset)
+            published.append(remaining_cells)
+            tracks.append(track)
+        t0 = time.perf_counter()
+        plan = plan_one(
+            self.grid,
+            self.local[v.index],
+            int(col),
+            int(row),
+            int(heading),
+            published,
+            np.array(tracks, dtype=np.int64).reshape(-1, cfg.horizon_steps, 2),
+            cfg,
+            self.rng,
+        )
+        planning_s = time.perf_counter() - t0
+        stage = v.stages_planned + 1
+        self._stage_plan_time[stage] = self._stage_plan_time.get(stage, 0.0) + planning_s
+        cells = [(int(c), int(r)) for c, r in prefix] + [(int(c), int(r)) for c, r in plan.positions]
+        v.pending = _Pending(
+            cells,
+            list(prefix_stage) + [stage] * cfg.horizon_steps,
+            list(prefix_ends) + [False] * (cfg.horizon_steps - 1) + [True],
+            plan,
+            stage,
+            v.target if on_plan else None,
+            now_s,
+        )
+        return [
+            Record(
+                "/planner/plan",
+                {
+                    "sysid": v.sysid,
+                    "stage": stage,
+                    "start_cell": [int(col), int(row)],
+                    "start_heading": int(heading),
+                    "on_plan": bool(on_plan),
+                    "turns": plan.turns.tolist(),
+                    "cells": [list(c) for c in cells],
+                    "new_cells": plan.new_cells,
+                    "violations": plan.violations,
+                    "planning_time_s": planning_s,
+                },
+                "decsmu.Plan",
+            ),
+            Upload(v.index, stage, path_to_mission(cells, self.georef)),
+        ]
+
+    def upload_finished(
+        self,
+        index: int,
+        now_s: float,
+        *,
+        retries: int = 0,
+        error: str | None = None,
+        verified_by_download: bool = False,
+    ) -> list[Action]:
+        """The transfer of the vehicle's pending mission ended (error None: the vehicle holds it)."""
+        v = self.vehicles[index]
+        pending, v.pending = v.pending, None
+        if pending is None:
+            return []
+        self.upload_retries += retries
+        if error is not None:
+            self.upload_failures += 1
+            v.failures_in_row += 1
+            backoff_s = min(BACKOFF_MAX_S, BACKOFF_FIRST_S * 2 ** (v.failures_in_row - 1)) * self.backoff_scale
+            v.next_attempt_s = now_s + backoff_s
+            return [
+                Record(
+                    "/planner/upload",
+                    {
+                        "sysid": v.sysid,
+                        "stage": pending.stage,
+                        "ok": False,
+                        "retries": retries,
+                        "error": error,
+                        "retry_in_s": backoff_s,
+                    },
+                    "decsmu.Upload",
+                ),
+                Say(
+                    f"{v.name}: upload of stage {pending.stage} failed: {error}; re-planned in {backoff_s:.2f} s",
+                    detail=True,
+                ),
+            ]
+        v.failures_in_row = 0
+        # Waypoints of the prefix it reached while the upload ran are behind it now.
+        skipped = 0
+        if pending.target_at_start is not None:
+            skipped = min(max(0, v.target - pending.target_at_start), len(pending.cells) - 1)
+        gap_s = 0.0 if v.final_reached_s is None else (now_s - v.final_reached_s) * self.speedup
+        if v.stages_planned and not v.replan_from_position:
+            self.gaps_s.append(gap_s)
+        v.cells, v.item_stage, v.item_ends_stage = pending.cells, pending.item_stage, pending.item_ends_stage
+        v.end_heading = int(pending.plan.headings[-1])
+        v.target, v.final_reached_s, v.progress_s = skipped, None, now_s
+        v.replan_from_position = False
+        v.stages_planned = pending.stage
+        v.turns += int(np.count_nonzero(pending.plan.turns))
+        self.uploads += 1
+        latency_s = now_s - pending.started_s
+        self.upload_latency_s.append(latency_s)
+        actions: list[Action] = [SetCurrent(index, skipped)] if skipped else []
+        return actions + [
+            Say(
+                f"{v.name} stage {pending.stage}: {len(pending.cells)} waypoints in {1000 * latency_s:.1f} ms, "
+                f"{retries} {'retry' if retries == 1 else 'retries'}, gap {gap_s:.2f} s"
+                + (f", skipped {skipped} passed waypoints" if skipped else "")
+                + (", confirmed by download (final ACK lost)" if verified_by_download else ""),
+                detail=True,
+            ),
+            Record(
+                "/planner/upload",
+                {
+                    "sysid": v.sysid,
+                    "stage": pending.stage,
+                    "ok": True,
+                    "items": len(pending.cells),
+                    "latency_s": latency_s,
+                    "retries": retries,
+                    "skipped": skipped,
+                    "gap_s": gap_s,
+                    "verified_by_download": verified_by_download,
+                },
+                "decsmu.Upload",
+            ),
+        ]
+
+    # --- resume -------------------------------------------------------------------------------
+
+    def resume(self, stages: list[tuple[int, float]], now_s: float) -> None:
+        """Continue a mission a crashed planner recorded: `stages` [(stage, coverage)] were flown;
+        the maps were rebuilt with `see`; every vehicle is re-planned from where it is."""
+        for k, cov in stages:
+            self.stages.append(StageRecord(k, cov, now_s, 0.0, False))
+        for v in self.vehicles:
+            v.stages_done = v.stages_planned = len(self.stages)
+            v.replan_from_position = True
+
+    def paths_geojson(self) -> dict[str, Any]:
+        features = []
+        for u in self.vehicles:
+            if len(u.cells) < 2:
+                continue
+            coords = [list(reversed(self.georef.cell_to_latlon(c, r))) for c, r in u.cells]
+            features.append(
+                {
+                    "type": "Feature",
+                    "properties": {"sysid": u.sysid, "stage": u.stages_planned},
+                    "geometry": {"type": "LineString", "coordinates": coords},
+                }
+            )
+        return {"type": "FeatureCollection", "features": features}

@@ -1,0 +1,119 @@
+"""What `planner serve` writes into its MCAP log besides the frames: the header, the map, the mission
+area, and the resume reader that rebuilds a crashed run's state from its log."""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mission_io.recorder import Recorder
+from planner.config import PlannerConfig
+from planner.errors import PlannerError
+from planner.maps import MissionMap
+
+__all__ = ["MASK_ATTACHMENT", "ResumeState", "area_geojson", "read_resume_state", "write_header"]
+
+MASK_ATTACHMENT = "mission_mask.png"
+
+
+def area_geojson(mission_map: MissionMap) -> dict[str, Any]:
+    """The mission area's outline as a GeoJSON FeatureCollection (lon/lat), for Foxglove's Map."""
+    import shapely
+
+    georef = mission_map.georef
+    rows, cols = np.nonzero(mission_map.mission)
+    cells = shapely.union_all(shapely.box(cols, rows, cols + 1, rows + 1))
+    size = georef.cell_size_m
+
+    def to_lonlat(xy: np.ndarray) -> np.ndarray:
+        lat, lon = georef.xy_m_to_latlon(xy[:, 0] * size, xy[:, 1] * size)
+        return np.column_stack([lon, lat])
+
+    area = shapely.transform(cells, to_lonlat)
+    return {
+        "type": "FeatureCollection",
+        "features": [
+            {
+                "type": "Feature",
+                "properties": {"name": f"{mission_map.name} mission area"},
+                "geometry": shapely.geometry.mapping(area),
+            }
+        ],
+    }
+
+
+def mask_png(mission: np.ndarray) -> bytes:
+    """The mission mask exactly as planned on (after threshold, invert, resampling): black = mission."""
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(np.where(mission, 0, 255).astype(np.uint8)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def _media_type(path: str) -> str:
+    return "image/png" if path.lower().endswith(".png") else "application/yaml"
+
+
+def write_header(recorder: Recorder, mission_map: MissionMap, cfg: PlannerConfig, speedup: float, now_ns: int) -> None:
+    """Config and map as metadata, the map file and the mask as attachments, the area as GeoJSON."""
+    georef = mission_map.georef
+    recorder.add_metadata("config", {k: str(v) for k, v in cfg.to_dict().items()})
+    recorder.add_metadata(
+        "map",
+        {
+            "source": mission_map.source,
+            "name": mission_map.name,
+            "mission_cells": str(mission_map.n_mission_cells),
+            "speedup": str(speedup),
+            "rows": str(mission_map.shape[0]),
+            "cols": str(mission_map.shape[1]),
+            **{k: str(v) for k, v in vars(georef).items()},
+        },
+    )
+    recorder.add_attachment(
+        Path(mission_map.source).name, _media_type(mission_map.source), Path(mission_map.source).read_bytes()
+    )
+    recorder.add_attachment(MASK_ATTACHMENT, "image/png", mask_png(mission_map.mission))
+    recorder.record_geojson("/map/area", area_geojson(mission_map), now_ns)
+
+
+@dataclass
+class ResumeState:
+    """What a crashed run's log says: the positions each sysid reported and the stages completed."""
+
+    positions: dict[int, list[tuple[float, float]]] = field(default_factory=dict)  # sysid -> [(lat, lon)]
+    stages: list[tuple[int, float]] = field(default_factory=list)  # (stage, coverage)
+    turns: dict[int, int] = field(default_factory=dict)
+    map_source: str | None = None
+
+
+def read_resume_state(path: str | Path) -> ResumeState:
+    """Read a serve log (damaged ones too: what can be read) for `planner serve --resume`."""
+    from mission_io.logs import LogError, iter_log
+
+    state = ResumeState()
+    try:
+        log = iter_log(path)
+        for m in log:
+            topic, data = m.topic, m.data
+            if not isinstance(data, dict):
+                continue
+            if topic.endswith("/GLOBAL_POSITION_INT") and data.get("_direction") == "rx":
+                sysid = int(topic.split("/")[2])
+                state.positions.setdefault(sysid, []).append((data["lat"] / 1e7, data["lon"] / 1e7))
+            elif topic == "/planner/stage":
+                state.stages.append((int(data["stage"]), float(data["coverage"])))
+            elif topic == "/planner/upload" and data.get("ok"):
+                pass
+    except LogError as exc:
+        raise PlannerError(f"--resume {path}: {exc}") from None
+    except OSError as exc:
+        raise PlannerError(f"--resume {path}: cannot read ({exc.strerror or exc})") from None
+    if not state.positions:
+        raise PlannerError(f"--resume {path}: the log holds no vehicle positions")
+    return state

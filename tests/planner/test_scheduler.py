@@ -1,0 +1,199 @@
+"""The serve scheduler without sockets: fed vehicles, messages and times, it returns actions."""
+
+from pathlib import Path
+
+import numpy as np
+
+from mission_io.link import mavlink2, new_codec, parse_datagram
+from mission_io.missions import MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT
+from planner.config import PlannerConfig
+from planner.decsmu import Grid
+from planner.maps import load_map
+from planner.scheduler import Record, Scheduler, SetCurrent, Upload
+
+MAPS = Path(__file__).resolve().parents[2] / "maps"
+CIRCLE = load_map(MAPS / "circle.yaml")
+SPEEDUP = 160.0
+
+
+def frame(sysid, msg):
+    """`msg` as vehicle `sysid` sent it: real MAVLink 2 bytes, decoded."""
+    codec = new_codec(sysid, 1)
+    [decoded], bad = parse_datagram(new_codec(255, 190), bytes(msg.pack(codec)))
+    assert bad == 0
+    return decoded
+
+
+def position(sysid, cell, heading_deg=90.0):
+    lat, lon = CIRCLE.georef.cell_to_latlon(*cell)
+    msg = mavlink2.MAVLink_global_position_int_message(
+        0, round(lat * 1e7), round(lon * 1e7), 120000, 120000, 0, 0, 0, round(heading_deg * 100) % 36000
+    )
+    return frame(sysid, msg)
+
+
+def reached(sysid, seq):
+    return frame(sysid, mavlink2.MAVLink_mission_item_reached_message(seq))
+
+
+def heartbeat(sysid):
+    return frame(
+        sysid,
+        mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_GENERIC, 0, 0, 4, 3),
+    )
+
+
+def scheduler(cfg=None, n=2, starts=((30, 30), (70, 70))):
+    cfg = cfg or PlannerConfig(n_uavs=n, stages=3)
+    s = Scheduler(Grid.for_config(CIRCLE.mission, cfg), CIRCLE.georef, cfg, n, speedup=SPEEDUP)
+    for i in range(n):
+        s.identify(i, i + 1, 0.0)
+        s.on_message(i, position(i + 1, starts[i]), 0.0)
+    return s
+
+
+def uploads(actions):
+    return [a for a in actions if isinstance(a, Upload)]
+
+
+def fly_mission(s, index, now, upto=None):
+    """Vehicle `index` flies its mission's waypoints (positions and MISSION_ITEM_REACHED)."""
+    v = s.vehicles[index]
+    actions = []
+    last = len(v.cells) if upto is None else upto
+    for seq in range(v.target, last):
+        actions += s.on_message(index, position(v.sysid, v.cells[seq]), now)
+        actions += s.on_message(index, reached(v.sysid, seq), now)
+    return actions
+
+
+def test_every_mission_ends_in_a_loiter_inside_the_flyable_area():
+    s = scheduler()
+    [a, b] = uploads(s.tick(0.0))
+    for up in (a, b):
+        assert [it.command for it in up.items[:-1]] == [MAV_CMD_NAV_WAYPOINT] * (len(up.items) - 1)
+        last, loiter = up.items[-2], up.items[-1]
+        assert loiter.command == MAV_CMD_NAV_LOITER_UNLIM and (loiter.x, loiter.y) == (last.x, last.y)
+        col, row = CIRCLE.georef.latlon_to_cell(loiter.lat_deg, loiter.lon_deg)
+        assert s.grid.is_flyable(col, row)
+        # the first stage starts from the cell ahead, then the H planned cells
+        assert len(up.items) == 1 + s.cfg.horizon_steps + 1
+
+
+def test_stages_complete_when_every_vehicle_flew_its_plan_and_coverage_comes_from_positions():
+    s = scheduler()
+    for up in uploads(s.tick(0.0)):
+        s.upload_finished(up.index, 0.01)
+    assert not s.stages
+    fly_mission(s, 0, 1.0)
+    assert not s.stages  # vehicle 2 has not ended stage 1
+    actions = fly_mission(s, 1, 2.0)
+    [stage] = [a for a in actions if isinstance(a, Record) and a.topic == "/planner/stage"]
+    assert stage.data["stage"] == 1 and len(s.stages) == 1
+    assert s.stages[0].coverage == s.coverage() > 0.0
+    assert s.stages[0].ended_s == 2.0 and not s.stages[0].late
+
+
+def test_a_failed_upload_is_replanned_after_a_back_off_not_in_a_tight_loop():
+    s = scheduler()
+    [a, _] = uploads(s.tick(0.0))
+    s.upload_finished(a.index, 0.1, retries=5, error="sysid 1: upload refused: MAV_MISSION_DENIED")
+    assert s.upload_failures == 1 and s.upload_retries == 5
+    assert uploads(s.tick(0.1)) == [] and uploads(s.tick(0.3)) == []
+    [again] = uploads(s.tick(0.36))  # 0.25 s later
+    assert again.index == a.index
+    s.upload_finished(a.index, 0.4, error="busy")
+    assert uploads(s.tick(0.85)) == []  # doubled: 0.5 s
+    assert len(uploads(s.tick(0.91))) == 1
+
+
+def test_the_next_stage_is_the_remaining_waypoints_then_h_new_ones_and_passed_ones_are_skipped():
+    cfg = PlannerConfig(n_uavs=2, stages=3, upload_lead_waypoints=2)
+    s = scheduler(cfg)
+    for up in uploads(s.tick(0.0)):
+        s.upload_finished(up.index, 0.0)
+    v = s.vehicles[0]
+    n = len(v.cells)
+    fly_mission(s, 0, 1.0, upto=n - 2)  # two waypoints left: time to plan
+    [up] = [u for u in uploads(s.tick(1.0)) if u.index == 0]
+    assert len(up.items) == 2 + cfg.horizon_steps + 1
+    fly_mission(s, 0, 1.1, upto=n - 1)  # it passes one more during the upload
+    actions = s.upload_finished(0, 1.2)
+    assert [a for a in actions if isinstance(a, SetCurrent)] == [SetCurrent(0, 1)]
+
+
+def test_a_vehicle_is_lost_once_with_its_cause_and_rejoins_where_it_is():
+    cfg = PlannerConfig(n_uavs=2, stages=5, vehicle_timeout_s=5.0)
+    s = scheduler(cfg)
+    for up in uploads(s.tick(0.0)):
+        s.upload_finished(up.index, 0.0)
+    s.on_message(0, heartbeat(1), 6.0)
+    lost = s.check_silence(6.0)
+    assert [a.data["cause"] for a in lost if isinstance(a, Record) and a.topic == "/planner/vehicle_lost"] == [
+        "no heartbeat for 6.0 s"
+    ]
+    s.on_message(0, heartbeat(1), 20.0)
+    assert s.check_silence(7.0) == [] and s.check_silence(20.0) == []  # lost once, not every second
+    assert [v.sysid for v in s.alive()] == [1]
+    # it comes back elsewhere (restarted): re-planned from where it reports, not from its old mission
+    actions = s.on_message(1, heartbeat(2), 21.0)
+    assert any(isinstance(a, Record) and a.topic == "/planner/vehicle_rejoined" for a in actions)
+    s.on_message(1, position(2, (50, 20), heading_deg=180.0), 21.0)
+    [up] = [u for u in uploads(s.tick(21.0)) if u.index == 1]
+    first = CIRCLE.georef.latlon_to_cell(up.items[0].lat_deg, up.items[0].lon_deg)
+    assert first == (50, 21)  # the cell ahead of it, heading south
+    assert len(s.vehicles_lost) == 1 and s.rejoins == 1 and len(s.alive()) == 2
+
+
+def test_a_stalled_vehicle_declared_lost_logs_its_stages_with_when_they_really_ended():
+    cfg = PlannerConfig(n_uavs=2, stages=4, vehicle_timeout_s=5.0)
+    s = scheduler(cfg)
+    for up in uploads(s.tick(0.0)):
+        s.upload_finished(up.index, 0.0)
+    fly_mission(s, 0, 1.0)
+    for up in uploads(s.tick(1.0)):
+        s.upload_finished(up.index, 1.0)
+    fly_mission(s, 0, 2.0)  # vehicle 1 ended stages 1 and 2; vehicle 2 says nothing
+    s.on_message(0, heartbeat(1), 8.0)
+    actions = s.check_silence(8.0)
+    stages = [a.data for a in actions if isinstance(a, Record) and a.topic == "/planner/stage"]
+    assert [d["stage"] for d in stages] == [1, 2]
+    assert [d["ended_s"] for d in stages] == [1.0, 2.0] and all(d["late"] for d in stages)
+    assert stages[0]["coverage"] < stages[1]["coverage"]  # not one figure for both
+
+
+def test_neighbour_tracks_are_compared_at_the_same_times():
+    s = scheduler()
+    for up in uploads(s.tick(0.0)):
+        s.upload_finished(up.index, 0.0)
+    j = s.vehicles[1]
+    remaining, track = s._track_of(j, offset=3)
+    # its cells 3.. first, then straight on from its last one along its end heading
+    assert len(track) == s.cfg.horizon_steps
+    assert np.array_equal(track[: len(j.cells) - 3], np.array(j.cells[3:]))
+    assert np.array_equal(remaining, np.array(j.cells))
+
+
+def test_same_seed_same_plans_and_a_vehicle_plans_from_its_own_map_only():
+    plans = []
+    for _ in range(2):
+        s = scheduler(PlannerConfig(n_uavs=2, stages=3, comm_distance_cells=0.0))
+        plans.append([[(it.x, it.y) for it in up.items] for up in uploads(s.tick(0.0))])
+        # out of range (cd = 0): vehicle 1's map holds only what vehicle 1 saw
+        seen_by_2 = s.local[1] & ~s.local[0]
+        assert seen_by_2.any() and not (s.local[0] & seen_by_2).any()
+    assert plans[0] == plans[1]
+
+
+def test_memory_stays_flat_per_stage():
+    s = scheduler(PlannerConfig(n_uavs=2, stages=30))
+    now = 0.0
+    for _ in range(30):
+        for up in uploads(s.tick(now)):
+            s.upload_finished(up.index, now)
+        for i in range(2):
+            fly_mission(s, i, now)
+        now += 1.0
+    assert len(s.stages) >= 25
+    assert all(len(v.stage_ends) <= 2 for v in s.vehicles)
+    assert not s._stage_plan_time or max(s._stage_plan_time) > len(s.stages)
