@@ -18,24 +18,39 @@ wall time (checked on each write and by a background timer), so a killed process
 that much; ``close()`` writes the summary and indexes. All methods are thread-safe.
 
 Write failures (a full disk, a file that went away): every OSError becomes a `RecorderError`
-naming the file. The recording is then broken: every later ``record_*``, ``add_*`` and
-``flush()`` raises that error again, and ``close()`` releases the file, raising only if the
-error has not been raised yet (a failure of the background flush is raised by the next call).
+naming the file, and the recording ends there; what reached the disk stays readable
+(:func:`mission_io.logs.iter_log` reads every complete chunk). What the caller sees depends on
+``on_error``:
+
+- ``on_error=None`` (the default): the failure is raised. Every later ``record_*``, ``add_*`` and
+  ``flush()`` raises that error again, and ``close()`` releases the file, raising only if the
+  error has not been raised yet (a failure of the background flush is raised by the next call).
+- ``on_error=callback``: the first failure, wherever it happens (a ``record_*``/``add_*`` call,
+  ``flush()``, ``close()``, the background flush thread, or writing the header), calls
+  ``callback(error)`` once, outside the recorder's lock, in the thread that hit it. The recorder
+  is then *stopped*: ``stopped`` is True, ``error`` holds the `RecorderError`, every later
+  ``record_*``/``add_*`` returns at once without encoding anything (``dropped`` counts them),
+  ``flush()`` does nothing and ``close()`` quietly releases the file. Nothing is raised, so the
+  mission goes on without its log.
+
+A file that cannot be created at all (a missing directory that cannot be made, no permission)
+raises `RecorderError` from the constructor either way.
 """
 
 from __future__ import annotations
 
 import base64
+import functools
 import json
 import math
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from importlib import resources
 from pathlib import Path
 from types import TracebackType
-from typing import Any, BinaryIO, Literal, Mapping
+from typing import Any, BinaryIO, Literal, Mapping, TypeVar
 
 from mcap.writer import CompressionType, Writer
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -98,6 +113,29 @@ _ENVELOPE_KEYS = list(_ENVELOPE_PROPERTIES)
 
 class RecorderError(MissionIoError, ValueError):
     """The recording cannot be created, or the recorder was used wrongly (closed, bad argument)."""
+
+
+class _Stopped(Exception):
+    """Internal: the recording stopped (callback mode); unwinds a write to its public method."""
+
+
+_Method = TypeVar("_Method", bound=Callable[..., None])
+
+
+def _stoppable(method: _Method) -> _Method:
+    """A public write: a no-op once the recorder stopped; tells ``on_error`` when it stops here."""
+
+    @functools.wraps(method)
+    def wrapper(self: Recorder, *args: Any, **kwargs: Any) -> None:
+        if self._stopped:
+            self._count_dropped()
+            return
+        try:
+            method(self, *args, **kwargs)
+        except _Stopped:
+            self._notify()
+
+    return wrapper  # type: ignore[return-value]
 
 
 def _write_failure(path: Path, error: OSError) -> str:
@@ -268,6 +306,9 @@ class Recorder:
         "zstd", "lz4" or "none", per chunk.
     profile
         The MCAP header profile (empty: none).
+    on_error
+        Called once with the `RecorderError` of the first write failure; the recorder then stops
+        recording instead of raising (see the module docstring). None: failures are raised.
 
     Examples
     --------
@@ -284,6 +325,7 @@ class Recorder:
         flush_interval_s: float | None = 1.0,
         compression: Compression = "zstd",
         profile: str = "",
+        on_error: Callable[[RecorderError], None] | None = None,
     ) -> None:
         if compression not in _COMPRESSION:
             raise RecorderError(f"compression must be one of {sorted(_COMPRESSION)}, not {compression!r}")
@@ -298,18 +340,16 @@ class Recorder:
         except OSError as error:
             raise RecorderError(f"cannot create recording {self.path}: {error.strerror or error}") from error
         self._writer = Writer(self._stream, chunk_size=chunk_size_bytes, compression=_COMPRESSION[compression])
-        try:
-            self._writer.start(profile=profile, library="decsmu mission_io.recorder")
-            self._stream.flush()
-        except OSError as error:
-            with suppress(OSError):
-                self._stream.close()
-            raise RecorderError(_write_failure(self.path, error)) from error
         self._lock = threading.Lock()
         self._closed = False
+        self._on_error = on_error
         # The first write failure, and whether a caller has been told of it yet.
         self._failure: str | None = None
         self._failure_reported = False
+        self._error: RecorderError | None = None
+        self._stopped = False  # on_error mode, after a failure: every write is a no-op
+        self._notified = False
+        self._dropped = 0
         self._dirty = False
         self._flush_interval_s = flush_interval_s
         self._last_flush = time.monotonic()
@@ -322,6 +362,17 @@ class Recorder:
         self._message_bytes = 0
         self._stop_timer = threading.Event()
         self._timer: threading.Thread | None = None
+        try:
+            self._writer.start(profile=profile, library="decsmu mission_io.recorder")
+            self._stream.flush()
+        except OSError as error:
+            if on_error is None:
+                with suppress(OSError):
+                    self._stream.close()
+                raise RecorderError(_write_failure(self.path, error)) from error
+            self._stop_locked(error)
+            self._notify()
+            return
         if flush_interval_s is not None:
             self._timer = threading.Thread(target=self._flush_periodically, name="mcap-flush", daemon=True)
             self._timer.start()
@@ -340,19 +391,39 @@ class Recorder:
     def closed(self) -> bool:
         return self._closed
 
+    @property
+    def stopped(self) -> bool:
+        """True once a write failure ended the recording (``error`` says which)."""
+        return self._error is not None
+
+    @property
+    def error(self) -> RecorderError | None:
+        """The write failure that ended the recording, or None."""
+        return self._error
+
+    @property
+    def dropped(self) -> int:
+        """``record_*``/``add_*`` calls ignored because the recording had stopped (``on_error`` mode)."""
+        return self._dropped
+
     def flush(self) -> None:
         """Close the open chunk and hand everything written so far to the operating system."""
-        with self._lock:
-            if not self._closed:
-                self._raise_failure_locked()
-                self._flush_locked()
+        try:
+            with self._lock:
+                if not self._closed and not self._stopped:
+                    self._raise_failure_locked()
+                    self._flush_locked()
+        except _Stopped:
+            self._notify()
 
     def close(self) -> None:
         """Finish the file (summary, indexes, footer) and close it; calling it again does nothing.
 
-        After a write failure the file is closed as far as it was written (no summary),
-        and the failure is raised here only if no earlier call has raised it.
+        After a write failure the file is closed as far as it was written (no summary). Without
+        ``on_error`` the failure is raised here only if no earlier call has raised it; with it,
+        close is quiet (a failure while finishing the file calls ``on_error``, once).
         """
+        stopped_here = False
         with self._lock:
             if self._closed:
                 return
@@ -363,10 +434,12 @@ class Recorder:
                     with self._writing():
                         self._writer.finish()
                         self._stream.flush()
-                elif not self._failure_reported:
+                elif not self._failure_reported and not self._stopped:
                     error = RecorderError(self._failure)
             except RecorderError as failure:
                 error = failure
+            except _Stopped:
+                stopped_here = True
             finally:
                 with suppress(OSError):  # its buffer cannot be written either; the descriptor is freed
                     self._stream.close()
@@ -374,19 +447,50 @@ class Recorder:
         self._stop_timer.set()
         if self._timer is not None and self._timer is not threading.current_thread():
             self._timer.join()
+        if stopped_here:
+            self._notify()
         if error is not None:
             raise error
 
     @contextmanager
     def _writing(self) -> Iterator[None]:
-        """Turn an OSError of the file into the recording's one failure; call with the lock held."""
+        """Turn an OSError of the file into the recording's one failure; call with the lock held.
+
+        Raises the `RecorderError`, or with ``on_error`` stops the recorder and raises `_Stopped`
+        (the public method that catches it calls ``on_error`` once the lock is released).
+        """
         try:
             yield
         except OSError as error:
+            if self._on_error is not None:
+                self._stop_locked(error)
+                raise _Stopped from error
             if self._failure is None:
                 self._failure = _write_failure(self.path, error)
+                self._error = RecorderError(self._failure)
+                self._error.__cause__ = error
             self._failure_reported = True
             raise RecorderError(self._failure) from error
+
+    def _stop_locked(self, error: OSError) -> None:
+        """Record the failure and stop recording (``on_error`` mode); with the lock held."""
+        if self._failure is None:
+            self._failure = _write_failure(self.path, error)
+            self._error = RecorderError(self._failure)
+            self._error.__cause__ = error
+        self._stopped = True
+
+    def _notify(self) -> None:
+        """Call ``on_error`` with the failure, the first time only; without the lock held."""
+        with self._lock:
+            if self._notified or self._on_error is None or self._error is None:
+                return
+            self._notified = True
+        self._on_error(self._error)
+
+    def _count_dropped(self) -> None:
+        with self._lock:
+            self._dropped += 1
 
     def _raise_failure_locked(self) -> None:
         if self._failure is not None:
@@ -406,12 +510,18 @@ class Recorder:
             with self._lock:
                 if self._closed or self._failure is not None:
                     return
-                if time.monotonic() - self._last_flush >= self._flush_interval_s:
-                    try:
-                        self._flush_locked()
-                    except RecorderError:
-                        self._failure_reported = False  # nobody has seen it: the next call raises it
-                        return
+                if time.monotonic() - self._last_flush < self._flush_interval_s:
+                    continue
+                try:
+                    self._flush_locked()
+                    continue
+                except RecorderError:
+                    self._failure_reported = False  # nobody has seen it: the next call raises it
+                    return
+                except _Stopped:
+                    pass
+            self._notify()  # on_error mode: this thread hit the failure, so it tells the caller
+            return
 
     # --- counters --------------------------------------------------------------------------
 
@@ -433,6 +543,7 @@ class Recorder:
 
     # --- recording -------------------------------------------------------------------------
 
+    @_stoppable
     def record_mavlink(
         self,
         msg: mavlink2.MAVLink_message,
@@ -491,6 +602,7 @@ class Recorder:
                 self._mavlink_channels[key] = entry
             self._add_locked(entry[0], entry[1], log_time_ns, data)
 
+    @_stoppable
     def record_location(
         self,
         sysid: int,
@@ -520,11 +632,13 @@ class Recorder:
             fix["color"] = dict(zip("rgba", (float(c) for c in color)))
         self._write_topic(location_topic(sysid), LOCATION_FIX_SCHEMA, None, fix, log_time_ns)
 
+    @_stoppable
     def record_geojson(self, topic: str, geojson: Mapping[str, Any] | str, log_time_ns: int | None = None) -> None:
         """Record a GeoJSON object (or its text) as ``foxglove.GeoJSON``, e.g. on ``/map/area``."""
         text = geojson if isinstance(geojson, str) else _dumps(dict(geojson)).decode("utf-8")
         self._write_topic(topic, GEOJSON_SCHEMA, None, {"geojson": text}, log_time_ns)
 
+    @_stoppable
     def record_event(
         self,
         topic: str,
@@ -543,6 +657,7 @@ class Recorder:
             topic, schema_name or GENERIC_EVENT_SCHEMA, None, dict(payload), log_time_ns, requested_schema=schema_name
         )
 
+    @_stoppable
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Add a metadata record (string keys and values), e.g. the run's configuration."""
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
@@ -553,6 +668,7 @@ class Recorder:
                 self._writer.add_metadata(name, dict(data))
             self._dirty = True
 
+    @_stoppable
     def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int | None = None) -> None:
         """Add an attachment, e.g. the map image (``"image/png"``) or the YAML configuration."""
         now = time.time_ns()
@@ -571,6 +687,9 @@ class Recorder:
     # --- internals -------------------------------------------------------------------------
 
     def _check_open(self) -> None:
+        if self._stopped:  # stopped since the caller's first check, by another thread
+            self._dropped += 1
+            raise _Stopped
         if self._closed:
             raise RecorderError(f"recording {self.path} is closed")
         self._raise_failure_locked()
