@@ -193,7 +193,8 @@ def test_duplicate_and_out_of_order_items_re_request_the_expected_one():
     assert [r.seq for r in to_server(server, [_item_msg(ITEMS[0])])] == [1]
     assert [r.seq for r in to_server(server, [_item_msg(ITEMS[0])])] == [1]  # duplicate
     assert [r.seq for r in to_server(server, [_item_msg(ITEMS[3])])] == [1]  # out of order
-    assert [r.seq for r in to_server(server, [M.MAVLink_mission_count_message(1, 1, 7, 0)])] == [1]  # repeated count
+    # A repeated count restarts from item 0 (it used to resume: how two missions got spliced).
+    assert [r.seq for r in to_server(server, [M.MAVLink_mission_count_message(1, 1, 7, 0)])] == [0]
     assert list(server.items) == OLD
 
 
@@ -263,8 +264,9 @@ def test_set_current_moves_only_within_the_mission():
     server = server_with(ITEMS)
     [cur] = to_server(server, [M.MAVLink_mission_set_current_message(1, 1, 4)])
     assert cur.get_type() == "MISSION_CURRENT" and cur.seq == 4 and cur.total == 7
-    [cur] = to_server(server, [M.MAVLink_mission_set_current_message(1, 1, 40)])
+    cur, text = to_server(server, [M.MAVLink_mission_set_current_message(1, 1, 40)])
     assert cur.seq == 4 and server.current_seq == 4
+    assert text.get_type() == "STATUSTEXT" and text.severity == M.MAV_SEVERITY_WARNING
 
 
 def test_client_times_out_after_its_retries_with_a_timeout_error():
@@ -276,7 +278,11 @@ def test_client_times_out_after_its_retries_with_a_timeout_error():
         out = transfer.poll(now)
         if out:
             sends.append(out)
-    assert len(sends) == 6 and all(s[0].get_type() == "MISSION_COUNT" for s in sends)
+    # The count and its 5 re-sends, then the cancel (the transfer is given up).
+    assert len(sends) == 7 and all(s[0].get_type() == "MISSION_COUNT" for s in sends[:6])
+    [cancel] = sends[-1]
+    assert cancel.get_type() == "MISSION_ACK" and cancel.type == M.MAV_MISSION_OPERATION_CANCELLED
+    assert transfer.retries == 5 and transfer.cancelled_at_s == now
     assert isinstance(transfer.error, MissionTimeoutError) and isinstance(transfer.error, TimeoutError)
     assert now == pytest.approx(6 * 1.5, abs=0.3)
 

@@ -1,0 +1,604 @@
+"""The ground side of the MAVLink mission protocol: transfers, `MissionClient`, `upload_missions`.
+
+Each transfer is a sans-IO state machine for one exchange with one vehicle: `start(now_s)`, then
+`handle(msg, now_s)` for every received message and `poll(now_s)` for the timers; each returns
+the messages to send. When `done`, `error` is None or the `MissionProtocolError`. Time is wall
+time in seconds, on the caller's clock (the blocking helpers use `time.monotonic()`).
+
+Client, for the planner daemon (one `Link` and one `MissionClient` per vehicle)::
+
+    link = Link("udpout:127.0.0.1:14560", on_receive=record, on_send=record)
+    client = MissionClient(link, target_system=1)
+    client.upload(path_to_items(cells, georef))   # raises MissionUploadError / MissionTimeoutError / ...
+    items = client.download(); client.clear(); client.set_current(3)
+
+The blocking calls pump the link: every message that arrives meanwhile, telemetry included,
+goes through the Link's `on_receive` hook and the optional `on_message` callback, so nothing is
+swallowed. Code with its own receive loop uses the transfers directly: `client.begin_upload(items)`
+returns an `UploadTransfer`; send what `transfer.start(now)`, `transfer.handle(msg, now)` and
+`transfer.poll(now)` return (`client.send_all`) until `transfer.done`. `transfer.retries` counts
+the re-sends; `transfer.verified_by_download` says the final ACK was lost and the mission was
+read back instead; `transfer.ready_at_s` / `client.ready_at_s` say when the next upload may start.
+
+Rules (mavlink.io "Mission Protocol"; SYSTEM.md "Checked on 2026-12-14"):
+- Timeouts and retries: each step waits `item_timeout_s` (default 1500 ms) for its answer, then
+  re-sends its last message, up to `retries` times (default 5), counted in `transfer.retries`.
+  Duplicates are idempotent on both sides.
+- Giving up: an upload or download whose retries are exhausted sends MISSION_ACK
+  MAV_MISSION_OPERATION_CANCELLED (returned by `poll`), records `cancelled_at_s`, and is done
+  with `MissionTimeoutError`. `cancel(now_s)` does the same on the caller's demand.
+- Waiting out the vehicle: after a cancelled upload (or MAV_MISSION_DENIED, the vehicle busy with
+  another transfer) the vehicle may keep its own transfer open until its timeout (MAVSDK's
+  MissionRawServer ignores a MISSION_COUNT meanwhile), so the next upload must not start before
+  `ready_at_s` = end + `vehicle_timeout_s` (default item_timeout_s * (retries + 1)). Transfers
+  begun by `MissionClient.begin_upload` hold back their MISSION_COUNT until `client.ready_at_s`
+  by themselves (`start` then returns nothing, and `poll` sends the count when the time comes).
+- No splicing: an upload answers only the requests that belong to it. The first it answers must
+  be for seq 0, and a request for seq k only if k <= highest answered + 1 (a vehicle asks in
+  order; a request beyond that is stale, from another transfer). Requests from another sysid, or
+  for another mission_type, are ignored.
+- Upload result: MISSION_ACK ACCEPTED after the last item was sent is success; an ACCEPTED that
+  arrives earlier is stale and ignored. Any other ACK ends the upload with `MissionUploadError`
+  (`.result`; MAV_MISSION_DENIED = busy, try later).
+- Lost final ACK: when the last item has been sent and no ACK comes after the retries, the
+  upload does not fail but reads the mission back (MISSION_REQUEST_LIST -> MISSION_COUNT ->
+  MISSION_REQUEST_INT ..., with its own retries, ended with MISSION_ACK ACCEPTED) and compares it
+  with what it sent (`MissionItem.same_as`): equal -> success, `verified_by_download = True`;
+  different -> `MissionVerifyError` (and a cancel, in case the vehicle still holds the upload
+  open). A late ACCEPTED during the read-back is success as well.
+- Download: requests each item in order, ignores duplicates and out-of-order items (the timer
+  re-requests), ends with MISSION_ACK ACCEPTED; a count of 0 is done at once (with the ACK); a
+  MISSION_COUNT after the first is stale and ignored.
+"""
+
+from __future__ import annotations
+
+import select
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+from mission_io.link import Link, mavlink2
+from mission_io.missions import MissionItem, renumbered
+from mission_io.protocol import (
+    DEFAULT_ITEM_TIMEOUT_S,
+    DEFAULT_RETRIES,
+    MISSION_TYPE_MISSION,
+    Message,
+    MissionProtocolError,
+    MissionTimeoutError,
+    MissionUploadError,
+    MissionVerifyError,
+    _ack,
+    _addressed_to,
+    _item_message,
+    _legacy_item_message,
+)
+
+__all__ = [
+    "ClearTransfer",
+    "DownloadTransfer",
+    "MissionClient",
+    "MissionTransfer",
+    "SetCurrentTransfer",
+    "TransferSettings",
+    "UploadTransfer",
+    "upload_missions",
+]
+
+_REQUESTS = ("MISSION_REQUEST_INT", "MISSION_REQUEST")
+_ITEMS = ("MISSION_ITEM_INT", "MISSION_ITEM")
+
+
+@dataclass(frozen=True)
+class TransferSettings:
+    """Who talks to whom in a transfer, and how patiently (seconds of wall time).
+
+    `vehicle_timeout_s`: how long the vehicle may keep a transfer open after it heard from us
+    last; None -> item_timeout_s * (retries + 1), the spec's defaults on the vehicle side.
+    """
+
+    own_system: int
+    own_component: int
+    target_system: int
+    target_component: int = 1
+    item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S
+    retries: int = DEFAULT_RETRIES
+    vehicle_timeout_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.vehicle_timeout_s is None:
+            object.__setattr__(self, "vehicle_timeout_s", self.item_timeout_s * (self.retries + 1))
+
+
+def _same_mission(a: Sequence[MissionItem], b: Sequence[MissionItem]) -> bool:
+    return len(a) == len(b) and all(x.same_as(y) for x, y in zip(a, b))
+
+
+class MissionTransfer:
+    """One client-side exchange with one vehicle: start, then handle/poll until done.
+
+    `retries`: re-sends so far. `started_s`, `finished_at_s`, `cancelled_at_s` (we sent
+    OPERATION_CANCELLED): times, or None. `ready_at_s`: None while running, then the time after
+    which a new upload to this vehicle may start. `on_done(transfer)` is called once, at the end.
+    """
+
+    operation = "transfer"
+    cancel_on_give_up = False  # uploads and downloads leave state on the vehicle: cancel it
+
+    def __init__(self, settings: TransferSettings, *, not_before_s: float = 0.0) -> None:
+        self.settings = settings
+        self.own = (settings.own_system, settings.own_component)
+        self.target = (settings.target_system, settings.target_component)
+        self.item_timeout_s = settings.item_timeout_s
+        self.max_retries = settings.retries
+        self.vehicle_timeout_s = float(settings.vehicle_timeout_s or 0.0)
+        self.not_before_s = not_before_s
+        self.done = False
+        self.error: MissionProtocolError | None = None
+        self.started_s: float | None = None
+        self.finished_at_s: float | None = None
+        self.cancelled_at_s: float | None = None
+        self.on_done: Callable[[MissionTransfer], None] | None = None
+        self._vehicle_busy = False
+        self._start_requested = False
+        self._resends = 0
+        self._last: list[Message] = []
+        self._last_s = 0.0
+        self._tries = 0
+
+    # -- state ---------------------------------------------------------------------------------
+
+    @property
+    def retries(self) -> int:
+        """Messages re-sent after a timeout so far."""
+        return self._resends
+
+    @property
+    def started(self) -> bool:
+        return self.started_s is not None
+
+    @property
+    def waiting(self) -> bool:
+        """Started by the caller, but holding its first message back until `not_before_s`."""
+        return self._start_requested and not self.started and not self.done
+
+    @property
+    def ready_at_s(self) -> float | None:
+        if self.finished_at_s is None:
+            return None
+        if self.cancelled_at_s is not None or self._vehicle_busy:
+            return self.finished_at_s + self.vehicle_timeout_s
+        return self.finished_at_s
+
+    # -- entry points --------------------------------------------------------------------------
+
+    def start(self, now_s: float) -> list[Message]:
+        """The first message; nothing (yet) before `not_before_s`: then `poll` sends it."""
+        if self.done or self.started:
+            return []
+        self._start_requested = True
+        if now_s < self.not_before_s:
+            return []
+        self.started_s = now_s
+        return self._emit(self._begin(now_s), now_s)
+
+    def handle(self, msg: Message, now_s: float) -> list[Message]:
+        if self.done or not self.started or not self._from_target(msg):
+            return []
+        return self._handle(msg, now_s)
+
+    def poll(self, now_s: float) -> list[Message]:
+        """Send a held-back start; re-send the step's last message after item_timeout_s; give up after the retries."""
+        if self.done:
+            return []
+        if not self.started:
+            return self.start(now_s) if self._start_requested else []
+        if now_s - self._last_s < self.item_timeout_s:
+            return []
+        if self._tries >= self.max_retries:
+            return self._give_up(now_s)
+        self._tries += 1
+        self._resends += 1
+        self._last_s = now_s
+        return list(self._last)
+
+    def cancel(self, now_s: float) -> list[Message]:
+        """End the transfer now, on the caller's demand: the MISSION_ACK(OPERATION_CANCELLED) to send."""
+        if self.done:
+            return []
+        error = MissionProtocolError(
+            f"sysid {self.target[0]}: {self.operation} cancelled", self.operation, self.target[0]
+        )
+        if not self.started:
+            self._finish(now_s, error)
+            return []
+        return self._cancel(now_s, error)
+
+    # -- for subclasses ------------------------------------------------------------------------
+
+    def _begin(self, now_s: float) -> list[Message]:
+        raise NotImplementedError
+
+    def _handle(self, msg: Message, now_s: float) -> list[Message]:
+        raise NotImplementedError
+
+    def _from_target(self, msg: Message) -> bool:
+        return msg.get_srcSystem() == self.target[0] and _addressed_to(msg, self.own[0])
+
+    def _emit(self, msgs: list[Message], now_s: float) -> list[Message]:
+        """Send the next step (progress): its timer and retries start afresh."""
+        self._last, self._last_s, self._tries = msgs, now_s, 0
+        return msgs
+
+    def _finish(self, now_s: float, error: MissionProtocolError | None = None) -> None:
+        self.done, self.error, self.finished_at_s = True, error, now_s
+        if self.on_done is not None:
+            self.on_done(self)
+
+    def _cancel(self, now_s: float, error: MissionProtocolError) -> list[Message]:
+        self.cancelled_at_s = now_s
+        self._finish(now_s, error)
+        return [_ack(*self.target, mavlink2.MAV_MISSION_OPERATION_CANCELLED)]
+
+    def _timeout_error(self, what: str = "") -> MissionTimeoutError:
+        return MissionTimeoutError(
+            f"sysid {self.target[0]}: {self.operation}{what} timed out after {self.max_retries} retries "
+            f"of {self.item_timeout_s * 1000:.0f} ms",
+            self.operation,
+            self.target[0],
+        )
+
+    def _give_up(self, now_s: float) -> list[Message]:
+        if self.cancel_on_give_up:
+            return self._cancel(now_s, self._timeout_error())
+        self._finish(now_s, self._timeout_error())
+        return []
+
+    def _refused(self, msg: Message, now_s: float) -> list[Message]:
+        self._vehicle_busy = msg.type == mavlink2.MAV_MISSION_DENIED
+        self._finish(now_s, MissionUploadError(msg.type, self.operation, self.target[0]))
+        return []
+
+
+class DownloadTransfer(MissionTransfer):
+    """Read the vehicle's mission: `items` when done (and `count`, what the vehicle announced)."""
+
+    operation = "download"
+    cancel_on_give_up = True
+
+    def __init__(self, settings: TransferSettings, *, not_before_s: float = 0.0) -> None:
+        super().__init__(settings, not_before_s=not_before_s)
+        self.count: int | None = None
+        self.items: list[MissionItem] = []
+
+    def _begin(self, now_s: float) -> list[Message]:
+        return [mavlink2.MAVLink_mission_request_list_message(*self.target, MISSION_TYPE_MISSION)]
+
+    def _next(self, now_s: float) -> list[Message]:
+        if len(self.items) == self.count:
+            self._finish(now_s)
+            return [_ack(*self.target, mavlink2.MAV_MISSION_ACCEPTED)]
+        return self._emit(
+            [mavlink2.MAVLink_mission_request_int_message(*self.target, len(self.items), MISSION_TYPE_MISSION)],
+            now_s,
+        )
+
+    def _handle(self, msg: Message, now_s: float) -> list[Message]:
+        kind = msg.get_type()
+        if getattr(msg, "mission_type", MISSION_TYPE_MISSION) != MISSION_TYPE_MISSION:
+            return []
+        if kind == "MISSION_COUNT":
+            if self.count is not None:
+                return []  # a stale or duplicated count
+            self.count = msg.count
+            return self._next(now_s)
+        if kind in _ITEMS:
+            if self.count is None or msg.seq != len(self.items):
+                return []  # duplicate or out of order: the timer asks again
+            self.items.append(MissionItem.from_message(msg))
+            return self._next(now_s)
+        if kind == "MISSION_ACK" and msg.type != mavlink2.MAV_MISSION_ACCEPTED:
+            return self._refused(msg, now_s)
+        return []
+
+
+class UploadTransfer(MissionTransfer):
+    """Upload `items` (renumbered seq 0..n-1); see the module docstring for the rules.
+
+    `highest_sent`: the highest seq answered so far (-1: none). `verifying`: the final ACK was
+    lost and the mission is being read back; `verified_by_download`: that read-back matched.
+    """
+
+    operation = "upload"
+    cancel_on_give_up = True
+
+    def __init__(self, items: Sequence[MissionItem], settings: TransferSettings, *, not_before_s: float = 0.0) -> None:
+        super().__init__(settings, not_before_s=not_before_s)
+        self.items = renumbered(items)
+        self.highest_sent = -1
+        self.verified_by_download = False
+        self._verify: DownloadTransfer | None = None
+
+    @property
+    def retries(self) -> int:
+        return self._resends + (self._verify.retries if self._verify is not None else 0)
+
+    @property
+    def verifying(self) -> bool:
+        return self._verify is not None and not self.done
+
+    @property
+    def _all_sent(self) -> bool:
+        return self.highest_sent == len(self.items) - 1
+
+    def _begin(self, now_s: float) -> list[Message]:
+        return [mavlink2.MAVLink_mission_count_message(*self.target, len(self.items), MISSION_TYPE_MISSION)]
+
+    def poll(self, now_s: float) -> list[Message]:
+        if self._verify is None or self.done:
+            return super().poll(now_s)
+        return self._verify_step(self._verify.poll(now_s), now_s)
+
+    def _handle(self, msg: Message, now_s: float) -> list[Message]:
+        kind = msg.get_type()
+        if kind in _REQUESTS:
+            return self._on_request(msg, now_s)
+        if kind == "MISSION_ACK":
+            if msg.mission_type != MISSION_TYPE_MISSION:
+                return []
+            if self._verify is not None:
+                if msg.type == mavlink2.MAV_MISSION_ACCEPTED:  # the final ACK after all: done
+                    return self._verified_late(now_s)
+                return []  # the read-back decides
+            if msg.type != mavlink2.MAV_MISSION_ACCEPTED:
+                return self._refused(msg, now_s)
+            if self._all_sent:  # an ACCEPTED before our last item went out is stale
+                self._finish(now_s)
+            return []
+        if self._verify is not None:
+            return self._verify_step(self._verify.handle(msg, now_s), now_s)
+        return []
+
+    def _on_request(self, msg: Message, now_s: float) -> list[Message]:
+        seq = msg.seq
+        if msg.mission_type != MISSION_TYPE_MISSION or not 0 <= seq < len(self.items):
+            return []
+        if seq > self.highest_sent + 1:
+            return []  # not ours: a vehicle asks in order, from 0
+        item = self.items[seq]
+        out = [
+            _item_message(item, *self.target)
+            if msg.get_type() == "MISSION_REQUEST_INT"
+            else _legacy_item_message(item, *self.target)
+        ]
+        if seq > self.highest_sent:
+            self.highest_sent = seq
+            return self._emit(out, now_s)
+        return out  # a repeated request: answered, but it is no progress
+
+    def _give_up(self, now_s: float) -> list[Message]:
+        if self._all_sent:  # every item went out, the final ACK never came: read the mission back
+            self._verify = DownloadTransfer(self.settings)
+            return self._verify.start(now_s)
+        return super()._give_up(now_s)
+
+    def _verify_step(self, out: list[Message], now_s: float) -> list[Message]:
+        verify = self._verify
+        assert verify is not None
+        if not verify.done:
+            return out
+        if verify.error is not None:  # its own retries are spent: it sent the cancel
+            self.cancelled_at_s = verify.cancelled_at_s
+            self._finish(now_s, self._timeout_error(": no final ACK, and the read-back"))
+            return out
+        if _same_mission(verify.items, self.items):
+            self.verified_by_download = True
+            self._finish(now_s)
+            return out
+        error = MissionVerifyError(
+            f"sysid {self.target[0]}: upload: no final ACK, and the vehicle holds {len(verify.items)} items "
+            f"that differ from the {len(self.items)} uploaded",
+            "verify",
+            self.target[0],
+        )
+        return out + self._cancel(now_s, error)  # in case the vehicle still holds our upload open
+
+    def _verified_late(self, now_s: float) -> list[Message]:
+        verify = self._verify
+        assert verify is not None
+        self._finish(now_s)
+        if verify.count is not None:  # the vehicle may hold a download open: end it
+            return [_ack(*self.target, mavlink2.MAV_MISSION_OPERATION_CANCELLED)]
+        return []
+
+
+class ClearTransfer(MissionTransfer):
+    operation = "clear"
+
+    def _begin(self, now_s: float) -> list[Message]:
+        return [mavlink2.MAVLink_mission_clear_all_message(*self.target, MISSION_TYPE_MISSION)]
+
+    def _handle(self, msg: Message, now_s: float) -> list[Message]:
+        if msg.get_type() != "MISSION_ACK" or msg.mission_type != MISSION_TYPE_MISSION:
+            return []
+        if msg.type != mavlink2.MAV_MISSION_ACCEPTED:
+            return self._refused(msg, now_s)
+        self._finish(now_s)
+        return []
+
+
+class SetCurrentTransfer(MissionTransfer):
+    operation = "set_current"
+
+    def __init__(self, seq: int, settings: TransferSettings, *, not_before_s: float = 0.0) -> None:
+        super().__init__(settings, not_before_s=not_before_s)
+        self.seq = seq
+
+    def _begin(self, now_s: float) -> list[Message]:
+        return [mavlink2.MAVLink_mission_set_current_message(*self.target, self.seq)]
+
+    def _from_target(self, msg: Message) -> bool:
+        return msg.get_srcSystem() == self.target[0]  # MISSION_CURRENT is broadcast
+
+    def _handle(self, msg: Message, now_s: float) -> list[Message]:
+        if msg.get_type() == "MISSION_CURRENT" and msg.seq == self.seq:
+            self._finish(now_s)
+        return []
+
+
+class MissionClient:
+    """Mission upload / download / clear for one vehicle (sysid `target_system`) over `link`.
+
+    `on_message(msg)` (optional) sees every message the blocking calls receive, in addition
+    to the Link's own `on_receive` hook. `ready_at_s` (time.monotonic() seconds, or whatever
+    clock the caller drives its transfers with) is when the next upload may start; uploads
+    begun here wait for it by themselves.
+    """
+
+    def __init__(
+        self,
+        link: Link,
+        target_system: int,
+        target_component: int = 1,
+        *,
+        item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S,
+        retries: int = DEFAULT_RETRIES,
+        vehicle_timeout_s: float | None = None,
+        on_message: Callable[[Message], None] | None = None,
+    ) -> None:
+        self.link = link
+        self.target_system = target_system
+        self.target_component = target_component
+        self.item_timeout_s = item_timeout_s
+        self.retries = retries
+        self.vehicle_timeout_s = vehicle_timeout_s
+        self.on_message = on_message
+        self._ready_at_s = 0.0
+
+    @property
+    def ready_at_s(self) -> float:
+        """The time after which a new upload may start (0.0: any time)."""
+        return self._ready_at_s
+
+    def settings(self) -> TransferSettings:
+        return TransferSettings(
+            self.link.source_system,
+            self.link.codec.srcComponent,
+            self.target_system,
+            self.target_component,
+            self.item_timeout_s,
+            self.retries,
+            self.vehicle_timeout_s,
+        )
+
+    def _track(self, transfer: MissionTransfer) -> None:
+        transfer.on_done = self._transfer_done
+
+    def _transfer_done(self, transfer: MissionTransfer) -> None:
+        if transfer.ready_at_s is not None:
+            self._ready_at_s = max(self._ready_at_s, transfer.ready_at_s)
+
+    def begin_upload(self, items: Sequence[MissionItem], *, not_before_s: float | None = None) -> UploadTransfer:
+        """An upload that holds its MISSION_COUNT back until `not_before_s` (default `ready_at_s`)."""
+        transfer = UploadTransfer(
+            items, self.settings(), not_before_s=self._ready_at_s if not_before_s is None else not_before_s
+        )
+        self._track(transfer)
+        return transfer
+
+    def begin_download(self) -> DownloadTransfer:
+        transfer = DownloadTransfer(self.settings())
+        self._track(transfer)
+        return transfer
+
+    def begin_clear(self) -> ClearTransfer:
+        transfer = ClearTransfer(self.settings())
+        self._track(transfer)
+        return transfer
+
+    def begin_set_current(self, seq: int) -> SetCurrentTransfer:
+        transfer = SetCurrentTransfer(seq, self.settings())
+        self._track(transfer)
+        return transfer
+
+    def send_all(self, msgs: Sequence[Message]) -> None:
+        for msg in msgs:
+            self.link.send(msg)
+
+    def run(self, transfer: MissionTransfer) -> None:
+        """Drive one transfer to its end; raises its error."""
+        _run_all([(self, transfer)])
+        if transfer.error is not None:
+            raise transfer.error
+
+    def upload(self, items: Sequence[MissionItem], *, verify: bool = True) -> UploadTransfer:
+        """Upload `items` (seq renumbered 0..n-1), first waiting out `ready_at_s`; with verify,
+        read them back and compare (unless the upload already did). Returns the finished transfer."""
+        transfer = self.begin_upload(items)
+        self.run(transfer)
+        if verify and not transfer.verified_by_download:
+            self.verify(transfer.items)
+        return transfer
+
+    def verify(self, items: Sequence[MissionItem]) -> None:
+        held = self.download()
+        if not _same_mission(held, items):
+            raise MissionVerifyError(
+                f"sysid {self.target_system}: the vehicle holds {len(held)} items that differ from the "
+                f"{len(items)} uploaded",
+                "verify",
+                self.target_system,
+            )
+
+    def download(self) -> list[MissionItem]:
+        transfer = self.begin_download()
+        self.run(transfer)
+        return transfer.items
+
+    def clear(self) -> None:
+        self.run(self.begin_clear())
+
+    def set_current(self, seq: int) -> None:
+        self.run(self.begin_set_current(seq))
+
+
+def _run_all(jobs: Sequence[tuple[MissionClient, MissionTransfer]]) -> None:
+    now = time.monotonic()
+    for client, transfer in jobs:
+        client.send_all(transfer.start(now))
+    while not all(transfer.done for _, transfer in jobs):
+        links = [client.link for client, transfer in jobs if not transfer.done]
+        select.select(links, [], [], 0.02)
+        now = time.monotonic()
+        for client, transfer in jobs:
+            for msg in client.link.poll():
+                if client.on_message is not None:
+                    client.on_message(msg)
+                client.send_all(transfer.handle(msg, now))
+            client.send_all(transfer.poll(now))
+
+
+def upload_missions(
+    jobs: Mapping[MissionClient, Sequence[MissionItem]], *, verify: bool = True
+) -> dict[int, MissionProtocolError | None]:
+    """Upload to many vehicles concurrently -> {sysid: None or the error}; never raises for one."""
+    uploads = [(client, client.begin_upload(items)) for client, items in jobs.items()]
+    _run_all(uploads)
+    results: dict[int, MissionProtocolError | None] = {
+        client.target_system: transfer.error for client, transfer in uploads
+    }
+    if verify:
+        to_check = [(client, t) for client, t in uploads if t.error is None and not t.verified_by_download]
+        checks = [(client, client.begin_download()) for client, _ in to_check]
+        _run_all(checks)
+        for (client, download), (_, upload) in zip(checks, to_check):
+            if download.error is not None:
+                results[client.target_system] = download.error
+            elif not _same_mission(download.items, upload.items):
+                results[client.target_system] = MissionVerifyError(
+                    f"sysid {client.target_system}: the vehicle holds a different mission",
+                    "verify",
+                    client.target_system,
+                )
+    return results

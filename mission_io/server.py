@@ -1,0 +1,306 @@
+"""The vehicle side of the MAVLink mission protocol: `MissionServer`, run inside `sim_vehicle`.
+
+A sans-IO state machine: `handle(msg, now_s)` takes one received message and returns the
+replies, `poll(now_s)` runs the timers; time is wall time in seconds (a ground station's
+timeouts run on the wall clock, whatever the simulation speed). Rules, per mavlink.io
+"Mission Protocol":
+
+Upload (MISSION_COUNT -> MISSION_REQUEST_INT(0..n-1) -> MISSION_ITEM_INT ... -> MISSION_ACK)
+- The new mission replaces the active one atomically when its last item arrives (current seq
+  becomes 0, `version` increments); until then the active mission keeps flying, and an upload
+  that does not complete leaves it untouched.
+- Items must come in order: an item with another seq (duplicate, out of order, stale) is dropped
+  and the expected seq requested again at once. An item from another ground station is ignored.
+- A stalled upload re-requests the expected item every `item_timeout_s`, `retries` times, then
+  sends MAV_MISSION_OPERATION_CANCELLED and goes idle. Only progress (an expected item) restarts
+  that timer, so an open upload ends at most (retries + 1) * item_timeout_s after its last item.
+- A MISSION_ACK other than ACCEPTED from the upload partner (in particular the ground station's
+  MAV_MISSION_OPERATION_CANCELLED) ends the upload at once: idle, no further requests.
+- A MISSION_COUNT from the upload partner always restarts the upload from item 0, also with the
+  same count (resuming would splice two missions when a ground station restarts with a mission
+  of the same length). A MISSION_COUNT from another ground station during an upload gets
+  MAV_MISSION_DENIED; the running upload is unaffected.
+- MISSION_COUNT 0 clears the mission (ACK ACCEPTED); a count above `max_items` gets
+  MAV_MISSION_NO_SPACE.
+- Items: frames 0, 3, 6 (GLOBAL, GLOBAL_RELATIVE_ALT, GLOBAL_RELATIVE_ALT_INT) and commands 16
+  (NAV_WAYPOINT) and 17 (NAV_LOITER_UNLIM); otherwise MAV_MISSION_UNSUPPORTED_FRAME or
+  MAV_MISSION_UNSUPPORTED; latitude/longitude out of range MAV_MISSION_INVALID_PARAM5_X /
+  PARAM6_Y, a non-finite altitude PARAM7. An error ACK ends the upload; the active mission stays.
+- The final ACK lost: the partner re-sending the last item after completion is answered with
+  ACK ACCEPTED again.
+
+Download is stateless: MISSION_REQUEST_LIST -> MISSION_COUNT; each MISSION_REQUEST_INT
+(MISSION_REQUEST: legacy float MISSION_ITEM) -> that item, `current` set on the item being
+flown; a seq out of range -> MAV_MISSION_INVALID_SEQUENCE. The ground station's final ACK needs
+no answer.
+
+Other operations
+- MISSION_CLEAR_ALL (mission_type MISSION or ALL) clears the mission and ends an open upload:
+  ACK ACCEPTED and MISSION_CURRENT.
+- MISSION_SET_CURRENT: in range -> current item set, MISSION_CURRENT; out of range -> current item
+  kept, MISSION_CURRENT (unchanged) and a STATUSTEXT (MAV_SEVERITY_WARNING) saying why.
+  `set_current_command(seq)` is the same for MAV_CMD_DO_SET_MISSION_CURRENT:
+  (MAV_RESULT_ACCEPTED, [MISSION_CURRENT]) or (MAV_RESULT_FAILED, [STATUSTEXT]).
+- MISSION_CURRENT: total = number of items, UINT16_MAX when there is no mission.
+- Mission types other than MISSION (fence 1, rally 2) get MAV_MISSION_UNSUPPORTED, with that
+  mission_type in the ACK.
+- Messages addressed to another system or component (target not ours and not 0) are ignored.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+
+from mission_io.link import mavlink2
+from mission_io.missions import MissionItem
+from mission_io.protocol import (
+    ACCEPTED_COMMANDS,
+    ACCEPTED_FRAMES,
+    DEFAULT_ITEM_TIMEOUT_S,
+    DEFAULT_RETRIES,
+    MISSION_TYPE_MISSION,
+    Message,
+    _ack,
+    _addressed_to,
+    _item_message,
+    _legacy_item_message,
+    _statustext,
+)
+
+__all__ = ["MissionServer"]
+
+NO_MISSION_TOTAL = 65535  # MISSION_CURRENT.total when no mission is present (0 means "not supported")
+
+Partner = tuple[int, int]
+
+
+class MissionServer:
+    """The vehicle's mission store and protocol state machine (rules: the module docstring).
+
+    `items` is the active mission, `current_seq` the item being flown, `version` increments
+    whenever the active mission is replaced or cleared (the vehicle restarts guidance then).
+    `uploads_completed` / `uploads_failed` count uploads (failed: refused, timed out, cancelled
+    or superseded).
+    """
+
+    def __init__(
+        self,
+        sysid: int,
+        compid: int = 1,
+        *,
+        item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S,
+        retries: int = DEFAULT_RETRIES,
+        max_items: int = 1000,
+    ) -> None:
+        self.sysid = sysid
+        self.compid = compid
+        self.item_timeout_s = item_timeout_s
+        self.retries = retries
+        self.max_items = max_items
+        self.items: tuple[MissionItem, ...] = ()
+        self.current_seq = 0
+        self.version = 0
+        self.uploads_completed = 0
+        self.uploads_failed = 0
+        self._rx: list[MissionItem] | None = None
+        self._rx_count = 0
+        self._rx_partner: Partner = (0, 0)
+        self._rx_last_s = 0.0
+        self._rx_tries = 0
+        self._last_done: tuple[Partner, MissionItem] | None = None  # partner and last item of the last upload
+
+    @property
+    def receiving(self) -> bool:
+        """An upload is open."""
+        return self._rx is not None
+
+    # -- current item --------------------------------------------------------------------------
+
+    def set_current(self, seq: int) -> bool:
+        if 0 <= seq < len(self.items):
+            self.current_seq = seq
+            return True
+        return False
+
+    def mission_current(self) -> Message:
+        total = len(self.items)
+        state = (
+            mavlink2.MISSION_STATE_NO_MISSION
+            if total == 0
+            else mavlink2.MISSION_STATE_COMPLETE
+            if self.current_seq >= total
+            else mavlink2.MISSION_STATE_ACTIVE
+        )
+        return mavlink2.MAVLink_mission_current_message(
+            min(self.current_seq, 65535), total if total else NO_MISSION_TOTAL, state, 0
+        )
+
+    def _set_current_refusal(self, seq: int) -> Message:
+        if not self.items:
+            text = f"Mission seq {seq} rejected: no mission"
+        else:
+            text = f"Mission seq {seq} out of range 0..{len(self.items) - 1}"
+        return _statustext(mavlink2.MAV_SEVERITY_WARNING, text)
+
+    def set_current_command(self, seq: int) -> tuple[int, list[Message]]:
+        """MAV_CMD_DO_SET_MISSION_CURRENT -> (MAV_RESULT, messages to broadcast after the COMMAND_ACK)."""
+        if self.set_current(seq):
+            return mavlink2.MAV_RESULT_ACCEPTED, [self.mission_current()]
+        return mavlink2.MAV_RESULT_FAILED, [self._set_current_refusal(seq)]
+
+    # -- entry points --------------------------------------------------------------------------
+
+    def handle(self, msg: Message, now_s: float) -> list[Message]:
+        """One received message -> the messages to send in reply (none if it is not for us)."""
+        kind = msg.get_type()
+        if kind not in _SERVER_HANDLERS or not _addressed_to(msg, self.sysid, self.compid):
+            return []
+        return _SERVER_HANDLERS[kind](self, msg, now_s)
+
+    def poll(self, now_s: float) -> list[Message]:
+        """Timers: re-request a stalled upload item, and cancel the upload after the retries."""
+        if self._rx is None or now_s - self._rx_last_s < self.item_timeout_s:
+            return []
+        if self._rx_tries >= self.retries:
+            return self._abort(mavlink2.MAV_MISSION_OPERATION_CANCELLED)
+        self._rx_tries += 1
+        self._rx_last_s = now_s
+        return [self._request(len(self._rx))]
+
+    # -- upload --------------------------------------------------------------------------------
+
+    def _commit(self, items: Sequence[MissionItem]) -> None:
+        self.items = tuple(items)
+        self.current_seq = 0
+        self.version += 1
+
+    def _request(self, seq: int) -> Message:
+        sysid, compid = self._rx_partner
+        return mavlink2.MAVLink_mission_request_int_message(sysid, compid, seq, MISSION_TYPE_MISSION)
+
+    def _end_upload(self) -> None:
+        if self._rx is not None:
+            self._rx = None
+            self.uploads_failed += 1
+
+    def _abort(self, result: int) -> list[Message]:
+        partner = self._rx_partner
+        self._end_upload()
+        return [_ack(*partner, result)]
+
+    def _on_count(self, msg: Message, now_s: float) -> list[Message]:
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.mission_type != MISSION_TYPE_MISSION:
+            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        if self._rx is not None and partner != self._rx_partner:
+            return [_ack(*partner, mavlink2.MAV_MISSION_DENIED)]
+        # Idle, or the partner restarting: always from item 0, never resumed (no splicing).
+        self._end_upload()
+        self._last_done = None
+        if msg.count == 0:
+            self._commit(())
+            return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED)]
+        if msg.count > self.max_items:
+            return [_ack(*partner, mavlink2.MAV_MISSION_NO_SPACE)]
+        self._rx, self._rx_count, self._rx_partner = [], msg.count, partner
+        self._rx_last_s, self._rx_tries = now_s, 0
+        return [self._request(0)]
+
+    def _on_item(self, msg: Message, now_s: float) -> list[Message]:
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        if self._rx is None or partner != self._rx_partner:
+            if self._rx is None and self._last_done is not None:
+                done_partner, last = self._last_done
+                if done_partner == partner and MissionItem.from_message(msg).same_as(last):
+                    return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED)]  # our final ACK was lost
+            return []
+        if msg.seq != len(self._rx):
+            return [self._request(len(self._rx))]  # dropped; the stall timer keeps running
+        item = MissionItem.from_message(msg)
+        refusal = self._refusal(item)
+        if refusal is not None:
+            return self._abort(refusal)
+        self._rx.append(item)
+        self._rx_last_s, self._rx_tries = now_s, 0
+        if len(self._rx) < self._rx_count:
+            return [self._request(len(self._rx))]
+        self._commit(self._rx)
+        self._rx = None
+        self.uploads_completed += 1
+        self._last_done = (partner, item)
+        return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED), self.mission_current()]
+
+    @staticmethod
+    def _refusal(item: MissionItem) -> int | None:
+        if item.mission_type != MISSION_TYPE_MISSION:
+            return mavlink2.MAV_MISSION_INVALID
+        if item.frame not in ACCEPTED_FRAMES:
+            return mavlink2.MAV_MISSION_UNSUPPORTED_FRAME
+        if item.command not in ACCEPTED_COMMANDS:
+            return mavlink2.MAV_MISSION_UNSUPPORTED
+        if not -900_000_000 <= item.x <= 900_000_000:
+            return mavlink2.MAV_MISSION_INVALID_PARAM5_X
+        if not -1_800_000_000 <= item.y <= 1_800_000_000:
+            return mavlink2.MAV_MISSION_INVALID_PARAM6_Y
+        if not math.isfinite(item.z):
+            return mavlink2.MAV_MISSION_INVALID_PARAM7
+        return None
+
+    def _on_ack(self, msg: Message, now_s: float) -> list[Message]:
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        if (
+            self._rx is not None
+            and partner == self._rx_partner
+            and msg.mission_type == MISSION_TYPE_MISSION
+            and msg.type != mavlink2.MAV_MISSION_ACCEPTED
+        ):
+            self._end_upload()  # the ground station cancelled (or failed): idle, the old mission stays
+        return []  # otherwise the end of a download: the server keeps no download state
+
+    # -- download, clear, set current ------------------------------------------------------------
+
+    def _on_request_list(self, msg: Message, now_s: float) -> list[Message]:
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.mission_type != MISSION_TYPE_MISSION:
+            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        return [mavlink2.MAVLink_mission_count_message(*partner, len(self.items), MISSION_TYPE_MISSION)]
+
+    def _on_request(self, msg: Message, now_s: float) -> list[Message]:
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.mission_type != MISSION_TYPE_MISSION:
+            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        if not 0 <= msg.seq < len(self.items):
+            return [_ack(*partner, mavlink2.MAV_MISSION_INVALID_SEQUENCE)]
+        item = replace(self.items[msg.seq], current=int(msg.seq == self.current_seq))
+        if msg.get_type() == "MISSION_REQUEST":
+            return [_legacy_item_message(item, *partner)]
+        return [_item_message(item, *partner)]
+
+    def _on_clear_all(self, msg: Message, now_s: float) -> list[Message]:
+        partner = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.mission_type not in (MISSION_TYPE_MISSION, mavlink2.MAV_MISSION_TYPE_ALL):
+            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        self._end_upload()
+        self._last_done = None
+        self._commit(())
+        return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED, msg.mission_type), self.mission_current()]
+
+    def _on_set_current(self, msg: Message, now_s: float) -> list[Message]:
+        if self.set_current(msg.seq):
+            return [self.mission_current()]
+        return [self.mission_current(), self._set_current_refusal(msg.seq)]
+
+
+_SERVER_HANDLERS: dict[str, Callable[[MissionServer, Message, float], list[Message]]] = {
+    "MISSION_COUNT": MissionServer._on_count,
+    "MISSION_ITEM_INT": MissionServer._on_item,
+    "MISSION_ITEM": MissionServer._on_item,
+    "MISSION_REQUEST_LIST": MissionServer._on_request_list,
+    "MISSION_REQUEST_INT": MissionServer._on_request,
+    "MISSION_REQUEST": MissionServer._on_request,
+    "MISSION_CLEAR_ALL": MissionServer._on_clear_all,
+    "MISSION_SET_CURRENT": MissionServer._on_set_current,
+    "MISSION_ACK": MissionServer._on_ack,
+}
