@@ -32,7 +32,9 @@ udpout and tcp have one peer and send everything there, whatever the target.
 tcp (client): non-blocking connect, then a byte stream: frames may be split across reads or
 several may come in one read, so each connection keeps its own parse buffer (UDP keeps the
 per-datagram parse of `parse_datagram`); a corrupt frame is resynchronised one byte after its
-start, so it cannot swallow the good frames behind it. A refused connection (at start too), a
+start, so it cannot swallow the good frames behind it (they may wait for the bytes its length
+byte promised). A frame of a message id outside the dialect (no CRC to check) is believed only
+when the next frame starts right after it, so it is delivered when the next frame arrives. A refused connection (at start too), a
 connect that takes longer than `CONNECT_TIMEOUT_S`, EOF or a reset are not errors: the Link closes
 the socket and connects again after a back-off (``reconnect_min_s``, doubling up to
 ``reconnect_max_s``; back to the minimum once a valid frame arrives on the new connection).
@@ -80,14 +82,16 @@ sides and a select loop; a vehicle's frames reach the ground station byte-identi
     gcs = Link("udpout:127.0.0.1:14551")          # or tcpin:0.0.0.0:5763 for QGC/MAVProxy to join
     while running:
         select.select([vehicles, gcs], [], [], 0.05)
-        for msg in vehicles.poll():               # vehicle -> GCS, unchanged
-            gcs.send_raw(msg.get_msgbuf())
+        for msg in vehicles.poll():               # vehicle -> every GCS peer, unchanged
+            gcs.send_raw(msg.get_msgbuf(), target_system=0)
         for msg in gcs.poll():                    # GCS -> the vehicle it addresses (0: all)
             vehicles.send_raw(msg.get_msgbuf(), target_system=target_of(msg))
 
 With one Link per vehicle, send the GCS's frame to the Link of the vehicle whose sysid is
 ``target_of(msg)``, or to every vehicle Link when it is 0. ``send_raw(raw)`` without
-``target_system`` reads the target from the frame itself. Frames are forwarded by whoever polls:
+``target_system`` reads the target from the frame itself; ``target_system=0`` towards the GCS
+side makes every ground station (udpin / tcpin peers) see all of the vehicles' traffic, as
+MAVProxy's outputs do, even the frames addressed to a ground station it has not heard yet. Frames are forwarded by whoever polls:
 a daemon that already has a receive loop calls ``gcs.send_raw`` where it handles a vehicle's
 message (or from ``on_receive``), and polls ``gcs`` in the same select.
 """
@@ -313,6 +317,20 @@ class _StreamParser:
                 codec.buf, codec.buf_index = buf, start + 1
                 codec.expected_length = mavlink2.HEADER_LEN_V1 + 2
                 continue
+            if isinstance(msg, mavlink2.MAVLink_unknown):
+                # A message id outside the dialect has no CRC to check: believe it only if the next
+                # frame starts right after it (wait for that byte), else it is junk that happened
+                # to look like a header, and it may have swallowed good frames.
+                if codec.buf_len() == 0:
+                    codec.buf, codec.buf_index = buf, start
+                    codec.expected_length = mavlink2.HEADER_LEN_V1 + 2
+                    break
+                if codec.buf[codec.buf_index] not in (mavlink2.PROTOCOL_MARKER_V1, mavlink2.PROTOCOL_MARKER_V2):
+                    bad += 1
+                    self._resyncing = True
+                    codec.buf_index = start + 1
+                    codec.expected_length = mavlink2.HEADER_LEN_V1 + 2
+                    continue
             self._resyncing = False
             good.append(msg)
         if codec.buf_index:

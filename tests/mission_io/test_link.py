@@ -99,7 +99,7 @@ def test_simulated_loss_drops_about_its_share_both_ways_and_is_seeded():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
         peer.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
         peer.bind(("127.0.0.1", 0))
-        peer.settimeout(0.5)
+        peer.settimeout(0.1)  # loopback delivers at once: a short quiet time ends the drain
         url = f"udpout:127.0.0.1:{peer.getsockname()[1]}"
         counts = []
         for _ in range(2):
