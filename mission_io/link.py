@@ -34,10 +34,11 @@ several may come in one read, so each connection keeps its own parse buffer (UDP
 per-datagram parse of `parse_datagram`); a corrupt frame is resynchronised one byte after its
 start, so it cannot swallow the good frames behind it (they may wait for the bytes its length
 byte promised). A frame of a message id outside the dialect (no CRC to check) is believed only
-when the next frame starts right after it, so it is delivered when the next frame arrives. A refused connection (at start too), a
-connect that takes longer than `CONNECT_TIMEOUT_S`, EOF or a reset are not errors: the Link closes
-the socket and connects again after a back-off (``reconnect_min_s``, doubling up to
-``reconnect_max_s``; back to the minimum once a valid frame arrives on the new connection).
+when the next frame starts right after it, so it is delivered when the next frame arrives. A
+refused connection (at start too), a connect that takes longer than `CONNECT_TIMEOUT_S`, EOF or
+a reset are not errors: the Link closes the socket and connects again after a back-off
+(``reconnect_min_s``, doubling up to ``reconnect_max_s``; back to the minimum once a valid frame
+arrives on the new connection); the systems heard on a dropped connection are forgotten.
 `poll()` and `send()` never raise for a dead peer, they drive the reconnection: a dead peer is
 silence. `connected` says whether the connection is up; `wait_connected(timeout_s)` waits for it.
 Frames sent while connecting are queued and go out once connected; frames sent while
@@ -54,8 +55,10 @@ because reconnection happens in `poll()` / `send()` / `recv()`, which wake up fo
 
 Hooks, for recording (the planner daemon writes every frame to MCAP):
 ``on_receive(msg, raw_bytes)`` is called for every decoded message (raw = ``msg.get_msgbuf()``,
-the frame's bytes exactly as received), ``on_send(msg, raw_bytes)`` for every transmitted one,
-`send_raw` included. Bad bytes never raise: they are counted in ``Link.bad_frames``.
+the frame's bytes exactly as received; frames of message ids outside the dialect come as
+``UNKNOWN_<id>`` messages, so a forwarder passes them on too), ``on_send(msg, raw_bytes)`` once
+for every frame sent (`send_raw` included; once, however many peers get a copy). Bad bytes never
+raise: they are counted in ``Link.bad_frames``.
 
 Sequence numbers: by default each Link numbers its frames 0, 1, 2, ... on its own. Links that
 speak as one system over several sockets (the planner daemon: one Link per vehicle, all as the
@@ -91,9 +94,10 @@ With one Link per vehicle, send the GCS's frame to the Link of the vehicle whose
 ``target_of(msg)``, or to every vehicle Link when it is 0. ``send_raw(raw)`` without
 ``target_system`` reads the target from the frame itself; ``target_system=0`` towards the GCS
 side makes every ground station (udpin / tcpin peers) see all of the vehicles' traffic, as
-MAVProxy's outputs do, even the frames addressed to a ground station it has not heard yet. Frames are forwarded by whoever polls:
-a daemon that already has a receive loop calls ``gcs.send_raw`` where it handles a vehicle's
-message (or from ``on_receive``), and polls ``gcs`` in the same select.
+MAVProxy's outputs do, even the frames addressed to a ground station it has not heard yet.
+Frames are forwarded by whoever polls: a daemon that already has a receive loop calls
+``gcs.send_raw`` where it handles a vehicle's message (or from ``on_receive``), and polls ``gcs``
+in the same select.
 """
 
 from __future__ import annotations
