@@ -4,8 +4,13 @@
     sim_vehicle --instance 2 --lat 21.5 --lon -158.0 --heading-deg 135 --speedup 20
     sim_vehicle --cell 0 0 --map-georef maps/island.yaml --heading-deg 135
     sim_vehicle --out udpout:127.0.0.1:14550       # also send to a listening ground station
+    sim_vehicle --sysid 3 --port 0 --uid 77       # the OS picks a free port; stdout says which
 
-Any value a user can get wrong is reported in one line on stderr with exit code 2.
+As soon as the socket is bound, stdout gets exactly one line (flushed), the only one it ever gets:
+    sim_vehicle: sysid N listening on udp HOST:PORT
+which is how `sim_vehicle.launch.spawn_vehicle` learns the port (no race for a "free" port).
+Everything else goes to stderr. Any value a user can get wrong is reported in one line on
+stderr with exit code 2.
 """
 
 from __future__ import annotations
@@ -41,7 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = _OneLineParser(
         prog=PROG,
         description="A SITL-style simulated non-hoverable (fixed-wing) "
-        "vehicle flying Eq. 4 kinematics, speaking MAVLink 2 over UDP.",
+        "vehicle flying Eq. 4 kinematics, speaking MAVLink 2 over UDP. It flies mission items in "
+        "order: NAV_WAYPOINT (16) and NAV_LOITER_UNLIM (17: orbit at |param3| m, clockwise for "
+        "param3 >= 0, for ever). After the last item, or with no mission, it never flies off: it "
+        "orbits the last waypoint (or where it is) at max(1.5 turn radii, acceptance radius) and "
+        "says so in a STATUSTEXT. Once bound it prints one line on stdout: "
+        "'sim_vehicle: sysid N listening on udp HOST:PORT'.",
     )
     p.add_argument(
         "--instance",
@@ -55,7 +65,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--port",
         type=int,
         default=None,
-        help="UDP port to listen on (default %d + %d*instance)" % (DEFAULT_PORT_BASE, PORT_STRIDE),
+        help="UDP port to listen on, 0 = any free port (the OS's choice, printed on stdout; "
+        "default %d + %d*instance)" % (DEFAULT_PORT_BASE, PORT_STRIDE),
+    )
+    p.add_argument(
+        "--uid",
+        type=int,
+        default=d.uid,
+        help="uint64 reported as AUTOPILOT_VERSION.uid, so a planner can check that whoever answers "
+        "is the vehicle it started (default %(default)s)",
     )
     p.add_argument(
         "--out",
@@ -217,6 +235,7 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         mission_item_timeout_s=args.mission_item_timeout_s,
         mission_retries=args.mission_retries,
         wait_for_gcs=args.wait_for_gcs,
+        uid=args.uid,
     ).validate()
 
 
@@ -244,7 +263,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.exit_with_parent:
         _exit_with_parent()
     c = vehicle.config
-    where = f"UDP {c.host}:{c.port}" + (f", sending to {c.out}" if c.out else "")
+    try:
+        print(vehicle.listening_line(), flush=True)
+    except OSError:
+        pass  # nobody reads stdout (closed): the vehicle flies on regardless
+    where = f"UDP {c.host}:{vehicle.port}" + (f", sending to {c.out}" if c.out else "")
     print(
         f"{PROG}: sysid {c.sysid} at {c.lat_deg:.7f}, {c.lon_deg:.7f} heading {c.heading_deg:g} deg, "
         f"{where}, speedup {c.speedup:g}",

@@ -1,27 +1,71 @@
 """Start `sim_vehicle` processes from Python (the planner daemon, the tests and the benchmark).
 
-    with spawn_vehicle(sysid=1, port=free_udp_port(), lat_deg=21.5, lon_deg=-158.0,
-                       heading_deg=135.0, speedup=20.0) as vehicle:
-        link = Link(vehicle.url)                 # udpout:127.0.0.1:PORT
+    with spawn_vehicle(sysid=1, lat_deg=21.5, lon_deg=-158.0, heading_deg=135.0, speedup=20.0,
+                       uid=0x5EED) as vehicle:
+        link = Link(vehicle.url)                 # udpout:127.0.0.1:PORT, the port the vehicle bound
         link.wait_heartbeat(vehicle.sysid)
 
-`VehicleProcess.stop()` ends the process it started (SIGTERM, then SIGKILL) and returns its
-one-line summary from stderr.
+Ports: by default (port=0) the vehicle binds a port the OS chooses and prints, once bound,
+exactly one stdout line ``sim_vehicle: sysid N listening on udp HOST:PORT``; `spawn_vehicle`
+waits for that line (ready_timeout_s, 10 s by default) and `VehicleProcess.port` is the real port.
+No port is ever guessed free and then bound by someone else first. An explicit port (SITL-style
+14560 + 10 * instance) works too, and is confirmed by the same line. A vehicle that exits or says
+nothing in time raises `VehicleStartError`, naming the vehicle, its exit code and its stderr (a
+silent one is stopped first).
+
+Starting many: `spawn_vehicle(..., wait=False)` returns at once; `vehicle.wait_ready()` later
+reads the line (or use `spawn_vehicles`, which does exactly that for a list), so the start-up
+times overlap.
+
+`uid` is reported as AUTOPILOT_VERSION.uid: a planner can check that whoever answers on the port
+is the vehicle it started. `VehicleProcess.stop()` ends the process it started (SIGTERM, then
+SIGKILL) and returns its one-line summary from stderr; `exit_code` is None while it runs.
+
+`free_udp_port` / `udp_port_is_free` stay for compatibility only: a port found free can be taken
+before the vehicle binds it; pass port=0 instead.
 """
 
 from __future__ import annotations
 
+import os
+import re
+import select
 import socket
 import subprocess
 import sys
-from collections.abc import Sequence
+import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
-__all__ = ["VehicleProcess", "free_udp_port", "udp_port_is_free", "spawn_vehicle"]
+from sim_vehicle.errors import SimVehicleError
+
+__all__ = [
+    "DEFAULT_READY_TIMEOUT_S",
+    "VehicleProcess",
+    "VehicleStartError",
+    "free_udp_port",
+    "spawn_vehicle",
+    "spawn_vehicles",
+    "udp_port_is_free",
+]
+
+DEFAULT_READY_TIMEOUT_S = 10.0
+_LISTENING = re.compile(r"^sim_vehicle: sysid (\d+) listening on udp (\S+):(\d+)$")
+
+
+class VehicleStartError(SimVehicleError, RuntimeError):
+    """A vehicle process that exited, or said nothing, before it was listening."""
+
+    def __init__(self, message: str, sysid: int, exit_code: int | None, stderr: str) -> None:
+        super().__init__(message)
+        self.sysid = sysid
+        self.exit_code = exit_code
+        self.stderr = stderr
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
-    """A UDP port the OS considers free right now."""
+    """A UDP port the OS considers free right now (racy: prefer spawn_vehicle(port=0))."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.bind((host, 0))
         return int(sock.getsockname()[1])
@@ -39,23 +83,96 @@ def udp_port_is_free(port: int, host: str = "127.0.0.1") -> bool:
 
 @dataclass
 class VehicleProcess:
+    """One `sim_vehicle` process we started. `port` is 0 until `wait_ready()` has read the port
+    the vehicle bound (spawn_vehicle waits unless told not to)."""
+
     process: subprocess.Popen[str]
     sysid: int
     port: int
     host: str = "127.0.0.1"
+    uid: int = 0
+    ready: bool = False
     _stderr: str | None = None
+    _stdout_buffer: bytes = b""
 
     @property
     def url(self) -> str:
         """The endpoint a ground station uses to reach this vehicle."""
+        if not self.ready:
+            self.wait_ready()
         return f"udpout:{self.host}:{self.port}"
 
     @property
     def pid(self) -> int:
         return self.process.pid
 
+    @property
+    def name(self) -> str:
+        return f"sim_vehicle sysid {self.sysid} (pid {self.pid})"
+
+    @property
+    def exit_code(self) -> int | None:
+        """None while the process runs; then its exit code (negative: killed by that signal)."""
+        return self.process.poll()
+
     def alive(self) -> bool:
         return self.process.poll() is None
+
+    def wait_ready(self, timeout_s: float = DEFAULT_READY_TIMEOUT_S) -> int:
+        """Read the vehicle's "listening on udp HOST:PORT" line -> the port it bound.
+
+        Raises VehicleStartError if the process exits first or says nothing for timeout_s (then it
+        is stopped, so no silent vehicle is left behind)."""
+        if self.ready:
+            return self.port
+        stdout = self.process.stdout
+        if stdout is None:
+            raise VehicleStartError(f"{self.name}: started without a stdout pipe", self.sysid, self.exit_code, "")
+        fd = stdout.fileno()
+        deadline = time.monotonic() + timeout_s
+        while b"\n" not in self._stdout_buffer:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                err = self.stop()
+                raise VehicleStartError(
+                    f"{self.name} did not say it was listening within {timeout_s:g} s; stopped it" + _stderr_tail(err),
+                    self.sysid,
+                    self.exit_code,
+                    err,
+                )
+            ready, _, _ = select.select([fd], [], [], min(left, 0.1))
+            if not ready:
+                continue
+            chunk = os.read(fd, 4096)
+            if not chunk:  # end of file: the process is gone (or closed stdout)
+                self._failed_at_start()
+            self._stdout_buffer += chunk
+        line = self._stdout_buffer.split(b"\n", 1)[0].decode("utf-8", "replace").strip()
+        match = _LISTENING.match(line)
+        if match is None:
+            err = self.stop()
+            raise VehicleStartError(
+                f"{self.name}: expected 'sim_vehicle: sysid N listening on udp HOST:PORT' on stdout, "
+                f"got {line!r}; stopped it" + _stderr_tail(err),
+                self.sysid,
+                self.exit_code,
+                err,
+            )
+        self.host, self.port, self.ready = match.group(2), int(match.group(3)), True
+        return self.port
+
+    def _failed_at_start(self) -> None:
+        try:
+            self.process.wait(5.0)
+        except subprocess.TimeoutExpired:
+            pass
+        err = self.stop()
+        raise VehicleStartError(
+            f"{self.name} exited with code {self.exit_code} before it was listening" + _stderr_tail(err),
+            self.sysid,
+            self.exit_code,
+            err,
+        )
 
     def stop(self, timeout_s: float = 5.0) -> str:
         """Stop the process (idempotent) -> what it wrote on stderr."""
@@ -79,18 +196,31 @@ class VehicleProcess:
         self.stop()
 
 
+def _stderr_tail(err: str, max_chars: int = 2000) -> str:
+    err = err.strip()
+    if not err:
+        return " (nothing on stderr)"
+    return ": " + (err if len(err) <= max_chars else "..." + err[-max_chars:])
+
+
 def spawn_vehicle(
     *,
     sysid: int,
-    port: int,
+    port: int = 0,
     lat_deg: float | None = None,
     lon_deg: float | None = None,
     heading_deg: float = 0.0,
     speedup: float = 1.0,
     extra_args: Sequence[str] = (),
     host: str = "127.0.0.1",
+    uid: int = 0,
+    wait: bool = True,
+    ready_timeout_s: float = DEFAULT_READY_TIMEOUT_S,
 ) -> VehicleProcess:
-    """Start one `python -m sim_vehicle` with these options (see `sim_vehicle --help` for the rest)."""
+    """Start one `python -m sim_vehicle` with these options (see `sim_vehicle --help` for the rest).
+
+    port=0 (the default): the OS chooses; with wait (the default) this returns once the vehicle is
+    listening, with `port` the port it bound. Raises VehicleStartError (see the module docstring)."""
     args = [
         sys.executable,
         "-m",
@@ -105,9 +235,33 @@ def spawn_vehicle(
         repr(heading_deg),
         "--speedup",
         repr(speedup),
+        "--uid",
+        str(uid),
     ]
     if lat_deg is not None and lon_deg is not None:
         args += ["--lat", repr(lat_deg), "--lon", repr(lon_deg)]
     args += list(extra_args)
-    process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    return VehicleProcess(process, sysid, port, host)
+    process = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    vehicle = VehicleProcess(process, sysid, port, host, uid)
+    if wait:
+        vehicle.wait_ready(ready_timeout_s)
+    return vehicle
+
+
+def spawn_vehicles(
+    specs: Sequence[Mapping[str, Any]], *, ready_timeout_s: float = DEFAULT_READY_TIMEOUT_S
+) -> list[VehicleProcess]:
+    """Start one vehicle per spawn_vehicle keyword set, all at once, then wait until each listens.
+    If one fails, every one started is stopped and its VehicleStartError raised."""
+    fleet: list[VehicleProcess] = []
+    try:
+        for spec in specs:
+            fleet.append(spawn_vehicle(**{**spec, "wait": False}))
+        deadline = time.monotonic() + ready_timeout_s
+        for vehicle in fleet:
+            vehicle.wait_ready(max(0.1, deadline - time.monotonic()))
+    except BaseException:
+        for vehicle in fleet:
+            vehicle.stop()
+        raise
+    return fleet

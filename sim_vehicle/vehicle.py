@@ -1,7 +1,8 @@
 """One simulated fixed-wing vehicle: Eq. 4 dynamics, waypoint guidance, a MAVLink 2 UDP endpoint.
 
-Network (SITL-style): the vehicle binds UDP host:port (default 127.0.0.1, port 14560 + 10 * instance)
-and sends to the last MAX_PEERS addresses it has heard a valid MAVLink frame from (a ground
+Network (SITL-style): the vehicle binds UDP host:port (default 127.0.0.1, port 14560 + 10 * instance;
+port 0 lets the OS choose one, and `SimVehicle.port` is the port bound, which the command line
+prints on stdout as ``sim_vehicle: sysid N listening on udp HOST:PORT``) and sends to the last MAX_PEERS addresses it has heard a valid MAVLink frame from (a ground
 station connects with ``udpout:127.0.0.1:PORT``; MAVSDK with ``udpout://127.0.0.1:PORT``); a
 sender of nothing but junk is never answered, so it cannot push a ground station out. With
 ``out`` it also sends, from the same socket, to a listening ground station (``udpin`` on its
@@ -17,18 +18,34 @@ system after ~3 s without heartbeats). Mission protocol timeouts are wall time t
 
 Sent: HEARTBEAT (component 1, MAV_TYPE_FIXED_WING, MAV_AUTOPILOT_GENERIC), GLOBAL_POSITION_INT,
 ATTITUDE (roll = the coordinated-turn bank angle), SYS_STATUS (errors_comm = bad frames seen),
-MISSION_CURRENT (seq = count, mission_state COMPLETE after the last waypoint),
-MISSION_ITEM_REACHED. COMMAND_LONG / COMMAND_INT: REQUEST_MESSAGE (AUTOPILOT_VERSION,
-HOME_POSITION and every message above), REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION,
-SET_MESSAGE_INTERVAL (GLOBAL_POSITION_INT, ATTITUDE; simulated time), DO_SET_MISSION_CURRENT,
-MISSION_START; anything else gets MAV_RESULT_UNSUPPORTED.
+MISSION_CURRENT (seq = count, mission_state COMPLETE after the last waypoint; seq = the loiter
+item, ACTIVE, while a NAV_LOITER_UNLIM is flown), MISSION_ITEM_REACHED, STATUSTEXT (loitering,
+refused commands), AUTOPILOT_VERSION (uid = --uid, so a planner can tell the vehicle it started
+from another answering on the same port). COMMAND_LONG / COMMAND_INT: REQUEST_MESSAGE
+(AUTOPILOT_VERSION, HOME_POSITION and every message above), REQUEST_AUTOPILOT_CAPABILITIES,
+GET_HOME_POSITION, SET_MESSAGE_INTERVAL (GLOBAL_POSITION_INT, ATTITUDE in simulated time, no
+faster than every 0.01 s; GLOBAL_POSITION_INT and HEARTBEAT cannot be switched off: DENIED),
+DO_SET_MISSION_CURRENT and MISSION_START (a seq outside the mission: MAV_RESULT_FAILED and a
+STATUSTEXT saying why); anything else gets MAV_RESULT_UNSUPPORTED.
 
-Flight: constant airspeed, turn rate limited; toward the current mission item; an item is
-reached inside acceptance_radius_m (MISSION_ITEM_REACHED, then the next). After the last item,
-or with no mission, the vehicle flies straight on along its heading until a new mission arrives
-(a completed upload restarts at item 0). autocontinue is not honoured: a fixed-wing cannot wait.
-Altitude follows the current item's z at up to climb_rate_m_s (frames 0, 3 and 6 all read as
-metres above home; home is at sea level).
+Flight: constant airspeed, turn rate limited (Eq. 4); toward the current mission item.
+- NAV_WAYPOINT (16): reached inside acceptance_radius_m (MISSION_ITEM_REACHED, then the next).
+- NAV_LOITER_UNLIM (17): orbit the item's lat/lon at radius |param3|, clockwise for param3 >= 0
+  (MAVLink: positive = clockwise; 0 takes the default radius, clockwise as ArduPilot), counter-
+  clockwise for param3 < 0. A radius below the minimum turn radius V / omega_max (or 0) becomes
+  the default loiter radius, max(1.5 V / omega_max, acceptance radius). The item never completes:
+  it stays current (MISSION_CURRENT seq = its seq, ACTIVE); MISSION_ITEM_REACHED is sent once,
+  when the vehicle is first on the orbit (within 5 % of the radius, at least 5 m).
+- After the last item the vehicle never flies off: it orbits the last item's position at the
+  default loiter radius (MISSION_CURRENT seq = count, COMPLETE). With no mission (at start, or
+  after a clear) it orbits the point where it was when it ran out (MISSION_CURRENT NO_MISSION).
+  Either way it sends one STATUSTEXT "loitering at LAT,LON r=Rm" when it starts, and turns the
+  way that needs the smaller turn (clockwise from the centre itself). A new mission ends the
+  loiter (a completed upload restarts at item 0).
+autocontinue is not honoured: a fixed-wing cannot wait. Altitude follows the current item's z at
+up to climb_rate_m_s (frames 0, 3 and 6 all read as metres above home; home is at sea level);
+the loiter after the last item keeps the last item's z, the loiter without a mission the
+altitude it had.
 """
 
 from __future__ import annotations
@@ -47,9 +64,24 @@ from mission_io.link import LinkError, mavlink2, new_codec, parse_datagram, pars
 from mission_io.protocol import MissionServer
 from sim_vehicle.dynamics import State, compass_deg_to_theta, step, theta_to_compass_deg
 from sim_vehicle.errors import VehicleConfigError
-from sim_vehicle.guidance import default_acceptance_radius_m, distance_m, turn_rate_command
+from sim_vehicle.guidance import (
+    default_acceptance_radius_m,
+    distance_m,
+    loiter_radius_m,
+    orbit_clockwise_for,
+    orbit_turn_rate_command,
+    turn_rate_command,
+)
 
-__all__ = ["DEFAULT_PORT_BASE", "PORT_STRIDE", "SimVehicle", "VehicleConfig"]
+__all__ = [
+    "DEFAULT_PORT_BASE",
+    "MAV_CMD_NAV_LOITER_UNLIM",
+    "MAV_CMD_NAV_WAYPOINT",
+    "PORT_STRIDE",
+    "Orbit",
+    "SimVehicle",
+    "VehicleConfig",
+]
 
 DEFAULT_PORT_BASE = 14560
 PORT_STRIDE = 10
@@ -63,6 +95,15 @@ MAX_DATAGRAMS_PER_WAKE = 200
 MIN_WAKE_S = 0.01
 # Catch-up is bounded per wake so the socket is served even when the CPU cannot keep up.
 MAX_STEPS_PER_WAKE = 2000
+MAV_CMD_NAV_WAYPOINT = mavlink2.MAV_CMD_NAV_WAYPOINT  # 16
+MAV_CMD_NAV_LOITER_UNLIM = mavlink2.MAV_CMD_NAV_LOITER_UNLIM  # 17
+# A loiter item is "reached" once the vehicle is this close to its circle (fraction of the radius, at least the floor).
+ORBIT_ARRIVAL_FRACTION = 0.05
+ORBIT_ARRIVAL_MIN_M = 5.0
+# SET_MESSAGE_INTERVAL: no stream faster than this (simulated seconds).
+MIN_STREAM_INTERVAL_S = 0.01
+UINT64_MAX = (1 << 64) - 1
+_WARNING = mavlink2.MAV_SEVERITY_WARNING
 
 _REQUESTABLE = {
     mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
@@ -100,6 +141,7 @@ class VehicleConfig:
     mission_item_timeout_s: float = 1.5
     mission_retries: int = 5
     wait_for_gcs: bool = False  # hold the clock until the first MAVLink frame (a planner starting many vehicles)
+    uid: int = 0  # AUTOPILOT_VERSION.uid: lets a planner check that whoever answers is the vehicle it started
 
     def validate(self) -> VehicleConfig:
         def need(ok: bool, option: str, text: str) -> None:
@@ -107,7 +149,8 @@ class VehicleConfig:
                 raise VehicleConfigError(f"{option} {text}")
 
         need(1 <= self.sysid <= 255, "--sysid", f"{self.sysid} is outside 1..255")
-        need(1 <= self.port <= 65535, "--port", f"{self.port} is outside 1..65535")
+        need(0 <= self.port <= 65535, "--port", f"{self.port} is outside 0..65535 (0 = chosen by the OS)")
+        need(0 <= self.uid <= UINT64_MAX, "--uid", f"{self.uid} is outside 0..{UINT64_MAX} (uint64)")
         need(
             math.isfinite(self.lat_deg) and -89.0 <= self.lat_deg <= 89.0,
             "--lat",
@@ -173,9 +216,14 @@ class VehicleConfig:
         )
         if self.out is not None:
             try:
-                parse_endpoint(self.out)
+                endpoint = parse_endpoint(self.out)
             except LinkError as exc:
                 raise VehicleConfigError(f"--out {exc}") from None
+            need(
+                endpoint.transport == "udp",
+                "--out",
+                f"{self.out!r}: the vehicle speaks UDP only (udp:, udpout:, udpin: H:P)",
+            )
         return self
 
     @property
@@ -189,6 +237,27 @@ def _out_address(url: str) -> tuple[str, int]:
     """--out accepts udp:H:P, udpout:H:P, udpin:H:P and their :// forms: all mean 'send there'."""
     endpoint = parse_endpoint(url)
     return socket.gethostbyname(endpoint.host), endpoint.port
+
+
+@dataclass(frozen=True)
+class Orbit:
+    """A circle being flown: centre in the vehicle's local metres (x east, y north), z to hold (None: keep)."""
+
+    x_m: float
+    y_m: float
+    radius_m: float
+    clockwise: bool
+    z_m: float | None
+    seq: int | None  # the NAV_LOITER_UNLIM item's seq; None for the loiter after the mission / without one
+
+
+@dataclass(frozen=True)
+class _Target:
+    x_m: float
+    y_m: float
+    z_m: float
+    command: int
+    param3: float
 
 
 class SimVehicle:
@@ -221,7 +290,10 @@ class SimVehicle:
         self._next_position_s = 0.0
         self._next_attitude_s = 0.0
         self._mission_version = -1
-        self._targets: list[tuple[float, float, float]] = []
+        self._targets: list[_Target] = []
+        self._plan: tuple[int, int] | None = None  # (mission version, current seq) the orbit below belongs to
+        self.orbit: Orbit | None = None
+        self._loiter_reached = False
         self._peers: OrderedDict[tuple[str, int], None] = OrderedDict()
         try:
             self._fixed_peer = _out_address(c.out) if c.out else None
@@ -238,6 +310,11 @@ class SimVehicle:
             self.sock.close()
             raise VehicleConfigError(f"--port cannot bind UDP {c.host}:{c.port}: {exc.strerror or exc}") from None
         self.sock.setblocking(False)
+        self.port: int = self.sock.getsockname()[1]  # the port bound (the OS's choice for --port 0)
+
+    def listening_line(self) -> str:
+        """The one stdout line a launcher waits for (sim_vehicle.launch reads it)."""
+        return f"sim_vehicle: sysid {self.config.sysid} listening on udp {self.config.host}:{self.port}"
 
     # -- time ------------------------------------------------------------------------------
 
@@ -313,8 +390,11 @@ class SimVehicle:
             | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
         )
         return mavlink2.MAVLink_autopilot_version_message(
-            caps, 0x00010000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.config.sysid
+            caps, 0x00010000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.config.uid
         )
+
+    def statustext(self, text: str, severity: int = mavlink2.MAV_SEVERITY_INFO) -> mavlink2.MAVLink_message:
+        return mavlink2.MAVLink_statustext_message(severity, text.encode("ascii", "replace")[:50], 0, 0)
 
     def home_position(self) -> mavlink2.MAVLink_message:
         c = self.config
@@ -397,32 +477,49 @@ class SimVehicle:
         elif command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(int(msg.param1), msg.param2)
         elif command in (mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT, mavlink2.MAV_CMD_MISSION_START):
-            seq = int(msg.param1)
-            if command == mavlink2.MAV_CMD_MISSION_START and seq == 0 and not self.server.items:
-                result = mavlink2.MAV_RESULT_ACCEPTED
-            elif self.server.set_current(seq):
-                result, replies = mavlink2.MAV_RESULT_ACCEPTED, [self.server.mission_current()]
-            else:
-                result = mavlink2.MAV_RESULT_DENIED
+            result, replies = self._set_current(command, msg.param1)
         self.send(
             mavlink2.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         )
         for reply in replies:
             self.send(reply)
 
+    def _set_current(self, command: int, param1: float) -> tuple[int, list[mavlink2.MAVLink_message]]:
+        """DO_SET_MISSION_CURRENT / MISSION_START -> (MAV_RESULT, messages to send after the ACK).
+
+        A seq outside the mission: MAV_RESULT_FAILED and a STATUSTEXT (MissionServer.set_current_command)."""
+        if not math.isfinite(param1):
+            return mavlink2.MAV_RESULT_FAILED, [
+                self.statustext(f"Mission seq {param1} rejected: not a number", _WARNING)
+            ]
+        seq = int(param1)
+        if command == mavlink2.MAV_CMD_MISSION_START and seq == 0 and not self.server.items:
+            return mavlink2.MAV_RESULT_ACCEPTED, []
+        if command == mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT and seq == -1:
+            return mavlink2.MAV_RESULT_ACCEPTED, [self.server.mission_current()]  # -1: keep the current item
+        result, msgs = self.server.set_current_command(seq)
+        return result, list(msgs)
+
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
+        if not math.isfinite(interval_us):
+            return mavlink2.MAV_RESULT_DENIED
+        if msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
+            # Heartbeats go out at 1 Hz of wall time, always: ground stations judge liveness by them.
+            return mavlink2.MAV_RESULT_ACCEPTED if interval_us in (0.0, 1e6) else mavlink2.MAV_RESULT_DENIED
         defaults = {
             mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.config.position_rate_hz,
             mavlink2.MAVLINK_MSG_ID_ATTITUDE: self.config.attitude_rate_hz,
         }
-        if msg_id not in defaults or not math.isfinite(interval_us):
+        if msg_id not in defaults:
             return mavlink2.MAV_RESULT_UNSUPPORTED
         if interval_us < 0:
+            if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+                return mavlink2.MAV_RESULT_DENIED  # a vehicle nobody can see is one a planner loses
             interval_s = math.inf
         elif interval_us == 0:
             interval_s = 1.0 / defaults[msg_id] if defaults[msg_id] > 0 else math.inf
         else:
-            interval_s = max(interval_us / 1e6, 0.01)
+            interval_s = max(interval_us / 1e6, MIN_STREAM_INTERVAL_S)
         if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             self.position_interval_s = interval_s
             self._next_position_s = self.sim_time_s
@@ -438,31 +535,89 @@ class SimVehicle:
         self._targets = []
         for item in self.server.items:
             east_m, south_m = self.home.latlon_to_xy_m(item.x / 1e7, item.y / 1e7)
-            self._targets.append((east_m, -south_m, item.z))
+            self._targets.append(_Target(east_m, -south_m, item.z, item.command, item.param3))
 
     # -- flying ----------------------------------------------------------------------------
 
+    def _loiter_radius_m(self, requested_m: float) -> float:
+        c = self.config
+        return loiter_radius_m(requested_m, c.airspeed_m_s, self.max_turn_rate_rad_s, self.acceptance_radius_m)
+
+    def _update_plan(self) -> None:
+        """Work out what to fly whenever the mission or its current item changed (however it changed:
+        an upload, a clear, MISSION_SET_CURRENT, a command, an item reached)."""
+        self._sync_mission()
+        seq = self.server.current_seq
+        plan = (self._mission_version, seq)
+        if plan == self._plan:
+            return
+        was_idle = self._plan is not None and self.orbit is not None and self.orbit.seq is None
+        self._plan = plan
+        self._loiter_reached = False
+        if seq < len(self._targets):
+            target = self._targets[seq]
+            if target.command == MAV_CMD_NAV_LOITER_UNLIM:
+                clockwise = not target.param3 < 0  # NaN and 0 read as the default: clockwise
+                self.orbit = Orbit(
+                    target.x_m, target.y_m, self._loiter_radius_m(target.param3), clockwise, target.z_m, seq
+                )
+            else:
+                self.orbit = None
+            return
+        if self._targets:
+            last = self._targets[-1]
+            cx, cy, cz = last.x_m, last.y_m, last.z_m
+        elif was_idle:
+            return  # a clear while loitering: keep the circle being flown
+        else:
+            cx, cy, cz = self.state.x_m, self.state.y_m, None
+        s = self.state
+        self.orbit = Orbit(
+            cx, cy, self._loiter_radius_m(0.0), orbit_clockwise_for(s.x_m, s.y_m, s.theta_rad, cx, cy), cz, None
+        )
+        lat, lon = self.home.xy_m_to_latlon(cx, -cy)
+        self.send(self.statustext(f"loitering at {lat:.6f},{lon:.6f} r={self.orbit.radius_m:.0f}m"))
+
     def _step(self) -> None:
+        self._update_plan()
         seq = self.server.current_seq
         s = self.state
-        if seq < len(self._targets):
-            tx, ty, tz = self._targets[seq]
-            self.turn_rate_rad_s = turn_rate_command(s.x_m, s.y_m, s.theta_rad, tx, ty, self.max_turn_rate_rad_s)
-            climb = max(
-                -self.config.climb_rate_m_s, min(self.config.climb_rate_m_s, (tz - self.altitude_m) / self.dt_s)
+        c = self.config
+        orbit = self.orbit
+        if orbit is not None:
+            self.turn_rate_rad_s = orbit_turn_rate_command(
+                s.x_m,
+                s.y_m,
+                s.theta_rad,
+                orbit.x_m,
+                orbit.y_m,
+                orbit.radius_m,
+                orbit.clockwise,
+                c.airspeed_m_s,
+                self.max_turn_rate_rad_s,
             )
+            tz = orbit.z_m
         else:
-            self.turn_rate_rad_s = 0.0
-            climb = 0.0
-        self.state = step(s, self.turn_rate_rad_s, self.dt_s, self.config.airspeed_m_s, self.max_turn_rate_rad_s)
+            target = self._targets[seq]
+            self.turn_rate_rad_s = turn_rate_command(
+                s.x_m, s.y_m, s.theta_rad, target.x_m, target.y_m, self.max_turn_rate_rad_s
+            )
+            tz = target.z_m
+        climb = 0.0 if tz is None else max(-c.climb_rate_m_s, min(c.climb_rate_m_s, (tz - self.altitude_m) / self.dt_s))
+        self.state = step(s, self.turn_rate_rad_s, self.dt_s, c.airspeed_m_s, self.max_turn_rate_rad_s)
         self.climb_m_s = climb
         self.altitude_m += climb * self.dt_s
         self.steps += 1
-        if seq < len(self._targets):
-            tx, ty, _ = self._targets[seq]
-            if distance_m(self.state.x_m, self.state.y_m, tx, ty) <= self.acceptance_radius_m:
+        if orbit is None:
+            if distance_m(self.state.x_m, self.state.y_m, target.x_m, target.y_m) <= self.acceptance_radius_m:
                 self.send(mavlink2.MAVLink_mission_item_reached_message(seq))
                 self.server.current_seq = seq + 1
+                self.send(self.server.mission_current())
+        elif orbit.seq is not None and not self._loiter_reached:
+            off_m = abs(distance_m(self.state.x_m, self.state.y_m, orbit.x_m, orbit.y_m) - orbit.radius_m)
+            if off_m <= max(ORBIT_ARRIVAL_FRACTION * orbit.radius_m, ORBIT_ARRIVAL_MIN_M):
+                self._loiter_reached = True  # once: a NAV_LOITER_UNLIM never completes, it stays current
+                self.send(mavlink2.MAVLink_mission_item_reached_message(orbit.seq))
                 self.send(self.server.mission_current())
         t = self.sim_time_s
         if t >= self._next_position_s:

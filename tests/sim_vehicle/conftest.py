@@ -1,7 +1,7 @@
 import pytest
 
 from mission_io.link import Link
-from sim_vehicle.launch import free_udp_port, spawn_vehicle
+from sim_vehicle.launch import spawn_vehicle
 
 START_LAT, START_LON = 21.5, -158.0
 
@@ -9,7 +9,8 @@ START_LAT, START_LON = 21.5, -158.0
 @pytest.fixture
 def vehicles():
     """A factory: vehicles(sysid=..., speedup=..., extra_args=[...]) -> (VehicleProcess, Link) that
-    has answered a heartbeat; every process started is stopped at the end."""
+    has answered a heartbeat; every process started is stopped at the end. Each vehicle binds a
+    port the OS chooses (port 0) and reports it, so tests beside other jobs never race for one."""
     started = []
 
     def start(
@@ -22,10 +23,8 @@ def vehicles():
         extra_args=(),
         link_kwargs=None,
     ):
-        port = free_udp_port()
         vehicle = spawn_vehicle(
             sysid=sysid,
-            port=port,
             lat_deg=lat_deg,
             lon_deg=lon_deg,
             heading_deg=heading_deg,

@@ -1,5 +1,6 @@
 """MAVSDK 4.1 (a ground station we did not write) against sim_vehicle on UDP loopback."""
 
+import math
 import time
 
 import pytest
@@ -12,7 +13,7 @@ from mavsdk.plugins.telemetry.telemetry import Telemetry  # noqa: E402
 
 from mission_io.georef import Georef  # noqa: E402
 from mission_io.missions import path_to_items  # noqa: E402
-from sim_vehicle.launch import free_udp_port, spawn_vehicle  # noqa: E402
+from sim_vehicle.launch import spawn_vehicle  # noqa: E402
 
 START_LAT, START_LON = 21.5, -158.0
 HOME = Georef(START_LAT, START_LON, 1.0)
@@ -20,11 +21,11 @@ HOME = Georef(START_LAT, START_LON, 1.0)
 
 @pytest.fixture
 def station():
-    port = free_udp_port()
-    vehicle = spawn_vehicle(sysid=1, port=port, lat_deg=START_LAT, lon_deg=START_LON, heading_deg=90.0, speedup=10.0)
+    # port 0: the vehicle binds a port the OS chooses and spawn_vehicle reads it back.
+    vehicle = spawn_vehicle(sysid=1, lat_deg=START_LAT, lon_deg=START_LON, heading_deg=90.0, speedup=10.0)
     gcs = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
-        assert int(gcs.add_any_connection(f"udpout://127.0.0.1:{port}")) == 0  # ConnectionResult.SUCCESS
+        assert int(gcs.add_any_connection(f"udpout://127.0.0.1:{vehicle.port}")) == 0  # ConnectionResult.SUCCESS
         system = gcs.first_autopilot(10.0)
         assert system is not None, "MAVSDK did not discover sim_vehicle"
         yield system, vehicle
@@ -44,16 +45,17 @@ def test_mavsdk_streams_positions_that_match_the_simulation(station):
             samples.append((time.monotonic(), p))
         time.sleep(0.3)
     assert len(samples) >= 3
-    for _, p in samples:
-        east_m, south_m = HOME.latlon_to_xy_m(p.latitude_deg, p.longitude_deg)
-        assert south_m == pytest.approx(0.0, abs=0.05)  # Eq. 4 with heading east: y stays 0
-        assert east_m > 0
+    xy = [HOME.latlon_to_xy_m(p.latitude_deg, p.longitude_deg) for _, p in samples]
+    for (east_m, south_m), (_, p) in zip(xy, samples):
+        # No mission: it orbits its start (the loiter radius is 215 m; from the centre it swings
+        # out to at most 2 turn radii, 286 m), instead of flying off.
+        assert math.hypot(east_m, south_m) < 2 * 25.0 / math.radians(10.0) + 5.0
         assert p.relative_altitude_m == pytest.approx(120.0, abs=0.01)
-    (w0, p0), (w1, p1) = samples[0], samples[-1]
-    e0, _ = HOME.latlon_to_xy_m(p0.latitude_deg, p0.longitude_deg)
-    e1, _ = HOME.latlon_to_xy_m(p1.latitude_deg, p1.longitude_deg)
-    # 25 m/s of simulated time at 10x; MAVSDK's sampling adds up to a position period of jitter.
-    assert (e1 - e0) / (w1 - w0) == pytest.approx(250.0, rel=0.25)
+    assert xy[0] != xy[-1]
+    # 25 m/s of simulated time at 10x along the track (0.3 s wall is 75 m, a 20 deg arc of the
+    # circle, whose chord is 0.5 % shorter); MAVSDK's sampling adds up to a position period of jitter.
+    track_m = sum(math.dist(a, b) for a, b in zip(xy, xy[1:]))
+    assert track_m / (samples[-1][0] - samples[0][0]) == pytest.approx(250.0, rel=0.25)
 
 
 def _raw(item):

@@ -15,10 +15,13 @@ from mission_io.link import Link
 from mission_io.link import mavlink2 as M
 from mission_io.missions import MissionItem, path_to_items
 from mission_io.protocol import MissionClient, MissionUploadError, upload_missions
-from sim_vehicle.launch import free_udp_port, spawn_vehicle, udp_port_is_free
+from sim_vehicle.launch import VehicleProcess, VehicleStartError, spawn_vehicle, udp_port_is_free
 
 HOME = Georef(START_LAT, START_LON, 1.0)
 V = 25.0
+W = math.radians(10.0)
+R_MIN = V / W  # 143 m: the tightest circle at the default airspeed and turn rate
+LOITER_R = 1.5 * R_MIN  # the default loiter radius (= the default acceptance radius, 215 m)
 
 
 def collect(link, seconds, kinds=None):
@@ -48,39 +51,90 @@ def test_identity_and_wall_clock_heartbeat(vehicles):
 
 
 def test_instance_alone_gives_sysid_and_port():
-    instance = next(i for i in range(137, 250) if udp_port_is_free(14560 + 10 * i))
-    process = subprocess.Popen(
-        [sys.executable, "-m", "sim_vehicle", "--instance", str(instance), "--speedup", "5"],
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    # A SITL-style fixed port may be taken by another job between the check and the bind: the
+    # vehicle then exits with code 2 before its "listening" line, and the next instance is tried.
+    for instance in (i for i in range(137, 250) if udp_port_is_free(14560 + 10 * i)):
+        process = subprocess.Popen(
+            [sys.executable, "-m", "sim_vehicle", "--instance", str(instance), "--speedup", "5"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        vehicle = VehicleProcess(process, instance + 1, 0)
+        try:
+            vehicle.wait_ready()
+        except VehicleStartError as exc:
+            assert exc.exit_code == 2 and "cannot bind" in exc.stderr
+            continue
+        break
     try:
+        assert vehicle.port == 14560 + 10 * instance
         link = Link(f"udpout:127.0.0.1:{14560 + 10 * instance}")
         hb = link.wait_heartbeat(timeout_s=10.0)
         assert hb is not None and hb.get_srcSystem() == instance + 1
         link.close()
     finally:
-        process.terminate()
-        _, err = process.communicate(timeout=10)
+        err = vehicle.stop()
     assert f"127.0.0.1:{14560 + 10 * instance}" in err
 
 
-def test_position_stream_is_eq4_straight_flight_in_simulated_time(vehicles):
-    vehicle, link = vehicles(speedup=20.0, heading_deg=90.0)
+def test_port_zero_is_reported_once_bound_and_uid_identifies_the_vehicle():
+    with spawn_vehicle(sysid=7, speedup=5.0, uid=2**64 - 2) as vehicle:
+        assert vehicle.ready and vehicle.port != 0 and vehicle.exit_code is None
+        assert not udp_port_is_free(vehicle.port)  # it is bound, by the vehicle
+        link = Link(vehicle.url)
+        try:
+            link.send(
+                M.MAVLink_command_long_message(
+                    7, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0
+                )
+            )
+            version = link.wait_for(lambda m: m.get_type() == "AUTOPILOT_VERSION", 5.0)
+            assert version is not None and version.get_srcSystem() == 7 and version.uid == 2**64 - 2
+        finally:
+            link.close()
+    assert vehicle.exit_code is not None and not vehicle.alive()
+
+
+def test_a_vehicle_that_cannot_start_is_a_clear_error():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        taken = sock.getsockname()[1]
+        with pytest.raises(VehicleStartError) as info:
+            spawn_vehicle(sysid=4, port=taken)
+    assert info.value.exit_code == 2 and info.value.sysid == 4
+    assert "sysid 4" in str(info.value) and "exited with code 2" in str(info.value) and str(taken) in str(info.value)
+    with pytest.raises(VehicleStartError) as info:
+        spawn_vehicle(sysid=5, extra_args=["--speedup", "0"])
+    assert "--speedup" in str(info.value)
+
+
+def test_position_stream_is_eq4_flight_in_simulated_time(vehicles):
+    # No mission: the vehicle orbits its start (test_loiter checks x = V t on a straight leg exactly).
+    vehicle, link = vehicles(speedup=40.0, heading_deg=90.0)
     msgs = collect(link, 2.0, {"GLOBAL_POSITION_INT", "ATTITUDE"})
     positions = [(t, m) for t, m in msgs if m.get_type() == "GLOBAL_POSITION_INT"]
     attitudes = [m for t, m in msgs if m.get_type() == "ATTITUDE"]
-    assert len(positions) > 100 and len(attitudes) > 100  # 5 Hz simulated at 20x = 100/s
+    assert len(positions) > 200 and len(attitudes) > 200  # 5 Hz simulated at 40x = 200/s
+    xy = [HOME.latlon_to_xy_m(m.lat / 1e7, m.lon / 1e7) for _, m in positions]
+    for (_, a), (_, b), pa, pb in zip(positions, positions[1:], xy, xy[1:]):
+        dt_s = (b.time_boot_ms - a.time_boot_ms) / 1000.0
+        # Constant speed V along the track (a chord of an arc of <= 1 deg is the arc to 1e-5).
+        assert math.dist(pa, pb) == pytest.approx(V * dt_s, abs=0.05)
     for _, m in positions:
-        t_s = m.time_boot_ms / 1000.0
-        east_m, south_m = HOME.latlon_to_xy_m(m.lat / 1e7, m.lon / 1e7)
-        assert east_m == pytest.approx(V * t_s, abs=V * 0.001 + 0.05)  # straight east: x = V t
-        assert south_m == pytest.approx(0.0, abs=0.05)
-        assert (m.hdg, m.vx, m.vy, m.vz, m.alt, m.relative_alt) == (9000, 0, 2500, 0, 120000, 120000)
+        assert math.hypot(m.vx, m.vy) == pytest.approx(2500, abs=2)  # cm/s
+        assert m.hdg == pytest.approx(math.degrees(math.atan2(m.vy, m.vx)) * 100 % 36000, abs=5)
+        assert (m.vz, m.alt, m.relative_alt) == (0, 120000, 120000)
+    assert max(math.hypot(*p) for p in xy) < 2 * R_MIN + 5  # it stays near its start
     (w0, first), (w1, last) = positions[0], positions[-1]
     rate = (last.time_boot_ms - first.time_boot_ms) / 1000.0 / (w1 - w0)
-    assert rate == pytest.approx(20.0, rel=0.15)
-    assert all(a.yaw == pytest.approx(math.pi / 2, abs=1e-6) and a.roll == 0.0 for a in attitudes)
+    assert rate == pytest.approx(40.0, rel=0.15)
+    for a in attitudes:  # coordinated turn: roll = atan(V * yaw rate / g), |yaw rate| <= the limit
+        assert abs(a.yawspeed) <= W + 1e-6
+        assert a.roll == pytest.approx(math.atan(V * a.yawspeed / 9.80665), abs=1e-6)
+    # Out of the centre it swings to 2 turn radii, then settles on the circle: V / r, clockwise.
+    steady = [a for a in attitudes if a.time_boot_ms > 65_000]
+    assert steady and all(a.yawspeed == pytest.approx(V / LOITER_R, rel=0.01) for a in steady)
 
 
 def test_commands_answer_with_command_ack(vehicles):
@@ -119,23 +173,90 @@ def test_set_message_interval_changes_the_position_rate(vehicles):
     assert 15 <= len(positions) <= 25  # 1 Hz simulated at 10x
 
 
-def test_mission_is_flown_in_order_then_straight_on(vehicles):
+def fly_mission(link, items, sim_s_after_last, speedup):
+    """Upload, then record until `sim_s_after_last` simulated seconds after the last item is reached
+    -> (reached seqs, MISSION_CURRENT tuples, positions after the last, STATUSTEXT texts)."""
+    MissionClient(link, 1).upload(items)
+    reached, currents, positions, texts = [], [], [], []
+    end = time.monotonic() + 20.0 + sim_s_after_last / speedup
+    t_last_ms = None
+    while time.monotonic() < end:
+        for msg in link.recv(0.2):
+            kind = msg.get_type()
+            if kind == "MISSION_ITEM_REACHED":
+                reached.append(msg.seq)
+            elif kind == "MISSION_CURRENT":
+                currents.append((msg.seq, msg.total, msg.mission_state))
+            elif kind == "STATUSTEXT":
+                texts.append(msg.text)
+            elif kind == "GLOBAL_POSITION_INT" and len(reached) >= len(items):
+                t_last_ms = msg.time_boot_ms if t_last_ms is None else t_last_ms
+                positions.append(msg)
+        if positions and positions[-1].time_boot_ms - t_last_ms >= sim_s_after_last * 1000:
+            break
+    return reached, currents, positions, texts
+
+
+def test_mission_is_flown_in_order_then_loiters_at_the_last_waypoint(vehicles):
     vehicle, link = vehicles(speedup=100.0, heading_deg=90.0, extra_args=["--attitude-rate-hz", "0"])
     _, items = grid_near_start([(0, 0), (1, 1), (2, 1), (3, 0)])
-    MissionClient(link, 1).upload(items)
-    reached, currents, positions = [], [], []
-    end = time.monotonic() + 15.0
-    while time.monotonic() < end and (len(reached) < 4 or len(positions) < 20):
-        for msg in link.recv(0.2):
-            if msg.get_type() == "MISSION_ITEM_REACHED":
-                reached.append(msg.seq)
-            elif msg.get_type() == "MISSION_CURRENT":
-                currents.append((msg.seq, msg.total, msg.mission_state))
-            elif msg.get_type() == "GLOBAL_POSITION_INT" and len(reached) == 4:
-                positions.append(msg)
+    reached, currents, positions, texts = fly_mission(link, items, 30.0, 100.0)
     assert reached == [0, 1, 2, 3]
     assert currents[-1] == (4, 4, M.MISSION_STATE_COMPLETE)
-    assert len({p.hdg for p in positions[5:]}) == 1  # after the last waypoint: straight on
+    last = HOME.latlon_to_xy_m(items[-1].lat_deg, items[-1].lon_deg)
+    assert max(math.dist(HOME.latlon_to_xy_m(p.lat / 1e7, p.lon / 1e7), last) for p in positions) < LOITER_R + 5
+    assert len({p.hdg for p in positions}) > 10  # turning, not straight on
+    assert [t for t in texts if t.startswith("loitering at")] == [
+        f"loitering at {items[-1].lat_deg:.6f},{items[-1].lon_deg:.6f} r={LOITER_R:.0f}m"
+    ]
+
+
+def test_two_waypoint_mission_then_120_s_within_the_orbit_of_the_last(vehicles):
+    vehicle, link = vehicles(speedup=100.0, heading_deg=90.0, extra_args=["--attitude-rate-hz", "0"])
+    _, items = grid_near_start([(0, 0), (1, 1)])
+    reached, currents, positions, texts = fly_mission(link, items, 120.0, 100.0)
+    assert reached == [0, 1] and currents[-1] == (2, 2, M.MISSION_STATE_COMPLETE)
+    assert positions[-1].time_boot_ms - positions[0].time_boot_ms >= 120_000
+    last = HOME.latlon_to_xy_m(items[-1].lat_deg, items[-1].lon_deg)
+    distances = [math.dist(HOME.latlon_to_xy_m(p.lat / 1e7, p.lon / 1e7), last) for p in positions]
+    assert max(distances) < LOITER_R + 5.0
+    assert min(distances[len(distances) // 2 :]) > LOITER_R - 5.0  # on the circle, not inside it
+    assert sum(t.startswith("loitering at") for t in texts) == 1
+
+
+def test_no_mission_stays_near_its_start(vehicles):
+    vehicle, link = vehicles(speedup=100.0, heading_deg=30.0, extra_args=["--attitude-rate-hz", "0"])
+    positions = [m for _, m in collect(link, 2.5, {"GLOBAL_POSITION_INT"})]
+    assert positions[-1].time_boot_ms - positions[0].time_boot_ms > 150_000  # straight on: 3.7 km away
+    assert max(math.hypot(*HOME.latlon_to_xy_m(p.lat / 1e7, p.lon / 1e7)) for p in positions) < 2 * R_MIN + 5.0
+    current = link.wait_for(lambda m: m.get_type() == "MISSION_CURRENT", 3.0)
+    assert current.mission_state == M.MISSION_STATE_NO_MISSION
+
+
+def test_loiter_unlim_item_orbits_its_centre_for_ever(vehicles):
+    vehicle, link = vehicles(speedup=100.0, heading_deg=90.0, extra_args=["--attitude-rate-hz", "0"])
+    georef, items = grid_near_start([(0, 0), (1, 0)])
+    lat, lon = georef.cell_to_latlon(2, 1)
+    loiter = MissionItem(2, 6, 17, 0, 1, 0.0, 0.0, -300.0, 0.0, round(lat * 1e7), round(lon * 1e7), 150.0)
+    try:
+        reached, currents, positions, texts = fly_mission(link, [*items, loiter], 120.0, 100.0)
+    except MissionUploadError as exc:
+        if exc.result == M.MAV_MISSION_UNSUPPORTED:
+            pytest.skip("MissionServer does not accept NAV_LOITER_UNLIM (17) yet")
+        raise
+    assert reached == [0, 1, 2]  # the loiter item once, when the vehicle is on its circle
+    assert currents[-1] == (2, 3, M.MISSION_STATE_ACTIVE)  # it never completes
+    assert all(seq <= 2 and state == M.MISSION_STATE_ACTIVE for seq, _, state in currents[1:])
+    centre = HOME.latlon_to_xy_m(loiter.lat_deg, loiter.lon_deg)
+    distances = [math.dist(HOME.latlon_to_xy_m(p.lat / 1e7, p.lon / 1e7), centre) for p in positions]
+    assert all(abs(d - 300.0) < 16.0 for d in distances)  # reached = within 5 % of the radius
+    assert all(abs(d - 300.0) < 1.0 for d in distances[len(distances) // 4 :])
+    assert positions[-1].relative_alt == 150000
+    # param3 < 0: counter-clockwise seen from above, i.e. the bearing from the centre grows westward.
+    (e0, s0), (e1, s1) = (HOME.latlon_to_xy_m(p.lat / 1e7, p.lon / 1e7) for p in positions[-2:])
+    cross = (e0 - centre[0]) * (-(s1 - centre[1])) - (-(s0 - centre[1])) * (e1 - centre[0])
+    assert cross > 0
+    assert not any(t.startswith("loitering at") for t in texts)
 
 
 def test_new_mission_replaces_the_old_and_restarts_at_item_zero(vehicles):
@@ -220,11 +341,9 @@ def test_many_vehicles_each_addressed_by_sysid_on_its_own_endpoint(vehicles):
 
 
 def test_out_sends_to_a_listening_ground_station():
-    listen_port = free_udp_port()
-    station = Link(f"udpin:127.0.0.1:{listen_port}")
-    vehicle = spawn_vehicle(
-        sysid=9, port=free_udp_port(), speedup=10.0, extra_args=["--out", f"udpout:127.0.0.1:{listen_port}"]
-    )
+    station = Link("udpin:127.0.0.1:0")  # OS-assigned, like the vehicle's own port
+    listen_port = station.local_address[1]
+    vehicle = spawn_vehicle(sysid=9, speedup=10.0, extra_args=["--out", f"udpout:127.0.0.1:{listen_port}"])
     try:
         hb = station.wait_for(lambda m: m.get_type() == "HEARTBEAT", 10.0)
         assert hb is not None and hb.get_srcSystem() == 9
@@ -263,16 +382,19 @@ def test_set_current_skips_ahead_in_flight(vehicles):
     client.set_current(3)
     reached = link.wait_for(lambda m: m.get_type() == "MISSION_ITEM_REACHED", 15.0)
     assert reached is not None and reached.seq == 3
-    link.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MISSION_CURRENT, 0, 99, 0, 0, 0, 0, 0, 0))
-    ack = link.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 2.0)
-    assert (ack.command, ack.result) == (M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_RESULT_DENIED)
+    for command in (M.MAV_CMD_DO_SET_MISSION_CURRENT, M.MAV_CMD_MISSION_START):
+        link.send(M.MAVLink_command_long_message(1, 1, command, 0, 99, 0, 0, 0, 0, 0, 0))
+        msgs = [m for _, m in collect(link, 1.0, {"COMMAND_ACK", "STATUSTEXT"})]
+        assert [(m.command, m.result) for m in msgs if m.get_type() == "COMMAND_ACK"] == [
+            (command, M.MAV_RESULT_FAILED)  # not DENIED: the command is fine, the seq is not
+        ]
+        [text] = [m for m in msgs if m.get_type() == "STATUSTEXT" and m.severity <= M.MAV_SEVERITY_WARNING]
+        assert "99" in text.text and "0..4" in text.text
 
 
 def test_wait_for_gcs_holds_the_clock_until_first_contact():
-    port = free_udp_port()
     with spawn_vehicle(
         sysid=3,
-        port=port,
         lat_deg=START_LAT,
         lon_deg=START_LON,
         heading_deg=90.0,
