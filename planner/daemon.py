@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from mission_io.georef import heading_to_compass_deg
-from mission_io.link import Link, SequenceCounter, mavlink2
+from mission_io.link import Link, SequenceCounter, mavlink2, target_of
 from mission_io.protocol import MissionClient, MissionTransfer
 from mission_io.recorder import Recorder, RecorderError, mavlink_topic
 from planner.config import MAX_SPEEDUP, PlannerConfig
@@ -115,11 +115,10 @@ class _Uplink:
         self.client = client
         self.transfer: MissionTransfer | None = None
         self.queued: Upload | None = None
-        self.retries = 0
         self.sent_paths: list[tuple[int, int]] = []
 
     def ready(self, now_s: float) -> bool:
-        return now_s >= getattr(self.client, "ready_at_s", 0.0)
+        return now_s >= self.client.ready_at_s
 
 
 class Daemon:
@@ -279,10 +278,9 @@ class Daemon:
                 next_beat = now + 0.05
             self.fleet.select(0.05)
             for v, link, msg in self.fleet.poll():
-                self._record(msg, "rx", v.name if v else "unknown", bytes(msg.get_msgbuf()))
+                self._received(v, msg)
                 if v is None:
                     continue
-                self._heard_any = True
                 if msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
                     v.first_position = msg
                 self.fleet.confirm_identity(v, msg)
@@ -392,12 +390,9 @@ class Daemon:
         for v, up in zip(self.fleet.vehicles, self.uplinks):
             if up.transfer is None and up.queued is not None and up.ready(now):
                 up.transfer = up.client.begin_upload(up.queued.items)
-                up.retries = 0
                 up.client.send_all(up.transfer.start(now))
             if up.transfer is not None:
-                resent = up.transfer.poll(now)
-                up.retries += bool(resent)
-                up.client.send_all(resent)
+                up.client.send_all(up.transfer.poll(now))
                 self._finish_transfer(v, up, now)
 
     def _finish_transfer(self, v: FleetVehicle, up: _Uplink, now: float) -> None:
@@ -405,7 +400,7 @@ class Daemon:
         if transfer is None or not transfer.done:
             return
         up.transfer, up.queued = None, None
-        retries = getattr(transfer, "retries", up.retries)
+        retries = transfer.retries
         error = None if transfer.error is None else str(transfer.error)
         pending = self.scheduler.vehicles[v.index].pending
         if error is None and pending is not None:
@@ -416,29 +411,34 @@ class Daemon:
                 now,
                 retries=retries,
                 error=error,
-                verified_by_download=bool(getattr(transfer, "verified_by_download", False)),
+                verified_by_download=transfer.verified_by_download,
             )
         )
 
     def _pump(self, timeout_s: float) -> None:
-        self.fleet.select(timeout_s)
+        self.fleet.select(timeout_s, also=self.gcs)
         now = time.monotonic()
         for v, link, msg in self.fleet.poll():
-            raw = bytes(msg.get_msgbuf())
-            self._record(msg, "rx", v.name if v else "unknown", raw)
-            for gcs in self.gcs:
-                gcs.send_raw(raw)
-            if v is None or self.scheduler is None:
+            self._received(v, msg)
+            if v is None:
                 continue
-            self._heard_any = True
             up = self.uplinks[v.index]
             if up.transfer is not None:
                 up.client.send_all(up.transfer.handle(msg, now))
                 self._finish_transfer(v, up, now)
             self._apply(self.scheduler.on_message(v.index, msg, now))
-            if msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
-                self.recorder.record_location(v.sysid, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0, time.time_ns())
         self._pump_gcs()
+
+    def _received(self, v: FleetVehicle | None, msg: mavlink2.MAVLink_message) -> None:
+        """Every frame received from a vehicle link: logged, forwarded to the ground stations (--out)."""
+        raw = bytes(msg.get_msgbuf())
+        self._record(msg, "rx", v.name if v else "unknown", raw)
+        for gcs in self.gcs:
+            gcs.send_raw(raw, target_system=0)  # a watching ground station sees everything
+        if v is not None and msg.get_srcSystem() == v.sysid:
+            self._heard_any = True
+            if msg.get_type() == "GLOBAL_POSITION_INT":
+                self.recorder.record_location(v.sysid, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0, time.time_ns())
 
     def _pump_gcs(self) -> None:
         """Frames from a watching ground station (--out) go to the vehicle they are for."""
@@ -446,10 +446,9 @@ class Daemon:
             for msg in gcs.poll():
                 raw = bytes(msg.get_msgbuf())
                 self._record(msg, "rx", "gcs", raw)
-                target = getattr(msg, "target_system", 0)
-                for v in self.fleet.vehicles:
-                    if target in (0, v.sysid):
-                        v.link.send_raw(raw)
+                target = target_of(msg)
+                for link in {id(v.link): v.link for v in self.fleet.vehicles if target in (0, v.sysid)}.values():
+                    link.send_raw(raw, target_system=target)
 
     def _check_liveness(self, now: float) -> None:
         scheduler = self.scheduler
@@ -520,11 +519,9 @@ class Daemon:
             r.vehicles_lost, r.vehicles_rejoined = len(s.vehicles_lost), s.rejoins
             r.paths = [list(up.sent_paths) for up in self.uplinks]
             # Cancel a transfer still running: the vehicle keeps the mission it holds (ending in a loiter).
-            for v, up in zip(self.fleet.vehicles, self.uplinks):
-                if up.transfer is not None and not up.transfer.done:
-                    up.client.send_all(
-                        [mavlink2.MAVLink_mission_ack_message(v.sysid, 1, mavlink2.MAV_MISSION_OPERATION_CANCELLED, 0)]
-                    )
+            for up in self.uplinks:
+                if up.transfer is not None:
+                    up.client.send_all(up.transfer.cancel(time.monotonic()))
         self.fleet.close()
         for gcs in self.gcs:
             gcs.close()

@@ -48,9 +48,7 @@ class FleetVehicle:
         return self.process is not None
 
     def exit_code(self) -> int | None:
-        if self.process is None:
-            return None
-        return self.process.process.poll()
+        return None if self.process is None else self.process.exit_code
 
 
 def _is_autopilot_heartbeat(msg: Message) -> bool:
@@ -72,22 +70,22 @@ class Fleet:
 
     def start_own(self, specs: Sequence[dict[str, Any]]) -> None:
         """Start one sim_vehicle per spec (spawn_vehicle keyword arguments, sysid included)."""
-        from sim_vehicle.launch import spawn_vehicle
+        from sim_vehicle.launch import VehicleStartError, spawn_vehicles
 
         rng = random.SystemRandom()
-        for spec in specs:
-            uid = rng.getrandbits(63) or 1
-            try:
-                process = spawn_vehicle(port=0, uid=uid, **spec)
-            except Exception as exc:  # a vehicle that could not start names itself
-                raise PlannerError(f"vehicle{spec['sysid']}: cannot start sim_vehicle: {exc}") from None
+        specs = [{**spec, "uid": rng.getrandbits(63) or 1} for spec in specs]
+        try:
+            processes = spawn_vehicles(specs)  # all at once; each binds a port of the OS's choice
+        except VehicleStartError as exc:
+            raise PlannerError(f"vehicle{exc.sysid}: cannot start sim_vehicle: {exc}") from None
+        for spec, process in zip(specs, processes):
             name = f"vehicle{spec['sysid']}"
             vehicle = FleetVehicle(
                 len(self.vehicles),
                 name,
                 self._open_link(process.url, name),
                 expected_sysid=spec["sysid"],
-                uid=uid,
+                uid=spec["uid"],
                 process=process,
             )
             self.vehicles.append(vehicle)
@@ -104,13 +102,9 @@ class Fleet:
 
     # --- receiving ----------------------------------------------------------------------------
 
-    def select(self, timeout_s: float) -> None:
-        try:
-            select.select(self.links, [], [], timeout_s)
-        except (OSError, ValueError):  # a link that closed under us (tcp reconnecting): just wait
-            import time
-
-            time.sleep(timeout_s)
+    def select(self, timeout_s: float, also: Sequence[Link] = ()) -> None:
+        """Wait until a link (or one of `also`) has something, at most timeout_s."""
+        select.select([*self.links, *also], [], [], timeout_s)
 
     def poll(self) -> Iterator[tuple[FleetVehicle | None, Link, Message]]:
         for link in self.links:

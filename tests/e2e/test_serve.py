@@ -16,7 +16,7 @@ from planner.config import PlannerConfig
 from planner.daemon import resolve_speedup, serve
 from planner.maps import load_map
 from planner.replay import replay
-from sim_vehicle.launch import free_udp_port, spawn_vehicle
+from sim_vehicle.launch import spawn_vehicle
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 
@@ -69,7 +69,7 @@ def test_serve_few_stages_plans_uploads_and_records(tmp_path):
     upload_events = [m.data for m in messages if m.topic == "/planner/upload"]
     assert sum(e["ok"] for e in upload_events) == result.uploads
 
-    # every uploaded mission is exactly its plan: the frames sent hold the plan's cells
+    # every uploaded mission is exactly its plan, then a loiter at its last cell: the frames sent hold them
     georef = mission_map.georef
     plans = defaultdict(list)
     for m in messages:
@@ -80,7 +80,7 @@ def test_serve_few_stages_plans_uploads_and_records(tmp_path):
         assert len(sent[sysid]) == len(plan_cells)
         for items, cells in zip(sent[sysid], plan_cells):
             got = [georef.latlon_to_cell(items[s][0] / 1e7, items[s][1] / 1e7) for s in sorted(items)]
-            assert got == [tuple(c) for c in cells]
+            assert got == [tuple(c) for c in cells] + [tuple(cells[-1])]
 
     # the summary section agrees with what a linear read found, topic by topic
     with open(log_path, "rb") as f:
@@ -105,7 +105,6 @@ def test_serve_connects_to_vehicles_started_elsewhere(tmp_path):
             vehicles.append(
                 spawn_vehicle(
                     sysid=sysid,
-                    port=free_udp_port(),
                     lat_deg=lat,
                     lon_deg=lon,
                     heading_deg=heading_to_compass_deg(start.heading),
@@ -168,20 +167,20 @@ def test_a_dead_vehicle_and_garbage_packets_do_not_stop_the_daemon(tmp_path):
 
     def on_status(text, stage):
         if stage == 1:
-            with socket.fromfd(daemon.vehicles[0].link.fileno(), socket.AF_INET, socket.SOCK_DGRAM) as ours:
+            with socket.fromfd(daemon.fleet.vehicles[0].link.fileno(), socket.AF_INET, socket.SOCK_DGRAM) as ours:
                 port = ours.getsockname()[1]
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
                 for size in (1, 7, 280, 2000):
                     sock.sendto(_os.urandom(size), ("127.0.0.1", port))
                 sock.sendto(b"\xfd\x09\x00\x00", ("127.0.0.1", port))  # a truncated MAVLink 2 frame
         if stage == 2:
-            daemon.vehicles[1].process.process.kill()
+            daemon.fleet.vehicles[1].process.process.kill()
 
     daemon = Daemon(mission_map, cfg, log_path=tmp_path / "lost.mcap", on_status=on_status)
     result = daemon.run()
     assert result.vehicles_lost == 1
     assert len(result.coverage_per_stage) == 5  # the survivor finished the mission
-    assert daemon.vehicles[0].link.bad_frames >= 1
+    assert daemon.fleet.vehicles[0].link.bad_frames >= 1
     topics = Counter(m.topic for m in read_log(tmp_path / "lost.mcap"))
     assert topics["/planner/vehicle_lost"] == 1
 
@@ -196,7 +195,7 @@ def test_a_vehicle_whose_mission_is_cleared_elsewhere_is_replanned_from_where_it
 
     def on_status(text, stage):
         if stage == 2 and not cleared:
-            other_gcs = Link(daemon.vehicles[0].process.url, source_system=250)
+            other_gcs = Link(daemon.fleet.vehicles[0].process.url, source_system=250)
             other_gcs.send(mavlink2.MAVLink_mission_clear_all_message(1, 1, 0))
             cleared["ack"] = other_gcs.wait_for(lambda m: m.get_type() == "MISSION_ACK", 2.0)
             other_gcs.close()

@@ -1,0 +1,261 @@
+"""`planner serve` where users fly: beside other planners, over the connections users know, with a
+ground station watching, a planner that dies, a full disk and a crash to resume from."""
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+from mission_io.georef import heading_to_compass_deg
+from mission_io.link import Link, mavlink2
+from mission_io.logs import iter_log
+from planner.config import PlannerConfig
+from planner.daemon import Daemon, resolve_speedup, serve
+from planner.decsmu import Grid
+from planner.maps import load_map
+from sim_vehicle.launch import spawn_vehicle
+
+MAPS = Path(__file__).resolve().parents[2] / "maps"
+CIRCLE = load_map(MAPS / "circle.yaml")
+
+
+def start_vehicles(mission_map, cfg, n, extra=(), sysid0=1):
+    """Vehicles started "elsewhere" (not by serve), SITL-like: OS-assigned ports, waiting for a GCS."""
+    speedup = resolve_speedup(cfg, mission_map.georef.cell_size_m)
+    vehicles = []
+    for i, start in enumerate(mission_map.default_starts(n)):
+        lat, lon = mission_map.georef.cell_to_latlon(start.col, start.row)
+        vehicles.append(
+            spawn_vehicle(
+                sysid=sysid0 + i,
+                lat_deg=lat,
+                lon_deg=lon,
+                heading_deg=heading_to_compass_deg(start.heading),
+                speedup=speedup,
+                extra_args=[
+                    "--acceptance-radius-m",
+                    "70",
+                    "--max-turn-rate-deg-s",
+                    "45",
+                    "--position-rate-hz",
+                    "0.6",
+                    "--wait-for-gcs",
+                    *extra,
+                ],
+            )
+        )
+    return vehicles, speedup
+
+
+def read_log(path):
+    log = iter_log(path)
+    messages = list(log)
+    return messages
+
+
+def test_four_planners_started_at_once_each_fly_their_own_vehicles(tmp_path):
+    def command(i):
+        return [
+            sys.executable,
+            "-m",
+            "planner.cli",
+            "serve",
+            "--map",
+            str(MAPS / "circle.yaml"),
+            "--uavs",
+            "2",
+            "--stages",
+            "3",
+            "--log",
+            str(tmp_path / f"p{i}.mcap"),
+            "--json",
+            str(tmp_path / f"p{i}.json"),
+            "-q",
+        ]
+
+    lone = subprocess.run(command("lone"), capture_output=True, text=True, timeout=120)
+    assert lone.returncode == 0, lone.stderr
+    procs = [subprocess.Popen(command(i), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(4)]
+    outs = [p.communicate(timeout=180) for p in procs]
+    lone_result = json.loads((tmp_path / "plone.json").read_text())
+    for i, (p, (out, err)) in enumerate(zip(procs, outs)):
+        assert p.returncode == 0, err
+        result = json.loads((tmp_path / f"p{i}.json").read_text())
+        assert len(result["coverage_per_stage"]) == 3 and result["vehicles_lost"] == 0
+        assert result["upload_failures"] == 0 and result["uploads"] >= 6
+        assert abs(result["coverage"] - lone_result["coverage"]) < 0.02
+        # each planner talked to its own two vehicles only: one upload per plan, and nobody else's
+        messages = read_log(tmp_path / f"p{i}.mcap")
+        plans = Counter(m.data["sysid"] for m in messages if m.topic == "/planner/plan")
+        acks = Counter(
+            int(m.topic.split("/")[2])
+            for m in messages
+            if m.topic.endswith("/MISSION_ACK") and m.data.get("_direction") == "rx" and m.data["type"] == 0
+        )
+        assert set(plans) == {1, 2} and set(acks) == {1, 2}
+        assert all(acks[s] >= plans[s] - 1 for s in plans)  # the last plan may be cut by the end
+
+
+def test_a_killed_planner_leaves_its_vehicles_loitering_inside_the_flyable_area(tmp_path):
+    cfg = PlannerConfig(n_uavs=2, stages=50)
+    vehicles, speedup = start_vehicles(CIRCLE, cfg, 2)
+    log_path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "planner.cli",
+            "serve",
+            "--map",
+            str(MAPS / "circle.yaml"),
+            "--stages",
+            "50",
+            "--log",
+            str(log_path),
+            "-q",
+            *[a for v in vehicles for a in ("--vehicle", v.url)],
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (not log_path.exists() or log_path.stat().st_size < 60_000):
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        grid = Grid.for_config(CIRCLE.mission, cfg)
+        georef = CIRCLE.georef
+        farthest = {}
+        links = [Link(v.url) for v in vehicles]
+        try:
+            end = time.monotonic() + 150.0 / speedup  # 150 s of simulated flight after the planner died
+            while time.monotonic() < end:
+                for link in links:
+                    link.send_heartbeat()
+                    for msg in link.recv(0.05):
+                        if msg.get_type() == "GLOBAL_POSITION_INT":
+                            col, row = georef.latlon_to_cell(msg.lat / 1e7, msg.lon / 1e7)
+                            assert grid.is_flyable(col, row), (msg.get_srcSystem(), col, row)
+                            farthest[msg.get_srcSystem()] = farthest.get(msg.get_srcSystem(), 0) + 1
+        finally:
+            for link in links:
+                link.close()
+        assert set(farthest) == {1, 2} and all(n >= 5 for n in farthest.values())
+        assert all(v.alive() for v in vehicles)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for v in vehicles:
+            v.stop()
+
+
+def test_udpin_one_port_for_every_vehicle_told_apart_by_sysid(tmp_path):
+    cfg = PlannerConfig(n_uavs=2, stages=3)
+    daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "udpin.mcap", vehicle_urls=["udpin:127.0.0.1:0"])
+    result = {}
+    thread = threading.Thread(target=lambda: result.setdefault("r", daemon.run()))
+    thread.start()
+    vehicles = []
+    try:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not daemon.fleet.links:
+            time.sleep(0.01)
+        with socket.fromfd(daemon.fleet.links[0].fileno(), socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            port = sock.getsockname()[1]
+        # SITL's --out: the vehicles send to the planner's one listening port
+        vehicles, _ = start_vehicles(CIRCLE, cfg, 2, extra=["--out", f"udpout:127.0.0.1:{port}"], sysid0=5)
+        thread.join(120)
+        assert not thread.is_alive()
+    finally:
+        for v in vehicles:
+            v.stop()
+    r = result["r"]
+    assert len(r.coverage_per_stage) == 3 and r.upload_failures == 0 and r.uploads >= 6
+    plans = Counter(m.data["sysid"] for m in read_log(tmp_path / "udpin.mcap") if m.topic == "/planner/plan")
+    assert set(plans) == {5, 6}
+
+
+def test_out_forwards_the_flight_to_a_ground_station_which_can_talk_to_the_vehicles(tmp_path):
+    cfg = PlannerConfig(n_uavs=2, stages=4)
+    gcs = Link("udpin:127.0.0.1:0")  # a ground station listening, as QGroundControl does on 14550
+    with socket.fromfd(gcs.fileno(), socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        port = sock.getsockname()[1]
+    seen = Counter()
+    answered = {}
+
+    def watch():
+        deadline = time.monotonic() + 60
+        asked = False
+        while time.monotonic() < deadline and "count" not in answered:
+            for msg in gcs.recv(0.05):
+                seen[(msg.get_srcSystem(), msg.get_type())] += 1
+                if msg.get_type() == "MISSION_COUNT" and msg.target_system == 255:
+                    answered["count"] = msg.count
+            if not asked and seen[(1, "MISSION_ITEM_REACHED")] > 0:  # it holds a mission from serve
+                gcs.send(mavlink2.MAVLink_mission_request_list_message(1, 1, 0))
+                asked = True
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    result = serve(CIRCLE, cfg, log_path=tmp_path / "out.mcap", out_urls=[f"udpout:127.0.0.1:{port}"])
+    watcher.join(70)
+    gcs.close()
+    assert len(result.coverage_per_stage) == 4
+    assert seen[(1, "HEARTBEAT")] > 0 and seen[(2, "GLOBAL_POSITION_INT")] > 3
+    assert answered.get("count", 0) >= 2  # the vehicle answered the ground station's download through serve
+
+
+def test_a_full_disk_stops_the_log_with_one_warning_and_the_mission_goes_on(tmp_path):
+    import errno
+
+    cfg = PlannerConfig(n_uavs=2, stages=4)
+    said = []
+    daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "full.mcap", on_message=said.append)
+    stream = daemon.recorder._stream
+    written = [0]
+    real_write = stream.write
+
+    def write(data):
+        written[0] += len(data)
+        if written[0] > 100_000:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(data)
+
+    stream.write = write
+    result = daemon.run()
+    assert len(result.coverage_per_stage) == 4 and not result.interrupted
+    assert result.log_error and "No space left" in result.log_error
+    warnings = [s for s in said if "recording stopped" in s]
+    assert len(warnings) == 1
+    assert "coverage" in result.to_json()
+
+
+def test_resume_continues_a_crashed_mission_from_its_log(tmp_path):
+    cfg = PlannerConfig(n_uavs=2, stages=3)
+    vehicles, _ = start_vehicles(CIRCLE, cfg, 2)
+    try:
+        first = serve(CIRCLE, cfg, log_path=tmp_path / "a.mcap", vehicle_urls=[v.url for v in vehicles])
+        assert len(first.coverage_per_stage) == 3
+        more = cfg.replace(stages=5)
+        second = serve(
+            CIRCLE,
+            more,
+            log_path=tmp_path / "b.mcap",
+            vehicle_urls=[v.url for v in vehicles],
+            resume_log=tmp_path / "a.mcap",
+        )
+    finally:
+        for v in vehicles:
+            v.stop()
+    assert len(second.coverage_per_stage) == 5
+    assert second.coverage_per_stage[:3] == first.coverage_per_stage
+    assert second.coverage > first.coverage  # the searched map was rebuilt, then grew
+    stages = [m.data["stage"] for m in read_log(tmp_path / "b.mcap") if m.topic == "/planner/plan"]
+    assert min(stages) == 4 and max(stages) == 5
