@@ -30,7 +30,8 @@ Rules (mavlink.io "Mission Protocol"; SYSTEM.md "Checked on 2026-12-14"):
 - Waiting out the vehicle: after a cancelled upload (or MAV_MISSION_DENIED, the vehicle busy with
   another transfer) the vehicle may keep its own transfer open until its timeout (MAVSDK's
   MissionRawServer ignores a MISSION_COUNT meanwhile), so the next upload must not start before
-  `ready_at_s` = end + `vehicle_timeout_s` (default item_timeout_s * (retries + 1)). Transfers
+  `ready_at_s` = end + `vehicle_timeout_s` (default item_timeout_s * (retries + 1); after any
+  other end, end + `settle_s`, default 0: see `TransferSettings`). Transfers
   begun by `MissionClient.begin_upload` hold back their MISSION_COUNT until `client.ready_at_s`
   by themselves (`start` then returns nothing, and `poll` sends the count when the time comes).
 - No splicing: an upload answers only the requests that belong to it. The first it answers must
@@ -96,6 +97,10 @@ class TransferSettings:
 
     `vehicle_timeout_s`: how long the vehicle may keep a transfer open after it heard from us
     last; None -> item_timeout_s * (retries + 1), the spec's defaults on the vehicle side.
+    `settle_s`: a pause after every transfer before the next upload, for links that hold
+    messages back: MISSION_ITEM_INT and MISSION_ACK carry no transfer id, so a copy of the last
+    upload's item or ACK that arrives late can be taken for the next upload's. 0 (default) suits
+    links whose reordering is short against the protocol's steps; set it to the longest delay.
     """
 
     own_system: int
@@ -105,6 +110,7 @@ class TransferSettings:
     item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S
     retries: int = DEFAULT_RETRIES
     vehicle_timeout_s: float | None = None
+    settle_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.vehicle_timeout_s is None:
@@ -133,6 +139,7 @@ class MissionTransfer:
         self.item_timeout_s = settings.item_timeout_s
         self.max_retries = settings.retries
         self.vehicle_timeout_s = float(settings.vehicle_timeout_s or 0.0)
+        self.settle_s = settings.settle_s
         self.not_before_s = not_before_s
         self.done = False
         self.error: MissionProtocolError | None = None
@@ -168,8 +175,8 @@ class MissionTransfer:
         if self.finished_at_s is None:
             return None
         if self.cancelled_at_s is not None or self._vehicle_busy:
-            return self.finished_at_s + self.vehicle_timeout_s
-        return self.finished_at_s
+            return self.finished_at_s + max(self.vehicle_timeout_s, self.settle_s)
+        return self.finished_at_s + self.settle_s
 
     # -- entry points --------------------------------------------------------------------------
 
@@ -465,6 +472,7 @@ class MissionClient:
         item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S,
         retries: int = DEFAULT_RETRIES,
         vehicle_timeout_s: float | None = None,
+        settle_s: float = 0.0,
         on_message: Callable[[Message], None] | None = None,
     ) -> None:
         self.link = link
@@ -473,6 +481,7 @@ class MissionClient:
         self.item_timeout_s = item_timeout_s
         self.retries = retries
         self.vehicle_timeout_s = vehicle_timeout_s
+        self.settle_s = settle_s
         self.on_message = on_message
         self._ready_at_s = 0.0
 
@@ -490,6 +499,7 @@ class MissionClient:
             self.item_timeout_s,
             self.retries,
             self.vehicle_timeout_s,
+            self.settle_s,
         )
 
     def _track(self, transfer: MissionTransfer) -> None:

@@ -430,6 +430,19 @@ def test_wait_out_is_not_needed_after_a_success_or_a_refusal():
     assert client.ready_at_s == 12.0
 
 
+def test_wait_out_settle_s_pauses_after_every_upload_for_links_that_hold_messages_back():
+    client = MissionClient(StubLink(), 1, settle_s=0.6)
+    ok = client.begin_upload(A)
+    ok.start(0.0)
+    feed(ok, req(0), req(1), req(2), vack(M.MAV_MISSION_ACCEPTED), now=1.0)
+    assert ok.ready_at_s == client.ready_at_s == pytest.approx(1.6)
+    late = client.begin_upload(B)
+    assert late.start(1.0) == [] and kinds(GCS(late.poll(1.6))) == ["MISSION_COUNT"]
+    for msg in GCS(late.cancel(2.0)):
+        assert msg.type == M.MAV_MISSION_OPERATION_CANCELLED
+    assert client.ready_at_s == pytest.approx(2.0 + 9.0)  # the vehicle's timeout is the longer wait
+
+
 class LoopLink:
     """A Link stand-in for the blocking helpers: an in-process MissionServer behind real MAVLink bytes."""
 
@@ -654,27 +667,31 @@ def test_second_ground_station_is_denied_while_ours_runs_and_ours_completes():
 
 
 class LossyWire(Wire):
-    """Drops, duplicates and holds back (to the next tick, after that tick's fresh messages) at random,
-    and is dead during outages (`down_until`), as a radio link out of range for a while."""
+    """Drops, duplicates and holds back (by 1 to `max_delay` ticks, delivered after that tick's fresh
+    messages) at random, and is dead during outages (`down_until`), as a radio out of range."""
 
-    def __init__(self, rng, *ids, drop=0.3, dup=0.3, reorder=0.3):
+    def __init__(self, rng, *ids, drop=0.3, dup=0.3, reorder=0.3, max_delay=1):
         super().__init__(*ids)
-        self.rng, self.drop, self.dup, self.reorder = rng, drop, dup, reorder
-        self.held = []
+        self.rng, self.drop, self.dup, self.reorder, self.max_delay = rng, drop, dup, reorder, max_delay
+        self.held = {}  # tick -> messages
+        self.tick = 0
         self.down_until = -1.0
 
     def send(self, msgs, now):
-        fresh, held = [], []
+        self.tick += 1
+        fresh = []
         for msg in self(msgs):
             if now < self.down_until or self.rng.random() < self.drop:
                 continue
             for _ in range(2 if self.rng.random() < self.dup else 1):
-                (held if self.rng.random() < self.reorder else fresh).append(msg)
-        out, self.held = fresh + self.held, held
-        return out
+                if self.rng.random() < self.reorder:
+                    self.held.setdefault(self.tick + self.rng.randint(1, self.max_delay), []).append(msg)
+                else:
+                    fresh.append(msg)
+        return fresh + self.held.pop(self.tick, [])
 
 
-def lossy_session(seed, uploads=60, dt=0.05):
+def lossy_session(seed, uploads=60, dt=0.05, max_delay=1, settle_s=0.0):
     """Many uploads of different missions, client against server, through two lossy wires.
 
     Checks on the way: every commit on the vehicle is exactly one whole uploaded mission (never
@@ -682,10 +699,10 @@ def lossy_session(seed, uploads=60, dt=0.05):
     Returns the outcomes ('ok', 'verified', or the error's class name).
     """
     rng = random.Random(seed)
-    up_wire = LossyWire(rng, 255, 190, 1, 1)
-    down_wire = LossyWire(rng, 1, 1, 255, 190)
+    up_wire = LossyWire(rng, 255, 190, 1, 1, max_delay=max_delay)
+    down_wire = LossyWire(rng, 1, 1, 255, 190, max_delay=max_delay)
     server = MissionServer(1, 1)
-    client = MissionClient(StubLink(), 1)
+    client = MissionClient(StubLink(), 1, settle_s=settle_s)
     uploaded, outcomes = [], []
     now, version = 0.0, server.version
     for _ in range(uploads):
