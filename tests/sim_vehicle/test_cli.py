@@ -1,3 +1,4 @@
+import re
 import subprocess
 import sys
 
@@ -83,3 +84,40 @@ def test_port_in_use_is_one_line_and_exit_2():
             timeout=20,
         )
     assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1 and str(port) in run.stderr
+
+
+def test_port_zero_and_uid():
+    c = config("--port", "0", "--uid", str(2**64 - 1))
+    assert (c.port, c.uid) == (0, 2**64 - 1)
+    assert config().uid == 0
+
+
+@pytest.mark.parametrize("uid", ["-1", str(2**64)])
+def test_uid_outside_uint64_is_refused(uid):
+    run = subprocess.run(
+        [sys.executable, "-m", "sim_vehicle", "--uid", uid, "--duration-s", "0.5"],
+        capture_output=True,
+        text=True,
+        timeout=20,
+    )
+    assert run.returncode == 2 and run.stderr.startswith("sim_vehicle: error: --uid") and run.stdout == ""
+
+
+def test_port_zero_prints_one_stdout_line_with_the_port_bound():
+    run = subprocess.run(
+        [sys.executable, "-m", "sim_vehicle", "--sysid", "12", "--port", "0", "--duration-s", "0.3"],
+        capture_output=True,
+        text=True,
+        timeout=20,
+    )
+    assert run.returncode == 0
+    [line] = run.stdout.splitlines()
+    match = re.fullmatch(r"sim_vehicle: sysid 12 listening on udp 127\.0\.0\.1:(\d+)", line)
+    assert match is not None and int(match.group(1)) != 0
+    assert f"127.0.0.1:{match.group(1)}" in run.stderr  # the start-up line names the same port
+
+
+def test_help_describes_loiter_and_the_port_line():
+    text = " ".join(build_parser().format_help().split())
+    for fragment in ("NAV_LOITER_UNLIM", "never flies off", "listening on udp HOST:PORT", "--uid", "0 = any free port"):
+        assert fragment in text
