@@ -3,7 +3,15 @@
 One streaming pass over :func:`mission_io.logs.iter_log` rebuilds the coverage grid from the
 positions the vehicles reported, and keeps per-vehicle, per-stream and per-stage aggregates only,
 so memory stays flat with the log's length (tracks and planned paths are kept only when an
-export or a plot asks for them). A cut or damaged log is read up to its last complete chunk.
+export or a plot asks for them). A cut or damaged log is read past its damage: every chunk that
+reads back whole is used, and the byte ranges skipped are reported (``lost_ranges``; one line in
+the summary, e.g. ``damaged: bytes 123456-130000 unreadable (1 chunk skipped, 412 messages lost:
+...)``).
+
+How far the vehicles strayed off the map: ``max_outside_map_m`` is the largest distance, in
+metres, from a reported position to the raster's bounds (the mission grid's rows x columns of
+``cell_size_m`` from its north-west corner, in the georeference's local projection); 0 when every
+position lay over the raster. Per vehicle, and the largest of them.
 
 Coverage is rebuilt as the daemon built it (planner/daemon.py ``_position``): every received
 GLOBAL_POSITION_INT whose source is the vehicle on that link marks the view window around the
@@ -34,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from mission_io.georef import Georef
-from mission_io.logs import LogError, LogReader, iter_log, raw_frames, salvage, write_tlog
+from mission_io.logs import LogError, LogReader, LostRange, damage_text, iter_log, raw_frames, salvage, write_tlog
 from mission_io.recorder import BAD_DATA_TOPIC
 from planner.errors import PlannerError
 from planner.maps import load_map
@@ -95,6 +103,7 @@ class VehicleStats:
     first_position: tuple[float, float] | None = None  # (lat_deg, lon_deg)
     last_position: tuple[float, float] | None = None
     turns: int = 0
+    max_outside_map_m: float | None = None  # None: the log has no map to measure against
     track: array = field(default_factory=lambda: array("d"))  # lat, lon, lat, lon ... when kept
 
     @property
@@ -157,6 +166,13 @@ class ReplaySummary:
     georef: Georef | None = None
     planned: list[tuple[int, int, list[list[int]]]] = field(default_factory=list)  # (sysid, stage, cells) when kept
     area_geojson: str | None = None
+    lost_ranges: list[LostRange] = field(default_factory=list)  # byte ranges the reader skipped
+
+    @property
+    def max_outside_map_m(self) -> float | None:
+        """The farthest any vehicle went outside the map's raster, in metres (None: no map)."""
+        values = [v.max_outside_map_m for v in self.vehicles.values() if v.max_outside_map_m is not None]
+        return max(values) if values else None
 
     @property
     def duration_s(self) -> float:
@@ -186,6 +202,10 @@ class ReplaySummary:
             "log": self.path,
             "complete": self.complete,
             "damage": self.damage,
+            "lost_ranges": [
+                {"start": r.start, "end": r.end, "chunks": r.chunks, "messages": r.messages, "reason": r.reason}
+                for r in self.lost_ranges
+            ],
             "messages_read": self.messages_read,
             "window_s": [(self.window_start_ns - self.start_ns) / 1e9, (self.window_end_ns - self.start_ns) / 1e9],
             "duration_s": self.duration_s,
@@ -202,6 +222,7 @@ class ReplaySummary:
                     "first_position_deg": v.first_position,
                     "last_position_deg": v.last_position,
                     "turns": v.turns,
+                    "max_outside_map_m": v.max_outside_map_m,
                     "track_lat_lon_deg": np.frombuffer(v.track, dtype=float).reshape(-1, 2).tolist(),
                 }
                 for _, v in sorted(self.vehicles.items())
@@ -220,6 +241,7 @@ class ReplaySummary:
             "gaps_s": self.gaps_s,
             "upload_latency_s": self.upload_latency_s,
             "vehicles_lost": self.vehicles_lost,
+            "max_outside_map_m": self.max_outside_map_m,
             "lost_packets": [
                 {
                     "link": s.link,
@@ -274,6 +296,25 @@ class _CoverageGrid:
         return float(np.count_nonzero(self.covered & self.mission)) / self.mission_cells
 
 
+class _MapBounds:
+    """The raster's extent, and how far (metres) a position lies outside it."""
+
+    def __init__(self, georef: Georef, rows: int, cols: int) -> None:
+        # Georef.latlon_to_xy_m, with its constants taken out of the per-position path.
+        self.lat0, self.lon0 = georef.north_west_corner_lat_deg, georef.north_west_corner_lon_deg
+        self.m_per_deg_lat = georef.latlon_to_xy_m(self.lat0 - 1.0, self.lon0)[1]
+        self.m_per_deg_lon = georef.latlon_to_xy_m(self.lat0, self.lon0 + 1.0)[0]
+        self.width_m, self.height_m = cols * georef.cell_size_m, rows * georef.cell_size_m
+
+    def outside_m(self, lat: float, lon: float) -> float:
+        """Distance from (lat, lon) to the raster's rectangle; 0 inside or on its edge."""
+        east = (lon - self.lon0) * self.m_per_deg_lon
+        south = (self.lat0 - lat) * self.m_per_deg_lat
+        dx = -east if east < 0.0 else (east - self.width_m if east > self.width_m else 0.0)
+        dy = -south if south < 0.0 else (south - self.height_m if south > self.height_m else 0.0)
+        return math.hypot(dx, dy)
+
+
 def _vehicle_of_link(link: str) -> int | None:
     """The sysid a link carries before any heartbeat: the daemon knows a vehicle it started
     ("vehicleN") as sysid N from the start, one it connected to ("linkN") from its first heartbeat."""
@@ -297,14 +338,21 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
     link_sysid: dict[str, int | None] = {}
     grid: _CoverageGrid | None = None
     georef: Georef | None = None
+    bounds: _MapBounds | None = None
     view_radius = 1
     horizon = 0
     pending_turns: dict[tuple[int, int], int] = {}
     turns_per_sysid: dict[int, int] = {}
     senders: dict[tuple[str, int], VehicleStats] = {}
     from_ns = to_ns = None
+    ranges_seen = 0
     with log:
         for topic, _schema, ns, data in log:
+            if len(log.lost_ranges) != ranges_seen:
+                # Frames were lost with a damaged chunk: a sequence gap across it is not radio loss.
+                ranges_seen = len(log.lost_ranges)
+                for stream in s.streams.values() if s is not None else ():
+                    stream.last_seq = -1
             if s is None:  # metadata and attachments come before the first message
                 s = ReplaySummary(str(path), False, None, 0, start_ns=ns, window_start_ns=ns, window_end_ns=ns)
                 meta = dict(log.metadata)
@@ -328,6 +376,7 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                     )
                     grid = _CoverageGrid(_load_mission(log, map_meta), view_radius)
                     s.mission_cells = grid.mission_cells
+                    bounds = _MapBounds(georef, *grid.mission.shape)
                 from_ns = ns + int(cut.from_s * 1e9) if cut.from_s is not None else None
                 to_ns = ns + int(cut.to_s * 1e9) if cut.to_s is not None else None
             if to_ns is not None and ns > to_ns:
@@ -369,6 +418,8 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 sender = senders.get((link, sysid))
                 if sender is None:
                     sender = senders[(link, sysid)] = VehicleStats(sysid, link)
+                    if bounds is not None:
+                        sender.max_outside_map_m = 0.0
                 if counting:
                     sender.messages += 1
                     sender.first_ns = sender.first_ns or ns
@@ -380,6 +431,10 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                     sender.positions += 1
                     sender.first_position = sender.first_position or (lat, lon)
                     sender.last_position = (lat, lon)
+                    if bounds is not None:
+                        outside = bounds.outside_m(lat, lon)
+                        if outside > sender.max_outside_map_m:
+                            sender.max_outside_map_m = outside
                     if keep_tracks:
                         sender.track.extend((lat, lon))
                 # The daemon marks only the positions of a vehicle it knows (by sysid, any compid).
@@ -427,7 +482,9 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
     if s is None:
         raise PlannerError(f"{path}: the log holds no messages" + (f" ({log.damage})" if log.damage else ""))
     s.messages_read = log.message_count
-    s.complete, s.damage = (log.complete, log.damage) if log.finished else (None, None)
+    s.lost_ranges = list(log.lost_ranges)
+    # A cut ends the pass early: what was skipped before it is still reported, but not as the whole story.
+    s.complete, s.damage = (log.complete, log.damage) if log.finished else (None, damage_text(s.lost_ranges, False))
     s.vehicles = {sysid: senders[(link, sysid)] for link, sysid in link_sysid.items() if (link, sysid) in senders}
     for sysid, vehicle in s.vehicles.items():
         vehicle.turns = turns_per_sysid.get(sysid, 0)
@@ -471,9 +528,11 @@ def summary_text(s: ReplaySummary) -> str:
     lines = [f"log            {s.path} ({size / 1e6:.1f} MB, {s.messages_read} messages)"]
     if s.complete is None:
         lines.append("               read up to the cut only")
+        if s.damage:
+            lines.append(f"DAMAGED        {s.damage}")
     elif not s.complete:
         lines.append(f"DAMAGED        {s.damage}")
-        lines.append(f"               recovered {s.messages_read} messages from every complete chunk; analysing those")
+        lines.append(f"               recovered {s.messages_read} messages from every readable chunk; analysing those")
     lines.append(f"map            {s.map_name} ({s.map_source}), {s.mission_cells} mission cells")
     start_s, end_s = (s.window_start_ns - s.start_ns) / 1e9, (s.window_end_ns - s.start_ns) / 1e9
     simulated = f" ({s.duration_s * s.speedup:.0f} s simulated at speed-up {s.speedup:g})" if s.speedup else ""
@@ -489,6 +548,11 @@ def summary_text(s: ReplaySummary) -> str:
         lines.append(
             f"  {v.sysid:>5}  {v.link:<10} {v.messages:>8} {v.rate_hz:>7.1f} {v.positions:>9} {v.position_rate_hz:>6.1f}  "
             f"{_latlon(v.first_position):<25}  {_latlon(v.last_position)}"
+        )
+    if s.max_outside_map_m is not None:
+        per_vehicle = ", ".join(f"{v.sysid}: {v.max_outside_map_m:.1f}" for _, v in sorted(s.vehicles.items()))
+        lines.append(
+            f"outside map    max {s.max_outside_map_m:.1f} m beyond the raster's edge (per sysid, m: {per_vehicle})"
         )
     of = f" of {s.stages_planned}" if s.stages_planned else ""
     lines.append(f"stages         {s.stage_numbers[-1] if s.stage_numbers else 0}{of}")

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
 from PIL import Image
 
 from mission_io.logs import iter_log
@@ -232,3 +233,157 @@ def test_recover_of_a_whole_log_copies_every_message(served, tmp_path, capsys):
     code, stdout, _ = run_cli(["replay", "--recover", served[0], out], capsys)
     assert code == 0 and "was complete" in stdout
     assert iter_log(out).scan().message_count == iter_log(served[0]).scan().message_count
+
+
+# --- damaged logs: a real log re-chunked small, so one chunk is a small part of it -----------------
+
+
+def rechunk(src: Path, dst: Path, chunk_size: int = 4096, edit=None) -> Path:
+    """``src``'s records rewritten with small chunks (metadata and attachments first, as the daemon
+    writes them); ``edit(topic, data) -> data`` may change a message."""
+    with open(src, "rb") as f, open(dst, "wb") as out:
+        reader = make_reader(f)
+        header = reader.get_header()
+        writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        writer.start(profile=header.profile, library=header.library)
+        for metadata in reader.iter_metadata():
+            writer.add_metadata(metadata.name, metadata.metadata)
+        for a in reader.iter_attachments():
+            writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        schema_ids, channel_ids = {}, {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema.id not in schema_ids:
+                schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channel_ids:
+                channel_ids[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schema_ids[schema.id], dict(channel.metadata)
+                )
+            data = message.data if edit is None else edit(channel.topic, message.data)
+            writer.add_message(channel_ids[channel.id], message.log_time, data, message.publish_time, message.sequence)
+        writer.finish()
+    return dst
+
+
+@pytest.fixture(scope="module")
+def small_chunks(served, tmp_path_factory):
+    path = rechunk(served[0], tmp_path_factory.mktemp("rechunked") / "small.mcap")
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert len(chunks) >= 40
+    return path, chunks, replay(path)
+
+
+def flipped(path: Path, tmp_path: Path, offset: int, mask: int = 0x10, cut: int | None = None) -> Path:
+    data = bytearray(path.read_bytes())
+    data[offset] ^= mask
+    out = tmp_path / "damaged.mcap"
+    out.write_bytes(bytes(data[:cut]))
+    return out
+
+
+CHUNK_FIELDS = 9 + 8 + 8 + 8 + 4 + 4 + len("zstd") + 8  # a zstd Chunk record's header, up to its data
+
+
+def test_a_flipped_byte_loses_one_chunk_and_replay_goes_on(small_chunks, tmp_path, capsys):
+    path, chunks, whole = small_chunks
+    middle = chunks[len(chunks) // 2]
+    damaged = flipped(path, tmp_path, middle.chunk_start_offset + CHUNK_FIELDS + middle.compressed_size // 2)
+    s = replay(damaged)
+    start, end = middle.chunk_start_offset, middle.chunk_start_offset + middle.chunk_length
+    [lost] = s.lost_ranges
+    assert (lost.start, lost.end, lost.chunks) == (start, end, 1)
+    assert s.messages_read == whole.messages_read - lost.messages
+    assert s.messages_read / whole.messages_read >= 0.95
+    assert s.complete is False and s.stage_numbers == whole.stage_numbers
+    assert sorted(s.vehicles) == sorted(whole.vehicles)
+    assert all(st.lost == 0 for st in s.streams.values())  # frames lost with the chunk are not radio loss
+
+    code, out, _ = run_cli(["replay", damaged, "--json", tmp_path / "s.json"], capsys)
+    assert code == 0
+    [line] = [line for line in out.splitlines() if line.startswith("DAMAGED")]
+    assert f"damaged: bytes {start}-{end} unreadable (1 chunk skipped, {lost.messages} messages lost" in line
+    assert f"recovered {s.messages_read} messages" in out
+    figures = json.loads((tmp_path / "s.json").read_text())
+    assert figures["lost_ranges"] == [
+        {"start": start, "end": end, "chunks": 1, "messages": lost.messages, "reason": lost.reason}
+    ]
+    assert figures["damage"] == s.damage
+
+    recovered = tmp_path / "recovered.mcap"
+    code, out, _ = run_cli(["replay", "--recover", damaged, recovered], capsys)
+    assert code == 0 and f"was damaged (damaged: bytes {start}-{end}" in out
+    with open(recovered, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == s.messages_read
+        assert sum(1 for _ in reader.iter_messages()) == s.messages_read
+    again = replay(recovered)
+    assert again.complete and again.messages_read == s.messages_read and again.stage_numbers == s.stage_numbers
+
+
+@pytest.mark.parametrize("byte", [1, 6], ids=["low-byte", "high-byte"])
+def test_a_damaged_chunk_length_loses_nothing(small_chunks, tmp_path, byte):
+    path, chunks, whole = small_chunks
+    middle = chunks[len(chunks) // 3]
+    s = replay(flipped(path, tmp_path, middle.chunk_start_offset + byte, mask=0x02))
+    assert s.messages_read == whole.messages_read and s.coverage == whole.coverage
+    assert s.complete is False and "damaged header" in s.damage
+    assert [r.messages for r in s.lost_ranges] == [0]
+
+
+def test_a_flipped_byte_in_a_cut_log_without_summary(small_chunks, tmp_path, capsys):
+    path, chunks, whole = small_chunks
+    k = len(chunks) // 2
+    middle, cut_in = chunks[k], chunks[-3]
+    damaged = flipped(
+        path,
+        tmp_path,
+        middle.chunk_start_offset + CHUNK_FIELDS + 3,
+        cut=cut_in.chunk_start_offset + cut_in.chunk_length // 2,
+    )
+    s = replay(damaged)
+    assert len(s.lost_ranges) == 2 and s.lost_ranges[0].chunks == 1 and s.lost_ranges[1].chunks == 1
+    assert s.damage.startswith("damaged: bytes") and "the file ends early" in s.damage
+    assert s.messages_read / whole.messages_read >= 0.9
+    code, out, _ = run_cli(["replay", "--recover", damaged, tmp_path / "r.mcap"], capsys)
+    assert code == 0
+    with open(tmp_path / "r.mcap", "rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count == s.messages_read
+
+
+# --- how far the vehicles went off the map ---------------------------------------------------------
+
+
+def test_max_outside_map_is_reported_per_vehicle_and_overall(served, summary, tmp_path, capsys):
+    assert summary.max_outside_map_m is not None and summary.max_outside_map_m >= 0.0
+    assert summary.max_outside_map_m == max(v.max_outside_map_m for v in summary.vehicles.values())
+    code, out, _ = run_cli(["replay", served[0], "--json", tmp_path / "s.json"], capsys)
+    assert code == 0 and "outside map    max" in out
+    figures = json.loads((tmp_path / "s.json").read_text())
+    assert figures["max_outside_map_m"] == summary.max_outside_map_m
+    assert [v["max_outside_map_m"] for v in figures["vehicles"]] == [
+        v.max_outside_map_m for _, v in sorted(summary.vehicles.items())
+    ]
+
+
+def test_a_position_far_west_of_the_map_is_measured(served, summary, tmp_path):
+    rows, cols = summary.mission.shape
+    cell = summary.georef.cell_size_m
+    # 5 km west of the raster's west edge, half way down it.
+    lat, lon = summary.georef.xy_m_to_latlon(-5000.0, rows * cell / 2)
+    edited = []
+
+    def edit(topic, data):
+        if topic == "/mavlink/1/1/GLOBAL_POSITION_INT" and len(edited) < 1:
+            body = json.loads(data)
+            if body["_direction"] == "rx":
+                body["lat"], body["lon"] = round(lat * 1e7), round(lon * 1e7)
+                edited.append(body)
+                return json.dumps(body).encode()
+        return data
+
+    s = replay(rechunk(served[0], tmp_path / "west.mcap", chunk_size=64 * 1024, edit=edit))
+    assert len(edited) == 1
+    assert s.vehicles[1].max_outside_map_m == pytest.approx(5000.0, abs=0.05)
+    assert s.max_outside_map_m == s.vehicles[1].max_outside_map_m
+    for sysid in (2, 3):
+        assert s.vehicles[sysid].max_outside_map_m == summary.vehicles[sysid].max_outside_map_m
