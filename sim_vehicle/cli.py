@@ -119,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--acceptance-radius-m",
         type=float,
         default=None,
-        help="waypoint acceptance radius, m (default 1.5 turn radii = 1.5*airspeed/turn rate: 215 m)",
+        help="waypoint acceptance radius, m (default 1.5 turn radii = 1.5*airspeed/turn rate: 215 m); "
+        "the default loiter radius is the larger of this and 1.5 turn radii",
     )
     p.add_argument(
         "--sim-rate-hz",

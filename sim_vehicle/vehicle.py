@@ -1,13 +1,14 @@
 """One simulated fixed-wing vehicle: Eq. 4 dynamics, waypoint guidance, a MAVLink 2 UDP endpoint.
 
-Network (SITL-style): the vehicle binds UDP host:port (default 127.0.0.1, port 14560 + 10 * instance;
-port 0 lets the OS choose one, and `SimVehicle.port` is the port bound, which the command line
-prints on stdout as ``sim_vehicle: sysid N listening on udp HOST:PORT``) and sends to the last MAX_PEERS addresses it has heard a valid MAVLink frame from (a ground
-station connects with ``udpout:127.0.0.1:PORT``; MAVSDK with ``udpout://127.0.0.1:PORT``); a
-sender of nothing but junk is never answered, so it cannot push a ground station out. With
-``out`` it also sends, from the same socket, to a listening ground station (``udpin`` on its
-side), as SITL's --out. At most MAX_DATAGRAMS_PER_WAKE datagrams are read per wake, so a flood
-delays the clock's catch-up by one batch, never stops it.
+Network (SITL-style): the vehicle binds UDP host:port (default 127.0.0.1, port 14560 + 10 *
+instance; port 0 lets the OS choose, `SimVehicle.port` is the port bound, and the command line
+prints it on stdout as ``sim_vehicle: sysid N listening on udp HOST:PORT``). It sends to the last
+MAX_PEERS addresses it has heard a valid MAVLink frame from (a ground station connects with
+``udpout:127.0.0.1:PORT``; MAVSDK with ``udpout://127.0.0.1:PORT``); a sender of nothing but junk
+is never answered, so it cannot push a ground station out. With ``out`` it also sends, from the
+same socket, to a listening ground station (``udpin`` on its side), as SITL's --out. At most
+MAX_DATAGRAMS_PER_WAKE datagrams are read per wake, so a flood delays the clock's catch-up by one
+batch, never stops it.
 
 Clocks: simulated time = speedup * wall time since start, advanced in fixed steps of
 1 / sim_rate_hz simulated seconds. GLOBAL_POSITION_INT and ATTITUDE rates are in simulated time
@@ -38,7 +39,8 @@ Flight: constant airspeed, turn rate limited (Eq. 4); toward the current mission
   when the vehicle is first on the orbit (within 5 % of the radius, at least 5 m).
 - After the last item the vehicle never flies off: it orbits the last item's position at the
   default loiter radius (MISSION_CURRENT seq = count, COMPLETE). With no mission (at start, or
-  after a clear) it orbits the point where it was when it ran out (MISSION_CURRENT NO_MISSION).
+  after a clear) it orbits the point where it was when it ran out (MISSION_CURRENT NO_MISSION; a
+  clear while it already loiters keeps that circle).
   Either way it sends one STATUSTEXT "loitering at LAT,LON r=Rm" when it starts, and turns the
   way that needs the smaller turn (clockwise from the centre itself). A new mission ends the
   loiter (a completed upload restarts at item 0).
