@@ -66,6 +66,7 @@ class PlannerConfig:
     # flight, between 50 ms and 1.5 s), so a lost frame is retried before the vehicle runs out of waypoints
     upload_item_timeout_s: float | None = None
     upload_retries: int = 5
+    upload_verify: bool = True  # read each mission back after its upload; a mismatch (spliced) is re-planned
     vehicle_timeout_s: float = 5.0  # a vehicle silent this long is dead
     link_loss_rate: float = 0.0  # simulated loss of each planner link's datagrams, both ways (tests a lossy radio)
 
@@ -187,6 +188,7 @@ _FIELD_TYPES: dict[str, type] = {
     "upload_lead_waypoints": int,
     "upload_item_timeout_s": float,
     "upload_retries": int,
+    "upload_verify": bool,
     "vehicle_timeout_s": float,
     "link_loss_rate": float,
 }

@@ -65,6 +65,8 @@ class ServeResult:
     upload_failures: int = 0
     gaps_s: list[float] = field(default_factory=list)  # simulated seconds, one per vehicle-stage
     upload_latency_s: list[float] = field(default_factory=list)
+    uploads_verified: int = 0  # read back after the upload and found exactly as sent
+    missions_mismatched: int = 0  # read back and found different (spliced): re-planned and replaced
     vehicles_lost: int = 0  # vehicles lost at least once
     vehicles_rejoined: int = 0
     interrupted: bool = False
@@ -85,6 +87,8 @@ class ServeResult:
             "uploads": self.uploads,
             "upload_retries": self.upload_retries,
             "upload_failures": self.upload_failures,
+            "uploads_verified": self.uploads_verified,
+            "missions_mismatched": self.missions_mismatched,
             "gaps_s": self.gaps_s,
             "gap_median_s": float(np.median(self.gaps_s)) if self.gaps_s else None,
             "gap_max_s": float(np.max(self.gaps_s)) if self.gaps_s else None,
@@ -115,6 +119,7 @@ class _Uplink:
         self.client = client
         self.transfer: MissionTransfer | None = None
         self.queued: Upload | None = None
+        self.verifying: list | None = None  # the items the running download must find
         self.sent_paths: list[tuple[int, int]] = []
 
     def ready(self, now_s: float) -> bool:
@@ -399,20 +404,38 @@ class Daemon:
         transfer = up.transfer
         if transfer is None or not transfer.done:
             return
-        up.transfer, up.queued = None, None
-        retries = transfer.retries
+        up.transfer = None
+        if up.verifying is not None:
+            self._verified(v, up, transfer, now)
+            return
+        upload, up.queued = up.queued, None
         error = None if transfer.error is None else str(transfer.error)
         pending = self.scheduler.vehicles[v.index].pending
         if error is None and pending is not None:
             up.sent_paths.extend(pending.cells[-self.cfg.horizon_steps :])
         self._apply(
             self.scheduler.upload_finished(
-                v.index,
-                now,
-                retries=retries,
-                error=error,
-                verified_by_download=transfer.verified_by_download,
+                v.index, now, retries=transfer.retries, error=error, verified_by_download=transfer.verified_by_download
             )
+        )
+        if error is None and self.cfg.upload_verify and not transfer.verified_by_download:
+            # Read it back while the vehicle flies it: a mission spliced by a late duplicate on a
+            # lossy link (MAVLink items carry no transfer id) is caught and replaced.
+            up.verifying = upload.items
+            up.transfer = up.client.begin_download()
+            up.client.send_all(up.transfer.start(now))
+
+    def _verified(self, v: FleetVehicle, up: _Uplink, download: MissionTransfer, now: float) -> None:
+        items, up.verifying = up.verifying, None
+        if download.error is not None:
+            return  # could not read it back (a lossy link): the ACK said it holds it
+        held = download.items
+        if len(held) == len(items) and all(a.same_as(b) for a, b in zip(held, items)):
+            self.result.uploads_verified += 1
+            return
+        self.result.missions_mismatched += 1
+        self._apply(
+            self.scheduler.mission_mismatch(v.index, now, f"holds {len(held)} items unlike the {len(items)} sent")
         )
 
     def _pump(self, timeout_s: float) -> None:

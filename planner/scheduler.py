@@ -233,6 +233,7 @@ class Scheduler:
         v.alive, cause, v.lost_cause = True, v.lost_cause, None
         v.replan_from_position, v.progress_s, v.next_attempt_s, v.failures_in_row = True, now_s, now_s, 0
         v.cells, v.item_stage, v.item_ends_stage, v.target, v.final_reached_s = [], [], [], 0, None
+        v.cell = None  # where it was before it went is no start: wait for the position it reports now
         # It does not hold back the others: it joins at the swarm's stage.
         swarm = len(self.stages)
         v.stages_done = max(v.stages_done, swarm)
@@ -253,9 +254,7 @@ class Scheduler:
         actions: list[Action] = []
         kind = msg.get_type()
         v.last_heard_s = now_s
-        if not v.alive:
-            if kind != "HEARTBEAT":
-                return []
+        if not v.alive:  # heard again: it is back
             actions += self._rejoin(v, now_s)
         if kind == "GLOBAL_POSITION_INT":
             self._position(v, msg)
@@ -539,6 +538,15 @@ class Scheduler:
                 },
                 "decsmu.Upload",
             ),
+        ]
+
+    def mission_mismatch(self, index: int, now_s: float, why: str) -> list[Action]:
+        """The mission read back from the vehicle is not the one uploaded: re-plan it from where it is."""
+        v = self.vehicles[index]
+        v.replan_from_position = True
+        return [
+            Say(f"{v.name}: the mission it holds is not the one sent ({why}); re-planned from where it is"),
+            Record("/planner/mission_mismatch", {"sysid": v.sysid, "why": why}, "decsmu.Event"),
         ]
 
     # --- resume -------------------------------------------------------------------------------

@@ -259,3 +259,131 @@ def test_resume_continues_a_crashed_mission_from_its_log(tmp_path):
     assert second.coverage > first.coverage  # the searched map was rebuilt, then grew
     stages = [m.data["stage"] for m in read_log(tmp_path / "b.mcap") if m.topic == "/planner/plan"]
     assert min(stages) == 4 and max(stages) == 5
+
+
+class TcpBridge:
+    """SITL's TCP port, in small: one TCP client <-> a vehicle's UDP port, bytes relayed as they come."""
+
+    def __init__(self, vehicle_port):
+        self.server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.server.bind(("127.0.0.1", 0))
+        self.server.listen(1)
+        self.port = self.server.getsockname()[1]
+        self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.udp.bind(("127.0.0.1", 0))
+        self.vehicle = ("127.0.0.1", vehicle_port)
+        self.running = True
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        import select
+
+        self.server.settimeout(10)
+        conn, _ = self.server.accept()
+        with conn:
+            while self.running:
+                ready, _, _ = select.select([conn, self.udp], [], [], 0.05)
+                if conn in ready:
+                    data = conn.recv(65536)
+                    if not data:
+                        return
+                    self.udp.sendto(data, self.vehicle)  # a ground station sends whole frames per write here
+                if self.udp in ready:
+                    data, _ = self.udp.recvfrom(65536)
+                    conn.sendall(data)
+
+    def close(self):
+        self.running = False
+        self.thread.join(2)
+        self.server.close()
+        self.udp.close()
+
+
+def test_tcp_vehicle_like_sitl_port_5760(tmp_path):
+    cfg = PlannerConfig(n_uavs=1, stages=3)
+    vehicles, _ = start_vehicles(CIRCLE, cfg, 1)
+    bridge = TcpBridge(vehicles[0].port)
+    try:
+        result = serve(CIRCLE, cfg, log_path=tmp_path / "tcp.mcap", vehicle_urls=[f"tcp:127.0.0.1:{bridge.port}"])
+    finally:
+        bridge.close()
+        for v in vehicles:
+            v.stop()
+    assert len(result.coverage_per_stage) == 3 and result.upload_failures == 0 and result.uploads >= 3
+
+
+def test_a_restarted_vehicle_is_lost_once_then_rejoins_where_it_is(tmp_path):
+    cfg = PlannerConfig(n_uavs=2, stages=20, vehicle_timeout_s=1.0)
+    vehicles, speedup = start_vehicles(CIRCLE, cfg, 2)
+    said = []
+    state = {}
+    daemon = None
+
+    def on_status(text, stage):
+        if stage == 2 and "killed" not in state:
+            victim = vehicles[1]
+            state["killed"] = victim.port
+            victim.process.kill()
+            victim.process.wait(5)
+        if stage >= 2 and "restarted" not in state and daemon.scheduler.vehicles[1].alive is False:
+            lat, lon = CIRCLE.georef.cell_to_latlon(50, 50)
+            vehicles.append(
+                spawn_vehicle(
+                    sysid=2,
+                    port=state["killed"],
+                    lat_deg=lat,
+                    lon_deg=lon,
+                    heading_deg=0.0,
+                    speedup=speedup,
+                    extra_args=[
+                        "--acceptance-radius-m",
+                        "70",
+                        "--max-turn-rate-deg-s",
+                        "45",
+                        "--position-rate-hz",
+                        "0.6",
+                    ],
+                )
+            )
+            state["restarted"] = True
+
+    daemon = Daemon(
+        CIRCLE,
+        cfg,
+        log_path=tmp_path / "rejoin.mcap",
+        vehicle_urls=[v.url for v in vehicles],
+        on_status=on_status,
+        on_message=said.append,
+    )
+    try:
+        # the swarm's stages wait for nobody while vehicle 2 is away: watch for its loss from the loop
+        import planner.daemon as d
+
+        real = d.Daemon._check_liveness
+
+        def check(self, now):
+            real(self, now)
+            on_status("", len(self.scheduler.stages))
+
+        d.Daemon._check_liveness = check
+        try:
+            result = daemon.run()
+        finally:
+            d.Daemon._check_liveness = real
+    finally:
+        for v in vehicles:
+            v.stop()
+    assert state.get("restarted")
+    assert result.vehicles_lost == 1 and result.vehicles_rejoined == 1
+    assert len(result.coverage_per_stage) == 20
+    lost = [s for s in said if "lost:" in s and "rejoined" not in s]
+    assert len(lost) == 1 and "no heartbeat for" in lost[0]
+    messages = read_log(tmp_path / "rejoin.mcap")
+    assert sum(m.topic == "/planner/vehicle_lost" for m in messages) == 1
+    assert sum(m.topic == "/planner/vehicle_rejoined" for m in messages) == 1
+    # re-planned from where it came back (cell 50, 50 heading north), not from its old mission
+    replans = [
+        m.data for m in messages if m.topic == "/planner/plan" and m.data["sysid"] == 2 and not m.data["on_plan"]
+    ]
+    assert any(abs(p["start_cell"][0] - 50) <= 2 and abs(p["start_cell"][1] - 49) <= 2 for p in replans)
