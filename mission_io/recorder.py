@@ -26,8 +26,10 @@ naming the file, and the recording ends there; what reached the disk stays reada
   ``flush()`` raises that error again, and ``close()`` releases the file, raising only if the
   error has not been raised yet (a failure of the background flush is raised by the next call).
 - ``on_error=callback``: the first failure, wherever it happens (a ``record_*``/``add_*`` call,
-  ``flush()``, ``close()``, the background flush thread, or writing the header), calls
-  ``callback(error)`` once, outside the recorder's lock, in the thread that hit it. The recorder
+  ``flush()``, ``close()``, the background flush thread), calls ``callback(error)`` once, outside
+  the recorder's lock, in the thread that hit it (a failure to write the header, in the
+  constructor, is told by the first call after it, so the callback never runs before the
+  constructor has returned). The recorder
   is then *stopped*: ``stopped`` is True, ``error`` holds the `RecorderError`, every later
   ``record_*``/``add_*`` returns at once without encoding anything (``dropped`` counts them),
   ``flush()`` does nothing and ``close()`` quietly releases the file. Nothing is raised, so the
@@ -370,8 +372,7 @@ class Recorder:
                 with suppress(OSError):
                     self._stream.close()
                 raise RecorderError(_write_failure(self.path, error)) from error
-            self._stop_locked(error)
-            self._notify()
+            self._stop_locked(error)  # told by the first call: the owner may not be ready for it yet
             return
         if flush_interval_s is not None:
             self._timer = threading.Thread(target=self._flush_periodically, name="mcap-flush", daemon=True)
@@ -414,6 +415,8 @@ class Recorder:
                     self._raise_failure_locked()
                     self._flush_locked()
         except _Stopped:
+            pass
+        if self._stopped:
             self._notify()
 
     def close(self) -> None:
@@ -423,7 +426,6 @@ class Recorder:
         ``on_error`` the failure is raised here only if no earlier call has raised it; with it,
         close is quiet (a failure while finishing the file calls ``on_error``, once).
         """
-        stopped_here = False
         with self._lock:
             if self._closed:
                 return
@@ -439,7 +441,7 @@ class Recorder:
             except RecorderError as failure:
                 error = failure
             except _Stopped:
-                stopped_here = True
+                pass
             finally:
                 with suppress(OSError):  # its buffer cannot be written either; the descriptor is freed
                     self._stream.close()
@@ -447,7 +449,7 @@ class Recorder:
         self._stop_timer.set()
         if self._timer is not None and self._timer is not threading.current_thread():
             self._timer.join()
-        if stopped_here:
+        if self._stopped:
             self._notify()
         if error is not None:
             raise error
@@ -491,6 +493,9 @@ class Recorder:
     def _count_dropped(self) -> None:
         with self._lock:
             self._dropped += 1
+            if self._notified:
+                return
+        self._notify()
 
     def _raise_failure_locked(self) -> None:
         if self._failure is not None:

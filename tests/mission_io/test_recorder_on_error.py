@@ -181,14 +181,20 @@ def test_failure_of_the_background_flush_warns_from_the_timer_thread(tmp_path, m
 
 
 @pytest.mark.skipif(not HAVE_DEV_FULL, reason="no /dev/full")
-def test_a_full_disk_at_the_start_gives_a_stopped_recorder(tmp_path):
+@pytest.mark.parametrize("first_call", ["record", "flush", "close"])
+def test_a_full_disk_at_the_start_gives_a_stopped_recorder(tmp_path, first_call):
     warnings = Warnings()
     recorder = Recorder("/dev/full", on_error=warnings)
-    assert recorder.stopped and len(warnings.errors) == 1
-    assert str(warnings.errors[0]) == f"cannot write recording /dev/full: {DISK_FULL}"
+    # Told by the first call, not from inside the constructor (its owner may not be set up yet).
+    assert recorder.stopped and warnings.errors == []
+    assert str(recorder.error) == f"cannot write recording /dev/full: {DISK_FULL}"
+    {"record": lambda: recorder.record_event("/e", {}, T0), "flush": recorder.flush, "close": recorder.close}[
+        first_call
+    ]()
+    assert warnings.errors == [recorder.error]
     recorder.record_event("/e", {}, T0)
     recorder.close()
-    assert recorder.dropped == 1 and len(warnings.errors) == 1
+    assert recorder.dropped == (2 if first_call == "record" else 1) and len(warnings.errors) == 1
     # A file that cannot be created at all is still an error of the constructor.
     (tmp_path / "file").write_text("")
     with pytest.raises(RecorderError, match="cannot create recording"):
