@@ -166,8 +166,9 @@ def _check_mcap(path: Path) -> None:
 class LostRange(NamedTuple):
     """Bytes ``start``..``end`` of a log that could not be read (``end`` exclusive).
 
-    ``chunks`` is how many chunks lay there, ``messages`` how many messages they held when the
-    chunks' message indexes (or the summary) say so, else None; ``reason`` the first error.
+    ``chunks`` is how many chunks lay there (``chunks_exact`` False: at least that many, when no
+    summary said and a forward scan crossed the range), ``messages`` how many messages they held
+    when the chunks' message indexes (or the summary) say so, else None; ``reason`` the first error.
     """
 
     start: int
@@ -175,25 +176,31 @@ class LostRange(NamedTuple):
     chunks: int
     messages: int | None
     reason: str
+    chunks_exact: bool = True
 
     def describe(self) -> str:
-        parts = [f"{self.chunks} chunk{'' if self.chunks == 1 else 's'} skipped"]
+        at_least = "" if self.chunks_exact else "at least "
+        parts = [f"{at_least}{self.chunks} chunk{'' if self.chunks == 1 else 's'} skipped"]
         if self.messages is not None:
             parts.append(f"{self.messages} message{'' if self.messages == 1 else 's'} lost")
         return f"bytes {self.start}-{self.end} unreadable ({', '.join(parts)}: {self.reason})"
 
 
-def damage_text(lost_ranges: Sequence[LostRange], truncated: bool) -> str | None:
-    """One line: which bytes were lost and why; "truncated: ..." when the file only ends early."""
+def damage_text(lost_ranges: Sequence[LostRange], truncated: bool, size: int | None = None) -> str | None:
+    """One line: which bytes were lost and why; "truncated: ..." when the file only ends early.
+
+    ``size``: the file's length, so that a last range running to the end reads as the cut.
+    """
     if not lost_ranges and not truncated:
         return None
-    shown = [r.describe() for r in lost_ranges[:3]]
-    if len(lost_ranges) > 3:
-        rest = lost_ranges[3:]
+    ranges = list(lost_ranges)
+    cut = ranges.pop() if truncated and ranges and size is not None and ranges[-1].end == size else None
+    shown = [r.describe() for r in ranges[:3]]
+    if len(ranges) > 3:
+        rest = ranges[3:]
         shown.append(f"and {len(rest)} more ranges ({sum(r.end - r.start for r in rest)} bytes)")
     if truncated:
-        last = shown.pop() if lost_ranges and len(lost_ranges) <= 3 else None
-        tail = "the file ends early" + (f", {last}" if last else " (after its last complete record)")
+        tail = "the file ends early" + (f", {cut.describe()}" if cut else " (after its last complete record)")
         if not shown:
             return f"truncated: {tail}"
         shown.append(tail)
@@ -328,7 +335,7 @@ class _RecordScan:
 
     @property
     def damage(self) -> str | None:
-        return damage_text(self.lost_ranges, self.truncated)
+        return damage_text(self.lost_ranges, self.truncated, self.size)
 
     # --- the pass ----------------------------------------------------------------------------
 
@@ -445,15 +452,25 @@ class _RecordScan:
         self.complete = not self.lost_ranges and not self.truncated
 
     def _lose(
-        self, start: int, end: int, chunks: int, reason: str, in_summary: bool, messages: int | None = None
+        self,
+        start: int,
+        end: int,
+        chunks: int,
+        reason: str,
+        in_summary: bool,
+        messages: int | None = None,
+        chunks_exact: bool = True,
     ) -> None:
         messages = 0 if in_summary else messages
         last = self.lost_ranges[-1] if self.lost_ranges else None
         if last is not None and last.end == start:  # one damaged stretch, read record by record
             both = None if last.messages is None or messages is None else last.messages + messages
-            self.lost_ranges[-1] = last._replace(end=end, chunks=last.chunks + chunks, messages=both)
+            exact = last.chunks_exact and chunks_exact
+            self.lost_ranges[-1] = last._replace(
+                end=end, chunks=last.chunks + chunks, messages=both, chunks_exact=exact
+            )
         else:
-            self.lost_ranges.append(LostRange(start, end, chunks, messages, reason))
+            self.lost_ranges.append(LostRange(start, end, chunks, messages, reason, chunks_exact))
 
     # --- chunks ------------------------------------------------------------------------------
 
@@ -511,8 +528,9 @@ class _RecordScan:
         if at + 8 > len(head) or head[_CHUNK_HEAD.size : at] not in _COMPRESSIONS:
             return None
         largest = at + 8 + 2 * uncompressed_size + 1024  # compression never grows data that much
-        for length, mode in ((at + 8 + _U64.unpack_from(head, at)[0], "strict"), (declared_length, "declared")):
-            if at + 8 <= length <= min(room, largest):
+        by_field = at + 8 + _U64.unpack_from(head, at)[0]
+        for length, mode in ((by_field, "strict"), (declared_length, "declared")):
+            if at + 8 <= length <= min(room, largest) and (mode == "strict" or length != by_field):
                 f.seek(pos + 9)
                 try:
                     return self._chunk_records(f.read(length), mode), length, pos + 9 + at + 8
@@ -547,7 +565,10 @@ class _RecordScan:
             self._lose(pos, target, last - first, problem, False, messages)
             return target if target < self.size else self._run_out(problem, summary=True)
         target, damaged_chunks = self._scan(f, pos + 1) if not in_summary else (None, 0)
-        self._lose(pos, self.size if target is None else target, int(is_chunk) + damaged_chunks, problem, in_summary)
+        end = self.size if target is None else target
+        # A chunk is at least some hundreds of bytes: a scan over more than the one that failed may
+        # have crossed others whose headers were damaged too.
+        self._lose(pos, end, int(is_chunk) + damaged_chunks, problem, in_summary, chunks_exact=in_summary)
         return target if target is not None else self._run_out(problem, summary=False)
 
     def _run_out(self, problem: str, *, summary: bool) -> int:

@@ -13,7 +13,7 @@ metres, from a reported position to the raster's bounds (the mission grid's rows
 ``cell_size_m`` from its north-west corner, in the georeference's local projection); 0 when every
 position lay over the raster. Per vehicle, and the largest of them.
 
-Coverage is rebuilt as the daemon built it (planner/daemon.py ``_position``): every received
+Coverage is rebuilt as the daemon built it (planner/scheduler.py ``_position``): every received
 GLOBAL_POSITION_INT whose source is the vehicle on that link marks the view window around the
 cell that contains it. Per-stage coverage is the grid as it stood when the planner recorded each
 ``/planner/stage`` event, so it can be checked against the planner's own figure.
@@ -203,7 +203,14 @@ class ReplaySummary:
             "complete": self.complete,
             "damage": self.damage,
             "lost_ranges": [
-                {"start": r.start, "end": r.end, "chunks": r.chunks, "messages": r.messages, "reason": r.reason}
+                {
+                    "start": r.start,
+                    "end": r.end,
+                    "chunks": r.chunks,
+                    "chunks_exact": r.chunks_exact,
+                    "messages": r.messages,
+                    "reason": r.reason,
+                }
                 for r in self.lost_ranges
             ],
             "messages_read": self.messages_read,

@@ -305,7 +305,14 @@ def test_a_flipped_byte_loses_one_chunk_and_replay_goes_on(small_chunks, tmp_pat
     assert f"recovered {s.messages_read} messages" in out
     figures = json.loads((tmp_path / "s.json").read_text())
     assert figures["lost_ranges"] == [
-        {"start": start, "end": end, "chunks": 1, "messages": lost.messages, "reason": lost.reason}
+        {
+            "start": start,
+            "end": end,
+            "chunks": 1,
+            "chunks_exact": True,
+            "messages": lost.messages,
+            "reason": lost.reason,
+        }
     ]
     assert figures["damage"] == s.damage
 
