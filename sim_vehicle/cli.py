@@ -162,7 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--wait-for-gcs",
         action="store_true",
-        help="hold the simulation clock at 0 until a ground station first talks to it (as SITL waits for its connection)",
+        help="hold the simulation clock at 0 until a ground station first talks to it (as SITL waits for its "
+        "connection); with --out, heartbeats go there meanwhile so a listening ground station hears it",
     )
     return p
 

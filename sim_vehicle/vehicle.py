@@ -633,8 +633,14 @@ class SimVehicle:
         self._running = False
 
     def _wait_for_gcs(self) -> None:
-        """Block until someone speaks MAVLink to us, so a vehicle does not fly off before its planner is there."""
+        """Block until someone speaks MAVLink to us, so a vehicle does not fly off before its planner is there.
+        With --out, heartbeats go there meanwhile (1 Hz), so a listening planner (udpin) hears us first."""
+        next_beat = 0.0
         while self._running and not self._peers:
+            now = time.monotonic()
+            if self._fixed_peer is not None and now >= next_beat:
+                self.send(self.heartbeat())
+                next_beat = now + 1.0
             ready, _, _ = select.select([self.sock], [], [], 0.1)
             if ready:
                 self._receive(time.monotonic())
