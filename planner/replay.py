@@ -44,6 +44,7 @@ import numpy as np
 from mission_io.georef import Georef
 from mission_io.logs import LogError, LogReader, LostRange, damage_text, iter_log, raw_frames, salvage, write_tlog
 from mission_io.recorder import BAD_DATA_TOPIC
+from planner.decsmu import covered_fraction
 from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.motion import mark_windows
@@ -299,8 +300,8 @@ class _CoverageGrid:
         mark_windows(self.covered, self.mission, np.array([cell]), self.view_radius_cells)
 
     def coverage(self) -> float:
-        # The daemon's own formula, so equal grids give bit-equal floats.
-        return float(np.count_nonzero(self.covered & self.mission)) / self.mission_cells
+        # The core's one formula (the scheduler's too), so equal grids give bit-equal floats.
+        return covered_fraction(self.mission, self.covered)
 
 
 class _MapBounds:
