@@ -1,0 +1,350 @@
+"""Lossy links end to end: `mission_io.proxy.LossyProxy` between our ground side and two vehicle kinds.
+
+Part 1: our `MissionClient` against the MAVSDK 4.1 test vehicle (tests/tools/mavsdk_vehicle.py)
+and sim_vehicle, directly and through the proxy at 10 % and 30 % loss each way; after every
+upload the mission is downloaded (directly, no loss) and classified. Part 2: `planner serve`
+through one proxy per vehicle at 30 % loss, both vehicle kinds; after the run each vehicle must
+hold exactly the last mission the log says was uploaded.
+
+Timeouts against MAVSDK 4.1 (measured, see the vehicle's docstring): its MissionRawServer
+re-requests every 0.5 s and gives up after 5; a ground station that re-sends an item sooner than
+that restarts its timer and starves its re-requests, so uploads here use 0.6 s per step. Serving
+a download it counts its own 0.5 s ticks as retries and stops answering 2.5 s after its last
+send, so read-backs use 0.2 s per step.
+
+Fixed seeds everywhere (the proxy's losses; the missions); the numbers vary only with timing.
+"""
+
+import random
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("mavsdk")
+
+from mission_io.georef import heading_to_compass_deg  # noqa: E402
+from mission_io.link import Link, mavlink2  # noqa: E402
+from mission_io.logs import iter_log  # noqa: E402
+from mission_io.missions import path_to_mission  # noqa: E402
+from mission_io.protocol import MissionClient, MissionProtocolError  # noqa: E402
+from mission_io.proxy import Impairment, LossyProxy  # noqa: E402
+from planner.config import PlannerConfig  # noqa: E402
+from planner.daemon import resolve_speedup, serve  # noqa: E402
+from planner.maps import load_map  # noqa: E402
+from sim_vehicle.launch import free_udp_port, spawn_vehicle  # noqa: E402
+from tests.tools.mavsdk_vehicle import spawn_mavsdk_vehicle  # noqa: E402
+
+MAPS = Path(__file__).resolve().parents[2] / "maps"
+CIRCLE = load_map(MAPS / "circle.yaml")
+GEOREF = CIRCLE.georef
+UPLOAD_STEP_S = 0.6  # > MAVSDK's 0.5 s re-request period
+READ_STEP_S = 0.2  # many tries inside MAVSDK's 2.5 s download window
+MAVSDK_TRANSFER_TIMEOUT_S = 2.5
+
+
+def same(a, b):
+    return len(a) == len(b) and all(x.same_as(y) for x, y in zip(a, b))
+
+
+def start_vehicle(kind, *, sysid, cell=(50, 50), heading_deg=90.0, speedup=1.0, extra=()):
+    lat, lon = GEOREF.cell_to_latlon(*cell)
+    if kind == "mavsdk":
+        return spawn_mavsdk_vehicle(
+            sysid=sysid,
+            lat_deg=lat,
+            lon_deg=lon,
+            heading_deg=heading_deg,
+            speedup=speedup,
+            extra_args=["--acceptance-radius-m", "70", *extra],
+        )
+    vehicle = spawn_vehicle(
+        sysid=sysid,
+        port=free_udp_port(),
+        lat_deg=lat,
+        lon_deg=lon,
+        heading_deg=heading_deg,
+        speedup=speedup,
+        extra_args=[
+            "--mission-item-timeout-s",
+            repr(UPLOAD_STEP_S),
+            "--max-turn-rate-deg-s",
+            "45",
+            "--acceptance-radius-m",
+            "70",
+            *extra,
+        ],
+    )
+    return vehicle
+
+
+def read_back(url, sysid, attempts=4):
+    """The mission a vehicle holds, downloaded on a link of our own (no loss); None if it never answers."""
+    with Link(url, source_system=254) as link:
+        reader = MissionClient(link, sysid, item_timeout_s=READ_STEP_S, retries=8)
+        for _ in range(attempts):
+            try:
+                return reader.download()
+            except MissionProtocolError:
+                time.sleep(0.2)
+    return None
+
+
+# --- part 1: the client against each vehicle kind ---------------------------------------------
+
+
+def test_the_mavsdk_vehicle_flies_its_mission_reports_progress_and_orbits_the_end():
+    vehicle = start_vehicle("mavsdk", sysid=4, cell=(30, 30), speedup=40.0, extra=["--wait-for-gcs"])
+    try:
+        with Link(vehicle.url) as link:
+            heartbeat = link.wait_heartbeat(4, timeout_s=10)
+            assert heartbeat.get_srcComponent() == 1 and heartbeat.type == mavlink2.MAV_TYPE_FIXED_WING
+            cells = [(31, 30), (32, 30), (33, 31), (34, 32), (35, 32)]
+            items = path_to_mission(cells, GEOREF)  # 5 waypoints and NAV_LOITER_UNLIM at the last
+            client = MissionClient(link, 4, item_timeout_s=UPLOAD_STEP_S)
+            client.upload(items)  # verify: read back and compared
+            reached, positions = [], []
+            deadline = time.monotonic() + 8
+            while time.monotonic() < deadline and (len(reached) < 5 or len(positions) < 40):
+                for msg in link.recv(0.1):
+                    if msg.get_type() == "MISSION_ITEM_REACHED":
+                        reached.append(msg.seq)
+                    elif msg.get_type() == "GLOBAL_POSITION_INT" and len(reached) >= 5:
+                        positions.append(GEOREF.latlon_to_cell_frac(msg.lat / 1e7, msg.lon / 1e7))
+            assert reached == [0, 1, 2, 3, 4]  # the loiter never completes
+            # orbiting the last waypoint (centre 35.5, 32.5), never flying away
+            assert all(abs(c - 35.5) < 0.6 and abs(r - 32.5) < 0.6 for c, r in positions), positions[-5:]
+            # MISSION_SET_CURRENT moves it back
+            link.send(mavlink2.MAVLink_mission_set_current_message(4, 1, 1))
+            current = link.wait_for(lambda m: m.get_type() == "MISSION_CURRENT", 2.0)
+            assert current is not None and current.seq == 1
+            again = link.wait_for(lambda m: m.get_type() == "MISSION_ITEM_REACHED", 5.0)
+            assert again is not None and again.seq == 1
+    finally:
+        summary = vehicle.stop()
+    assert "1 success" in summary, summary
+
+
+def test_a_failed_upload_leaves_the_old_mission_flying_on_the_mavsdk_vehicle():
+    from mission_io.protocol import _item_message
+
+    vehicle = start_vehicle("mavsdk", sysid=5, cell=(30, 30), speedup=20.0, extra=["--wait-for-gcs"])
+    try:
+        with Link(vehicle.url) as link:
+            link.wait_heartbeat(5, timeout_s=10)
+            old = path_to_mission([(31, 30), (32, 30), (33, 30), (34, 30), (35, 30), (36, 30)], GEOREF)
+            MissionClient(link, 5, item_timeout_s=UPLOAD_STEP_S).upload(old)
+            # a new upload that stops after two items: MAVSDK times out after 2.5 s (no cancel ACK)
+            new = path_to_mission([(10, 60), (11, 60), (12, 60), (13, 60)], GEOREF)
+            link.send(mavlink2.MAVLink_mission_count_message(5, 1, len(new), 0))
+            answered = set()
+            reached, positions = [], []
+            deadline = time.monotonic() + 7
+            while time.monotonic() < deadline:
+                for msg in link.recv(0.05):
+                    kind = msg.get_type()
+                    if kind == "MISSION_REQUEST_INT" and msg.seq < 2 and msg.seq not in answered:
+                        answered.add(msg.seq)
+                        link.send(_item_message(new[msg.seq], 5, 1))
+                    elif kind == "MISSION_ITEM_REACHED":
+                        reached.append(msg.seq)
+                    elif kind == "GLOBAL_POSITION_INT":
+                        positions.append(GEOREF.latlon_to_cell_frac(msg.lat / 1e7, msg.lon / 1e7))
+        held = read_back(vehicle.url, 5)
+    finally:
+        summary = vehicle.stop()
+    assert "1 timeout" in summary and "1 success" in summary, summary
+    # MAVSDK 4.1 itself now holds the two items it got (a partial mission) ...
+    assert held is not None and same(held, new[:2])
+    # ... but the vehicle flew on along the old mission (row 30, eastward), not toward row 60
+    col, row = positions[-1]
+    assert 30 <= row < 31.5 and col > 33, positions[-1]
+    assert max(r for _, r in positions) < 32
+
+
+def _campaign(kind, loss, n_uploads, seed):
+    """Upload n missions through a proxy; after each, download directly and classify what is held."""
+    vehicle = start_vehicle(kind, sysid=2)
+    rng = random.Random(seed)
+    outcomes = Counter()
+    held_kinds = Counter()
+    errors = []
+    started = time.monotonic()
+    try:
+        with LossyProxy(("127.0.0.1", vehicle.port), impairment=Impairment(drop=loss), seed=seed) as proxy:
+            with Link(proxy.url) as link:
+                assert link.wait_heartbeat(2, timeout_s=10) is not None
+                client = MissionClient(
+                    link, 2, item_timeout_s=UPLOAD_STEP_S, retries=5, vehicle_timeout_s=MAVSDK_TRANSFER_TIMEOUT_S + 0.5
+                )
+                last_held = []
+                for _ in range(n_uploads):
+                    c0, r0 = rng.randrange(20, 60), rng.randrange(20, 60)
+                    items = path_to_mission([(c0 + i, r0 + i % 3) for i in range(rng.randrange(7, 11))], GEOREF)
+                    try:
+                        client.upload(items, verify=False)
+                        ok = True
+                    except MissionProtocolError as exc:
+                        ok = False
+                        errors.append(f"{type(exc).__name__}: {exc}")
+                    outcomes["ok" if ok else "failed"] += 1
+                    if not ok:  # let the vehicle's own transfer end before we look (MAVSDK sends no cancel)
+                        time.sleep(max(0.0, client.ready_at_s - time.monotonic()))
+                    held = read_back(f"udpout:127.0.0.1:{vehicle.port}", 2)
+                    if held is None:
+                        what = "unreadable"
+                    elif same(held, items):
+                        what = "new"
+                    elif same(held, last_held):
+                        what = "old"
+                    elif len(held) < len(items) and same(held, items[: len(held)]):
+                        what = "partial of new"
+                    else:
+                        what = "spliced"
+                    held_kinds[what] += 1
+                    if ok:
+                        assert what == "new", f"the client said OK but the vehicle holds {what}"
+                    if held is not None:
+                        last_held = held
+            stats = proxy.snapshot()
+    finally:
+        vehicle.stop()
+    wall_s = time.monotonic() - started
+    print(
+        f"\n{kind} at {loss:.0%} loss: {outcomes['ok']}/{n_uploads} uploads ok, {outcomes['failed']} failed; "
+        f"held after each: {dict(held_kinds)}; proxy up {stats.up.dropped}/{stats.up.received} dropped, "
+        f"down {stats.down.dropped}/{stats.down.received}; {wall_s:.1f} s\n  " + "\n  ".join(errors)
+    )
+    return outcomes, held_kinds, errors
+
+
+@pytest.mark.parametrize(
+    "kind, loss, n_uploads, seed",
+    [("mavsdk", 0.0, 3, 1), ("mavsdk", 0.1, 5, 2), ("mavsdk", 0.3, 4, 3), ("sim_vehicle", 0.3, 4, 3)],
+)
+def test_uploads_through_a_lossy_link_never_splice(kind, loss, n_uploads, seed):
+    outcomes, held, errors = _campaign(kind, loss, n_uploads, seed)
+    assert held["spliced"] == 0 and held["unreadable"] == 0, (held, errors)
+    if kind == "sim_vehicle":
+        assert held["partial of new"] == 0  # sim_vehicle keeps the old mission whole on a failed upload
+    if loss == 0.0:
+        assert outcomes["ok"] == n_uploads, errors
+    # At 30 % loss each way MAVSDK's receiver (5 re-requests 0.5 s apart, counted per item) loses
+    # about a third of uploads whatever the client does; more than one success is still expected.
+    assert outcomes["ok"] >= (n_uploads - 1 if loss <= 0.1 else 1), errors
+
+
+# --- part 2: planner serve through one proxy per vehicle -------------------------------------
+
+
+def read_log(path):
+    log = iter_log(path)
+    messages = list(log)
+    assert log.complete, log.damage
+    return messages
+
+
+def last_uploaded_missions(messages):
+    """Per sysid: the items of the last plan whose upload the log says succeeded."""
+    plans, last_ok = defaultdict(list), {}
+    for m in messages:
+        if m.topic == "/planner/plan":
+            plans[m.data["sysid"]].append(m.data["cells"])
+        elif m.topic == "/planner/upload" and m.data["ok"]:
+            last_ok[m.data["sysid"]] = path_to_mission([tuple(c) for c in plans[m.data["sysid"]][-1]], GEOREF)
+    return last_ok
+
+
+def sent_uploads(messages):
+    """Per target sysid, the items our client sent after each MISSION_COUNT: {seq: (x, y, command)}."""
+    uploads = defaultdict(list)
+    for m in messages:
+        if not isinstance(m.data, dict) or m.data.get("_direction") != "tx":
+            continue
+        name = m.topic.rsplit("/", 1)[-1]
+        if name == "MISSION_COUNT":
+            uploads[m.data["target_system"]].append((m.data["count"], {}))
+        elif name == "MISSION_ITEM_INT" and uploads[m.data["target_system"]]:
+            count, items = uploads[m.data["target_system"]][-1]
+            items.setdefault(m.data["seq"], set()).add((m.data["x"], m.data["y"], m.data["command"]))
+    return uploads
+
+
+def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=6, n=2, seed=11):
+    cfg = PlannerConfig(stages=stages, n_uavs=n, seed=seed, upload_item_timeout_s=UPLOAD_STEP_S)
+    speedup = resolve_speedup(cfg, GEOREF.cell_size_m)
+    rate_hz = cfg.positions_per_cell * cfg.airspeed_m_s / GEOREF.cell_size_m
+    vehicles, proxies = [], []
+    try:
+        for i, start in enumerate(CIRCLE.default_starts(n)):
+            common = ["--position-rate-hz", repr(rate_hz), "--wait-for-gcs", "--exit-with-parent"]
+            if kind == "sim_vehicle":
+                common += ["--attitude-rate-hz", "0", "--sim-rate-hz", repr(cfg.sim_rate_hz)]
+            vehicles.append(
+                start_vehicle(
+                    kind,
+                    sysid=i + 1,
+                    cell=(start.col, start.row),
+                    heading_deg=heading_to_compass_deg(start.heading),
+                    speedup=speedup,
+                    extra=common,
+                )
+            )
+            proxies.append(
+                LossyProxy(("127.0.0.1", vehicles[-1].port), impairment=Impairment(drop=loss), seed=seed + i).start()
+            )
+        log_path = tmp_path / f"{kind}.mcap"
+        started = time.monotonic()
+        result = serve(CIRCLE, cfg, log_path=log_path, vehicle_urls=[p.url for p in proxies])
+        wall_s = time.monotonic() - started
+        stats = [p.snapshot() for p in proxies]
+        for p in proxies:
+            p.stop()
+        time.sleep(MAVSDK_TRANSFER_TIMEOUT_S + 0.3)  # a transfer cut at shutdown ends on the vehicle's side
+        held = {v.sysid: read_back(f"udpout:127.0.0.1:{v.port}", v.sysid) for v in vehicles}
+        alive = [v.alive() for v in vehicles]
+    finally:
+        for p in proxies:
+            p.stop()
+        for v in vehicles:
+            v.stop()
+    print(
+        f"\nserve, {kind} x{n}, {loss:.0%} loss each way, {stages} stages: {result.uploads} uploads, "
+        f"{result.upload_failures} failed, {result.upload_retries} retries, coverage {result.coverage:.3f}, "
+        f"gaps median {sorted(result.gaps_s)[len(result.gaps_s) // 2] if result.gaps_s else 0:.1f} s max "
+        f"{max(result.gaps_s, default=0):.1f} s (simulated), {wall_s:.1f} s wall; proxy drops "
+        + ", ".join(f"{s.up.dropped}/{s.up.received} up {s.down.dropped}/{s.down.received} down" for s in stats)
+    )
+    return result, read_log(log_path), held, alive, stats
+
+
+@pytest.mark.parametrize("kind", ["sim_vehicle", "mavsdk"])
+def test_serve_through_lossy_proxies_leaves_each_vehicle_holding_its_last_mission(kind, tmp_path):
+    result, messages, held, alive, stats = _serve_through_proxies(kind, tmp_path)
+    assert all(alive)  # not ours: left flying (loitering at the end of their last mission)
+    assert all(s.up.dropped > 0 and s.down.dropped > 0 for s in stats)  # the links really were lossy
+    assert not result.interrupted and len(result.coverage_per_stage) == 6
+    assert result.vehicles_lost == 0
+    assert result.uploads >= 2 * 6
+
+    # Nothing we sent is a splice: within one MISSION_COUNT every seq carried one item only.
+    for sysid, uploads in sent_uploads(messages).items():
+        for count, items in uploads:
+            assert all(len(v) == 1 for v in items.values()), f"sysid {sysid}: two items for one seq"
+            assert set(items) <= set(range(count))
+
+    # After the run each vehicle holds exactly the last mission the log says was uploaded.
+    expected = last_uploaded_missions(messages)
+    assert set(expected) == set(held)
+    for sysid, items in expected.items():
+        assert held[sysid] is not None, f"sysid {sysid} did not answer the read-back"
+        assert same(held[sysid], items), (
+            f"sysid {sysid} holds {len(held[sysid])} items, not the {len(items)} of its last upload"
+        )
+
+    # WAITS FOR THE DAEMON/CLIENT WORK (reported, not hidden): every upload completes at the first
+    # attempt on a 30 % link. Against MAVSDK 4.1 this cannot hold (its receiver gives up after
+    # 2.5 s and keeps the partial mission); the daemon must re-upload, which it does.
+    if kind == "sim_vehicle":
+        assert result.upload_failures == 0

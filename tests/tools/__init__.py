@@ -1,0 +1,1 @@
+"""Tools for the tests and benchmarks: a MAVSDK-built test vehicle, the lossy-link benchmark."""
