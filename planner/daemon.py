@@ -287,13 +287,14 @@ class Daemon:
                 if v is None:
                     continue
                 if msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
-                    v.first_position = msg
+                    v.first_position = v.first_position or msg
+                    v.early_positions.append(msg)  # they count for coverage once planning starts
                 self.fleet.confirm_identity(v, msg)
         sysids = [v.sysid for v in self.fleet.vehicles]
         if len(set(sysids)) != len(sysids):
             raise PlannerError(f"two vehicles share a sysid: {sysids}")
         for v in self.fleet.vehicles:
-            msg = v.first_position
+            msg = v.early_positions[-1]  # where it is now
             col, row = self.georef.latlon_to_cell(msg.lat / 1e7, msg.lon / 1e7)
             if not self.grid.is_flyable(col, row):
                 raise PlannerError(
@@ -322,7 +323,9 @@ class Daemon:
         if self.resume_state is not None:
             self._resume(now)
         for v in vehicles:
-            self._apply(self.scheduler.on_message(v.index, v.first_position, now))
+            for msg in v.early_positions:
+                self._apply(self.scheduler.on_message(v.index, msg, now))
+            v.early_positions = []
 
     def _resume(self, now: float) -> None:
         state, scheduler = self.resume_state, self.scheduler

@@ -40,6 +40,7 @@ class FleetVehicle:
     uid: int | None = None  # own vehicles: the uid we gave it (AUTOPILOT_VERSION.uid)
     process: Any = None  # sim_vehicle.launch.VehicleProcess when we started it
     first_position: Message | None = None
+    early_positions: list[Message] = field(default_factory=list)  # reported before the fleet was complete
     uid_confirmed: bool = False
     warned: set[str] = field(default_factory=set)
 
