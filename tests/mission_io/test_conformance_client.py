@@ -13,7 +13,7 @@ import pytest
 
 from mission_io.client import DownloadTransfer, MissionClient, TransferSettings, UploadTransfer
 from mission_io.georef import Georef
-from mission_io.link import mavlink2, new_codec, parse_datagram
+from mission_io.link import mavlink2, new_codec
 from mission_io.missions import path_to_items
 from mission_io.protocol import (
     ClearTransfer,
@@ -23,6 +23,7 @@ from mission_io.protocol import (
     MissionVerifyError,
 )
 from mission_io.server import MissionServer
+from tests.tools.wire import Wire
 
 M = mavlink2
 GEO = Georef(21.829324, -158.366117, 800.0, 120.0)
@@ -31,24 +32,6 @@ A = path_to_items([(10, 10), (11, 11), (12, 12)], GEO)
 B = path_to_items([(20, 20), (21, 21), (22, 22)], GEO)  # same length as A
 C = path_to_items([(30, 30), (31, 31), (32, 32), (33, 33), (34, 34)], GEO)  # longer
 S = TransferSettings(255, 190, 1, 1)  # the spec's 1500 ms and 5 retries
-
-
-class Wire:
-    """Encodes on one side and decodes on the other, so every message carries a real header."""
-
-    def __init__(self, sysid, compid, peer_sysid, peer_compid):
-        self.tx = new_codec(sysid, compid)
-        self.rx = new_codec(peer_sysid, peer_compid)
-
-    def __call__(self, msgs):
-        out = []
-        for msg in msgs:
-            raw = msg.pack(self.tx)
-            self.tx.seq = (self.tx.seq + 1) % 256
-            got, bad = parse_datagram(self.rx, raw)
-            assert bad == 0
-            out.extend(got)
-        return out
 
 
 GCS = Wire(255, 190, 1, 1)

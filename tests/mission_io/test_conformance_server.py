@@ -7,9 +7,10 @@ passed in, never by sleeping.
 import pytest
 
 from mission_io.georef import Georef
-from mission_io.link import mavlink2, new_codec, parse_datagram
+from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_items
 from mission_io.server import MissionServer
+from tests.tools.wire import Wire
 
 M = mavlink2
 GEO = Georef(21.829324, -158.366117, 800.0, 120.0)
@@ -17,24 +18,6 @@ OLD = path_to_items([(1, 1), (2, 2)], GEO)
 A = path_to_items([(10, 10), (11, 11), (12, 12)], GEO)
 B = path_to_items([(20, 20), (21, 21), (22, 22)], GEO)  # same length as A
 C = path_to_items([(30, 30), (31, 31)], GEO)  # shorter
-
-
-class Wire:
-    """Encodes on one side and decodes on the other, so every message carries a real header."""
-
-    def __init__(self, sysid, compid, peer_sysid, peer_compid):
-        self.tx = new_codec(sysid, compid)
-        self.rx = new_codec(peer_sysid, peer_compid)
-
-    def __call__(self, msgs):
-        out = []
-        for msg in msgs:
-            raw = msg.pack(self.tx)
-            self.tx.seq = (self.tx.seq + 1) % 256
-            got, bad = parse_datagram(self.rx, raw)
-            assert bad == 0
-            out.extend(got)
-        return out
 
 
 GCS = Wire(255, 190, 1, 1)

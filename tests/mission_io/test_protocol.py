@@ -6,7 +6,7 @@ import pytest
 
 from mission_io.errors import MissionIoError
 from mission_io.georef import Georef
-from mission_io.link import mavlink2, new_codec, parse_datagram
+from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_items
 from mission_io.protocol import (
     ClearTransfer,
@@ -17,29 +17,12 @@ from mission_io.protocol import (
     TransferSettings,
     UploadTransfer,
 )
+from tests.tools.wire import Wire
 
 M = mavlink2
 OAHU = Georef(21.829324, -158.366117, 800.0, 120.0)
 ITEMS = path_to_items([(10, 10), (11, 11), (12, 12), (13, 12), (14, 12), (15, 11), (16, 10)], OAHU)
 OLD = path_to_items([(1, 1), (2, 2)], OAHU)
-
-
-class Wire:
-    """Encodes on one side and decodes on the other, so every message carries a real header."""
-
-    def __init__(self, sysid, compid, peer_sysid, peer_compid):
-        self.tx = new_codec(sysid, compid)
-        self.rx = new_codec(peer_sysid, peer_compid)
-
-    def __call__(self, msgs):
-        out = []
-        for msg in msgs:
-            raw = msg.pack(self.tx)
-            self.tx.seq = (self.tx.seq + 1) % 256
-            got, bad = parse_datagram(self.rx, raw)
-            assert bad == 0
-            out.extend(got)
-        return out
 
 
 GCS = Wire(255, 190, 1, 1)  # ground -> vehicle
