@@ -387,3 +387,56 @@ def test_a_restarted_vehicle_is_lost_once_then_rejoins_where_it_is(tmp_path):
         m.data for m in messages if m.topic == "/planner/plan" and m.data["sysid"] == 2 and not m.data["on_plan"]
     ]
     assert any(abs(p["start_cell"][0] - 50) <= 2 and abs(p["start_cell"][1] - 49) <= 2 for p in replans)
+
+
+def test_mavsdk_ground_station_watches_through_out_and_downloads_the_planned_mission(tmp_path):
+    """A ground station we did not write (MAVSDK 4.1) on serve's --out: it discovers the vehicles
+    and downloads, through serve, the mission the planner uploaded."""
+    import pytest
+
+    pytest.importorskip("mavsdk")
+    from mavsdk import ComponentType, Configuration, Mavsdk
+    from mavsdk.plugins.mission_raw.mission_raw import MissionRaw
+
+    cfg = PlannerConfig(n_uavs=2, stages=12)
+    daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "mavsdk.mcap", out_urls=["udpin:127.0.0.1:0"])
+    result = {}
+    thread = threading.Thread(target=lambda: result.setdefault("r", daemon.run()))
+    thread.start()
+    gcs = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    downloaded = None
+    try:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not daemon.gcs:
+            time.sleep(0.01)
+        port = daemon.gcs[0].local_address[1]
+        assert int(gcs.add_any_connection(f"udpout://127.0.0.1:{port}")) == 0
+        system = gcs.first_autopilot(10.0)
+        assert system is not None, "MAVSDK saw no vehicle through serve's --out"
+        while thread.is_alive() and downloaded is None:
+            try:
+                items = MissionRaw(system).download_mission()
+            except Exception:  # a download can lose to the planner's own upload: try again
+                time.sleep(0.1)
+                continue
+            if len(items) > 1:
+                downloaded = (system, items)
+    finally:
+        thread.join(120)
+        gcs.destroy()
+    r = result["r"]
+    assert len(r.coverage_per_stage) == 12 and r.upload_failures == 0
+    assert downloaded is not None
+    _, items = downloaded
+    # what MAVSDK read is one of the missions serve uploaded (to the vehicle it discovered first)
+    messages = read_log(tmp_path / "mavsdk.mcap")
+    sysids = {int(m.topic.split("/")[2]) for m in messages if m.topic.endswith("/MISSION_ACK")} - {255}
+    georef = CIRCLE.georef
+    got = [georef.latlon_to_cell(i.x / 1e7, i.y / 1e7) for i in items]
+    plans = [
+        [tuple(c) for c in m.data["cells"]]
+        for m in messages
+        if m.topic == "/planner/plan" and m.data["sysid"] in sysids
+    ]
+    assert any(got == cells + [cells[-1]] for cells in plans)
+    assert items[-1].command == 17  # the loiter that ends it
