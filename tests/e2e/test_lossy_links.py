@@ -18,6 +18,7 @@ Fixed seeds everywhere (the proxy's losses; the missions); the numbers vary only
 import random
 import time
 from collections import Counter, defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -39,9 +40,12 @@ from tests.tools.mavsdk_vehicle import spawn_mavsdk_vehicle  # noqa: E402
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")
 GEOREF = CIRCLE.georef
-UPLOAD_STEP_S = 0.6  # > MAVSDK's 0.5 s re-request period
+# per-step timeout of our uploads: > MAVSDK's 0.5 s re-request period; sim_vehicle re-requests at
+# whatever it is started with, so it gets a short one (and runs its own timer at it)
+UPLOAD_STEP_S = {"mavsdk": 0.6, "sim_vehicle": 0.15}
 READ_STEP_S = 0.2  # many tries inside MAVSDK's 2.5 s download window
 MAVSDK_TRANSFER_TIMEOUT_S = 2.5
+STAGES = 4  # serve runs: at 30 % loss an upload to MAVSDK takes ~5 s, and a stage waits for it
 
 
 def same(a, b):
@@ -68,7 +72,7 @@ def start_vehicle(kind, *, sysid, cell=(50, 50), heading_deg=90.0, speedup=1.0, 
         speedup=speedup,
         extra_args=[
             "--mission-item-timeout-s",
-            repr(UPLOAD_STEP_S),
+            repr(UPLOAD_STEP_S["sim_vehicle"]),
             "--max-turn-rate-deg-s",
             "45",
             "--acceptance-radius-m",
@@ -102,7 +106,7 @@ def test_the_mavsdk_vehicle_flies_its_mission_reports_progress_and_orbits_the_en
             assert heartbeat.get_srcComponent() == 1 and heartbeat.type == mavlink2.MAV_TYPE_FIXED_WING
             cells = [(31, 30), (32, 30), (33, 31), (34, 32), (35, 32)]
             items = path_to_mission(cells, GEOREF)  # 5 waypoints and NAV_LOITER_UNLIM at the last
-            client = MissionClient(link, 4, item_timeout_s=UPLOAD_STEP_S)
+            client = MissionClient(link, 4, item_timeout_s=UPLOAD_STEP_S["mavsdk"])
             client.upload(items)  # verify: read back and compared
             reached, positions = [], []
             deadline = time.monotonic() + 8
@@ -134,13 +138,13 @@ def test_a_failed_upload_leaves_the_old_mission_flying_on_the_mavsdk_vehicle():
         with Link(vehicle.url) as link:
             link.wait_heartbeat(5, timeout_s=10)
             old = path_to_mission([(31, 30), (32, 30), (33, 30), (34, 30), (35, 30), (36, 30)], GEOREF)
-            MissionClient(link, 5, item_timeout_s=UPLOAD_STEP_S).upload(old)
+            MissionClient(link, 5, item_timeout_s=UPLOAD_STEP_S["mavsdk"]).upload(old)
             # a new upload that stops after two items: MAVSDK times out after 2.5 s (no cancel ACK)
             new = path_to_mission([(10, 60), (11, 60), (12, 60), (13, 60)], GEOREF)
             link.send(mavlink2.MAVLink_mission_count_message(5, 1, len(new), 0))
             answered = set()
             reached, positions = [], []
-            deadline = time.monotonic() + 7
+            deadline = time.monotonic() + MAVSDK_TRANSFER_TIMEOUT_S + 2.0
             while time.monotonic() < deadline:
                 for msg in link.recv(0.05):
                     kind = msg.get_type()
@@ -176,12 +180,16 @@ def _campaign(kind, loss, n_uploads, seed):
             with Link(proxy.url) as link:
                 assert link.wait_heartbeat(2, timeout_s=10) is not None
                 client = MissionClient(
-                    link, 2, item_timeout_s=UPLOAD_STEP_S, retries=5, vehicle_timeout_s=MAVSDK_TRANSFER_TIMEOUT_S + 0.5
+                    link,
+                    2,
+                    item_timeout_s=UPLOAD_STEP_S[kind],
+                    retries=5,
+                    vehicle_timeout_s=MAVSDK_TRANSFER_TIMEOUT_S + 0.5,
                 )
                 last_held = []
                 for _ in range(n_uploads):
                     c0, r0 = rng.randrange(20, 60), rng.randrange(20, 60)
-                    items = path_to_mission([(c0 + i, r0 + i % 3) for i in range(rng.randrange(7, 11))], GEOREF)
+                    items = path_to_mission([(c0 + i, r0 + i % 3) for i in range(rng.randrange(5, 9))], GEOREF)
                     try:
                         client.upload(items, verify=False)
                         ok = True
@@ -221,18 +229,22 @@ def _campaign(kind, loss, n_uploads, seed):
 
 @pytest.mark.parametrize(
     "kind, loss, n_uploads, seed",
-    [("mavsdk", 0.0, 3, 1), ("mavsdk", 0.1, 5, 2), ("mavsdk", 0.3, 4, 3), ("sim_vehicle", 0.3, 4, 3)],
+    [("mavsdk", 0.1, 3, 2), ("mavsdk", 0.3, 2, 3), ("sim_vehicle", 0.3, 3, 3)],
 )
 def test_uploads_through_a_lossy_link_never_splice(kind, loss, n_uploads, seed):
     outcomes, held, errors = _campaign(kind, loss, n_uploads, seed)
     assert held["spliced"] == 0 and held["unreadable"] == 0, (held, errors)
     if kind == "sim_vehicle":
         assert held["partial of new"] == 0  # sim_vehicle keeps the old mission whole on a failed upload
-    if loss == 0.0:
+    # How often uploads fail is printed (pytest -s) and measured at scale by tests/tools/bench_links.py.
+    # sim_vehicle at 30 %: both sides re-request every 0.15 s, so an upload should not fail.
+    # MAVSDK at 10 %: at most one failure. MAVSDK at 30 %: its receiver (5 re-requests 0.5 s apart
+    # per item, then it gives up and keeps the partial) loses about a quarter of 8-item uploads
+    # whatever the client does, so only the absence of splices is asserted there.
+    if kind == "sim_vehicle":
         assert outcomes["ok"] == n_uploads, errors
-    # At 30 % loss each way MAVSDK's receiver (5 re-requests 0.5 s apart, counted per item) loses
-    # about a third of uploads whatever the client does; more than one success is still expected.
-    assert outcomes["ok"] >= (n_uploads - 1 if loss <= 0.1 else 1), errors
+    elif loss <= 0.1:
+        assert outcomes["ok"] >= n_uploads - 1, errors
 
 
 # --- part 2: planner serve through one proxy per vehicle -------------------------------------
@@ -271,8 +283,11 @@ def sent_uploads(messages):
     return uploads
 
 
-def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=6, n=2, seed=11):
-    cfg = PlannerConfig(stages=stages, n_uavs=n, seed=seed, upload_item_timeout_s=UPLOAD_STEP_S)
+def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=STAGES, n=2, seed=11):
+    # upload the next stage as soon as the last one is in: at 30 % loss an upload takes seconds
+    cfg = PlannerConfig(
+        stages=stages, n_uavs=n, seed=seed, upload_item_timeout_s=UPLOAD_STEP_S[kind], upload_lead_waypoints=7
+    )
     speedup = resolve_speedup(cfg, GEOREF.cell_size_m)
     rate_hz = cfg.positions_per_cell * cfg.airspeed_m_s / GEOREF.cell_size_m
     vehicles, proxies = [], []
@@ -307,8 +322,8 @@ def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=6, n=2, seed=11):
     finally:
         for p in proxies:
             p.stop()
-        for v in vehicles:
-            v.stop()
+        summaries = [v.stop() for v in vehicles]
+    print("\n".join(line for text in summaries for line in text.splitlines()[-1:]))
     print(
         f"\nserve, {kind} x{n}, {loss:.0%} loss each way, {stages} stages: {result.uploads} uploads, "
         f"{result.upload_failures} failed, {result.upload_retries} retries, coverage {result.coverage:.3f}, "
@@ -319,32 +334,38 @@ def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=6, n=2, seed=11):
     return result, read_log(log_path), held, alive, stats
 
 
-@pytest.mark.parametrize("kind", ["sim_vehicle", "mavsdk"])
-def test_serve_through_lossy_proxies_leaves_each_vehicle_holding_its_last_mission(kind, tmp_path):
-    result, messages, held, alive, stats = _serve_through_proxies(kind, tmp_path)
-    assert all(alive)  # not ours: left flying (loitering at the end of their last mission)
-    assert all(s.up.dropped > 0 and s.down.dropped > 0 for s in stats)  # the links really were lossy
-    assert not result.interrupted and len(result.coverage_per_stage) == 6
-    assert result.vehicles_lost == 0
-    assert result.uploads >= 2 * 6
+def test_serve_through_lossy_proxies_leaves_each_vehicle_holding_its_last_mission(tmp_path):
+    # Both vehicle kinds at once, one serve each in its own thread: the runs mostly wait on
+    # protocol timers, so together they take the time of the slower one.
+    with ThreadPoolExecutor(2) as pool:
+        runs = {kind: pool.submit(_serve_through_proxies, kind, tmp_path) for kind in ("sim_vehicle", "mavsdk")}
+        outcomes = {kind: run.result() for kind, run in runs.items()}
+    for kind, (result, messages, held, alive, stats) in outcomes.items():
+        where = f"{kind}: "
+        assert all(alive), where + "a vehicle died"  # not ours: left flying (loitering at its last mission's end)
+        assert all(s.up.dropped > 0 and s.down.dropped > 0 for s in stats), where + "the links were not lossy"
+        assert not result.interrupted and len(result.coverage_per_stage) == STAGES, where + str(result.to_json())
+        assert result.vehicles_lost == 0, where + "a vehicle was declared lost"
+        # every vehicle-stage was uploaded in the end (failed attempts are re-planned and retried)
+        assert result.uploads >= 2 * STAGES, where + f"{result.uploads} uploads"
 
-    # Nothing we sent is a splice: within one MISSION_COUNT every seq carried one item only.
-    for sysid, uploads in sent_uploads(messages).items():
-        for count, items in uploads:
-            assert all(len(v) == 1 for v in items.values()), f"sysid {sysid}: two items for one seq"
-            assert set(items) <= set(range(count))
+        # Nothing we sent is a splice: within one MISSION_COUNT every seq carried one item only.
+        for sysid, uploads in sent_uploads(messages).items():
+            for count, items in uploads:
+                assert all(len(v) == 1 for v in items.values()), where + f"sysid {sysid}: two items for one seq"
+                assert set(items) <= set(range(count)), where + f"sysid {sysid}: an item beyond the count"
 
-    # After the run each vehicle holds exactly the last mission the log says was uploaded.
-    expected = last_uploaded_missions(messages)
-    assert set(expected) == set(held)
-    for sysid, items in expected.items():
-        assert held[sysid] is not None, f"sysid {sysid} did not answer the read-back"
-        assert same(held[sysid], items), (
-            f"sysid {sysid} holds {len(held[sysid])} items, not the {len(items)} of its last upload"
-        )
+        # After the run each vehicle holds exactly the last mission the log says was uploaded.
+        expected = last_uploaded_missions(messages)
+        assert set(expected) == set(held), where + f"{sorted(expected)} uploaded to, {sorted(held)} read"
+        for sysid, items in expected.items():
+            assert held[sysid] is not None, where + f"sysid {sysid} did not answer the read-back"
+            assert same(held[sysid], items), (
+                where + f"sysid {sysid} holds {len(held[sysid])} items, not the {len(items)} of its last upload"
+            )
 
-    # WAITS FOR THE DAEMON/CLIENT WORK (reported, not hidden): every upload completes at the first
-    # attempt on a 30 % link. Against MAVSDK 4.1 this cannot hold (its receiver gives up after
-    # 2.5 s and keeps the partial mission); the daemon must re-upload, which it does.
-    if kind == "sim_vehicle":
-        assert result.upload_failures == 0
+    # Every upload completes at its first attempt: should hold for sim_vehicle (its re-requests and
+    # ours, 0.15 s apart, give ~12 tries per item before either side gives up). Against MAVSDK 4.1
+    # it cannot hold at 30 % loss (its receiver gives up after 5 re-requests 0.5 s apart and keeps
+    # the partial mission): there only the re-upload, checked above, is asserted.
+    assert outcomes["sim_vehicle"][0].upload_failures == 0

@@ -287,7 +287,12 @@ class MavsdkVehicle:
             items.append(_Item(raw.seq, raw.command, east, north, float(raw.z)))
         return items
 
+    def _trace(self, text: str) -> None:
+        if self.options.verbose:
+            print(f"{PROG}: {time.monotonic():.3f} sim {self.sim_s:.1f} s: {text}", file=sys.stderr, flush=True)
+
     def _on_incoming(self, result, plan, _ud=None) -> None:
+        self._trace(f"incoming mission {result.name}, {len(plan.mission_items)} items")
         with self._lock:
             self.counts[f"incoming_{result.name.lower()}"] += 1
             if result.name == "SUCCESS":
@@ -299,6 +304,9 @@ class MavsdkVehicle:
                 self._synced = False
 
     def _on_current(self, item, _ud=None) -> None:
+        self._trace(
+            f"current item {item.seq} (synced {self._synced}, target {self._target}, completed {self._completed})"
+        )
         with self._lock:
             if not self._synced or not self._mission:
                 return  # about MAVSDK's partial mission, not the one we fly
@@ -417,6 +425,7 @@ class MavsdkVehicle:
             steps = min(MAX_STEPS_PER_WAKE, int(((now - start) * o.speedup - self.sim_s) / dt))
             for _ in range(steps):
                 if self._step(dt):
+                    self._trace(f"reached item {self._completed}: set_current_item_complete")
                     self._server.set_current_item_complete()
                 if self.sim_s >= next_position:
                     self._publish()
