@@ -16,6 +16,7 @@ Fixed seeds everywhere (the proxy's losses; the missions); the numbers vary only
 """
 
 import random
+import threading
 import time
 from collections import Counter, defaultdict
 from concurrent.futures import ThreadPoolExecutor
@@ -33,6 +34,7 @@ from mission_io.protocol import MissionClient, MissionProtocolError  # noqa: E40
 from mission_io.proxy import Impairment, LossyProxy  # noqa: E402
 from planner.config import PlannerConfig  # noqa: E402
 from planner.daemon import resolve_speedup, serve  # noqa: E402
+from planner.errors import PlannerError  # noqa: E402
 from planner.maps import load_map  # noqa: E402
 from sim_vehicle.launch import free_udp_port, spawn_vehicle  # noqa: E402
 from tests.tools.mavsdk_vehicle import spawn_mavsdk_vehicle  # noqa: E402
@@ -45,6 +47,7 @@ GEOREF = CIRCLE.georef
 UPLOAD_STEP_S = {"mavsdk": 0.6, "sim_vehicle": 0.15}
 READ_STEP_S = 0.2  # many tries inside MAVSDK's 2.5 s download window
 MAVSDK_TRANSFER_TIMEOUT_S = 2.5
+SERVE_WALL_LIMIT_S = 90.0
 STAGES = 4  # serve runs: at 30 % loss an upload to MAVSDK takes ~5 s, and a stage waits for it
 
 
@@ -227,24 +230,28 @@ def _campaign(kind, loss, n_uploads, seed):
     return outcomes, held_kinds, errors
 
 
-@pytest.mark.parametrize(
-    "kind, loss, n_uploads, seed",
-    [("mavsdk", 0.1, 3, 2), ("mavsdk", 0.3, 2, 3), ("sim_vehicle", 0.3, 3, 3)],
-)
-def test_uploads_through_a_lossy_link_never_splice(kind, loss, n_uploads, seed):
-    outcomes, held, errors = _campaign(kind, loss, n_uploads, seed)
-    assert held["spliced"] == 0 and held["unreadable"] == 0, (held, errors)
-    if kind == "sim_vehicle":
-        assert held["partial of new"] == 0  # sim_vehicle keeps the old mission whole on a failed upload
-    # How often uploads fail is printed (pytest -s) and measured at scale by tests/tools/bench_links.py.
-    # sim_vehicle at 30 %: both sides re-request every 0.15 s, so an upload should not fail.
-    # MAVSDK at 10 %: at most one failure. MAVSDK at 30 %: its receiver (5 re-requests 0.5 s apart
-    # per item, then it gives up and keeps the partial) loses about a quarter of 8-item uploads
-    # whatever the client does, so only the absence of splices is asserted there.
-    if kind == "sim_vehicle":
-        assert outcomes["ok"] == n_uploads, errors
-    elif loss <= 0.1:
-        assert outcomes["ok"] >= n_uploads - 1, errors
+CAMPAIGNS = [("mavsdk", 0.1, 3, 2), ("mavsdk", 0.3, 3, 3), ("sim_vehicle", 0.3, 3, 3)]  # kind, loss, uploads, seed
+
+
+def test_uploads_through_a_lossy_link_never_splice():
+    # The campaigns at once (each its own vehicle, proxy and client): they mostly wait on timers.
+    with ThreadPoolExecutor(len(CAMPAIGNS)) as pool:
+        runs = [(c, pool.submit(_campaign, *c)) for c in CAMPAIGNS]
+        results = [(c, run.result()) for c, run in runs]
+    for (kind, loss, n_uploads, _), (outcomes, held, errors) in results:
+        where = f"{kind} at {loss:.0%}: "
+        assert held["spliced"] == 0 and held["unreadable"] == 0, where + str((dict(held), errors))
+        if kind == "sim_vehicle":  # sim_vehicle keeps the old mission whole on a failed upload
+            assert held["partial of new"] == 0, where + str(dict(held))
+        # How often uploads fail is printed (pytest -s) and measured at scale by tests/tools/bench_links.py.
+        # sim_vehicle at 30 %: both sides re-request every 0.15 s, so an upload should not fail.
+        # MAVSDK at 10 %: at most one failure. MAVSDK at 30 %: its receiver (5 re-requests 0.5 s apart
+        # per item, then it gives up and keeps the partial) loses about a quarter of 8-item uploads
+        # whatever the client does, so only the absence of splices is asserted there.
+        if kind == "sim_vehicle":
+            assert outcomes["ok"] == n_uploads, where + str(errors)
+        elif loss <= 0.1:
+            assert outcomes["ok"] >= n_uploads - 1, where + str(errors)
 
 
 # --- part 2: planner serve through one proxy per vehicle -------------------------------------
@@ -311,7 +318,21 @@ def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=STAGES, n=2, seed
             )
         log_path = tmp_path / f"{kind}.mcap"
         started = time.monotonic()
-        result = serve(CIRCLE, cfg, log_path=log_path, vehicle_urls=[p.url for p in proxies])
+        # A run that never ends (a stage whose end is never reported) must not hang the suite: cut
+        # the links, and serve stops with "every vehicle is lost". WAITS FOR THE DAEMON: seen with
+        # the MAVSDK vehicle in about one run of three (2026-12-14): the final ACK of the last
+        # stage's upload is lost, the vehicle flies the whole stage (0.4 s of wall time at this
+        # speed-up) and reports it while the client still waits for the ACK and reads the mission
+        # back; the scheduler drops reports while an upload is pending, MAVSDK never repeats them
+        # (no periodic MISSION_CURRENT) and the loiter never completes, so the stage never ends.
+        watchdog = threading.Timer(SERVE_WALL_LIMIT_S, lambda: [p.stop() for p in proxies])
+        watchdog.start()
+        try:
+            result = serve(CIRCLE, cfg, log_path=log_path, vehicle_urls=[p.url for p in proxies])
+        except PlannerError as exc:
+            raise AssertionError(f"{kind}: serve did not finish within {SERVE_WALL_LIMIT_S:.0f} s: {exc}") from exc
+        finally:
+            watchdog.cancel()
         wall_s = time.monotonic() - started
         stats = [p.snapshot() for p in proxies]
         for p in proxies:

@@ -32,8 +32,11 @@ What a planner sees from it (sniffed with `mission_io.link.Link` as a udpout gro
 - Mission progress only as events, never periodic: `set_current_item_complete` sends
   MISSION_ITEM_REACHED(seq) and MISSION_CURRENT(seq + 1) (after the last item: MISSION_CURRENT
   seq = count); a completed or failed upload sends MISSION_CURRENT(0). MISSION_CURRENT has
-  total = 0 ("not supported") and mission_state 0. A lost pair of them is not repeated: the
-  planner learns of the waypoint only when a later one is reached.
+  total = 0 ("not supported") and mission_state 0. A lost pair of them is not repeated, and
+  REQUEST_MESSAGE(MISSION_CURRENT) gets no answer at all (not even a COMMAND_ACK): the planner
+  learns of the waypoint only when a later one is reached, and of the last one never. Reports
+  start as soon as MAVSDK has the last item, which may be before the ground station sees the
+  (lost) final ACK: a planner that drops reports while its upload is unconfirmed loses them.
 - Mission protocol as MAVSDK's MissionRawServer speaks it: it re-requests an item every 0.5 s
   (not the spec's 1.5 s) and gives up after 5 re-requests without a cancel ACK; a MISSION_COUNT
   during an open transfer is ignored (the incoming-mission callback reports BUSY) and the open
