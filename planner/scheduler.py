@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 import time
 from array import array
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -289,12 +290,16 @@ class Scheduler:
         v.progress_s = now_s
         if seq == len(v.cells) - 1 and v.final_reached_s is None:
             v.final_reached_s = now_s
-        if not ends:
+        return self._end_stages(v, ends, now_s)
+
+    def _end_stages(self, v: VehicleState, stages: Iterable[int], now_s: float) -> list[Action]:
+        stages = list(stages)
+        if not stages:
             return []
         count = int(np.count_nonzero(self.covered & self.grid.mission))
-        for stage in ends:
+        for stage in stages:
             v.stage_ends.setdefault(stage, (now_s, count))
-        v.stages_done = max(v.stages_done, *ends)
+        v.stages_done = max(v.stages_done, *stages)
         return self._stage_progress(now_s)
 
     # --- stages -------------------------------------------------------------------------------
@@ -393,6 +398,7 @@ class Scheduler:
             and remaining > 0
             and max(abs(a - b) for a, b in zip(v.cells[v.target], v.cell)) <= OFF_PLAN_CELLS
         )
+        ended: list[Action] = []
         if on_plan:
             prefix = v.cells[v.target :]
             prefix_stage, prefix_ends = v.item_stage[v.target :], v.item_ends_stage[v.target :]
@@ -401,6 +407,9 @@ class Scheduler:
             heading = compass_deg_to_heading(v.heading_deg)
             col, row = self.grid.clamp_flyable(*(np.array(v.cell) + HEADING_VECTORS[heading]).tolist())
             prefix, prefix_stage, prefix_ends = [(col, row)], [v.stages_planned], [False]
+            # The waypoints it leaves behind end their stages now: a report that never came (lost,
+            # or about a mission it switched to meanwhile) must not hold the swarm's stages back.
+            ended = self._end_stages(v, range(v.stages_done + 1, v.stages_planned + 1), now_s)
         alive = [u for u in self.alive() if u.cell is not None]
         linked = comm_matrix(np.array([u.cell for u in alive]), cfg.comm_distance_cells)
         indices = [u.index for u in alive]
@@ -439,7 +448,7 @@ class Scheduler:
             v.target if on_plan else None,
             now_s,
         )
-        return [
+        return ended + [
             Record(
                 "/planner/plan",
                 {

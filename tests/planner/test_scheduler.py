@@ -148,17 +148,22 @@ def test_a_vehicle_is_lost_once_with_its_cause_and_rejoins_where_it_is():
 def test_a_stalled_vehicle_declared_lost_logs_its_stages_with_when_they_really_ended():
     cfg = PlannerConfig(n_uavs=2, stages=4, vehicle_timeout_s=5.0)
     s = scheduler(cfg)
+    records = []
     for up in uploads(s.tick(0.0)):
         s.upload_finished(up.index, 0.0)
     fly_mission(s, 0, 1.0)
-    for up in uploads(s.tick(1.0)):
+    # vehicle 2 reached nothing for longer than the stall time: re-planned from where it is, and
+    # the stage it abandons ends now (a report that never came must not hold the swarm back)
+    actions = s.tick(1.0)
+    records += actions
+    for up in uploads(actions):
         s.upload_finished(up.index, 1.0)
-    fly_mission(s, 0, 2.0)  # vehicle 1 ended stages 1 and 2; vehicle 2 says nothing
+    records += fly_mission(s, 0, 2.0)  # vehicle 1 ended stage 2; vehicle 2 says nothing more
     s.on_message(0, heartbeat(1), 8.0)
-    actions = s.check_silence(8.0)
-    stages = [a.data for a in actions if isinstance(a, Record) and a.topic == "/planner/stage"]
+    records += s.check_silence(8.0)
+    stages = [a.data for a in records if isinstance(a, Record) and a.topic == "/planner/stage"]
     assert [d["stage"] for d in stages] == [1, 2]
-    assert [d["ended_s"] for d in stages] == [1.0, 2.0] and all(d["late"] for d in stages)
+    assert [d["ended_s"] for d in stages] == [1.0, 2.0] and [d["late"] for d in stages] == [False, True]
     assert stages[0]["coverage"] < stages[1]["coverage"]  # not one figure for both
 
 
