@@ -529,7 +529,7 @@ def soak_main(args: argparse.Namespace) -> int:
                 f"tracemalloc: top 10 growth sites, stage {warmup} -> {cfg.stages} (innermost frame first, then its callers)"
             )
             for stat in after.compare_to(before, "traceback")[:10]:
-                frames_text = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in stat.traceback)
+                frames_text = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in reversed(stat.traceback))
                 print(f"  {stat.size_diff / 1024:+10.1f} KB {stat.count_diff:+8d} blocks  {frames_text}")
             print()
         print("tracemalloc: top 10 growth lines (all callers together)")

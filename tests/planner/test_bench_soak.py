@@ -84,3 +84,15 @@ def test_short_soak_prints_the_tables_and_every_structure(tmp_path, capsys):
     assert [s["stage"] for s in samples] == [2, 4]
     assert all(s["rss"] > 0 for s in samples)
     assert samples[-1]["structures"]["scheduler.stages (StageRecord)"][0] == 4
+
+
+def test_soak_main_takes_the_namespace_of_planner_bench(capsys):
+    """`planner bench --serve-soak` (once cli.py has the flag) passes bench's own Namespace: maps, no map."""
+    import argparse
+
+    args = argparse.Namespace(
+        config=None, maps=list(bench.DEFAULT_MAPS), serve_soak=True, stages=2, every=1, warmup=1, tracemalloc=False
+    )
+    assert bench.soak_main(args) == 0
+    text = capsys.readouterr().out
+    assert "maps/circle.yaml, 4 UAVs, 2 stages" in text and "finished 2 of 2 stages" in text
