@@ -54,6 +54,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, Literal, Mapping, TypeVar
 
+from mcap.data_stream import RecordBuilder
 from mcap.writer import CompressionType, Writer
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -292,6 +293,20 @@ class _MessageType:
         self.schema_id = schema_id
 
 
+class _PackedRecord:
+    """An MCAP summary record kept as its encoded bytes (see Recorder: chunk indexes)."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, record: Any) -> None:
+        builder = RecordBuilder()
+        record.write(builder)
+        self.data = builder.end()
+
+    def write(self, builder: RecordBuilder) -> None:
+        builder.write(self.data)
+
+
 class Recorder:
     """Writes one MCAP recording; every ``record_*`` method may be called from any thread.
 
@@ -342,6 +357,11 @@ class Recorder:
         except OSError as error:
             raise RecorderError(f"cannot create recording {self.path}: {error.strerror or error}") from error
         self._writer = Writer(self._stream, chunk_size=chunk_size_bytes, compression=_COMPRESSION[compression])
+        # The Writer keeps one ChunkIndex object per chunk (a dict of per-channel offsets, ~2.9 KB)
+        # until finish() writes them into the summary; kept as their encoded bytes (~0.55 KB) memory
+        # stays near flat over long runs. Only finish() reads them, through .write(builder).
+        self._chunk_indexes: list = getattr(self._writer, "_Writer__chunk_indices", [])
+        self._packed_chunks = 0
         self._lock = threading.Lock()
         self._closed = False
         self._on_error = on_error
@@ -507,7 +527,14 @@ class Recorder:
             with self._writing():
                 self._writer.flush()
             self._dirty = False
+            self._pack_chunk_indexes_locked()
         self._last_flush = time.monotonic()
+
+    def _pack_chunk_indexes_locked(self) -> None:
+        indexes = self._chunk_indexes
+        for i in range(self._packed_chunks, len(indexes)):
+            indexes[i] = _PackedRecord(indexes[i])
+        self._packed_chunks = len(indexes)
 
     def _flush_periodically(self) -> None:
         assert self._flush_interval_s is not None
@@ -768,5 +795,7 @@ class Recorder:
         self._message_count += 1
         self._message_bytes += len(data)
         self._dirty = True
+        if len(self._chunk_indexes) > self._packed_chunks:  # a chunk closed by size
+            self._pack_chunk_indexes_locked()
         if self._flush_interval_s is not None and time.monotonic() - self._last_flush >= self._flush_interval_s:
             self._flush_locked()

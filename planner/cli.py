@@ -177,6 +177,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             out_urls=args.out or None,
             resume_log=args.resume,
             log_errors=args.log_errors,
+            keep_tracks=bool(args.plot),  # every position, only for the plot: memory stays flat otherwise
             on_status=on_status,
             verbose=args.verbose,
             on_message=bar.write,
@@ -221,6 +222,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     if args.speed:
         return bench.speed_main(args)
+    if args.serve_soak:
+        return bench.soak_main(args)
     if args.serve:
         return bench.serve_main(args)
     return bench.table1_main(args)
@@ -303,6 +306,15 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="closed loop: serve vs run coverage, wall time, gaps, the log read back (islands: Oahu only)",
     )
+    bench.add_argument(
+        "--serve-soak",
+        action="store_true",
+        help="memory soak: one long in-process serve (first of --maps), RSS every --every stages",
+    )
+    bench.add_argument("--stages", type=int, default=1000, help="--serve-soak: stages (default 1000)")
+    bench.add_argument("--every", type=int, default=50, help="--serve-soak: sample every N stages (default 50)")
+    bench.add_argument("--warmup", type=int, default=100, help="--serve-soak: growth from this stage (default 100)")
+    bench.add_argument("--tracemalloc", action="store_true", help="--serve-soak: top 10 growth sites (slower)")
     bench.set_defaults(func=_cmd_bench)
 
     rep = sub.add_parser("replay", help="summarise, plot, export, compare or recover MCAP logs recorded by serve")

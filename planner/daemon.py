@@ -22,6 +22,7 @@ from __future__ import annotations
 import signal
 import sys
 import time
+from array import array
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -120,7 +121,7 @@ class _Uplink:
         self.transfer: MissionTransfer | None = None
         self.queued: Upload | None = None
         self.verifying: list | None = None  # the items the running download must find
-        self.sent_paths: list[tuple[int, int]] = []
+        self.sent_paths = array("i")  # col, row, col, row, ...: the new cells of each mission sent
 
     def ready(self, now_s: float) -> bool:
         return now_s >= self.client.ready_at_s
@@ -139,6 +140,7 @@ class Daemon:
         out_urls: list[str] | None = None,
         resume_log: str | Path | None = None,
         log_errors: str = "warn",
+        keep_tracks: bool = True,
         on_status: Callable[[str, int], None] | None = None,
         verbose: bool = False,
         on_message: Callable[[str], None] | None = None,
@@ -164,6 +166,7 @@ class Daemon:
         self.vehicle_urls = vehicle_urls or []
         self.out_urls = out_urls or []
         self.resume_log = resume_log
+        self.keep_tracks = keep_tracks
         if resume_log is not None and not self.vehicle_urls:
             raise PlannerError("--resume continues with the vehicles of the crashed run: give them with --vehicle URL")
         self.resume_state = read_resume_state(resume_log) if resume_log is not None else None
@@ -314,6 +317,7 @@ class Daemon:
             names=[v.name for v in vehicles],
             # a back-off long enough for a vehicle's own transfer timeout
             backoff_scale=1.0 if not own else max(0.05, self.own_item_timeout_s / SPEC_ITEM_TIMEOUT_S),
+            keep_tracks=self.keep_tracks,
         )
         for v in vehicles:
             self.scheduler.identify(v.index, v.sysid, now)
@@ -415,7 +419,7 @@ class Daemon:
         error = None if transfer.error is None else str(transfer.error)
         pending = self.scheduler.vehicles[v.index].pending
         if error is None and pending is not None:
-            up.sent_paths.extend(pending.cells[-self.cfg.horizon_steps :])
+            up.sent_paths.extend(x for cell in pending.cells[-self.cfg.horizon_steps :] for x in cell)
         self._apply(
             self.scheduler.upload_finished(
                 v.index, now, retries=transfer.retries, error=error, verified_by_download=transfer.verified_by_download
@@ -543,7 +547,7 @@ class Daemon:
             r.uploads, r.upload_retries, r.upload_failures = s.uploads, s.upload_retries, s.upload_failures
             r.gaps_s, r.upload_latency_s = list(s.gaps_s), list(s.upload_latency_s)
             r.vehicles_lost, r.vehicles_rejoined = len(s.vehicles_lost), s.rejoins
-            r.paths = [list(up.sent_paths) for up in self.uplinks]
+            r.paths = [list(zip(up.sent_paths[0::2], up.sent_paths[1::2])) for up in self.uplinks]
             # Cancel a transfer still running: the vehicle keeps the mission it holds (ending in a loiter).
             for up in self.uplinks:
                 if up.transfer is not None:

@@ -5,7 +5,9 @@ progress, its map) and decides, per vehicle and asynchronously (DMPC in its dist
 vehicles drift apart in time since a diagonal cell is 1.41 times longer than a straight one, and
 a non-hoverable vehicle cannot wait for the others):
 
-1. When a vehicle has `upload_lead_waypoints` or fewer waypoints left, it plans its next stage
+1. When a vehicle has `lead_waypoints` or fewer waypoints left (`upload_lead_waypoints`, raised
+   to cover `min_lead_wall_s` of flight at the speed-up, so an upload on a loaded machine still
+   comes before the vehicle runs out, at most H), it plans its next stage
    from its predicted end state: the last waypoint of its mission and the heading it arrives
    with. If it is off its plan (more than 3 cells from its next waypoint, past its last one,
    stuck: no waypoint reached within 8 diagonal cells of flight, or just rejoined) it plans from
@@ -149,7 +151,7 @@ class VehicleState:
         return np.frombuffer(self.track, dtype=np.float64).reshape(-1, 2).copy()
 
 
-@dataclass
+@dataclass(slots=True)
 class StageRecord:
     stage: int
     coverage: float
@@ -172,12 +174,19 @@ class Scheduler:
         speedup: float,
         names: list[str] | None = None,
         backoff_scale: float = 1.0,
+        keep_tracks: bool = True,
+        min_lead_wall_s: float = 0.25,
     ) -> None:
         self.grid = grid
         self.georef = georef
         self.cfg = cfg
         self.speedup = speedup
         self.backoff_scale = backoff_scale
+        self.keep_tracks = keep_tracks  # every reported position, for plots (16 bytes each)
+        cell_wall_s = georef.cell_size_m / cfg.airspeed_m_s / speedup
+        self.lead_waypoints = min(
+            cfg.horizon_steps, max(cfg.upload_lead_waypoints, math.ceil(min_lead_wall_s / cell_wall_s))
+        )
         self.rng = np.random.default_rng(cfg.seed)
         shape = grid.mission.shape
         self.local = np.zeros((n_vehicles,) + shape, dtype=bool)
@@ -192,8 +201,8 @@ class Scheduler:
         self.uploads = 0
         self.upload_retries = 0
         self.upload_failures = 0
-        self.upload_latency_s: list[float] = []
-        self.gaps_s: list[float] = []  # simulated seconds, one per vehicle-stage after its first
+        self.upload_latency_s = array("d")
+        self.gaps_s = array("d")  # simulated seconds, one per vehicle-stage after its first
         self.vehicles_lost: set[int] = set()
         self.rejoins = 0
         self.t0_s: float | None = None
@@ -269,7 +278,8 @@ class Scheduler:
         """Vehicle `index` was at this (fractional) cell: mark its view window (also used by --resume)."""
         v = self.vehicles[index]
         v.cell = (int(np.floor(col_f)), int(np.floor(row_f)))
-        v.track.extend((col_f, row_f))
+        if self.keep_tracks:
+            v.track.extend((col_f, row_f))
         cell = np.array([v.cell])
         mark_windows(self.local[v.index], self.grid.mission, cell, self.cfg.view_radius_cells)
         mark_windows(self.covered, self.grid.mission, cell, self.cfg.view_radius_cells)
@@ -385,12 +395,7 @@ class Scheduler:
             return []
         remaining = len(v.cells) - v.target
         stalled = v.stages_planned and now_s - v.progress_s > self.stall_s
-        if (
-            v.stages_planned
-            and not v.replan_from_position
-            and remaining > min(cfg.upload_lead_waypoints, cfg.horizon_steps)
-            and not stalled
-        ):
+        if v.stages_planned and not v.replan_from_position and remaining > self.lead_waypoints and not stalled:
             return []
         on_plan = (
             not stalled

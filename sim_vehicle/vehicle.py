@@ -658,9 +658,10 @@ class SimVehicle:
             if now >= end:
                 break
             target_steps = int(c.speedup * (now - wall0) / self.dt_s)
+            # How far behind the wall clock it woke (simulated s): what a loaded machine costs.
+            self.max_lag_s = max(self.max_lag_s, (target_steps - self.steps - 1) * self.dt_s)
             for _ in range(min(target_steps - self.steps, MAX_STEPS_PER_WAKE)):
                 self._step()
-            self.max_lag_s = max(self.max_lag_s, (target_steps - self.steps) * self.dt_s)
             if now >= next_beat:
                 self.send(self.heartbeat())
                 self.send(self.sys_status())

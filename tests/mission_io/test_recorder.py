@@ -458,3 +458,19 @@ def test_sigkill_loses_at_most_the_last_second(tmp_path, rate):
     assert seqs == list(range(len(seqs)))  # a gap-free prefix of what was written
     # at most ~1 s (the flush interval) plus one 64 KiB chunk lost; 0.5 s of slack for a busy machine
     assert times[-1] >= killed_at - 1_500_000_000
+
+
+def test_long_recordings_keep_chunk_indexes_packed_and_the_summary_whole(tmp_path):
+    # Memory over a long run: the Writer's per-chunk index objects are kept as encoded bytes.
+    path = tmp_path / "many.mcap"
+    with Recorder(path, chunk_size_bytes=2048, flush_interval_s=None) as rec:
+        for i in range(3000):
+            rec.record_event("/planner/stage", {"stage": i, "coverage": i / 3000}, 1_000 + i)
+        indexes = rec._chunk_indexes
+        assert len(indexes) > 50 and all(type(x).__name__ == "_PackedRecord" for x in indexes[:-1])
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert len(summary.chunk_indexes) >= 50
+        assert sum(1 for _ in reader.iter_messages()) == 3000
+    assert [m.data["stage"] for m in iter_log(path)] == list(range(3000))

@@ -45,7 +45,7 @@ def heartbeat(sysid):
 
 def scheduler(cfg=None, n=2, starts=((30, 30), (70, 70))):
     cfg = cfg or PlannerConfig(n_uavs=n, stages=3)
-    s = Scheduler(Grid.for_config(CIRCLE.mission, cfg), CIRCLE.georef, cfg, n, speedup=SPEEDUP)
+    s = Scheduler(Grid.for_config(CIRCLE.mission, cfg), CIRCLE.georef, cfg, n, speedup=SPEEDUP, min_lead_wall_s=0.0)
     for i in range(n):
         s.identify(i, i + 1, 0.0)
         s.on_message(i, position(i + 1, starts[i]), 0.0)
@@ -202,3 +202,12 @@ def test_memory_stays_flat_per_stage():
     assert len(s.stages) >= 25
     assert all(len(v.stage_ends) <= 2 for v in s.vehicles)
     assert not s._stage_plan_time or max(s._stage_plan_time) > len(s.stages)
+
+
+def test_the_upload_lead_covers_a_quarter_second_of_wall_time_at_high_speed_ups():
+    cfg = PlannerConfig(n_uavs=1, upload_lead_waypoints=2)
+    grid = Grid.for_config(CIRCLE.mission, cfg)
+    # 200 m cells at 25 m/s: 8 s of flight a cell; at 160x that is 50 ms of wall time
+    assert Scheduler(grid, CIRCLE.georef, cfg, 1, speedup=160.0).lead_waypoints == 5
+    assert Scheduler(grid, CIRCLE.georef, cfg, 1, speedup=1000.0).lead_waypoints == cfg.horizon_steps
+    assert Scheduler(grid, CIRCLE.georef, cfg, 1, speedup=1.0).lead_waypoints == 2  # real time: as configured
