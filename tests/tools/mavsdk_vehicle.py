@@ -50,8 +50,8 @@ What a planner sees from it (sniffed with `mission_io.link.Link` as a udpout gro
   partial one, so until the next complete upload the vehicle reports no progress at all (no
   MISSION_ITEM_REACHED: a wrong seq would be worse than none). A planner must re-upload.
 
-Flight (simulated time = speed-up x wall time since start, or since the first ground station
-was heard with ``--wait-for-gcs``; fixed steps of 1 / ``--sim-rate-hz``): constant airspeed,
+Flight (simulated time = speed-up x wall time since start, or with ``--wait-for-gcs`` since
+1.1 s after the first ground station was heard, time for one of MAVSDK's heartbeats; fixed steps of 1 / ``--sim-rate-hz``): constant airspeed,
 turn-rate limited pursuit of the current item (sim_vehicle's Eq. 4 dynamics and guidance); an
 item is reached inside ``--acceptance-radius-m``. NAV_WAYPOINT (16) is flown and completed;
 NAV_LOITER_UNLIM (17) is flown to and orbited until a new mission or a MISSION_SET_CURRENT (it
@@ -96,6 +96,7 @@ PORT_TRIES = 20
 MAX_STEPS_PER_WAKE = 2000
 WAKE_S = 0.005
 LOCAL_POSITION_PERIOD_S = 1.0
+GCS_GRACE_S = 1.1
 
 
 class VehicleError(Exception):
@@ -418,6 +419,9 @@ class MavsdkVehicle:
         if o.wait_for_gcs:
             while not stop.is_set() and not self._gcs_heard.wait(0.05):
                 pass
+            # MAVSDK sends its 1 Hz heartbeat on its own schedule: let one go out, so the ground
+            # station has identified us before we move (a planner waits for heartbeat + position).
+            stop.wait(GCS_GRACE_S)
         self._publish()
         start = time.monotonic()
         next_local = start
