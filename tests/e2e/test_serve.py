@@ -181,8 +181,11 @@ def test_a_dead_vehicle_and_garbage_packets_do_not_stop_the_daemon(tmp_path):
     assert result.vehicles_lost == 1
     assert len(result.coverage_per_stage) == 5  # the survivor finished the mission
     assert daemon.fleet.vehicles[0].link.bad_frames >= 1
-    topics = Counter(m.topic for m in read_log(tmp_path / "lost.mcap"))
+    messages = read_log(tmp_path / "lost.mcap")
+    topics = Counter(m.topic for m in messages)
     assert topics["/planner/vehicle_lost"] == 1
+    [lost] = [m.data for m in messages if m.topic == "/planner/vehicle_lost"]
+    assert lost == {"sysid": 2, "cause": "its process exited with code -9"}
 
 
 def test_a_vehicle_whose_mission_is_cleared_elsewhere_is_replanned_from_where_it_is(tmp_path):
