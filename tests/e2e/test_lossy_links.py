@@ -13,6 +13,8 @@ a download it counts its own 0.5 s ticks as retries and stops answering 2.5 s af
 send, so read-backs use 0.2 s per step.
 
 Fixed seeds everywhere (the proxy's losses; the missions); the numbers vary only with timing.
+The slow runs start together in the background (the `lossy_runs` fixture); `pytest -s` prints
+what each measured.
 """
 
 import random
@@ -47,8 +49,10 @@ GEOREF = CIRCLE.georef
 UPLOAD_STEP_S = {"mavsdk": 0.6, "sim_vehicle": 0.15}
 READ_STEP_S = 0.2  # many tries inside MAVSDK's 2.5 s download window
 MAVSDK_TRANSFER_TIMEOUT_S = 2.5
-SERVE_WALL_LIMIT_S = 90.0
-STAGES = 4  # serve runs: at 30 % loss an upload to MAVSDK takes ~5 s, and a stage waits for it
+SERVE_WALL_LIMIT_S = 120.0
+# serve runs: at 30 % loss an upload to MAVSDK takes ~5-10 s (a lost final ACK ~20 s: see the
+# report in _serve_through_proxies), and a stage waits for it; sim_vehicle's take ~1 s
+STAGES = {"sim_vehicle": 6, "mavsdk": 3}
 
 
 def same(a, b):
@@ -96,6 +100,22 @@ def read_back(url, sysid, attempts=4):
             except MissionProtocolError:
                 time.sleep(0.2)
     return None
+
+
+@pytest.fixture(scope="module")
+def lossy_runs(tmp_path_factory):
+    """The slow runs of this file, started together in the background at the first test that
+    asks: the client campaigns (part 1) and both serve runs (part 2). They mostly wait on
+    protocol timers, so together they take the time of the slowest, ~1 minute; each test then
+    waits for its own results. Every run has its own vehicles, proxies, ports and seeds."""
+    pool = ThreadPoolExecutor(len(CAMPAIGNS) + 2)
+    tmp_path = tmp_path_factory.mktemp("lossy")
+    runs = {
+        "serve": {kind: pool.submit(_serve_through_proxies, kind, tmp_path) for kind in ("mavsdk", "sim_vehicle")},
+        "campaigns": [(c, pool.submit(_campaign, *c)) for c in CAMPAIGNS],
+    }
+    yield runs
+    pool.shutdown(wait=True)
 
 
 # --- part 1: the client against each vehicle kind ---------------------------------------------
@@ -233,11 +253,8 @@ def _campaign(kind, loss, n_uploads, seed):
 CAMPAIGNS = [("mavsdk", 0.1, 3, 2), ("mavsdk", 0.3, 3, 3), ("sim_vehicle", 0.3, 3, 3)]  # kind, loss, uploads, seed
 
 
-def test_uploads_through_a_lossy_link_never_splice():
-    # The campaigns at once (each its own vehicle, proxy and client): they mostly wait on timers.
-    with ThreadPoolExecutor(len(CAMPAIGNS)) as pool:
-        runs = [(c, pool.submit(_campaign, *c)) for c in CAMPAIGNS]
-        results = [(c, run.result()) for c, run in runs]
+def test_uploads_through_a_lossy_link_never_splice(lossy_runs):
+    results = [(c, future.result()) for c, future in lossy_runs["campaigns"]]
     for (kind, loss, n_uploads, _), (outcomes, held, errors) in results:
         where = f"{kind} at {loss:.0%}: "
         assert held["spliced"] == 0 and held["unreadable"] == 0, where + str((dict(held), errors))
@@ -290,7 +307,8 @@ def sent_uploads(messages):
     return uploads
 
 
-def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=STAGES, n=2, seed=11):
+def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=None, n=2, seed=11):
+    stages = stages or STAGES[kind]
     # upload the next stage as soon as the last one is in: at 30 % loss an upload takes seconds
     cfg = PlannerConfig(
         stages=stages, n_uavs=n, seed=seed, upload_item_timeout_s=UPLOAD_STEP_S[kind], upload_lead_waypoints=7
@@ -355,20 +373,16 @@ def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=STAGES, n=2, seed
     return result, read_log(log_path), held, alive, stats
 
 
-def test_serve_through_lossy_proxies_leaves_each_vehicle_holding_its_last_mission(tmp_path):
-    # Both vehicle kinds at once, one serve each in its own thread: the runs mostly wait on
-    # protocol timers, so together they take the time of the slower one.
-    with ThreadPoolExecutor(2) as pool:
-        runs = {kind: pool.submit(_serve_through_proxies, kind, tmp_path) for kind in ("sim_vehicle", "mavsdk")}
-        outcomes = {kind: run.result() for kind, run in runs.items()}
+def test_serve_through_lossy_proxies_leaves_each_vehicle_holding_its_last_mission(lossy_runs):
+    outcomes = {kind: future.result() for kind, future in lossy_runs["serve"].items()}
     for kind, (result, messages, held, alive, stats) in outcomes.items():
         where = f"{kind}: "
         assert all(alive), where + "a vehicle died"  # not ours: left flying (loitering at its last mission's end)
         assert all(s.up.dropped > 0 and s.down.dropped > 0 for s in stats), where + "the links were not lossy"
-        assert not result.interrupted and len(result.coverage_per_stage) == STAGES, where + str(result.to_json())
+        assert not result.interrupted and len(result.coverage_per_stage) == STAGES[kind], where + str(result.to_json())
         assert result.vehicles_lost == 0, where + "a vehicle was declared lost"
         # every vehicle-stage was uploaded in the end (failed attempts are re-planned and retried)
-        assert result.uploads >= 2 * STAGES, where + f"{result.uploads} uploads"
+        assert result.uploads >= 2 * STAGES[kind], where + f"{result.uploads} uploads"
 
         # Nothing we sent is a splice: within one MISSION_COUNT every seq carried one item only.
         for sysid, uploads in sent_uploads(messages).items():
