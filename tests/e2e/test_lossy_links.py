@@ -338,11 +338,14 @@ def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=None, n=2, seed=1
         started = time.monotonic()
         # A run that never ends (a stage whose end is never reported) must not hang the suite: cut
         # the links, and serve stops with "every vehicle is lost". WAITS FOR THE DAEMON: seen with
-        # the MAVSDK vehicle in about one run of three (2026-12-14): the final ACK of the last
-        # stage's upload is lost, the vehicle flies the whole stage (0.4 s of wall time at this
-        # speed-up) and reports it while the client still waits for the ACK and reads the mission
-        # back; the scheduler drops reports while an upload is pending, MAVSDK never repeats them
-        # (no periodic MISSION_CURRENT) and the loiter never completes, so the stage never ends.
+        # the MAVSDK vehicle (2026-12-14, also after 20c9db1, which re-plans stalled vehicles but
+        # not in the last stage), in two ways, both because MAVSDK never repeats a progress report
+        # (no periodic MISSION_CURRENT; the loiter at the end never completes):
+        # (a) the final ACK of the last stage's upload is lost; the vehicle flies the whole stage
+        #     (0.4 s of wall time here) and reports it while the client still reads the mission
+        #     back; the scheduler drops reports while an upload is pending;
+        # (b) the MISSION_ITEM_REACHED + MISSION_CURRENT pair of the last stage's last waypoint is
+        #     lost (9 % at 30 % each way).
         watchdog = threading.Timer(SERVE_WALL_LIMIT_S, lambda: [p.stop() for p in proxies])
         watchdog.start()
         try:

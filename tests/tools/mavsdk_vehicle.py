@@ -58,7 +58,9 @@ NAV_LOITER_UNLIM (17) is flown to and orbited until a new mission or a MISSION_S
 never completes); any other item is completed at once. The current item is the one MAVSDK
 reports (`subscribe_current_item_changed`), so a MISSION_SET_CURRENT moves it. After the last
 item the vehicle orbits the last waypoint; after a MISSION_CLEAR_ALL it orbits where it was; with
-no mission yet it flies straight on along its start heading. Altitude follows the item's z at
+no mission yet it orbits its start point (it starts along ``--heading-deg``; unlike sim_vehicle,
+which flies straight on: at 640x on a 30 % link a first upload takes ~7 s, 140 cells of flight).
+It never flies away. Altitude follows the item's z at
 5 m/s (frames 0, 3, 6 all read as metres above home).
 """
 
@@ -211,7 +213,9 @@ class MavsdkVehicle:
         self._synced = True  # MAVSDK's MissionRawServer holds the mission we fly
         self._completed: int | None = None  # the seq we reported complete and whose echo we await
         self._done = False
-        self._loiter: tuple[float, float] | None = None
+        # No mission yet: orbit the start point. Flying straight on (as sim_vehicle does) takes a
+        # vehicle at 640x across a 100-cell map while a first upload struggles with a lossy link.
+        self._loiter: tuple[float, float] | None = (0.0, 0.0)
         self.counts: Counter[str] = Counter()
         self._mavsdk = None
         self._server = None
