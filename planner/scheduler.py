@@ -384,17 +384,16 @@ class Scheduler:
 
     def _maybe_plan(self, v: VehicleState, now_s: float) -> list[Action]:
         cfg = self.cfg
-        if (
-            not v.alive
-            or v.sysid is None
-            or v.pending is not None
-            or v.stages_planned >= cfg.stages
-            or v.cell is None
-            or now_s < v.next_attempt_s
-        ):
+        if not v.alive or v.sysid is None or v.pending is not None or v.cell is None or now_s < v.next_attempt_s:
             return []
         remaining = len(v.cells) - v.target
         stalled = v.stages_planned and now_s - v.progress_s > self.stall_s
+        if v.stages_planned >= cfg.stages:
+            # Its last stage: nothing more to plan, but a stage-end report that never comes (lost, and
+            # a vehicle circling at its end repeats none) must not keep the mission from ending.
+            if stalled and v.stages_done < v.stages_planned:
+                return self._end_stages(v, range(v.stages_done + 1, v.stages_planned + 1), now_s)
+            return []
         if v.stages_planned and not v.replan_from_position and remaining > self.lead_waypoints and not stalled:
             return []
         on_plan = (

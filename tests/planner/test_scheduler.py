@@ -211,3 +211,15 @@ def test_the_upload_lead_covers_a_quarter_second_of_wall_time_at_high_speed_ups(
     assert Scheduler(grid, CIRCLE.georef, cfg, 1, speedup=160.0).lead_waypoints == 5
     assert Scheduler(grid, CIRCLE.georef, cfg, 1, speedup=1000.0).lead_waypoints == cfg.horizon_steps
     assert Scheduler(grid, CIRCLE.georef, cfg, 1, speedup=1.0).lead_waypoints == 2  # real time: as configured
+
+
+def test_the_last_stage_ends_even_when_its_end_report_is_lost():
+    cfg = PlannerConfig(n_uavs=1, stages=1)
+    s = scheduler(cfg, n=1)
+    for up in uploads(s.tick(0.0)):
+        s.upload_finished(up.index, 0.0)
+    v = s.vehicles[0]
+    fly_mission(s, 0, 0.1, upto=len(v.cells) - 1)  # the last MISSION_ITEM_REACHED is lost
+    assert not s.finished and s.tick(0.2) == []
+    actions = s.tick(0.1 + s.stall_s + 0.01)  # nothing heard of it for the stall time: the stage is over
+    assert s.finished and [a.data["stage"] for a in actions if isinstance(a, Record)] == [1]
