@@ -337,9 +337,9 @@ def _serve_through_proxies(kind, tmp_path, *, loss=0.3, stages=None, n=2, seed=1
         log_path = tmp_path / f"{kind}.mcap"
         started = time.monotonic()
         # A run that never ends (a stage whose end is never reported) must not hang the suite: cut
-        # the links, and serve stops with "every vehicle is lost". WAITS FOR THE DAEMON: seen with
-        # the MAVSDK vehicle (2026-12-14, also after 20c9db1, which re-plans stalled vehicles but
-        # not in the last stage), in two ways, both because MAVSDK never repeats a progress report
+        # the links, and serve stops with "every vehicle is lost". Seen with the MAVSDK vehicle in
+        # about one run of three before 9d06d9a (a last stage whose end report is lost ends after
+        # the stall time), in two ways, both because MAVSDK never repeats a progress report
         # (no periodic MISSION_CURRENT; the loiter at the end never completes):
         # (a) the final ACK of the last stage's upload is lost; the vehicle flies the whole stage
         #     (0.4 s of wall time here) and reports it while the client still reads the mission
