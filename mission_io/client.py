@@ -101,6 +101,10 @@ class TransferSettings:
     messages back: MISSION_ITEM_INT and MISSION_ACK carry no transfer id, so a copy of the last
     upload's item or ACK that arrives late can be taken for the next upload's. 0 (default) suits
     links whose reordering is short against the protocol's steps; set it to the longest delay.
+    `read_timeout_s`: the step timeout of downloads (and of the read-back after a lost final
+    ACK); None -> min(item_timeout_s, 0.25 s). A download is idempotent, so a short step costs
+    at most a duplicate; and vehicles serve one only briefly (MAVSDK 4.1's MissionRawServer stops
+    answering 2.5 s after its last send: at the spec's 1.5 s a read-back gets one retry).
     """
 
     own_system: int
@@ -111,10 +115,13 @@ class TransferSettings:
     retries: int = DEFAULT_RETRIES
     vehicle_timeout_s: float | None = None
     settle_s: float = 0.0
+    read_timeout_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.vehicle_timeout_s is None:
             object.__setattr__(self, "vehicle_timeout_s", self.item_timeout_s * (self.retries + 1))
+        if self.read_timeout_s is None:
+            object.__setattr__(self, "read_timeout_s", min(self.item_timeout_s, 0.25))
 
 
 def _same_mission(a: Sequence[MissionItem], b: Sequence[MissionItem]) -> bool:
@@ -276,6 +283,7 @@ class DownloadTransfer(MissionTransfer):
 
     def __init__(self, settings: TransferSettings, *, not_before_s: float = 0.0) -> None:
         super().__init__(settings, not_before_s=not_before_s)
+        self.item_timeout_s = float(settings.read_timeout_s)  # see TransferSettings
         self.count: int | None = None
         self.items: list[MissionItem] = []
 

@@ -533,11 +533,11 @@ def test_lost_final_ack_read_back_with_its_own_retries_then_timeout():
     t = UploadTransfer(A, S)
     t.start(0.0)
     feed(t, req(0), req(1), req(2), now=0.0)
-    sent, end = run_until_done(t, 0.0, 0.5)
+    sent, end = run_until_done(t, 0.0, 0.25)
     assert kinds(sent) == ["MISSION_ITEM_INT"] * 5 + ["MISSION_REQUEST_LIST"] * 6 + ["MISSION_ACK"]
     assert sent[-1].type == M.MAV_MISSION_OPERATION_CANCELLED
     assert isinstance(t.error, MissionTimeoutError) and t.retries == 10 and t.cancelled_at_s == end
-    assert end == pytest.approx(12 * 1.5)
+    assert end == pytest.approx(6 * 1.5 + 6 * 0.25)  # the read-back steps at read_timeout_s (0.25 s)
 
 
 def test_lost_final_ack_of_an_empty_mission_is_verified_by_a_count_of_zero():
