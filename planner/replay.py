@@ -49,6 +49,7 @@ from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.motion import mark_windows
 from planner.outputs import check_output_path, write_json
+from planner.serve_log import MASK_ATTACHMENT
 
 __all__ = [
     "Cut",
@@ -66,7 +67,6 @@ __all__ = [
 ]
 
 MAV_TYPE_GCS = 6
-MASK_ATTACHMENT = "mission_mask.png"  # planner.daemon.MASK_ATTACHMENT; not imported, the daemon pulls in sockets
 # pymavlink's mavloss leaves out the SiK radio's own reports (sysid '3', compid 'D').
 RADIO_SOURCE = (ord("3"), ord("D"))
 
