@@ -68,6 +68,7 @@ class ServeResult:
     upload_latency_s: list[float] = field(default_factory=list)
     uploads_verified: int = 0  # read back after the upload and found exactly as sent
     missions_mismatched: int = 0  # read back and found different (spliced): re-planned and replaced
+    verifies_skipped: int = 0  # read-backs dropped because the next mission was ready first
     vehicles_lost: int = 0  # vehicles lost at least once
     vehicles_rejoined: int = 0
     interrupted: bool = False
@@ -90,6 +91,7 @@ class ServeResult:
             "upload_failures": self.upload_failures,
             "uploads_verified": self.uploads_verified,
             "missions_mismatched": self.missions_mismatched,
+            "verifies_skipped": self.verifies_skipped,
             "gaps_s": self.gaps_s,
             "gap_median_s": float(np.median(self.gaps_s)) if self.gaps_s else None,
             "gap_max_s": float(np.max(self.gaps_s)) if self.gaps_s else None,
@@ -400,6 +402,15 @@ class Daemon:
 
     def _transfers(self, now: float) -> None:
         for v, up in zip(self.fleet.vehicles, self.uplinks):
+            if up.verifying is not None and up.queued is not None and up.transfer is not None:
+                # The next mission replaces the one being read back: it must not wait for the check.
+                # The read-back is dropped with the ACK that ends a download, not cancelled through
+                # the client, whose cancel would hold the next upload for the vehicle's timeout.
+                up.client.send_all(
+                    [mavlink2.MAVLink_mission_ack_message(v.sysid, 1, mavlink2.MAV_MISSION_OPERATION_CANCELLED, 0)]
+                )
+                up.transfer = up.verifying = None
+                self.result.verifies_skipped += 1
             if up.transfer is None and up.queued is not None and up.ready(now):
                 up.transfer = up.client.begin_upload(up.queued.items)
                 up.client.send_all(up.transfer.start(now))
