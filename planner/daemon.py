@@ -274,6 +274,7 @@ class Daemon:
         timeout_s = max(timeout_s, 5 * position_interval_s)
         deadline = time.monotonic() + timeout_s
         next_beat = 0.0
+        unclaimed: list[tuple[Link, mavlink2.MAVLink_message]] = []
         while not self.fleet.complete():
             now = time.monotonic()
             for v, code in self.fleet.exited():
@@ -290,11 +291,17 @@ class Daemon:
             for v, link, msg in self.fleet.poll():
                 self._received(v, msg)
                 if v is None:
+                    if msg.get_type() == "GLOBAL_POSITION_INT" and len(unclaimed) < 1000:
+                        unclaimed.append((link, msg))  # before its heartbeat said who it is
                     continue
                 if msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
                     v.first_position = v.first_position or msg
                     v.early_positions.append(msg)  # they count for coverage once planning starts
                 self.fleet.confirm_identity(v, msg)
+        for link, msg in unclaimed:  # they are in the log: they count for coverage too
+            for v in self.fleet.vehicles:
+                if v.link is link and v.sysid == msg.get_srcSystem():
+                    v.early_positions.insert(0, msg)
         sysids = [v.sysid for v in self.fleet.vehicles]
         if len(set(sysids)) != len(sysids):
             raise PlannerError(f"two vehicles share a sysid: {sysids}")

@@ -325,9 +325,11 @@ class Scheduler:
         while len(self.stages) < min(swarm_stage, self.cfg.stages):
             k = len(self.stages) + 1
             # The stage ended when its last live vehicle ended it: its coverage then.
-            ended_s, count = max((v.stage_ends.get(k, (now_s, None)) for v in alive), key=lambda e: e[0])
-            if count is None:
-                count = int(np.count_nonzero(self.covered & self.grid.mission))
+            ends = [v.stage_ends.get(k) for v in alive]
+            if any(e is None for e in ends):  # ended without a report (rejoined, resumed): now
+                ended_s, count = now_s, int(np.count_nonzero(self.covered & self.grid.mission))
+            else:  # messages of one batch share a time: the larger count is the later snapshot
+                ended_s, count = max(ends)
             for v in self.vehicles:
                 v.stage_ends.pop(k, None)  # memory stays flat over long runs
             record = StageRecord(

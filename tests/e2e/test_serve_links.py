@@ -440,3 +440,36 @@ def test_mavsdk_ground_station_watches_through_out_and_downloads_the_planned_mis
     ]
     assert any(got == cells + [cells[-1]] for cells in plans)
     assert items[-1].command == 17  # the loiter that ends it
+
+
+def test_resume_after_the_planner_was_killed(tmp_path):
+    cfg = PlannerConfig(n_uavs=2, stages=40)
+    vehicles, _ = start_vehicles(CIRCLE, cfg, 2)
+    log_a = tmp_path / "crashed.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "planner.cli", "serve", "--map", str(MAPS / "circle.yaml"), "--stages", "40"]
+        + ["--log", str(log_a), "-q"]
+        + [a for v in vehicles for a in ("--vehicle", v.url)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (not log_a.exists() or log_a.stat().st_size < 150_000):
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGKILL)  # a crash: no summary, the open chunk lost
+        proc.wait(10)
+        crashed = [m.data for m in read_log(log_a) if m.topic == "/planner/stage"]
+        assert crashed and not any(m.topic == "/planner/summary" for m in read_log(log_a))
+        more = PlannerConfig(n_uavs=2, stages=len(crashed) + 3)
+        result = serve(
+            CIRCLE, more, log_path=tmp_path / "resumed.mcap", vehicle_urls=[v.url for v in vehicles], resume_log=log_a
+        )
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for v in vehicles:
+            v.stop()
+    assert len(result.coverage_per_stage) == len(crashed) + 3
+    assert result.coverage_per_stage[: len(crashed)] == [d["coverage"] for d in crashed]
+    assert result.coverage > crashed[-1]["coverage"] and result.upload_failures == 0

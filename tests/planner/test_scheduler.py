@@ -223,3 +223,19 @@ def test_the_last_stage_ends_even_when_its_end_report_is_lost():
     assert not s.finished and s.tick(0.2) == []
     actions = s.tick(0.1 + s.stall_s + 0.01)  # nothing heard of it for the stall time: the stage is over
     assert s.finished and [a.data["stage"] for a in actions if isinstance(a, Record)] == [1]
+
+
+def test_a_stage_ended_by_several_vehicles_in_one_batch_has_the_coverage_after_the_last():
+    s = scheduler(PlannerConfig(n_uavs=2, stages=2))
+    for up in uploads(s.tick(0.0)):
+        s.upload_finished(up.index, 0.0)
+    v1, v2 = s.vehicles
+    fly_mission(s, 0, 1.0, upto=len(v1.cells) - 1)
+    fly_mission(s, 1, 1.0, upto=len(v2.cells) - 1)
+    # one receive batch (one time): vehicle 1 ends its stage, vehicle 2 reports a new cell, then ends it
+    s.on_message(0, position(1, v1.cells[-1]), 2.0)
+    s.on_message(0, reached(1, len(v1.cells) - 1), 2.0)
+    s.on_message(1, position(2, v2.cells[-1]), 2.0)
+    actions = s.on_message(1, reached(2, len(v2.cells) - 1), 2.0)
+    [stage] = [a.data for a in actions if isinstance(a, Record) and a.topic == "/planner/stage"]
+    assert stage["coverage"] == s.coverage()  # as replay rebuilds it from the log at that moment
