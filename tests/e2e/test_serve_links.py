@@ -285,13 +285,19 @@ class TcpBridge:
             while self.running:
                 ready, _, _ = select.select([conn, self.udp], [], [], 0.05)
                 if conn in ready:
-                    data = conn.recv(65536)
+                    try:
+                        data = conn.recv(65536)
+                    except OSError:  # the planner closed its end (a reset at shutdown)
+                        return
                     if not data:
                         return
                     self.udp.sendto(data, self.vehicle)  # a ground station sends whole frames per write here
                 if self.udp in ready:
                     data, _ = self.udp.recvfrom(65536)
-                    conn.sendall(data)
+                    try:
+                        conn.sendall(data)
+                    except OSError:
+                        return
 
     def close(self):
         self.running = False
