@@ -32,13 +32,13 @@ from typing import Any
 import numpy as np
 
 from mission_io.georef import heading_to_compass_deg
-from mission_io.link import Link, SequenceCounter, mavlink2, target_of
+from mission_io.link import Link, SequenceCounter, mavlink2, parse_endpoint, target_of
 from mission_io.protocol import MissionClient, MissionTransfer
 from mission_io.recorder import Recorder, RecorderError, mavlink_topic
 from planner.config import MAX_SPEEDUP, PlannerConfig
 from planner.decsmu import Grid
 from planner.errors import PlannerError
-from planner.fleet import Fleet, FleetVehicle
+from planner.fleet import Fleet, FleetVehicle, sim_vehicle_args
 from planner.maps import MissionMap
 from planner.scheduler import Record, Say, Scheduler, SetCurrent, Upload
 from planner.serve_log import MASK_ATTACHMENT, read_resume_state, write_header
@@ -115,8 +115,8 @@ def resolve_speedup(cfg: PlannerConfig, cell_size_m: float) -> float:
 
 
 class _Uplink:
-    """One vehicle's mission client: at most one transfer at a time, the next queued until the vehicle
-    is ready (after a cancelled transfer the vehicle's own timeout is waited out)."""
+    """One vehicle's mission client: at most one transfer at a time, the next one queued (an upload
+    holds its MISSION_COUNT back by itself until the vehicle's own timeout is waited out)."""
 
     def __init__(self, client: MissionClient) -> None:
         self.client = client
@@ -124,9 +124,6 @@ class _Uplink:
         self.queued: Upload | None = None
         self.verifying: list | None = None  # the items the running download must find
         self.sent_paths = array("i")  # col, row, col, row, ...: the new cells of each mission sent
-
-    def ready(self, now_s: float) -> bool:
-        return now_s >= self.client.ready_at_s
 
 
 class Daemon:
@@ -178,7 +175,7 @@ class Daemon:
         self.result = ServeResult(cfg, mission_map.n_mission_cells, str(log_path))
         self._heard_any = False
         self._sequence = SequenceCounter()
-        n_listening = sum(1 for u in self.vehicle_urls if u.split(":", 1)[0].lower() in ("udpin", "udp", "tcpin"))
+        n_listening = sum(1 for u in self.vehicle_urls if parse_endpoint(u).listens)
         n_direct = len(self.vehicle_urls) - n_listening
         # A listening URL brings as many vehicles as send to it: serve waits for --uavs in all.
         expected = max(cfg.n_uavs, n_direct) if n_listening else (n_direct or cfg.n_uavs)
@@ -224,36 +221,11 @@ class Daemon:
     # --- start-up -----------------------------------------------------------------------------
 
     def _own_vehicle_specs(self) -> list[dict[str, Any]]:
-        cfg, georef = self.cfg, self.georef
-        position_rate_hz = cfg.positions_per_cell * cfg.airspeed_m_s / georef.cell_size_m
-        if position_rate_hz > 100.0:
-            raise PlannerError(
-                f"config key 'positions_per_cell': {cfg.positions_per_cell:g} per {georef.cell_size_m:g} m cell at "
-                f"{cfg.airspeed_m_s:g} m/s is {position_rate_hz:.0f} positions/s, over sim_vehicle's 100"
-            )
+        flight = sim_vehicle_args(self.cfg, self.georef)
+        protocol = ["--attitude-rate-hz", "0", "--mission-item-timeout-s", repr(max(0.01, self.own_item_timeout_s))]
         specs = []
-        for i, start in enumerate(self.map.default_starts(cfg.n_uavs)):
-            lat, lon = georef.cell_to_latlon(start.col, start.row)
-            extra = [
-                "--airspeed-m-s",
-                repr(cfg.airspeed_m_s),
-                "--max-turn-rate-deg-s",
-                repr(cfg.max_turn_rate_deg_s),
-                "--acceptance-radius-m",
-                repr(cfg.acceptance_radius_cells * georef.cell_size_m),
-                "--sim-rate-hz",
-                repr(cfg.sim_rate_hz),
-                "--altitude-m",
-                repr(georef.altitude_m),
-                "--position-rate-hz",
-                repr(position_rate_hz),
-                "--attitude-rate-hz",
-                "0",
-                "--mission-item-timeout-s",
-                repr(max(0.01, self.own_item_timeout_s)),
-                "--wait-for-gcs",
-                "--exit-with-parent",
-            ]
+        for i, start in enumerate(self.map.default_starts(self.cfg.n_uavs)):
+            lat, lon = self.georef.cell_to_latlon(start.col, start.row)
             specs.append(
                 dict(
                     sysid=i + 1,
@@ -261,7 +233,7 @@ class Daemon:
                     lon_deg=lon,
                     heading_deg=heading_to_compass_deg(start.heading),
                     speedup=self.speedup,
-                    extra_args=extra,
+                    extra_args=flight + protocol + ["--wait-for-gcs", "--exit-with-parent"],
                 )
             )
         return specs
@@ -295,7 +267,6 @@ class Daemon:
                         unclaimed.append((link, msg))  # before its heartbeat said who it is
                     continue
                 if msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
-                    v.first_position = v.first_position or msg
                     v.early_positions.append(msg)  # they count for coverage once planning starts
                 self.fleet.confirm_identity(v, msg)
         for link, msg in unclaimed:  # they are in the log: they count for coverage too
@@ -348,16 +319,7 @@ class Daemon:
             self._say(f"--resume: sysid {unknown} flew nothing in {self.resume_log}; it starts with an empty map")
         for sysid, positions in state.positions.items():
             index = by_sysid.get(sysid)
-            if index is None:
-                # A vehicle of the crashed run that is not here: what it searched still counts.
-                for lat, lon in positions:
-                    col_f, row_f = self.georef.latlon_to_cell_frac(lat, lon)
-                    cell = np.array([[int(np.floor(col_f)), int(np.floor(row_f))]])
-                    from planner.motion import mark_windows
-
-                    mark_windows(scheduler.covered, self.grid.mission, cell, self.cfg.view_radius_cells)
-                continue
-            for lat, lon in positions:
+            for lat, lon in positions:  # a vehicle of the crashed run that is not here: its search still counts
                 scheduler.see(index, *self.georef.latlon_to_cell_frac(lat, lon))
         scheduler.resume(state.stages, now)
         self.result.coverage_per_stage = [c for _, c in state.stages]
@@ -418,7 +380,7 @@ class Daemon:
                 )
                 up.transfer = up.verifying = None
                 self.result.verifies_skipped += 1
-            if up.transfer is None and up.queued is not None and up.ready(now):
+            if up.transfer is None and up.queued is not None:
                 up.transfer = up.client.begin_upload(up.queued.items)
                 up.client.send_all(up.transfer.start(now))
             if up.transfer is not None:

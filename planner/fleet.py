@@ -22,10 +22,12 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from mission_io.georef import Georef
 from mission_io.link import Link, mavlink2
+from planner.config import PlannerConfig
 from planner.errors import PlannerError
 
-__all__ = ["Fleet", "FleetVehicle"]
+__all__ = ["Fleet", "FleetVehicle", "sim_vehicle_args"]
 
 Message = mavlink2.MAVLink_message
 
@@ -39,7 +41,6 @@ class FleetVehicle:
     expected_sysid: int | None = None  # own vehicles: the sysid we gave it
     uid: int | None = None  # own vehicles: the uid we gave it (AUTOPILOT_VERSION.uid)
     process: Any = None  # sim_vehicle.launch.VehicleProcess when we started it
-    first_position: Message | None = None
     early_positions: list[Message] = field(default_factory=list)  # reported before the fleet was complete
     uid_confirmed: bool = False
     warned: set[str] = field(default_factory=set)
@@ -50,6 +51,30 @@ class FleetVehicle:
 
     def exit_code(self) -> int | None:
         return None if self.process is None else self.process.exit_code
+
+
+def sim_vehicle_args(cfg: PlannerConfig, georef: Georef) -> list[str]:
+    """The sim_vehicle options that make it fly as the config says (serve's own vehicles, benches)."""
+    position_rate_hz = cfg.positions_per_cell * cfg.airspeed_m_s / georef.cell_size_m
+    if position_rate_hz > 100.0:
+        raise PlannerError(
+            f"config key 'positions_per_cell': {cfg.positions_per_cell:g} per {georef.cell_size_m:g} m cell at "
+            f"{cfg.airspeed_m_s:g} m/s is {position_rate_hz:.0f} positions/s, over sim_vehicle's 100"
+        )
+    return [
+        "--airspeed-m-s",
+        repr(cfg.airspeed_m_s),
+        "--max-turn-rate-deg-s",
+        repr(cfg.max_turn_rate_deg_s),
+        "--acceptance-radius-m",
+        repr(cfg.acceptance_radius_cells * georef.cell_size_m),
+        "--sim-rate-hz",
+        repr(cfg.sim_rate_hz),
+        "--altitude-m",
+        repr(georef.altitude_m),
+        "--position-rate-hz",
+        repr(position_rate_hz),
+    ]
 
 
 def _is_autopilot_heartbeat(msg: Message) -> bool:
@@ -96,7 +121,7 @@ class Fleet:
         for i, url in enumerate(urls):
             link = self._open_link(url, f"link{i + 1}")
             self.links.append(link)
-            if link.endpoint.mode in ("udpin", "tcpin"):
+            if link.endpoint.listens:
                 self._multi.append(link)
             else:
                 self.vehicles.append(FleetVehicle(len(self.vehicles), f"link{i + 1}", link))
@@ -146,8 +171,7 @@ class Fleet:
     def complete(self) -> bool:
         """Every expected vehicle identified and positioned."""
         return len(self.vehicles) >= self.expected and all(
-            v.sysid is not None and v.first_position is not None and (v.uid_confirmed or not v.own)
-            for v in self.vehicles
+            v.sysid is not None and v.early_positions and (v.uid_confirmed or not v.own) for v in self.vehicles
         )
 
     def confirm_identity(self, v: FleetVehicle, msg: Message) -> None:
@@ -181,9 +205,7 @@ class Fleet:
 
     def missing(self) -> str:
         names = [
-            v.name
-            for v in self.vehicles
-            if v.sysid is None or v.first_position is None or (v.own and not v.uid_confirmed)
+            v.name for v in self.vehicles if v.sysid is None or not v.early_positions or (v.own and not v.uid_confirmed)
         ]
         if len(self.vehicles) < self.expected:
             names.append(

@@ -274,15 +274,18 @@ class Scheduler:
             actions += self._reached(v, msg.seq - 1, now_s)  # it flies to seq: a lost MISSION_ITEM_REACHED
         return actions
 
-    def see(self, index: int, col_f: float, row_f: float) -> None:
-        """Vehicle `index` was at this (fractional) cell: mark its view window (also used by --resume)."""
+    def see(self, index: int | None, col_f: float, row_f: float) -> None:
+        """Vehicle `index` was at this (fractional) cell: mark its view window. index None (--resume:
+        a vehicle of the crashed run that is not here): what it searched counts for coverage only."""
+        cell = np.array([[int(np.floor(col_f)), int(np.floor(row_f))]])
+        mark_windows(self.covered, self.grid.mission, cell, self.cfg.view_radius_cells)
+        if index is None:
+            return
         v = self.vehicles[index]
-        v.cell = (int(np.floor(col_f)), int(np.floor(row_f)))
+        v.cell = (int(cell[0, 0]), int(cell[0, 1]))
         if self.keep_tracks:
             v.track.extend((col_f, row_f))
-        cell = np.array([v.cell])
         mark_windows(self.local[v.index], self.grid.mission, cell, self.cfg.view_radius_cells)
-        mark_windows(self.covered, self.grid.mission, cell, self.cfg.view_radius_cells)
 
     def _position(self, v: VehicleState, msg: Message) -> None:
         v.lat_deg, v.lon_deg = msg.lat / 1e7, msg.lon / 1e7

@@ -88,8 +88,6 @@ class ResumeState:
 
     positions: dict[int, list[tuple[float, float]]] = field(default_factory=dict)  # sysid -> [(lat, lon)]
     stages: list[tuple[int, float]] = field(default_factory=list)  # (stage, coverage)
-    turns: dict[int, int] = field(default_factory=dict)
-    map_source: str | None = None
 
 
 def read_resume_state(path: str | Path) -> ResumeState:
@@ -108,8 +106,6 @@ def read_resume_state(path: str | Path) -> ResumeState:
                 state.positions.setdefault(sysid, []).append((data["lat"] / 1e7, data["lon"] / 1e7))
             elif topic == "/planner/stage":
                 state.stages.append((int(data["stage"]), float(data["coverage"])))
-            elif topic == "/planner/upload" and data.get("ok"):
-                pass
     except LogError as exc:
         raise PlannerError(f"--resume {path}: {exc}") from None
     except OSError as exc:

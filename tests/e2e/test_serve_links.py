@@ -22,6 +22,8 @@ from sim_vehicle.launch import spawn_vehicle
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")
+# vehicles started by hand, as a user would: cell-sized acceptance, serve's turn rate, sparse positions
+HAND_STARTED_ARGS = ["--acceptance-radius-m", "70", "--max-turn-rate-deg-s", "45", "--position-rate-hz", "0.6"]
 
 
 def start_vehicles(mission_map, cfg, n, extra=(), sysid0=1):
@@ -37,16 +39,7 @@ def start_vehicles(mission_map, cfg, n, extra=(), sysid0=1):
                 lon_deg=lon,
                 heading_deg=heading_to_compass_deg(start.heading),
                 speedup=speedup,
-                extra_args=[
-                    "--acceptance-radius-m",
-                    "70",
-                    "--max-turn-rate-deg-s",
-                    "45",
-                    "--position-rate-hz",
-                    "0.6",
-                    "--wait-for-gcs",
-                    *extra,
-                ],
+                extra_args=[*HAND_STARTED_ARGS, "--wait-for-gcs", *extra],
             )
         )
     return vehicles, speedup
@@ -342,14 +335,7 @@ def test_a_restarted_vehicle_is_lost_once_then_rejoins_where_it_is(tmp_path):
                     lon_deg=lon,
                     heading_deg=0.0,
                     speedup=speedup,
-                    extra_args=[
-                        "--acceptance-radius-m",
-                        "70",
-                        "--max-turn-rate-deg-s",
-                        "45",
-                        "--position-rate-hz",
-                        "0.6",
-                    ],
+                    extra_args=HAND_STARTED_ARGS,
                 )
             )
             state["restarted"] = True

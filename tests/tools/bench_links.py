@@ -38,8 +38,9 @@ from mission_io.georef import heading_to_compass_deg
 from mission_io.proxy import Impairment, LossyProxy
 from planner.config import PlannerConfig
 from planner.daemon import resolve_speedup, serve
+from planner.fleet import sim_vehicle_args
 from planner.maps import load_map
-from sim_vehicle.launch import free_udp_port, spawn_vehicle
+from sim_vehicle.launch import spawn_vehicle
 from tests.tools.mavsdk_vehicle import ROOT, spawn_mavsdk_vehicle
 
 PROG = "tests.tools.bench_links"
@@ -55,23 +56,7 @@ class _OneLineParser(argparse.ArgumentParser):
 def _start(kind, sysid, start, georef, cfg, speedup, item_timeout_s):
     lat, lon = georef.cell_to_latlon(start.col, start.row)
     heading = heading_to_compass_deg(start.heading)
-    rate_hz = cfg.positions_per_cell * cfg.airspeed_m_s / georef.cell_size_m
-    common = [
-        "--airspeed-m-s",
-        repr(cfg.airspeed_m_s),
-        "--max-turn-rate-deg-s",
-        repr(cfg.max_turn_rate_deg_s),
-        "--acceptance-radius-m",
-        repr(cfg.acceptance_radius_cells * georef.cell_size_m),
-        "--sim-rate-hz",
-        repr(cfg.sim_rate_hz),
-        "--altitude-m",
-        repr(georef.altitude_m),
-        "--position-rate-hz",
-        repr(rate_hz),
-        "--wait-for-gcs",
-        "--exit-with-parent",
-    ]
+    common = sim_vehicle_args(cfg, georef) + ["--wait-for-gcs", "--exit-with-parent"]
     if kind == "mavsdk":
         return spawn_mavsdk_vehicle(
             sysid=sysid, lat_deg=lat, lon_deg=lon, heading_deg=heading, speedup=speedup, extra_args=common
@@ -79,7 +64,6 @@ def _start(kind, sysid, start, georef, cfg, speedup, item_timeout_s):
     extra = common + ["--attitude-rate-hz", "0", "--mission-item-timeout-s", repr(item_timeout_s)]
     return spawn_vehicle(
         sysid=sysid,
-        port=free_udp_port(),
         lat_deg=lat,
         lon_deg=lon,
         heading_deg=heading,
