@@ -402,8 +402,10 @@ def test_serve_through_lossy_proxies_leaves_each_vehicle_holding_its_last_missio
                 where + f"sysid {sysid} holds {len(held[sysid])} items, not the {len(items)} of its last upload"
             )
 
-    # Every upload completes at its first attempt: should hold for sim_vehicle (its re-requests and
-    # ours, 0.15 s apart, give ~12 tries per item before either side gives up). Against MAVSDK 4.1
-    # it cannot hold at 30 % loss (its receiver gives up after 5 re-requests 0.5 s apart and keeps
-    # the partial mission): there only the re-upload, checked above, is asserted.
-    assert outcomes["sim_vehicle"][0].upload_failures == 0
+    # Uploads to sim_vehicle almost always complete at their first attempt: its re-requests and
+    # ours, 0.15 s apart, give ~12 tries per item before either side gives up, but a round trip is
+    # lost half the time at 30 % each way, and the start (MISSION_COUNT, 6 tries) and the final ACK
+    # have fewer: CI saw 1 failed of 12 once in ~20 runs. Two would be a regression. Against MAVSDK
+    # 4.1 even that cannot hold at 30 % loss (its receiver gives up after 5 re-requests 0.5 s apart
+    # and keeps the partial mission): there only the re-upload, checked above, is asserted.
+    assert outcomes["sim_vehicle"][0].upload_failures <= 1
