@@ -15,11 +15,12 @@ Endpoint URLs (SITL / MAVProxy style; ``MODE://HOST:PORT`` is accepted too, as M
 - ``tcpin:HOST:PORT`` - listen for TCP clients (one or more), e.g. for a ground station to connect.
 
 For the listening modes (udpin, tcpin) PORT 0 binds an OS-assigned port (read it back from
-`Link.local_address`) and an empty HOST (``udp://:14540``, MAVSDK's old form) means 0.0.0.0.
+`Link.local_address`) and an empty HOST (``udp://:14540``, MAVSDK's old form) means 127.0.0.1:
+nothing listens beyond the host unless the URL names the address (``udpin:0.0.0.0:14550``).
 Bad URLs raise `LinkError` with a one-line message naming the bad part (mode, host or port).
 
-udpin (many peers on one port): the Link remembers, per source sysid, the address it last heard
-a valid frame from (`address_of(sysid)`, `sysids`, `peers`). Junk datagrams, frames that fail
+udpin (many peers on one port): the Link remembers, per source sysid, the address it hears its
+valid frames from (`address_of(sysid)`, `sysids`, `peers`; see "Trust" for who may move it). Junk datagrams, frames that fail
 their CRC, frames of message ids outside the dialect (which carry no checkable CRC) and
 datagrams lost to the simulated loss never make or move a peer. `send(msg)`: a message whose
 ``target_system`` field is non-zero goes only to that system's address (if that system was never
@@ -52,6 +53,22 @@ readable when a socket has data, a connection completes or fails, or a client co
 disconnected it holds nothing and never selects readable. So ``select.select(links, [], [], t)``
 works for every Link; call `poll()` at least every so often (a select timeout of ~0.05 s does)
 because reconnection happens in `poll()` / `send()` / `recv()`, which wake up for it themselves.
+
+Trust (what a Link delivers; refused frames are counted in ``Link.rejected`` by reason and said
+once each through ``on_warning(text)``, never delivered, never recorded):
+
+- udpout takes datagrams only from its peer's address ("foreign address"); a loopback peer is
+  reached from a socket bound to 127.0.0.1, so nothing off the host reaches it at all.
+- A sysid speaks from one address (udpin) or connection (tcpin): the same sysid claimed from
+  another one while the first was heard within ``ROUTE_HOLD_S`` is refused ("foreign address").
+  After that much silence the route moves (a vehicle restarted on a new port rejoins).
+- With ``signing=`` (a `mission_io.signing.Signing`), every frame sent is signed (with
+  ``link_id``) and every frame received must carry a valid signature of our key with a new
+  timestamp: "unsigned", "bad signature" and "replayed" frames are refused before they can make
+  a route. Forwarded frames (`send_raw`) go out as they came, signed by their sender.
+- Bounded work: one `poll()` reads at most ``MAX_DATAGRAMS_PER_POLL`` datagrams (tcp:
+  ``_MAX_TCP_READ`` bytes a connection), so a flood cannot hold the caller's loop; the rest waits
+  in the socket for the next poll (a full socket buffer drops datagrams, as a radio would).
 
 Hooks, for recording (the planner daemon writes every frame to MCAP):
 ``on_receive(msg, raw_bytes)`` is called for every decoded message (raw = ``msg.get_msgbuf()``,
@@ -103,6 +120,7 @@ in the same select.
 from __future__ import annotations
 
 import errno
+import math
 import random
 import re
 import select
@@ -110,12 +128,14 @@ import selectors
 import socket
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_io.errors import MissionIoError
+from mission_io.signing import Signing
 
 __all__ = [
     "CONNECT_TIMEOUT_S",
@@ -151,6 +171,9 @@ MAX_TCP_QUEUE = 1 << 20  # bytes queued for a tcp peer that does not read; beyon
 MAX_TCP_CLIENTS = 32  # a tcpin Link closes connections beyond this many
 _MAX_TCP_READ = 1 << 20  # bytes read from one connection per poll(), so one peer cannot starve others
 _RECV_CHUNK = 65536
+MAX_DATAGRAMS_PER_POLL = 256  # UDP datagrams read per poll(); a flood waits for the next poll
+# A sysid heard from one address (or tcp connection) within this long is not taken by another.
+ROUTE_HOLD_S = 3.0
 _CONNECTING = (errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EALREADY, errno.EINTR)
 
 
@@ -227,7 +250,7 @@ def parse_endpoint(url: str, *, modes: Sequence[str] = MODES) -> Endpoint:
     if not host:
         if not listens:
             raise LinkError(f"endpoint {url!r} has no host")
-        host = "0.0.0.0"
+        host = "127.0.0.1"
     if ":" in host or "[" in host or "]" in host:
         raise LinkError(f"endpoint {url!r}: host {host!r}: IPv6 addresses are not supported")
     if not _HOST.fullmatch(host):
@@ -380,6 +403,9 @@ class Link:
         loss_seed: int = 0,
         reconnect_min_s: float = 0.1,
         reconnect_max_s: float = 2.0,
+        signing: Signing | None = None,
+        link_id: int = 0,
+        on_warning: Callable[[str], None] | None = None,
     ) -> None:
         if not 0.0 <= loss_rate < 1.0:
             raise LinkError(f"loss rate {loss_rate!r} is not in [0, 1)")
@@ -397,6 +423,13 @@ class Link:
         self.on_receive = on_receive
         self.on_send = on_send
         self.bad_frames = 0
+        self.signing = signing
+        self.link_id = link_id
+        self.on_warning = on_warning
+        # Frames refused, by reason: "foreign address" (see "Trust") and the signing reasons.
+        self.rejected: Counter[str] = Counter()
+        self._warned: set[tuple] = set()
+        self._heard_at: dict[int, float] = {}  # sysid -> when its route last delivered a frame (monotonic)
         self.reconnect_min_s = reconnect_min_s
         self.reconnect_max_s = reconnect_max_s
         # sysid -> where it was last heard: an address (udp) or a _Connection (tcp)
@@ -426,8 +459,9 @@ class Link:
             if self.endpoint.mode == "udpin":
                 sock.bind((self.endpoint.host, self.endpoint.port))
             else:
-                sock.bind(("0.0.0.0", 0))
                 self._peer = (socket.gethostbyname(self.endpoint.host), self.endpoint.port)
+                # Loopback peers are reached from loopback: nothing off the host can send to us.
+                sock.bind(("127.0.0.1" if self._peer[0].startswith("127.") else "0.0.0.0", 0))
         except OSError as exc:
             sock.close()
             raise LinkError(f"cannot open {self.endpoint}: {_reason(exc)}") from None
@@ -558,6 +592,8 @@ class Link:
         """Encode and send one message (where to: see the module docstring); never raises for a
         missing or dead peer: the frame is dropped and counted in `frames_dropped`."""
         self.codec.seq = self.sequence.take()
+        if self.signing is not None:
+            self.signing.stamp(self.codec, self.link_id)
         raw = bytes(msg.pack(self.codec))
         if self.on_send is not None:
             self.on_send(msg, raw)
@@ -647,7 +683,7 @@ class Link:
     def _poll_udp(self) -> list[mavlink2.MAVLink_message]:
         out: list[mavlink2.MAVLink_message] = []
         assert self._sock is not None
-        while True:
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
             try:
                 data, addr = self._sock.recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
@@ -656,19 +692,60 @@ class Link:
                 return out  # e.g. ECONNREFUSED from an earlier send: nothing to read
             if self._lost():
                 continue
+            if self.endpoint.mode == "udpout" and addr[:2] != self._peer:
+                self.rejected["foreign address"] += 1  # udpout talks to one address: nobody else speaks here
+                self._warn_once(
+                    ("address", addr[:2]), f"{self.endpoint}: datagrams from {addr[0]}:{addr[1]}, not the peer: ignored"
+                )
+                continue
             msgs, bad = parse_datagram(self.codec, data)
             self.bad_frames += bad
-            heard = False
             for msg in msgs:
-                if _verified(msg):
-                    self._routes[msg.get_srcSystem()] = addr
-                    heard = True
-            if heard and self.endpoint.mode == "udpin":
-                self._peer = addr
-            for msg in msgs:
+                if not self._admit(msg, addr):
+                    continue
+                if self.endpoint.mode == "udpin" and _verified(msg):
+                    self._peer = addr
                 if self.on_receive is not None:
                     self.on_receive(msg, bytes(msg.get_msgbuf()))
                 out.append(msg)
+        return out  # more may be waiting: the next poll reads them, so one flood cannot hold the caller
+
+    def _admit(self, msg: mavlink2.MAVLink_message, source: Peer | _Connection) -> bool:
+        """Signing, then the sysid's route (see "Trust" in the module docstring): deliver `msg`?"""
+        if self.signing is not None:
+            reason = self.signing.check(msg)
+            if reason is not None:
+                self.rejected[reason] += 1
+                self._warn_once(
+                    ("signing", reason),
+                    f"{self.endpoint}: {reason} frame from sysid {msg.get_srcSystem()} dropped "
+                    "(signing is on; counted, said once)",
+                )
+                return False
+        if not _verified(msg):
+            return True  # makes no route: routed frames go only where verified ones came from
+        sysid, now = msg.get_srcSystem(), time.monotonic()
+        route = self._routes.get(sysid)
+        if route is not None and route != source and now - self._heard_at.get(sysid, -math.inf) < ROUTE_HOLD_S:
+            self.rejected["foreign address"] += 1
+            where = source if isinstance(source, tuple) else source.address
+            self._warn_once(
+                ("sysid", sysid, where),
+                f"{self.endpoint}: sysid {sysid} claimed from {where[0]}:{where[1]} while it speaks from "
+                f"{(route if isinstance(route, tuple) else route.address)[0]}:"
+                f"{(route if isinstance(route, tuple) else route.address)[1]}: ignored",
+            )
+            return False
+        self._routes[sysid] = source
+        self._heard_at[sysid] = now
+        return True
+
+    def _warn_once(self, key: tuple, text: str) -> None:
+        if key in self._warned or len(self._warned) >= 64:
+            return
+        self._warned.add(key)
+        if self.on_warning is not None:
+            self.on_warning(text)
 
     def _poll_tcp(self) -> list[mavlink2.MAVLink_message]:
         now = time.monotonic()
@@ -698,12 +775,10 @@ class Link:
             msgs, bad = conn.parser.feed(data)
             self.bad_frames += bad
             for msg in msgs:
-                if self._lost():
+                if self._lost() or not self._admit(msg, conn):
                     continue
-                if _verified(msg):
-                    self._routes[msg.get_srcSystem()] = conn
-                    if self.endpoint.mode == "tcp":
-                        self._backoff_s = self.reconnect_min_s  # a peer that speaks: reset the back-off
+                if _verified(msg) and self.endpoint.mode == "tcp":
+                    self._backoff_s = self.reconnect_min_s  # a peer that speaks: reset the back-off
                 if self.on_receive is not None:
                     self.on_receive(msg, bytes(msg.get_msgbuf()))
                 out.append(msg)

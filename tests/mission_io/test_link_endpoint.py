@@ -17,7 +17,7 @@ from mission_io.link import UDP_MODES, Endpoint, Link, LinkError, parse_endpoint
         ("udpin:0.0.0.0:14550", ("udpin", "0.0.0.0", 14550)),
         ("udpin://0.0.0.0:14550", ("udpin", "0.0.0.0", 14550)),
         ("udp:127.0.0.1:14550", ("udpin", "127.0.0.1", 14550)),
-        ("udp://:14540", ("udpin", "0.0.0.0", 14540)),  # MAVSDK's old "listen on all interfaces"
+        ("udp://:14540", ("udpin", "127.0.0.1", 14540)),  # MAVSDK's old form; loopback here unless an address is named
         ("udpout:127.0.0.1:14560", ("udpout", "127.0.0.1", 14560)),
         ("UDPOUT://localhost:14560", ("udpout", "localhost", 14560)),
         ("tcp:127.0.0.1:5760", ("tcp", "127.0.0.1", 5760)),

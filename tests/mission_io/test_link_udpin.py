@@ -7,6 +7,7 @@ import time
 
 import pytest
 
+import mission_io.link as link_module
 from mission_io.link import Link
 from mission_io.link import mavlink2 as M
 
@@ -114,13 +115,20 @@ def test_one_port_many_vehicles_routed_by_sysid(fleet):
         assert link.frames_dropped == 1 and sent[-1] == "COMMAND_LONG"
 
 
-def test_a_vehicle_heard_from_a_new_port_moves_there(fleet):
-    with Link("udpin:127.0.0.1:0") as link:
+def test_a_vehicle_heard_from_a_new_port_moves_there_once_the_old_one_is_silent(fleet, monkeypatch):
+    monkeypatch.setattr(link_module, "ROUTE_HOLD_S", 0.3)
+    warnings = []
+    with Link("udpin:127.0.0.1:0", on_warning=warnings.append) as link:
         old, new = fleet(5, 5)
         old.send_to(link)
         poll_until(link, 1)
         assert link.address_of(5) == old.address
-        new.send_to(link)  # e.g. the vehicle restarted
+        new.send_to(link)  # a second sender claiming sysid 5 while it speaks: refused, said once
+        new.send_to(link)
+        assert link.recv(0.1) == [] and link.address_of(5) == old.address
+        assert link.rejected["foreign address"] == 2 and len(warnings) == 1 and "sysid 5 claimed" in warnings[0]
+        time.sleep(0.35)  # the old address silent for ROUTE_HOLD_S: e.g. the vehicle restarted
+        new.send_to(link)
         poll_until(link, 1)
         assert link.address_of(5) == new.address and link.peers == [new.address]
         link.send_heartbeat()
