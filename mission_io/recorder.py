@@ -87,6 +87,9 @@ GENERIC_EVENT_SCHEMA = "decsmu.Event"
 
 Compression = Literal["zstd", "lz4", "none"]
 _DIRECTIONS = frozenset(("rx", "tx"))
+# SETUP_SIGNING (MAVLink 2 only): 10 header bytes, then initial_timestamp (8), target system and
+# component (1 + 1), then the 32-byte key.
+_SETUP_SIGNING_KEY_AT = 20
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _SEPARATORS = (",", ":")
 _MAGIC_V1 = 0xFE
@@ -595,6 +598,13 @@ class Recorder:
         if log_time_ns is None:
             log_time_ns = time.time_ns()
         frame = bytes(msg.get_msgbuf() if raw is None else raw)
+        secret = msg.get_type() == "SETUP_SIGNING"
+        if secret:  # a signing key never reaches a log: its bytes are zeroed, decoded and raw
+            frame = (
+                frame[:_SETUP_SIGNING_KEY_AT]
+                + bytes(len(frame[_SETUP_SIGNING_KEY_AT : _SETUP_SIGNING_KEY_AT + 32]))
+                + frame[_SETUP_SIGNING_KEY_AT + 32 :]
+            )
         envelope = (direction, link, base64.b64encode(frame).decode("ascii"))
         message_class = type(msg)
         message_type = self._message_types.get(message_class)
@@ -617,6 +627,8 @@ class Recorder:
             message_type = self._register_message_type(message_class)
         sysid, compid = _source_ids(msg, frame)
         body = {name: getattr(msg, name) for name in message_type.fieldnames}
+        if secret:
+            body["secret_key"] = [0] * 32
         for name in message_type.char_fields:
             value = body[name]
             if isinstance(value, (bytes, bytearray)):

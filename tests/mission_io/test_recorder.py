@@ -474,3 +474,23 @@ def test_long_recordings_keep_chunk_indexes_packed_and_the_summary_whole(tmp_pat
         assert len(summary.chunk_indexes) >= 50
         assert sum(1 for _ in reader.iter_messages()) == 3000
     assert [m.data["stage"] for m in iter_log(path)] == list(range(3000))
+
+
+def test_a_signing_key_never_reaches_the_log(tmp_path):
+    from mcap.reader import make_reader
+
+    from mission_io.link import mavlink2
+
+    key = bytes(range(100, 132))
+    msg = mavlink2.MAVLink_setup_signing_message(1, 1, list(key), 123456)
+    raw = bytes(msg.pack(mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)))
+    assert key in raw
+    path = tmp_path / "k.mcap"
+    with Recorder(path) as recorder:
+        recorder.record_mavlink(msg, direction="tx", link="vehicle1", raw=raw)
+    content = path.read_bytes()
+    assert key not in content and base64.b64encode(key)[:20] not in content
+    with open(path, "rb") as f:
+        (record,) = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
+    assert record["secret_key"] == [0] * 32 and record["initial_timestamp"] == 123456
+    assert key not in base64.b64decode(record["_raw_base64"])
