@@ -181,6 +181,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             on_status=on_status,
             verbose=args.verbose,
             on_message=bar.write,
+            signing_key=args.signing_key,
         )
     times_ms = 1000.0 * np.asarray(result.planning_time_per_stage_s or [0.0])
     gaps = np.asarray(result.gaps_s or [0.0])
@@ -202,6 +203,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if result.vehicles_lost:
         rejoined = f", {result.vehicles_rejoined} rejoined" if result.vehicles_rejoined else ""
         print(f"vehicles lost   {result.vehicles_lost}{rejoined}")
+    if result.signing or result.frames_rejected:
+        refused = ", ".join(f"{n} {why}" for why, n in sorted(result.frames_rejected.items())) or "none"
+        print(f"frames refused  {refused}" + (" (signing on)" if result.signing else " (signing off)"))
     if result.log_error:
         print(f"log             {result.log_path} (recording stopped: {result.log_error})")
     else:
@@ -227,6 +231,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.serve:
         return bench.serve_main(args)
     return bench.table1_main(args)
+
+
+def _cmd_keygen(args: argparse.Namespace) -> int:
+    import getpass
+
+    from mission_io.signing import Signing, key_from_passphrase, write_key
+
+    key = None
+    if args.passphrase:
+        text = getpass.getpass("passphrase: ") if sys.stdin.isatty() else sys.stdin.readline().rstrip("\r\n")
+        key = key_from_passphrase(text)
+    key = write_key(args.file, key, overwrite=args.force)
+    print(f"wrote {args.file} (mode 0600): signing key {Signing(key).fingerprint}; give the same file to every vehicle")
+    return 0
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -285,7 +303,24 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument(
         "-v", "--verbose", action="store_true", help="also report each upload (latency, retries, gap) and every failure"
     )
+    srv.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="sign every MAVLink frame with this key and refuse unsigned or wrongly signed ones "
+        "(README: Security; `planner keygen FILE` makes one; default: no signing)",
+    )
     srv.set_defaults(func=_cmd_serve)
+
+    keygen = sub.add_parser("keygen", help="write a MAVLink 2 signing key file (mode 0600) for --signing-key")
+    keygen.add_argument("file", metavar="FILE", help="the key file to write (refused if it exists, unless --force)")
+    keygen.add_argument(
+        "--passphrase",
+        action="store_true",
+        help="derive the key from a passphrase read from stdin, as MAVProxy's `signing setup`, QGroundControl "
+        "and Mission Planner do (SHA-256 of it); default: 32 random bytes",
+    )
+    keygen.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
+    keygen.set_defaults(func=_cmd_keygen)
 
     bench = sub.add_parser("bench", help="the paper's Table 1 protocol (or --speed: timing and scaling)")
     bench.add_argument("--config", help="YAML config the variants start from (default: the defaults)")

@@ -32,9 +32,10 @@ from typing import Any
 import numpy as np
 
 from mission_io.georef import heading_to_compass_deg
-from mission_io.link import Link, SequenceCounter, mavlink2, parse_endpoint, target_of
+from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, SequenceCounter, mavlink2, parse_endpoint, target_of
 from mission_io.protocol import MissionClient, MissionTransfer
 from mission_io.recorder import Recorder, RecorderError, mavlink_topic
+from mission_io.signing import Signing
 from planner.config import MAX_SPEEDUP, PlannerConfig
 from planner.decsmu import Grid
 from planner.errors import PlannerError
@@ -77,6 +78,9 @@ class ServeResult:
     paths: list[list[tuple[int, int]]] = field(default_factory=list)  # the waypoints each vehicle was sent, in order
     covered: np.ndarray | None = None
     frames: Counter = field(default_factory=Counter)  # MAVLink frames sent and received, by topic
+    # frames refused by the links, by reason: "foreign address", "unsigned", "bad signature", "replayed"
+    frames_rejected: Counter = field(default_factory=Counter)
+    signing: bool = False
     log_error: str | None = None  # the recording stopped (a full disk): why
 
     def to_json(self) -> dict[str, Any]:
@@ -98,6 +102,8 @@ class ServeResult:
             "upload_latency_median_s": float(np.median(self.upload_latency_s)) if self.upload_latency_s else None,
             "vehicles_lost": self.vehicles_lost,
             "vehicles_rejoined": self.vehicles_rejoined,
+            "signing": self.signing,
+            "frames_rejected": dict(sorted(self.frames_rejected.items())),
             "interrupted": self.interrupted,
             "paths": [[list(c) for c in p] for p in self.paths],
             "log": self.log_path,
@@ -143,6 +149,7 @@ class Daemon:
         on_status: Callable[[str, int], None] | None = None,
         verbose: bool = False,
         on_message: Callable[[str], None] | None = None,
+        signing_key: str | Path | None = None,
     ) -> None:
         if mission_map.georef is None:
             raise PlannerError(
@@ -169,6 +176,13 @@ class Daemon:
         if resume_log is not None and not self.vehicle_urls:
             raise PlannerError("--resume continues with the vehicles of the crashed run: give them with --vehicle URL")
         self.resume_state = read_resume_state(resume_log) if resume_log is not None else None
+        # One signing state for every link: the ground station's one timestamp clock and stream set.
+        self.signing_key = Path(signing_key) if signing_key is not None else None
+        self.signing = (
+            Signing.from_key_file(signing_key, sysid=GCS_SYSTEM_ID, component=GCS_COMPONENT_ID)
+            if signing_key is not None
+            else None
+        )
         self.recorder = Recorder(
             log_path, profile="decsmu", on_error=self._log_failed if log_errors == "warn" else None
         )
@@ -207,6 +221,9 @@ class Daemon:
             sequence=self._sequence,
             loss_rate=self.cfg.link_loss_rate,
             loss_seed=self.cfg.seed * 1000 + self._links_opened - 1,
+            signing=self.signing,
+            link_id=self._links_opened - 1,
+            on_warning=lambda text: self._say(f"warning: {text}"),
         )
 
     def _say(self, text: str, detail: bool = False) -> None:
@@ -223,6 +240,7 @@ class Daemon:
     def _own_vehicle_specs(self) -> list[dict[str, Any]]:
         flight = sim_vehicle_args(self.cfg, self.georef)
         protocol = ["--attitude-rate-hz", "0", "--mission-item-timeout-s", repr(max(0.01, self.own_item_timeout_s))]
+        signing = ["--signing-key", str(self.signing_key)] if self.signing_key is not None else []
         specs = []
         for i, start in enumerate(self.map.default_starts(self.cfg.n_uavs)):
             lat, lon = self.georef.cell_to_latlon(start.col, start.row)
@@ -233,7 +251,7 @@ class Daemon:
                     lon_deg=lon,
                     heading_deg=heading_to_compass_deg(start.heading),
                     speedup=self.speedup,
-                    extra_args=flight + protocol + ["--wait-for-gcs", "--exit-with-parent"],
+                    extra_args=flight + protocol + ["--wait-for-gcs", "--exit-with-parent"] + signing,
                 )
             )
         return specs
@@ -363,9 +381,12 @@ class Daemon:
             if self.on_status is not None:
                 last = scheduler.upload_latency_s[-1] * 1000 if scheduler.upload_latency_s else 0.0
                 alive = len(scheduler.alive())
+                rejected = sum(sum(link.rejected.values()) for link in [*self.fleet.links, *self.gcs])
                 self.on_status(
                     f"coverage {100 * record.coverage:.2f} %, vehicles alive {alive}/{len(scheduler.vehicles)}, "
-                    f"last upload {last:.0f} ms" + (" (logged late: a vehicle stalled)" if record.late else ""),
+                    f"last upload {last:.0f} ms"
+                    + (f", {rejected} frames rejected" if rejected else "")
+                    + (" (logged late: a vehicle stalled)" if record.late else ""),
                     record.stage,
                 )
 
@@ -532,6 +553,13 @@ class Daemon:
             for up in self.uplinks:
                 if up.transfer is not None:
                     up.client.send_all(up.transfer.cancel(time.monotonic()))
+        for link in [*self.fleet.links, *self.gcs]:
+            r.frames_rejected.update(link.rejected)
+        r.signing = self.signing is not None
+        if self.signing is not None:
+            self.signing.save()
+            for text in self.signing.warnings:
+                self._say(f"warning: {text}")
         self.fleet.close()
         for gcs in self.gcs:
             gcs.close()

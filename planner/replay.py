@@ -249,6 +249,8 @@ class ReplaySummary:
             "gaps_s": self.gaps_s,
             "upload_latency_s": self.upload_latency_s,
             "vehicles_lost": self.vehicles_lost,
+            "signing": self.planner_summary.get("signing") if self.planner_summary else None,
+            "frames_rejected": self.planner_summary.get("frames_rejected", {}) if self.planner_summary else {},
             "max_outside_map_m": self.max_outside_map_m,
             "lost_packets": [
                 {
@@ -591,6 +593,11 @@ def summary_text(s: ReplaySummary) -> str:
     lines.append(
         f"missions       {s.uploads} uploaded, {s.upload_retries} retries, {s.upload_failures} failed{latency}"
     )
+    rejected = (s.planner_summary or {}).get("frames_rejected") or {}
+    if rejected or (s.planner_summary or {}).get("signing"):
+        refused = ", ".join(f"{n} {why}" for why, n in sorted(rejected.items())) or "none"
+        on = " (signing on)" if (s.planner_summary or {}).get("signing") else " (signing off)"
+        lines.append(f"frames refused {refused}{on}: not in the log, counted by serve")
     if s.gaps_s:
         gaps = np.asarray(s.gaps_s)
         lines.append(
