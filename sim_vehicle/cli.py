@@ -76,6 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
         "is the vehicle it started (default %(default)s)",
     )
     p.add_argument(
+        "--signing-key",
+        default=None,
+        metavar="FILE",
+        help="MAVLink 2 signing: sign everything sent, refuse frames not signed with this key "
+        "(a file of 64 hex digits, mode 0600: `planner keygen FILE`; default: no signing)",
+    )
+    p.add_argument(
         "--out",
         default=None,
         metavar="URL",
@@ -238,6 +245,7 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         mission_retries=args.mission_retries,
         wait_for_gcs=args.wait_for_gcs,
         uid=args.uid,
+        signing_key=args.signing_key,
     ).validate()
 
 

@@ -64,6 +64,7 @@ from dataclasses import dataclass
 from mission_io.georef import Georef
 from mission_io.link import LinkError, mavlink2, new_codec, parse_datagram, parse_endpoint
 from mission_io.protocol import MissionServer
+from mission_io.signing import Signing
 from sim_vehicle.dynamics import State, compass_deg_to_theta, step, theta_to_compass_deg
 from sim_vehicle.errors import VehicleConfigError
 from sim_vehicle.guidance import (
@@ -144,6 +145,7 @@ class VehicleConfig:
     mission_retries: int = 5
     wait_for_gcs: bool = False  # hold the clock until the first MAVLink frame (a planner starting many vehicles)
     uid: int = 0  # AUTOPILOT_VERSION.uid: lets a planner check that whoever answers is the vehicle it started
+    signing_key: str | None = None  # a key file: sign what is sent, refuse what is not signed with it
 
     def validate(self) -> VehicleConfig:
         def need(ok: bool, option: str, text: str) -> None:
@@ -269,6 +271,8 @@ class SimVehicle:
         self.config = config.validate()
         c = self.config
         self.codec = new_codec(c.sysid, COMPONENT_ID)
+        # Signing: the key's state (timestamps, streams) is kept beside it, per sysid (mission_io.signing).
+        self.signing = Signing.from_key_file(c.signing_key, sysid=c.sysid) if c.signing_key else None
         self.server = MissionServer(
             c.sysid,
             COMPONENT_ID,
@@ -330,6 +334,8 @@ class SimVehicle:
     # -- sending ---------------------------------------------------------------------------
 
     def send(self, msg: mavlink2.MAVLink_message) -> None:
+        if self.signing is not None:
+            self.signing.stamp(self.codec)
         raw = msg.pack(self.codec)
         self.codec.seq = (self.codec.seq + 1) % 256
         targets = list(self._peers)
@@ -443,6 +449,8 @@ class SimVehicle:
                 return
             msgs, bad = parse_datagram(self.codec, data)
             self.bad_frames += bad
+            if self.signing is not None:
+                msgs = [msg for msg in msgs if self.signing.check(msg) is None]  # counted in signing.rejected
             if msgs:
                 self._remember_peer(addr)
             for msg in msgs:
@@ -677,12 +685,19 @@ class SimVehicle:
             if ready:
                 self._receive(time.monotonic())
         self.sock.close()
+        if self.signing is not None:
+            self.signing.save()
 
     def summary(self) -> str:
         wall = time.monotonic() - self._wall0
         return (
             f"sim_vehicle: sysid {self.config.sysid} stopped after {wall:.1f} s wall, {self.sim_time_s:.1f} s "
             f"simulated, max lag {self.max_lag_s:.3f} s simulated, {self.bad_frames} bad frames"
+            + (
+                ", refused " + ", ".join(f"{n} {why}" for why, n in self.signing.rejected.items())
+                if self.signing is not None
+                else ""
+            )
         )
 
 

@@ -1,0 +1,185 @@
+"""The security issue's probes against a running `planner serve`, each shown to have no effect.
+
+A process on the same host forges what the planner hears (positions, mission progress) and what
+the vehicles hear (a rogue MISSION_COUNT, message intervals, a mission clear), from its own
+sockets, while serve flies its own vehicles. Without signing the planner's trust rules refuse it
+(each vehicle link hears only its vehicle's address); with signing (`--signing-key`) every
+unsigned or wrongly signed frame is refused, by the planner and by the vehicles. Zero effect:
+every stage flies, nothing fails, the coverage is a clean run's (within the spread of two clean
+runs), no forged frame reaches the log, and the refused frames are counted in the result.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+from mission_io.link import mavlink2 as M
+from mission_io.logs import iter_log
+from mission_io.signing import write_key
+from planner.config import PlannerConfig
+from planner.daemon import Daemon
+from planner.maps import load_map
+
+MAPS = Path(__file__).resolve().parents[2] / "maps"
+CIRCLE = load_map(MAPS / "circle.yaml")
+STAGES = 8
+FORGED_LAT_E7, FORGED_LON_E7 = 469_300_000, 81_500_000  # a corner of the circle's flyable area
+
+
+def forger(sysid: int = 1, key: bytes | None = None) -> M.MAVLink:
+    codec = M.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    if key is not None:  # signs, but with a key that is not the fleet's
+        codec.signing.secret_key, codec.signing.sign_outgoing = key, True
+        codec.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+    return codec
+
+
+def forged_positions(codec: M.MAVLink, n: int) -> list[bytes]:
+    return [
+        bytes(
+            M.MAVLink_global_position_int_message(
+                i, FORGED_LAT_E7 + 1000 * (i % 30), FORGED_LON_E7, 100_000, 100_000, 0, 0, 0, 0
+            ).pack(codec)
+        )
+        for i in range(n)
+    ]
+
+
+def forged_progress(codec: M.MAVLink, n: int) -> list[bytes]:
+    out = []
+    for i in range(n):
+        out.append(bytes(M.MAVLink_mission_item_reached_message(7).pack(codec)))
+        out.append(bytes(M.MAVLink_mission_current_message(8, 8, M.MISSION_STATE_COMPLETE).pack(codec)))
+    return out
+
+
+def rogue_writes(codec: M.MAVLink, sysid: int) -> list[bytes]:
+    return [
+        bytes(M.MAVLink_mission_count_message(sysid, 1, 5, 0).pack(codec)),
+        bytes(M.MAVLink_mission_clear_all_message(sysid, 1, 0).pack(codec)),
+        bytes(
+            M.MAVLink_command_long_message(
+                sysid, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, M.MAVLINK_MSG_ID_ATTITUDE, -1, 0, 0, 0, 0, 0
+            ).pack(codec)
+        ),
+        bytes(
+            M.MAVLink_command_long_message(
+                sysid, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 2500, 0, 0, 0, 0, 0
+            ).pack(codec)
+        ),
+    ]
+
+
+class Attack:
+    """Fires forged datagrams from its own socket once serve flies; counts what it sent."""
+
+    def __init__(self, daemon: Daemon, kind: str, key: bytes | None) -> None:
+        self.daemon, self.kind, self.key = daemon, kind, key
+        self.sent_to_planner = 0
+        self.sent_to_vehicles = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        try:
+            while self.daemon.scheduler is None and not self._stop.is_set():
+                time.sleep(0.01)
+            vehicles = list(self.daemon.fleet.vehicles)
+            planner_ports = [v.link.local_address for v in vehicles]
+            vehicle_ports = [("127.0.0.1", int(v.process.url.rsplit(":", 1)[1])) for v in vehicles]
+            codec = forger(1, self.key)
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline and not self._stop.is_set():
+                burst = forged_positions(codec, 20) if self.kind == "positions" else forged_progress(codec, 10)
+                for raw in burst:
+                    for port in planner_ports:
+                        sock.sendto(raw, port)
+                        self.sent_to_planner += 1
+                for v, port in zip(vehicles, vehicle_ports):
+                    for raw in rogue_writes(forger(255, self.key), v.sysid):
+                        sock.sendto(raw, port)
+                        self.sent_to_vehicles += 1
+                time.sleep(0.01)  # ~2,000 frames/s at the planner's sockets
+        finally:
+            sock.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+def fly(tmp_path: Path, name: str, attack: str | None, key_file: Path | None):
+    cfg = PlannerConfig(stages=STAGES, n_uavs=2, seed=5)
+    said: list[str] = []
+    log = tmp_path / f"{name}.mcap"
+    daemon = Daemon(CIRCLE, cfg, log_path=log, signing_key=key_file, on_message=said.append)
+    attacker = Attack(daemon, attack, bytes(range(7, 39))) if attack else None
+    try:
+        result = daemon.run()
+    finally:
+        if attacker is not None:
+            attacker.stop()
+    return result, attacker, list(iter_log(log)), said
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("probes")
+    key = tmp / "fleet.key"
+    write_key(key)
+    plan = {
+        "clean1": (None, None),
+        "clean2": (None, key),
+        "positions": ("positions", None),
+        "progress": ("progress", None),
+        "positions signed": ("positions", key),
+        "progress signed": ("progress", key),
+    }
+    with ThreadPoolExecutor(3) as pool:
+        futures = {name: pool.submit(fly, tmp, name.replace(" ", "-"), *how) for name, how in plan.items()}
+        return {name: f.result() for name, f in futures.items()}
+
+
+def _forged_in_log(messages) -> int:
+    return sum(
+        1
+        for m in messages
+        if m.topic.endswith("GLOBAL_POSITION_INT")
+        and m.data.get("_direction") == "rx"
+        and abs(m.data["lat"] - FORGED_LAT_E7) < 40_000
+        and m.data["lon"] == FORGED_LON_E7
+    )
+
+
+@pytest.mark.parametrize("probe", ["positions", "progress", "positions signed", "progress signed"])
+def test_a_forger_on_the_host_has_no_effect(runs, probe):
+    clean = [runs["clean1"][0], runs["clean2"][0]]
+    result, attacker, messages, said = runs[probe]
+    assert attacker.sent_to_planner > 1000 and attacker.sent_to_vehicles > 100
+    assert len(result.coverage_per_stage) == STAGES and not result.interrupted
+    assert result.upload_failures == 0 and result.vehicles_lost == 0
+    # every forged frame at the planner was refused and counted, and none is in the log
+    assert sum(result.frames_rejected.values()) >= attacker.sent_to_planner
+    assert _forged_in_log(messages) == 0
+    assert any("ignored" in line or "dropped" in line for line in said)  # said, once
+    assert len([line for line in said if "ignored" in line or "dropped" in line]) <= 8
+    spread = abs(clean[0].coverage - clean[1].coverage)
+    assert abs(result.coverage - clean[0].coverage) <= max(0.03, 2 * spread), (result.coverage, clean)
+    gaps = max(max(c.gaps_s, default=0.0) for c in clean)
+    assert max(result.gaps_s, default=0.0) <= max(2 * gaps, 60.0)  # no stage waited on a stalled upload
+    assert result.signing == probe.endswith("signed")
+
+
+def test_signed_runs_refuse_unsigned_frames_and_fly_as_clean_ones(runs):
+    result = runs["clean2"][0]
+    assert result.signing and len(result.coverage_per_stage) == STAGES and result.upload_failures == 0
+    assert sum(result.frames_rejected.values()) == 0  # our own vehicles sign everything
