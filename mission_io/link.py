@@ -444,6 +444,9 @@ class Link:
         self._next_attempt_s = 0.0
         self._closed = False
         self._raw_codec = new_codec(0, 0)  # decodes frames given to send_raw
+        # Decodes what arrives; never signs nor checks signatures itself (the sending codec may hold
+        # the key, and pymavlink would then apply its own check: see mission_io.signing).
+        self._rx_codec = new_codec(0, 0)
         self._pending: list[mavlink2.MAVLink_message] = []  # received during wait_connected
         if self.endpoint.transport == "udp":
             self._open_udp()
@@ -698,7 +701,7 @@ class Link:
                     ("address", addr[:2]), f"{self.endpoint}: datagrams from {addr[0]}:{addr[1]}, not the peer: ignored"
                 )
                 continue
-            msgs, bad = parse_datagram(self.codec, data)
+            msgs, bad = parse_datagram(self._rx_codec, data)
             self.bad_frames += bad
             for msg in msgs:
                 if not self._admit(msg, addr):

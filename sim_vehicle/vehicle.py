@@ -271,6 +271,7 @@ class SimVehicle:
         self.config = config.validate()
         c = self.config
         self.codec = new_codec(c.sysid, COMPONENT_ID)
+        self._rx_codec = new_codec(0, 0)  # decodes only: signatures are checked by self.signing
         # Signing: the key's state (timestamps, streams) is kept beside it, per sysid (mission_io.signing).
         self.signing = Signing.from_key_file(c.signing_key, sysid=c.sysid) if c.signing_key else None
         self.server = MissionServer(
@@ -447,7 +448,7 @@ class SimVehicle:
                 return
             except OSError:
                 return
-            msgs, bad = parse_datagram(self.codec, data)
+            msgs, bad = parse_datagram(self._rx_codec, data)
             self.bad_frames += bad
             if self.signing is not None:
                 msgs = [msg for msg in msgs if self.signing.check(msg) is None]  # counted in signing.rejected

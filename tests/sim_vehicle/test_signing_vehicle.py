@@ -1,0 +1,92 @@
+"""sim_vehicle --signing-key: peers with the key fly it (ours and pymavlink's mavutil), others are refused."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from pymavlink import mavutil
+
+from mission_io.client import MissionClient
+from mission_io.errors import MissionIoError
+from mission_io.georef import Georef
+from mission_io.link import Link
+from mission_io.link import mavlink2 as M
+from mission_io.missions import path_to_items
+from mission_io.signing import Signing, load_key, write_key
+
+START_LAT, START_LON = 21.5, -158.0  # as conftest.py
+
+HOME = Georef(START_LAT, START_LON, 200.0)
+
+
+@pytest.fixture
+def key_file(tmp_path):
+    path = tmp_path / "fleet.key"
+    write_key(path)
+    return path
+
+
+def mission(n: int = 4):
+    return path_to_items([(i, 0) for i in range(1, n + 1)], HOME)
+
+
+def test_with_the_key_a_ground_station_uploads_and_without_it_is_refused(vehicles, key_file, tmp_path):
+    signing = Signing(load_key(key_file), state_path=tmp_path / "gcs.state")
+    vehicle, link = vehicles(extra_args=["--signing-key", str(key_file)], link_kwargs={"signing": signing})
+    assert link.rejected == {}  # every frame of the vehicle was signed with our key
+    items = mission()
+    MissionClient(link, 1, item_timeout_s=0.3).upload(items)  # verified by reading it back; raises otherwise
+    downloaded = MissionClient(link, 1, item_timeout_s=0.3).download()
+    assert len(downloaded) == len(items) and all(a.same_as(b) for a, b in zip(downloaded, items))
+
+    # Without the key: nothing we send is taken, and what the vehicle sends is refused here.
+    with Link(vehicle.url) as plain:
+        assert plain.wait_heartbeat(1, timeout_s=1.0) is None  # its unsigned frames make it no peer: no answer
+        with pytest.raises(MissionIoError, match="timed out"):
+            MissionClient(plain, 1, item_timeout_s=0.1, retries=2).upload(mission(2))
+    with Link(vehicle.url, signing=Signing(bytes(range(50, 82)))) as wrong:
+        assert wrong.wait_heartbeat(1, timeout_s=1.0) is None  # another key: no peer either
+        wrong.send(M.MAVLink_mission_clear_all_message(1, 1, 0))
+    time.sleep(0.3)
+    held = MissionClient(link, 1, item_timeout_s=0.3).download()
+    assert len(held) == len(items)  # the refused writes changed nothing
+    summary = vehicle.stop()
+    assert "refused" in summary and "0 unsigned" not in summary and "0 bad signature" not in summary
+
+
+def test_a_pymavlink_ground_station_with_the_key_flies_it(vehicles, key_file, monkeypatch):
+    """mavutil (pymavlink's own connection, not our Link) with setup_signing: heartbeat, mission count."""
+    vehicle, link = vehicles(
+        extra_args=["--signing-key", str(key_file)], link_kwargs={"signing": Signing(load_key(key_file))}
+    )
+    monkeypatch.setenv("MAVLINK20", "1")
+    monkeypatch.setattr(mavutil, "mavlink", mavutil.mavlink)
+    monkeypatch.setattr(mavutil, "current_dialect", mavutil.current_dialect)
+    gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{vehicle.port}", source_system=254, dialect="common")
+    try:
+        gcs.setup_signing(load_key(key_file), sign_outgoing=True)
+        gcs.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE)
+        beat = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
+        assert beat is not None and beat.get_srcSystem() == 1 and beat.get_signed()
+        gcs.mav.mission_request_list_send(1, 1, 0)
+        count = gcs.recv_match(type="MISSION_COUNT", blocking=True, timeout=3)
+        assert count is not None and count.count == 0
+        assert gcs.mav.signing.badsig_count == 0 and gcs.mav.signing.goodsig_count > 0
+    finally:
+        gcs.close()
+
+
+def test_the_vehicle_keeps_its_timestamps_across_a_restart(vehicles, key_file):
+    first, link = vehicles(
+        extra_args=["--signing-key", str(key_file)], link_kwargs={"signing": Signing(load_key(key_file))}
+    )
+    last = max(int.from_bytes(m.get_msgbuf()[-12:-6], "little") for m in link.recv(0.5))
+    first.stop()
+    state = key_file.with_name(key_file.name + ".1.state")
+    assert state.exists() and load_key(key_file).hex() not in state.read_text()
+    second, link2 = vehicles(
+        extra_args=["--signing-key", str(key_file)], link_kwargs={"signing": Signing(load_key(key_file))}
+    )
+    first_new = min(int.from_bytes(m.get_msgbuf()[-12:-6], "little") for m in link2.recv(0.5))
+    assert first_new > last
