@@ -158,9 +158,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         if args.vehicle
         else f"{cfg.n_uavs} simulated vehicles"
     )
+    signing = ""
+    if args.signing_key:
+        from mission_io.signing import Signing, load_key
+
+        signing = f", signing on (key {Signing(load_key(args.signing_key)).fingerprint})"
     print(
         f"planner serve: map {mission_map.source} ({mission_map.n_mission_cells} mission cells), {who}, "
-        f"{cfg.stages} stages, log {log_path}",
+        f"{cfg.stages} stages, log {log_path}{signing}",
         flush=True,
     )
     with tqdm(total=cfg.stages, desc="stage", unit="stage", file=sys.stderr, disable=args.quiet) as bar:

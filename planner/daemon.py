@@ -514,6 +514,10 @@ class Daemon:
         )
         try:
             write_header(self.recorder, self.map, self.cfg, self.speedup, time.time_ns())
+            # the key's public fingerprint only: the key itself never reaches the log
+            self.recorder.add_metadata(
+                "signing", {"enabled": str(self.signing is not None), "key_fingerprint": self._fingerprint()}
+            )
             for url in self.out_urls:
                 self.gcs.append(self._open_link(url, "gcs"))
             if self.vehicle_urls:
@@ -531,6 +535,9 @@ class Daemon:
                 signal.signal(signal.SIGINT, handlers[0])
                 signal.signal(signal.SIGTERM, handlers[1])
         return self.result
+
+    def _fingerprint(self) -> str:
+        return self.signing.fingerprint if self.signing is not None else ""
 
     def _on_sigterm(self, *_: object) -> None:
         raise _Stop()

@@ -90,3 +90,18 @@ def test_the_vehicle_keeps_its_timestamps_across_a_restart(vehicles, key_file):
     )
     first_new = min(int.from_bytes(m.get_msgbuf()[-12:-6], "little") for m in link2.recv(0.5))
     assert first_new > last
+
+
+def test_a_mavsdk_station_without_signing_gets_no_answer_from_a_signed_vehicle(vehicles, key_file):
+    """MAVSDK 4.1 has no signing API: a signed vehicle never takes it as a peer, so it finds no system."""
+    mavsdk = pytest.importorskip("mavsdk")
+    vehicle, _ = vehicles(
+        extra_args=["--signing-key", str(key_file)], link_kwargs={"signing": Signing(load_key(key_file))}
+    )
+    gcs = mavsdk.Mavsdk(mavsdk.Configuration.create_with_component_type(mavsdk.ComponentType.GROUND_STATION))
+    try:
+        assert int(gcs.add_any_connection(f"udpout://127.0.0.1:{vehicle.port}")) == 0
+        assert gcs.first_autopilot(3.0) is None
+    finally:
+        gcs.destroy()
+    assert "refused 0 unsigned" not in vehicle.stop()  # its heartbeats were counted and dropped
