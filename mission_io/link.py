@@ -57,8 +57,10 @@ because reconnection happens in `poll()` / `send()` / `recv()`, which wake up fo
 Trust (what a Link delivers; refused frames are counted in ``Link.rejected`` by reason and said
 once each through ``on_warning(text)``, never delivered, never recorded):
 
-- udpout takes datagrams only from its peer's address ("foreign address"); a loopback peer is
-  reached from a socket bound to 127.0.0.1, so nothing off the host reaches it at all.
+- udpout takes datagrams only from its peer's address: its socket is connected to the peer, so
+  the kernel drops anyone else's (they never reach the process, cost it nothing and are not
+  counted); a loopback peer is reached from a socket bound to 127.0.0.1, so nothing off the host
+  reaches it at all.
 - A sysid speaks from one address (udpin) or connection (tcpin): the same sysid claimed from
   another one while the first was heard within ``ROUTE_HOLD_S`` is refused ("foreign address").
   After that much silence the route moves (a vehicle restarted on a new port rejoins).
@@ -465,6 +467,9 @@ class Link:
                 self._peer = (socket.gethostbyname(self.endpoint.host), self.endpoint.port)
                 # Loopback peers are reached from loopback: nothing off the host can send to us.
                 sock.bind(("127.0.0.1" if self._peer[0].startswith("127.") else "0.0.0.0", 0))
+                # A connected UDP socket: the kernel drops datagrams from any other address, so a
+                # flood of them neither costs us a read nor crowds the peer's frames out of the buffer.
+                sock.connect(self._peer)
         except OSError as exc:
             sock.close()
             raise LinkError(f"cannot open {self.endpoint}: {_reason(exc)}") from None

@@ -25,6 +25,7 @@ from mission_io.signing import write_key
 from planner.config import PlannerConfig
 from planner.daemon import Daemon
 from planner.maps import load_map
+from tests.tools.hand_vehicles import start_vehicles
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")
@@ -79,8 +80,8 @@ def rogue_writes(codec: M.MAVLink, sysid: int) -> list[bytes]:
 class Attack:
     """Fires forged datagrams from its own socket once serve flies; counts what it sent."""
 
-    def __init__(self, daemon: Daemon, kind: str, key: bytes | None) -> None:
-        self.daemon, self.kind, self.key = daemon, kind, key
+    def __init__(self, daemon: Daemon, kind: str, key: bytes | None, vehicle_ports=None) -> None:
+        self.daemon, self.kind, self.key, self.vehicle_ports = daemon, kind, key, vehicle_ports
         self.sent_to_planner = 0
         self.sent_to_vehicles = 0
         self._stop = threading.Event()
@@ -94,9 +95,11 @@ class Attack:
             while self.daemon.scheduler is None and not self._stop.is_set():
                 time.sleep(0.01)
             vehicles = list(self.daemon.fleet.vehicles)
-            planner_ports = [v.link.local_address for v in vehicles]
-            vehicle_ports = [("127.0.0.1", int(v.process.url.rsplit(":", 1)[1])) for v in vehicles]
-            codec = forger(1, self.key)
+            planner_ports = [link.local_address for link in self.daemon.fleet.links]
+            vehicle_ports = self.vehicle_ports or [
+                ("127.0.0.1", int(v.process.url.rsplit(":", 1)[1])) for v in vehicles
+            ]
+            codec = forger(vehicles[0].sysid, self.key)
             deadline = time.monotonic() + 3.0
             while time.monotonic() < deadline and not self._stop.is_set():
                 burst = forged_positions(codec, 20) if self.kind == "positions" else forged_progress(codec, 10)
@@ -117,18 +120,34 @@ class Attack:
         self._thread.join(5)
 
 
-def fly(tmp_path: Path, name: str, attack: str | None, key_file: Path | None):
+def fly(tmp_path: Path, name: str, attack: str | None, key_file: Path | None, udpin: bool = False):
+    """One serve run: its own vehicles (udpout links), or (udpin) vehicles started by hand that
+    send to the planner's one listening port, as SITL's --out."""
     cfg = PlannerConfig(stages=STAGES, n_uavs=2, seed=5)
     said: list[str] = []
     log = tmp_path / f"{name}.mcap"
-    daemon = Daemon(CIRCLE, cfg, log_path=log, signing_key=key_file, on_message=said.append)
-    attacker = Attack(daemon, attack, bytes(range(7, 39))) if attack else None
+    urls = ["udpin:127.0.0.1:0"] if udpin else None
+    daemon = Daemon(CIRCLE, cfg, log_path=log, signing_key=key_file, on_message=said.append, vehicle_urls=urls)
+    vehicles = []
+    box: dict = {}
+    thread = threading.Thread(target=lambda: box.update(result=daemon.run()))
+    thread.start()
     try:
-        result = daemon.run()
-    finally:
+        if udpin:
+            while not daemon.fleet.links and thread.is_alive():
+                time.sleep(0.01)
+            port = daemon.fleet.links[0].local_address[1]
+            vehicles, _ = start_vehicles(CIRCLE, cfg, 2, extra=["--out", f"udpout:127.0.0.1:{port}"], sysid0=5)
+        ports = [("127.0.0.1", v.port) for v in vehicles] or None
+        attacker = Attack(daemon, attack, bytes(range(7, 39)), ports) if attack else None
+        thread.join(120)
+        assert not thread.is_alive(), "serve did not finish"
         if attacker is not None:
             attacker.stop()
-    return result, attacker, list(iter_log(log)), said
+    finally:
+        for v in vehicles:
+            v.stop()
+    return box["result"], attacker, list(iter_log(log)), said
 
 
 @pytest.fixture(scope="module")
@@ -143,8 +162,9 @@ def runs(tmp_path_factory):
         "progress": ("progress", None),
         "positions signed": ("positions", key),
         "progress signed": ("progress", key),
+        "positions udpin": ("positions", None, True),
     }
-    with ThreadPoolExecutor(3) as pool:
+    with ThreadPoolExecutor(4) as pool:
         futures = {name: pool.submit(fly, tmp, name.replace(" ", "-"), *how) for name, how in plan.items()}
         return {name: f.result() for name, f in futures.items()}
 
@@ -160,23 +180,32 @@ def _forged_in_log(messages) -> int:
     )
 
 
-@pytest.mark.parametrize("probe", ["positions", "progress", "positions signed", "progress signed"])
+@pytest.mark.parametrize("probe", ["positions", "progress", "positions signed", "progress signed", "positions udpin"])
 def test_a_forger_on_the_host_has_no_effect(runs, probe):
     clean = [runs["clean1"][0], runs["clean2"][0]]
     result, attacker, messages, said = runs[probe]
     assert attacker.sent_to_planner > 1000 and attacker.sent_to_vehicles > 100
     assert len(result.coverage_per_stage) == STAGES and not result.interrupted
     assert result.upload_failures == 0 and result.vehicles_lost == 0
-    # every forged frame at the planner was refused and counted, and none is in the log
-    assert sum(result.frames_rejected.values()) >= attacker.sent_to_planner
+    # No forged frame reached the planner's logic or its log.
     assert _forged_in_log(messages) == 0
-    assert any("ignored" in line or "dropped" in line for line in said)  # said, once
-    assert len([line for line in said if "ignored" in line or "dropped" in line]) <= 8
+    refusals = [line for line in said if "ignored" in line or "dropped" in line]
+    if probe.endswith("udpin"):
+        # a shared port hears everyone: the sysid claimed from another address is refused, counted, said once
+        assert result.frames_rejected["foreign address"] >= 0.9 * attacker.sent_to_planner
+        assert len(refusals) == 1 and "sysid 5 claimed from" in refusals[0]
+    else:
+        # a vehicle link's socket is connected to its vehicle: the kernel drops the rest unread
+        assert sum(result.frames_rejected.values()) == 0 and refusals == []
     spread = abs(clean[0].coverage - clean[1].coverage)
     assert abs(result.coverage - clean[0].coverage) <= max(0.03, 2 * spread), (result.coverage, clean)
     gaps = max(max(c.gaps_s, default=0.0) for c in clean)
     assert max(result.gaps_s, default=0.0) <= max(2 * gaps, 60.0)  # no stage waited on a stalled upload
     assert result.signing == probe.endswith("signed")
+    # positions reached the planner as often as in a clean run (no starvation by the flood)
+    positions = sum(n for topic, n in result.frames.items() if topic.endswith("GLOBAL_POSITION_INT"))
+    clean_positions = sum(n for topic, n in clean[0].frames.items() if topic.endswith("GLOBAL_POSITION_INT"))
+    assert positions >= 0.8 * clean_positions
 
 
 def test_signed_runs_refuse_unsigned_frames_and_fly_as_clean_ones(runs):
