@@ -53,8 +53,12 @@ message that names the file at fault.
 
 from __future__ import annotations
 
+import io
 import math
 import numbers
+import struct
+import zlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -63,6 +67,7 @@ import numpy as np
 import shapely
 import yaml
 from PIL import Image
+from scipy import sparse
 
 from mission_io.georef import HEADING_NAMES, Georef, parse_heading
 from planner.errors import MapError
@@ -168,25 +173,45 @@ def load_map(
     invert: bool = False,
     threshold: int = DEFAULT_THRESHOLD,
     grid_size: tuple[int, int] | None = None,
+    check_grid: Callable[[int, int], None] | None = None,
 ) -> MissionMap:
-    """Load a PNG or shape-YAML map (see the module docstring); ``grid_size`` is (cols, rows)."""
+    """Load a PNG or shape-YAML map (see the module docstring); ``grid_size`` is (cols, rows).
+
+    ``check_grid(cols, rows)``, when given, is called with the grid the map will have once its
+    size is known (a PNG's from its header) and before any pixel is decoded or cell sampled; it
+    may raise to refuse the grid (the CLI's memory check), and it replaces the fixed
+    ``MAX_GRID_CELLS`` cap on ``grid_size`` and ``grid_size_cells``.
+    """
     path = Path(path)
     where = f"map {path}"
     if isinstance(threshold, bool) or not isinstance(threshold, int) or not 1 <= threshold <= 255:
         raise MapError(f"{where}: threshold {threshold!r} must be an integer 1..255")
     if grid_size is not None:
-        grid_size = _grid_size(grid_size, f"{where}: grid_size")
+        grid_size = _grid_size(grid_size, f"{where}: grid_size", capped=check_grid is None)
     suffix = path.suffix.lower()
     if suffix in _PNG_SUFFIXES:
-        native = _load_png(path, invert=invert, threshold=threshold)
-        native_size = (native.shape[1], native.shape[0])
-        mission = native if grid_size is None else _resample_mask(native, grid_size)
+        header = _png_header(path)
+        if header is not None and _over_decoding_limit(header):
+            if grid_size is None:
+                raise MapError(_decoding_limit_message(where, header))
+            native_size = (header.width, header.height)
+            if check_grid is not None:
+                check_grid(*grid_size)
+            mission = _load_png_in_strips(path, header, invert=invert, threshold=threshold, grid_size=grid_size)
+        else:
+            if check_grid is not None and header is not None:
+                check_grid(*(grid_size or (header.width, header.height)))
+            native = _load_png(path, invert=invert, threshold=threshold)
+            native_size = (native.shape[1], native.shape[0])
+            mission = native if grid_size is None else _resample_mask(native, grid_size)
         meta, meta_where = _read_sidecar(path)
     elif suffix in _YAML_SUFFIXES:
         meta, meta_where = _read_yaml(path), where
         _check_keys(meta, _SHAPE_MAP_KEYS, {"grid_size_cells", "region"}, where, sidecar_hint=path)
-        native_size = _grid_size(meta["grid_size_cells"], f"{where}: grid_size_cells")
+        native_size = _grid_size(meta["grid_size_cells"], f"{where}: grid_size_cells", capped=check_grid is None)
         region = _parse_region(meta["region"], where)
+        if check_grid is not None:
+            check_grid(*(grid_size or native_size))
         mission = _rasterise(region, native_size, grid_size or native_size)
         if invert:
             mission = ~mission
@@ -248,6 +273,217 @@ def _resample_mask(mask: np.ndarray, grid_size: tuple[int, int]) -> np.ndarray:
     """Area-average the mask onto a (cols, rows) grid; a cell is mission when >= half of it is."""
     as_float = Image.fromarray(mask.astype(np.float32), mode="F")
     return np.asarray(as_float.resize(grid_size, Image.Resampling.BOX)) >= 0.5 - 1e-6
+
+
+# --- PNGs over Pillow's decoding limit: decoded in strips of rows, reduced to the grid as they come
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# Pixels decoded at a time: the strip path's working memory is about 40 bytes a pixel of one strip
+# (Pillow's strip image and its RGBA/LA conversions, the float grey level, the mask), ~40 MB.
+_STRIP_PIXELS = 1 << 20
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples a pixel
+# bytes a pixel (the unit the row filters step by) -> the 8-bit colour type with that many
+_BYTE_COLOUR_TYPES = {1: 0, 2: 4, 3: 2, 4: 6}
+
+
+@dataclass(frozen=True)
+class _PngHeader:
+    """A PNG's IHDR, read without decoding anything."""
+
+    width: int
+    height: int
+    bit_depth: int
+    colour_type: int
+    interlaced: bool
+
+    @property
+    def pixels(self) -> int:
+        return self.width * self.height
+
+    @property
+    def row_bytes(self) -> int:
+        return (self.width * self.bit_depth * _PNG_CHANNELS.get(self.colour_type, 1) + 7) // 8
+
+    @property
+    def filter_step_bytes(self) -> int:
+        return max(1, self.bit_depth * _PNG_CHANNELS.get(self.colour_type, 1) // 8)
+
+
+def _png_header(path: Path) -> _PngHeader | None:
+    """The IHDR of a PNG file; None when the file is missing or not a PNG (Pillow then says why)."""
+    try:
+        with path.open("rb") as file:
+            head = file.read(33)
+    except OSError:
+        return None
+    if len(head) < 33 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return None
+    width, height, bit_depth, colour_type, _, _, interlace = struct.unpack(">IIBBBBB", head[16:29])
+    return _PngHeader(width, height, bit_depth, colour_type, interlace != 0)
+
+
+def _over_decoding_limit(header: _PngHeader) -> bool:
+    """Over Pillow's decompression-bomb limit (``Image.MAX_IMAGE_PIXELS``; None switches it off)."""
+    limit = Image.MAX_IMAGE_PIXELS
+    return limit is not None and header.pixels > limit
+
+
+def _decoding_limit_message(where: str, header: _PngHeader) -> str:
+    factor = math.ceil(math.sqrt(header.pixels / 4e6))  # a grid of about 4 M cells or fewer
+    example = f"{math.ceil(header.width / factor)}x{math.ceil(header.height / factor)}"
+    return (
+        f"{where}: {header.width} x {header.height} = {header.pixels / 1e6:.0f} Mpx is over the "
+        f"{Image.MAX_IMAGE_PIXELS / 1e6:.1f} Mpx decoding limit (Pillow's decompression-bomb guard); pass "
+        f"--grid-size COLSxROWS (e.g. {example}) to downsample while decoding, in strips"
+    )
+
+
+def _load_png_in_strips(
+    path: Path, header: _PngHeader, *, invert: bool, threshold: int, grid_size: tuple[int, int]
+) -> np.ndarray:
+    """The mask of a PNG on a (cols, rows) grid, never holding more than a strip of its pixels.
+
+    The zlib stream is inflated a strip of rows at a time (bounded output, so a bomb stays a
+    strip); Pillow's own decoder undoes the row filters (``_unfilter``) and turns each strip into
+    an image of the file's own mode, whose mask comes from ``_grey_and_opacity`` as on the whole-
+    image path. Each strip's mask is area-averaged onto the grid with the weights of Pillow's BOX
+    resize (``_box_weights``), so the result is the whole-image path's (``_resample_mask``) up to
+    float rounding, which the 0.5 - 1e-6 threshold absorbs.
+    """
+    where = f"map {path}"
+    if header.interlaced:
+        raise MapError(
+            f"{where}: an interlaced (Adam7) PNG over the decoding limit cannot be decoded in strips; save it non-interlaced"
+        )
+    if header.colour_type not in _PNG_CHANNELS or header.filter_step_bytes not in _BYTE_COLOUR_TYPES:
+        raise MapError(
+            f"{where}: a PNG of colour type {header.colour_type} at {header.bit_depth} bits over the decoding limit "
+            "cannot be decoded in strips (16-bit colour is not supported there); save it as 8-bit"
+        )
+    cols, rows = grid_size
+    col_weights = _box_weights(header.width, cols).tocsr()
+    row_weights = _box_weights(header.height, rows).tocsr()
+    share = np.zeros((rows, cols), dtype=np.float64)  # the mission fraction of each cell
+    strip_rows = max(1, _STRIP_PIXELS // header.width)
+    chunks: dict[bytes, bytes] = {}
+    previous = bytes(header.row_bytes)  # the filters see a row of zeros above the first
+    y = 0
+    try:
+        with path.open("rb") as file:
+            file.seek(len(_PNG_SIGNATURE))
+            for filtered, n in _filtered_strips(file, header, strip_rows, chunks, where):
+                raw = _unfilter(filtered, previous, n, header)
+                previous = raw[-1].tobytes()
+                with _strip_image(raw, header, chunks) as image:
+                    grey, opaque = _grey_and_opacity(image)
+                dark = grey < threshold
+                mask = ((~dark if invert else dark) & opaque).astype(np.float64)
+                weights = row_weights[y : y + n]
+                if weights.nnz:
+                    first, last = int(weights.indices.min()), int(weights.indices.max()) + 1
+                    share[first:last] += weights[:, first:last].T @ (mask @ col_weights)
+                y += n
+    except MapError:
+        raise
+    except FileNotFoundError:
+        raise MapError(f"{where}: no such file") from None
+    except Exception as exc:  # noqa: BLE001 - zlib, Pillow and its codecs raise many types on bad data
+        raise MapError(f"{where}: unreadable PNG ({type(exc).__name__}: {_one_line(exc)})") from None
+    return share >= 0.5 - 1e-6
+
+
+def _filtered_strips(
+    file: Any, header: _PngHeader, strip_rows: int, chunks: dict[bytes, bytes], where: str
+) -> Iterator[tuple[bytes, int]]:
+    """(filtered scanlines, their count) a strip at a time; PLTE and tRNS are kept in ``chunks``."""
+    line = header.row_bytes + 1
+    left = header.height
+    inflater = zlib.decompressobj()
+    pending = bytearray()
+    while left:
+        head = file.read(8)
+        if len(head) < 8:
+            raise MapError(f"{where}: truncated PNG ({header.height - left} of {header.height} rows)")
+        length, kind = struct.unpack(">I4s", head)
+        data, crc = file.read(length), file.read(4)
+        if len(data) < length or len(crc) < 4:
+            raise MapError(f"{where}: truncated PNG ({header.height - left} of {header.height} rows)")
+        if zlib.crc32(kind + data) != struct.unpack(">I", crc)[0]:
+            raise MapError(f"{where}: broken PNG (bad CRC in a {kind.decode('latin-1')} chunk)")
+        if kind in (b"PLTE", b"tRNS"):
+            chunks[kind] = data
+        elif kind == b"IEND":
+            raise MapError(f"{where}: truncated PNG ({header.height - left} of {header.height} rows)")
+        elif kind == b"IDAT":
+            while data and left:
+                want = min(strip_rows, left) * line
+                pending += inflater.decompress(data, want - len(pending))  # bounded: a bomb inflates a strip at a time
+                data = inflater.unconsumed_tail
+                if len(pending) == want:
+                    yield bytes(pending), want // line
+                    pending.clear()
+                    left -= want // line
+
+
+def _png_bytes(width: int, height: int, bit_depth: int, colour_type: int, scanlines: bytes, chunks: dict) -> bytes:
+    """A PNG file of one IDAT (stored, not compressed) holding ``scanlines`` (filter bytes included)."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, colour_type, 0, 0, 0)
+    extra = b"".join(chunk(kind, chunks[kind]) for kind in (b"PLTE", b"tRNS") if kind in chunks)
+    return (
+        _PNG_SIGNATURE
+        + chunk(b"IHDR", ihdr)
+        + extra
+        + chunk(b"IDAT", zlib.compress(scanlines, 0))
+        + chunk(b"IEND", b"")
+    )
+
+
+def _unfilter(filtered: bytes, previous: bytes, n: int, header: _PngHeader) -> np.ndarray:
+    """Raw rows (n, row_bytes) uint8 of ``n`` filtered scanlines under the raw row ``previous``.
+
+    Pillow's decoder undoes the filters: the strip becomes an 8-bit PNG whose pixels are the
+    file's bytes, as many a pixel as the filters step by, below ``previous`` stored unfiltered.
+    """
+    step = header.filter_step_bytes
+    scanlines = b"\0" + previous + filtered
+    png = _png_bytes(header.row_bytes // step, n + 1, 8, _BYTE_COLOUR_TYPES[step], scanlines, {})
+    with Image.open(io.BytesIO(png)) as image:
+        image.load()
+        return np.asarray(image).reshape(n + 1, header.row_bytes)[1:]
+
+
+def _strip_image(raw: np.ndarray, header: _PngHeader, chunks: dict) -> Image.Image:
+    """The strip of raw rows as an image of the file's own mode, palette and transparency."""
+    scanlines = np.concatenate([np.zeros((len(raw), 1), dtype=np.uint8), raw], axis=1).tobytes()
+    png = _png_bytes(header.width, len(raw), header.bit_depth, header.colour_type, scanlines, chunks)
+    image = Image.open(io.BytesIO(png))
+    image.load()
+    return image
+
+
+def _box_weights(size_in: int, size_out: int) -> sparse.coo_array:
+    """(size_in, size_out) weights of Pillow's BOX resize along one axis (Resample.c's
+    precompute_coeffs): output i averages the inputs whose centre lies in its footprint."""
+    scale = size_in / size_out
+    filter_scale = max(scale, 1.0)
+    support = 0.5 * filter_scale
+    out = np.arange(size_out)
+    centre = (out + 0.5) * scale
+    lo = np.maximum((centre - support + 0.5).astype(np.int64), 0)
+    hi = np.minimum((centre + support + 0.5).astype(np.int64), size_in)
+    counts = np.maximum(hi - lo, 0)
+    out_index = np.repeat(out, counts)
+    in_index = lo[out_index] + np.arange(len(out_index)) - np.repeat(np.cumsum(counts) - counts, counts)
+    arg = (in_index - centre[out_index] + 0.5) * (1.0 / filter_scale)
+    keep = (arg > -0.5) & (arg <= 0.5)
+    in_index, out_index = in_index[keep], out_index[keep]
+    per_output = np.bincount(out_index, minlength=size_out)
+    weights = 1.0 / per_output[out_index]
+    return sparse.coo_array((weights, (in_index, out_index)), shape=(size_in, size_out))
 
 
 def _read_sidecar(png_path: Path) -> tuple[dict, str]:
@@ -447,7 +683,7 @@ def _check_keys(
         raise MapError(f"{where}: missing key {', '.join(map(repr, missing))}{hint}")
 
 
-def _grid_size(value: Any, where: str) -> tuple[int, int]:
+def _grid_size(value: Any, where: str, *, capped: bool = True) -> tuple[int, int]:
     if (
         not isinstance(value, (list, tuple))
         or len(value) != 2
@@ -455,7 +691,7 @@ def _grid_size(value: Any, where: str) -> tuple[int, int]:
     ):
         raise MapError(f"{where} must be [cols, rows], two positive integers, not {value!r}")
     cols, rows = int(value[0]), int(value[1])
-    if cols * rows > MAX_GRID_CELLS:
+    if capped and cols * rows > MAX_GRID_CELLS:
         raise MapError(f"{where} {cols}x{rows} is too large (at most {MAX_GRID_CELLS:,} cells)")
     return cols, rows
 
