@@ -66,8 +66,24 @@ def _config(args: argparse.Namespace) -> PlannerConfig:
     )
 
 
-def _map(args: argparse.Namespace) -> MissionMap:
-    return load_map(args.map, invert=args.invert, threshold=args.threshold, grid_size=args.grid_size)
+def _map(args: argparse.Namespace, cfg: PlannerConfig) -> MissionMap:
+    """Load --map; a grid the planner could not hold is refused before a pixel is decoded, and a
+    run whose planning is estimated long says so on stderr (planner.budget)."""
+    from planner import budget
+
+    available_bytes = budget.available_memory_bytes()
+
+    def check_grid(cols: int, rows: int) -> None:
+        what = f"--grid-size {cols}x{rows}" if args.grid_size else f"map {args.map} ({cols}x{rows} cells)"
+        budget.check_memory(cols, rows, cfg, what, available_bytes)
+
+    mission_map = load_map(
+        args.map, invert=args.invert, threshold=args.threshold, grid_size=args.grid_size, check_grid=check_grid
+    )
+    estimate = budget.estimate_line(*mission_map.grid_size_cells, cfg)
+    if estimate:
+        print(f"planner: {estimate}", file=sys.stderr, flush=True)
+    return mission_map
 
 
 def _write_outputs(
@@ -104,7 +120,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     _check_outputs(args)
     cfg = _config(args)
-    mission_map = _map(args)
+    mission_map = _map(args, cfg)
     starts = mission_map.start_array(cfg.n_uavs)
     with tqdm(
         total=cfg.stages, desc=f"{mission_map.name}", unit="stage", file=sys.stderr, disable=args.quiet, leave=False
@@ -147,7 +163,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     _check_outputs(args)
     check_output_path(args.log, option="--log", suffix=".mcap")
     cfg = _config(args).replace(speedup=args.speedup)
-    mission_map = _map(args)
+    mission_map = _map(args, cfg)
     log_path = (
         Path(args.log)
         if args.log

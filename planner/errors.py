@@ -11,3 +11,7 @@ class ConfigError(PlannerError, ValueError):
 
 class MapError(PlannerError, ValueError):
     """A map file is missing, unreadable, malformed or has no mission cells; the message names the file."""
+
+
+class ResourceError(PlannerError):
+    """A run would need more memory than the machine has; the message gives the estimate."""
