@@ -364,7 +364,8 @@ def _load_png_in_strips(
     col_weights = _box_weights(header.width, cols).tocsr()
     row_weights = _box_weights(header.height, rows).tocsr()
     share = np.zeros((rows, cols), dtype=np.float64)  # the mission fraction of each cell
-    strip_rows = max(1, _STRIP_PIXELS // header.width)
+    limit = Image.MAX_IMAGE_PIXELS  # Pillow checks each strip's image too: keep them well under
+    strip_rows = max(1, min(_STRIP_PIXELS, limit // 4 if limit else _STRIP_PIXELS) // header.width)
     chunks: dict[bytes, bytes] = {}
     previous = bytes(header.row_bytes)  # the filters see a row of zeros above the first
     y = 0
