@@ -47,6 +47,12 @@ afresh at the new cell centres. Start cells move to the new cell holding their o
 georeference's ``cell_size_m`` scales with the cells, so a georeferenced map must keep its
 aspect ratio (cells stay square).
 
+A PNG over Pillow's decompression-bomb limit (``Image.MAX_IMAGE_PIXELS``) needs ``grid_size``
+(else ``MapError`` names the limit and the way out); it is then decoded in strips of rows and
+each strip area-averaged onto the grid as it comes, with the same result (``_load_png_in_strips``).
+``check_grid`` lets a caller refuse the grid before any decoding (the CLI's memory estimate); it
+replaces the fixed ``MAX_GRID_CELLS`` cap, which library callers without it keep.
+
 Every problem with a map file raises ``MapError`` (also a ``ValueError``) with a one-line
 message that names the file at fault.
 """
