@@ -220,7 +220,9 @@ def _with_crc(frame: bytearray) -> bytes:
 
 
 class _Mutator:
-    def __init__(self, rng: random.Random, frames: Sequence[bytes], vehicle_sysid: int) -> None:
+    def __init__(
+        self, rng: random.Random, frames: Sequence[bytes], vehicle_sysid: int, spare_sysids: Sequence[int] = ()
+    ) -> None:
         self.rng = rng
         self.frames = list(frames)
         self.v2 = [f for f in self.frames if _is_v2(f)]
@@ -230,7 +232,7 @@ class _Mutator:
         self.harmless = []
         for f in self.frames:
             msgs, bad = parse_datagram(codec, f)
-            if not bad and msgs and not changes_vehicle_state(msgs[0]):
+            if not bad and msgs and not changes_vehicle_state(msgs[0]) and msgs[0].get_srcSystem() not in spare_sysids:
                 self.harmless.append(f)
 
     def frame(self) -> bytes:
@@ -410,8 +412,13 @@ def hostile_datagrams(
     frames: Sequence[bytes] | None = None,
     kinds: Sequence[str] = KINDS,
     vehicle_sysid: int = VEHICLE_SYSID,
+    spare_sysids: Sequence[int] = (),
 ) -> list[Datagram]:
-    """n datagrams, kinds in turn (n // len(kinds) of each, the first n % len(kinds) one more)."""
+    """n datagrams, kinds in turn (n // len(kinds) of each, the first n % len(kinds) one more).
+
+    `spare_sysids`: no valid frame claims these sysids (real frames of theirs are only used
+    damaged), for a receiver that cannot tell a forged frame of them from theirs (serve's links)."""
     rng = random.Random(seed)
-    mutator = _Mutator(rng, frames if frames is not None else conversation_frames(), vehicle_sysid)
+    frames = frames if frames is not None else conversation_frames()
+    mutator = _Mutator(rng, frames, vehicle_sysid, spare_sysids)
     return [Datagram(kinds[i % len(kinds)], mutator.make(kinds[i % len(kinds)])) for i in range(n)]
