@@ -130,7 +130,7 @@ class MissionItem:
         """From a MISSION_ITEM_INT, or a legacy MISSION_ITEM whose x/y are float degrees."""
         x, y = msg.x, msg.y  # type: ignore[attr-defined]
         if msg.get_type() == "MISSION_ITEM":  # type: ignore[attr-defined]
-            x, y = round(x * 1e7), round(y * 1e7)
+            x, y = _legacy_degrees_e7(x), _legacy_degrees_e7(y)
         return cls(
             msg.seq,
             msg.frame,
@@ -295,3 +295,22 @@ def load_georef(path: str | Path) -> Georef:
 def renumbered(items: Sequence[MissionItem]) -> list[MissionItem]:
     """The same items with seq 0..n-1 (after concatenating or slicing missions)."""
     return [replace(item, seq=i) for i, item in enumerate(items)]
+
+
+_INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
+
+
+def _legacy_degrees_e7(degrees: float) -> int:
+    """A legacy MISSION_ITEM's float degrees as MISSION_ITEM_INT's degrees * 1e7 (int32). What no int32
+    holds (NaN, +-inf, beyond +-214.7 degrees: only a hostile or broken sender) becomes the int32 bound
+    on its side (NaN: the upper one), outside every valid latitude and longitude, so a vehicle refuses
+    it (MAV_MISSION_INVALID_PARAM5_X / PARAM6_Y) and a read-back finds it different, instead of
+    round() raising ValueError / OverflowError out of the protocol code."""
+    if math.isnan(degrees):
+        return _INT32_MAX
+    scaled = degrees * 1e7
+    if scaled >= _INT32_MAX:
+        return _INT32_MAX
+    if scaled <= _INT32_MIN:
+        return _INT32_MIN
+    return round(scaled)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -73,7 +74,7 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         def need(key: str, ok: bool, what: str) -> None:
             if not ok:
-                raise ConfigError(f"config key {key!r}: {what} (got {getattr(self, key)!r})")
+                raise ConfigError(f"config key {key!r}: {what} (got {_short(getattr(self, key))})")
 
         for f in fields(self):
             value = getattr(self, f.name)
@@ -81,12 +82,15 @@ class PlannerConfig:
             if f.name in ("margin_cells", "speedup", "upload_item_timeout_s") and value is None:
                 continue
             if expected is float and isinstance(value, int) and not isinstance(value, bool):
-                object.__setattr__(self, f.name, float(value))
+                try:
+                    object.__setattr__(self, f.name, float(value))
+                except OverflowError:  # an integer beyond any float (YAML reads 400 digits as int)
+                    raise ConfigError(f"config key {f.name!r}: must be a finite number (got {_short(value)})") from None
                 continue
             if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
-                raise ConfigError(f"config key {f.name!r}: expected {expected.__name__}, got {value!r}")
+                raise ConfigError(f"config key {f.name!r}: expected {expected.__name__}, got {_short(value)}")
             if expected is float and not math.isfinite(value):
-                raise ConfigError(f"config key {f.name!r}: must be a finite number (got {value!r})")
+                raise ConfigError(f"config key {f.name!r}: must be a finite number (got {_short(value)})")
         need("n_uavs", self.n_uavs >= 1, "must be >= 1")
         need("stages", self.stages >= 1, "must be >= 1")
         need("horizon_steps", self.horizon_steps >= 1, "H must be >= 1")
@@ -195,6 +199,13 @@ _FIELD_TYPES: dict[str, type] = {
 assert set(_FIELD_TYPES) == {f.name for f in fields(PlannerConfig)}
 
 
+def _short(value: Any) -> str:
+    """A value for an error message: its repr, cut to stay a readable line."""
+    short = reprlib.Repr()  # keyword arguments only from Python 3.12
+    short.maxstring, short.maxother, short.maxlong = 60, 60, 40
+    return short.repr(value)
+
+
 def load_config(path: str | Path | None, **overrides: Any) -> PlannerConfig:
     """Read a YAML config (None: defaults only) and apply command-line overrides (None = not given)."""
     data: dict[str, Any] = {}
@@ -209,7 +220,10 @@ def load_config(path: str | Path | None, **overrides: Any) -> PlannerConfig:
         try:
             loaded = yaml.safe_load(text)
         except yaml.YAMLError as exc:
-            raise ConfigError(f"config file {path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+            first = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ConfigError(f"config file {path}: not valid YAML ({first})") from None
+        except RecursionError:  # PyYAML recurses once per nesting level: [[[[...]]]] thousands deep
+            raise ConfigError(f"config file {path}: not a config (YAML nested too deeply)") from None
         if loaded is None:
             loaded = {}
         if not isinstance(loaded, dict):

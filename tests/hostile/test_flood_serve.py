@@ -88,7 +88,9 @@ def test_serve_flies_every_stage_through_a_flood_and_counts_what_it_rejected(tmp
     "MISSION_ITEM_INT of sysid 1 during a read-back makes a missions_mismatched re-plan",
 )
 def test_serve_ignores_positions_forged_from_another_address(tmp_path, clean_coverage):
-    per_vehicle = [hostile_datagrams(1_000, seed=20 + i, kinds=(OWN_SYSID_KIND,), vehicle_sysid=i + 1) for i in range(2)]
+    per_vehicle = [
+        hostile_datagrams(1_000, seed=20 + i, kinds=(OWN_SYSID_KIND,), vehicle_sysid=i + 1) for i in range(2)
+    ]
     daemon, result, _ = run_under_fire(tmp_path, per_vehicle)
     assert len(result.coverage_per_stage) == CFG.stages
     assert abs(result.coverage - clean_coverage) < SPREAD, (result.coverage, clean_coverage)

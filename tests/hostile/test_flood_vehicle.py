@@ -60,7 +60,9 @@ def latest_errors_comm(link: Link, at_least: int, timeout_s: float = 4.0) -> int
 def test_a_flood_from_another_socket_leaves_the_vehicle_flying_its_mission():
     vehicle = spawn_vehicle(sysid=SYSID, lat_deg=21.5, lon_deg=-158.0, heading_deg=90.0, speedup=SPEEDUP)
     captured: list[bytes] = []
-    link = Link(vehicle.url, on_receive=lambda m, raw: captured.append(raw), on_send=lambda m, raw: captured.append(raw))
+    link = Link(
+        vehicle.url, on_receive=lambda m, raw: captured.append(raw), on_send=lambda m, raw: captured.append(raw)
+    )
     try:
         assert link.wait_heartbeat(SYSID, timeout_s=10.0) is not None
         client = MissionClient(link, SYSID)

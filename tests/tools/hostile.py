@@ -255,7 +255,9 @@ class _Mutator:
     def wrong_length(self) -> bytes:
         data = bytearray(self.frame())
         old = data[1]
-        data[1] = self.rng.choice([v for v in (0, 1, old - 1, old + 1, 255, self.rng.randrange(256)) if v != old] or [0])
+        data[1] = self.rng.choice(
+            [v for v in (0, 1, (old - 1) % 256, (old + 1) % 256, 255, self.rng.randrange(256)) if v != old] or [0]
+        )
         return bytes(data)
 
     def bad_crc(self) -> bytes:
@@ -376,7 +378,9 @@ class _Mutator:
         msgid = rng.choice([i for i in (12345, 0xFFFFFF, 60000, 5000, 42999, 299) if i not in mavlink2.mavlink_map])
         payload = rng.randbytes(rng.randint(0, 255))
         sysid, compid = self._src()
-        header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, rng.randrange(256), sysid, compid, msgid & 0xFFFF, msgid >> 16)
+        header = struct.pack(
+            "<BBBBBBBHB", 0xFD, len(payload), 0, 0, rng.randrange(256), sysid, compid, msgid & 0xFFFF, msgid >> 16
+        )
         return header + payload + rng.randbytes(2)
 
     def multi_frame(self) -> bytes:
