@@ -224,15 +224,25 @@ def test_a_corrupt_png_raises_only_map_errors(png, sidecar):
         one_line_error(exc, PlannerError)
 
 
-YAML_VALUES = st.recursive(
-    st.one_of(
-        st.none(), st.booleans(), st.integers(-(10**30), 10**30), st.sampled_from([10**400, -(10**400)]),
-        st.floats(), st.text(max_size=20),
-        st.sampled_from(["E", "NE", "circle", "rectangle", "polygon", ".nan", ".inf", "1e400", "0x10"]),
-    ),
-    lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=10), inner, max_size=4)),
-    max_leaves=12,
+SCALARS = st.one_of(
+    st.none(), st.booleans(), st.integers(-(10**30), 10**30), st.floats(), st.text(max_size=20),
+    st.sampled_from(["E", "NE", "circle", "rectangle", "polygon", ".nan", ".inf", "1e400", "0x10"]),
 )  # fmt: skip
+# Integers no float holds (YAML reads 400 digits as an int): the config loader takes them; the map
+# loader does not yet (the xfail at the end), so map values leave them out until it does.
+BEYOND_FLOAT = st.sampled_from([10**400, -(10**400)])
+
+
+def _nested(scalars):
+    return st.recursive(
+        scalars,
+        lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=10), inner, max_size=4)),
+        max_leaves=12,
+    )
+
+
+YAML_VALUES = _nested(SCALARS)
+CONFIG_VALUES = _nested(st.one_of(SCALARS, BEYOND_FLOAT))
 GEOREF_KEYS = [
     "grid_size_cells", "region", "north_west_corner_lat_deg", "north_west_corner_lon_deg", "cell_size_m",
     "altitude_m", "starts",
@@ -289,12 +299,25 @@ CONFIG_KEYS = [
 
 
 @FUZZ
-@given(st.dictionaries(st.sampled_from(CONFIG_KEYS), YAML_VALUES, max_size=5))
+@given(st.dictionaries(st.sampled_from(CONFIG_KEYS), CONFIG_VALUES, max_size=5))
 def test_a_config_with_wrong_types_raises_only_config_errors(data):
     import yaml
 
     path = TMP / "config.yaml"
     path.write_text(yaml.safe_dump(data), encoding="utf-8")
+    try:
+        load_config(path)
+    except PlannerError as exc:
+        one_line_error(exc, PlannerError)
+
+
+@FUZZ
+@given(st.sampled_from(CONFIG_KEYS), st.one_of(BEYOND_FLOAT, SCALARS))
+def test_one_config_key_of_any_scalar_raises_only_config_errors(key, value):
+    import yaml
+
+    path = TMP / "config-one.yaml"
+    path.write_text(yaml.safe_dump({key: value}), encoding="utf-8")
     try:
         load_config(path)
     except PlannerError as exc:
