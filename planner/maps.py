@@ -666,6 +666,8 @@ def _read_yaml(path: Path, where: str | None = None) -> dict:
         raise MapError(f"{where}: cannot be read ({exc.strerror or type(exc).__name__})") from None
     try:
         data = yaml.safe_load(text)
+    except RecursionError:  # PyYAML recurses once per nesting level: [[[[...]]]] thousands deep
+        raise MapError(f"{where}: YAML nested too deeply") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""
@@ -704,9 +706,18 @@ def _grid_size(value: Any, where: str, *, capped: bool = True) -> tuple[int, int
 
 
 def _number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise MapError(f"{where} must be a finite number, not {value!r}")
+    try:
+        finite = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+    except OverflowError:  # an integer beyond any float (YAML reads 400 digits as an int)
+        finite = False
+    if not finite:
+        raise MapError(f"{where} must be a finite number, not {_short(value)}")
     return float(value)
+
+
+def _short(value: Any, limit: int = 40) -> str:
+    text = repr(value) if not isinstance(value, int) or value.bit_length() < 4000 else "a huge integer"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _point(value: Any, where: str) -> tuple[float, float]:

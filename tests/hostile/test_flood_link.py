@@ -24,13 +24,12 @@ def drain(link: Link, until_bad: int, until_msgs: int, timeout_s: float = 10.0) 
     return got
 
 
-def flood(link: Link, address) -> list:
+def flood(link: Link, address, sender: socket.socket) -> list:
     got = []
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
-        for i, d in enumerate(DATAGRAMS):
-            attacker.sendto(d.data, address)
-            if i % 50 == 49:
-                got.extend(link.poll())  # read as they come: the kernel buffer drops nothing
+    for i, d in enumerate(DATAGRAMS):
+        sender.sendto(d.data, address)
+        if i % 50 == 49:
+            got.extend(link.poll())  # read as they come: the kernel buffer drops nothing
     return got + drain(link, REJECTED, len(VALID) - len(got))
 
 
@@ -49,9 +48,17 @@ def test_a_link_counts_every_rejected_frame_and_keeps_its_peer(mode):
             address = ("127.0.0.1", link.local_address[1])
             heartbeat_from(vehicle, address, 9)
             assert link.wait_for(lambda m: m.get_type() == "HEARTBEAT", 2.0) is not None
-            started = time.monotonic()
-            got = flood(link, address)
-            elapsed = time.monotonic() - started
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as attacker:
+                started = time.monotonic()
+                if mode == "udpin":  # a listening port hears everyone
+                    got = flood(link, address, attacker)
+                else:
+                    # udpout is connected to its peer: from anywhere else nothing arrives at all...
+                    for d in DATAGRAMS[:1000]:
+                        attacker.sendto(d.data, address)
+                    assert link.recv(0.2) == [] and link.bad_frames == 0
+                    got = flood(link, address, vehicle)  # ...so the hostile bytes come from the peer itself
+                elapsed = time.monotonic() - started
             assert link.bad_frames == REJECTED
             assert len(got) == len(VALID)
             assert [m.get_msgbuf() for m in got] == [m.get_msgbuf() for m in VALID]

@@ -228,8 +228,7 @@ SCALARS = st.one_of(
     st.none(), st.booleans(), st.integers(-(10**30), 10**30), st.floats(), st.text(max_size=20),
     st.sampled_from(["E", "NE", "circle", "rectangle", "polygon", ".nan", ".inf", "1e400", "0x10"]),
 )  # fmt: skip
-# Integers no float holds (YAML reads 400 digits as an int): the config loader takes them; the map
-# loader does not yet (the xfail at the end), so map values leave them out until it does.
+# Integers no float holds (YAML reads 400 digits as an int): both loaders refuse them in one line.
 BEYOND_FLOAT = st.sampled_from([10**400, -(10**400)])
 
 
@@ -241,7 +240,7 @@ def _nested(scalars):
     )
 
 
-YAML_VALUES = _nested(SCALARS)
+YAML_VALUES = _nested(st.one_of(SCALARS, BEYOND_FLOAT))
 CONFIG_VALUES = _nested(st.one_of(SCALARS, BEYOND_FLOAT))
 GEOREF_KEYS = [
     "grid_size_cells", "region", "north_west_corner_lat_deg", "north_west_corner_lon_deg", "cell_size_m",
@@ -377,12 +376,6 @@ def test_a_legacy_mission_item_with_nan_or_inf_degrees_is_refused_not_raised():
     assert server.items == ()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="planner/maps.py (being edited elsewhere): _number calls math.isfinite on a YAML int of 400 digits "
-    "-> OverflowError: int too large to convert to float; _read_yaml lets PyYAML's RecursionError out on "
-    "[[[[...]]]] 5000 deep (it catches yaml.YAMLError only)",
-)
 @pytest.mark.parametrize(
     "text",
     [
