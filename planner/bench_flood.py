@@ -84,9 +84,7 @@ def _run(mission_map, cfg, *, flood_rate_hz: float | None, signing_key: str | No
             while daemon.scheduler is None and worker.is_alive():
                 time.sleep(0.005)
             ports = [v.link.local_address for v in daemon.fleet.vehicles if v.link.local_address]
-            flooder = spawn.Process(
-                target=_flood, args=(ports, flood_rate_hz, 3600.0, seed, sent), daemon=True
-            )
+            flooder = spawn.Process(target=_flood, args=(ports, flood_rate_hz, 3600.0, seed, sent), daemon=True)
             flooder.start()
         worker.join()
         if flooder is not None:
@@ -132,7 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     rows = [_run(mission_map, cfg, flood_rate_hz=None, signing_key=args.signing_key, seed=1)]
     rows += [_run(mission_map, cfg, flood_rate_hz=r, signing_key=args.signing_key, seed=1) for r in rates]
-    print("| flood | planner CPU s | wall s | CPU share | coverage | gaps median / max s | uploads (failed) | refused |")
+    print(
+        "| flood | planner CPU s | wall s | CPU share | coverage | gaps median / max s | uploads (failed) | refused |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for row in rows:
         refused = ", ".join(f"{n} {why}" for why, n in sorted(row["rejected"].items())) or "0"
