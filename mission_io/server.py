@@ -2,7 +2,11 @@
 
 A sans-IO state machine: `handle(msg, now_s)` takes one received message and returns the
 replies, `poll(now_s)` runs the timers; time is wall time in seconds (a ground station's
-timeouts run on the wall clock, whatever the simulation speed). Rules, per mavlink.io
+timeouts run on the wall clock, whatever the simulation speed). `handle(msg, now_s, source)`
+also takes where the message came from (any hashable: the vehicle passes its UDP address), so a
+transfer partner is (source, sysid, compid): a second sender that uses the same sysid/compid
+from another address is another ground station, not the partner. Who may write at all (only
+the vehicle's owner, say) is the caller's policy, not the server's. Rules, per mavlink.io
 "Mission Protocol":
 
 Upload (MISSION_COUNT -> MISSION_REQUEST_INT(0..n-1) -> MISSION_ITEM_INT ... -> MISSION_ACK)
@@ -18,8 +22,9 @@ Upload (MISSION_COUNT -> MISSION_REQUEST_INT(0..n-1) -> MISSION_ITEM_INT ... -> 
   MAV_MISSION_OPERATION_CANCELLED) ends the upload at once: idle, no further requests.
 - A MISSION_COUNT from the upload partner always restarts the upload from item 0, also with the
   same count (resuming would splice two missions when a ground station restarts with a mission
-  of the same length). A MISSION_COUNT from another ground station during an upload gets
-  MAV_MISSION_DENIED; the running upload is unaffected.
+  of the same length). A MISSION_COUNT from another ground station (another sysid/compid, or the
+  same from another source) during an upload gets MAV_MISSION_DENIED; the running upload is
+  unaffected. `cancel_upload()` lets the caller end an upload (OPERATION_CANCELLED to its partner).
 - MISSION_COUNT 0 clears the mission (ACK ACCEPTED); a count above `max_items` gets
   MAV_MISSION_NO_SPACE.
 - Items: frames 0, 3, 6 (GLOBAL, GLOBAL_RELATIVE_ALT, GLOBAL_RELATIVE_ALT_INT) and commands 16
@@ -50,7 +55,7 @@ Other operations
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import replace
 
 from mission_io.link import mavlink2
@@ -73,7 +78,7 @@ __all__ = ["MissionServer"]
 
 NO_MISSION_TOTAL = 65535  # MISSION_CURRENT.total when no mission is present (0 means "not supported")
 
-Partner = tuple[int, int]
+Partner = tuple[int, int]  # (sysid, compid) a reply is addressed to
 
 
 class MissionServer:
@@ -107,14 +112,32 @@ class MissionServer:
         self._rx: list[MissionItem] | None = None
         self._rx_count = 0
         self._rx_partner: Partner = (0, 0)
+        self._rx_source: Hashable = None  # where the partner's messages come from (the vehicle: its address)
         self._rx_last_s = 0.0
         self._rx_tries = 0
-        self._last_done: tuple[Partner, MissionItem] | None = None  # partner and last item of the last upload
+        self._last_done: tuple[tuple[Hashable, Partner], MissionItem] | None = None  # last upload's partner, item
 
     @property
     def receiving(self) -> bool:
         """An upload is open."""
         return self._rx is not None
+
+    @property
+    def transfer_source(self) -> Hashable:
+        """The source (as passed to `handle`) of the open upload's partner; None when idle."""
+        return self._rx_source if self._rx is not None else None
+
+    @property
+    def transfer_partner(self) -> Partner:
+        """(sysid, compid) of the open upload's partner; (0, 0) when idle."""
+        return self._rx_partner if self._rx is not None else (0, 0)
+
+    def cancel_upload(self) -> list[Message]:
+        """End an open upload (the caller's decision, e.g. its partner lost the right to write):
+        MAV_MISSION_OPERATION_CANCELLED to the partner, the active mission kept; [] when idle."""
+        if self._rx is None:
+            return []
+        return self._abort(mavlink2.MAV_MISSION_OPERATION_CANCELLED)
 
     # -- current item --------------------------------------------------------------------------
 
@@ -152,12 +175,14 @@ class MissionServer:
 
     # -- entry points --------------------------------------------------------------------------
 
-    def handle(self, msg: Message, now_s: float) -> list[Message]:
-        """One received message -> the messages to send in reply (none if it is not for us)."""
+    def handle(self, msg: Message, now_s: float, source: Hashable = None) -> list[Message]:
+        """One received message -> the messages to send in reply (none if it is not for us).
+
+        `source`: where it came from (None: a single link); part of the transfer partner's identity."""
         kind = msg.get_type()
         if kind not in _SERVER_HANDLERS or not _addressed_to(msg, self.sysid, self.compid):
             return []
-        return _SERVER_HANDLERS[kind](self, msg, now_s)
+        return _SERVER_HANDLERS[kind](self, msg, now_s, source)
 
     def poll(self, now_s: float) -> list[Message]:
         """Timers: re-request a stalled upload item, and cancel the upload after the retries."""
@@ -190,11 +215,11 @@ class MissionServer:
         self._end_upload()
         return [_ack(*partner, result)]
 
-    def _on_count(self, msg: Message, now_s: float) -> list[Message]:
+    def _on_count(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
         if msg.mission_type != MISSION_TYPE_MISSION:
             return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
-        if self._rx is not None and partner != self._rx_partner:
+        if self._rx is not None and (source, partner) != (self._rx_source, self._rx_partner):
             return [_ack(*partner, mavlink2.MAV_MISSION_DENIED)]
         # Idle, or the partner restarting: always from item 0, never resumed (no splicing).
         self._end_upload()
@@ -204,16 +229,16 @@ class MissionServer:
             return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED)]
         if msg.count > self.max_items:
             return [_ack(*partner, mavlink2.MAV_MISSION_NO_SPACE)]
-        self._rx, self._rx_count, self._rx_partner = [], msg.count, partner
+        self._rx, self._rx_count, self._rx_partner, self._rx_source = [], msg.count, partner, source
         self._rx_last_s, self._rx_tries = now_s, 0
         return [self._request(0)]
 
-    def _on_item(self, msg: Message, now_s: float) -> list[Message]:
+    def _on_item(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
-        if self._rx is None or partner != self._rx_partner:
+        if self._rx is None or (source, partner) != (self._rx_source, self._rx_partner):
             if self._rx is None and self._last_done is not None:
                 done_partner, last = self._last_done
-                if done_partner == partner and MissionItem.from_message(msg).same_as(last):
+                if done_partner == (source, partner) and MissionItem.from_message(msg).same_as(last):
                     return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED)]  # our final ACK was lost
             return []
         if msg.seq != len(self._rx):
@@ -229,7 +254,7 @@ class MissionServer:
         self._commit(self._rx)
         self._rx = None
         self.uploads_completed += 1
-        self._last_done = (partner, item)
+        self._last_done = ((source, partner), item)
         return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED), self.mission_current()]
 
     @staticmethod
@@ -248,11 +273,11 @@ class MissionServer:
             return mavlink2.MAV_MISSION_INVALID_PARAM7
         return None
 
-    def _on_ack(self, msg: Message, now_s: float) -> list[Message]:
+    def _on_ack(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
         if (
             self._rx is not None
-            and partner == self._rx_partner
+            and (source, partner) == (self._rx_source, self._rx_partner)
             and msg.mission_type == MISSION_TYPE_MISSION
             and msg.type != mavlink2.MAV_MISSION_ACCEPTED
         ):
@@ -261,13 +286,13 @@ class MissionServer:
 
     # -- download, clear, set current ------------------------------------------------------------
 
-    def _on_request_list(self, msg: Message, now_s: float) -> list[Message]:
+    def _on_request_list(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
         if msg.mission_type != MISSION_TYPE_MISSION:
             return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
         return [mavlink2.MAVLink_mission_count_message(*partner, len(self.items), MISSION_TYPE_MISSION)]
 
-    def _on_request(self, msg: Message, now_s: float) -> list[Message]:
+    def _on_request(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
         if msg.mission_type != MISSION_TYPE_MISSION:
             return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
@@ -278,7 +303,7 @@ class MissionServer:
             return [_legacy_item_message(item, *partner)]
         return [_item_message(item, *partner)]
 
-    def _on_clear_all(self, msg: Message, now_s: float) -> list[Message]:
+    def _on_clear_all(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
         if msg.mission_type not in (MISSION_TYPE_MISSION, mavlink2.MAV_MISSION_TYPE_ALL):
             return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
@@ -287,13 +312,13 @@ class MissionServer:
         self._commit(())
         return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED, msg.mission_type), self.mission_current()]
 
-    def _on_set_current(self, msg: Message, now_s: float) -> list[Message]:
+    def _on_set_current(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         if self.set_current(msg.seq):
             return [self.mission_current()]
         return [self.mission_current(), self._set_current_refusal(msg.seq)]
 
 
-_SERVER_HANDLERS: dict[str, Callable[[MissionServer, Message, float], list[Message]]] = {
+_SERVER_HANDLERS: dict[str, Callable[[MissionServer, Message, float, Hashable], list[Message]]] = {
     "MISSION_COUNT": MissionServer._on_count,
     "MISSION_ITEM_INT": MissionServer._on_item,
     "MISSION_ITEM": MissionServer._on_item,

@@ -58,12 +58,11 @@ import signal
 import socket
 import sys
 import time
-from collections import OrderedDict
 from dataclasses import dataclass
 
 from mission_io.georef import Georef
 from mission_io.link import LinkError, mavlink2, new_codec, parse_datagram, parse_endpoint
-from mission_io.protocol import MissionServer
+from mission_io.protocol import MissionServer, _addressed_to
 from sim_vehicle.dynamics import State, compass_deg_to_theta, step, theta_to_compass_deg
 from sim_vehicle.errors import VehicleConfigError
 from sim_vehicle.guidance import (
@@ -89,7 +88,12 @@ DEFAULT_PORT_BASE = 14560
 PORT_STRIDE = 10
 COMPONENT_ID = 1
 GRAVITY_M_S2 = 9.80665
-MAX_PEERS = 8
+# Peers (rules: the module docstring). Times are wall seconds.
+MAX_PEERS = 8  # addresses telemetry goes to: the owner and up to MAX_PEERS - 1 watchers
+OWNER_TIMEOUT_S = 5.0  # an owner silent this long may be replaced by the next sender of valid MAVLink
+PEER_TIMEOUT_S = 5.0  # a watcher silent this long gives its place to a newcomer when the list is full
+REFUSAL_REPORT_S = 10.0  # refused newcomers: at most one stderr line + STATUSTEXT per this period
+GCS_WRITES = ("owner", "any")  # who may write the mission, the current item and stream intervals
 # A flood of datagrams is read in batches, with simulation steps between them.
 MAX_DATAGRAMS_PER_WAKE = 200
 # Timers closer together than this are batched, so a vehicle at high speed-up wakes at most
@@ -102,10 +106,26 @@ MAV_CMD_NAV_LOITER_UNLIM = mavlink2.MAV_CMD_NAV_LOITER_UNLIM  # 17
 # A loiter item is "reached" once the vehicle is this close to its circle (fraction of the radius, at least the floor).
 ORBIT_ARRIVAL_FRACTION = 0.05
 ORBIT_ARRIVAL_MIN_M = 5.0
-# SET_MESSAGE_INTERVAL: no stream faster than this (simulated seconds).
+# SET_MESSAGE_INTERVAL: no stream faster than STREAM_RATE_FACTOR x its configured rate (or x the
+# default rate, for a stream configured off) nor than MAX_STREAM_WALL_HZ of wall time, whichever
+# is lower; never below the configured rate itself, and never faster than every
+# MIN_STREAM_INTERVAL_S simulated seconds.
 MIN_STREAM_INTERVAL_S = 0.01
+STREAM_RATE_FACTOR = 4.0
+MAX_STREAM_WALL_HZ = 50.0
+DEFAULT_STREAM_HZ = 5.0
 UINT64_MAX = (1 << 64) - 1
 _WARNING = mavlink2.MAV_SEVERITY_WARNING
+
+Address = tuple[str, int]
+# Writes (`_may_write`): mission messages that change the mission, its current item or an upload ...
+_MISSION_WRITES = {"MISSION_COUNT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT"}
+# ... and commands. (MISSION_ITEM / MISSION_ACK count only from the upload's partner: MissionServer.)
+_WRITE_COMMANDS = {
+    mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
+    mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
+    mavlink2.MAV_CMD_MISSION_START,
+}
 
 _REQUESTABLE = {
     mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
@@ -144,6 +164,7 @@ class VehicleConfig:
     mission_retries: int = 5
     wait_for_gcs: bool = False  # hold the clock until the first MAVLink frame (a planner starting many vehicles)
     uid: int = 0  # AUTOPILOT_VERSION.uid: lets a planner check that whoever answers is the vehicle it started
+    gcs_writes: str = "owner"  # "owner": only the owner writes; "any": any ground station (stock autopilots)
 
     def validate(self) -> VehicleConfig:
         def need(ok: bool, option: str, text: str) -> None:
@@ -210,6 +231,9 @@ class VehicleConfig:
             "--mission-item-timeout-s",
             f"{self.mission_item_timeout_s} must be in [0.01, 60]",
         )
+        need(
+            self.gcs_writes in GCS_WRITES, "--gcs-writes", f"{self.gcs_writes!r} is not one of {', '.join(GCS_WRITES)}"
+        )
         need(0 <= self.mission_retries <= 100, "--mission-retries", f"{self.mission_retries} must be in 0..100")
         need(
             self.duration_s is None or (math.isfinite(self.duration_s) and self.duration_s > 0),
@@ -268,7 +292,8 @@ class SimVehicle:
     def __init__(self, config: VehicleConfig) -> None:
         self.config = config.validate()
         c = self.config
-        self.codec = new_codec(c.sysid, COMPONENT_ID)
+        self.codec = new_codec(c.sysid, COMPONENT_ID)  # encodes what we send (`_encode`)
+        self._rx_codec = new_codec(c.sysid, COMPONENT_ID)  # decodes what we receive (`_decode`)
         self.server = MissionServer(
             c.sysid,
             COMPONENT_ID,
@@ -296,13 +321,25 @@ class SimVehicle:
         self._plan: tuple[int, int] | None = None  # (mission version, current seq) the orbit below belongs to
         self.orbit: Orbit | None = None
         self._loiter_reached = False
-        self._peers: OrderedDict[tuple[str, int], None] = OrderedDict()
         try:
             self._fixed_peer = _out_address(c.out) if c.out else None
         except OSError as exc:
             raise VehicleConfigError(f"--out {c.out}: cannot resolve: {exc}") from None
         self._running = True
         self._wall0 = time.monotonic()
+        # Peers (the module docstring): one owner, watchers up to the bound, newcomers beyond it refused.
+        self._owner_addr: Address | None = self._fixed_peer  # --out: that ground station owns the vehicle
+        self._owner_id: tuple[int, int] | None = None  # (sysid, compid), pinned by its first frame
+        self._owner_heard_s = self._wall0
+        self._watchers: dict[Address, float] = {}  # address -> when last heard (wall)
+        self._send_to: list[Address] = []
+        self._update_send_to()
+        self.contacted = False  # a valid MAVLink frame was heard from someone
+        self.owner_changes = 0
+        self.refused_frames = 0  # frames from newcomers refused because the peer list was full
+        self.denied_writes = 0  # writes refused because the sender may not write
+        self._refused_since_report = 0
+        self._refusal_reported_s = -math.inf
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             # A burst from a ground station (or a fuzzer) must not drop the frames behind it.
@@ -329,17 +366,26 @@ class SimVehicle:
 
     # -- sending ---------------------------------------------------------------------------
 
-    def send(self, msg: mavlink2.MAVLink_message) -> None:
+    def _encode(self, msg: mavlink2.MAVLink_message) -> bytes:
+        """One message -> its MAVLink 2 frame (where signing of sent frames would go)."""
         raw = msg.pack(self.codec)
         self.codec.seq = (self.codec.seq + 1) % 256
-        targets = list(self._peers)
-        if self._fixed_peer is not None and self._fixed_peer not in self._peers:
-            targets.append(self._fixed_peer)
-        for addr in targets:
+        return raw
+
+    def send(self, msg: mavlink2.MAVLink_message, to: Address | None = None) -> None:
+        """To one address (a reply to its sender), or with `to` None to every peer (telemetry)."""
+        raw = self._encode(msg)
+        for addr in self._send_to if to is None else (to,):
             try:
                 self.sock.sendto(raw, addr)
             except OSError:
                 pass  # UDP: a peer that went away is a lost frame, never a reason to stop flying
+
+    def _reply(self, msgs: list[mavlink2.MAVLink_message], to: Address | None) -> None:
+        """Answers go to their asker only (an ACK for one ground station must not reach another that
+        uses the same sysid); MISSION_CURRENT, the vehicle's state, goes to every peer."""
+        for msg in msgs:
+            self.send(msg, None if msg.get_type() == "MISSION_CURRENT" else to)
 
     def latlon(self) -> tuple[float, float]:
         return self.home.xy_m_to_latlon(self.state.x_m, -self.state.y_m)
@@ -427,11 +473,84 @@ class SimVehicle:
 
     # -- receiving -------------------------------------------------------------------------
 
-    def _remember_peer(self, addr: tuple[str, int]) -> None:
-        self._peers[addr] = None
-        self._peers.move_to_end(addr)
-        while len(self._peers) > MAX_PEERS:
-            self._peers.popitem(last=False)
+    def _update_send_to(self) -> None:
+        targets = [] if self._owner_addr is None else [self._owner_addr]
+        targets += [a for a in self._watchers if a != self._owner_addr]
+        if self._fixed_peer is not None and self._fixed_peer not in targets:
+            targets.append(self._fixed_peer)  # --out is always sent to, as SITL's, owner or not
+        self._send_to = targets
+
+    @property
+    def owner(self) -> tuple[Address, tuple[int, int] | None] | None:
+        """(address, (sysid, compid)) of the owner ground station; None before anyone spoke."""
+        return None if self._owner_addr is None else (self._owner_addr, self._owner_id)
+
+    @property
+    def watchers(self) -> list[Address]:
+        return list(self._watchers)
+
+    def _set_owner(self, addr: Address, ident: tuple[int, int], now_s: float) -> None:
+        old, silent_s = self._owner_addr, now_s - self._owner_heard_s
+        self._owner_addr, self._owner_id, self._owner_heard_s = addr, ident, now_s
+        self._watchers.pop(addr, None)
+        if old is None:
+            return
+        self.owner_changes += 1
+        if old != addr and len(self._watchers) < MAX_PEERS - 1:
+            self._watchers[old] = now_s - silent_s  # it may still listen: it watches, first to give way
+        # An upload of the old owner still open must not hold off the new one.
+        self._reply(self.server.cancel_upload(), self.server.transfer_source)
+        print(
+            f"sim_vehicle: sysid {self.config.sysid}: owner {old[0]}:{old[1]} silent {silent_s:.1f} s, "
+            f"now owned by {addr[0]}:{addr[1]} (sysid {ident[0]}, compid {ident[1]})",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def _admit(self, addr: Address, msg: mavlink2.MAVLink_message, now_s: float) -> bool | None:
+        """Peer bookkeeping for one accepted frame -> True from the owner, False from a watcher (or
+        another system behind the owner's address), None refused (a newcomer when the list is full)."""
+        ident = (msg.get_srcSystem(), msg.get_srcComponent())
+        self.contacted = True
+        if addr == self._owner_addr and self._owner_id in (None, ident):
+            self._owner_id, self._owner_heard_s = ident, now_s  # None: the --out ground station's first frame
+            return True
+        if self._owner_addr is None or now_s - self._owner_heard_s > OWNER_TIMEOUT_S:
+            self._set_owner(addr, ident, now_s)
+            self._update_send_to()
+            return True
+        if addr == self._owner_addr:
+            return False  # another system behind the owner's address (a router): it reads, it hears all
+        if addr not in self._watchers and len(self._watchers) >= MAX_PEERS - 1:
+            for silent in [a for a, heard in self._watchers.items() if now_s - heard > PEER_TIMEOUT_S]:
+                del self._watchers[silent]
+            if len(self._watchers) >= MAX_PEERS - 1:
+                self._refuse(addr, now_s)
+                return None
+        if addr not in self._watchers:
+            self._watchers[addr] = now_s
+            self._update_send_to()
+        self._watchers[addr] = now_s
+        return False
+
+    def _refuse(self, addr: Address, now_s: float) -> None:
+        self.refused_frames += 1
+        self._refused_since_report += 1
+        if now_s - self._refusal_reported_s < REFUSAL_REPORT_S:
+            return
+        text = f"peer list full: refused {self._refused_since_report} frames, e.g. from {addr[0]}:{addr[1]}"
+        print(f"sim_vehicle: sysid {self.config.sysid}: {text}", file=sys.stderr, flush=True)
+        self.send(self.statustext(text, _WARNING))
+        self._refusal_reported_s, self._refused_since_report = now_s, 0
+
+    def _decode(self, data: bytes) -> tuple[list[mavlink2.MAVLink_message], int]:
+        """One datagram -> (good messages, bad frames) (where a signing codec would go)."""
+        return parse_datagram(self._rx_codec, data)
+
+    def _accept(self, msg: mavlink2.MAVLink_message, addr: Address) -> bool:
+        """The check on each received frame before anything else sees it (where a signature check
+        would go). Our own sysid is an echo or a clash, never a ground station."""
+        return msg.get_srcSystem() != self.config.sysid
 
     def _receive(self, now_s: float) -> None:
         for _ in range(MAX_DATAGRAMS_PER_WAKE):
@@ -441,28 +560,61 @@ class SimVehicle:
                 return
             except OSError:
                 return
-            msgs, bad = parse_datagram(self.codec, data)
+            msgs, bad = self._decode(data)
             self.bad_frames += bad
-            if msgs:
-                self._remember_peer(addr)
             for msg in msgs:
+                if not self._accept(msg, addr):
+                    continue
+                owner = self._admit(addr, msg, now_s)
+                if owner is None:
+                    continue
                 try:
-                    self._dispatch(msg, now_s)
+                    self._dispatch(msg, now_s, addr, owner)
                 except Exception:  # a message pymavlink decoded but we cannot use must not stop the flight
                     self.bad_frames += 1
 
-    def _dispatch(self, msg: mavlink2.MAVLink_message, now_s: float) -> None:
+    def _may_write(self, msg: mavlink2.MAVLink_message, addr: Address | None, owner: bool) -> bool:
+        """Mission writes, current-item changes and stream intervals: while an upload is open only
+        its partner; otherwise the owner (gcs_writes "owner") or anyone ("any")."""
+        if self.server.receiving:
+            return (addr, msg.get_srcSystem(), msg.get_srcComponent()) == (
+                self.server.transfer_source,
+                *self.server.transfer_partner,
+            )
+        return owner or self.config.gcs_writes == "any"
+
+    def _dispatch(
+        self, msg: mavlink2.MAVLink_message, now_s: float, addr: Address | None = None, owner: bool = True
+    ) -> None:
+        """One accepted frame from `addr` (None: in-process, as the owner)."""
         if msg.get_srcSystem() == self.config.sysid:
             return
         kind = msg.get_type()
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
-            self._on_command(msg)
+            self._on_command(msg, addr, owner)
             return
-        for out in self.server.handle(msg, now_s):
-            self.send(out)
+        if kind in _MISSION_WRITES and not self._may_write(msg, addr, owner):
+            self._reply(self._write_refusal(msg), addr)
+            return
+        self._reply(self.server.handle(msg, now_s, addr), addr)
         self._sync_mission()
 
-    def _on_command(self, msg: mavlink2.MAVLink_message) -> None:
+    def _write_refusal(self, msg: mavlink2.MAVLink_message) -> list[mavlink2.MAVLink_message]:
+        """What a sender that may not write gets: MISSION_ACK DENIED (MISSION_COUNT, MISSION_CLEAR_ALL;
+        mavlink.io's answer to a busy vehicle), or, for MISSION_SET_CURRENT (which has no ACK), the
+        unchanged MISSION_CURRENT and a STATUSTEXT."""
+        if not _addressed_to(msg, self.config.sysid, COMPONENT_ID):
+            return []
+        self.denied_writes += 1
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.get_type() == "MISSION_SET_CURRENT":
+            return [
+                self.server.mission_current(),
+                self.statustext("Mission set current denied: not the owner", _WARNING),
+            ]
+        return [mavlink2.MAVLink_mission_ack_message(*src, mavlink2.MAV_MISSION_DENIED, msg.mission_type)]
+
+    def _on_command(self, msg: mavlink2.MAVLink_message, addr: Address | None = None, owner: bool = True) -> None:
         if msg.target_system not in (0, self.config.sysid) or msg.target_component not in (0, COMPONENT_ID):
             return
         replies: list[mavlink2.MAVLink_message] = []
@@ -476,15 +628,15 @@ class SimVehicle:
             result, replies = mavlink2.MAV_RESULT_ACCEPTED, [self.autopilot_version()]
         elif command == mavlink2.MAV_CMD_GET_HOME_POSITION:
             result, replies = mavlink2.MAV_RESULT_ACCEPTED, [self.home_position()]
+        elif command in _WRITE_COMMANDS and not self._may_write(msg, addr, owner):
+            self.denied_writes += 1
+            result = mavlink2.MAV_RESULT_DENIED
         elif command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(int(msg.param1), msg.param2)
         elif command in (mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT, mavlink2.MAV_CMD_MISSION_START):
             result, replies = self._set_current(command, msg.param1)
-        self.send(
-            mavlink2.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
-        )
-        for reply in replies:
-            self.send(reply)
+        ack = mavlink2.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        self._reply([ack, *replies], addr)
 
     def _set_current(self, command: int, param1: float) -> tuple[int, list[mavlink2.MAVLink_message]]:
         """DO_SET_MISSION_CURRENT / MISSION_START -> (MAV_RESULT, messages to send after the ACK).
@@ -521,7 +673,7 @@ class SimVehicle:
         elif interval_us == 0:
             interval_s = 1.0 / defaults[msg_id] if defaults[msg_id] > 0 else math.inf
         else:
-            interval_s = max(interval_us / 1e6, MIN_STREAM_INTERVAL_S)
+            interval_s = max(interval_us / 1e6, self.min_stream_interval_s(defaults[msg_id]))
         if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             self.position_interval_s = interval_s
             self._next_position_s = self.sim_time_s
@@ -529,6 +681,13 @@ class SimVehicle:
             self.attitude_interval_s = interval_s
             self._next_attitude_s = self.sim_time_s
         return mavlink2.MAV_RESULT_ACCEPTED
+
+    def min_stream_interval_s(self, configured_hz: float) -> float:
+        """The shortest interval (simulated s) SET_MESSAGE_INTERVAL may set for a stream configured at
+        `configured_hz` (simulated): the rules above MIN_STREAM_INTERVAL_S."""
+        base_s = 1.0 / (configured_hz if configured_hz > 0 else DEFAULT_STREAM_HZ)
+        floor_s = max(base_s / STREAM_RATE_FACTOR, self.config.speedup / MAX_STREAM_WALL_HZ, MIN_STREAM_INTERVAL_S)
+        return min(base_s, floor_s)
 
     def _sync_mission(self) -> None:
         if self.server.version == self._mission_version:
@@ -636,7 +795,7 @@ class SimVehicle:
         """Block until someone speaks MAVLink to us, so a vehicle does not fly off before its planner is there.
         With --out, heartbeats go there meanwhile (1 Hz), so a listening planner (udpin) hears us first."""
         next_beat = 0.0
-        while self._running and not self._peers:
+        while self._running and not self.contacted:
             now = time.monotonic()
             if self._fixed_peer is not None and now >= next_beat:
                 self.send(self.heartbeat())
@@ -667,8 +826,8 @@ class SimVehicle:
                 self.send(self.sys_status())
                 self.send(self.server.mission_current())
                 next_beat = max(next_beat + 1.0, now + 0.5)
-            for out in self.server.poll(now):
-                self.send(out)
+            partner = self.server.transfer_source
+            self._reply(self.server.poll(now), partner)
             due = min(wall0 + (self.steps + 1) * self.dt_s / c.speedup, next_beat, end)
             wait = max(0.0, due - time.monotonic())
             if 0.0 < wait < MIN_WAKE_S:
@@ -682,7 +841,8 @@ class SimVehicle:
         wall = time.monotonic() - self._wall0
         return (
             f"sim_vehicle: sysid {self.config.sysid} stopped after {wall:.1f} s wall, {self.sim_time_s:.1f} s "
-            f"simulated, max lag {self.max_lag_s:.3f} s simulated, {self.bad_frames} bad frames"
+            f"simulated, max lag {self.max_lag_s:.3f} s simulated, {self.bad_frames} bad frames, "
+            f"{self.refused_frames} refused frames, {self.denied_writes} denied writes, {self.owner_changes} owner changes"
         )
 
 

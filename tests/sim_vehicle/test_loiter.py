@@ -22,7 +22,7 @@ class Flight:
     def __init__(self, **config):
         self.vehicle = SimVehicle(VehicleConfig(port=0, lat_deg=START_LAT, lon_deg=START_LON, **config))
         self.sent = []
-        self.vehicle.send = self.sent.append
+        self.vehicle.send = lambda msg, to=None: self.sent.append(msg)
         self.track = []
         self.gcs = M.MAVLink(None, 255, 190)
 
@@ -256,7 +256,7 @@ def test_set_message_interval_cannot_silence_position_or_heartbeat(flight):
     assert interval_result(f, M.MAVLINK_MSG_ID_ATTITUDE, -1) == M.MAV_RESULT_ACCEPTED
     assert v.attitude_interval_s == math.inf
     assert interval_result(f, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1) == M.MAV_RESULT_ACCEPTED
-    assert v.position_interval_s == 0.01  # the floor: 100 Hz simulated
+    assert v.position_interval_s == pytest.approx(0.05)  # the floor: 4 x the configured 5 Hz (50 Hz wall at 1x)
     assert interval_result(f, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0) == M.MAV_RESULT_ACCEPTED
     assert v.position_interval_s == pytest.approx(0.2)  # 0: back to the default
     assert interval_result(f, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, math.nan) == M.MAV_RESULT_DENIED

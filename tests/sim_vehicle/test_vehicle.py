@@ -302,14 +302,16 @@ def test_bad_input_never_stops_the_vehicle_and_the_last_good_mission_stays(vehic
     assert request.seq == 0
     cancelled = link.wait_for(lambda m: m.get_type() == "MISSION_ACK", 3.0)
     assert cancelled.type == M.MAV_MISSION_OPERATION_CANCELLED
-    # A client that disappears mid-upload: a second ground station is denied, then succeeds.
+    # A second ground station that starts an upload and disappears: it is not the owner, so its
+    # MISSION_COUNT is denied and opens nothing; the owner's next upload is answered at once.
     ghost = Link(vehicle.url, source_system=200)
     ghost.send(M.MAVLink_mission_count_message(1, 1, 4, 0))
-    time.sleep(0.1)
+    denied = ghost.wait_for(lambda m: m.get_type() == "MISSION_ACK", 2.0)
     ghost.close()
+    assert denied is not None and denied.type == M.MAV_MISSION_DENIED
     with pytest.raises(MissionUploadError) as info:
         client.upload(bad)
-    assert info.value.result == M.MAV_MISSION_DENIED
+    assert info.value.result == M.MAV_MISSION_INVALID_PARAM5_X  # its own refusal, not DENIED
     time.sleep(1.0)
     # Still flying, still counting, still holding the last good mission.
     status = link.wait_for(lambda m: m.get_type() == "SYS_STATUS", 3.0)
