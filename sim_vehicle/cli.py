@@ -28,7 +28,7 @@ import yaml
 from mission_io.errors import MissionIoError
 from mission_io.missions import load_georef
 from sim_vehicle.errors import SimVehicleError
-from sim_vehicle.vehicle import DEFAULT_PORT_BASE, PORT_STRIDE, SimVehicle, VehicleConfig, main_loop
+from sim_vehicle.vehicle import DEFAULT_PORT_BASE, GCS_WRITES, PORT_STRIDE, SimVehicle, VehicleConfig, main_loop
 
 __all__ = ["build_parser", "config_from_args", "main"]
 
@@ -165,6 +165,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="hold the simulation clock at 0 until a ground station first talks to it (as SITL waits for its "
         "connection); with --out, heartbeats go there meanwhile so a listening ground station hears it",
     )
+    p.add_argument(
+        "--gcs-writes",
+        choices=GCS_WRITES,
+        default=d.gcs_writes,
+        help="who may change the mission, its current item and stream intervals: 'owner' (the first ground "
+        "station heard, or --out's; the others only read and watch) or 'any' (any ground station while no "
+        "upload runs, as stock autopilots) (default %(default)s)",
+    )
     return p
 
 
@@ -238,6 +246,7 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         mission_retries=args.mission_retries,
         wait_for_gcs=args.wait_for_gcs,
         uid=args.uid,
+        gcs_writes=args.gcs_writes,
     ).validate()
 
 
