@@ -52,6 +52,7 @@ altitude it had.
 
 from __future__ import annotations
 
+import errno
 import math
 import select
 import signal
@@ -118,6 +119,11 @@ UINT64_MAX = (1 << 64) - 1
 _WARNING = mavlink2.MAV_SEVERITY_WARNING
 
 Address = tuple[str, int]
+# Linux reports "port unreachable" for a peer whose socket closed (a ground station that exited) in
+# the socket's error queue; the vehicle reads it to release that peer at once (elsewhere: timeouts only).
+_LINUX = sys.platform.startswith("linux")
+_IP_RECVERR = 11  # <linux/in.h>; Python's socket module does not name it
+_MSG_ERRQUEUE = 0x2000
 # Writes (`_may_write`): mission messages that change the mission, its current item or an upload ...
 _MISSION_WRITES = {"MISSION_COUNT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT"}
 # ... and commands. (MISSION_ITEM / MISSION_ACK count only from the upload's partner: MissionServer.)
@@ -349,6 +355,11 @@ class SimVehicle:
             self.sock.close()
             raise VehicleConfigError(f"--port cannot bind UDP {c.host}:{c.port}: {exc.strerror or exc}") from None
         self.sock.setblocking(False)
+        if _LINUX:
+            try:
+                self.sock.setsockopt(socket.IPPROTO_IP, _IP_RECVERR, 1)
+            except OSError:
+                pass
         self.port: int = self.sock.getsockname()[1]  # the port bound (the OS's choice for --port 0)
 
     def listening_line(self) -> str:
@@ -376,10 +387,14 @@ class SimVehicle:
         """To one address (a reply to its sender), or with `to` None to every peer (telemetry)."""
         raw = self._encode(msg)
         for addr in self._send_to if to is None else (to,):
-            try:
-                self.sock.sendto(raw, addr)
-            except OSError:
-                pass  # UDP: a peer that went away is a lost frame, never a reason to stop flying
+            for _ in range(2):
+                try:
+                    self.sock.sendto(raw, addr)
+                except ConnectionRefusedError:
+                    continue  # a pending port-unreachable report (some peer's), not this frame's fate: again
+                except OSError:
+                    pass  # UDP: a peer that went away is a lost frame, never a reason to stop flying
+                break
 
     def _reply(self, msgs: list[mavlink2.MAVLink_message], to: Address | None) -> None:
         """Answers go to their asker only (an ACK for one ground station must not reach another that
@@ -552,12 +567,46 @@ class SimVehicle:
         would go). Our own sysid is an echo or a clash, never a ground station."""
         return msg.get_srcSystem() != self.config.sysid
 
+    def _read_port_closed(self, now_s: float) -> None:
+        """Drain the socket's error queue (Linux): a peer whose port is closed is gone at once."""
+        for _ in range(MAX_DATAGRAMS_PER_WAKE):
+            try:
+                _, ancillary, _, addr = self.sock.recvmsg(1, 512, _MSG_ERRQUEUE)
+            except OSError:
+                return
+            refused = any(
+                len(data) >= 4 and int.from_bytes(data[:4], sys.byteorder) == errno.ECONNREFUSED
+                for _, _, data in ancillary
+            )
+            if refused and isinstance(addr, tuple):
+                self._peer_gone((addr[0], addr[1]), now_s)
+
+    def _peer_gone(self, addr: Address, now_s: float) -> None:
+        if self._watchers.pop(addr, None) is not None:
+            self._update_send_to()
+        if addr != self._owner_addr:
+            return
+        self._owner_addr, self._owner_id = None, None  # the next sender of valid MAVLink owns the vehicle
+        self.owner_changes += 1
+        self._reply(self.server.cancel_upload(), None)  # its partner is gone: nobody to tell but the watchers
+        self._update_send_to()
+        print(
+            f"sim_vehicle: sysid {self.config.sysid}: owner {addr[0]}:{addr[1]} closed its port; "
+            "the next ground station heard owns the vehicle",
+            file=sys.stderr,
+            flush=True,
+        )
+
     def _receive(self, now_s: float) -> None:
+        if _LINUX:
+            self._read_port_closed(now_s)
         for _ in range(MAX_DATAGRAMS_PER_WAKE):
             try:
                 data, addr = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 return
+            except ConnectionRefusedError:  # a port-unreachable report (read above); datagrams may follow
+                continue
             except OSError:
                 return
             msgs, bad = self._decode(data)
