@@ -12,6 +12,11 @@
    time behind (a vehicle batches steps into wakes of >= 10 ms wall, so at 200x its clock
    legitimately jumps by 2 s simulated). Each vehicle streams to the benchmark, which reads the frames without decoding
    all of them (a 4-byte read of time_boot_ms) so the measurer costs little.
+4. `--flood` (only this part): a vehicle at 20x under a flood of N datagrams/s from another
+   socket (a separate process: half valid frames from sysid 255 — HEARTBEAT, MISSION_COUNT,
+   MISSION_REQUEST_LIST — half junk), against the same window without it: the vehicle's CPU
+   (/proc/PID/stat), the owner's position rate, the simulated clock's rate, the owner's upload
+   latency, and the vehicle's max lag (its exit summary).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import select
 import socket
 import statistics
 import struct
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -168,6 +174,113 @@ def upload_latency(runs: int) -> None:
         vehicle.stop()
 
 
+# -- 4. flood ------------------------------------------------------------------------------------
+
+_FLOODER = """
+import random, socket, sys, time
+from pymavlink.dialects.v20 import common as M
+port, rate, seconds = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+codec = M.MAVLink(None, 255, 190)
+frames = [bytes(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(codec)),
+          bytes(M.MAVLink_mission_count_message(1, 1, 9, 0).pack(codec)),
+          bytes(M.MAVLink_mission_request_list_message(1, 1, 0).pack(codec))]
+rng = random.Random(3)
+frames += [bytes(rng.getrandbits(8) for _ in range(rng.randint(20, 120))) for _ in range(3)]
+sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+sock.setblocking(False)
+print("flooding", flush=True)
+t0 = time.monotonic()
+sent = 0
+while (now := time.monotonic()) < t0 + seconds:
+    due = int((now - t0) * rate)
+    while sent < due:
+        try:
+            sock.sendto(frames[sent % len(frames)], ("127.0.0.1", port))
+        except OSError:
+            pass
+        sent += 1
+    time.sleep(0.0005)
+print(sent, flush=True)
+"""
+
+
+@dataclass
+class FloodWindow:
+    cpu_pct: float
+    positions_per_s: float
+    clock_ratio: float  # simulated s / (speedup x wall s)
+    upload_ms: list[float]
+    sent_per_s: float
+
+
+def _flood_window(vehicle: VehicleProcess, link: Link, rate: float, window_s: float, speedup: float) -> FloodWindow:
+    flooder = None
+    if rate > 0:
+        flooder = subprocess.Popen(
+            [sys.executable, "-c", _FLOODER, str(vehicle.port), repr(rate), repr(window_s + 1.0)],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert flooder.stdout is not None
+        if flooder.stdout.readline().strip() != "flooding":
+            raise SystemExit("bench: the flooder did not start")
+        time.sleep(0.5)  # the vehicle's socket buffer fills
+    link.poll()
+    georef = Georef(START_LAT, START_LON, 800.0, 120.0)
+    items = path_to_items([(0, 0), (1, 1), (2, 2), (3, 2), (4, 2), (5, 1), (6, 0)], georef)
+    client = MissionClient(link, 1, item_timeout_s=0.3, retries=5)
+    cpu0, wall0 = _cpu_s(vehicle.pid), time.monotonic()
+    positions, first_ms, last_ms, uploads = 0, None, None, []
+    next_beat, next_upload = 0.0, wall0 + 0.25
+    while (now := time.monotonic()) < wall0 + window_s:
+        if now >= next_beat:
+            link.send_heartbeat()
+            next_beat = now + 1.0
+        if now >= next_upload:
+            t = time.perf_counter()
+            client.upload(items, verify=False)
+            uploads.append((time.perf_counter() - t) * 1000)
+            next_upload = time.monotonic() + 0.5
+            continue
+        for msg in link.recv(0.05):
+            if msg.get_type() == "GLOBAL_POSITION_INT":
+                positions += 1
+                first_ms = msg.time_boot_ms if first_ms is None else first_ms
+                last_ms = msg.time_boot_ms
+    wall = time.monotonic() - wall0
+    cpu = _cpu_s(vehicle.pid) - cpu0
+    sent_per_s = 0.0
+    if flooder is not None:
+        out, _ = flooder.communicate(timeout=window_s + 10)
+        sent_per_s = int(out.split()[-1]) / (window_s + 1.0)
+    sim_s = ((last_ms or 0) - (first_ms or 0)) / 1000.0
+    return FloodWindow(100.0 * cpu / wall, positions / wall, sim_s / (speedup * wall), uploads, sent_per_s)
+
+
+def flood(rates: Sequence[float], window_s: float, speedup: float = 20.0) -> None:
+    vehicle = spawn_vehicle(sysid=1, lat_deg=START_LAT, lon_deg=START_LON, speedup=speedup)
+    try:
+        with Link(vehicle.url) as link:
+            if link.wait_heartbeat(1, 10.0) is None:
+                raise SystemExit("bench: the vehicle did not answer")
+            print(
+                f"flood: one vehicle at {speedup:g}x (5 positions/s simulated = {5 * speedup:g}/s wall to the owner), "
+                f"{window_s:g} s windows; the owner uploads a 7-item mission every 0.5 s"
+            )
+            for rate in [0.0, *rates]:
+                w = _flood_window(vehicle, link, rate, window_s, speedup)
+                ups = sorted(w.upload_ms)
+                print(
+                    f"  flood {rate:>7.0f}/s asked ({w.sent_per_s:>7.0f}/s sent): vehicle CPU {w.cpu_pct:5.1f} %, "
+                    f"owner positions {w.positions_per_s:5.1f}/s, clock {w.clock_ratio:.3f} x speed-up, "
+                    f"uploads {len(ups)}: median {statistics.median(ups):.1f} ms max {ups[-1]:.1f} ms"
+                )
+                time.sleep(1.0)
+    finally:
+        summary = vehicle.stop()
+    print("  " + (summary.strip().splitlines() or [""])[-1])
+
+
 # -- 3. CPU cost and sustainable speed-up -------------------------------------------------------
 
 
@@ -301,11 +414,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--window-s", type=float, default=5.0, help="measuring window per run, wall s (default %(default)s)"
     )
     parser.add_argument("--skip", choices=["kinematics", "upload", "scaling"], nargs="*", default=[])
+    parser.add_argument("--flood", action="store_true", help="only the flood benchmark (part 4)")
+    parser.add_argument(
+        "--flood-rates",
+        type=float,
+        nargs="+",
+        default=[5000, 20000],
+        help="datagrams/s to flood with, after a window without (default %(default)s)",
+    )
     args = parser.parse_args(argv)
     print(
         f"sim_vehicle benchmark: python {sys.version.split()[0]}, {os.cpu_count()} CPUs, "
         f"load average {os.getloadavg()[0]:.2f}"
     )
+    if args.flood:
+        flood(args.flood_rates, args.window_s)
+        return 0
     if "kinematics" not in args.skip:
         kinematics()
     if "upload" not in args.skip:

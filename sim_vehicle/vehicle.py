@@ -2,13 +2,44 @@
 
 Network (SITL-style): the vehicle binds UDP host:port (default 127.0.0.1, port 14560 + 10 *
 instance; port 0 lets the OS choose, `SimVehicle.port` is the port bound, and the command line
-prints it on stdout as ``sim_vehicle: sysid N listening on udp HOST:PORT``). It sends to the last
-MAX_PEERS addresses it has heard a valid MAVLink frame from (a ground station connects with
-``udpout:127.0.0.1:PORT``; MAVSDK with ``udpout://127.0.0.1:PORT``); a sender of nothing but junk
-is never answered, so it cannot push a ground station out. With ``out`` it also sends, from the
-same socket, to a listening ground station (``udpin`` on its side), as SITL's --out. At most
-MAX_DATAGRAMS_PER_WAKE datagrams are read per wake, so a flood delays the clock's catch-up by one
-batch, never stops it.
+prints it on stdout as ``sim_vehicle: sysid N listening on udp HOST:PORT``). A ground station
+connects with ``udpout:127.0.0.1:PORT`` (MAVSDK ``udpout://127.0.0.1:PORT``); with ``out`` the
+vehicle also sends, from the same socket, to a listening ground station (``udpin`` on its side),
+as SITL's --out. At most MAX_DATAGRAMS_PER_WAKE datagrams are read per wake, so a flood delays
+the clock's catch-up by one batch, never stops it.
+
+Who it listens to (times are wall seconds). Only a valid MAVLink frame (CRC good; `_accept`, the
+per-frame check, also drops our own sysid) makes its sender a peer: a sender of junk is never
+answered and takes no place.
+- The owner: the first address that sends a valid frame (or the --out address, from the start),
+  together with the (sysid, compid) of its first frame. It gets all telemetry and is never
+  evicted by newcomers. It stops being the owner only when it is gone: silent (no frame with its
+  sysid/compid from its address) for more than OWNER_TIMEOUT_S, or its port reported closed (Linux
+  reads "port unreachable" from the socket's error queue: a ground station that exited or was
+  killed, so a restarted one need not wait). The next sender of a valid frame then owns the
+  vehicle (one stderr line says so); an upload the old owner left open is cancelled.
+- Watchers: every other address, up to MAX_PEERS - 1 of them (MAX_PEERS counts the owner). They
+  get all telemetry and the answers to their own requests. When the list is full, a watcher
+  silent for more than PEER_TIMEOUT_S gives its place to a newcomer; otherwise the newcomer is
+  refused: its frames are dropped unanswered, counted (`refused_frames`), and reported in one
+  stderr line + STATUSTEXT at most every REFUSAL_REPORT_S.
+- Frames from the owner's address with another sysid/compid (a router forwarding another
+  ground station) and frames from watchers are read-only: they may read the mission
+  (MISSION_REQUEST_LIST / MISSION_REQUEST_INT) and request messages (REQUEST_MESSAGE, ...).
+- Writes: MISSION_COUNT (an upload; 0 clears), MISSION_CLEAR_ALL, MISSION_SET_CURRENT and the
+  commands DO_SET_MISSION_CURRENT, MISSION_START and SET_MESSAGE_INTERVAL. With gcs_writes
+  "owner" (the default, --gcs-writes) only the owner writes; with "any" (stock autopilots, per
+  mavlink.io) anyone does. Either way, while an upload is open only its partner (address +
+  sysid/compid; MissionServer) writes. A refused write gets MISSION_ACK MAV_MISSION_DENIED
+  (MISSION_COUNT, MISSION_CLEAR_ALL), COMMAND_ACK MAV_RESULT_DENIED (the commands), or the
+  unchanged MISSION_CURRENT and a STATUSTEXT (MISSION_SET_CURRENT, which has no ACK); counted in
+  `denied_writes`. MISSION_ITEM_INT / MISSION_ACK from anyone but the upload's partner are ignored.
+- Answers (ACKs, requested items and messages) go to their asker only: an ACK meant for one
+  ground station never reaches another that uses the same sysid. Telemetry, MISSION_CURRENT and
+  MISSION_ITEM_REACHED go to every peer (and --out).
+An address is all the vehicle can check: a sender that forges the owner's source address is the
+owner. MAVLink signing is the cure; `_accept` (a check on each received frame) and `_encode` /
+`_decode` (the codecs) are where it goes.
 
 Clocks: simulated time = speedup * wall time since start, advanced in fixed steps of
 1 / sim_rate_hz simulated seconds. GLOBAL_POSITION_INT and ATTITUDE rates are in simulated time
@@ -24,8 +55,10 @@ item, ACTIVE, while a NAV_LOITER_UNLIM is flown), MISSION_ITEM_REACHED, STATUSTE
 refused commands), AUTOPILOT_VERSION (uid = --uid, so a planner can tell the vehicle it started
 from another answering on the same port). COMMAND_LONG / COMMAND_INT: REQUEST_MESSAGE
 (AUTOPILOT_VERSION, HOME_POSITION and every message above), REQUEST_AUTOPILOT_CAPABILITIES,
-GET_HOME_POSITION, SET_MESSAGE_INTERVAL (GLOBAL_POSITION_INT, ATTITUDE in simulated time, no
-faster than every 0.01 s; GLOBAL_POSITION_INT and HEARTBEAT cannot be switched off: DENIED),
+GET_HOME_POSITION, SET_MESSAGE_INTERVAL (GLOBAL_POSITION_INT, ATTITUDE in simulated time; a
+shorter interval than allowed is raised to the floor: no faster than STREAM_RATE_FACTOR x the
+configured rate nor than MAX_STREAM_WALL_HZ of wall time, whichever is lower, but never slower
+than the configured rate; GLOBAL_POSITION_INT and HEARTBEAT cannot be switched off: DENIED),
 DO_SET_MISSION_CURRENT and MISSION_START (a seq outside the mission: MAV_RESULT_FAILED and a
 STATUSTEXT saying why); anything else gets MAV_RESULT_UNSUPPORTED.
 

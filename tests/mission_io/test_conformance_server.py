@@ -294,6 +294,32 @@ def test_second_ground_station_count_is_denied_and_the_running_upload_unaffected
     assert done.type == M.MAV_MISSION_ACCEPTED and same(server.items, A)
 
 
+def test_the_same_sysid_from_another_source_is_another_ground_station(server):
+    """The partner is (source, sysid, compid): a second sender using 255/190 from another address
+    cannot join, cancel or replace the running upload."""
+
+    def at(source, *msgs):
+        return VEHICLE([r for m in GCS(list(msgs)) for r in server.handle(m, 0.0, source)])
+
+    at("a", count(3))
+    at("a", item(A[0]))
+    [denied] = at("b", count(2))
+    assert denied.type == M.MAV_MISSION_DENIED
+    assert at("b", item(A[1])) == [] and at("b", ack(M.MAV_MISSION_OPERATION_CANCELLED)) == []
+    assert server.receiving and server.transfer_source == "a" and server.transfer_partner == (255, 190)
+    assert [r.seq for r in at("a", item(A[1]))] == [2]
+    [done, _] = at("a", item(A[2]))
+    assert done.type == M.MAV_MISSION_ACCEPTED and same(server.items, A)
+    assert at("b", item(A[2])) == []  # the lost-final-ACK replay is for the partner's source only
+    assert server.cancel_upload() == [] and server.transfer_source is None
+
+
+def test_cancel_upload_ends_it_with_operation_cancelled_and_keeps_the_old_mission(server):
+    send(server, count(3))
+    [cancelled] = VEHICLE(server.cancel_upload())
+    assert cancelled.type == M.MAV_MISSION_OPERATION_CANCELLED and not server.receiving and same(server.items, OLD)
+
+
 def test_second_ground_station_may_upload_once_the_vehicle_is_idle(server):
     [done, _] = load(server, C, wire=OTHER_GCS)
     assert done.type == M.MAV_MISSION_ACCEPTED and done.target_system == 254 and same(server.items, C)
