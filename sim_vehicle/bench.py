@@ -213,7 +213,9 @@ class FloodWindow:
     sent_per_s: float
 
 
-def _flood_window(vehicle: VehicleProcess, link: Link, rate: float, window_s: float, speedup: float) -> FloodWindow:
+def _flood_window(
+    vehicle: VehicleProcess, link: Link, seen: list[int], rate: float, window_s: float, speedup: float
+) -> FloodWindow:
     flooder = None
     if rate > 0:
         flooder = subprocess.Popen(
@@ -230,7 +232,8 @@ def _flood_window(vehicle: VehicleProcess, link: Link, rate: float, window_s: fl
     items = path_to_items([(0, 0), (1, 1), (2, 2), (3, 2), (4, 2), (5, 1), (6, 0)], georef)
     client = MissionClient(link, 1, item_timeout_s=0.3, retries=5)
     cpu0, wall0 = _cpu_s(vehicle.pid), time.monotonic()
-    positions, first_ms, last_ms, uploads = 0, None, None, []
+    seen.clear()  # time_boot_ms of every position the owner's link receives (uploads' reads too)
+    uploads: list[float] = []
     next_beat, next_upload = 0.0, wall0 + 0.25
     while (now := time.monotonic()) < wall0 + window_s:
         if now >= next_beat:
@@ -242,25 +245,28 @@ def _flood_window(vehicle: VehicleProcess, link: Link, rate: float, window_s: fl
             uploads.append((time.perf_counter() - t) * 1000)
             next_upload = time.monotonic() + 0.5
             continue
-        for msg in link.recv(0.05):
-            if msg.get_type() == "GLOBAL_POSITION_INT":
-                positions += 1
-                first_ms = msg.time_boot_ms if first_ms is None else first_ms
-                last_ms = msg.time_boot_ms
+        link.recv(0.05)
     wall = time.monotonic() - wall0
     cpu = _cpu_s(vehicle.pid) - cpu0
+    positions = list(seen)
     sent_per_s = 0.0
     if flooder is not None:
         out, _ = flooder.communicate(timeout=window_s + 10)
         sent_per_s = int(out.split()[-1]) / (window_s + 1.0)
-    sim_s = ((last_ms or 0) - (first_ms or 0)) / 1000.0
-    return FloodWindow(100.0 * cpu / wall, positions / wall, sim_s / (speedup * wall), uploads, sent_per_s)
+    sim_s = (positions[-1] - positions[0]) / 1000.0 if positions else 0.0
+    return FloodWindow(100.0 * cpu / wall, len(positions) / wall, sim_s / (speedup * wall), uploads, sent_per_s)
 
 
 def flood(rates: Sequence[float], window_s: float, speedup: float = 20.0) -> None:
     vehicle = spawn_vehicle(sysid=1, lat_deg=START_LAT, lon_deg=START_LON, speedup=speedup)
     try:
-        with Link(vehicle.url) as link:
+        seen: list[int] = []
+
+        def on_receive(msg: mavlink2.MAVLink_message, _raw: bytes) -> None:
+            if msg.get_type() == "GLOBAL_POSITION_INT":
+                seen.append(msg.time_boot_ms)
+
+        with Link(vehicle.url, on_receive=on_receive) as link:
             if link.wait_heartbeat(1, 10.0) is None:
                 raise SystemExit("bench: the vehicle did not answer")
             print(
@@ -268,7 +274,7 @@ def flood(rates: Sequence[float], window_s: float, speedup: float = 20.0) -> Non
                 f"{window_s:g} s windows; the owner uploads a 7-item mission every 0.5 s"
             )
             for rate in [0.0, *rates]:
-                w = _flood_window(vehicle, link, rate, window_s, speedup)
+                w = _flood_window(vehicle, link, seen, rate, window_s, speedup)
                 ups = sorted(w.upload_ms)
                 print(
                     f"  flood {rate:>7.0f}/s asked ({w.sent_per_s:>7.0f}/s sent): vehicle CPU {w.cpu_pct:5.1f} %, "
