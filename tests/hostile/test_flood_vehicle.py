@@ -12,8 +12,6 @@ import socket
 import threading
 import time
 
-import pytest
-
 from mission_io.client import MissionClient
 from mission_io.link import Link, mavlink2
 from sim_vehicle.launch import spawn_vehicle
@@ -127,12 +125,6 @@ def test_a_flood_from_another_socket_leaves_the_vehicle_flying_its_mission():
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="sim_vehicle/vehicle.py _set_interval accepts SET_MESSAGE_INTERVAL(GLOBAL_POSITION_INT, 1e30 us) "
-    "from any address with MAV_RESULT_ACCEPTED and sets position_interval_s = 1e24 s: the position stream "
-    "stops (~50 positions per 0.5 s -> 0), although a negative interval (off) is DENIED for that reason",
-)
 def test_a_huge_position_interval_from_a_stranger_does_not_silence_the_vehicle():
     """SET_MESSAGE_INTERVAL(GLOBAL_POSITION_INT, 1e30 us) from another ground station must not silence
     the vehicle's positions (switching them off, -1, is DENIED: a vehicle nobody sees is lost)."""
