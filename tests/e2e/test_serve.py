@@ -180,7 +180,9 @@ def test_a_dead_vehicle_and_garbage_packets_do_not_stop_the_daemon(tmp_path):
     result = daemon.run()
     assert result.vehicles_lost == 1
     assert len(result.coverage_per_stage) == 5  # the survivor finished the mission
-    assert daemon.fleet.vehicles[0].link.bad_frames >= 1
+    # the link's socket is connected to its vehicle: garbage from another socket never reaches serve
+    # (garbage that does, on a shared udpin port: tests/hostile/test_flood_serve.py)
+    assert daemon.fleet.vehicles[0].link.bad_frames == 0
     messages = read_log(tmp_path / "lost.mcap")
     topics = Counter(m.topic for m in messages)
     assert topics["/planner/vehicle_lost"] == 1
