@@ -105,3 +105,62 @@ def test_a_mavsdk_station_without_signing_gets_no_answer_from_a_signed_vehicle(v
     finally:
         gcs.destroy()
     assert "refused 0 unsigned" not in vehicle.stop()  # its heartbeats were counted and dropped
+
+
+def test_with_signing_the_endpoint_probes_have_no_effect(vehicles, key_file):
+    """The issue's vehicle probes, unsigned and wrongly signed, at a signed vehicle: heartbeats from
+    12 ports, every mission write and SET_MESSAGE_INTERVAL. None is answered or changes anything."""
+    import socket
+
+    key = load_key(key_file)
+    vehicle, link = vehicles(
+        speedup=20.0, extra_args=["--signing-key", str(key_file)], link_kwargs={"signing": Signing(key)}
+    )
+    MissionClient(link, 1, item_timeout_s=0.3).upload(mission())
+
+    def count_positions(seconds):
+        n, end = 0, time.monotonic() + seconds
+        while time.monotonic() < end:
+            n += sum(m.get_type() == "GLOBAL_POSITION_INT" for m in link.recv(0.05))
+        return n / seconds
+
+    before = count_positions(1.0)
+    rogues = []
+    for i in range(12):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        codec = M.MAVLink(None, srcSystem=255, srcComponent=190)
+        if i % 2:  # half of them sign, with another key
+            codec.signing.secret_key, codec.signing.sign_outgoing = bytes(range(60, 92)), True
+            codec.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+        rogues.append((sock, codec))
+    probes = [
+        lambda: M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3),
+        lambda: M.MAVLink_mission_count_message(1, 1, 2, 0),
+        lambda: M.MAVLink_mission_clear_all_message(1, 1, 0),
+        lambda: M.MAVLink_mission_set_current_message(1, 1, 2),
+        lambda: M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 33, 1e30, 0, 0, 0, 0, 0),
+        lambda: M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 33, 2500, 0, 0, 0, 0, 0),
+        lambda: M.MAVLink_command_long_message(1, 1, M.MAV_CMD_MISSION_START, 0, 2, 0, 0, 0, 0, 0, 0),
+    ]
+    sent, n, end = 0, 0, time.monotonic() + 3.0
+    while time.monotonic() < end:
+        for sock, codec in rogues:
+            sock.sendto(bytes(probes[n % len(probes)]().pack(codec)), ("127.0.0.1", vehicle.port))
+            sent += 1
+        n += 1
+        count_positions(0.1)  # paces the rogues (~10 rounds a second) while the owner reads on
+    during = count_positions(1.0)
+    for sock, _ in rogues:
+        sock.settimeout(0.05)
+        with pytest.raises(TimeoutError):
+            sock.recvfrom(65535)  # nothing was ever sent to a rogue: no peer, no ACK, no telemetry
+        sock.close()
+    held = MissionClient(link, 1, item_timeout_s=0.3).download()
+    assert len(held) == len(mission())  # the mission is the owner's
+    assert before > 70 and during > 0.85 * before and during < 1.15 * before, (before, during)
+    summary = vehicle.stop()
+    refused = {
+        why: int(k) for k, why in (part.split(" ", 1) for part in summary.split("signing refused ")[1].split(", "))
+    }
+    assert refused["unsigned"] + refused["bad signature"] >= sent - 12 and refused["bad signature"] > 0, summary
