@@ -267,3 +267,40 @@ class Signing:
             tmp.unlink(missing_ok=True)
             if not self.warnings:
                 self.warnings.append(f"cannot save signing state {self.state_path}: {exc.strerror or exc}")
+
+
+def _bench(frames: int = 20_000) -> str:
+    """`python -m mission_io.signing`: microseconds a frame to pack, sign, decode and check."""
+    import timeit
+
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    key = secrets.token_bytes(KEY_BYTES)
+    msg = mavlink2.MAVLink_global_position_int_message(1, 2, 3, 4, 5, 6, 7, 8, 9)
+    codec = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    pack_us = timeit.timeit(lambda: msg.pack(codec), number=frames) / frames * 1e6
+    sender = Signing(key)
+
+    def signed() -> bytes:
+        sender.stamp(codec)
+        return bytes(msg.pack(codec))
+
+    sign_us = timeit.timeit(signed, number=frames) / frames * 1e6
+    raw = [signed() for _ in range(frames)]
+    decoder = mavlink2.MAVLink(None)
+    start = time.perf_counter()
+    decoded = [decoder.decode(bytearray(r)) for r in raw]
+    decode_us = (time.perf_counter() - start) / frames * 1e6
+    receiver = Signing(key)
+    start = time.perf_counter()
+    accepted = sum(receiver.check(m) is None for m in decoded)
+    check_us = (time.perf_counter() - start) / frames * 1e6
+    return (
+        f"{frames} GLOBAL_POSITION_INT frames: pack {pack_us:.1f} us, pack signed {sign_us:.1f} us "
+        f"(+{sign_us - pack_us:.1f}); decode {decode_us:.1f} us, signature + timestamp check {check_us:.1f} us; "
+        f"{accepted} accepted"
+    )
+
+
+if __name__ == "__main__":
+    print(_bench())

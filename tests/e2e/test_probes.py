@@ -206,6 +206,12 @@ def test_a_forger_on_the_host_has_no_effect(runs, probe):
     positions = sum(n for topic, n in result.frames.items() if topic.endswith("GLOBAL_POSITION_INT"))
     clean_positions = sum(n for topic, n in clean[0].frames.items() if topic.endswith("GLOBAL_POSITION_INT"))
     assert positions >= 0.8 * clean_positions
+    print(
+        f"\nprobe {probe}: {attacker.sent_to_planner} forged frames at the planner, {attacker.sent_to_vehicles} "
+        f"rogue writes at the vehicles; refused by serve {dict(result.frames_rejected) or 0}, forged in the log 0; "
+        f"coverage {result.coverage:.4f} (clean {clean[0].coverage:.4f} / {clean[1].coverage:.4f}); uploads "
+        f"{result.uploads}, failed {result.upload_failures}; positions {positions} (clean {clean_positions})"
+    )
 
 
 def test_signed_runs_refuse_unsigned_frames_and_fly_as_clean_ones(runs):
