@@ -23,6 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fuzz._common import main  # noqa: E402
+from mission_io.recorder import INTEGER_RANGES  # noqa: E402
 
 KINDS = (
     "MISSION_COUNT",
@@ -35,16 +36,6 @@ KINDS = (
     "MISSION_CLEAR_ALL",
     "MISSION_SET_CURRENT",
 )
-_INT_RANGES = {
-    "int8_t": (-(2**7), 2**7 - 1),
-    "uint8_t": (0, 2**8 - 1),
-    "int16_t": (-(2**15), 2**15 - 1),
-    "uint16_t": (0, 2**16 - 1),
-    "int32_t": (-(2**31), 2**31 - 1),
-    "uint32_t": (0, 2**32 - 1),
-    "int64_t": (-(2**63), 2**63 - 1),
-    "uint64_t": (0, 2**64 - 1),
-}
 _SPECIAL_FLOATS = (math.nan, math.inf, -math.inf, 0.0, -0.0, 3.4e38, -3.4e38, 1e-45, 91.0, 181.0)
 
 
@@ -97,7 +88,7 @@ def load():
             elif name == "seq" or name == "count":
                 args.append(reader.int_in(0, 8) if reader.byte() < 200 else reader.int_in(0, 65535))
             else:
-                lo, hi = _INT_RANGES.get(kind, (0, 255))
+                lo, hi = INTEGER_RANGES.get(kind, (0, 255))
                 args.append(reader.int_in(lo, hi) if reader.byte() >= 128 else reader.int_in(0, 20))
         codec = new_codec(*sources[reader.byte() % len(sources)])
         raw = bytes(cls(*args).pack(codec))

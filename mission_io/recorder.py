@@ -95,7 +95,7 @@ _SEPARATORS = (",", ":")
 _MAGIC_V1 = 0xFE
 _MAGIC_V2 = 0xFD
 
-_INTEGER_RANGES = {
+INTEGER_RANGES = {
     "int8_t": (-(2**7), 2**7 - 1),
     "uint8_t": (0, 2**8 - 1),
     "int16_t": (-(2**15), 2**15 - 1),
@@ -167,8 +167,8 @@ def _field_schema(fieldtype: str, array_length: int, units: str, enum: str) -> d
     description = "; ".join(notes)
     if fieldtype == "char":
         return {"type": "string", "description": description}
-    if fieldtype in _INTEGER_RANGES:
-        low, high = _INTEGER_RANGES[fieldtype]
+    if fieldtype in INTEGER_RANGES:
+        low, high = INTEGER_RANGES[fieldtype]
         item: dict[str, Any] = {"type": "integer", "minimum": low, "maximum": high}
     else:
         item = {"type": ["number", "null"]}

@@ -17,6 +17,7 @@ from mission_io.link import Link, new_codec, parse_datagram
 from mission_io.link import mavlink2 as M
 from mission_io.missions import path_to_items
 from mission_io.protocol import MissionClient
+from sim_vehicle.bench import _FLOODER
 from sim_vehicle.vehicle import (
     MAX_PEERS,
     OWNER_TIMEOUT_S,
@@ -310,31 +311,8 @@ def test_a_fuzzed_count_from_the_owners_own_address_is_restarted_by_its_next_upl
 # -- 6. a flood cannot stall the clock, nor the owner's stream and uploads ----------------------------
 
 
-FLOODER = """
-import random, socket, sys, time
-from pymavlink.dialects.v20 import common as M
-port, rate, seconds = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
-codec = M.MAVLink(None, 255, 190)
-valid = [bytes(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(codec)),
-         bytes(M.MAVLink_mission_count_message(1, 1, 9, 0).pack(codec)),
-         bytes(M.MAVLink_mission_request_list_message(1, 1, 0).pack(codec))]
-rng = random.Random(3)
-frames = valid + [bytes(rng.getrandbits(8) for _ in range(60)) for _ in range(3)]  # half junk
-sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-print("flooding", flush=True)
-t0 = time.monotonic()
-sent = 0
-while (now := time.monotonic()) < t0 + seconds:
-    due = int((now - t0) * rate)
-    while sent < due:
-        try:
-            sock.sendto(frames[sent % len(frames)], ("127.0.0.1", port))
-        except OSError:
-            pass
-        sent += 1
-    time.sleep(0.001)
-print(sent, flush=True)
-"""
+# the benchmark's flooder (sim_vehicle.bench --flood): half valid frames, half junk, at a given rate
+FLOODER = _FLOODER
 
 
 def test_a_flood_of_20000_datagrams_a_second_leaves_the_owner_its_stream_and_uploads(vehicles):
