@@ -700,12 +700,6 @@ class Link:
                 return out  # e.g. ECONNREFUSED from an earlier send: nothing to read
             if self._lost():
                 continue
-            if self.endpoint.mode == "udpout" and addr[:2] != self._peer:
-                self.rejected["foreign address"] += 1  # udpout talks to one address: nobody else speaks here
-                self._warn_once(
-                    ("address", addr[:2]), f"{self.endpoint}: datagrams from {addr[0]}:{addr[1]}, not the peer: ignored"
-                )
-                continue
             msgs, bad = parse_datagram(self._rx_codec, data)
             self.bad_frames += bad
             for msg in msgs:

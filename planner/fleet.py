@@ -9,6 +9,10 @@
   ground-station convention).
 - Liveness: a vehicle whose process exited is lost with its exit code; the scheduler judges
   silence (no heartbeat for vehicle_timeout_s).
+- Trust: a udpout link hears only its vehicle's address (a connected socket); on udpin a sysid
+  keeps the address it speaks from (mission_io.link, "Trust"); with --signing-key every link
+  signs and checks signatures. Frames of other sysids on a vehicle's link are logged, never
+  taken for that vehicle.
 
 `Fleet.poll()` yields (vehicle index or None, link, message) for every frame received; frames
 of unknown systems on a udpin link become new vehicles while the fleet is still filling.
