@@ -18,7 +18,7 @@ from mission_io.georef import Georef  # noqa: E402
 from mission_io.link import Link  # noqa: E402
 from mission_io.missions import items_to_cells, path_to_items, read_wpl, write_wpl  # noqa: E402
 from mission_io.protocol import MissionClient  # noqa: E402
-from sim_vehicle.launch import free_udp_port, spawn_vehicle  # noqa: E402
+from sim_vehicle.launch import spawn_vehicle  # noqa: E402
 
 OAHU = Georef(21.829324, -158.366117, 800.0, 120.0)
 PATH = [(10, 10), (11, 11), (12, 12), (13, 12), (14, 12), (15, 11), (16, 10)]
@@ -37,22 +37,8 @@ def test_mavproxy_wp_load_of_our_wpl_then_wp_list_shows_the_same_items(tmp_path)
     items = path_to_items(PATH, OAHU)
     wpl = tmp_path / "stage.waypoints"
     write_wpl(wpl, items)
-    station_port = free_udp_port()
-    vehicle = spawn_vehicle(
-        sysid=1,
-        port=free_udp_port(),
-        lat_deg=21.5,
-        lon_deg=-158.0,
-        speedup=5.0,
-        extra_args=["--out", f"udpout:127.0.0.1:{station_port}"],
-    )
-    child = pexpect.spawn(
-        mavproxy,
-        [f"--master=udpin:127.0.0.1:{station_port}", "--no-state", "--default-modules=wp,param,mode,link,cmdlong"],
-        cwd=str(tmp_path),
-        encoding="utf-8",
-        timeout=30,
-    )
+    vehicle = spawn_vehicle(sysid=1, lat_deg=21.5, lon_deg=-158.0, speedup=5.0)  # an OS-assigned port
+    child = _mavproxy_on(mavproxy, vehicle.port, tmp_path)
     try:
         child.expect("online system 1")
         child.sendline(f"wp load {wpl}")
@@ -87,3 +73,53 @@ def test_mavproxy_wp_load_of_our_wpl_then_wp_list_shows_the_same_items(tmp_path)
     finally:
         child.close(force=True)
         vehicle.stop()
+
+
+def _mavproxy_on(mavproxy: str, port: int, cwd: Path):
+    return pexpect.spawn(
+        mavproxy,
+        [
+            f"--master=udpout:127.0.0.1:{port}",
+            "--no-state",
+            "--mav20",
+            "--default-modules=wp,param,mode,link,cmdlong,signing",
+        ],
+        cwd=str(cwd),
+        encoding="utf-8",
+        timeout=30,
+    )
+
+
+def test_mavproxy_with_the_fleet_passphrase_flies_a_signed_vehicle_and_without_it_hears_nothing(tmp_path):
+    """`planner keygen --passphrase` makes the key MAVProxy's `signing key PASSPHRASE` uses (one word: MAVProxy
+    takes the first)."""
+    from mission_io.signing import key_from_passphrase, write_key
+
+    mavproxy = _mavproxy()
+    key_file = tmp_path / "fleet.key"
+    write_key(key_file, key_from_passphrase("correct-horse-battery-staple"))
+    vehicle = spawn_vehicle(
+        sysid=1, lat_deg=21.5, lon_deg=-158.0, speedup=5.0, extra_args=["--signing-key", str(key_file)]
+    )
+    items = path_to_items(PATH, OAHU)
+    wpl = tmp_path / "stage.waypoints"
+    write_wpl(wpl, items)
+    child = _mavproxy_on(mavproxy, vehicle.port, tmp_path)
+    try:
+        with pytest.raises(pexpect.TIMEOUT):  # unsigned, its heartbeats make it no peer: nothing comes back
+            child.expect("online system 1", timeout=4)
+        child.sendline("signing key correct-horse-battery-staple")
+        child.expect("Setup signing key")
+        child.expect("online system 1")
+        child.sendline(f"wp load {wpl}")
+        child.expect(r"Sent all (\d+) waypoints")
+        assert int(child.match.group(1)) == len(items)
+        child.expect("ACCEPTED")
+        child.sendline("wp list")
+        child.expect(r"Requesting (\d+) waypoints")
+        assert int(child.match.group(1)) == len(items)
+        child.sendline("exit")
+    finally:
+        child.close(force=True)
+        summary = vehicle.stop()
+    assert "signing refused" in summary and "0 unsigned" not in summary, summary
