@@ -177,7 +177,7 @@ class Daemon:
             raise PlannerError("--resume continues with the vehicles of the crashed run: give them with --vehicle URL")
         self.resume_state = read_resume_state(resume_log) if resume_log is not None else None
         # One signing state for every link: the ground station's one timestamp clock and stream set.
-        self.signing_key = Path(signing_key) if signing_key is not None else None
+        self.signing_key = Path(signing_key).resolve() if signing_key is not None else None
         self.signing = (
             Signing.from_key_file(signing_key, sysid=GCS_SYSTEM_ID, component=GCS_COMPONENT_ID)
             if signing_key is not None
