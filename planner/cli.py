@@ -269,7 +269,7 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from planner.replay import run_cli
+    from planner.replay_report import run_cli
 
     return run_cli(args)
 

@@ -1,9 +1,14 @@
-"""Pictures in the paper's Fig. 8-10 style: flown paths on the map, and coverage over stages."""
+"""Pictures in the paper's Fig. 8-10 style: flown paths on the map, and coverage over stages.
+
+`planner run --plot` and `planner serve --plot` draw `plot_mission`; `planner replay --plot` draws
+`plot_replay` (one log) or `plot_compare` (two logs side by side).
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -14,7 +19,10 @@ from matplotlib.colors import ListedColormap  # noqa: E402
 
 from planner.errors import PlannerError  # noqa: E402
 
-__all__ = ["plot_mission"]
+if TYPE_CHECKING:
+    from planner.replay import ReplaySummary
+
+__all__ = ["plot_compare", "plot_mission", "plot_replay"]
 
 # Non-mission white, unsearched mission light blue (the paper's Fig. 7), searched black.
 _CELLS = ListedColormap(["#ffffff", "#9ecae1", "#252525"])
@@ -80,3 +88,42 @@ def plot_mission(
     finally:
         plt.close(fig)
     return out_path
+
+
+def plot_replay(s: ReplaySummary, out: str | Path) -> Path:
+    try:
+        # plot_mission draws cell (c, r) at its centre c + 0.5; a fractional track is already there.
+        return plot_mission(
+            out,
+            s.mission,
+            s.covered,
+            [t - 0.5 for t in s.tracks_cells()],
+            s.coverage_per_stage,
+            s.turns_per_uav,
+            title=f"{s.map_name}: flown by the vehicles (replay of {Path(s.path).name})",
+        )
+    except OSError as error:
+        raise PlannerError(f"cannot write {out}: {error.strerror or error}") from None
+
+
+def plot_compare(a: ReplaySummary, b: ReplaySummary, out: str | Path) -> Path:
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for label, s in (("A", a), ("B", b)):
+        axes[0].plot(s.stage_numbers, 100 * np.asarray(s.coverage_per_stage), label=f"{label}: {Path(s.path).name}")
+    axes[0].set(xlabel="stage", ylabel="coverage (%)", ylim=(0, 100), title="coverage per stage")
+    axes[0].grid(True, alpha=0.3)
+    axes[0].legend(fontsize=8)
+    n = max(len(a.turns_per_uav), len(b.turns_per_uav))
+    x = np.arange(n)
+    for offset, label, s in ((-0.2, "A", a), (0.2, "B", b)):
+        axes[1].bar(x[: len(s.turns_per_uav)] + offset, s.turns_per_uav, width=0.4, label=label)
+    axes[1].set(xticks=x, xticklabels=[f"UAV{i + 1}" for i in x], ylabel="turns", title="turns per UAV")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    try:
+        fig.savefig(out, dpi=110)
+    except OSError as error:
+        raise PlannerError(f"cannot write {out}: {error.strerror or error}") from None
+    finally:
+        plt.close(fig)
+    return Path(out)

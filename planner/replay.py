@@ -1,4 +1,4 @@
-"""`planner replay`: read an MCAP log recorded by `planner serve` and say what happened.
+"""`planner replay`'s analysis: read an MCAP log recorded by `planner serve` and say what happened.
 
 One streaming pass over :func:`mission_io.logs.iter_log` rebuilds the coverage grid from the
 positions the vehicles reported, and keeps per-vehicle, per-stream and per-stage aggregates only,
@@ -18,23 +18,17 @@ GLOBAL_POSITION_INT whose source is the vehicle on that link marks the view wind
 cell that contains it. Per-stage coverage is the grid as it stood when the planner recorded each
 ``/planner/stage`` event, so it can be checked against the planner's own figure.
 
-``python -m planner.replay LOG --times 3`` measures a summary: seconds each and peak RSS.
+The rest of the command lives beside it: planner/replay_report.py (the text report, the
+comparison, the command), planner/replay_export.py (csv, geojson, tlog, --recover),
+planner/plot.py (the figures), planner/bench_replay.py (`--times`: seconds and peak RSS).
 """
 
 from __future__ import annotations
 
-import argparse
 import base64
-import csv
-import io
-import json
 import math
-import resource
-import sys
 import tempfile
-import time
 from array import array
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,29 +36,15 @@ from typing import Any
 import numpy as np
 
 from mission_io.georef import Georef
-from mission_io.logs import LogError, LogReader, LostRange, damage_text, iter_log, raw_frames, salvage, write_tlog
+from mission_io.logs import LogReader, LostRange, damage_text, iter_log
 from mission_io.recorder import BAD_DATA_TOPIC
 from planner.decsmu import covered_fraction
 from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.motion import mark_windows
-from planner.outputs import check_output_path, write_json
 from planner.serve_log import MASK_ATTACHMENT
 
-__all__ = [
-    "Cut",
-    "ReplaySummary",
-    "StreamLoss",
-    "VehicleStats",
-    "bench",
-    "compare_text",
-    "export_csv",
-    "export_geojson",
-    "export_tlog",
-    "replay",
-    "run_cli",
-    "summary_text",
-]
+__all__ = ["Cut", "ReplaySummary", "StreamLoss", "VehicleStats", "replay"]
 
 MAV_TYPE_GCS = 6
 # pymavlink's mavloss leaves out the SiK radio's own reports (sysid '3', compid 'D').
@@ -513,364 +493,3 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
         s.mission, s.covered = grid.mission, grid.covered
     s.georef = georef
     return s
-
-
-# --- text -----------------------------------------------------------------------------------------
-
-
-def _pct(x: float | None) -> str:
-    return "-" if x is None else f"{100 * x:.2f} %"
-
-
-def _latlon(p: tuple[float, float] | None) -> str:
-    return "-" if p is None else f"{p[0]:.6f}, {p[1]:.6f}"
-
-
-def _sampled(n: int, k: int = 10) -> list[int]:
-    """About k indices spread over 0..n-1, always the last."""
-    if n <= k:
-        return list(range(n))
-    return sorted({round(i * (n - 1) / (k - 1)) for i in range(k)})
-
-
-def summary_text(s: ReplaySummary) -> str:
-    size = Path(s.path).stat().st_size
-    lines = [f"log            {s.path} ({size / 1e6:.1f} MB, {s.messages_read} messages)"]
-    if s.complete is None:
-        lines.append("               read up to the cut only")
-        if s.damage:
-            lines.append(f"DAMAGED        {s.damage}")
-    elif not s.complete:
-        lines.append(f"DAMAGED        {s.damage}")
-        lines.append(f"               recovered {s.messages_read} messages from every readable chunk; analysing those")
-    lines.append(f"map            {s.map_name} ({s.map_source}), {s.mission_cells} mission cells")
-    start_s, end_s = (s.window_start_ns - s.start_ns) / 1e9, (s.window_end_ns - s.start_ns) / 1e9
-    simulated = f" ({s.duration_s * s.speedup:.0f} s simulated at speed-up {s.speedup:g})" if s.speedup else ""
-    lines.append(
-        f"duration       {s.duration_s:.1f} s of wall time{simulated}, from {start_s:.1f} s to {end_s:.1f} s of the log"
-    )
-    lines.append(f"vehicles       {len(s.vehicles)}")
-    lines.append(
-        f"  {'sysid':>5}  {'link':<10} {'messages':>8} {'rate/s':>7} {'positions':>9} {'pos/s':>6}  "
-        f"{'first position (lat, lon)':<25}  last position (lat, lon)"
-    )
-    for _, v in sorted(s.vehicles.items()):
-        lines.append(
-            f"  {v.sysid:>5}  {v.link:<10} {v.messages:>8} {v.rate_hz:>7.1f} {v.positions:>9} {v.position_rate_hz:>6.1f}  "
-            f"{_latlon(v.first_position):<25}  {_latlon(v.last_position)}"
-        )
-    if s.max_outside_map_m is not None:
-        per_vehicle = ", ".join(f"{v.sysid}: {v.max_outside_map_m:.1f}" for _, v in sorted(s.vehicles.items()))
-        lines.append(
-            f"outside map    max {s.max_outside_map_m:.1f} m beyond the raster's edge (per sysid, m: {per_vehicle})"
-        )
-    of = f" of {s.stages_planned}" if s.stages_planned else ""
-    lines.append(f"stages         {s.stage_numbers[-1] if s.stage_numbers else 0}{of}")
-    planner_final = s.planner_summary.get("coverage") if s.planner_summary else None
-    stages_same = sum(a == b for a, b in zip(s.coverage_per_stage, s.planner_coverage_per_stage))
-    verdict = "agree exactly" if s.coverage_agrees else "DISAGREE"
-    lines.append(
-        f"coverage       {_pct(s.coverage)} from {s.positions_marked} reported positions; "
-        f"planner {_pct(planner_final)}; per stage {stages_same}/{len(s.coverage_per_stage)} equal: {verdict}"
-    )
-    if s.coverage_per_stage:
-        picks = _sampled(len(s.coverage_per_stage))
-        lines.append("  stage        " + " ".join(f"{s.stage_numbers[i]:>6}" for i in picks))
-        lines.append("  replay %     " + " ".join(f"{100 * s.coverage_per_stage[i]:>6.2f}" for i in picks))
-        lines.append("  planner %    " + " ".join(f"{100 * s.planner_coverage_per_stage[i]:>6.2f}" for i in picks))
-    planner_turns = s.planner_summary.get("turns_per_uav") if s.planner_summary else None
-    turns_note = (
-        ""
-        if planner_turns is None
-        else (
-            "; planner: the same"
-            if planner_turns == s.turns_per_uav
-            else f"; planner: {' '.join(map(str, planner_turns))}"
-        )
-    )
-    lines.append(f"turns per UAV  {' '.join(map(str, s.turns_per_uav))}{turns_note}")
-    latency = f"; upload median {1000 * float(np.median(s.upload_latency_s)):.1f} ms" if s.upload_latency_s else ""
-    lines.append(
-        f"missions       {s.uploads} uploaded, {s.upload_retries} retries, {s.upload_failures} failed{latency}"
-    )
-    rejected = (s.planner_summary or {}).get("frames_rejected") or {}
-    if rejected or (s.planner_summary or {}).get("signing"):
-        refused = ", ".join(f"{n} {why}" for why, n in sorted(rejected.items())) or "none"
-        on = " (signing on)" if (s.planner_summary or {}).get("signing") else " (signing off)"
-        lines.append(f"frames refused {refused}{on}: not in the log, counted by serve")
-    if s.gaps_s:
-        gaps = np.asarray(s.gaps_s)
-        lines.append(
-            f"gaps           median {np.median(gaps):.2f} s, max {gaps.max():.2f} s (simulated), "
-            f"{np.count_nonzero(gaps > 0)} of {len(gaps)} stage changes waited for their mission"
-        )
-    if s.vehicles_lost:
-        lines.append(f"vehicles lost  {' '.join(map(str, s.vehicles_lost))}")
-    lines.append("lost packets   (MAVLink sequence gaps of received frames, as mavloss counts them)")
-    for _, st in sorted(s.streams.items()):
-        lines.append(
-            f"  {st.link:<10} {st.sysid:>3}/{st.compid:<3} {st.lost:>6} lost of {st.received + st.lost:>7} ({st.loss_pct:.2f} %)"
-        )
-    return "\n".join(lines)
-
-
-def compare_text(a: ReplaySummary, b: ReplaySummary) -> str:
-    n = max(len(a.coverage_per_stage), len(b.coverage_per_stage))
-    lines = [
-        f"A  {a.path}: {a.map_name}, {len(a.vehicles)} vehicles, {len(a.coverage_per_stage)} stages",
-        f"B  {b.path}: {b.map_name}, {len(b.vehicles)} vehicles, {len(b.coverage_per_stage)} stages",
-        f"{'stage':>6} {'A %':>8} {'B %':>8} {'B - A':>8}",
-    ]
-
-    def at(s: ReplaySummary, i: int) -> float | None:
-        return s.coverage_per_stage[i] if i < len(s.coverage_per_stage) else None
-
-    for i in _sampled(n):
-        ca, cb = at(a, i), at(b, i)
-        diff = f"{100 * (cb - ca):>+8.2f}" if ca is not None and cb is not None else f"{'-':>8}"
-        lines.append(
-            f"{i + 1:>6} {'-' if ca is None else f'{100 * ca:.2f}':>8} {'-' if cb is None else f'{100 * cb:.2f}':>8} {diff}"
-        )
-    lines.append(
-        f"{'final':>6} {100 * a.coverage:>8.2f} {100 * b.coverage:>8.2f} {100 * (b.coverage - a.coverage):>+8.2f}"
-    )
-    lines.append(
-        f"turns per UAV   A {' '.join(map(str, a.turns_per_uav))} (total {sum(a.turns_per_uav)}); "
-        f"B {' '.join(map(str, b.turns_per_uav))} (total {sum(b.turns_per_uav)})"
-    )
-    lines.append(
-        f"missions        A {a.uploads} uploaded, {a.upload_retries} retries; B {b.uploads} uploaded, {b.upload_retries} retries"
-    )
-    return "\n".join(lines)
-
-
-# --- figures and exports --------------------------------------------------------------------------
-
-
-def plot_summary(s: ReplaySummary, out: str | Path) -> Path:
-    from planner.plot import plot_mission
-
-    try:
-        # plot_mission draws cell (c, r) at its centre c + 0.5; a fractional track is already there.
-        return plot_mission(
-            out,
-            s.mission,
-            s.covered,
-            [t - 0.5 for t in s.tracks_cells()],
-            s.coverage_per_stage,
-            s.turns_per_uav,
-            title=f"{s.map_name}: flown by the vehicles (replay of {Path(s.path).name})",
-        )
-    except OSError as error:
-        raise PlannerError(f"cannot write {out}: {error.strerror or error}") from None
-
-
-def plot_compare(a: ReplaySummary, b: ReplaySummary, out: str | Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-    for label, s in (("A", a), ("B", b)):
-        axes[0].plot(s.stage_numbers, 100 * np.asarray(s.coverage_per_stage), label=f"{label}: {Path(s.path).name}")
-    axes[0].set(xlabel="stage", ylabel="coverage (%)", ylim=(0, 100), title="coverage per stage")
-    axes[0].grid(True, alpha=0.3)
-    axes[0].legend(fontsize=8)
-    n = max(len(a.turns_per_uav), len(b.turns_per_uav))
-    x = np.arange(n)
-    for offset, label, s in ((-0.2, "A", a), (0.2, "B", b)):
-        axes[1].bar(x[: len(s.turns_per_uav)] + offset, s.turns_per_uav, width=0.4, label=label)
-    axes[1].set(xticks=x, xticklabels=[f"UAV{i + 1}" for i in x], ylabel="turns", title="turns per UAV")
-    axes[1].legend(fontsize=8)
-    fig.tight_layout()
-    try:
-        fig.savefig(out, dpi=110)
-    except OSError as error:
-        raise PlannerError(f"cannot write {out}: {error.strerror or error}") from None
-    finally:
-        plt.close(fig)
-    return Path(out)
-
-
-def _in_window(s: ReplaySummary, ns: int) -> bool:
-    return s.window_start_ns <= ns <= s.window_end_ns
-
-
-def export_csv(s: ReplaySummary, out_dir: str | Path, cut: Cut = Cut()) -> dict[str, int]:
-    """One CSV per MAVLink message type, like mavlogdump's: timestamp, sysid, compid, direction, fields."""
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise PlannerError(f"cannot make {out_dir}: {error.strerror}") from None
-    files: dict[str, tuple[io.TextIOBase, Any, list[str]]] = {}
-    rows: dict[str, int] = {}
-    try:
-        with iter_log(s.path) as log:
-            for topic, _schema, ns, data in log:
-                if not topic.startswith("/mavlink/") or not isinstance(data, dict) or not _in_window(s, ns):
-                    continue
-                _, _, sysid, compid, kind = topic.split("/", 4)
-                entry = files.get(kind)
-                if entry is None:
-                    fields = [k for k in data if not k.startswith("_")]
-                    f = open(out_dir / f"{kind}.csv", "w", newline="", encoding="utf-8")
-                    writer = csv.writer(f)
-                    writer.writerow(["timestamp", "sysid", "compid", "direction", *fields])
-                    entry = files[kind] = (f, writer, fields)
-                _, writer, fields = entry
-                writer.writerow(
-                    [
-                        f"{ns / 1e9:.6f}",
-                        sysid,
-                        compid,
-                        data.get("_direction", ""),
-                        *(
-                            json.dumps(data.get(k)) if isinstance(data.get(k), (list, dict)) else data.get(k)
-                            for k in fields
-                        ),
-                    ]
-                )
-                rows[kind] = rows.get(kind, 0) + 1
-    except OSError as error:
-        raise PlannerError(f"cannot write csv in {out_dir}: {error.strerror}") from None
-    finally:
-        for f, _, _ in files.values():
-            f.close()
-    return rows
-
-
-def export_geojson(s: ReplaySummary, out: str | Path) -> dict[str, Any]:
-    """Flown tracks and planned paths as LineStrings ([lon, lat]), and the mission area, one FeatureCollection."""
-    features: list[dict[str, Any]] = []
-    if s.area_geojson:
-        features.extend(json.loads(s.area_geojson).get("features", []))
-    for _, v in sorted(s.vehicles.items()):
-        latlon = np.frombuffer(v.track, dtype=float).reshape(-1, 2)
-        if len(latlon) >= 2:
-            features.append(
-                {
-                    "type": "Feature",
-                    "properties": {"kind": "flown", "sysid": v.sysid},
-                    "geometry": {"type": "LineString", "coordinates": latlon[:, ::-1].tolist()},
-                }
-            )
-    for sysid, stage, cells in s.planned:
-        if len(cells) >= 2:
-            coords = [list(reversed(s.georef.cell_to_latlon(c, r))) for c, r in cells]
-            features.append(
-                {
-                    "type": "Feature",
-                    "properties": {"kind": "planned", "sysid": sysid, "stage": stage},
-                    "geometry": {"type": "LineString", "coordinates": coords},
-                }
-            )
-    collection = {"type": "FeatureCollection", "features": features}
-    try:
-        Path(out).write_text(json.dumps(collection) + "\n", encoding="utf-8")
-    except OSError as error:
-        raise PlannerError(f"cannot write {out}: {error.strerror}") from None
-    return collection
-
-
-def export_tlog(s: ReplaySummary, out: str | Path, cut: Cut = Cut()) -> int:
-    """The recorded frames as a tlog; the whole log via write_tlog, or the frames of the cut."""
-    if cut.whole:
-        return write_tlog(s.path, out)
-    written = 0
-    try:
-        with open(out, "wb") as f:
-            for frame in raw_frames(s.path):
-                if _in_window(s, frame.log_time_ns):
-                    f.write((frame.log_time_ns // 1000).to_bytes(8, "big") + frame.raw)
-                    written += 1
-    except OSError as error:
-        raise LogError(f"cannot write tlog {out}: {error.strerror}") from error
-    return written
-
-
-# --- the command ------------------------------------------------------------------------------------
-
-
-def run_cli(args: argparse.Namespace) -> int:
-    """`planner replay` (planner/cli.py parses; this does the work)."""
-    logs: list[str] = args.logs
-    if args.recover:
-        if len(logs) != 2:
-            raise PlannerError("--recover takes IN OUT: the damaged log and the MCAP file to write")
-        if Path(logs[1]).exists() and Path(logs[0]).exists() and Path(logs[1]).samefile(logs[0]):
-            raise PlannerError(f"--recover {logs[0]} {logs[1]}: OUT must be a new file, not the log being recovered")
-        result = salvage(logs[0], logs[1])
-        state = "was complete" if result.complete else f"was damaged ({result.damage})"
-        print(
-            f"{logs[0]} {state}: wrote {logs[1]} with {result.messages} messages, {result.channels} channels, "
-            f"{result.metadata} metadata, {result.attachments} attachments"
-        )
-        return 0
-    if len(logs) > 2:
-        raise PlannerError(f"replay takes one log, or two to compare, not {len(logs)}")
-    check_output_path(args.plot, option="--plot", suffix=".png")
-    check_output_path(args.json, option="--json")
-    check_output_path(args.geojson, option="--geojson")
-    check_output_path(args.tlog, option="--tlog")
-    if args.csv and Path(args.csv).exists() and not Path(args.csv).is_dir():
-        raise PlannerError(f"--csv {args.csv}: exists and is not a folder")
-    cut = Cut(args.at, args.from_s, args.to_s)
-    exports = [flag for flag in ("csv", "geojson", "tlog") if getattr(args, flag)]
-    if len(logs) == 2:
-        if exports:
-            raise PlannerError(f"--{exports[0]} exports one log; compare two logs without it")
-        a, b = (replay(p, cut) for p in logs)
-        for s in (a, b):
-            if s.complete is False:
-                print(f"{s.path}: DAMAGED ({s.damage}); recovered {s.messages_read} messages, comparing those")
-        print(compare_text(a, b))
-        if args.plot:
-            plot_compare(a, b, args.plot)
-        if args.json:
-            write_json(args.json, {"a": a.to_json(), "b": b.to_json()})
-        return 0
-    s = replay(logs[0], cut, keep_tracks=bool(args.plot or args.json or args.geojson))
-    print(summary_text(s))
-    if args.plot:
-        plot_summary(s, args.plot)
-        print(f"plot           {args.plot}")
-    if args.json:
-        write_json(args.json, s.to_json())
-        print(f"json           {args.json}")
-    if args.csv:
-        rows = export_csv(s, args.csv, cut)
-        print(f"csv            {args.csv}: {len(rows)} tables, {sum(rows.values())} rows")
-    if args.geojson:
-        collection = export_geojson(s, args.geojson)
-        print(f"geojson        {args.geojson}: {len(collection['features'])} features")
-    if args.tlog:
-        print(f"tlog           {args.tlog}: {export_tlog(s, args.tlog, cut)} frames")
-    return 0
-
-
-def bench(argv: Sequence[str] | None = None) -> int:
-    """`python -m planner.replay LOG --times N`: seconds per summary, and the process's peak RSS."""
-    parser = argparse.ArgumentParser(prog="python -m planner.replay", description=bench.__doc__)
-    parser.add_argument("log")
-    parser.add_argument("--times", type=int, default=3)
-    args = parser.parse_args(argv)
-    rss_before_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    seconds = []
-    for _ in range(args.times):
-        t0 = time.perf_counter()
-        s = replay(args.log)
-        seconds.append(time.perf_counter() - t0)
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(
-        f"{args.log}: {s.messages_read} messages, {s.stage_numbers[-1] if s.stage_numbers else 0} stages, "
-        f"{len(s.vehicles)} vehicles, coverage {100 * s.coverage:.2f} % (agrees with planner: {s.coverage_agrees})"
-    )
-    print(f"summary        {' '.join(f'{x:.2f}' for x in seconds)} s (best {min(seconds):.2f} s)")
-    print(f"peak RSS       {peak_mb:.1f} MB (after imports, before the first summary: {rss_before_mb:.1f} MB)")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(bench())
