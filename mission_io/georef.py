@@ -5,56 +5,38 @@ rows run south. A cell's position is its centre (col + 0.5, row + 0.5) in cell u
 raster's north-west corner. The projection is a local equirectangular one around the north-west
 corner: exact enough for maps of a few hundred cells (Oahu's 80 km raster: < 0.1 % scale error).
 
-Grid headings are indices 0..7, 45 deg apart, counter-clockwise from east (0 E, 1 NE, 2 N, 3 NW,
-4 W, 5 SW, 6 S, 7 SE), so a left turn adds one. Compass headings are degrees clockwise from north.
+Georeference files: `load_georef` reads a map's YAML (a PNG's sidecar or a shape map), and
+`georef_from_mapping` takes the georeference out of an already read mapping (the map reader's
+way): the one reader of the keys north_west_corner_lat_deg, north_west_corner_lon_deg,
+cell_size_m and altitude_m. Grid headings live in mission_io/headings.py.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
-from mission_io.errors import MissionIoError
+import yaml
+
+from mission_io.errors import GeorefError
 
 __all__ = [
     "EARTH_RADIUS_M",
-    "HEADING_NAMES",
+    "GEOREF_KEYS",
     "Georef",
     "GeorefError",
-    "compass_deg_to_heading",
-    "heading_to_compass_deg",
-    "parse_heading",
+    "georef_from_mapping",
+    "load_georef",
+    "read_georef_yaml",
 ]
 
 EARTH_RADIUS_M = 6_371_008.8
-HEADING_NAMES = ("E", "NE", "N", "NW", "W", "SW", "S", "SE")
-
-
-class GeorefError(MissionIoError, ValueError):
-    """A georeference or heading value that is out of range or of the wrong kind."""
-
-
-def heading_to_compass_deg(heading: int) -> float:
-    """Grid heading index (0 = E, counter-clockwise) -> compass degrees (0 = N, clockwise)."""
-    return (90.0 - 45.0 * heading) % 360.0
-
-
-def compass_deg_to_heading(compass_deg: float) -> int:
-    """Compass degrees -> the nearest of the 8 grid headings."""
-    return int(round((90.0 - compass_deg) / 45.0)) % 8
-
-
-def parse_heading(value: str | int) -> int:
-    """A heading given as a name ('NE'), a grid index (0..7) -> grid index; GeorefError otherwise."""
-    if isinstance(value, str):
-        name = value.strip().upper()
-        if name in HEADING_NAMES:
-            return HEADING_NAMES.index(name)
-        raise GeorefError(f"heading {value!r} is not one of {', '.join(HEADING_NAMES)}")
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 8:
-        raise GeorefError(f"heading {value!r} is not a name or an index 0..7")
-    return value
+# The keys a georeference must have; altitude_m is optional (default 120 m).
+GEOREF_KEYS = ("north_west_corner_lat_deg", "north_west_corner_lon_deg", "cell_size_m")
 
 
 @dataclass(frozen=True)
@@ -67,10 +49,8 @@ class Georef:
     altitude_m: float = 120.0
 
     def __post_init__(self) -> None:
-        for name in ("north_west_corner_lat_deg", "north_west_corner_lon_deg", "cell_size_m", "altitude_m"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-                raise GeorefError(f"{name} {value!r} is not a finite number")
+        for name in (*GEOREF_KEYS, "altitude_m"):
+            _finite(getattr(self, name), name)
         if not -89.0 <= self.north_west_corner_lat_deg <= 89.0:
             raise GeorefError(f"north_west_corner_lat_deg {self.north_west_corner_lat_deg} is outside [-89, 89]")
         if not -180.0 <= self.north_west_corner_lon_deg <= 180.0:
@@ -113,3 +93,57 @@ class Georef:
         """(lat_deg, lon_deg) -> continuous (col, row) in cell units (cell centres at +0.5)."""
         east_m, south_m = self.latlon_to_xy_m(lat_deg, lon_deg)
         return east_m / self.cell_size_m, south_m / self.cell_size_m
+
+
+def _finite(value: Any, name: str) -> float:
+    """``value`` as a float when it is a finite real number (not a bool); GeorefError naming ``name``."""
+    try:
+        ok = not isinstance(value, bool) and isinstance(value, numbers.Real) and math.isfinite(value)
+    except OverflowError:  # an integer beyond any float (YAML reads 400 digits as an int)
+        ok = False
+    if not ok:
+        text = repr(value) if not isinstance(value, int) or value.bit_length() < 4000 else "a huge integer"
+        raise GeorefError(f"{name} {text if len(text) <= 40 else text[:37] + '...'} is not a finite number")
+    return float(value)
+
+
+def georef_from_mapping(meta: Mapping[str, Any], *, cell_scale: float = 1.0) -> Georef | None:
+    """The georeference in a map's YAML mapping -> Georef (its cell_size_m times ``cell_scale``, for
+    a resampled map); None when the mapping has none of the keys. Other keys (starts, a shape map's
+    grid and region) are the caller's. GeorefError, one line naming the key, when it is incomplete
+    or a value is wrong; the caller adds which file."""
+    if not any(key in meta for key in GEOREF_KEYS):
+        if "altitude_m" in meta:
+            raise GeorefError(f"altitude_m given without {', '.join(GEOREF_KEYS)}")
+        return None
+    missing = [key for key in GEOREF_KEYS if key not in meta]
+    if missing:
+        raise GeorefError(f"georeference is missing {', '.join(missing)}")
+    values = {key: _finite(meta[key], key) for key in (*GEOREF_KEYS, "altitude_m") if key in meta}
+    values["cell_size_m"] *= cell_scale
+    return Georef(**values)
+
+
+def read_georef_yaml(path: str | Path) -> tuple[Georef, dict[str, Any]]:
+    """A georeference YAML file -> (its Georef, the whole mapping, e.g. for a shape map's
+    grid_size_cells). GeorefError naming the file, in one line, when it cannot be read or holds
+    no complete georeference."""
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise GeorefError(f"{path}: cannot read georeference: {exc}".splitlines()[0]) from None
+    if not isinstance(data, dict):
+        raise GeorefError(f"{path}: georeference is not a YAML mapping")
+    try:
+        georef = georef_from_mapping(data)
+    except GeorefError as exc:
+        raise GeorefError(f"{path}: {exc}") from None
+    if georef is None:
+        raise GeorefError(f"{path}: georeference is missing {', '.join(GEOREF_KEYS)}")
+    return georef, data
+
+
+def load_georef(path: str | Path) -> Georef:
+    """A map's georeference YAML (keys north_west_corner_lat_deg, north_west_corner_lon_deg,
+    cell_size_m, optional altitude_m; other keys such as `starts` are ignored) -> Georef."""
+    return read_georef_yaml(path)[0]

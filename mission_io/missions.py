@@ -17,8 +17,6 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import yaml
-
 from mission_io.errors import MissionIoError
 from mission_io.georef import Georef
 
@@ -31,7 +29,6 @@ __all__ = [
     "MissionFileError",
     "MissionItem",
     "items_to_cells",
-    "load_georef",
     "path_to_items",
     "path_to_mission",
     "parse_wpl",
@@ -50,7 +47,7 @@ WPL_HEADER = "QGC WPL 110"
 
 
 class MissionFileError(MissionIoError, ValueError):
-    """A mission or georeference file that cannot be read: names the file and the line."""
+    """A mission file that cannot be read: names the file and the line."""
 
 
 @dataclass(frozen=True)
@@ -270,26 +267,6 @@ def read_wpl(path: str | Path) -> list[MissionItem]:
     except (OSError, UnicodeDecodeError) as exc:
         raise MissionFileError(f"{path}: cannot read: {exc}") from None
     return parse_wpl(text, str(path))
-
-
-def load_georef(path: str | Path) -> Georef:
-    """A map's georeference YAML (keys north_west_corner_lat_deg, north_west_corner_lon_deg,
-    cell_size_m, optional altitude_m; other keys such as `starts` are ignored) -> Georef."""
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise MissionFileError(f"{path}: cannot read georeference: {exc}".splitlines()[0]) from None
-    if not isinstance(data, dict):
-        raise MissionFileError(f"{path}: georeference is not a YAML mapping")
-    keys = ("north_west_corner_lat_deg", "north_west_corner_lon_deg", "cell_size_m")
-    missing = [k for k in keys if k not in data]
-    if missing:
-        raise MissionFileError(f"{path}: georeference lacks {', '.join(missing)}")
-    try:
-        values = {k: float(data[k]) for k in (*keys, "altitude_m") if k in data}
-        return Georef(**values)
-    except (TypeError, ValueError) as exc:
-        raise MissionFileError(f"{path}: {exc}") from None
 
 
 def renumbered(items: Sequence[MissionItem]) -> list[MissionItem]:

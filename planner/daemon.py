@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from mission_io.georef import heading_to_compass_deg
+from mission_io.headings import heading_to_compass_deg
 from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, SequenceCounter, mavlink2, parse_endpoint, target_of
 from mission_io.protocol import MissionClient, MissionTransfer
 from mission_io.recorder import Recorder, RecorderError, mavlink_topic
@@ -42,9 +42,9 @@ from planner.errors import PlannerError
 from planner.fleet import Fleet, FleetVehicle, sim_vehicle_args
 from planner.maps import MissionMap
 from planner.scheduler import Record, Say, Scheduler, SetCurrent, Upload
-from planner.serve_log import MASK_ATTACHMENT, read_resume_state, write_header
+from planner.serve_log import read_resume_state, write_header
 
-__all__ = ["MASK_ATTACHMENT", "Daemon", "ServeResult", "resolve_speedup", "serve"]
+__all__ = ["Daemon", "ServeResult", "resolve_speedup", "serve"]
 
 HEARTBEAT_PERIOD_S = 1.0
 SPEC_ITEM_TIMEOUT_S = 1.5

@@ -75,7 +75,8 @@ import yaml
 from PIL import Image
 from scipy import sparse
 
-from mission_io.georef import HEADING_NAMES, Georef, parse_heading
+from mission_io.georef import GEOREF_KEYS, Georef, GeorefError, georef_from_mapping
+from mission_io.headings import HEADING_NAMES, heading_of_step, parse_heading
 from planner.errors import MapError
 
 __all__ = ["DEFAULT_THRESHOLD", "MissionMap", "Start", "load_map"]
@@ -86,8 +87,7 @@ MAX_GRID_CELLS = 16_000_000
 _OPAQUE_ALPHA = 128
 _PNG_SUFFIXES = (".png",)
 _YAML_SUFFIXES = (".yaml", ".yml")
-_GEOREF_KEYS = ("north_west_corner_lat_deg", "north_west_corner_lon_deg", "cell_size_m")
-_SIDECAR_KEYS = frozenset(_GEOREF_KEYS) | {"altitude_m", "starts"}
+_SIDECAR_KEYS = frozenset(GEOREF_KEYS) | {"altitude_m", "starts"}
 _SHAPE_MAP_KEYS = _SIDECAR_KEYS | {"grid_size_cells", "region"}
 _SIXTEEN_BIT_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")
 _REGION_KEYS = {
@@ -587,19 +587,9 @@ def _rasterise(region: _Circle | shapely.Geometry, native_size: tuple[int, int],
 
 
 def _parse_georef(meta: dict, where: str, *, cell_scale: float) -> Georef | None:
-    present = [key for key in _GEOREF_KEYS if key in meta]
-    if not present:
-        if "altitude_m" in meta:
-            raise MapError(f"{where}: altitude_m given without {', '.join(_GEOREF_KEYS)}")
-        return None
-    missing = [key for key in _GEOREF_KEYS if key not in meta]
-    if missing:
-        raise MapError(f"{where}: georeference is missing {', '.join(missing)}")
-    values = {key: _number(meta[key], f"{where}: {key}") for key in (*_GEOREF_KEYS, "altitude_m") if key in meta}
-    values["cell_size_m"] *= cell_scale
     try:
-        return Georef(**values)
-    except ValueError as exc:
+        return georef_from_mapping(meta, cell_scale=cell_scale)
+    except GeorefError as exc:
         raise MapError(f"{where}: {exc}") from None
 
 
@@ -644,11 +634,7 @@ def _border_cells(cols: int, rows: int) -> list[tuple[int, int]]:
 
 def _inward_heading(col: int, row: int, cols: int, rows: int) -> int:
     """Diagonal inward at a corner, straight inward on an edge (E on a 1x1 raster)."""
-    east = (col == 0) - (col == cols - 1)
-    north = (row == rows - 1) - (row == 0)
-    if east == 0 and north == 0:
-        return 0
-    return round(math.degrees(math.atan2(north, east)) / 45.0) % 8
+    return heading_of_step((col == 0) - (col == cols - 1), (row == rows - 1) - (row == 0))
 
 
 # --- YAML and value checks ---------------------------------------------------------------------

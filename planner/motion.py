@@ -1,7 +1,7 @@
 """Grid motion of a non-hoverable UAV (Fig. 2) and its view window (Fig. 3). Pure numpy.
 
 Positions are (col, row) cells, row 0 at the top; headings are indices 0..7 counter-clockwise from
-east (mission_io.georef's convention). One step: turn du in {+1 left, 0 straight, -1 right} x 45 deg,
+east (mission_io.headings' convention). One step: turn du in {+1 left, 0 straight, -1 right} x 45 deg,
 then advance one cell along the new heading; a diagonal heading moves to the diagonal neighbour.
 """
 
@@ -11,10 +11,12 @@ from functools import lru_cache
 
 import numpy as np
 
+from mission_io.headings import HEADING_STEPS
+
 __all__ = ["HEADING_VECTORS", "fly", "mark_windows", "straight_positions", "window_offsets"]
 
 # (dcol, drow) per heading: E, NE, N, NW, W, SW, S, SE (north is row - 1).
-HEADING_VECTORS = np.array([(1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1)], dtype=np.int64)
+HEADING_VECTORS = np.array(HEADING_STEPS, dtype=np.int64)
 
 
 def fly(col: int, row: int, heading: int, turns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from mission_io.georef import Georef
+from mission_io.georef import GEOREF_KEYS, Georef
 from mission_io.logs import LogReader, LostRange, damage_text, iter_log
 from mission_io.recorder import BAD_DATA_TOPIC
 from planner.decsmu import covered_fraction
@@ -353,17 +353,8 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                 if map_meta is not None:
                     s.map_name, s.map_source = map_meta.get("name", ""), map_meta.get("source", "")
                     s.speedup = float(map_meta["speedup"]) if "speedup" in map_meta else None
-                    georef = Georef(
-                        *(
-                            float(map_meta[k])
-                            for k in (
-                                "north_west_corner_lat_deg",
-                                "north_west_corner_lon_deg",
-                                "cell_size_m",
-                                "altitude_m",
-                            )
-                        )
-                    )
+                    # serve_log.write_header records the Georef's fields as text.
+                    georef = Georef(**{k: float(map_meta[k]) for k in (*GEOREF_KEYS, "altitude_m")})
                     grid = _CoverageGrid(_load_mission(log, map_meta), view_radius)
                     s.mission_cells = grid.mission_cells
                     bounds = _MapBounds(georef, *grid.mission.shape)

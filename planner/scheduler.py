@@ -47,7 +47,8 @@ from typing import Any
 
 import numpy as np
 
-from mission_io.georef import Georef, compass_deg_to_heading
+from mission_io.georef import Georef
+from mission_io.headings import compass_deg_to_heading
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_mission
 from planner.config import PlannerConfig

@@ -23,10 +23,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
-import yaml
-
 from mission_io.errors import MissionIoError
-from mission_io.missions import load_georef
+from mission_io.georef import read_georef_yaml
 from sim_vehicle.errors import SimVehicleError
 from sim_vehicle.vehicle import DEFAULT_PORT_BASE, GCS_WRITES, PORT_STRIDE, SimVehicle, VehicleConfig, main_loop
 
@@ -183,14 +181,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _map_size(georef_path: Path) -> tuple[int, int] | None:
+def _map_size(meta: dict, georef_path: Path) -> tuple[int, int] | None:
     """(cols, rows) of the map a georeference belongs to: a shape map's grid_size_cells, or the
     size of the PNG beside it with the same stem; None when neither can be read."""
-    try:
-        meta = yaml.safe_load(georef_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError):
-        return None
-    size = meta.get("grid_size_cells") if isinstance(meta, dict) else None
+    size = meta.get("grid_size_cells")
     if isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) for v in size):
         return size[0], size[1]
     png = georef_path.with_suffix(".png")
@@ -203,8 +197,8 @@ def _map_size(georef_path: Path) -> tuple[int, int] | None:
         return None
 
 
-def _check_cell_on_map(cell: Sequence[int], georef_path: Path) -> None:
-    size = _map_size(georef_path)
+def _check_cell_on_map(cell: Sequence[int], meta: dict, georef_path: Path) -> None:
+    size = _map_size(meta, georef_path)
     if size is not None and not (0 <= cell[0] < size[0] and 0 <= cell[1] < size[1]):
         raise SimVehicleError(f"--cell {cell[0]} {cell[1]} is outside the {size[0]}x{size[1]} map of {georef_path}")
 
@@ -222,8 +216,8 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
             raise SimVehicleError("--cell needs --map-georef")
         if args.lat is not None or args.lon is not None:
             raise SimVehicleError("give either --cell or --lat/--lon, not both")
-        georef = load_georef(args.map_georef)
-        _check_cell_on_map(args.cell, Path(args.map_georef))
+        georef, meta = read_georef_yaml(args.map_georef)
+        _check_cell_on_map(args.cell, meta, Path(args.map_georef))
         lat, lon = georef.cell_to_latlon(*args.cell)
         altitude = georef.altitude_m
     elif args.map_georef is not None:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from mission_io.georef import heading_to_compass_deg
+from mission_io.headings import heading_to_compass_deg
 from mission_io.logs import iter_log
 from planner.config import PlannerConfig
 from planner.daemon import resolve_speedup, serve

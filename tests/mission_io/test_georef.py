@@ -3,11 +3,12 @@ import math
 import pytest
 
 from mission_io.errors import MissionIoError
-from mission_io.georef import (
+from mission_io.georef import Georef, GeorefError, georef_from_mapping, load_georef
+from mission_io.headings import (
     HEADING_NAMES,
-    Georef,
-    GeorefError,
+    HEADING_STEPS,
     compass_deg_to_heading,
+    heading_of_step,
     heading_to_compass_deg,
     parse_heading,
 )
@@ -88,3 +89,50 @@ def test_georef_rejects_out_of_range_values_with_an_error_naming_the_field(kwarg
     with pytest.raises(GeorefError, match=name) as caught:
         Georef(**base)
     assert isinstance(caught.value, MissionIoError) and isinstance(caught.value, ValueError)
+
+
+def test_load_georef_reads_the_island_map():
+    georef = load_georef("maps/island.yaml")
+    assert georef == Georef(21.829324, -158.366117, 800.0, 120.0)
+
+
+@pytest.mark.parametrize(
+    "content,fragment",
+    [
+        ("- 1\n- 2\n", "mapping"),
+        ("north_west_corner_lat_deg: 1\n", "missing north_west_corner_lon_deg, cell_size_m"),
+        ("zoom: 3\n", "missing north_west_corner_lat_deg"),
+        ("north_west_corner_lat_deg: x\nnorth_west_corner_lon_deg: 1\ncell_size_m: 1\n", "lat_deg 'x' is not a finite"),
+        ("north_west_corner_lat_deg: 95\nnorth_west_corner_lon_deg: 1\ncell_size_m: 1\n", "outside"),
+        ("north_west_corner_lat_deg: [\n", "cannot read"),
+    ],
+)
+def test_load_georef_errors(tmp_path, content, fragment):
+    path = tmp_path / "g.yaml"
+    path.write_text(content)
+    with pytest.raises(GeorefError, match=fragment) as caught:
+        load_georef(path)
+    assert str(caught.value).startswith(str(path)) and "\n" not in str(caught.value)
+    assert isinstance(caught.value, MissionIoError)
+
+
+def test_georef_from_mapping_scales_cells_and_names_what_is_wrong():
+    meta = {"north_west_corner_lat_deg": 47, "north_west_corner_lon_deg": 8, "cell_size_m": 10, "starts": []}
+    assert georef_from_mapping(meta, cell_scale=2.0) == Georef(47.0, 8.0, 20.0, 120.0)
+    assert georef_from_mapping({"starts": []}) is None
+    with pytest.raises(GeorefError, match="altitude_m given without"):
+        georef_from_mapping({"altitude_m": 100})
+    with pytest.raises(GeorefError, match=r"cell_size_m 10+\.\.\. is not a finite number"):
+        georef_from_mapping({**meta, "cell_size_m": 10**400})
+    with pytest.raises(GeorefError, match="north_west_corner_lon_deg True is not a finite number"):
+        georef_from_mapping({**meta, "north_west_corner_lon_deg": True})
+
+
+def test_heading_steps_and_angles_agree():
+    for heading, (dcol, drow) in enumerate(HEADING_STEPS):
+        assert heading_of_step(dcol, -drow) == heading
+        compass = math.radians(heading_to_compass_deg(heading))
+        assert (math.sin(compass), -math.cos(compass)) == pytest.approx(
+            (dcol / math.hypot(dcol, drow), drow / math.hypot(dcol, drow))
+        )
+    assert heading_of_step(0, 0) == 0

@@ -6,7 +6,6 @@ from mission_io.missions import (
     MissionFileError,
     MissionItem,
     items_to_cells,
-    load_georef,
     parse_wpl,
     path_to_items,
     read_wpl,
@@ -86,27 +85,6 @@ def test_bad_wpl_is_one_error_naming_the_problem(text, fragment):
 def test_unreadable_wpl_file_is_a_mission_file_error(tmp_path):
     with pytest.raises(MissionFileError, match="cannot read"):
         read_wpl(tmp_path / "missing.txt")
-
-
-def test_load_georef_reads_the_island_map():
-    georef = load_georef("maps/island.yaml")
-    assert georef == Georef(21.829324, -158.366117, 800.0, 120.0)
-
-
-@pytest.mark.parametrize(
-    "content,fragment",
-    [
-        ("- 1\n- 2\n", "mapping"),
-        ("north_west_corner_lat_deg: 1\n", "lacks"),
-        ("north_west_corner_lat_deg: 95\nnorth_west_corner_lon_deg: 1\ncell_size_m: 1\n", "outside"),
-        ("north_west_corner_lat_deg: [\n", "cannot read"),
-    ],
-)
-def test_load_georef_errors(tmp_path, content, fragment):
-    path = tmp_path / "g.yaml"
-    path.write_text(content)
-    with pytest.raises(MissionFileError, match=fragment):
-        load_georef(path)
 
 
 def test_wpl_coordinates_survive_readers_that_truncate_and_readers_that_round():
