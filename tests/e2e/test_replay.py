@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from matplotlib.legend import Legend
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from PIL import Image
@@ -17,6 +18,7 @@ from planner.cli import main
 from planner.config import PlannerConfig
 from planner.daemon import serve
 from planner.maps import load_map
+from planner.plot import DPI, plot_compare, plot_replay
 from planner.replay import Cut, replay
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
@@ -107,6 +109,40 @@ def test_plot_and_json(served, tmp_path, capsys):
     assert figures["coverage_per_stage"] == served[1].coverage_per_stage
     assert figures["turns_per_uav"] == served[1].turns_per_uav
     assert all(len(v["track_lat_lon_deg"]) == v["positions"] for v in figures["vehicles"])
+
+
+def _ticks(ax):
+    low, high = ax.get_xlim()
+    return [t for t in ax.get_xticks() if low <= t <= high]
+
+
+def test_replay_figure_keys_the_map_and_marks_the_stages(summary, tmp_path):
+    png = tmp_path / "replay.png"
+    fig = plot_replay(summary, png)
+    with Image.open(png) as image:
+        assert image.format == "PNG" and image.size == tuple(round(v) for v in fig.get_size_inches() * DPI)
+    map_ax, coverage_ax, turns_ax = fig.axes
+    legends = [[t.get_text() for t in legend.get_texts()] for legend in map_ax.findobj(Legend)]
+    assert ["searched", "unsearched", "outside the mission", "start", "end"] in legends
+    assert ["UAV1", "UAV2", "UAV3"] in legends
+    assert all(float(t).is_integer() for t in _ticks(coverage_ax)) and _ticks(coverage_ax)
+    assert {"95 %", "99 %"} <= {t.get_text() for t in coverage_ax.get_legend().get_texts()}
+    curve = coverage_ax.lines[0]
+    assert list(curve.get_xdata()) == summary.stage_numbers
+    assert list(curve.get_ydata()) == [100 * c for c in summary.coverage_per_stage]
+    assert [p.get_height() for p in turns_ax.patches] == summary.turns_per_uav
+
+
+def test_compare_figure_has_both_logs_the_reference_lines_and_integer_ticks(summary, tmp_path):
+    png = tmp_path / "compare.png"
+    fig = plot_compare(summary, summary, png)
+    with Image.open(png) as image:
+        assert image.format == "PNG" and image.size == tuple(round(v) for v in fig.get_size_inches() * DPI)
+    coverage_ax, turns_ax = fig.axes
+    labels = [t.get_text() for t in coverage_ax.get_legend().get_texts()]
+    assert labels == ["A: run.mcap", "B: run.mcap", "95 %", "99 %"]
+    assert all(float(t).is_integer() for t in _ticks(coverage_ax) + _ticks(turns_ax))
+    assert [t.get_text() for t in turns_ax.get_legend().get_texts()] == ["A", "B"]
 
 
 def test_csv_one_table_per_message_type(served, tmp_path, capsys):
