@@ -16,7 +16,7 @@ from __future__ import annotations
 import colorsys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from matplotlib import colormaps
@@ -201,17 +201,9 @@ def mission_figure(
     return fig
 
 
-def plot_mission(
-    out_path: str | Path,
-    mission: np.ndarray,
-    covered: np.ndarray,
-    paths: Sequence[np.ndarray],
-    coverage_per_stage: Sequence[float],
-    turns_per_uav: Sequence[int] | None = None,
-    title: str = "",
-) -> Figure:
-    """Write `mission_figure` as a PNG at ``out_path``; return the Figure."""
-    return _save(mission_figure(mission, covered, paths, coverage_per_stage, turns_per_uav, title), out_path)
+def plot_mission(out_path: str | Path, *args: Any, **kwargs: Any) -> Figure:
+    """Write ``mission_figure(*args, **kwargs)`` as a PNG at ``out_path``; return the Figure."""
+    return _save(mission_figure(*args, **kwargs), out_path)
 
 
 def replay_figure(s: ReplaySummary) -> Figure:
