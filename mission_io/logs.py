@@ -64,6 +64,7 @@ from mcap.writer import CompressionType, Writer
 
 from mission_io.errors import MissionIoError
 from mission_io.recorder import BAD_DATA_TOPIC
+from mission_io.text import plural
 
 __all__ = [
     "LogAttachment",
@@ -180,10 +181,13 @@ class LostRange(NamedTuple):
 
     def describe(self) -> str:
         at_least = "" if self.chunks_exact else "at least "
-        parts = [f"{at_least}{self.chunks} chunk{'' if self.chunks == 1 else 's'} skipped"]
-        if self.messages is not None:
-            parts.append(f"{self.messages} message{'' if self.messages == 1 else 's'} lost")
-        return f"bytes {self.start}-{self.end} unreadable ({', '.join(parts)}: {self.reason})"
+        parts = []  # nothing to count (a damaged footer, metadata record or summary): the reason alone
+        if self.chunks or not self.chunks_exact:
+            parts.append(f"{at_least}{plural(self.chunks, 'chunk')} skipped")
+        if self.messages is not None and (parts or self.messages):
+            parts.append(f"{plural(self.messages, 'message')} lost")
+        counted = f"{', '.join(parts)}: " if parts else ""
+        return f"bytes {self.start}-{self.end} unreadable ({counted}{self.reason})"
 
 
 def damage_text(lost_ranges: Sequence[LostRange], truncated: bool, size: int | None = None) -> str | None:
@@ -198,7 +202,7 @@ def damage_text(lost_ranges: Sequence[LostRange], truncated: bool, size: int | N
     shown = [r.describe() for r in ranges[:3]]
     if len(ranges) > 3:
         rest = ranges[3:]
-        shown.append(f"and {len(rest)} more ranges ({sum(r.end - r.start for r in rest)} bytes)")
+        shown.append(f"and {plural(len(rest), 'more range')} ({plural(sum(r.end - r.start for r in rest), 'byte')})")
     if truncated:
         tail = "the file ends early" + (f", {cut.describe()}" if cut else " (after its last complete record)")
         if not shown:
@@ -572,10 +576,19 @@ class _RecordScan:
         return target if target is not None else self._run_out(problem, summary=False)
 
     def _run_out(self, problem: str, *, summary: bool) -> int:
-        """Nothing readable follows: the file was cut, unless it ends as a whole MCAP file does."""
-        if not summary and not self._tail_is_whole():
+        """Nothing readable follows: the file was cut, unless it ends as a whole MCAP file does (its
+        footer and closing magic, or the closing magic alone: then the damage is in the footer, and
+        a file of its full length must not be said to end early)."""
+        if not summary and not self._tail_is_whole() and not self._ends_with_magic():
             self.truncated = True
         return -1
+
+    def _ends_with_magic(self) -> bool:
+        if self.size < len(_MCAP_MAGIC) * 2 + _FOOTER_BYTES:
+            return False
+        with open(self.path, "rb") as f:
+            f.seek(self.size - len(_MCAP_MAGIC))
+            return f.read() == _MCAP_MAGIC
 
     def _tail_is_whole(self) -> bool:
         if self.size < len(_MCAP_MAGIC) * 2 + _FOOTER_BYTES:
