@@ -23,13 +23,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
+from mission_io.text import plural
 from planner.config import PlannerConfig, load_config
 from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.offline import run_offline
 from planner.outputs import check_output_path
+from planner.progress import progress
 
 __all__ = ["PAPER_TABLE1", "VARIANTS", "main", "soak_main", "speed_main", "table1_main"]
 
@@ -108,16 +109,16 @@ def table1_main(args: argparse.Namespace) -> int:
     tasks = [(m, v, seed, base) for m in args.maps for v in VARIANTS for seed in range(args.runs)]
     outcomes: list[_Outcome] = []
     started = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        for outcome in tqdm(
-            pool.map(_one_run, tasks, chunksize=2), total=len(tasks), desc="bench", unit="run", file=sys.stderr
-        ):
+    with ProcessPoolExecutor(max_workers=jobs) as pool, progress(len(tasks), desc="bench", unit="run") as bar:
+        for outcome in pool.map(_one_run, tasks, chunksize=2):
             outcomes.append(outcome)
+            bar.update(1)
     wall_s = time.perf_counter() - started
     lines = [
-        f"Table 1 protocol: {args.runs} runs (seeds 0-{args.runs - 1}) x {base.stages} stages, {base.n_uavs} UAVs, "
+        f"Table 1 protocol: {plural(args.runs, 'run')} (seeds 0-{args.runs - 1}) x {plural(base.stages, 'stage')}, "
+        f"{plural(base.n_uavs, 'UAV')}, "
         f"NP={base.population_size}, T={base.generations}, H={base.horizon_steps}; "
-        f"{jobs} worker processes; {_machine()}; {time.strftime('%Y-%m-%d')}; wall {wall_s:.0f} s"
+        f"{plural(jobs, 'worker process', 'worker processes')}; {_machine()}; {time.strftime('%Y-%m-%d')}; wall {wall_s:.0f} s"
         + (f"; config {args.config}" if args.config else ""),
         "",
         "| map | variant | mean % | std | best % | planning ms/stage | DE = exact optimum | paper mean / std / best / s per stage |",
@@ -165,7 +166,7 @@ def serve_main(args: argparse.Namespace) -> int:
     base = load_config(args.config)
     print(
         f"serve vs run: {_machine()}; {time.strftime('%Y-%m-%d')}; config {args.config or 'defaults'} "
-        f"({base.fitness} + {base.optimizer}), seed {base.seed}, {base.n_uavs} UAVs, {base.stages} stages"
+        f"({base.fitness} + {base.optimizer}), seed {base.seed}, {plural(base.n_uavs, 'UAV')}, {plural(base.stages, 'stage')}"
     )
     print(
         "| map | run coverage % | serve coverage % | diff (points) | serve wall s | speed-up | stage gap median / max s (sim) | uploads | retries | log messages | log == sent+received |"
@@ -199,52 +200,67 @@ def serve_main(args: argparse.Namespace) -> int:
 def speed_main(args: argparse.Namespace) -> int:
     circle = resolve_map("circle")
     island = resolve_map("island")
+    horizons, fleet_sizes = range(3, 12), (2, 4, 8, 16, 32)
     print(f"speed: {_machine()}; {time.strftime('%Y-%m-%d')}; one process")
     print(
         "stage = planning all 4 UAVs once (NP=100, T=100, H=7), circle map, paper-protocol starts, 100 stages, seed 0"
     )
-    for optimizer in ("exact", "de"):
-        for fitness in ("guided", "paper"):
-            print(
-                f"  median stage time {optimizer:5s} {fitness:6s}: {_median_stage_ms(circle, 4, 100, optimizer=optimizer, fitness=fitness):7.2f} ms"
+    # One step of the bar per line of the table; its lines go through bar.write, above the bar.
+    with progress(4 + 2 + 2 + len(horizons) + len(fleet_sizes), desc="bench --speed", unit="measurement") as bar:
+        for optimizer in ("exact", "de"):
+            for fitness in ("guided", "paper"):
+                bar.set_postfix_str(f"stage time, {optimizer} {fitness}")
+                bar.write(
+                    f"  median stage time {optimizer:5s} {fitness:6s}: {_median_stage_ms(circle, 4, 100, optimizer=optimizer, fitness=fitness):7.2f} ms"
+                )
+                bar.update(1)
+        for optimizer in ("exact", "de"):
+            bar.set_postfix_str(f"whole run, island, {optimizer}")
+            cfg = PlannerConfig(optimizer=optimizer)
+            island_map = load_map(island)
+            mission, starts = island_map.mission, island_map.start_array(4)
+            t0 = time.perf_counter()
+            run_offline(mission, starts, cfg)
+            bar.write(
+                f"  whole 100-stage run, island, {optimizer:5s} guided: {time.perf_counter() - t0:6.2f} s (in process)"
             )
-    for optimizer in ("exact", "de"):
-        cfg = PlannerConfig(optimizer=optimizer)
-        island_map = load_map(island)
-        mission, starts = island_map.mission, island_map.start_array(4)
-        t0 = time.perf_counter()
-        run_offline(mission, starts, cfg)
-        print(f"  whole 100-stage run, island, {optimizer:5s} guided: {time.perf_counter() - t0:6.2f} s (in process)")
-    for optimizer in ("exact", "de"):
-        t0 = time.perf_counter()
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "planner.cli", "run", "--map", str(island), "--optimizer", optimizer, "-q"],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak, not the max over all children
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        wall = time.perf_counter() - t0
-        peak_mb = usage.ru_maxrss / 1024.0
-        if proc.returncode:
-            raise PlannerError(f"planner run --optimizer {optimizer} failed with exit code {proc.returncode}")
-        print(
-            f"  `planner run --map maps/island.png --optimizer {optimizer}`: {wall:.2f} s wall including start-up, peak RSS {peak_mb:.0f} MB"
-        )
-    print("growth with H (4 UAVs, circle, 30 stages), median stage ms:")
-    for horizon in range(3, 12):
-        exact = (
-            f"{_median_stage_ms(circle, 4, 30, horizon_steps=horizon, optimizer='exact'):8.2f}"
-            if horizon <= 9
-            else "       -"
-        )
-        de = _median_stage_ms(circle, 4, 30, horizon_steps=horizon, optimizer="de")
-        print(f"  H={horizon:2d}  exact {exact}   de {de:8.2f}")
-    print("growth with the number of UAVs (H=7, circle, corner starts beyond 4, 30 stages), median stage ms:")
-    for n in (2, 4, 8, 16, 32):
-        exact = _median_stage_ms(circle, n, 30, optimizer="exact")
-        de = _median_stage_ms(circle, n, 30, optimizer="de")
-        print(f"  NU={n:2d}  exact {exact:8.2f}   de {de:8.2f}")
+            bar.update(1)
+        for optimizer in ("exact", "de"):
+            bar.set_postfix_str(f"planner run, island, {optimizer}")
+            t0 = time.perf_counter()
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "planner.cli", "run", "--map", str(island), "--optimizer", optimizer, "-q"],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+            _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak, not the max over all children
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            wall = time.perf_counter() - t0
+            peak_mb = usage.ru_maxrss / 1024.0
+            if proc.returncode:
+                raise PlannerError(f"planner run --optimizer {optimizer} failed with exit code {proc.returncode}")
+            bar.write(
+                f"  `planner run --map maps/island.png --optimizer {optimizer}`: {wall:.2f} s wall including start-up, peak RSS {peak_mb:.0f} MB"
+            )
+            bar.update(1)
+        bar.write("growth with H (4 UAVs, circle, 30 stages), median stage ms:")
+        for horizon in horizons:
+            bar.set_postfix_str(f"H={horizon}")
+            exact = (
+                f"{_median_stage_ms(circle, 4, 30, horizon_steps=horizon, optimizer='exact'):8.2f}"
+                if horizon <= 9
+                else "       -"
+            )
+            de = _median_stage_ms(circle, 4, 30, horizon_steps=horizon, optimizer="de")
+            bar.write(f"  H={horizon:2d}  exact {exact}   de {de:8.2f}")
+            bar.update(1)
+        bar.write("growth with the number of UAVs (H=7, circle, corner starts beyond 4, 30 stages), median stage ms:")
+        for n in fleet_sizes:
+            bar.set_postfix_str(f"NU={n}")
+            exact = _median_stage_ms(circle, n, 30, optimizer="exact")
+            de = _median_stage_ms(circle, n, 30, optimizer="de")
+            bar.write(f"  NU={n:2d}  exact {exact:8.2f}   de {de:8.2f}")
+            bar.update(1)
     return 0
 
 
@@ -403,9 +419,9 @@ def soak_main(args: argparse.Namespace) -> int:
     if json_out:
         check_output_path(json_out, option="--json")
     print(
-        f"serve soak: {_machine()}; {time.strftime('%Y-%m-%d %H:%M')}; map {mission_map.source}, {cfg.n_uavs} UAVs, "
-        f"{cfg.stages} stages, config {getattr(args, 'config', None) or 'defaults'} ({cfg.fitness} + {cfg.optimizer}), "
-        f"seed {cfg.seed}; RSS every {every} stages; growth from stage {warmup}"
+        f"serve soak: {_machine()}; {time.strftime('%Y-%m-%d %H:%M')}; map {mission_map.source}, {plural(cfg.n_uavs, 'UAV')}, "
+        f"{plural(cfg.stages, 'stage')}, config {getattr(args, 'config', None) or 'defaults'} ({cfg.fitness} + {cfg.optimizer}), "
+        f"seed {cfg.seed}; RSS every {plural(every, 'stage')}; growth from stage {warmup}"
         + (f"; speed-up {cfg.speedup:g}" if cfg.speedup is not None else "")
         + (
             f"; tracemalloc from stage {warmup} ({frames} frame(s): slower, and its traces add to RSS)"
@@ -464,8 +480,8 @@ def soak_main(args: argparse.Namespace) -> int:
     if not samples:
         raise PlannerError("the run ended before its first sample")
     print(
-        f"finished {len(result.coverage_per_stage)} of {cfg.stages} stages in {wall:.0f} s wall, coverage "
-        f"{100 * result.coverage:.2f} %, {result.uploads} uploads, log {log_mb:.1f} MB"
+        f"finished {len(result.coverage_per_stage)} of {plural(cfg.stages, 'stage')} in {wall:.0f} s wall, coverage "
+        f"{100 * result.coverage:.2f} %, {plural(result.uploads, 'upload')}, log {log_mb:.1f} MB"
         + (" (interrupted)" if result.interrupted else "")
     )
     for text in lags:
@@ -490,7 +506,7 @@ def soak_main(args: argparse.Namespace) -> int:
     growth = last["rss"] - base["rss"]
     print()
     print(
-        f"RSS growth stage {base['stage']} -> {last['stage']}: {growth / 2**20:+.2f} MB over {span_stages} stages, "
+        f"RSS growth stage {base['stage']} -> {last['stage']}: {growth / 2**20:+.2f} MB over {plural(span_stages, 'stage')}, "
         f"{span_s:.0f} s wall: {growth / 1024 / span_s:+.1f} KB/s, {growth / 2**20 * 1000 / span_stages:+.2f} MB per 1000 stages"
     )
     if "traced" in last:  # traced from the warm-up on: still allocated at the end, allocated after it

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from mission_io.link import mavlink2
+from mission_io.text import plural
 from planner.bench import _machine, resolve_map
 from planner.config import load_config
 from planner.maps import load_map
@@ -126,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     rates = [float(x) for x in args.rates_hz.split(",") if x.strip()]
     print(
         f"serve under flood: {_machine()}; {time.strftime('%Y-%m-%d %H:%M')}; map {mission_map.source}, "
-        f"{cfg.n_uavs} UAVs, {cfg.stages} stages, seed {cfg.seed}, signing {'on' if args.signing_key else 'off'}"
+        f"{plural(cfg.n_uavs, 'UAV')}, {plural(cfg.stages, 'stage')}, seed {cfg.seed}, signing {'on' if args.signing_key else 'off'}"
     )
     rows = [_run(mission_map, cfg, flood_rate_hz=None, signing_key=args.signing_key, seed=1)]
     rows += [_run(mission_map, cfg, flood_rate_hz=r, signing_key=args.signing_key, seed=1) for r in rates]

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 
+from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.errors import ResourceError
 
@@ -95,7 +96,7 @@ def check_memory(cols: int, rows: int, cfg: PlannerConfig, what: str, available_
     cells = padded_cells(cols, rows, cfg)
     raise ResourceError(
         f"{what}: the planner would need ~{_gb(need)} ({bytes_per_cell(cfg.n_uavs):g} bytes a cell x {cells:,} "
-        f"cells with the pad, for {cfg.n_uavs} UAVs, + {_gb(PROCESS_BYTES)} for the process), more than the "
+        f"cells with the pad, for {plural(cfg.n_uavs, 'UAV')}, + {_gb(PROCESS_BYTES)} for the process), more than the "
         f"{_gb(available_bytes)} this machine has available; pass a smaller --grid-size or fewer --uavs"
     )
 
@@ -118,8 +119,8 @@ def estimate_line(cols: int, rows: int, cfg: PlannerConfig) -> str | None:
         return None
     total = f"~{total_s / 60:.1f} min" if total_s >= 120 else f"~{total_s:.0f} s"
     return (
-        f"planning ~{stage_s:.2g} s a stage, {total} for {cfg.stages} stages "
-        f"({cfg.n_uavs} UAVs on {cols:,} x {rows:,} cells, {cfg.fitness} + {cfg.optimizer}; an estimate)"
+        f"planning ~{stage_s:.2g} s a stage, {total} for {plural(cfg.stages, 'stage')} "
+        f"({plural(cfg.n_uavs, 'UAV')} on {cols:,} x {rows:,} cells, {cfg.fitness} + {cfg.optimizer}; an estimate)"
     )
 
 

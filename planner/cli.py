@@ -10,15 +10,35 @@ from typing import Any
 import numpy as np
 
 from mission_io.errors import MissionIoError
+from mission_io.text import plural
 from planner.bench import DEFAULT_MAPS
 from planner.config import FITNESSES, OPTIMIZERS, PlannerConfig, load_config
-from planner.errors import PlannerError
+from planner.errors import ConfigError, PlannerError
 from planner.maps import DEFAULT_THRESHOLD, MissionMap, load_map
 from planner.outputs import check_output_path, write_json
 
 __all__ = ["main"]
 
 EXIT_USAGE = 2
+_DEFAULTS = PlannerConfig()  # the defaults --help shows: PlannerConfig's own, never copied here
+# Config keys the command line sets, and the option that sets each: a bad value names the option.
+_OPTION_OF_KEY = {
+    "seed": "--seed",
+    "optimizer": "--optimizer",
+    "fitness": "--fitness",
+    "n_uavs": "--uavs",
+    "stages": "--stages",
+    "speedup": "--speedup",
+}
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("decsmu-planner")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (decsmu-planner is not installed: pip install -e .)"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -36,34 +56,56 @@ def _grid_size(text: str) -> tuple[int, int]:
 
 def _add_map_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map", required=True, help="PNG raster or shape YAML (maps/island.png, maps/circle.yaml)")
-    p.add_argument("--invert", action="store_true", help="PNG: light pixels are the mission area")
+    p.add_argument(
+        "--invert", action="store_true", help="PNG: light pixels are the mission area (default: dark pixels are)"
+    )
     p.add_argument(
         "--threshold",
         type=int,
         default=DEFAULT_THRESHOLD,
-        help="PNG: grey level below which a pixel is mission (default 128)",
+        help=f"PNG: grey level below which a pixel is mission (default {DEFAULT_THRESHOLD})",
     )
-    p.add_argument("--grid-size", type=_grid_size, help="resample the map to COLSxROWS cells")
+    p.add_argument(
+        "--grid-size", type=_grid_size, help="resample the map to COLSxROWS cells (default: the map's own grid)"
+    )
 
 
 def _add_config_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="YAML file of PlannerConfig keys (README: Configuration)")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--optimizer", choices=OPTIMIZERS)
-    p.add_argument("--fitness", choices=FITNESSES)
-    p.add_argument("--uavs", type=int, dest="n_uavs")
-    p.add_argument("--stages", type=int)
+    d = _DEFAULTS
+    p.add_argument(
+        "--config",
+        help="YAML file of PlannerConfig keys (README: Configuration); the options below override it "
+        "(default: none, the built-in defaults)",
+    )
+    # A default below is the one of a run without --config; with one, the file's value is.
+    p.add_argument("--seed", type=int, help=f"seed of the random numbers (DE's draws) (default {d.seed})")
+    p.add_argument(
+        "--optimizer",
+        choices=OPTIMIZERS,
+        help=f"exact: try all 3^H paths of a stage; de: the paper's DE/rand/1 (default {d.optimizer})",
+    )
+    p.add_argument(
+        "--fitness",
+        choices=FITNESSES,
+        help=f"paper: the paper's Eq. 19 exactly; guided: Eq. 19 plus attraction to the unsearched frontier "
+        f"(default {d.fitness})",
+    )
+    p.add_argument("--uavs", type=int, dest="n_uavs", metavar="N", help=f"number of UAVs, NU (default {d.n_uavs})")
+    p.add_argument(
+        "--stages", type=int, metavar="N", help=f"planning stages; each plans and flies H moves (default {d.stages})"
+    )
 
 
 def _config(args: argparse.Namespace) -> PlannerConfig:
-    return load_config(
-        args.config,
-        seed=args.seed,
-        optimizer=args.optimizer,
-        fitness=args.fitness,
-        n_uavs=args.n_uavs,
-        stages=args.stages,
-    )
+    """--config and the options over it; a bad option value is reported by its option, not its key."""
+    given = {key: getattr(args, key, None) for key in _OPTION_OF_KEY}  # None: not given (run has no --speedup)
+    try:
+        return load_config(args.config, **given)
+    except ConfigError as exc:
+        if exc.key in _OPTION_OF_KEY and given[exc.key] is not None:  # the option's value, not the file's
+            reason = str(exc).removeprefix(f"config key {exc.key!r}: ")
+            raise ConfigError(f"{_OPTION_OF_KEY[exc.key]}: {reason}", key=exc.key) from None
+        raise
 
 
 def _map(args: argparse.Namespace, cfg: PlannerConfig) -> MissionMap:
@@ -94,6 +136,7 @@ def _write_outputs(
         data = result.to_json()
         data["map"] = mission_map.source
         write_json(args.json, data)
+        print(f"wrote JSON {args.json}")
     if args.plot:
         from planner.plot import plot_mission
 
@@ -106,6 +149,7 @@ def _write_outputs(
             result.turns_per_uav,
             title=title,
         )
+        print(f"wrote plot {args.plot}")
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
@@ -114,17 +158,14 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from planner.offline import run_offline
+    from planner.progress import progress
 
     _check_outputs(args)
     cfg = _config(args)
     mission_map = _map(args, cfg)
     starts = mission_map.start_array(cfg.n_uavs)
-    with tqdm(
-        total=cfg.stages, desc=f"{mission_map.name}", unit="stage", file=sys.stderr, disable=args.quiet, leave=False
-    ) as bar:
+    with progress(cfg.stages, desc=mission_map.name, unit="stage", disable=args.quiet, leave=False) as bar:
 
         def on_stage(k: int, cov: float) -> None:
             bar.set_postfix_str(f"coverage {100 * cov:.2f} %", refresh=False)
@@ -133,7 +174,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         result = run_offline(mission_map.mission, starts, cfg, on_stage)
     times_ms = 1000.0 * np.asarray(result.planning_time_per_stage_s)
     print(
-        f"map {mission_map.source}: {result.mission_cells} mission cells, {cfg.n_uavs} UAVs, {cfg.stages} stages, "
+        f"map {mission_map.source}: {plural(result.mission_cells, 'mission cell')}, {plural(cfg.n_uavs, 'UAV')}, "
+        f"{plural(cfg.stages, 'stage')}, "
         f"optimizer {cfg.optimizer}, fitness {cfg.fitness}, seed {cfg.seed}"
     )
     print(f"coverage        {100 * result.coverage:.2f} %")
@@ -156,13 +198,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import time
 
-    from tqdm import tqdm
-
     from planner.daemon import serve
+    from planner.progress import progress
 
     _check_outputs(args)
     check_output_path(args.log, option="--log", suffix=".mcap")
-    cfg = _config(args).replace(speedup=args.speedup)
+    cfg = _config(args)
     mission_map = _map(args, cfg)
     log_path = (
         Path(args.log)
@@ -170,9 +211,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         else Path("logs") / f"{mission_map.name}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.mcap"
     )
     who = (
-        f"{len(args.vehicle)} vehicles at {', '.join(args.vehicle)}"
+        f"{plural(len(args.vehicle), 'vehicle')} at {', '.join(args.vehicle)}"
         if args.vehicle
-        else f"{cfg.n_uavs} simulated vehicles"
+        else plural(cfg.n_uavs, "simulated vehicle")
     )
     signing = ""
     if args.signing_key:
@@ -180,11 +221,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
         signing = f", signing on (key {Signing(load_key(args.signing_key)).fingerprint})"
     print(
-        f"planner serve: map {mission_map.source} ({mission_map.n_mission_cells} mission cells), {who}, "
-        f"{cfg.stages} stages, log {log_path}{signing}",
+        f"planner serve: map {mission_map.source} ({plural(mission_map.n_mission_cells, 'mission cell')}), {who}, "
+        f"{plural(cfg.stages, 'stage')}, log {log_path}{signing}",
         flush=True,
     )
-    with tqdm(total=cfg.stages, desc="stage", unit="stage", file=sys.stderr, disable=args.quiet) as bar:
+    with progress(cfg.stages, desc="stage", unit="stage", disable=args.quiet) as bar:
 
         def on_status(text: str, stage: int) -> None:
             bar.set_postfix_str(text, refresh=False)
@@ -209,13 +250,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     latency_ms = 1000.0 * np.asarray(result.upload_latency_s or [0.0])
     print(
         ("interrupted after" if result.interrupted else "finished")
-        + f" {len(result.coverage_per_stage)} of {cfg.stages} stages"
+        + f" {len(result.coverage_per_stage)} of {plural(cfg.stages, 'stage')}"
     )
     print(f"coverage        {100 * result.coverage:.2f} % (from the positions the vehicles reported)")
     print(f"turns per UAV   {' '.join(str(t) for t in result.turns_per_uav)}")
     print(f"planning time   median {np.median(times_ms):.2f} ms per stage")
     print(
-        f"missions        {result.uploads} uploaded, {result.upload_retries} retries, {result.upload_failures} failed; "
+        f"missions        {result.uploads} uploaded, {plural(result.upload_retries, 'retry')}, "
+        f"{result.upload_failures} failed; "
         f"upload median {np.median(latency_ms):.1f} ms"
     )
     print(
@@ -227,10 +269,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if result.signing or result.frames_rejected:
         refused = ", ".join(f"{n} {why}" for why, n in sorted(result.frames_rejected.items())) or "none"
         print(f"frames refused  {refused}" + (" (signing on)" if result.signing else " (signing off)"))
-    if result.log_error:
-        print(f"log             {result.log_path} (recording stopped: {result.log_error})")
+    if not Path(result.log_path).exists():  # serve removes a log of nothing but its own heartbeats
+        print(f"no log written to {result.log_path} (no vehicle answered)")
+    elif result.log_error:
+        print(f"wrote log {result.log_path} (recording stopped: {result.log_error})")
     else:
-        print(f"log             {result.log_path}")
+        print(f"wrote log {result.log_path}")
     # tracks are continuous cell coordinates; the plot puts cell (c, r) at c + 0.5
     _write_outputs(
         args,
@@ -276,14 +320,17 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="planner", description="DECSMU multi-UAV coverage-search mission planner")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}", help="print the version")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = sub.add_parser("run", help="run one mission offline (no MAVLink)")
     _add_map_options(run)
     _add_config_options(run)
-    run.add_argument("--json", help="write coverage, per-stage figures, turns and config to this JSON file")
-    run.add_argument("--plot", help="write a Fig. 8-style PNG (paths, searched area, coverage curve)")
-    run.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    run.add_argument(
+        "--json", help="write coverage, per-stage figures, turns, paths and config to this JSON file (default: none)"
+    )
+    run.add_argument("--plot", help="write a Fig. 8-style PNG (paths, searched area, coverage curve) (default: none)")
+    run.add_argument("-q", "--quiet", action="store_true", help="no progress line (default: progress on stderr)")
     run.set_defaults(func=_cmd_run)
 
     srv = sub.add_parser("serve", help="closed loop over MAVLink with simulated (or given) vehicles, recorded to MCAP")
@@ -296,19 +343,21 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="URL",
         help="connect to running vehicles instead of starting them (repeatable): udpout:127.0.0.1:14560 (one vehicle), "
-        "udpin:0.0.0.0:14550 (every vehicle sending there, told apart by sysid; waits for --uavs), tcp:127.0.0.1:5760",
+        "udpin:0.0.0.0:14550 (every vehicle sending there, told apart by sysid; waits for --uavs), tcp:127.0.0.1:5760 "
+        "(default: start one sim_vehicle per UAV)",
     )
     srv.add_argument(
         "--out",
         action="append",
         metavar="URL",
         help="forward the vehicles' traffic to a ground station (repeatable), e.g. udpout:127.0.0.1:14550 for "
-        "QGroundControl or MAVProxy; its commands reach the vehicles",
+        "QGroundControl or MAVProxy; its commands reach the vehicles (default: none)",
     )
     srv.add_argument(
         "--resume",
         metavar="LOG",
-        help="continue the mission of a crashed serve from its MCAP log (searched map and stages), with --vehicle",
+        help="continue the mission of a crashed serve from its MCAP log (searched map and stages), with --vehicle "
+        "(default: a new mission)",
     )
     srv.add_argument(
         "--log-errors",
@@ -317,12 +366,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="when the log cannot be written (a full disk): warn once and fly on (default), or stop the mission",
     )
     srv.add_argument(
-        "--json", help="write coverage, per-stage figures, turns, uploads, retries and gaps to this JSON file"
+        "--json",
+        help="write coverage, per-stage figures, turns, paths, uploads, retries and gaps to this JSON file "
+        "(default: none)",
     )
-    srv.add_argument("--plot", help="write a Fig. 8-style PNG of what the vehicles flew")
-    srv.add_argument("-q", "--quiet", action="store_true", help="no status line")
+    srv.add_argument("--plot", help="write a Fig. 8-style PNG of what the vehicles flew (default: none)")
+    srv.add_argument("-q", "--quiet", action="store_true", help="no status line (default: one on stderr)")
     srv.add_argument(
-        "-v", "--verbose", action="store_true", help="also report each upload (latency, retries, gap) and every failure"
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="also report each upload (latency, retries, gap) and every failure (default: warnings only)",
     )
     srv.add_argument(
         "--signing-key",
@@ -340,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="derive the key from a passphrase read from stdin, as MAVProxy's `signing setup`, QGroundControl "
         "and Mission Planner do (SHA-256 of it); default: 32 random bytes",
     )
-    keygen.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
+    keygen.add_argument("--force", action="store_true", help="overwrite FILE if it exists (default: refuse)")
     keygen.set_defaults(func=_cmd_keygen)
 
     bench = sub.add_parser("bench", help="the paper's Table 1 protocol (or --speed: timing and scaling)")
@@ -355,35 +409,56 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--jobs", type=int, default=0, help="worker processes (default: every core)")
     bench.add_argument("--out", default="bench-table1.md", help="write the table here too (default bench-table1.md)")
     bench.add_argument(
-        "--speed", action="store_true", help="timing: stage time, run time, memory, growth with H and NU"
+        "--speed",
+        action="store_true",
+        help="timing: stage time, run time, memory, growth with H and NU (default: Table 1)",
     )
     bench.add_argument(
         "--serve",
         action="store_true",
-        help="closed loop: serve vs run coverage, wall time, gaps, the log read back (islands: Oahu only)",
+        help="closed loop: serve vs run coverage, wall time, gaps, the log read back (islands: Oahu only) "
+        "(default: Table 1)",
     )
     bench.add_argument(
         "--serve-soak",
         action="store_true",
-        help="memory soak: one long in-process serve (first of --maps), RSS every --every stages",
+        help="memory soak: one long in-process serve (first of --maps), RSS every --every stages (default: Table 1)",
     )
     bench.add_argument("--stages", type=int, default=1000, help="--serve-soak: stages (default 1000)")
     bench.add_argument("--every", type=int, default=50, help="--serve-soak: sample every N stages (default 50)")
     bench.add_argument("--warmup", type=int, default=100, help="--serve-soak: growth from this stage (default 100)")
-    bench.add_argument("--tracemalloc", action="store_true", help="--serve-soak: top 10 growth sites (slower)")
+    bench.add_argument(
+        "--tracemalloc", action="store_true", help="--serve-soak: top 10 growth sites (slower) (default: off)"
+    )
     bench.set_defaults(func=_cmd_bench)
 
     rep = sub.add_parser("replay", help="summarise, plot, export, compare or recover MCAP logs recorded by serve")
     rep.add_argument("logs", nargs="+", metavar="LOG", help="a log; two logs to compare them; with --recover: IN OUT")
-    rep.add_argument("--plot", help="write a Fig. 8-10-style PNG (flown paths, searched area, coverage, turns)")
-    rep.add_argument("--json", help="write the summary and the plot's figures as JSON")
-    rep.add_argument("--csv", metavar="DIR", help="write one CSV per MAVLink message type into DIR")
-    rep.add_argument("--geojson", help="write flown tracks and planned paths as a GeoJSON FeatureCollection")
-    rep.add_argument("--tlog", help="write the recorded MAVLink frames as a tlog (mavlogdump, MAVExplorer)")
-    rep.add_argument("--at", type=int, metavar="STAGE", help="analyse the log up to the end of this stage")
-    rep.add_argument("--from-s", type=float, help="analyse from this many seconds after the log start")
-    rep.add_argument("--to-s", type=float, help="analyse up to this many seconds after the log start")
-    rep.add_argument("--recover", action="store_true", help="write a valid MCAP (OUT) from what can be read of IN")
+    rep.add_argument(
+        "--plot", help="write a Fig. 8-10-style PNG (flown paths, searched area, coverage, turns) (default: none)"
+    )
+    rep.add_argument("--json", help="write the summary and the plot's figures as JSON (default: none)")
+    rep.add_argument("--csv", metavar="DIR", help="write one CSV per MAVLink message type into DIR (default: none)")
+    rep.add_argument(
+        "--geojson", help="write flown tracks and planned paths as a GeoJSON FeatureCollection (default: none)"
+    )
+    rep.add_argument(
+        "--tlog", help="write the recorded MAVLink frames as a tlog (mavlogdump, MAVExplorer) (default: none)"
+    )
+    rep.add_argument(
+        "--at", type=int, metavar="STAGE", help="analyse the log up to the end of this stage (default: every stage)"
+    )
+    rep.add_argument(
+        "--from-s", type=float, help="analyse from this many seconds after the log start (default: the start)"
+    )
+    rep.add_argument(
+        "--to-s", type=float, help="analyse up to this many seconds after the log start (default: the end)"
+    )
+    rep.add_argument(
+        "--recover",
+        action="store_true",
+        help="write a valid MCAP (OUT) from what can be read of IN (default: summarise)",
+    )
     rep.set_defaults(func=_cmd_replay)
     return parser
 

@@ -74,7 +74,7 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         def need(key: str, ok: bool, what: str) -> None:
             if not ok:
-                raise ConfigError(f"config key {key!r}: {what} (got {_short(getattr(self, key))})")
+                raise ConfigError(f"config key {key!r}: {what} (got {_short(getattr(self, key))})", key=key)
 
         for f in fields(self):
             value = getattr(self, f.name)
@@ -85,12 +85,16 @@ class PlannerConfig:
                 try:
                     object.__setattr__(self, f.name, float(value))
                 except OverflowError:  # an integer beyond any float (YAML reads 400 digits as int)
-                    raise ConfigError(f"config key {f.name!r}: must be a finite number (got {_short(value)})") from None
+                    raise ConfigError(
+                        f"config key {f.name!r}: must be a finite number (got {_short(value)})", key=f.name
+                    ) from None
                 continue
             if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
-                raise ConfigError(f"config key {f.name!r}: expected {expected.__name__}, got {_short(value)}")
+                raise ConfigError(
+                    f"config key {f.name!r}: expected {expected.__name__}, got {_short(value)}", key=f.name
+                )
             if expected is float and not math.isfinite(value):
-                raise ConfigError(f"config key {f.name!r}: must be a finite number (got {_short(value)})")
+                raise ConfigError(f"config key {f.name!r}: must be a finite number (got {_short(value)})", key=f.name)
         need("n_uavs", self.n_uavs >= 1, "must be >= 1")
         need("stages", self.stages >= 1, "must be >= 1")
         need("horizon_steps", self.horizon_steps >= 1, "H must be >= 1")

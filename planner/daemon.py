@@ -36,6 +36,7 @@ from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, SequenceCount
 from mission_io.protocol import MissionClient, MissionTransfer
 from mission_io.recorder import Recorder, RecorderError, mavlink_topic
 from mission_io.signing import Signing
+from mission_io.text import plural
 from planner.config import MAX_SPEEDUP, PlannerConfig
 from planner.decsmu import Grid
 from planner.errors import PlannerError
@@ -300,7 +301,7 @@ class Daemon:
             if not self.grid.is_flyable(col, row):
                 raise PlannerError(
                     f"{v.name} (sysid {v.sysid}) is at {msg.lat / 1e7:.6f}, {msg.lon / 1e7:.6f}, cell {(col, row)}: "
-                    f"outside the map's flyable area (the raster plus {self.grid.margin_cells} cells); start it over the map"
+                    f"outside the map's flyable area (the raster plus {plural(self.grid.margin_cells, 'cell')}); start it over the map"
                 )
 
     def _make_scheduler(self, now: float) -> None:
@@ -350,7 +351,7 @@ class Daemon:
             schema_name="decsmu.Event",
         )
         self._say(
-            f"resumed {self.resume_log}: {len(state.stages)} stages flown, coverage {100 * scheduler.coverage():.2f} %"
+            f"resumed {self.resume_log}: {plural(len(state.stages), 'stage')} flown, coverage {100 * scheduler.coverage():.2f} %"
         )
 
     # --- the loop -----------------------------------------------------------------------------
@@ -385,7 +386,7 @@ class Daemon:
                 self.on_status(
                     f"coverage {100 * record.coverage:.2f} %, vehicles alive {alive}/{len(scheduler.vehicles)}, "
                     f"last upload {last:.0f} ms"
-                    + (f", {rejected} frames rejected" if rejected else "")
+                    + (f", {plural(rejected, 'frame')} rejected" if rejected else "")
                     + (" (logged late: a vehicle stalled)" if record.late else ""),
                     record.stage,
                 )
@@ -443,7 +444,7 @@ class Daemon:
             return
         self.result.missions_mismatched += 1
         self._apply(
-            self.scheduler.mission_mismatch(v.index, now, f"holds {len(held)} items unlike the {len(items)} sent")
+            self.scheduler.mission_mismatch(v.index, now, f"holds {plural(len(held), 'item')} unlike the {len(items)} sent")
         )
 
     def _pump(self, timeout_s: float) -> None:

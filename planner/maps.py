@@ -76,6 +76,7 @@ from PIL import Image
 from scipy import sparse
 
 from mission_io.georef import HEADING_NAMES, Georef, parse_heading
+from mission_io.text import plural
 from planner.errors import MapError
 
 __all__ = ["DEFAULT_THRESHOLD", "MissionMap", "Start", "load_map"]
@@ -152,7 +153,7 @@ class MissionMap:
         if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
             raise MapError(f"map {self.source}: number of starts {n!r} must be an integer >= 0")
         if n > len(border):
-            raise MapError(f"map {self.source}: {n} starts wanted but the border has only {len(border)} cells")
+            raise MapError(f"map {self.source}: {plural(n, 'start')} wanted but the border has only {plural(len(border), 'cell')}")
         corners = dict.fromkeys([(0, 0), (cols - 1, 0), (cols - 1, rows - 1), (0, rows - 1)])
         taken = [border.index(cell) for cell in corners][:n]
         while len(taken) < n:
@@ -190,6 +191,8 @@ def load_map(
     """
     path = Path(path)
     where = f"map {path}"
+    if path.is_dir():  # before its suffix is read: a folder named x.png is no PNG
+        raise MapError(f"{where}: is a directory")
     if isinstance(threshold, bool) or not isinstance(threshold, int) or not 1 <= threshold <= 255:
         raise MapError(f"{where}: threshold {threshold!r} must be an integer 1..255")
     if grid_size is not None:

@@ -50,6 +50,7 @@ import numpy as np
 from mission_io.georef import Georef, compass_deg_to_heading
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_mission
+from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.decsmu import Grid, UavPlan, covered_fraction, plan_one
 from planner.fusion import comm_matrix, fuse_maps
@@ -535,9 +536,9 @@ class Scheduler:
         actions: list[Action] = [SetCurrent(index, skipped)] if skipped else []
         return actions + [
             Say(
-                f"{v.name} stage {pending.stage}: {len(pending.cells)} waypoints in {1000 * latency_s:.1f} ms, "
+                f"{v.name} stage {pending.stage}: {plural(len(pending.cells), 'waypoint')} in {1000 * latency_s:.1f} ms, "
                 f"{retries} {'retry' if retries == 1 else 'retries'}, gap {gap_s:.2f} s"
-                + (f", skipped {skipped} passed waypoints" if skipped else "")
+                + (f", skipped {plural(skipped, 'passed waypoint')}" if skipped else "")
                 + (", confirmed by download (final ACK lost)" if verified_by_download else ""),
                 detail=True,
             ),
