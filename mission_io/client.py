@@ -75,6 +75,7 @@ from mission_io.protocol import (
     _item_message,
     _legacy_item_message,
 )
+from mission_io.text import plural
 
 __all__ = [
     "ClearTransfer",
@@ -257,7 +258,7 @@ class MissionTransfer:
 
     def _timeout_error(self, what: str = "") -> MissionTimeoutError:
         return MissionTimeoutError(
-            f"sysid {self.target[0]}: {self.operation}{what} timed out after {self.max_retries} retries "
+            f"sysid {self.target[0]}: {self.operation}{what} timed out after {plural(self.max_retries, 'retry')} "
             f"of {self.item_timeout_s * 1000:.0f} ms",
             self.operation,
             self.target[0],
@@ -412,7 +413,7 @@ class UploadTransfer(MissionTransfer):
             self._finish(now_s)
             return out
         error = MissionVerifyError(
-            f"sysid {self.target[0]}: upload: no final ACK, and the vehicle holds {len(verify.items)} items "
+            f"sysid {self.target[0]}: upload: no final ACK, and the vehicle holds {plural(len(verify.items), 'item')} "
             f"that differ from the {len(self.items)} uploaded",
             "verify",
             self.target[0],
@@ -563,7 +564,7 @@ class MissionClient:
         held = self.download()
         if not _same_mission(held, items):
             raise MissionVerifyError(
-                f"sysid {self.target_system}: the vehicle holds {len(held)} items that differ from the "
+                f"sysid {self.target_system}: the vehicle holds {plural(len(held), 'item')} that differ from the "
                 f"{len(items)} uploaded",
                 "verify",
                 self.target_system,

@@ -55,7 +55,11 @@ def _grid_size(text: str) -> tuple[int, int]:
 
 
 def _add_map_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--map", required=True, help="PNG raster or shape YAML (maps/island.png, maps/circle.yaml)")
+    p.add_argument(
+        "--map",
+        required=True,
+        help="the mission map: PNG raster or shape YAML (maps/island.png, maps/circle.yaml); required",
+    )
     p.add_argument(
         "--invert", action="store_true", help="PNG: light pixels are the mission area (default: dark pixels are)"
     )

@@ -90,7 +90,7 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys):
         (["run", "--map", str(corrupt)], "corrupt.png"),
         (["run", "--map", str(empty)], "no mission cells"),
         (["run", "--map", str(outside)], "outside.yaml"),
-        (["run", "--map", str(MAPS / "circle.yaml"), "--uavs", "0"], "n_uavs"),
+        (["run", "--map", str(MAPS / "circle.yaml"), "--uavs", "0"], "--uavs: must be >= 1"),
         (["run", "--map", str(MAPS / "circle.yaml"), "--config", str(bad_cfg)], "crossover_rate"),
         (["run", "--map", str(MAPS / "circle.yaml"), "--seed", "x"], "--seed"),
         (["run", "--map", str(MAPS / "circle.yaml"), "--grid-size", "big"], "grid size"),
