@@ -444,7 +444,9 @@ class Daemon:
             return
         self.result.missions_mismatched += 1
         self._apply(
-            self.scheduler.mission_mismatch(v.index, now, f"holds {plural(len(held), 'item')} unlike the {len(items)} sent")
+            self.scheduler.mission_mismatch(
+                v.index, now, f"holds {plural(len(held), 'item')} unlike the {len(items)} sent"
+            )
         )
 
     def _pump(self, timeout_s: float) -> None:

@@ -153,7 +153,9 @@ class MissionMap:
         if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
             raise MapError(f"map {self.source}: number of starts {n!r} must be an integer >= 0")
         if n > len(border):
-            raise MapError(f"map {self.source}: {plural(n, 'start')} wanted but the border has only {plural(len(border), 'cell')}")
+            raise MapError(
+                f"map {self.source}: {plural(n, 'start')} wanted but the border has only {plural(len(border), 'cell')}"
+            )
         corners = dict.fromkeys([(0, 0), (cols - 1, 0), (cols - 1, rows - 1), (0, rows - 1)])
         taken = [border.index(cell) for cell in corners][:n]
         while len(taken) < n:
