@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from mission_io.logs import iter_log, salvage, write_tlog
+from mission_io.text import plural
 from planner.errors import PlannerError
 from planner.replay import Cut, ReplaySummary
 
@@ -113,6 +114,6 @@ def recover(damaged: str | Path, out: str | Path) -> str:
     result = salvage(damaged, out)
     state = "was complete" if result.complete else f"was damaged ({result.damage})"
     return (
-        f"{damaged} {state}: wrote {out} with {result.messages} messages, {result.channels} channels, "
-        f"{result.metadata} metadata, {result.attachments} attachments"
+        f"{damaged} {state}: wrote {out} with {plural(result.messages, 'message')}, "
+        f"{plural(result.channels, 'channel')}, {result.metadata} metadata, {plural(result.attachments, 'attachment')}"
     )

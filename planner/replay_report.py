@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mission_io.text import plural
 from planner.errors import PlannerError
 from planner.outputs import check_output_path, write_json
 from planner.plot import plot_compare, plot_replay
@@ -34,14 +35,16 @@ def _sampled(n: int, k: int = 10) -> list[int]:
 
 def summary_text(s: ReplaySummary) -> str:
     size = Path(s.path).stat().st_size
-    lines = [f"log            {s.path} ({size / 1e6:.1f} MB, {s.messages_read} messages)"]
+    lines = [f"log            {s.path} ({size / 1e6:.1f} MB, {plural(s.messages_read, 'message')})"]
     if s.complete is None:
         lines.append("               read up to the cut only")
         if s.damage:
             lines.append(f"DAMAGED        {s.damage}")
     elif not s.complete:
         lines.append(f"DAMAGED        {s.damage}")
-        lines.append(f"               recovered {s.messages_read} messages from every readable chunk; analysing those")
+        lines.append(
+            f"               recovered {plural(s.messages_read, 'message')} from every readable chunk; analysing those"
+        )
     lines.append(f"map            {s.map_name} ({s.map_source}), {s.mission_cells} mission cells")
     start_s, end_s = (s.window_start_ns - s.start_ns) / 1e9, (s.window_end_ns - s.start_ns) / 1e9
     simulated = f" ({s.duration_s * s.speedup:.0f} s simulated at speed-up {s.speedup:g})" if s.speedup else ""
@@ -90,7 +93,7 @@ def summary_text(s: ReplaySummary) -> str:
     lines.append(f"turns per UAV  {' '.join(map(str, s.turns_per_uav))}{turns_note}")
     latency = f"; upload median {1000 * float(np.median(s.upload_latency_s)):.1f} ms" if s.upload_latency_s else ""
     lines.append(
-        f"missions       {s.uploads} uploaded, {s.upload_retries} retries, {s.upload_failures} failed{latency}"
+        f"missions       {s.uploads} uploaded, {plural(s.upload_retries, 'retry')}, {s.upload_failures} failed{latency}"
     )
     rejected = (s.planner_summary or {}).get("frames_rejected") or {}
     if rejected or (s.planner_summary or {}).get("signing"):
@@ -116,8 +119,8 @@ def summary_text(s: ReplaySummary) -> str:
 def compare_text(a: ReplaySummary, b: ReplaySummary) -> str:
     n = max(len(a.coverage_per_stage), len(b.coverage_per_stage))
     lines = [
-        f"A  {a.path}: {a.map_name}, {len(a.vehicles)} vehicles, {len(a.coverage_per_stage)} stages",
-        f"B  {b.path}: {b.map_name}, {len(b.vehicles)} vehicles, {len(b.coverage_per_stage)} stages",
+        f"A  {a.path}: {a.map_name}, {plural(len(a.vehicles), 'vehicle')}, {plural(len(a.coverage_per_stage), 'stage')}",
+        f"B  {b.path}: {b.map_name}, {plural(len(b.vehicles), 'vehicle')}, {plural(len(b.coverage_per_stage), 'stage')}",
         f"{'stage':>6} {'A %':>8} {'B %':>8} {'B - A':>8}",
     ]
 
@@ -138,7 +141,8 @@ def compare_text(a: ReplaySummary, b: ReplaySummary) -> str:
         f"B {' '.join(map(str, b.turns_per_uav))} (total {sum(b.turns_per_uav)})"
     )
     lines.append(
-        f"missions        A {a.uploads} uploaded, {a.upload_retries} retries; B {b.uploads} uploaded, {b.upload_retries} retries"
+        f"missions        A {a.uploads} uploaded, {plural(a.upload_retries, 'retry')}; B {b.uploads} uploaded, "
+        f"{plural(b.upload_retries, 'retry')}"
     )
     return "\n".join(lines)
 
@@ -167,7 +171,9 @@ def run_cli(args: argparse.Namespace) -> int:
         a, b = (replay(p, cut) for p in logs)
         for s in (a, b):
             if s.complete is False:
-                print(f"{s.path}: DAMAGED ({s.damage}); recovered {s.messages_read} messages, comparing those")
+                print(
+                    f"{s.path}: DAMAGED ({s.damage}); recovered {plural(s.messages_read, 'message')}, comparing those"
+                )
         print(compare_text(a, b))
         if args.plot:
             plot_compare(a, b, args.plot)
@@ -184,10 +190,10 @@ def run_cli(args: argparse.Namespace) -> int:
         print(f"json           {args.json}")
     if args.csv:
         rows = export_csv(s, args.csv, cut)
-        print(f"csv            {args.csv}: {len(rows)} tables, {sum(rows.values())} rows")
+        print(f"csv            {args.csv}: {plural(len(rows), 'table')}, {plural(sum(rows.values()), 'row')}")
     if args.geojson:
         collection = export_geojson(s, args.geojson)
-        print(f"geojson        {args.geojson}: {len(collection['features'])} features")
+        print(f"geojson        {args.geojson}: {plural(len(collection['features']), 'feature')}")
     if args.tlog:
-        print(f"tlog           {args.tlog}: {export_tlog(s, args.tlog, cut)} frames")
+        print(f"tlog           {args.tlog}: {plural(export_tlog(s, args.tlog, cut), 'frame')}")
     return 0
