@@ -37,6 +37,14 @@ naming the file, and the recording ends there; what reached the disk stays reada
 
 A file that cannot be created at all (a missing directory that cannot be made, no permission)
 raises `RecorderError` from the constructor either way.
+
+Subscribers (``on_record``): every message of ``record_location``, ``record_geojson`` and
+``record_event`` is also handed, as the exact JSON bytes written, to ``on_record(topic,
+schema_name, data, log_time_ns)``, in the caller's thread and outside the recorder's lock, even
+once the recording has stopped (a full disk must not blind a live view). The MAVLink frames are
+not. `schema_data(name)` gives the schema a subscriber's channel should carry. A subscriber
+must be quick and must not raise (the live view, `planner.live`, hands the bytes to a server
+thread).
 """
 
 from __future__ import annotations
@@ -73,6 +81,7 @@ __all__ = [
     "location_topic",
     "mavlink_message_schema",
     "mavlink_topic",
+    "schema_data",
 ]
 
 DEFAULT_CHUNK_SIZE_BYTES = 128 * 1024
@@ -126,14 +135,18 @@ class _Stopped(Exception):
 
 
 _Method = TypeVar("_Method", bound=Callable[..., None])
+# what a subscriber (on_record) is handed: still encoded once the recording stopped
+_SUBSCRIBED_METHODS = frozenset(("record_location", "record_geojson", "record_event"))
 
 
 def _stoppable(method: _Method) -> _Method:
     """A public write: a no-op once the recorder stopped; tells ``on_error`` when it stops here."""
 
+    subscribed = method.__name__ in _SUBSCRIBED_METHODS
+
     @functools.wraps(method)
     def wrapper(self: Recorder, *args: Any, **kwargs: Any) -> None:
-        if self._stopped:
+        if self._stopped and not (subscribed and self._on_record is not None):
             self._count_dropped()
             return
         try:
@@ -230,6 +243,23 @@ def _event_schema(name: str) -> dict[str, Any]:
 
 def _vendored_schema(filename: str) -> bytes:
     return resources.files("mission_io").joinpath("schemas", filename).read_bytes()
+
+
+@functools.lru_cache(maxsize=256)
+def _schema_data_cached(name: str) -> bytes:
+    if name == LOCATION_FIX_SCHEMA:
+        return _vendored_schema("LocationFix.json")
+    if name == GEOJSON_SCHEMA:
+        return _vendored_schema("GeoJSON.json")
+    return json.dumps(_event_schema(name), indent=1).encode()
+
+
+def schema_data(name: str, schema: Mapping[str, Any] | None = None) -> bytes:
+    """The jsonschema a channel of schema ``name`` carries in the log (Foxglove's own for
+    ``foxglove.LocationFix`` and ``foxglove.GeoJSON``, a permissive object schema for events)."""
+    if schema is not None and name not in (LOCATION_FIX_SCHEMA, GEOJSON_SCHEMA):
+        return json.dumps(schema, indent=1).encode()
+    return _schema_data_cached(name)
 
 
 def _finite(value: Any) -> Any:
@@ -329,6 +359,9 @@ class Recorder:
     on_error
         Called once with the `RecorderError` of the first write failure; the recorder then stops
         recording instead of raising (see the module docstring). None: failures are raised.
+    on_record
+        A subscriber: ``on_record(topic, schema_name, data, log_time_ns)`` for every location,
+        GeoJSON and event message, with the JSON bytes written (see the module docstring).
 
     Examples
     --------
@@ -346,6 +379,7 @@ class Recorder:
         compression: Compression = "zstd",
         profile: str = "",
         on_error: Callable[[RecorderError], None] | None = None,
+        on_record: Callable[[str, str, bytes, int], None] | None = None,
     ) -> None:
         if compression not in _COMPRESSION:
             raise RecorderError(f"compression must be one of {sorted(_COMPRESSION)}, not {compression!r}")
@@ -368,6 +402,7 @@ class Recorder:
         self._lock = threading.Lock()
         self._closed = False
         self._on_error = on_error
+        self._on_record = on_record
         # The first write failure, and whether a caller has been told of it yet.
         self._failure: str | None = None
         self._failure_reported = False
@@ -750,12 +785,7 @@ class Recorder:
     def _schema_locked(self, name: str, schema: Mapping[str, Any] | None) -> int:
         schema_id = self._schema_ids.get(name)
         if schema_id is None:
-            if name == LOCATION_FIX_SCHEMA:
-                data = _vendored_schema("LocationFix.json")
-            elif name == GEOJSON_SCHEMA:
-                data = _vendored_schema("GeoJSON.json")
-            else:
-                data = json.dumps(schema if schema is not None else _event_schema(name), indent=1).encode()
+            data = schema_data(name, schema)
             with self._writing():
                 schema_id = self._writer.register_schema(name=name, encoding="jsonschema", data=data)
             self._schema_ids[name] = schema_id
@@ -775,7 +805,7 @@ class Recorder:
         log_time_ns: int,
     ) -> None:
         body["_direction"], body["_link"], body["_raw_base64"] = envelope
-        self._write_topic(topic, schema_name, schema, body, log_time_ns, requested_schema=schema_name)
+        self._write_topic(topic, schema_name, schema, body, log_time_ns, requested_schema=schema_name, subscribed=False)
 
     def _write_topic(
         self,
@@ -785,10 +815,13 @@ class Recorder:
         body: Any,
         log_time_ns: int | None,
         requested_schema: str | None = None,
+        subscribed: bool = True,
     ) -> None:
         if log_time_ns is None:
             log_time_ns = time.time_ns()
         data = _dumps(body)
+        if subscribed and self._on_record is not None:
+            self._on_record(topic, schema_name, data, log_time_ns)
         with self._lock:
             self._check_open()
             entry = self._topic_channels.get(topic)

@@ -162,6 +162,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     _check_outputs(args)
     check_output_path(args.log, option="--log", suffix=".mcap")
+    if args.foxglove_host is not None and args.foxglove is None:
+        raise PlannerError("--foxglove-host is the live view's address: give --foxglove [PORT] too")
     cfg = _config(args).replace(speedup=args.speedup)
     mission_map = _map(args, cfg)
     log_path = (
@@ -203,6 +205,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             verbose=args.verbose,
             on_message=bar.write,
             signing_key=args.signing_key,
+            foxglove_port=args.foxglove,
+            foxglove_host=args.foxglove_host,
         )
     times_ms = 1000.0 * np.asarray(result.planning_time_per_stage_s or [0.0])
     gaps = np.asarray(result.gaps_s or [0.0])
@@ -329,6 +333,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="sign every MAVLink frame with this key and refuse unsigned or wrongly signed ones "
         "(README: Security; `planner keygen FILE` makes one; default: no signing)",
+    )
+    srv.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=8765,
+        type=int,
+        metavar="PORT",
+        help="live view: a Foxglove WebSocket server on PORT (default 8765, 0: the OS chooses) with the log's "
+        "positions, areas, paths, coverage and status (needs `pip install -e '.[live]'`; README: Live view)",
+    )
+    srv.add_argument(
+        "--foxglove-host",
+        metavar="ADDRESS",
+        help="the address the live view listens on (default 127.0.0.1: this host only)",
     )
     srv.set_defaults(func=_cmd_serve)
 

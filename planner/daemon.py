@@ -15,6 +15,10 @@ is the spec's 1500 ms of wall time (`upload_item_timeout_s` to change it), whate
 simulation runs at. Every mission ends with NAV_LOITER_UNLIM at its last cell, so a vehicle
 whose planner falls behind or dies circles inside the flyable area; at the end (or Ctrl-C)
 vehicles serve connected to are left loitering there, its own are stopped.
+
+The live view (`foxglove_port`, `planner.live`) subscribes to the recorder: it gets every
+location, GeoJSON and event message the log gets, as the same bytes, and its server runs on
+threads of its own, so the loop never waits for a viewer.
 """
 
 from __future__ import annotations
@@ -42,7 +46,14 @@ from planner.errors import PlannerError
 from planner.fleet import Fleet, FleetVehicle, sim_vehicle_args
 from planner.maps import MissionMap
 from planner.scheduler import Record, Say, Scheduler, SetCurrent, Upload
-from planner.serve_log import MASK_ATTACHMENT, read_resume_state, write_header
+from planner.serve_log import (
+    MASK_ATTACHMENT,
+    SEARCHED_TOPIC,
+    STATUS_TOPIC,
+    read_resume_state,
+    searched_geojson,
+    write_header,
+)
 
 __all__ = ["MASK_ATTACHMENT", "Daemon", "ServeResult", "resolve_speedup", "serve"]
 
@@ -150,6 +161,8 @@ class Daemon:
         verbose: bool = False,
         on_message: Callable[[str], None] | None = None,
         signing_key: str | Path | None = None,
+        foxglove_port: int | None = None,
+        foxglove_host: str | None = None,
     ) -> None:
         if mission_map.georef is None:
             raise PlannerError(
@@ -183,9 +196,6 @@ class Daemon:
             if signing_key is not None
             else None
         )
-        self.recorder = Recorder(
-            log_path, profile="decsmu", on_error=self._log_failed if log_errors == "warn" else None
-        )
         self.result = ServeResult(cfg, mission_map.n_mission_cells, str(log_path))
         self._heard_any = False
         self._sequence = SequenceCounter()
@@ -199,6 +209,23 @@ class Daemon:
         self.scheduler: Scheduler | None = None
         self.uplinks: list[_Uplink] = []
         self._reported_stages = 0
+        # The live view first: a port in use fails here, before a vehicle starts or a log is made.
+        self.live = None
+        if foxglove_port is not None:
+            from planner.live import DEFAULT_HOST, LiveView
+
+            self.live = LiveView(foxglove_host or DEFAULT_HOST, foxglove_port, name=f"planner serve {mission_map.name}")
+        try:
+            self.recorder = Recorder(
+                log_path,
+                profile="decsmu",
+                on_error=self._log_failed if log_errors == "warn" else None,
+                on_record=self.live.publish if self.live is not None else None,
+            )
+        except BaseException:
+            if self.live is not None:
+                self.live.close()
+            raise
 
     # --- recording ----------------------------------------------------------------------------
 
@@ -373,6 +400,12 @@ class Daemon:
 
     def _report_stages(self) -> None:
         scheduler = self.scheduler
+        if self._reported_stages < len(scheduler.stages):
+            now_ns = time.time_ns()
+            self.recorder.record_geojson(
+                SEARCHED_TOPIC, searched_geojson(scheduler.covered, self.grid.mission, self.georef), now_ns
+            )
+            self._record_status(now_ns, len(scheduler.stages))
         while self._reported_stages < len(scheduler.stages):
             record = scheduler.stages[self._reported_stages]
             self._reported_stages += 1
@@ -389,6 +422,28 @@ class Daemon:
                     + (" (logged late: a vehicle stalled)" if record.late else ""),
                     record.stage,
                 )
+
+    def _record_status(self, now_ns: int, stage: int) -> None:
+        """`STATUS_TOPIC`: each stage and each heartbeat period, for the live view and the log."""
+        s = self.scheduler
+        self.recorder.record_event(
+            STATUS_TOPIC,
+            {
+                "stage": stage,
+                "stages": self.cfg.stages,
+                "coverage": s.coverage(),
+                "vehicles_alive": len(s.alive()),
+                "vehicles": len(s.vehicles),
+                "uploads": s.uploads,
+                "upload_retries": s.upload_retries,
+                "upload_failures": s.upload_failures,
+                "last_upload_ms": s.upload_latency_s[-1] * 1000 if s.upload_latency_s else None,
+                "frames_rejected": sum(sum(link.rejected.values()) for link in [*self.fleet.links, *self.gcs]),
+                "log_error": self.result.log_error,
+            },
+            now_ns,
+            schema_name="decsmu.Status",
+        )
 
     def _transfers(self, now: float) -> None:
         for v, up in zip(self.fleet.vehicles, self.uplinks):
@@ -498,6 +553,7 @@ class Daemon:
                 for gcs in self.gcs:
                     gcs.send_heartbeat()
                 self._check_liveness(now)
+                self._record_status(time.time_ns(), len(self.scheduler.stages))
                 next_beat = now + HEARTBEAT_PERIOD_S
             self._transfers(now)
             self._apply(self.scheduler.tick(now))
@@ -513,6 +569,8 @@ class Daemon:
             else None
         )
         try:
+            if self.live is not None:
+                self._say(f"live view: {self.live.url} (Foxglove: Open connection, Foxglove WebSocket)")
             write_header(self.recorder, self.map, self.cfg, self.speedup, time.time_ns())
             # the key's public fingerprint only: the key itself never reaches the log
             self.recorder.add_metadata(
@@ -530,7 +588,11 @@ class Daemon:
         except (KeyboardInterrupt, _Stop):
             self.result.interrupted = True
         finally:
-            self._shutdown()
+            try:
+                self._shutdown()
+            finally:
+                if self.live is not None:  # after the summary: a viewer sees it
+                    self.live.close()
             if handlers is not None:
                 signal.signal(signal.SIGINT, handlers[0])
                 signal.signal(signal.SIGTERM, handlers[1])

@@ -1,5 +1,5 @@
 """What `planner serve` writes into its MCAP log besides the frames: the header, the map, the mission
-area, and the resume reader that rebuilds a crashed run's state from its log."""
+area, the searched area, and the resume reader that rebuilds a crashed run's state from its log."""
 
 from __future__ import annotations
 
@@ -15,18 +15,37 @@ from planner.config import PlannerConfig
 from planner.errors import PlannerError
 from planner.maps import MissionMap
 
-__all__ = ["MASK_ATTACHMENT", "ResumeState", "area_geojson", "read_resume_state", "write_header"]
+__all__ = [
+    "MASK_ATTACHMENT",
+    "SEARCHED_TOPIC",
+    "STATUS_TOPIC",
+    "ResumeState",
+    "area_geojson",
+    "mask_geojson",
+    "read_resume_state",
+    "searched_geojson",
+    "write_header",
+]
 
 MASK_ATTACHMENT = "mission_mask.png"
+SEARCHED_TOPIC = "/map/searched"  # foxglove.GeoJSON, once per stage: the searched part of the mission area
+STATUS_TOPIC = "/planner/status"  # decsmu.Status, once per stage: vehicles alive, uploads, retries
 
 
-def area_geojson(mission_map: MissionMap) -> dict[str, Any]:
-    """The mission area's outline as a GeoJSON FeatureCollection (lon/lat), for Foxglove's Map."""
+def mask_geojson(mask: np.ndarray, georef: Any, name: str) -> dict[str, Any]:
+    """The outline of a boolean cell mask (rows, cols) as a GeoJSON FeatureCollection (lon/lat),
+    for Foxglove's Map: one Feature, a (Multi)Polygon, with properties ``name`` and ``cells``.
+
+    The cells are merged row run by row run first (a few hundred boxes, not thousands): about
+    4 ms for a 100 x 100 map, so serve can afford one per stage."""
     import shapely
 
-    georef = mission_map.georef
-    rows, cols = np.nonzero(mission_map.mission)
-    cells = shapely.union_all(shapely.box(cols, rows, cols + 1, rows + 1))
+    padded = np.zeros((mask.shape[0], mask.shape[1] + 2), dtype=np.int8)
+    padded[:, 1:-1] = mask
+    steps = np.diff(padded, axis=1)
+    rows, starts = np.nonzero(steps == 1)
+    _, ends = np.nonzero(steps == -1)  # row-major order: the n-th end closes the n-th start
+    cells = shapely.union_all(shapely.box(starts, rows, ends, rows + 1))
     size = georef.cell_size_m
 
     def to_lonlat(xy: np.ndarray) -> np.ndarray:
@@ -39,11 +58,21 @@ def area_geojson(mission_map: MissionMap) -> dict[str, Any]:
         "features": [
             {
                 "type": "Feature",
-                "properties": {"name": f"{mission_map.name} mission area"},
+                "properties": {"name": name, "cells": int(np.count_nonzero(mask))},
                 "geometry": shapely.geometry.mapping(area),
             }
         ],
     }
+
+
+def area_geojson(mission_map: MissionMap) -> dict[str, Any]:
+    """The mission area's outline as a GeoJSON FeatureCollection (lon/lat), for Foxglove's Map."""
+    return mask_geojson(mission_map.mission, mission_map.georef, f"{mission_map.name} mission area")
+
+
+def searched_geojson(covered: np.ndarray, mission: np.ndarray, georef: Any) -> dict[str, Any]:
+    """The searched part of the mission area (``covered & mission``) as GeoJSON, for `SEARCHED_TOPIC`."""
+    return mask_geojson(np.asarray(covered, dtype=bool) & mission, georef, "searched")
 
 
 def mask_png(mission: np.ndarray) -> bytes:
