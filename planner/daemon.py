@@ -38,7 +38,16 @@ import numpy as np
 from mission_io.georef import heading_to_compass_deg
 from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, SequenceCounter, mavlink2, parse_endpoint, target_of
 from mission_io.protocol import MissionClient, MissionTransfer
-from mission_io.recorder import Recorder, RecorderError, mavlink_topic
+from mission_io.recorder import (
+    GEOJSON_SCHEMA,
+    LOCATION_FIX_SCHEMA,
+    MAP_AREA_TOPIC,
+    PLAN_PATHS_TOPIC,
+    Recorder,
+    RecorderError,
+    location_topic,
+    mavlink_topic,
+)
 from mission_io.signing import Signing
 from planner.config import MAX_SPEEDUP, PlannerConfig
 from planner.decsmu import Grid
@@ -214,7 +223,20 @@ class Daemon:
         if foxglove_port is not None:
             from planner.live import DEFAULT_HOST, LiveView
 
-            self.live = LiveView(foxglove_host or DEFAULT_HOST, foxglove_port, name=f"planner serve {mission_map.name}")
+            own = [] if self.vehicle_urls else range(1, cfg.n_uavs + 1)  # others' sysids: known when heard
+            self.live = LiveView(
+                foxglove_host or DEFAULT_HOST,
+                foxglove_port,
+                name=f"planner serve {mission_map.name}",
+                topics={
+                    MAP_AREA_TOPIC: GEOJSON_SCHEMA,
+                    SEARCHED_TOPIC: GEOJSON_SCHEMA,
+                    PLAN_PATHS_TOPIC: GEOJSON_SCHEMA,
+                    "/planner/stage": "decsmu.Stage",
+                    STATUS_TOPIC: "decsmu.Status",
+                    **{location_topic(sysid): LOCATION_FIX_SCHEMA for sysid in own},
+                },
+            )
         try:
             self.recorder = Recorder(
                 log_path,

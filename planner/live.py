@@ -27,6 +27,7 @@ __all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "LiveView", "live_topic"]
 DEFAULT_HOST = "127.0.0.1"  # nothing listens beyond this host unless the user names an address
 DEFAULT_PORT = 8765  # Foxglove's default WebSocket port
 MESSAGE_BACKLOG = 1024  # per client: the oldest message is dropped beyond it
+RESEND_DELAY_S = 0.05  # a new subscriber gets the topic's last message this long after it subscribed
 
 
 def live_topic(topic: str) -> bool:
@@ -37,7 +38,14 @@ def live_topic(topic: str) -> bool:
 class LiveView:
     """A running Foxglove WebSocket server on ``host:port`` (0: the OS chooses; see `port`)."""
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, name: str = "planner serve") -> None:
+    def __init__(
+        self,
+        host: str = DEFAULT_HOST,
+        port: int = DEFAULT_PORT,
+        *,
+        name: str = "planner serve",
+        topics: dict[str, str] | None = None,
+    ) -> None:
         try:
             import foxglove
             from foxglove.websocket import ServerListener
@@ -55,11 +63,19 @@ class LiveView:
         self.published = 0
         self.errors = 0
         self.last_error: str | None = None
+        # Channels known before the server starts are advertised with the server's hello: a client
+        # that subscribes the instant a channel is advertised later can be told "unknown channel"
+        # by foxglove-sdk 0.30 (its advertise reaches the wire before the client's table has it).
+        for topic, schema_name in (topics or {}).items():
+            self._channel(topic, schema_name)
         view = self
 
         class _Listener(ServerListener):
             def on_subscribe(self, client: Any, channel: Any) -> None:
-                view._resend(channel.topic)
+                # Deferred: the SDK calls this before the new subscriber's sink is registered.
+                timer = threading.Timer(RESEND_DELAY_S, view._resend, args=(channel.topic,))
+                timer.daemon = True
+                timer.start()
 
         try:
             self._server = foxglove.start_server(
@@ -87,11 +103,7 @@ class LiveView:
         if self._closed or not live_topic(topic):
             return
         try:
-            channel = self._channels.get(topic)
-            if channel is None:
-                schema = self._foxglove.Schema(name=schema_name, encoding="jsonschema", data=schema_data(schema_name))
-                channel = self._foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._context)
-                self._channels[topic] = channel
+            channel = self._channels.get(topic) or self._channel(topic, schema_name)
             with self._lock:
                 self._latest[topic] = (data, log_time_ns)
             channel.log(data, log_time=log_time_ns)
@@ -99,6 +111,12 @@ class LiveView:
         except Exception as exc:  # the mission goes on without its live view
             self.errors += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
+
+    def _channel(self, topic: str, schema_name: str) -> Any:
+        schema = self._foxglove.Schema(name=schema_name, encoding="jsonschema", data=schema_data(schema_name))
+        channel = self._foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._context)
+        self._channels[topic] = channel
+        return channel
 
     def _resend(self, topic: str) -> None:
         """A client subscribed (server thread): give it the topic's last message at once."""

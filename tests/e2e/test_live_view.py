@@ -128,6 +128,13 @@ def test_a_foxglove_client_sees_the_vehicles_fly_what_the_log_records(tmp_path):
     serve = threading.Thread(target=lambda: result_box.append(daemon.run()), daemon=True)
     t0 = time.monotonic()
     serve.start()
+    deadline = time.monotonic() + 30
+    while "/planner/stage" not in watcher.messages and serve.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    # a client that connects mid-mission gets the area and the paths published before it came
+    late = Watcher(port, lambda topic: topic in ("/map/area", "/plan/paths"))
+    threads.append(threading.Thread(target=late.run, daemon=True))
+    threads[-1].start()
     serve.join(60)
     assert not serve.is_alive(), "serve did not finish"
     wall_s = time.monotonic() - t0
@@ -137,7 +144,8 @@ def test_a_foxglove_client_sees_the_vehicles_fly_what_the_log_records(tmp_path):
     watcher.closed.wait(10)
     stalled.closed.set()
     assert watcher.closed.is_set(), "the server did not close the connection at the end of the mission"
-    assert watcher.error is None and stalled.error is None, (watcher.error, stalled.error)
+    late.closed.wait(10)
+    assert watcher.error is None and stalled.error is None and late.error is None
     assert wall_s < 30
 
     assert watcher.ops[0] == "serverInfo" and "advertise" in watcher.ops
@@ -158,13 +166,17 @@ def test_a_foxglove_client_sees_the_vehicles_fly_what_the_log_records(tmp_path):
     assert json.loads(watcher.messages["/map/area"][0]["geojson"])["type"] == "FeatureCollection"
 
     # what the client saw is what the log holds, message for message (a late subscriber may get one twice)
-    logged = {}
+    logged, logged_paths = {}, []
     for m in iter_log(log_path):
         if wanted(m.topic):
             logged.setdefault(m.topic, []).append(m.data)
+        elif m.topic == "/plan/paths":
+            logged_paths.append(m.data)
     for topic, seen in watcher.messages.items():
         assert all(message in logged[topic] for message in seen), topic
     assert set(logged) - set(watcher.messages) == set()
+    assert late.messages["/map/area"] == logged["/map/area"]
+    assert late.messages["/plan/paths"] and all(p in logged_paths for p in late.messages["/plan/paths"])
 
 
 def test_a_port_in_use_is_one_line_and_exit_2_before_any_vehicle_starts(tmp_path):
