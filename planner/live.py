@@ -7,16 +7,21 @@ every location, GeoJSON and event message the log gets is handed over as the sam
 a channel of the same topic and schema, so the live view and the log cannot disagree. MAVLink
 frames stay in the log only.
 
-Never in the mission's way: `publish` is a non-blocking hand-over to the server's queue (a
-client that reads too slowly loses its oldest messages, `message_backlog_size`, and one that
-stops reading is dropped by the server), and any error it meets is counted, never raised. A
-client that connects late gets the last message of each topic it subscribes to (the map area,
-the paths, the searched area, the last position), so it sees the mission at once.
+Never in the mission's way: `publish` appends to a queue (no lock, no thread woken; ~1 us) that
+a thread of ours hands to the SDK every `PUMP_INTERVAL_S` (the SDK's log call wakes its server
+threads: 30-130 us each on 2 busy cores when made one by one from the loop). A client that reads
+too slowly loses its oldest messages (`MESSAGE_BACKLOG`), one that stops reading is dropped by
+the server, a queue the pump cannot keep up with loses its oldest (`dropped`), and any error is
+counted, never raised. A client that connects late gets the last message of each topic it
+subscribes to (the map area, the paths, the searched area, the last position), so it sees the
+mission at once.
 """
 
 from __future__ import annotations
 
 import threading
+import time
+from collections import deque
 from typing import Any
 
 from mission_io.recorder import schema_data
@@ -28,6 +33,8 @@ DEFAULT_HOST = "127.0.0.1"  # nothing listens beyond this host unless the user n
 DEFAULT_PORT = 8765  # Foxglove's default WebSocket port
 MESSAGE_BACKLOG = 1024  # per client: the oldest message is dropped beyond it
 RESEND_DELAY_S = 0.05  # a new subscriber gets the topic's last message this long after it subscribed
+PUMP_INTERVAL_S = 0.02  # the queue goes to the server this often
+QUEUE_LIMIT = 100_000  # messages waiting for the pump; beyond it the oldest are dropped
 
 
 def live_topic(topic: str) -> bool:
@@ -59,8 +66,12 @@ class LiveView:
         self._context = foxglove.Context()  # our own: channels of another server in this process stay apart
         self._channels: dict[str, Any] = {}
         self._latest: dict[str, tuple[bytes, int]] = {}  # topic -> (data, log time): for a late subscriber
-        self._lock = threading.Lock()
-        self.published = 0
+        self._queue: deque[tuple[Any, bytes, int]] = deque()  # (channel, data, log time), for the pump
+        self._resends: deque[tuple[float, str]] = deque()  # (due, topic): a client subscribed
+        self._stop = threading.Event()
+        self._closed = False
+        self.published = 0  # handed to the server
+        self.dropped = 0
         self.errors = 0
         self.last_error: str | None = None
         # Channels known before the server starts are advertised with the server's hello: a client
@@ -68,14 +79,12 @@ class LiveView:
         # by foxglove-sdk 0.30 (its advertise reaches the wire before the client's table has it).
         for topic, schema_name in (topics or {}).items():
             self._channel(topic, schema_name)
-        view = self
+        resends = self._resends
 
         class _Listener(ServerListener):
             def on_subscribe(self, client: Any, channel: Any) -> None:
                 # Deferred: the SDK calls this before the new subscriber's sink is registered.
-                timer = threading.Timer(RESEND_DELAY_S, view._resend, args=(channel.topic,))
-                timer.daemon = True
-                timer.start()
+                resends.append((time.monotonic() + RESEND_DELAY_S, channel.topic))
 
         try:
             self._server = foxglove.start_server(
@@ -91,7 +100,8 @@ class LiveView:
             raise PlannerError(f"--foxglove {host}:{port}: cannot listen there ({reason})") from None
         self.host = host
         self.port = int(self._server.port)
-        self._closed = False
+        self._pump_thread = threading.Thread(target=self._pump, name="foxglove-live", daemon=True)
+        self._pump_thread.start()
 
     @property
     def url(self) -> str:
@@ -99,18 +109,18 @@ class LiveView:
         return f"ws://{host}:{self.port}"
 
     def publish(self, topic: str, schema_name: str, data: bytes, log_time_ns: int) -> None:
-        """The recorder's subscriber: hand one recorded message to the server (never blocks, never raises)."""
+        """The recorder's subscriber: queue one recorded message for the server (never blocks, never raises)."""
         if self._closed or not live_topic(topic):
             return
         try:
             channel = self._channels.get(topic) or self._channel(topic, schema_name)
-            with self._lock:
-                self._latest[topic] = (data, log_time_ns)
-            channel.log(data, log_time=log_time_ns)
-            self.published += 1
+            self._latest[topic] = (data, log_time_ns)
+            if len(self._queue) >= QUEUE_LIMIT:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append((channel, data, log_time_ns))
         except Exception as exc:  # the mission goes on without its live view
-            self.errors += 1
-            self.last_error = f"{type(exc).__name__}: {exc}"
+            self._failed(exc)
 
     def _channel(self, topic: str, schema_name: str) -> Any:
         schema = self._foxglove.Schema(name=schema_name, encoding="jsonschema", data=schema_data(schema_name))
@@ -118,24 +128,42 @@ class LiveView:
         self._channels[topic] = channel
         return channel
 
-    def _resend(self, topic: str) -> None:
-        """A client subscribed (server thread): give it the topic's last message at once."""
-        with self._lock:
-            latest = self._latest.get(topic)
-        channel = self._channels.get(topic)
-        if latest is None or channel is None or self._closed:
-            return
-        try:
-            channel.log(latest[0], log_time=latest[1])
-        except Exception as exc:
-            self.errors += 1
-            self.last_error = f"{type(exc).__name__}: {exc}"
+    def _failed(self, exc: Exception) -> None:
+        self.errors += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+
+    def _pump(self) -> None:
+        """Our thread: hand the queue to the server, and each late subscriber its topics' last message."""
+        while not self._stop.wait(PUMP_INTERVAL_S):
+            self._drain()
+        self._drain()
+
+    def _drain(self) -> None:
+        queue, resends = self._queue, self._resends
+        while queue:
+            channel, data, log_time_ns = queue.popleft()
+            try:
+                channel.log(data, log_time=log_time_ns)
+                self.published += 1
+            except Exception as exc:
+                self._failed(exc)
+        now = time.monotonic()
+        while resends and resends[0][0] <= now:
+            topic = resends.popleft()[1]
+            latest, channel = self._latest.get(topic), self._channels.get(topic)
+            if latest is not None and channel is not None:
+                try:
+                    channel.log(latest[0], log_time=latest[1])
+                except Exception as exc:
+                    self._failed(exc)
 
     def close(self) -> None:
-        """Stop the server (its clients are disconnected); idempotent."""
+        """Send what is queued, stop the server (its clients are disconnected); idempotent."""
         if self._closed:
             return
         self._closed = True
+        self._stop.set()
+        self._pump_thread.join()
         try:
             self._server.stop()
         finally:
