@@ -169,3 +169,65 @@ class LiveView:
         finally:
             for channel in self._channels.values():
                 channel.close()
+
+
+VEHICLE_COLORS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#f032e6", "#bfef45")
+
+
+def layout_json(n_vehicles: int = len(VEHICLE_COLORS)) -> str:
+    """The Foxglove layout shipped as foxglove/decsmu-layout.json: a Map of the vehicles
+    (`/vehicle/{sysid}/location`, whole tracks), the mission area, the searched area and the paths;
+    a Plot of coverage per stage; the last status."""
+    import foxglove.layouts as fl
+
+    vehicles = {
+        f"/vehicle/{sysid}/location": VEHICLE_COLORS[(sysid - 1) % len(VEHICLE_COLORS)]
+        for sysid in range(1, n_vehicles + 1)
+    }
+    map_panel = fl.MapPanel(
+        title="vehicles, mission area, searched area, paths",
+        config=fl.MapConfig(
+            layer="map",
+            topic_colors={**vehicles, "/map/area": "#1f77b4", "/map/searched": "#222222", "/plan/paths": "#ff7f0e"},
+            topic_config={topic: fl.MapTopicSettings(history_mode="all") for topic in vehicles},
+        ),
+    )
+    plot = fl.PlotPanel(
+        title="coverage",
+        config=fl.PlotConfig(
+            paths=[
+                fl.PlotSeries(value="/planner/stage.coverage", label="coverage at each stage end", enabled=True),
+                fl.PlotSeries(value="/planner/status.vehicles_alive", label="vehicles alive", enabled=False),
+            ],
+            min_y_value=0,
+            max_y_value=1,
+            show_legend=True,
+            x_axis_val="timestamp",
+            time_window_mode="automatic",
+        ),
+    )
+    status = fl.RawMessagesPanel(title="status", config=fl.RawMessagesConfig(topic_path="/planner/status"))
+    layout = fl.Layout(
+        content=fl.SplitContainer(
+            direction="row",
+            items=[
+                fl.SplitItem(proportion=2, content=map_panel),
+                fl.SplitItem(
+                    proportion=1,
+                    content=fl.SplitContainer(
+                        direction="column",
+                        items=[fl.SplitItem(proportion=1, content=plot), fl.SplitItem(proportion=1, content=status)],
+                    ),
+                ),
+            ],
+        )
+    )
+    return layout.to_json()
+
+
+if __name__ == "__main__":  # python -m planner.live > foxglove/decsmu-layout.json
+    import json
+    import sys
+
+    json.dump(json.loads(layout_json()), sys.stdout, indent=2)
+    sys.stdout.write("\n")

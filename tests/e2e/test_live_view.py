@@ -199,3 +199,13 @@ def test_a_port_in_use_is_one_line_and_exit_2_before_any_vehicle_starts(tmp_path
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot listen there" in lines[0] and "in use" in lines[0], proc.stderr
     assert not (tmp_path / "b.mcap").exists() and time.monotonic() - started < 30
+
+
+def test_the_shipped_layout_is_the_generated_one_and_shows_the_live_topics():
+    from planner.live import layout_json
+
+    shipped = json.loads((MAPS.parent / "foxglove" / "decsmu-layout.json").read_text())
+    assert shipped == json.loads(layout_json())
+    text = json.dumps(shipped)
+    for topic in ("/vehicle/1/location", "/map/area", "/map/searched", "/plan/paths", "/planner/stage.coverage"):
+        assert topic in text
