@@ -29,6 +29,7 @@ import time
 from array import array
 from collections import Counter
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -218,6 +219,8 @@ class Daemon:
         self.scheduler: Scheduler | None = None
         self.uplinks: list[_Uplink] = []
         self._reported_stages = 0
+        self._searched_worker: ThreadPoolExecutor | None = None
+        self._searched_job: Future | None = None
         # The live view first: a port in use fails here, before a vehicle starts or a log is made.
         self.live = None
         if foxglove_port is not None:
@@ -424,9 +427,7 @@ class Daemon:
         scheduler = self.scheduler
         if self._reported_stages < len(scheduler.stages):
             now_ns = time.time_ns()
-            self.recorder.record_geojson(
-                SEARCHED_TOPIC, searched_geojson(scheduler.covered, self.grid.mission, self.georef), now_ns
-            )
+            self._record_searched(now_ns)
             self._record_status(now_ns, len(scheduler.stages))
         while self._reported_stages < len(scheduler.stages):
             record = scheduler.stages[self._reported_stages]
@@ -444,6 +445,19 @@ class Daemon:
                     + (" (logged late: a vehicle stalled)" if record.late else ""),
                     record.stage,
                 )
+
+    def _record_searched(self, now_ns: int) -> None:
+        """`SEARCHED_TOPIC`, built on a worker thread: shapely releases the GIL, and the 5-40 ms a
+        stage takes (100 x 100 cells, 2 cores) are not the loop's. A stage that ends while the last
+        one is still being built is skipped (the next has it); the end of the mission always has one."""
+        if self._searched_job is not None and not self._searched_job.done():
+            return
+        if self._searched_worker is None:
+            self._searched_worker = ThreadPoolExecutor(1, thread_name_prefix="searched-area")
+        self._searched_job = self._searched_worker.submit(self._build_searched, self.scheduler.covered.copy(), now_ns)
+
+    def _build_searched(self, covered: np.ndarray, now_ns: int) -> None:
+        self.recorder.record_geojson(SEARCHED_TOPIC, searched_geojson(covered, self.grid.mission, self.georef), now_ns)
 
     def _record_status(self, now_ns: int, stage: int) -> None:
         """`STATUS_TOPIC`: each stage and each heartbeat period, for the live view and the log."""
@@ -655,6 +669,10 @@ class Daemon:
         for gcs in self.gcs:
             gcs.close()
         try:
+            if self._searched_worker is not None:
+                self._searched_worker.shutdown(wait=True)
+                if s is not None:  # where the mission ended
+                    self._build_searched(s.covered, time.time_ns())
             self.recorder.record_event(
                 "/planner/summary",
                 {k: val for k, val in r.to_json().items() if k not in ("config", "paths")},
