@@ -54,8 +54,9 @@ class LiveView:
         topics: dict[str, str] | None = None,
     ) -> None:
         try:
-            import foxglove
             from foxglove.websocket import ServerListener
+
+            import foxglove
         except ImportError:
             raise PlannerError(
                 "--foxglove needs the foxglove-sdk package: pip install 'decsmu-planner[live]'"
