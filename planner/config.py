@@ -18,6 +18,7 @@ from typing import Any
 import yaml
 
 from planner.errors import ConfigError
+from sim_vehicle.defaults import ACCEPTANCE_RADIUS_CELLS, AIRSPEED_M_S, MAX_TURN_RATE_DEG_S
 
 __all__ = ["EXACT_MAX_HORIZON_STEPS", "FITNESSES", "OPTIMIZERS", "PlannerConfig", "load_config"]
 
@@ -57,9 +58,10 @@ class PlannerConfig:
     seed: int = 0
     # planner serve: the simulated vehicles and the link (wall-clock seconds unless said otherwise)
     speedup: float | None = None  # simulated / wall time; None: one cell of flight takes 50 ms of wall time
-    airspeed_m_s: float = 25.0
-    max_turn_rate_deg_s: float = 45.0
-    acceptance_radius_cells: float = 0.35  # a waypoint is reached within this fraction of a cell
+    # flight: the defaults a hand-started sim_vehicle has too (sim_vehicle.defaults)
+    airspeed_m_s: float = AIRSPEED_M_S
+    max_turn_rate_deg_s: float = MAX_TURN_RATE_DEG_S
+    acceptance_radius_cells: float = ACCEPTANCE_RADIUS_CELLS  # a waypoint is reached within this fraction of a cell
     sim_rate_hz: float = 10.0  # vehicle simulation steps per simulated second
     positions_per_cell: float = 5.0  # GLOBAL_POSITION_INT samples per cell flown (coverage from telemetry)
     upload_lead_waypoints: int = 2  # upload the next stage when this many waypoints are left (at most H)

@@ -238,7 +238,7 @@ class Daemon:
     # --- start-up -----------------------------------------------------------------------------
 
     def _own_vehicle_specs(self) -> list[dict[str, Any]]:
-        flight = sim_vehicle_args(self.cfg, self.georef)
+        flight = sim_vehicle_args(self.cfg, self.georef, self.speedup)
         protocol = ["--attitude-rate-hz", "0", "--mission-item-timeout-s", repr(max(0.01, self.own_item_timeout_s))]
         signing = ["--signing-key", str(self.signing_key)] if self.signing_key is not None else []
         specs = []

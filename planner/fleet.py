@@ -30,6 +30,7 @@ from mission_io.georef import Georef
 from mission_io.link import Link, mavlink2
 from planner.config import PlannerConfig
 from planner.errors import PlannerError
+from sim_vehicle.defaults import MAX_TELEMETRY_WALL_HZ
 
 __all__ = ["Fleet", "FleetVehicle", "sim_vehicle_args"]
 
@@ -57,8 +58,12 @@ class FleetVehicle:
         return None if self.process is None else self.process.exit_code
 
 
-def sim_vehicle_args(cfg: PlannerConfig, georef: Georef) -> list[str]:
-    """The sim_vehicle options that make it fly as the config says (serve's own vehicles, benches)."""
+def sim_vehicle_args(cfg: PlannerConfig, georef: Georef, speedup: float | None = None) -> list[str]:
+    """The sim_vehicle options that make it fly as the config says (serve's own vehicles, benches).
+
+    sim_vehicle caps each telemetry stream at MAX_TELEMETRY_WALL_HZ of wall time; serve's default
+    (5 positions per cell, 50 ms of wall time per cell) is exactly 100/s. With `speedup`, a position
+    stream that needs more lifts the cap to what it needs."""
     position_rate_hz = cfg.positions_per_cell * cfg.airspeed_m_s / georef.cell_size_m
     if position_rate_hz > 100.0:
         raise PlannerError(
@@ -78,7 +83,11 @@ def sim_vehicle_args(cfg: PlannerConfig, georef: Georef) -> list[str]:
         repr(georef.altitude_m),
         "--position-rate-hz",
         repr(position_rate_hz),
-    ]
+    ] + (
+        ["--max-wall-rate-hz", repr(position_rate_hz * speedup)]
+        if speedup is not None and position_rate_hz * speedup > MAX_TELEMETRY_WALL_HZ
+        else []
+    )
 
 
 def _is_autopilot_heartbeat(msg: Message) -> bool:

@@ -1,6 +1,6 @@
 """`sim_vehicle`: one simulated fixed-wing vehicle per process, SITL-style.
 
-    sim_vehicle --instance N                      # sysid N+1, UDP 127.0.0.1:14560+10N
+    sim_vehicle --instance N  (or -I N)           # sysid N+1, UDP 127.0.0.1:14560+10N
     sim_vehicle --instance 2 --lat 21.5 --lon -158.0 --heading-deg 135 --speedup 20
     sim_vehicle --cell 0 0 --map-georef maps/island.yaml --heading-deg 135
     sim_vehicle --out udpout:127.0.0.1:14550       # also send to a listening ground station
@@ -27,12 +27,14 @@ import yaml
 
 from mission_io.errors import MissionIoError
 from mission_io.missions import load_georef
+from sim_vehicle.defaults import ACCEPTANCE_RADIUS_CELLS
 from sim_vehicle.errors import SimVehicleError
 from sim_vehicle.vehicle import DEFAULT_PORT_BASE, GCS_WRITES, PORT_STRIDE, SimVehicle, VehicleConfig, main_loop
 
 __all__ = ["build_parser", "config_from_args", "main"]
 
 PROG = "sim_vehicle"
+MAX_INSTANCE = 254  # sysid N+1 is at most 255
 
 
 class _OneLineParser(argparse.ArgumentParser):
@@ -54,10 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
         "'sim_vehicle: sysid N listening on udp HOST:PORT'.",
     )
     p.add_argument(
+        "-I",
         "--instance",
         type=int,
         default=0,
-        help="instance number N: sysid N+1, UDP port %d + %d*N (default 0)" % (DEFAULT_PORT_BASE, PORT_STRIDE),
+        help="instance number N in 0..%d: sysid N+1, UDP port %d + %d*N (default 0)"
+        % (MAX_INSTANCE, DEFAULT_PORT_BASE, PORT_STRIDE),
     )
     p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (default instance+1)")
     p.add_argument("--host", default=d.host, help="address to bind (default %(default)s, loopback)")
@@ -120,14 +124,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-turn-rate-deg-s",
         type=float,
         default=d.max_turn_rate_deg_s,
-        help="maximum turn rate, deg/s (default %(default)s)",
+        help="maximum turn rate, deg/s (default %(default)s, as planner serve's vehicles)",
     )
     p.add_argument(
         "--acceptance-radius-m",
         type=float,
         default=None,
-        help="waypoint acceptance radius, m (default 1.5 turn radii = 1.5*airspeed/turn rate: 215 m); "
-        "the default loiter radius is the larger of this and 1.5 turn radii",
+        help="waypoint acceptance radius, m (default with --map-georef %g x the cell size, as planner serve's "
+        "vehicles; else 1.5 turn radii = 1.5*airspeed/turn rate: %.0f m); the default loiter radius is the larger "
+        "of this and 1.5 turn radii" % (ACCEPTANCE_RADIUS_CELLS, d.effective_acceptance_radius_m),
     )
     p.add_argument(
         "--sim-rate-hz",
@@ -140,13 +145,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--position-rate-hz",
         type=float,
         default=d.position_rate_hz,
-        help="GLOBAL_POSITION_INT rate in simulated time, 0 = off (default %(default)s)",
+        help="GLOBAL_POSITION_INT rate in simulated time, 0 = off, capped by --max-wall-rate-hz (default %(default)s)",
     )
     p.add_argument(
         "--attitude-rate-hz",
         type=float,
         default=d.attitude_rate_hz,
-        help="ATTITUDE rate in simulated time, 0 = off (default %(default)s)",
+        help="ATTITUDE rate in simulated time, 0 = off, capped by --max-wall-rate-hz (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-wall-rate-hz",
+        type=float,
+        default=d.max_wall_rate_hz,
+        help="cap on each telemetry stream (GLOBAL_POSITION_INT, ATTITUDE) in WALL time, whatever the speed-up: "
+        "at --speedup 160 a 5 Hz stream would be 800 messages/s (default %(default)s)",
     )
     p.add_argument(
         "--mission-item-timeout-s",
@@ -211,12 +223,12 @@ def _check_cell_on_map(cell: Sequence[int], georef_path: Path) -> None:
 
 def config_from_args(args: argparse.Namespace) -> VehicleConfig:
     """Parsed arguments -> a validated VehicleConfig; SimVehicleError / MissionIoError on bad values."""
-    if args.instance < 0:
-        raise SimVehicleError(f"--instance {args.instance} must be >= 0")
+    if not 0 <= args.instance <= MAX_INSTANCE:
+        raise SimVehicleError(f"--instance {args.instance} is outside 0..{MAX_INSTANCE} (sysid N+1 <= 255)")
     sysid = args.instance + 1 if args.sysid is None else args.sysid
     port = DEFAULT_PORT_BASE + PORT_STRIDE * args.instance if args.port is None else args.port
     defaults = VehicleConfig()
-    lat, lon, altitude = defaults.lat_deg, defaults.lon_deg, defaults.altitude_m
+    lat, lon, altitude, acceptance = defaults.lat_deg, defaults.lon_deg, defaults.altitude_m, None
     if args.cell is not None:
         if args.map_georef is None:
             raise SimVehicleError("--cell needs --map-georef")
@@ -226,6 +238,7 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         _check_cell_on_map(args.cell, Path(args.map_georef))
         lat, lon = georef.cell_to_latlon(*args.cell)
         altitude = georef.altitude_m
+        acceptance = ACCEPTANCE_RADIUS_CELLS * georef.cell_size_m
     elif args.map_georef is not None:
         raise SimVehicleError("--map-georef is used only with --cell")
     elif (args.lat is None) != (args.lon is None):
@@ -243,11 +256,12 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         altitude_m=altitude if args.altitude_m is None else args.altitude_m,
         airspeed_m_s=args.airspeed_m_s,
         max_turn_rate_deg_s=args.max_turn_rate_deg_s,
-        acceptance_radius_m=args.acceptance_radius_m,
+        acceptance_radius_m=acceptance if args.acceptance_radius_m is None else args.acceptance_radius_m,
         sim_rate_hz=args.sim_rate_hz,
         speedup=args.speedup,
         position_rate_hz=args.position_rate_hz,
         attitude_rate_hz=args.attitude_rate_hz,
+        max_wall_rate_hz=args.max_wall_rate_hz,
         duration_s=args.duration_s,
         mission_item_timeout_s=args.mission_item_timeout_s,
         mission_retries=args.mission_retries,

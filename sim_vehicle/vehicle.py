@@ -98,6 +98,7 @@ from mission_io.georef import Georef
 from mission_io.link import LinkError, mavlink2, new_codec, parse_datagram, parse_endpoint
 from mission_io.protocol import MissionServer, _addressed_to
 from mission_io.signing import Signing
+from sim_vehicle.defaults import AIRSPEED_M_S, MAX_TELEMETRY_WALL_HZ, MAX_TURN_RATE_DEG_S
 from sim_vehicle.dynamics import State, compass_deg_to_theta, step, theta_to_compass_deg
 from sim_vehicle.errors import VehicleConfigError
 from sim_vehicle.guidance import (
@@ -190,14 +191,15 @@ class VehicleConfig:
     lon_deg: float = 149.165237
     heading_deg: float = 0.0
     altitude_m: float = 120.0
-    airspeed_m_s: float = 25.0
-    max_turn_rate_deg_s: float = 10.0
+    airspeed_m_s: float = AIRSPEED_M_S
+    max_turn_rate_deg_s: float = MAX_TURN_RATE_DEG_S
     acceptance_radius_m: float | None = None
     climb_rate_m_s: float = 5.0
     sim_rate_hz: float = 50.0
     speedup: float = 1.0
     position_rate_hz: float = 5.0
     attitude_rate_hz: float = 5.0
+    max_wall_rate_hz: float = MAX_TELEMETRY_WALL_HZ  # each telemetry stream at most this often per wall second
     duration_s: float | None = None
     max_mission_items: int = 1000
     mission_item_timeout_s: float = 1.5
@@ -266,6 +268,11 @@ class VehicleConfig:
             math.isfinite(self.attitude_rate_hz) and 0.0 <= self.attitude_rate_hz <= 100.0,
             "--attitude-rate-hz",
             f"{self.attitude_rate_hz} must be in [0, 100]",
+        )
+        need(
+            math.isfinite(self.max_wall_rate_hz) and 0.0 < self.max_wall_rate_hz <= 1e6,
+            "--max-wall-rate-hz",
+            f"{self.max_wall_rate_hz} must be in (0, 1e6]",
         )
         need(
             math.isfinite(self.mission_item_timeout_s) and 0.01 <= self.mission_item_timeout_s <= 60.0,
@@ -355,8 +362,8 @@ class SimVehicle:
         self.steps = 0
         self.bad_frames = 0
         self.max_lag_s = 0.0
-        self.position_interval_s = 1.0 / c.position_rate_hz if c.position_rate_hz > 0 else math.inf
-        self.attitude_interval_s = 1.0 / c.attitude_rate_hz if c.attitude_rate_hz > 0 else math.inf
+        self.position_interval_s = self.stream_interval_s(c.position_rate_hz)
+        self.attitude_interval_s = self.stream_interval_s(c.attitude_rate_hz)
         self._next_position_s = 0.0
         self._next_attitude_s = 0.0
         self._mission_version = -1
@@ -762,7 +769,7 @@ class SimVehicle:
                 return mavlink2.MAV_RESULT_DENIED  # a vehicle nobody can see is one a planner loses
             interval_s = math.inf
         elif interval_us == 0:
-            interval_s = 1.0 / defaults[msg_id] if defaults[msg_id] > 0 else math.inf
+            interval_s = self.stream_interval_s(defaults[msg_id])
         else:
             interval_s = max(interval_us / 1e6, self.min_stream_interval_s(defaults[msg_id]))
         if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
@@ -773,12 +780,22 @@ class SimVehicle:
             self._next_attitude_s = self.sim_time_s
         return mavlink2.MAV_RESULT_ACCEPTED
 
+    @property
+    def wall_floor_s(self) -> float:
+        """The shortest interval (simulated s) of any telemetry stream: max_wall_rate_hz of wall time."""
+        return self.config.speedup / self.config.max_wall_rate_hz
+
+    def stream_interval_s(self, rate_hz: float) -> float:
+        """A stream configured at `rate_hz` (simulated; 0 = off) -> its interval, simulated s, capped
+        at max_wall_rate_hz of wall time."""
+        return max(1.0 / rate_hz, self.wall_floor_s) if rate_hz > 0 else math.inf
+
     def min_stream_interval_s(self, configured_hz: float) -> float:
         """The shortest interval (simulated s) SET_MESSAGE_INTERVAL may set for a stream configured at
-        `configured_hz` (simulated): the rules above MIN_STREAM_INTERVAL_S."""
+        `configured_hz` (simulated): the rules above MIN_STREAM_INTERVAL_S, within the wall cap."""
         base_s = 1.0 / (configured_hz if configured_hz > 0 else DEFAULT_STREAM_HZ)
         floor_s = max(base_s / STREAM_RATE_FACTOR, self.config.speedup / MAX_STREAM_WALL_HZ, MIN_STREAM_INTERVAL_S)
-        return min(base_s, floor_s)
+        return max(min(base_s, floor_s), self.wall_floor_s)
 
     def _sync_mission(self) -> None:
         if self.server.version == self._mission_version:

@@ -4,6 +4,9 @@ from mission_io.link import Link
 from sim_vehicle.launch import spawn_vehicle
 
 START_LAT, START_LON = 21.5, -158.0
+# The tests' geometry (turn radius 143 m, loiter radius 215 m) is worked out for 10 deg/s, the
+# vehicle's default until it took serve's 45 deg/s; a test's own extra_args come after and win.
+TURN_RATE_ARGS = ("--max-turn-rate-deg-s", "10")
 
 
 @pytest.fixture
@@ -29,7 +32,7 @@ def vehicles():
             lon_deg=lon_deg,
             heading_deg=heading_deg,
             speedup=speedup,
-            extra_args=extra_args,
+            extra_args=[*TURN_RATE_ARGS, *extra_args],
         )
         link = Link(vehicle.url, **(link_kwargs or {}))
         started.append((vehicle, link))

@@ -1,3 +1,4 @@
+import math
 import re
 import subprocess
 import sys
@@ -5,6 +6,7 @@ import sys
 import pytest
 
 from mission_io.georef import Georef
+from planner.config import PlannerConfig
 from sim_vehicle.cli import build_parser, config_from_args
 
 
@@ -27,9 +29,28 @@ def test_defaults():
         1.0,
         50.0,
         25.0,
-        10.0,
+        45.0,
     )
-    assert c.effective_acceptance_radius_m == pytest.approx(1.5 * 25.0 / 0.17453292519943295)
+    assert c.effective_acceptance_radius_m == pytest.approx(1.5 * 25.0 / math.radians(45.0))
+    assert c.max_wall_rate_hz == 100.0
+
+
+def test_defaults_are_serves():
+    """A hand-started vehicle flies as serve's own: the same turn rate, and with a georef the same
+    acceptance radius (a share of the cell); the numbers live in sim_vehicle.defaults."""
+    cfg = PlannerConfig()
+    c = config("--cell", "3", "4", "--map-georef", "maps/circle.yaml")
+    assert (c.airspeed_m_s, c.max_turn_rate_deg_s) == (cfg.airspeed_m_s, cfg.max_turn_rate_deg_s)
+    assert c.effective_acceptance_radius_m == pytest.approx(cfg.acceptance_radius_cells * 200.0)  # 70 m
+    assert (
+        config("--cell", "3", "4", "--map-georef", "maps/circle.yaml", "--acceptance-radius-m", "9").acceptance_radius_m
+        == 9
+    )
+
+
+def test_short_instance_option():
+    c = config("-I", "3")
+    assert (c.sysid, c.port) == (4, 14590)
 
 
 def test_cell_start_uses_the_georef():
@@ -46,8 +67,10 @@ def test_cell_start_uses_the_georef():
         (["--sysid", "256"], "--sysid"),
         (["--port", "70000"], "--port"),
         (["--instance", "-1"], "--instance"),
-        (["--instance", "6600"], "--sysid"),
-        (["--instance", "6600", "--sysid", "5"], "--port"),
+        (["--instance", "5000"], "--instance 5000 is outside 0..254"),
+        (["-I", "255"], "--instance 255 is outside 0..254"),
+        (["--instance", "6600", "--sysid", "5"], "--instance"),
+        (["--max-wall-rate-hz", "0"], "--max-wall-rate-hz"),
         (["--lat", "95", "--lon", "0"], "--lat"),
         (["--lat", "10"], "--lat and --lon"),
         (["--cell", "1", "2"], "--map-georef"),

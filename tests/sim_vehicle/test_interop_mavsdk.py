@@ -22,7 +22,15 @@ HOME = Georef(START_LAT, START_LON, 1.0)
 @pytest.fixture
 def station():
     # port 0: the vehicle binds a port the OS chooses and spawn_vehicle reads it back.
-    vehicle = spawn_vehicle(sysid=1, lat_deg=START_LAT, lon_deg=START_LON, heading_deg=90.0, speedup=10.0)
+    # 10 deg/s: the orbit geometry below is worked out for it (the default is serve's 45)
+    vehicle = spawn_vehicle(
+        sysid=1,
+        lat_deg=START_LAT,
+        lon_deg=START_LON,
+        heading_deg=90.0,
+        speedup=10.0,
+        extra_args=["--max-turn-rate-deg-s", "10"],
+    )
     gcs = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
         assert int(gcs.add_any_connection(f"udpout://127.0.0.1:{vehicle.port}")) == 0  # ConnectionResult.SUCCESS

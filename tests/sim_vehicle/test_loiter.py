@@ -20,6 +20,7 @@ class Flight:
     """A vehicle, what it sent, and the track it flew (x east, y north, turn rate) per step."""
 
     def __init__(self, **config):
+        config = {"max_turn_rate_deg_s": math.degrees(W), **config}  # the geometry below is worked out for W
         self.vehicle = SimVehicle(VehicleConfig(port=0, lat_deg=START_LAT, lon_deg=START_LON, **config))
         self.sent = []
         self.vehicle.send = lambda msg, to=None: self.sent.append(msg)

@@ -6,6 +6,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections import Counter
 
 import pytest
 from conftest import START_LAT, START_LON
@@ -115,7 +116,8 @@ def test_position_stream_is_eq4_flight_in_simulated_time(vehicles):
     msgs = collect(link, 2.0, {"GLOBAL_POSITION_INT", "ATTITUDE"})
     positions = [(t, m) for t, m in msgs if m.get_type() == "GLOBAL_POSITION_INT"]
     attitudes = [m for t, m in msgs if m.get_type() == "ATTITUDE"]
-    assert len(positions) > 200 and len(attitudes) > 200  # 5 Hz simulated at 40x = 200/s
+    # 5 Hz simulated at 40x would be 200/s: each stream is capped at 100/s of wall time
+    assert 150 < len(positions) <= 215 and 150 < len(attitudes) <= 215
     xy = [HOME.latlon_to_xy_m(m.lat / 1e7, m.lon / 1e7) for _, m in positions]
     for (_, a), (_, b), pa, pb in zip(positions, positions[1:], xy, xy[1:]):
         dt_s = (b.time_boot_ms - a.time_boot_ms) / 1000.0
@@ -482,3 +484,16 @@ def test_a_flood_of_valid_frames_does_not_stop_the_simulation_clock(vehicles):
     sim_s = (positions[-1].time_boot_ms - positions[0].time_boot_ms) / 1000.0
     assert sim_s > 0.25 * 20.0 * wall_s  # without a bound per wake the clock stands still
     assert vehicle.alive()
+
+
+def test_telemetry_is_capped_in_wall_time_at_high_speedups(vehicles):
+    """At 160x a 5 Hz (simulated) stream would be 800 messages/s: each is capped at 100/s of wall time
+    (--max-wall-rate-hz), SET_MESSAGE_INTERVAL cannot lift it, the option can."""
+    vehicle, link = vehicles(speedup=160.0)
+    link.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 30, 1e4, 0, 0, 0, 0, 0))
+    collect(link, 0.3)
+    counts = Counter(m.get_type() for _, m in collect(link, 2.0, {"GLOBAL_POSITION_INT", "ATTITUDE"}))
+    assert 160 <= counts["GLOBAL_POSITION_INT"] <= 215 and 160 <= counts["ATTITUDE"] <= 215, counts
+    vehicle, link = vehicles(sysid=2, speedup=160.0, extra_args=["--max-wall-rate-hz", "400"])
+    counts = Counter(m.get_type() for _, m in collect(link, 2.0, {"GLOBAL_POSITION_INT", "ATTITUDE"}))
+    assert 640 <= counts["GLOBAL_POSITION_INT"] <= 830 and 640 <= counts["ATTITUDE"] <= 830, counts

@@ -56,7 +56,7 @@ class _OneLineParser(argparse.ArgumentParser):
 def _start(kind, sysid, start, georef, cfg, speedup, item_timeout_s):
     lat, lon = georef.cell_to_latlon(start.col, start.row)
     heading = heading_to_compass_deg(start.heading)
-    common = sim_vehicle_args(cfg, georef) + ["--wait-for-gcs", "--exit-with-parent"]
+    common = sim_vehicle_args(cfg, georef, speedup) + ["--wait-for-gcs", "--exit-with-parent"]
     if kind == "mavsdk":
         return spawn_mavsdk_vehicle(
             sysid=sysid, lat_deg=lat, lon_deg=lon, heading_deg=heading, speedup=speedup, extra_args=common
