@@ -92,7 +92,7 @@ import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from mission_io.georef import Georef
 from mission_io.link import LinkError, mavlink2, new_codec, parse_datagram, parse_endpoint
@@ -151,6 +151,17 @@ STREAM_RATE_FACTOR = 4.0
 MAX_STREAM_WALL_HZ = 50.0
 DEFAULT_STREAM_HZ = 5.0
 UINT64_MAX = (1 << 64) - 1
+# Parameters (the parameter protocol; every one MAV_PARAM_TYPE_REAL32): id -> VehicleConfig field.
+# An id is the command-line option in capitals, units kept, within MAVLink's 16 characters.
+PARAMS = (
+    ("AIRSPEED_M_S", "airspeed_m_s"),
+    ("TURN_RATE_DEG_S", "max_turn_rate_deg_s"),
+    ("ACCEPT_RADIUS_M", "acceptance_radius_m"),
+    ("POSITION_RATE_HZ", "position_rate_hz"),
+    ("ATTITUDE_RATE_HZ", "attitude_rate_hz"),
+)
+PARAM_LIST_INTERVAL_S = 0.02  # PARAM_REQUEST_LIST: one PARAM_VALUE per this many wall seconds, not a burst
+_PARAM_MESSAGES = {"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"}
 _WARNING = mavlink2.MAV_SEVERITY_WARNING
 
 Address = tuple[str, int]
@@ -366,6 +377,8 @@ class SimVehicle:
         self.attitude_interval_s = self.stream_interval_s(c.attitude_rate_hz)
         self._next_position_s = 0.0
         self._next_attitude_s = 0.0
+        self._param_queue: list[tuple[Address | None, int]] = []  # PARAM_REQUEST_LIST answers still to send
+        self._next_param_s = 0.0  # wall
         self._mission_version = -1
         self._targets: list[_Target] = []
         self._plan: tuple[int, int] | None = None  # (mission version, current seq) the orbit below belongs to
@@ -497,6 +510,7 @@ class SimVehicle:
             mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
             | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
         )
         return mavlink2.MAVLink_autopilot_version_message(
             caps, 0x00010000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.config.uid
@@ -691,6 +705,9 @@ class SimVehicle:
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._on_command(msg, addr, owner)
             return
+        if kind in _PARAM_MESSAGES:
+            self._on_param(msg, addr, owner)
+            return
         if kind in _MISSION_WRITES and not self._may_write(msg, addr, owner):
             self._reply(self._write_refusal(msg), addr)
             return
@@ -735,6 +752,83 @@ class SimVehicle:
             result, replies = self._set_current(command, msg.param1)
         ack = mavlink2.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         self._reply([ack, *replies], addr)
+
+    # -- parameters ----------------------------------------------------------------------
+
+    def param(self, index: int) -> float:
+        attr = PARAMS[index][1]
+        return self.acceptance_radius_m if attr == "acceptance_radius_m" else getattr(self.config, attr)
+
+    def param_value(self, index: int) -> mavlink2.MAVLink_message:
+        return mavlink2.MAVLink_param_value_message(
+            PARAMS[index][0].encode("ascii"), self.param(index), mavlink2.MAV_PARAM_TYPE_REAL32, len(PARAMS), index
+        )
+
+    def _on_param(self, msg: mavlink2.MAVLink_message, addr: Address | None, owner: bool) -> None:
+        """PARAM_REQUEST_LIST (answered paced, `run`), PARAM_REQUEST_READ (by index, or by id for index
+        -1; an unknown one is ignored, as mavlink.io says) and PARAM_SET (a write: `_may_write`)."""
+        if not _addressed_to(msg, self.config.sysid, COMPONENT_ID):
+            return
+        kind = msg.get_type()
+        if kind == "PARAM_REQUEST_LIST":  # a repeated request restarts that asker's list
+            self._param_queue = [q for q in self._param_queue if q[0] != addr] + [(addr, i) for i in range(len(PARAMS))]
+            return
+        index = msg.param_index if kind == "PARAM_REQUEST_READ" and msg.param_index != -1 else None
+        if index is None:
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
+            name = name.rstrip("\x00")
+            index = next((i for i, (n, _) in enumerate(PARAMS) if n == name), None)
+            if index is None:
+                if kind == "PARAM_SET":
+                    self._reply([self.statustext(f"Param set: no parameter {name[:16]}", _WARNING)], addr)
+                return
+        if not 0 <= index < len(PARAMS):
+            return
+        if kind == "PARAM_REQUEST_READ":
+            self._reply([self.param_value(index)], addr)
+            return
+        if not self._may_write(msg, addr, owner):
+            self.denied_writes += 1
+            refusal = f"Param set {PARAMS[index][0]} denied: not the owner"
+        else:
+            refusal = self._set_param(index, msg.param_value, msg.param_type)
+        if refusal is not None:  # as autopilots do: the unchanged value, and why
+            self._reply([self.param_value(index), self.statustext(refusal, _WARNING)], addr)
+            return
+        self.send(self.param_value(index))  # the vehicle's new state: every peer hears it
+
+    def _set_param(self, index: int, value: float, param_type: int) -> str | None:
+        """Validate (VehicleConfig's rules) and apply at once -> None, or why the value is refused."""
+        name, attr = PARAMS[index]
+        if param_type != mavlink2.MAV_PARAM_TYPE_REAL32:
+            return f"{name}: type {param_type} refused, REAL32 only"
+        if attr == "position_rate_hz" and value == 0:
+            return f"{name} 0: positions cannot be off"
+        try:
+            replace(self.config, **{attr: value}).validate()
+        except VehicleConfigError as exc:
+            return f"{name} {str(exc).split(' ', 1)[1]}"
+        setattr(self.config, attr, value)
+        if attr == "max_turn_rate_deg_s":
+            self.max_turn_rate_rad_s = math.radians(value)
+        elif attr == "acceptance_radius_m":
+            self.acceptance_radius_m = value
+        elif attr == "position_rate_hz":
+            self.position_interval_s, self._next_position_s = self.stream_interval_s(value), self.sim_time_s
+        elif attr == "attitude_rate_hz":
+            self.attitude_interval_s, self._next_attitude_s = self.stream_interval_s(value), self.sim_time_s
+        if self.orbit is not None and attr != "position_rate_hz" and attr != "attitude_rate_hz":
+            # The circle being flown must stay flyable with the new airspeed / turn rate.
+            requested = 0.0 if self.orbit.seq is None else self._targets[self.orbit.seq].param3
+            self.orbit = replace(self.orbit, radius_m=self._loiter_radius_m(requested))
+        return None
+
+    def _send_param_list(self, now: float) -> None:
+        """One queued PARAM_REQUEST_LIST answer per PARAM_LIST_INTERVAL_S of wall time."""
+        if self._param_queue and now >= self._next_param_s:
+            addr, index = self._param_queue.pop(0)
+            self.send(self.param_value(index), addr)
+            self._next_param_s = now + PARAM_LIST_INTERVAL_S
 
     def _set_current(self, command: int, param1: float) -> tuple[int, list[mavlink2.MAVLink_message]]:
         """DO_SET_MISSION_CURRENT / MISSION_START -> (MAV_RESULT, messages to send after the ACK).
@@ -936,7 +1030,10 @@ class SimVehicle:
                 next_beat = max(next_beat + 1.0, now + 0.5)
             partner = self.server.transfer_source
             self._reply(self.server.poll(now), partner)
+            self._send_param_list(now)
             due = min(wall0 + (self.steps + 1) * self.dt_s / c.speedup, next_beat, end)
+            if self._param_queue:
+                due = min(due, self._next_param_s)
             wait = max(0.0, due - time.monotonic())
             if 0.0 < wait < MIN_WAKE_S:
                 wait = MIN_WAKE_S
