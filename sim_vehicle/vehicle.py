@@ -26,41 +26,63 @@ answered and takes no place.
 - Frames from the owner's address with another sysid/compid (a router forwarding another
   ground station) and frames from watchers are read-only: they may read the mission
   (MISSION_REQUEST_LIST / MISSION_REQUEST_INT) and request messages (REQUEST_MESSAGE, ...).
-- Writes: MISSION_COUNT (an upload; 0 clears), MISSION_CLEAR_ALL, MISSION_SET_CURRENT and the
-  commands DO_SET_MISSION_CURRENT, MISSION_START and SET_MESSAGE_INTERVAL. With gcs_writes
+- Writes: MISSION_COUNT (an upload; 0 clears), MISSION_CLEAR_ALL, MISSION_SET_CURRENT, PARAM_SET and
+  the commands DO_SET_MISSION_CURRENT, MISSION_START and SET_MESSAGE_INTERVAL. With gcs_writes
   "owner" (the default, --gcs-writes) only the owner writes; with "any" (stock autopilots, per
   mavlink.io) anyone does. Either way, while an upload is open only its partner (address +
   sysid/compid; MissionServer) writes. A refused write gets MISSION_ACK MAV_MISSION_DENIED
   (MISSION_COUNT, MISSION_CLEAR_ALL), COMMAND_ACK MAV_RESULT_DENIED (the commands), or the
-  unchanged MISSION_CURRENT and a STATUSTEXT (MISSION_SET_CURRENT, which has no ACK); counted in
-  `denied_writes`. MISSION_ITEM_INT / MISSION_ACK from anyone but the upload's partner are ignored.
+  unchanged MISSION_CURRENT and a STATUSTEXT (MISSION_SET_CURRENT, which has no ACK), or the
+  unchanged PARAM_VALUE and a STATUSTEXT (PARAM_SET); counted in `denied_writes`.
+  MISSION_ITEM_INT / MISSION_ACK from anyone but the upload's partner are ignored.
 - Answers (ACKs, requested items and messages) go to their asker only: an ACK meant for one
-  ground station never reaches another that uses the same sysid. Telemetry, MISSION_CURRENT and
-  MISSION_ITEM_REACHED go to every peer (and --out).
+  ground station never reaches another that uses the same sysid. Telemetry, MISSION_CURRENT,
+  MISSION_ITEM_REACHED and the PARAM_VALUE of a value set go to every peer (and --out).
 An address is all the vehicle can check: a sender that forges the owner's source address is the
 owner. MAVLink signing is the cure; `_accept` (a check on each received frame) and `_encode` /
 `_decode` (the codecs) are where it goes.
 
 Clocks: simulated time = speedup * wall time since start, advanced in fixed steps of
 1 / sim_rate_hz simulated seconds. GLOBAL_POSITION_INT and ATTITUDE rates are in simulated time
-(position_rate_hz, attitude_rate_hz; at 50x a 5 Hz stream is 250 msgs/s of wall time) and
-time_boot_ms is simulated milliseconds. HEARTBEAT, SYS_STATUS and MISSION_CURRENT go out at
-1 Hz of WALL time, because ground stations judge liveness on their own clock (MAVSDK drops a
-system after ~3 s without heartbeats). Mission protocol timeouts are wall time too.
+(position_rate_hz, attitude_rate_hz), each capped at max_wall_rate_hz of WALL time
+(--max-wall-rate-hz, default MAX_TELEMETRY_WALL_HZ = 100: at 160x a 5 Hz stream would be 800
+msgs/s, it is 100; serve's own vehicles need exactly 100 positions/s at its default speed-up and
+lift the cap when they need more), and time_boot_ms is simulated milliseconds. HEARTBEAT,
+SYS_STATUS and MISSION_CURRENT go out at 1 Hz of WALL time, because ground stations judge
+liveness on their own clock (MAVSDK drops a system after ~3 s without heartbeats). Mission
+protocol timeouts are wall time too.
 
 Sent: HEARTBEAT (component 1, MAV_TYPE_FIXED_WING, MAV_AUTOPILOT_GENERIC), GLOBAL_POSITION_INT,
 ATTITUDE (roll = the coordinated-turn bank angle), SYS_STATUS (errors_comm = bad frames seen),
 MISSION_CURRENT (seq = count, mission_state COMPLETE after the last waypoint; seq = the loiter
 item, ACTIVE, while a NAV_LOITER_UNLIM is flown), MISSION_ITEM_REACHED, STATUSTEXT (loitering,
-refused commands), AUTOPILOT_VERSION (uid = --uid, so a planner can tell the vehicle it started
-from another answering on the same port). COMMAND_LONG / COMMAND_INT: REQUEST_MESSAGE
-(AUTOPILOT_VERSION, HOME_POSITION and every message above), REQUEST_AUTOPILOT_CAPABILITIES,
-GET_HOME_POSITION, SET_MESSAGE_INTERVAL (GLOBAL_POSITION_INT, ATTITUDE in simulated time; a
-shorter interval than allowed is raised to the floor: no faster than STREAM_RATE_FACTOR x the
-configured rate nor than MAX_STREAM_WALL_HZ of wall time, whichever is lower, but never slower
-than the configured rate; GLOBAL_POSITION_INT and HEARTBEAT cannot be switched off: DENIED),
-DO_SET_MISSION_CURRENT and MISSION_START (a seq outside the mission: MAV_RESULT_FAILED and a
-STATUSTEXT saying why); anything else gets MAV_RESULT_UNSUPPORTED.
+refused commands, refused parameter values), AUTOPILOT_VERSION (uid = --uid, so a planner can tell
+the vehicle it started from another answering on the same port), PARAM_VALUE (Parameters, below).
+COMMAND_LONG / COMMAND_INT: REQUEST_MESSAGE (AUTOPILOT_VERSION, HOME_POSITION and every message
+above), REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION, SET_MESSAGE_INTERVAL (GLOBAL_POSITION_INT,
+ATTITUDE in simulated time; a shorter interval than allowed is raised to the floor: no faster
+than STREAM_RATE_FACTOR x the configured rate nor than MAX_STREAM_WALL_HZ of wall time, whichever
+is lower, but never slower than the configured rate, and never above the wall cap;
+GLOBAL_POSITION_INT and HEARTBEAT cannot be switched off: DENIED), DO_SET_MISSION_CURRENT and
+MISSION_START (a seq outside the mission: MAV_RESULT_FAILED and a STATUSTEXT saying why);
+anything else gets MAV_RESULT_UNSUPPORTED.
+
+Parameters (mavlink.io's parameter protocol, component 1, all MAV_PARAM_TYPE_REAL32; an id is the
+command-line option in capitals, units kept, within 16 characters; PARAMS lists them in index
+order): AIRSPEED_M_S (--airspeed-m-s), TURN_RATE_DEG_S (--max-turn-rate-deg-s), ACCEPT_RADIUS_M
+(--acceptance-radius-m: the radius in use, the default one if none was given), POSITION_RATE_HZ
+and ATTITUDE_RATE_HZ (--position-rate-hz, --attitude-rate-hz: simulated Hz, still under the wall
+cap). PARAM_REQUEST_LIST gets one PARAM_VALUE per parameter (param_count, param_index), paced
+PARAM_LIST_INTERVAL_S of wall time apart rather than in one burst; a ground station re-reads the
+ones a lossy link lost. PARAM_REQUEST_READ reads one by index, or by id for index -1; an unknown
+one is ignored. Both are reads (anyone). PARAM_SET is a write (the rules above) and takes effect at
+once: it is checked as the option is (VehicleConfig.validate; POSITION_RATE_HZ may not be 0, as
+SET_MESSAGE_INTERVAL may not switch positions off; the type must be REAL32), then the new
+PARAM_VALUE goes to every peer; a refused value gets, as autopilots answer, the unchanged
+PARAM_VALUE and a STATUSTEXT saying why, to the sender; an unknown id a STATUSTEXT. A new airspeed,
+turn rate or acceptance radius also resizes the orbit being flown (a loiter radius must stay
+flyable); the acceptance radius keeps its value when the airspeed or turn rate changes. A rate set
+replaces what SET_MESSAGE_INTERVAL had set for that stream.
 
 Flight: constant airspeed, turn rate limited (Eq. 4); toward the current mission item.
 - NAV_WAYPOINT (16): reached inside acceptance_radius_m (MISSION_ITEM_REACHED, then the next).
