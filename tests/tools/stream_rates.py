@@ -1,18 +1,25 @@
 """Messages per wall second a vehicle sends, by type: `python -m tests.tools.stream_rates --speedup 160`.
 
 Starts one sim_vehicle (port 0), talks to it once (so it sends to us), counts what arrives over
---seconds of wall time and prints one line per message type. Extra sim_vehicle options go after
+--seconds of wall time and prints one line per message type, and the vehicle's CPU (Linux /proc). Extra sim_vehicle options go after
 `--`, e.g. `-- --position-rate-hz 0.625 --attitude-rate-hz 0`.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections import Counter
 
 from mission_io.link import Link
 from sim_vehicle.launch import spawn_vehicle
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main() -> None:
@@ -26,7 +33,7 @@ def main() -> None:
         try:
             link.wait_heartbeat(1, timeout_s=10.0)
             counts: Counter[str] = Counter()
-            start = time.monotonic()
+            start, cpu0 = time.monotonic(), _cpu_s(v.pid)
             end = start + args.seconds
             next_beat = 0.0
             while (now := time.monotonic()) < end:
@@ -34,10 +41,11 @@ def main() -> None:
                     link.send_heartbeat()
                     next_beat = now + 1.0
                 counts.update(m.get_type() for m in link.recv(0.05))
-            wall_s = time.monotonic() - start
+            wall_s, cpu_s = time.monotonic() - start, _cpu_s(v.pid) - cpu0
         finally:
             link.close()
-    print(f"speedup {args.speedup:g}, {wall_s:.1f} s wall, options {' '.join(args.extra) or '(defaults)'}")
+    options = " ".join(args.extra) or "(defaults)"
+    print(f"speedup {args.speedup:g}, {wall_s:.1f} s wall, vehicle CPU {100 * cpu_s / wall_s:.0f} %, options {options}")
     for kind, n in sorted(counts.items()):
         print(f"  {kind:<22} {n / wall_s:8.1f} /s")
 
