@@ -84,3 +84,23 @@ def test_missing_config_file_is_a_planner_error(tmp_path):
 def test_config_errors_are_value_errors_too():
     with pytest.raises(ValueError):
         PlannerConfig(crossover_rate=3.0)
+
+
+def test_serve_lifts_the_vehicles_wall_rate_cap_only_when_its_positions_need_it():
+    from mission_io.georef import Georef
+    from planner.daemon import resolve_speedup
+    from planner.fleet import sim_vehicle_args
+    from sim_vehicle.defaults import MAX_TELEMETRY_WALL_HZ
+
+    georef = Georef(21.5, -158.0, 200.0, 120.0)
+    cfg = PlannerConfig()
+    speedup = resolve_speedup(cfg, georef.cell_size_m)  # 160: 5 positions per cell = 100/s of wall time
+    args = sim_vehicle_args(cfg, georef, speedup)
+    wall_hz = float(args[args.index("--position-rate-hz") + 1]) * speedup
+    assert wall_hz == pytest.approx(MAX_TELEMETRY_WALL_HZ)
+    if "--max-wall-rate-hz" in args:  # at most a rounding above the default
+        assert float(args[args.index("--max-wall-rate-hz") + 1]) == pytest.approx(MAX_TELEMETRY_WALL_HZ)
+    denser = cfg.replace(positions_per_cell=10.0)
+    args = sim_vehicle_args(denser, georef, speedup)
+    assert float(args[args.index("--max-wall-rate-hz") + 1]) == pytest.approx(200.0)
+    assert "--max-wall-rate-hz" not in sim_vehicle_args(denser, georef)  # no speed-up given: nothing to lift
