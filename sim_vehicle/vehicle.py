@@ -26,41 +26,63 @@ answered and takes no place.
 - Frames from the owner's address with another sysid/compid (a router forwarding another
   ground station) and frames from watchers are read-only: they may read the mission
   (MISSION_REQUEST_LIST / MISSION_REQUEST_INT) and request messages (REQUEST_MESSAGE, ...).
-- Writes: MISSION_COUNT (an upload; 0 clears), MISSION_CLEAR_ALL, MISSION_SET_CURRENT and the
-  commands DO_SET_MISSION_CURRENT, MISSION_START and SET_MESSAGE_INTERVAL. With gcs_writes
+- Writes: MISSION_COUNT (an upload; 0 clears), MISSION_CLEAR_ALL, MISSION_SET_CURRENT, PARAM_SET and
+  the commands DO_SET_MISSION_CURRENT, MISSION_START and SET_MESSAGE_INTERVAL. With gcs_writes
   "owner" (the default, --gcs-writes) only the owner writes; with "any" (stock autopilots, per
   mavlink.io) anyone does. Either way, while an upload is open only its partner (address +
   sysid/compid; MissionServer) writes. A refused write gets MISSION_ACK MAV_MISSION_DENIED
   (MISSION_COUNT, MISSION_CLEAR_ALL), COMMAND_ACK MAV_RESULT_DENIED (the commands), or the
-  unchanged MISSION_CURRENT and a STATUSTEXT (MISSION_SET_CURRENT, which has no ACK); counted in
-  `denied_writes`. MISSION_ITEM_INT / MISSION_ACK from anyone but the upload's partner are ignored.
+  unchanged MISSION_CURRENT and a STATUSTEXT (MISSION_SET_CURRENT, which has no ACK), or the
+  unchanged PARAM_VALUE and a STATUSTEXT (PARAM_SET); counted in `denied_writes`.
+  MISSION_ITEM_INT / MISSION_ACK from anyone but the upload's partner are ignored.
 - Answers (ACKs, requested items and messages) go to their asker only: an ACK meant for one
-  ground station never reaches another that uses the same sysid. Telemetry, MISSION_CURRENT and
-  MISSION_ITEM_REACHED go to every peer (and --out).
+  ground station never reaches another that uses the same sysid. Telemetry, MISSION_CURRENT,
+  MISSION_ITEM_REACHED and the PARAM_VALUE of a value set go to every peer (and --out).
 An address is all the vehicle can check: a sender that forges the owner's source address is the
 owner. MAVLink signing is the cure; `_accept` (a check on each received frame) and `_encode` /
 `_decode` (the codecs) are where it goes.
 
 Clocks: simulated time = speedup * wall time since start, advanced in fixed steps of
 1 / sim_rate_hz simulated seconds. GLOBAL_POSITION_INT and ATTITUDE rates are in simulated time
-(position_rate_hz, attitude_rate_hz; at 50x a 5 Hz stream is 250 msgs/s of wall time) and
-time_boot_ms is simulated milliseconds. HEARTBEAT, SYS_STATUS and MISSION_CURRENT go out at
-1 Hz of WALL time, because ground stations judge liveness on their own clock (MAVSDK drops a
-system after ~3 s without heartbeats). Mission protocol timeouts are wall time too.
+(position_rate_hz, attitude_rate_hz), each capped at max_wall_rate_hz of WALL time
+(--max-wall-rate-hz, default MAX_TELEMETRY_WALL_HZ = 100: at 160x a 5 Hz stream would be 800
+msgs/s, it is 100; serve's own vehicles need exactly 100 positions/s at its default speed-up and
+lift the cap when they need more), and time_boot_ms is simulated milliseconds. HEARTBEAT,
+SYS_STATUS and MISSION_CURRENT go out at 1 Hz of WALL time, because ground stations judge
+liveness on their own clock (MAVSDK drops a system after ~3 s without heartbeats). Mission
+protocol timeouts are wall time too.
 
 Sent: HEARTBEAT (component 1, MAV_TYPE_FIXED_WING, MAV_AUTOPILOT_GENERIC), GLOBAL_POSITION_INT,
 ATTITUDE (roll = the coordinated-turn bank angle), SYS_STATUS (errors_comm = bad frames seen),
 MISSION_CURRENT (seq = count, mission_state COMPLETE after the last waypoint; seq = the loiter
 item, ACTIVE, while a NAV_LOITER_UNLIM is flown), MISSION_ITEM_REACHED, STATUSTEXT (loitering,
-refused commands), AUTOPILOT_VERSION (uid = --uid, so a planner can tell the vehicle it started
-from another answering on the same port). COMMAND_LONG / COMMAND_INT: REQUEST_MESSAGE
-(AUTOPILOT_VERSION, HOME_POSITION and every message above), REQUEST_AUTOPILOT_CAPABILITIES,
-GET_HOME_POSITION, SET_MESSAGE_INTERVAL (GLOBAL_POSITION_INT, ATTITUDE in simulated time; a
-shorter interval than allowed is raised to the floor: no faster than STREAM_RATE_FACTOR x the
-configured rate nor than MAX_STREAM_WALL_HZ of wall time, whichever is lower, but never slower
-than the configured rate; GLOBAL_POSITION_INT and HEARTBEAT cannot be switched off: DENIED),
-DO_SET_MISSION_CURRENT and MISSION_START (a seq outside the mission: MAV_RESULT_FAILED and a
-STATUSTEXT saying why); anything else gets MAV_RESULT_UNSUPPORTED.
+refused commands, refused parameter values), AUTOPILOT_VERSION (uid = --uid, so a planner can tell
+the vehicle it started from another answering on the same port), PARAM_VALUE (Parameters, below).
+COMMAND_LONG / COMMAND_INT: REQUEST_MESSAGE (AUTOPILOT_VERSION, HOME_POSITION and every message
+above), REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION, SET_MESSAGE_INTERVAL (GLOBAL_POSITION_INT,
+ATTITUDE in simulated time; a shorter interval than allowed is raised to the floor: no faster
+than STREAM_RATE_FACTOR x the configured rate nor than MAX_STREAM_WALL_HZ of wall time, whichever
+is lower, but never slower than the configured rate, and never above the wall cap;
+GLOBAL_POSITION_INT and HEARTBEAT cannot be switched off: DENIED), DO_SET_MISSION_CURRENT and
+MISSION_START (a seq outside the mission: MAV_RESULT_FAILED and a STATUSTEXT saying why);
+anything else gets MAV_RESULT_UNSUPPORTED.
+
+Parameters (mavlink.io's parameter protocol, component 1, all MAV_PARAM_TYPE_REAL32; an id is the
+command-line option in capitals, units kept, within 16 characters; PARAMS lists them in index
+order): AIRSPEED_M_S (--airspeed-m-s), TURN_RATE_DEG_S (--max-turn-rate-deg-s), ACCEPT_RADIUS_M
+(--acceptance-radius-m: the radius in use, the default one if none was given), POSITION_RATE_HZ
+and ATTITUDE_RATE_HZ (--position-rate-hz, --attitude-rate-hz: simulated Hz, still under the wall
+cap). PARAM_REQUEST_LIST gets one PARAM_VALUE per parameter (param_count, param_index), paced
+PARAM_LIST_INTERVAL_S of wall time apart rather than in one burst; a ground station re-reads the
+ones a lossy link lost. PARAM_REQUEST_READ reads one by index, or by id for index -1; an unknown
+one is ignored. Both are reads (anyone). PARAM_SET is a write (the rules above) and takes effect at
+once: it is checked as the option is (VehicleConfig.validate; POSITION_RATE_HZ may not be 0, as
+SET_MESSAGE_INTERVAL may not switch positions off; the type must be REAL32), then the new
+PARAM_VALUE goes to every peer; a refused value gets, as autopilots answer, the unchanged
+PARAM_VALUE and a STATUSTEXT saying why, to the sender; an unknown id a STATUSTEXT. A new airspeed,
+turn rate or acceptance radius also resizes the orbit being flown (a loiter radius must stay
+flyable); the acceptance radius keeps its value when the airspeed or turn rate changes. A rate set
+replaces what SET_MESSAGE_INTERVAL had set for that stream.
 
 Flight: constant airspeed, turn rate limited (Eq. 4); toward the current mission item.
 - NAV_WAYPOINT (16): reached inside acceptance_radius_m (MISSION_ITEM_REACHED, then the next).
@@ -92,12 +114,13 @@ import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from mission_io.georef import Georef
 from mission_io.link import LinkError, mavlink2, new_codec, parse_datagram, parse_endpoint
 from mission_io.protocol import MissionServer, _addressed_to
 from mission_io.signing import Signing
+from sim_vehicle.defaults import AIRSPEED_M_S, MAX_TELEMETRY_WALL_HZ, MAX_TURN_RATE_DEG_S
 from sim_vehicle.dynamics import State, compass_deg_to_theta, step, theta_to_compass_deg
 from sim_vehicle.errors import VehicleConfigError
 from sim_vehicle.guidance import (
@@ -150,6 +173,17 @@ STREAM_RATE_FACTOR = 4.0
 MAX_STREAM_WALL_HZ = 50.0
 DEFAULT_STREAM_HZ = 5.0
 UINT64_MAX = (1 << 64) - 1
+# Parameters (the parameter protocol; every one MAV_PARAM_TYPE_REAL32): id -> VehicleConfig field.
+# An id is the command-line option in capitals, units kept, within MAVLink's 16 characters.
+PARAMS = (
+    ("AIRSPEED_M_S", "airspeed_m_s"),
+    ("TURN_RATE_DEG_S", "max_turn_rate_deg_s"),
+    ("ACCEPT_RADIUS_M", "acceptance_radius_m"),
+    ("POSITION_RATE_HZ", "position_rate_hz"),
+    ("ATTITUDE_RATE_HZ", "attitude_rate_hz"),
+)
+PARAM_LIST_INTERVAL_S = 0.02  # PARAM_REQUEST_LIST: one PARAM_VALUE per this many wall seconds, not a burst
+_PARAM_MESSAGES = {"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"}
 _WARNING = mavlink2.MAV_SEVERITY_WARNING
 
 Address = tuple[str, int]
@@ -190,14 +224,15 @@ class VehicleConfig:
     lon_deg: float = 149.165237
     heading_deg: float = 0.0
     altitude_m: float = 120.0
-    airspeed_m_s: float = 25.0
-    max_turn_rate_deg_s: float = 10.0
+    airspeed_m_s: float = AIRSPEED_M_S
+    max_turn_rate_deg_s: float = MAX_TURN_RATE_DEG_S
     acceptance_radius_m: float | None = None
     climb_rate_m_s: float = 5.0
     sim_rate_hz: float = 50.0
     speedup: float = 1.0
     position_rate_hz: float = 5.0
     attitude_rate_hz: float = 5.0
+    max_wall_rate_hz: float = MAX_TELEMETRY_WALL_HZ  # each telemetry stream at most this often per wall second
     duration_s: float | None = None
     max_mission_items: int = 1000
     mission_item_timeout_s: float = 1.5
@@ -266,6 +301,11 @@ class VehicleConfig:
             math.isfinite(self.attitude_rate_hz) and 0.0 <= self.attitude_rate_hz <= 100.0,
             "--attitude-rate-hz",
             f"{self.attitude_rate_hz} must be in [0, 100]",
+        )
+        need(
+            math.isfinite(self.max_wall_rate_hz) and 0.0 < self.max_wall_rate_hz <= 1e6,
+            "--max-wall-rate-hz",
+            f"{self.max_wall_rate_hz} must be in (0, 1e6]",
         )
         need(
             math.isfinite(self.mission_item_timeout_s) and 0.01 <= self.mission_item_timeout_s <= 60.0,
@@ -355,10 +395,12 @@ class SimVehicle:
         self.steps = 0
         self.bad_frames = 0
         self.max_lag_s = 0.0
-        self.position_interval_s = 1.0 / c.position_rate_hz if c.position_rate_hz > 0 else math.inf
-        self.attitude_interval_s = 1.0 / c.attitude_rate_hz if c.attitude_rate_hz > 0 else math.inf
+        self.position_interval_s = self.stream_interval_s(c.position_rate_hz)
+        self.attitude_interval_s = self.stream_interval_s(c.attitude_rate_hz)
         self._next_position_s = 0.0
         self._next_attitude_s = 0.0
+        self._param_queue: list[tuple[Address | None, int]] = []  # PARAM_REQUEST_LIST answers still to send
+        self._next_param_s = 0.0  # wall
         self._mission_version = -1
         self._targets: list[_Target] = []
         self._plan: tuple[int, int] | None = None  # (mission version, current seq) the orbit below belongs to
@@ -490,6 +532,7 @@ class SimVehicle:
             mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
             | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             | mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
         )
         return mavlink2.MAVLink_autopilot_version_message(
             caps, 0x00010000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.config.uid
@@ -684,6 +727,9 @@ class SimVehicle:
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._on_command(msg, addr, owner)
             return
+        if kind in _PARAM_MESSAGES:
+            self._on_param(msg, addr, owner)
+            return
         if kind in _MISSION_WRITES and not self._may_write(msg, addr, owner):
             self._reply(self._write_refusal(msg), addr)
             return
@@ -729,6 +775,83 @@ class SimVehicle:
         ack = mavlink2.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         self._reply([ack, *replies], addr)
 
+    # -- parameters ----------------------------------------------------------------------
+
+    def param(self, index: int) -> float:
+        attr = PARAMS[index][1]
+        return self.acceptance_radius_m if attr == "acceptance_radius_m" else getattr(self.config, attr)
+
+    def param_value(self, index: int) -> mavlink2.MAVLink_message:
+        return mavlink2.MAVLink_param_value_message(
+            PARAMS[index][0].encode("ascii"), self.param(index), mavlink2.MAV_PARAM_TYPE_REAL32, len(PARAMS), index
+        )
+
+    def _on_param(self, msg: mavlink2.MAVLink_message, addr: Address | None, owner: bool) -> None:
+        """PARAM_REQUEST_LIST (answered paced, `run`), PARAM_REQUEST_READ (by index, or by id for index
+        -1; an unknown one is ignored, as mavlink.io says) and PARAM_SET (a write: `_may_write`)."""
+        if not _addressed_to(msg, self.config.sysid, COMPONENT_ID):
+            return
+        kind = msg.get_type()
+        if kind == "PARAM_REQUEST_LIST":  # a repeated request restarts that asker's list
+            self._param_queue = [q for q in self._param_queue if q[0] != addr] + [(addr, i) for i in range(len(PARAMS))]
+            return
+        index = msg.param_index if kind == "PARAM_REQUEST_READ" and msg.param_index != -1 else None
+        if index is None:
+            name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
+            name = name.rstrip("\x00")
+            index = next((i for i, (n, _) in enumerate(PARAMS) if n == name), None)
+            if index is None:
+                if kind == "PARAM_SET":
+                    self._reply([self.statustext(f"Param set: no parameter {name[:16]}", _WARNING)], addr)
+                return
+        if not 0 <= index < len(PARAMS):
+            return
+        if kind == "PARAM_REQUEST_READ":
+            self._reply([self.param_value(index)], addr)
+            return
+        if not self._may_write(msg, addr, owner):
+            self.denied_writes += 1
+            refusal = f"Param set {PARAMS[index][0]} denied: not the owner"
+        else:
+            refusal = self._set_param(index, msg.param_value, msg.param_type)
+        if refusal is not None:  # as autopilots do: the unchanged value, and why
+            self._reply([self.param_value(index), self.statustext(refusal, _WARNING)], addr)
+            return
+        self.send(self.param_value(index))  # the vehicle's new state: every peer hears it
+
+    def _set_param(self, index: int, value: float, param_type: int) -> str | None:
+        """Validate (VehicleConfig's rules) and apply at once -> None, or why the value is refused."""
+        name, attr = PARAMS[index]
+        if param_type != mavlink2.MAV_PARAM_TYPE_REAL32:
+            return f"{name}: type {param_type} refused, REAL32 only"
+        if attr == "position_rate_hz" and value == 0:
+            return f"{name} 0: positions cannot be off"
+        try:
+            replace(self.config, **{attr: value}).validate()
+        except VehicleConfigError as exc:
+            return f"{name} {str(exc).split(' ', 1)[1]}"
+        setattr(self.config, attr, value)
+        if attr == "max_turn_rate_deg_s":
+            self.max_turn_rate_rad_s = math.radians(value)
+        elif attr == "acceptance_radius_m":
+            self.acceptance_radius_m = value
+        elif attr == "position_rate_hz":
+            self.position_interval_s, self._next_position_s = self.stream_interval_s(value), self.sim_time_s
+        elif attr == "attitude_rate_hz":
+            self.attitude_interval_s, self._next_attitude_s = self.stream_interval_s(value), self.sim_time_s
+        if self.orbit is not None and attr != "position_rate_hz" and attr != "attitude_rate_hz":
+            # The circle being flown must stay flyable with the new airspeed / turn rate.
+            requested = 0.0 if self.orbit.seq is None else self._targets[self.orbit.seq].param3
+            self.orbit = replace(self.orbit, radius_m=self._loiter_radius_m(requested))
+        return None
+
+    def _send_param_list(self, now: float) -> None:
+        """One queued PARAM_REQUEST_LIST answer per PARAM_LIST_INTERVAL_S of wall time."""
+        if self._param_queue and now >= self._next_param_s:
+            addr, index = self._param_queue.pop(0)
+            self.send(self.param_value(index), addr)
+            self._next_param_s = now + PARAM_LIST_INTERVAL_S
+
     def _set_current(self, command: int, param1: float) -> tuple[int, list[mavlink2.MAVLink_message]]:
         """DO_SET_MISSION_CURRENT / MISSION_START -> (MAV_RESULT, messages to send after the ACK).
 
@@ -762,7 +885,7 @@ class SimVehicle:
                 return mavlink2.MAV_RESULT_DENIED  # a vehicle nobody can see is one a planner loses
             interval_s = math.inf
         elif interval_us == 0:
-            interval_s = 1.0 / defaults[msg_id] if defaults[msg_id] > 0 else math.inf
+            interval_s = self.stream_interval_s(defaults[msg_id])
         else:
             interval_s = max(interval_us / 1e6, self.min_stream_interval_s(defaults[msg_id]))
         if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
@@ -773,12 +896,22 @@ class SimVehicle:
             self._next_attitude_s = self.sim_time_s
         return mavlink2.MAV_RESULT_ACCEPTED
 
+    @property
+    def wall_floor_s(self) -> float:
+        """The shortest interval (simulated s) of any telemetry stream: max_wall_rate_hz of wall time."""
+        return self.config.speedup / self.config.max_wall_rate_hz
+
+    def stream_interval_s(self, rate_hz: float) -> float:
+        """A stream configured at `rate_hz` (simulated; 0 = off) -> its interval, simulated s, capped
+        at max_wall_rate_hz of wall time."""
+        return max(1.0 / rate_hz, self.wall_floor_s) if rate_hz > 0 else math.inf
+
     def min_stream_interval_s(self, configured_hz: float) -> float:
         """The shortest interval (simulated s) SET_MESSAGE_INTERVAL may set for a stream configured at
-        `configured_hz` (simulated): the rules above MIN_STREAM_INTERVAL_S."""
+        `configured_hz` (simulated): the rules above MIN_STREAM_INTERVAL_S, within the wall cap."""
         base_s = 1.0 / (configured_hz if configured_hz > 0 else DEFAULT_STREAM_HZ)
         floor_s = max(base_s / STREAM_RATE_FACTOR, self.config.speedup / MAX_STREAM_WALL_HZ, MIN_STREAM_INTERVAL_S)
-        return min(base_s, floor_s)
+        return max(min(base_s, floor_s), self.wall_floor_s)
 
     def _sync_mission(self) -> None:
         if self.server.version == self._mission_version:
@@ -919,7 +1052,10 @@ class SimVehicle:
                 next_beat = max(next_beat + 1.0, now + 0.5)
             partner = self.server.transfer_source
             self._reply(self.server.poll(now), partner)
+            self._send_param_list(now)
             due = min(wall0 + (self.steps + 1) * self.dt_s / c.speedup, next_beat, end)
+            if self._param_queue:
+                due = min(due, self._next_param_s)
             wait = max(0.0, due - time.monotonic())
             if 0.0 < wait < MIN_WAKE_S:
                 wait = MIN_WAKE_S
