@@ -96,6 +96,30 @@ def _machine() -> str:
     return f"{os.cpu_count()} cores, Python {sys.version.split()[0]}, numpy {np.__version__}"
 
 
+def serve_bench_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """The options every serve benchmark (bench_flood, bench_live) shares: map, stages, UAVs, seed."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--map", default="circle", help="map name in maps/ or a path (default circle)")
+    p.add_argument("--stages", type=int, default=40, help="stages per run (default 40)")
+    p.add_argument("--uavs", type=int, default=4, dest="n_uavs", help="vehicles (default 4)")
+    p.add_argument("--seed", type=int, default=0, help="planner seed (default 0)")
+    return p
+
+
+def serve_figures(result: Any, cpu_s: float, wall_s: float) -> dict[str, Any]:
+    """One serve run's figures for a benchmark table: CPU and wall time, coverage, gaps, uploads."""
+    return {
+        "cpu_s": cpu_s,
+        "wall_s": wall_s,
+        "coverage": result.coverage,
+        "gap_median_s": float(np.median(result.gaps_s)) if result.gaps_s else 0.0,
+        "gap_max_s": float(np.max(result.gaps_s)) if result.gaps_s else 0.0,
+        "uploads": result.uploads,
+        "failed": result.upload_failures,
+        "stages": len(result.coverage_per_stage),
+    }
+
+
 def table1_main(args: argparse.Namespace) -> int:
     if args.runs < 1:
         raise PlannerError(f"--runs {args.runs} must be >= 1")

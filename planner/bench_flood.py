@@ -11,7 +11,6 @@ processes), wall time, coverage, gaps, uploads, and the frames its links refused
 
 from __future__ import annotations
 
-import argparse
 import multiprocessing
 import os
 import random
@@ -21,11 +20,9 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from mission_io.link import mavlink2
 from mission_io.text import plural
-from planner.bench import _machine, resolve_map
+from planner.bench import _machine, resolve_map, serve_bench_parser, serve_figures
 from planner.config import load_config
 from planner.maps import load_map
 
@@ -95,25 +92,14 @@ def _run(mission_map, cfg, *, flood_rate_hz: float | None, signing_key: str | No
     r = box["result"]
     return {
         "flood": "none" if flood_rate_hz is None else ("max" if flood_rate_hz == 0 else f"{flood_rate_hz:g}/s"),
-        "cpu_s": cpu_s,
-        "wall_s": wall_s,
-        "coverage": r.coverage,
-        "gap_median_s": float(np.median(r.gaps_s)) if r.gaps_s else 0.0,
-        "gap_max_s": float(np.max(r.gaps_s)) if r.gaps_s else 0.0,
-        "uploads": r.uploads,
-        "failed": r.upload_failures,
+        **serve_figures(r, cpu_s, wall_s),
         "rejected": dict(r.frames_rejected),
-        "stages": len(r.coverage_per_stage),
         "sent": sent.value,
     }
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m planner.bench_flood", description=__doc__.split("\n\n")[0])
-    p.add_argument("--map", default="circle", help="map name in maps/ or a path (default circle)")
-    p.add_argument("--stages", type=int, default=40, help="stages per run (default 40)")
-    p.add_argument("--uavs", type=int, default=4, dest="n_uavs", help="vehicles (default 4)")
-    p.add_argument("--seed", type=int, default=0, help="planner seed (default 0)")
+    p = serve_bench_parser("python -m planner.bench_flood", __doc__.split("\n\n")[0])
     p.add_argument(
         "--rates-hz",
         default="0",

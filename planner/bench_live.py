@@ -12,7 +12,6 @@ live view).
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing
 import os
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.bench import _machine, resolve_map
+from planner.bench import _machine, resolve_map, serve_bench_parser, serve_figures
 from planner.config import load_config
 from planner.maps import load_map
 
@@ -122,14 +121,7 @@ def _run(mission_map, cfg, *, live: str) -> dict:
     r = box["result"]
     return {
         "live": live,
-        "cpu_s": cpu_s,
-        "wall_s": wall_s,
-        "coverage": r.coverage,
-        "gap_median_s": float(np.median(r.gaps_s)) if r.gaps_s else 0.0,
-        "gap_max_s": float(np.max(r.gaps_s)) if r.gaps_s else 0.0,
-        "uploads": r.uploads,
-        "failed": r.upload_failures,
-        "stages": len(r.coverage_per_stage),
+        **serve_figures(r, cpu_s, wall_s),
         "published": publish_s[1],
         "publish_us": 1e6 * publish_s[0] / publish_s[1] if publish_s[1] else None,
         "received": received.value,
@@ -140,11 +132,7 @@ def _run(mission_map, cfg, *, live: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m planner.bench_live", description=__doc__.split("\n\n")[0])
-    p.add_argument("--map", default="circle", help="map name in maps/ or a path (default circle)")
-    p.add_argument("--stages", type=int, default=40, help="stages per run (default 40)")
-    p.add_argument("--uavs", type=int, default=4, dest="n_uavs", help="vehicles (default 4)")
-    p.add_argument("--seed", type=int, default=0, help="planner seed (default 0)")
+    p = serve_bench_parser("python -m planner.bench_live", __doc__.split("\n\n")[0])
     p.add_argument("--repeat", type=int, default=1, help="runs of each kind, interleaved (default 1)")
     args = p.parse_args(argv)
     cfg = load_config(None, stages=args.stages, n_uavs=args.n_uavs, seed=args.seed)
