@@ -207,6 +207,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     _check_outputs(args)
     check_output_path(args.log, option="--log", suffix=".mcap")
+    if args.foxglove_host == "":
+        raise PlannerError("--foxglove-host is empty: give an address, e.g. 127.0.0.1")
     if args.foxglove_host is not None and args.foxglove is None:
         raise PlannerError("--foxglove-host is the live view's address: give --foxglove [PORT] too")
     cfg = _config(args)

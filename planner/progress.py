@@ -64,14 +64,16 @@ class PlainProgress:
         print(s, file=file or sys.stdout, end=end, flush=True)
 
     def close(self) -> None:
-        if self._printed != (self.n, self._postfix):
+        """The last line, if anything happened since the last one (nothing at all: no line)."""
+        if self._printed != (self.n, self._postfix) and (self.n or self._postfix):
             self._print()
 
     def __enter__(self) -> PlainProgress:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *_: object) -> None:
+        if exc_type is None:  # an error leaving the block is the user's one line: no progress after it
+            self.close()
 
     def line(self) -> str:
         what = f"{self.desc}: {self.unit}" if self.desc and self.desc != self.unit else self.unit

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from mission_io.georef import GEOREF_KEYS, Georef
+from mission_io.georef import GEOREF_KEYS, Georef, GeorefError, georef_from_mapping
 from mission_io.logs import LogReader, LostRange, damage_text, iter_log
 from mission_io.recorder import BAD_DATA_TOPIC
 from planner.decsmu import covered_fraction
@@ -354,7 +354,7 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                     s.map_name, s.map_source = map_meta.get("name", ""), map_meta.get("source", "")
                     s.speedup = float(map_meta["speedup"]) if "speedup" in map_meta else None
                     # serve_log.write_header records the Georef's fields as text.
-                    georef = Georef(**{k: float(map_meta[k]) for k in (*GEOREF_KEYS, "altitude_m")})
+                    georef = _log_georef(path, map_meta)
                     grid = _CoverageGrid(_load_mission(log, map_meta), view_radius)
                     s.mission_cells = grid.mission_cells
                     bounds = _MapBounds(georef, *grid.mission.shape)
@@ -484,3 +484,15 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
         s.mission, s.covered = grid.mission, grid.covered
     s.georef = georef
     return s
+
+
+def _log_georef(path: str | Path, map_meta: dict[str, str]) -> Georef:
+    """The georeference serve_log.write_header recorded (its fields as text) -> Georef; PlannerError
+    in one line when the log's map metadata lacks it or holds something else than numbers."""
+    try:
+        georef = georef_from_mapping({k: float(v) for k, v in map_meta.items() if k in (*GEOREF_KEYS, "altitude_m")})
+    except (ValueError, GeorefError) as exc:
+        raise PlannerError(f"{path}: the log's map metadata: {exc}") from None
+    if georef is None:
+        raise PlannerError(f"{path}: the log's map metadata has no georeference (not a log of planner serve?)")
+    return georef

@@ -430,3 +430,16 @@ def test_a_position_far_west_of_the_map_is_measured(served, summary, tmp_path):
     assert s.max_outside_map_m == s.vehicles[1].max_outside_map_m
     for sysid in (2, 3):
         assert s.vehicles[sysid].max_outside_map_m == summary.vehicles[sysid].max_outside_map_m
+
+
+def test_a_log_whose_map_metadata_is_not_numbers_is_one_line(tmp_path, capsys):
+    from mission_io.recorder import Recorder
+    from planner.cli import main
+
+    path = tmp_path / "odd.mcap"
+    with Recorder(path, profile="decsmu") as recorder:
+        recorder.add_metadata("map", {"name": "x", "north_west_corner_lat_deg": "north", "cell_size_m": "1"})
+        recorder.record_event("/planner/stage", {"stage": 1, "coverage": 0.1}, 1)
+    assert main(["replay", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "map metadata" in err[0], err

@@ -250,3 +250,31 @@ def test_progress_on_a_terminal_is_tqdm(monkeypatch):
         assert isinstance(bar, tqdm)
     with progress(3, desc="x", unit="stage", file=io.StringIO(), disable=True) as bar:  # -q: silent either way
         assert isinstance(bar, tqdm)
+
+
+def test_an_error_inside_the_progress_block_is_the_only_line(tmp_path):
+    # no vehicle answers on a closed port: the error is one line, with no progress line before it
+    proc = _planner(
+        "serve", "--map", CIRCLE, "--uavs", "2", "--stages", "3", "--log", str(tmp_path / "x.mcap"),
+        "--vehicle", "udpout:127.0.0.1:9",
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()] and proc.stderr.startswith("planner: error:")
+
+
+def test_plain_progress_prints_nothing_when_nothing_happened_or_on_an_error():
+    out = io.StringIO()
+    with PlainProgress(3, desc="stage", unit="stage", file=out):
+        pass
+    with pytest.raises(RuntimeError), PlainProgress(3, desc="stage", unit="stage", file=out) as bar:
+        bar.update(1)
+        raise RuntimeError("the user's one error line")
+    assert out.getvalue() == ""
+
+
+def test_an_empty_live_view_host_is_refused(tmp_path, capsys):
+    assert (
+        main(["serve", "--map", CIRCLE, "--foxglove", "0", "--foxglove-host", "", "--log", str(tmp_path / "l.mcap")])
+        == 2
+    )
+    assert "--foxglove-host is empty" in _error_line(capsys)
