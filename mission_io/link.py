@@ -660,7 +660,10 @@ class Link:
                 self._queue(destination, raw)
             else:
                 try:
-                    self._sock.sendto(raw, destination)  # type: ignore[union-attr]
+                    if mode == "udpout":
+                        self._sock.send(raw)  # type: ignore[union-attr]  # connected (BSD refuses sendto)
+                    else:
+                        self._sock.sendto(raw, destination)  # type: ignore[union-attr]
                 except OSError:
                     pass  # UDP: a send that fails is a lost frame, which the protocol already retries
 

@@ -196,7 +196,11 @@ class Signing:
 
     def check(self, msg) -> str | None:  # msg: a decoded pymavlink message
         """None if `msg` is signed with our key and new; else the reason (one of REJECT_REASONS), counted."""
-        reason = self._verdict(bytes(msg.get_msgbuf()), msg.get_srcSystem(), msg.get_srcComponent())
+        frame = bytes(msg.get_msgbuf())
+        # the stream is the frame's own sysid / compid (header bytes 5, 6): pymavlink reads 0 for ids
+        # outside the dialect, which would put every such sender on one stream
+        ids = (frame[5], frame[6]) if len(frame) > 6 else (msg.get_srcSystem(), msg.get_srcComponent())
+        reason = self._verdict(frame, *ids)
         if reason is None:
             self.accepted += 1
         else:
@@ -258,7 +262,8 @@ class Signing:
         }
         tmp = self.state_path.with_name(self.state_path.name + f".{os.getpid()}.tmp")
         try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            tmp.unlink(missing_ok=True)
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
             with os.fdopen(fd, "w", encoding="utf-8") as out:
                 json.dump(data, out)
             os.replace(tmp, self.state_path)

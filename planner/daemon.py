@@ -274,7 +274,7 @@ class Daemon:
             loss_rate=self.cfg.link_loss_rate,
             loss_seed=self.cfg.seed * 1000 + self._links_opened - 1,
             signing=self.signing,
-            link_id=self._links_opened - 1,
+            link_id=(self._links_opened - 1) % 256,
             on_warning=lambda text: self._say(f"warning: {text}"),
         )
 

@@ -168,6 +168,7 @@ ORBIT_ARRIVAL_MIN_M = 5.0
 # default rate, for a stream configured off) nor than MAX_STREAM_WALL_HZ of wall time, whichever
 # is lower; never below the configured rate itself, and never faster than every
 # MIN_STREAM_INTERVAL_S simulated seconds.
+MAX_POSITION_WALL_INTERVAL_S = 1.0  # positions at least once a second of wall time, whatever is asked
 MIN_STREAM_INTERVAL_S = 0.01
 STREAM_RATE_FACTOR = 4.0
 MAX_STREAM_WALL_HZ = 50.0
@@ -395,7 +396,7 @@ class SimVehicle:
         self.steps = 0
         self.bad_frames = 0
         self.max_lag_s = 0.0
-        self.position_interval_s = self.stream_interval_s(c.position_rate_hz)
+        self.position_interval_s = self.position_interval(self.stream_interval_s(c.position_rate_hz))
         self.attitude_interval_s = self.stream_interval_s(c.attitude_rate_hz)
         self._next_position_s = 0.0
         self._next_attitude_s = 0.0
@@ -596,7 +597,8 @@ class SimVehicle:
         if old != addr and len(self._watchers) < MAX_PEERS - 1:
             self._watchers[old] = now_s - silent_s  # it may still listen: it watches, first to give way
         # An upload of the old owner still open must not hold off the new one.
-        self._reply(self.server.cancel_upload(), self.server.transfer_source)
+        partner = self.server.transfer_source  # read first: the cancel ends the transfer
+        self._reply(self.server.cancel_upload(), partner)
         print(
             f"sim_vehicle: sysid {self.config.sysid}: owner {old[0]}:{old[1]} silent {silent_s:.1f} s, "
             f"now owned by {addr[0]}:{addr[1]} (sysid {ident[0]}, compid {ident[1]})",
@@ -648,6 +650,8 @@ class SimVehicle:
         """The check on each received frame before anything else sees it. With a key, only frames
         signed with it and new get past (mission_io.signing; counted in signing.rejected). Our own
         sysid is an echo or a clash, never a ground station."""
+        if isinstance(msg, mavlink2.MAVLink_unknown):
+            return False  # an id outside the dialect has no CRC to check: never a peer, never dispatched
         if self.signing is not None and self.signing.check(msg) is not None:
             return False
         return msg.get_srcSystem() != self.config.sysid
@@ -836,7 +840,8 @@ class SimVehicle:
         elif attr == "acceptance_radius_m":
             self.acceptance_radius_m = value
         elif attr == "position_rate_hz":
-            self.position_interval_s, self._next_position_s = self.stream_interval_s(value), self.sim_time_s
+            self.position_interval_s = self.position_interval(self.stream_interval_s(value))
+            self._next_position_s = self.sim_time_s
         elif attr == "attitude_rate_hz":
             self.attitude_interval_s, self._next_attitude_s = self.stream_interval_s(value), self.sim_time_s
         if self.orbit is not None and attr != "position_rate_hz" and attr != "attitude_rate_hz":
@@ -889,7 +894,7 @@ class SimVehicle:
         else:
             interval_s = max(interval_us / 1e6, self.min_stream_interval_s(defaults[msg_id]))
         if msg_id == mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            self.position_interval_s = interval_s
+            self.position_interval_s = self.position_interval(interval_s)
             self._next_position_s = self.sim_time_s
         else:
             self.attitude_interval_s = interval_s
@@ -900,6 +905,11 @@ class SimVehicle:
     def wall_floor_s(self) -> float:
         """The shortest interval (simulated s) of any telemetry stream: max_wall_rate_hz of wall time."""
         return self.config.speedup / self.config.max_wall_rate_hz
+
+    def position_interval(self, interval_s: float) -> float:
+        """Positions cannot be switched off, nor slowed to nothing: at least one every
+        MAX_POSITION_WALL_INTERVAL_S of wall time, whatever interval or rate was asked for."""
+        return min(interval_s, MAX_POSITION_WALL_INTERVAL_S * self.config.speedup)
 
     def stream_interval_s(self, rate_hz: float) -> float:
         """A stream configured at `rate_hz` (simulated; 0 = off) -> its interval, simulated s, capped
@@ -1065,6 +1075,8 @@ class SimVehicle:
         self.sock.close()
         if self.signing is not None:
             self.signing.save()
+            for text in self.signing.warnings:
+                print(f"sim_vehicle: warning: {text}", file=sys.stderr, flush=True)
 
     def summary(self) -> str:
         wall = time.monotonic() - self._wall0

@@ -410,3 +410,28 @@ def test_a_ground_station_restarted_on_another_port_owns_the_vehicle_at_once(veh
         MissionClient(restarted, 1, item_timeout_s=0.3, retries=3).upload(mission(4))
         assert time.monotonic() - t0 < 1.0
     assert "closed its port" in vehicle.stop()
+
+
+def test_a_frame_of_an_unknown_message_id_does_not_take_the_owner_slot():
+    """Ids outside the dialect carry no checkable CRC: such a datagram, first at a fresh vehicle, must
+    not make its sender the owner (the real ground station's upload then goes through at once)."""
+    from sim_vehicle.launch import spawn_vehicle
+
+    vehicle = spawn_vehicle(sysid=1, lat_deg=START_LAT, lon_deg=START_LON, speedup=20.0, extra_args=["--wait-for-gcs"])
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as junk:
+            junk.sendto(bytes.fromhex("FD000000004142777777AABB"), ("127.0.0.1", vehicle.port))
+        time.sleep(0.2)
+        with Link(vehicle.url) as link:
+            assert link.wait_heartbeat(1, timeout_s=5.0) is not None
+            MissionClient(link, 1, item_timeout_s=0.3, retries=2).upload(mission(0))
+    finally:
+        summary = vehicle.stop()
+    assert "0 owner changes" in summary and "0 denied writes" in summary, summary
+
+
+def test_positions_cannot_be_slowed_to_nothing(vehicles):
+    vehicle, link = vehicles(speedup=20.0)
+    link.send(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 33, 1e15, 0, 0, 0, 0, 0))
+    time.sleep(0.3)
+    assert rate(link, 2.0) >= 0.9  # at least one a second of wall time (MAX_POSITION_WALL_INTERVAL_S)
