@@ -16,7 +16,8 @@ answered and takes no place.
   evicted by newcomers. It stops being the owner only when it is gone: silent (no frame with its
   sysid/compid from its address) for more than OWNER_TIMEOUT_S, or its port reported closed (Linux
   reads "port unreachable" from the socket's error queue: a ground station that exited or was
-  killed, so a restarted one need not wait). The next sender of a valid frame then owns the
+  killed, so a restarted one need not wait; not with --signing-key, as an ICMP report is not
+  signed and could be forged: then only the timeout). The next sender of a valid frame then owns the
   vehicle (one stderr line says so); an upload the old owner left open is cancelled.
 - Watchers: every other address, up to MAX_PEERS - 1 of them (MAX_PEERS counts the owner). They
   get all telemetry and the answers to their own requests. When the list is full, a watcher
@@ -435,7 +436,8 @@ class SimVehicle:
             self.sock.close()
             raise VehicleConfigError(f"--port cannot bind UDP {c.host}:{c.port}: {exc.strerror or exc}") from None
         self.sock.setblocking(False)
-        if _LINUX:
+        self._port_reports = _LINUX and self.signing is None  # an unsigned ICMP report never ends a signed owner
+        if self._port_reports:
             try:
                 self.sock.setsockopt(socket.IPPROTO_IP, _IP_RECVERR, 1)
             except OSError:
@@ -687,7 +689,7 @@ class SimVehicle:
         )
 
     def _receive(self, now_s: float) -> None:
-        if _LINUX:
+        if self._port_reports:
             self._read_port_closed(now_s)
         for _ in range(MAX_DATAGRAMS_PER_WAKE):
             try:
