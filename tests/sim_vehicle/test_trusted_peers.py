@@ -339,7 +339,10 @@ def test_a_flood_of_20000_datagrams_a_second_leaves_the_owner_its_stream_and_upl
     assert transfer.retries <= 1
     summary = vehicle.stop()
     lag = float(summary.split("max lag ")[1].split(" s")[0])
-    assert lag < 1.0, summary  # simulated seconds: < 50 ms of wall time behind at 20x
+    # Simulated seconds: < 250 ms of wall time behind at 20x. Alone it stays under 0.8 s (40 ms); two
+    # suites at once on 2 cores beside the flooder gave 1.24 s. A flood that held the loop would lag
+    # by whole seconds of wall time (tens of simulated seconds).
+    assert lag < 5.0, summary
 
 
 # -- the timer rules, in-process with a chosen wall clock ----------------------------------------------
