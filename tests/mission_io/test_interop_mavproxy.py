@@ -41,13 +41,7 @@ def test_mavproxy_wp_load_of_our_wpl_then_wp_list_shows_the_same_items(tmp_path)
     child = _mavproxy_on(mavproxy, vehicle.port, tmp_path)
     try:
         child.expect("online system 1")
-        child.sendline(f"wp load {wpl}")
-        child.expect(r"Sent all (\d+) waypoints")
-        assert int(child.match.group(1)) == len(items)
-        child.expect("ACCEPTED")
-        child.sendline("wp list")
-        child.expect(r"Requesting (\d+) waypoints")
-        assert int(child.match.group(1)) == len(items)
+        _wp_load_then_list(child, wpl, len(items))
         text = ""
         while len(LIST_LINE.findall(text)) < len(items):
             child.expect(r"auto=\d")
@@ -73,6 +67,17 @@ def test_mavproxy_wp_load_of_our_wpl_then_wp_list_shows_the_same_items(tmp_path)
     finally:
         child.close(force=True)
         vehicle.stop()
+
+
+def _wp_load_then_list(child, wpl: Path, count: int) -> None:
+    """MAVProxy `wp load` of a WPL file (all items sent, ACCEPTED), then `wp list` asks for them all."""
+    child.sendline(f"wp load {wpl}")
+    child.expect(r"Sent all (\d+) waypoints")
+    assert int(child.match.group(1)) == count
+    child.expect("ACCEPTED")
+    child.sendline("wp list")
+    child.expect(r"Requesting (\d+) waypoints")
+    assert int(child.match.group(1)) == count
 
 
 def _mavproxy_on(mavproxy: str, port: int, cwd: Path):
@@ -111,13 +116,7 @@ def test_mavproxy_with_the_fleet_passphrase_flies_a_signed_vehicle_and_without_i
         child.sendline("signing key correct-horse-battery-staple")
         child.expect("Setup signing key")
         child.expect("online system 1")
-        child.sendline(f"wp load {wpl}")
-        child.expect(r"Sent all (\d+) waypoints")
-        assert int(child.match.group(1)) == len(items)
-        child.expect("ACCEPTED")
-        child.sendline("wp list")
-        child.expect(r"Requesting (\d+) waypoints")
-        assert int(child.match.group(1)) == len(items)
+        _wp_load_then_list(child, wpl, len(items))
         child.sendline("exit")
     finally:
         child.close(force=True)
