@@ -17,7 +17,6 @@ import os
 import subprocess
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +33,26 @@ from planner.progress import progress
 
 __all__ = ["PAPER_TABLE1", "VARIANTS", "main", "soak_main", "speed_main", "table1_main"]
 
-MAPS_DIR = Path(__file__).resolve().parent.parent / "maps"
+# The canonical maps live in the top-level maps/ of a source checkout; a wheel carries the same files
+# as the package planner.canonical_maps (pyproject: package-dir maps it onto maps/).
+_SOURCE_MAPS_DIR = Path(__file__).resolve().parent.parent / "maps"
+MAPS_PACKAGE = "planner.canonical_maps"
+
+
+def maps_dir() -> Path:
+    """The folder of the canonical maps: the source tree's maps/ when this is a checkout, else the
+    installed package data (importlib.resources)."""
+    if (_SOURCE_MAPS_DIR / "circle.yaml").is_file():
+        return _SOURCE_MAPS_DIR
+    from importlib.resources import files
+
+    try:
+        return Path(str(files(MAPS_PACKAGE)))
+    except ModuleNotFoundError:  # neither a checkout nor an installed package: the error names the folder
+        return _SOURCE_MAPS_DIR
+
+
+MAPS_DIR = maps_dir()
 DEFAULT_MAPS = ("circle", "rectangle", "nonconvex", "island", "malta")
 # Paper Table 1 (Matlab, i7-7700K): mean %, std, best %, planning time per stage (s).
 PAPER_TABLE1 = {
@@ -75,12 +93,12 @@ class _Outcome:
     de_checked: int
 
 
-def _one_run(task: tuple[str, str, int, PlannerConfig]) -> _Outcome:
-    map_name, variant, seed, base = task
-    path = resolve_map(map_name)
+def _one_run(task: tuple[str, str, int, PlannerConfig, np.ndarray, np.ndarray]) -> _Outcome:
+    """One Table 1 run: (map name, variant, seed, base config, mission mask, starts); the map
+    travels with the task, so a worker (a process or a cluster's) reads no file."""
+    map_name, variant, seed, base, mission, starts = task
     cfg = base.replace(seed=seed, **VARIANTS[variant])
-    mission_map = load_map(path)
-    result = run_offline(mission_map.mission, mission_map.start_array(cfg.n_uavs), cfg)
+    result = run_offline(mission, starts, cfg)
     return _Outcome(
         map_name,
         variant,
@@ -121,28 +139,31 @@ def serve_figures(result: Any, cpu_s: float, wall_s: float) -> dict[str, Any]:
 
 
 def table1_main(args: argparse.Namespace) -> int:
+    from planner.engine import check_scheduler, run_tasks
+
     if args.runs < 1:
         raise PlannerError(f"--runs {args.runs} must be >= 1")
     if args.jobs < 0:
         raise PlannerError(f"--jobs {args.jobs} must be >= 1 (0: every core)")
     check_output_path(args.out, option="--out")
-    for name in args.maps:
-        resolve_map(name)
+    scheduler = getattr(args, "scheduler", None)
+    base = load_config(args.config, stages=getattr(args, "stages", None))
+    maps = {name: load_map(resolve_map(name)) for name in args.maps}
+    starts = {name: m.start_array(base.n_uavs) for name, m in maps.items()}
+    tasks = [
+        (m, v, seed, base, maps[m].mission, starts[m]) for m in args.maps for v in VARIANTS for seed in range(args.runs)
+    ]
+    check_scheduler(scheduler)
     jobs = args.jobs or os.cpu_count() or 1
-    base = load_config(args.config)
-    tasks = [(m, v, seed, base) for m in args.maps for v in VARIANTS for seed in range(args.runs)]
-    outcomes: list[_Outcome] = []
     started = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=jobs) as pool, progress(len(tasks), desc="bench", unit="run") as bar:
-        for outcome in pool.map(_one_run, tasks, chunksize=2):
-            outcomes.append(outcome)
-            bar.update(1)
+    outcomes: list[_Outcome] = run_tasks(_one_run, tasks, jobs=args.jobs, scheduler=scheduler, desc="bench")
     wall_s = time.perf_counter() - started
+    where = f"Dask cluster at {scheduler}" if scheduler else plural(jobs, "worker process", "worker processes")
     lines = [
         f"Table 1 protocol: {plural(args.runs, 'run')} (seeds 0-{args.runs - 1}) x {plural(base.stages, 'stage')}, "
         f"{plural(base.n_uavs, 'UAV')}, "
         f"NP={base.population_size}, T={base.generations}, H={base.horizon_steps}; "
-        f"{plural(jobs, 'worker process', 'worker processes')}; {_machine()}; {time.strftime('%Y-%m-%d')}; wall {wall_s:.0f} s"
+        f"{where}; {_machine()}; {time.strftime('%Y-%m-%d')}; wall {wall_s:.0f} s"
         + (f"; config {args.config}" if args.config else ""),
         "",
         "| map | variant | mean % | std | best % | planning ms/stage | DE = exact optimum | paper mean / std / best / s per stage |",
@@ -187,7 +208,7 @@ def serve_main(args: argparse.Namespace) -> int:
 
     # The issue's closed-loop maps: the canonical three and Oahu.
     maps = [m for m in args.maps if m != "malta"] if tuple(args.maps) == DEFAULT_MAPS else args.maps
-    base = load_config(args.config)
+    base = load_config(args.config, stages=getattr(args, "stages", None))
     print(
         f"serve vs run: {_machine()}; {time.strftime('%Y-%m-%d')}; config {args.config or 'defaults'} "
         f"({base.fitness} + {base.optimizer}), seed {base.seed}, {plural(base.n_uavs, 'UAV')}, {plural(base.stages, 'stage')}"
@@ -221,39 +242,59 @@ def serve_main(args: argparse.Namespace) -> int:
     return 0
 
 
+SPEED_HORIZONS = tuple(range(3, 16))  # exact stops at EXACT_MAX_HORIZON_STEPS; DE goes on to 15
+SPEED_FLEETS = (2, 4, 8, 16, 32)
+
+
 def speed_main(args: argparse.Namespace) -> int:
+    """The tables of BENCHMARKS.md Sec. 2, printed as they stand there (markdown). ``--stages N``
+    sets the stages of every measurement (default 100, the growth tables 30): a small N is a
+    quick check of the command, not a measurement."""
+    from planner.config import EXACT_MAX_HORIZON_STEPS
+
+    stages_arg = getattr(args, "stages", None)
+    if stages_arg is not None and stages_arg < 1:
+        raise PlannerError(f"--stages {stages_arg}: must be >= 1")
+    stages, growth_stages = (stages_arg, stages_arg) if stages_arg else (100, 30)
     circle = resolve_map("circle")
     island = resolve_map("island")
-    horizons, fleet_sizes = range(3, 12), (2, 4, 8, 16, 32)
     print(f"speed: {_machine()}; {time.strftime('%Y-%m-%d')}; one process")
     print(
-        "stage = planning all 4 UAVs once (NP=100, T=100, H=7), circle map, paper-protocol starts, 100 stages, seed 0"
+        f"stage = planning all 4 UAVs once (NP=100, T=100, H=7), circle map, paper-protocol starts, "
+        f"{plural(stages, 'stage')}, seed 0"
     )
-    # One step of the bar per line of the table; its lines go through bar.write, above the bar.
-    with progress(4 + 2 + 2 + len(horizons) + len(fleet_sizes), desc="bench --speed", unit="measurement") as bar:
+    table = ["| figure | measured | target |", "|---|---|---|"]
+    targets = {("exact", "guided"): "<= 3 ms", ("de", "guided"): "<= 15 ms"}
+    name = {"exact": "exact", "de": "DE"}
+    # One step of the bar per measurement; each table is printed (through bar.write) when it is complete.
+    total = 4 + 2 + 2 + len(SPEED_HORIZONS) + len(SPEED_FLEETS)
+    with progress(total, desc="bench --speed", unit="measurement") as bar:
         for optimizer in ("exact", "de"):
             for fitness in ("guided", "paper"):
                 bar.set_postfix_str(f"stage time, {optimizer} {fitness}")
-                bar.write(
-                    f"  median stage time {optimizer:5s} {fitness:6s}: {_median_stage_ms(circle, 4, 100, optimizer=optimizer, fitness=fitness):7.2f} ms"
+                ms = _median_stage_ms(circle, 4, stages, optimizer=optimizer, fitness=fitness)
+                table.append(
+                    f"| median stage time, {name[optimizer]}, {fitness} | {ms:.2f} ms | {targets.get((optimizer, fitness), '')} |"
                 )
                 bar.update(1)
         for optimizer in ("exact", "de"):
             bar.set_postfix_str(f"whole run, island, {optimizer}")
-            cfg = PlannerConfig(optimizer=optimizer)
+            cfg = PlannerConfig(optimizer=optimizer, stages=stages)
             island_map = load_map(island)
             mission, starts = island_map.mission, island_map.start_array(4)
             t0 = time.perf_counter()
             run_offline(mission, starts, cfg)
-            bar.write(
-                f"  whole 100-stage run, island, {optimizer:5s} guided: {time.perf_counter() - t0:6.2f} s (in process)"
+            table.append(
+                f"| whole {stages}-stage run (island, {name[optimizer]}, in process) | {time.perf_counter() - t0:.2f} s | "
+                + ("<= 2 s |" if optimizer == "exact" else "|")
             )
             bar.update(1)
         for optimizer in ("exact", "de"):
             bar.set_postfix_str(f"planner run, island, {optimizer}")
             t0 = time.perf_counter()
+            command = [sys.executable, "-m", "planner.cli", "run", "--map", str(island), "--optimizer", optimizer, "-q"]
             proc = subprocess.Popen(
-                [sys.executable, "-m", "planner.cli", "run", "--map", str(island), "--optimizer", optimizer, "-q"],
+                command + ([] if stages_arg is None else ["--stages", str(stages)]),
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
             )
@@ -263,28 +304,56 @@ def speed_main(args: argparse.Namespace) -> int:
             peak_mb = usage.ru_maxrss / 1024.0
             if proc.returncode:
                 raise PlannerError(f"planner run --optimizer {optimizer} failed with exit code {proc.returncode}")
-            bar.write(
-                f"  `planner run --map maps/island.png --optimizer {optimizer}`: {wall:.2f} s wall including start-up, peak RSS {peak_mb:.0f} MB"
+            what = (
+                "`planner run --map maps/island.png` (exact), wall incl. start-up"
+                if optimizer == "exact"
+                else "`planner run --map maps/island.png --optimizer de`"
             )
+            table.append(f"| {what} | {wall:.2f} s, peak RSS {peak_mb:.0f} MB | <= 200 MB |")
             bar.update(1)
-        bar.write("growth with H (4 UAVs, circle, 30 stages), median stage ms:")
-        for horizon in horizons:
+        bar.write("\n".join(["", *table, ""]))
+        exact_row, de_row = [], []
+        for horizon in SPEED_HORIZONS:
             bar.set_postfix_str(f"H={horizon}")
-            exact = (
-                f"{_median_stage_ms(circle, 4, 30, horizon_steps=horizon, optimizer='exact'):8.2f}"
-                if horizon <= 9
-                else "       -"
+            exact_row.append(
+                f"{_median_stage_ms(circle, 4, growth_stages, horizon_steps=horizon, optimizer='exact'):.2f}"
+                if horizon <= EXACT_MAX_HORIZON_STEPS
+                else "-"
             )
-            de = _median_stage_ms(circle, 4, 30, horizon_steps=horizon, optimizer="de")
-            bar.write(f"  H={horizon:2d}  exact {exact}   de {de:8.2f}")
+            de_row.append(f"{_median_stage_ms(circle, 4, growth_stages, horizon_steps=horizon, optimizer='de'):.2f}")
             bar.update(1)
-        bar.write("growth with the number of UAVs (H=7, circle, corner starts beyond 4, 30 stages), median stage ms:")
-        for n in fleet_sizes:
+        bar.write(
+            "\n".join(
+                [
+                    f"Growth with H (4 UAVs, circle, {plural(growth_stages, 'stage')}, median ms per stage):",
+                    "",
+                    "| H | " + " | ".join(str(h) for h in SPEED_HORIZONS) + " |",
+                    "|---|" + "---|" * len(SPEED_HORIZONS),
+                    "| exact | " + " | ".join(exact_row) + " |",
+                    "| DE | " + " | ".join(de_row) + " |",
+                    "",
+                ]
+            )
+        )
+        exact_row, de_row = [], []
+        for n in SPEED_FLEETS:
             bar.set_postfix_str(f"NU={n}")
-            exact = _median_stage_ms(circle, n, 30, optimizer="exact")
-            de = _median_stage_ms(circle, n, 30, optimizer="de")
-            bar.write(f"  NU={n:2d}  exact {exact:8.2f}   de {de:8.2f}")
+            exact_row.append(f"{_median_stage_ms(circle, n, growth_stages, optimizer='exact'):.2f}")
+            de_row.append(f"{_median_stage_ms(circle, n, growth_stages, optimizer='de'):.2f}")
             bar.update(1)
+        bar.write(
+            "\n".join(
+                [
+                    f"Growth with the number of UAVs (H = 7, circle, {plural(growth_stages, 'stage')}; starts: the map's "
+                    "first NU when NU <= 4, else NU border starts, corners first):",
+                    "",
+                    "| NU | " + " | ".join(str(n) for n in SPEED_FLEETS) + " |",
+                    "|---|" + "---|" * len(SPEED_FLEETS),
+                    "| exact, ms | " + " | ".join(exact_row) + " |",
+                    "| DE, ms | " + " | ".join(de_row) + " |",
+                ]
+            )
+        )
     return 0
 
 

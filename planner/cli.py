@@ -1,4 +1,4 @@
-"""The `planner` command: run (offline), bench. Every user error -> one line on stderr, exit 2."""
+"""The `planner` command: run (offline), serve, bench, sweep, keygen, replay. Every user error -> one line on stderr, exit 2."""
 
 from __future__ import annotations
 
@@ -308,6 +308,23 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench.table1_main(args)
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from planner.sweep import sweep_main
+
+    return sweep_main(args)
+
+
+def _add_engine_options(p: argparse.ArgumentParser) -> None:
+    """Where the runs run (planner.engine): a local process pool, or a Dask cluster."""
+    p.add_argument("--jobs", type=int, default=0, help="worker processes (default 0: every core; 1: in this process)")
+    p.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:PORT",
+        help="run on this Dask distributed scheduler's workers instead (needs `pip install '.[cluster]'` here and on "
+        "every worker; README: Sweeps (Fig. 6) and clusters) (default: the local process pool)",
+    )
+
+
 def _cmd_keygen(args: argparse.Namespace) -> int:
     import getpass
 
@@ -329,6 +346,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    d_stages = _DEFAULTS.stages
     parser = _Parser(prog="planner", description="DECSMU multi-UAV coverage-search mission planner")
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}", help="print the version")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -430,7 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=list(DEFAULT_MAPS),
         help="map names in maps/ or paths (default: the three canonical maps and both islands)",
     )
-    bench.add_argument("--jobs", type=int, default=0, help="worker processes (default: every core)")
+    _add_engine_options(bench)
     bench.add_argument("--out", default="bench-table1.md", help="write the table here too (default bench-table1.md)")
     bench.add_argument(
         "--speed",
@@ -448,13 +466,49 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="memory soak: one long in-process serve (first of --maps), RSS every --every stages (default: Table 1)",
     )
-    bench.add_argument("--stages", type=int, default=1000, help="--serve-soak: stages (default 1000)")
+    bench.add_argument(
+        "--stages",
+        type=int,
+        help="stages of each run: Table 1 and --serve (default: the config's, 100); --speed: of each measurement "
+        "(default 100, growth tables 30: a smaller number is a quick check); --serve-soak (default 1000)",
+    )
     bench.add_argument("--every", type=int, default=50, help="--serve-soak: sample every N stages (default 50)")
     bench.add_argument("--warmup", type=int, default=100, help="--serve-soak: growth from this stage (default 100)")
     bench.add_argument(
         "--tracemalloc", action="store_true", help="--serve-soak: top 10 growth sites (slower) (default: off)"
     )
     bench.set_defaults(func=_cmd_bench)
+
+    sw = sub.add_parser(
+        "sweep", help="the paper's Fig. 6: coverage and turns over NU x H x seeds, to a CSV (resumable), table, plots"
+    )
+    sw.add_argument("--uavs", default="2,3,4,5", help="fleet sizes NU, comma-separated (default 2,3,4,5)")
+    sw.add_argument("--horizon", default="3,5,7,9,11,13,15", help="plan steps H, comma-separated (default 3,5,...,15)")
+    sw.add_argument("--runs", type=int, default=30, help="seeds 0..runs-1 per combination (default 30)")
+    sw.add_argument(
+        "--maps", nargs="+", default=["circle"], help="map names in maps/ or paths, comma- or space-separated (default circle)"
+    )
+    sw.add_argument("--stages", type=int, help=f"stages per run (default: the config's, {d_stages})")
+    sw.add_argument("--config", help="YAML config every run starts from (default: the defaults)")
+    sw.add_argument(
+        "--optimizer",
+        choices=OPTIMIZERS,
+        default="de",
+        help="de (default, the paper's Fig. 6; overrides the config's) or exact (H <= 9 only)",
+    )
+    sw.add_argument("--fitness", choices=FITNESSES, help="paper or guided (default: the config's, guided)")
+    sw.add_argument(
+        "--out",
+        required=True,
+        help="CSV of one row per run, appended as each finishes; rerun with the same file to skip finished runs; required",
+    )
+    sw.add_argument(
+        "--plot",
+        metavar="PREFIX|DIR",
+        help="write Fig. 6a/6b-style PNGs per map: PREFIX-<map>-coverage.png and -turns.png, or into DIR (default: none)",
+    )
+    _add_engine_options(sw)
+    sw.set_defaults(func=_cmd_sweep)
 
     rep = sub.add_parser("replay", help="summarise, plot, export, compare or recover MCAP logs recorded by serve")
     rep.add_argument("logs", nargs="+", metavar="LOG", help="a log; two logs to compare them; with --recover: IN OUT")

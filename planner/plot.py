@@ -1,7 +1,8 @@
 """Pictures in the paper's Fig. 8-10 style: flown paths on the map, and coverage over stages.
 
 `planner run --plot` and `planner serve --plot` draw `plot_mission`; `planner replay --plot` draws
-`plot_replay` (one log) or `plot_compare` (two logs side by side). Each ``*_figure`` function
+`plot_replay` (one log) or `plot_compare` (two logs side by side); `planner sweep --plot` draws
+`plot_sweep` (the paper's Fig. 6a/6b: coverage or turns against H, a line per NU). Each ``*_figure`` function
 builds the matplotlib Figure and writes nothing; each ``plot_*`` writes it as a PNG and returns it
 (its legends, ticks and colours can be read back, as the tests do).
 
@@ -14,7 +15,7 @@ over integer stage ticks with the 95 % and 99 % lines; and the turns per UAV.
 from __future__ import annotations
 
 import colorsys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -42,7 +43,9 @@ __all__ = [
     "plot_compare",
     "plot_mission",
     "plot_replay",
+    "plot_sweep",
     "replay_figure",
+    "sweep_figure",
     "uav_colours",
 ]
 
@@ -251,3 +254,40 @@ def compare_figure(a: ReplaySummary, b: ReplaySummary) -> Figure:
 def plot_compare(a: ReplaySummary, b: ReplaySummary, out: str | Path) -> Figure:
     """Write `compare_figure` as a PNG at ``out``; return the Figure."""
     return _save(compare_figure(a, b), out)
+
+
+_SWEEP_METRICS = {
+    "coverage_pct": ("coverage_std", "coverage (%)", "coverage against the plan steps H (Fig. 6a)"),
+    "turns_per_uav": ("turns_std", "mean turns per UAV", "turns per UAV against the plan steps H (Fig. 6b)"),
+}
+
+
+def sweep_figure(summary: Mapping[tuple[int, int], Mapping[str, float]], metric: str, title: str = "") -> Figure:
+    """Fig. 6a (``metric`` "coverage_pct") or 6b ("turns_per_uav"): the mean over seeds against H,
+    one line per NU, with the std over seeds as error bars. ``summary``: (NU, H) -> figures, as
+    planner.sweep.summarise gives them for one map."""
+    if metric not in _SWEEP_METRICS:
+        raise PlannerError(f"sweep plot: unknown metric {metric!r} (one of {', '.join(_SWEEP_METRICS)})")
+    std_key, ylabel, what = _SWEEP_METRICS[metric]
+    fig = _figure(6.4, 4.8)
+    ax = fig.subplots()
+    fleets = sorted({n for n, _ in summary})
+    for colour, n in zip(uav_colours(len(fleets)), fleets):
+        horizons = sorted(h for m, h in summary if m == n)
+        means = [summary[(n, h)][metric] for h in horizons]
+        stds = [summary[(n, h)].get(std_key, 0.0) for h in horizons]
+        ax.errorbar(horizons, means, yerr=stds, marker="o", capsize=3, color=colour, label=f"NU = {n}")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("plan steps H")
+    ax.set_ylabel(ylabel)
+    if metric == "coverage_pct":
+        ax.set_ylim(top=100)
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"{title}\n{what}" if title else what, fontsize=10)
+    _legend_below(ax)
+    return fig
+
+
+def plot_sweep(out: str | Path, *args: Any, **kwargs: Any) -> Figure:
+    """Write ``sweep_figure(*args, **kwargs)`` as a PNG at ``out``; return the Figure."""
+    return _save(sweep_figure(*args, **kwargs), out)
