@@ -273,8 +273,10 @@ def speed_main(args: argparse.Namespace) -> int:
             for fitness in ("guided", "paper"):
                 bar.set_postfix_str(f"stage time, {optimizer} {fitness}")
                 ms = _median_stage_ms(circle, 4, stages, optimizer=optimizer, fitness=fitness)
+                target = targets.get((optimizer, fitness))
                 table.append(
-                    f"| median stage time, {name[optimizer]}, {fitness} | {ms:.2f} ms | {targets.get((optimizer, fitness), '')} |"
+                    f"| median stage time, {name[optimizer]}, {fitness} | {ms:.2f} ms | "
+                    + (f"{target} |" if target else "|")
                 )
                 bar.update(1)
         for optimizer in ("exact", "de"):

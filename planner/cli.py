@@ -486,7 +486,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--horizon", default="3,5,7,9,11,13,15", help="plan steps H, comma-separated (default 3,5,...,15)")
     sw.add_argument("--runs", type=int, default=30, help="seeds 0..runs-1 per combination (default 30)")
     sw.add_argument(
-        "--maps", nargs="+", default=["circle"], help="map names in maps/ or paths, comma- or space-separated (default circle)"
+        "--maps",
+        nargs="+",
+        default=["circle"],
+        help="map names in maps/ or paths, comma- or space-separated (default circle)",
     )
     sw.add_argument("--stages", type=int, help=f"stages per run (default: the config's, {d_stages})")
     sw.add_argument("--config", help="YAML config every run starts from (default: the defaults)")

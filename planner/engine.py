@@ -154,15 +154,15 @@ def check_scheduler(address: str | None) -> None:
 
 
 def _run_dask(fn: Callable[[Any], Any], tasks: list[Any], address: str, done: Callable[..., None]) -> None:
+    client = _client(address)  # first: it says so when distributed is missing
     from distributed import as_completed
 
-    client = _client(address)
     futures: list[Any] = []
     try:
         # pure=False: every task is its own run, even two equal ones (no result shared by key)
         futures = client.map(fn, tasks, pure=False)
         index = {future.key: i for i, future in enumerate(futures)}
-        for future in as_completed(futures):
+        for future in as_completed(futures, loop=client.loop):
             i = index[future.key]
             if future.status == "error":
                 done(i, error=future.exception())

@@ -36,7 +36,6 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -137,7 +136,9 @@ def build_tasks(
         if path.suffix.lower() == ".png":  # its georeference and starts are in the sidecar
             sidecar = path.with_suffix(".yaml")
             if sidecar.is_file():
-                digest = hashlib.sha256((digest + hashlib.sha256(sidecar.read_bytes()).hexdigest()).encode()).hexdigest()
+                digest = hashlib.sha256(
+                    (digest + hashlib.sha256(sidecar.read_bytes()).hexdigest()).encode()
+                ).hexdigest()
         mission_map = load_map(path)
         for horizon in horizons:
             for n in uavs:
@@ -233,12 +234,12 @@ def summary_text(summary: dict[tuple[str, int, int], dict[str, float]]) -> str:
         for metric, title in (("coverage_pct", "mean coverage %"), ("turns_per_uav", "mean turns per UAV")):
             lines += [f"{map_name}: {title}", "", head, rule]
             for n in fleets:
-                cells = [f"{summary[(map_name, n, h)][metric]:.2f}" if (map_name, n, h) in summary else "-" for h in horizons]
+                cells = [
+                    f"{summary[(map_name, n, h)][metric]:.2f}" if (map_name, n, h) in summary else "-" for h in horizons
+                ]
                 lines.append(f"| {n} | " + " | ".join(cells) + " |")
             lines.append("")
-        times = [
-            np.mean([summary[k]["planning_ms_per_stage"] for k in keys if k[2] == h]) for h in horizons
-        ]
+        times = [np.mean([summary[k]["planning_ms_per_stage"] for k in keys if k[2] == h]) for h in horizons]
         lines += [f"{map_name}: mean planning ms per stage", "", "| H | " + " | ".join(map(str, horizons)) + " |", rule]
         lines.append("| ms | " + " | ".join(f"{t:.2f}" for t in times) + " |")
         lines.append("")
@@ -319,6 +320,8 @@ def sweep_main(args: argparse.Namespace) -> int:
         for map_name in sorted({k[0] for k in summary}):
             of_map = {(n, h): v for (m, n, h), v in summary.items() if m == map_name}
             for path, metric in zip(plot_paths(args.plot, map_name), ("coverage_pct", "turns_per_uav")):
-                plot_sweep(path, of_map, metric, title=f"{map_name}: {base.optimizer} + {base.fitness}, {base.stages} stages")
+                plot_sweep(
+                    path, of_map, metric, title=f"{map_name}: {base.optimizer} + {base.fitness}, {base.stages} stages"
+                )
                 print(f"wrote plot {path}")
     return 0

@@ -46,7 +46,7 @@ def _subparsers():
 
 def test_every_option_of_every_subcommand_says_what_it_does_and_its_default():
     commands = _subparsers()
-    assert set(commands) == {"run", "serve", "bench", "keygen", "replay"}
+    assert set(commands) == {"run", "serve", "bench", "sweep", "keygen", "replay"}
     for name, sub in commands.items():
         for action in sub._actions:
             if isinstance(action, argparse._HelpAction) or not action.option_strings:
