@@ -1,11 +1,11 @@
 """`python -m planner.bench_sweep`: the sweep engine's wall time (BENCHMARKS.md Sec. 15).
 
-One small sweep (planner.sweep's tasks) run three ways in one process, one after another: in
-process (``jobs=1``), on the process pool (``--jobs``, default 2) and on a Dask
+One small sweep (planner.sweep's tasks) run three ways in one process, in turn for ``--repeat``
+rounds: in process (``jobs=1``), on the process pool (``--jobs``, default 2) and on a Dask
 ``distributed.LocalCluster`` of that many single-threaded worker processes (its start-up timed
 apart). The rows of all three must be equal but for the planning time (the runs are seeded); the
 table gives each way's wall time, and the planning time per stage and per run by H (from the
-in-process runs: nothing else shares their process).
+first in-process round: nothing else shares its process).
 """
 
 from __future__ import annotations
@@ -32,10 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--maps", default="circle", help="comma-separated maps (default circle)")
     p.add_argument("--uavs", default="2,3,4,5", help="fleet sizes (default 2,3,4,5)")
     p.add_argument("--horizon", default="3,7,11,15", help="plan steps H (default 3,7,11,15)")
-    p.add_argument("--runs", type=int, default=2, help="seeds per combination (default 2)")
+    p.add_argument("--runs", type=int, default=1, help="seeds per combination (default 1)")
     p.add_argument("--stages", type=int, default=10, help="stages per run (default 10)")
     p.add_argument("--jobs", type=int, default=2, help="pool processes and cluster workers (default 2)")
     p.add_argument("--config", help="YAML config (default: the defaults, with DE)")
+    p.add_argument("--repeat", type=int, default=2, help="rounds of the three ways, in turn (default 2)")
     return p
 
 
@@ -59,34 +60,41 @@ def _run(args: argparse.Namespace) -> int:
         f"{args.stages} stages, {base.optimizer} + {base.fitness}); {_machine()}; {time.strftime('%Y-%m-%d %H:%M')}",
         flush=True,
     )
-    timings = []
-    t0 = time.perf_counter()
-    serial = run_tasks(run_one, tasks, jobs=1, desc="jobs=1")
-    timings.append(("in process (`--jobs 1`)", "1", time.perf_counter() - t0, serial))
-    t0 = time.perf_counter()
-    pool = run_tasks(run_one, tasks, jobs=args.jobs, desc=f"jobs={args.jobs}")
-    timings.append((f"process pool (`--jobs {args.jobs}`)", str(args.jobs), time.perf_counter() - t0, pool))
+    # The three ways in turn, --repeat rounds: on a shared machine the load drifts, so each way's
+    # best and median wall time over the rounds are given, measured side by side.
+    walls: dict[str, list[float]] = {}
+    same: dict[str, bool] = {}
+    serial: list[dict[str, str]] = []
     t0 = time.perf_counter()
     with distributed.LocalCluster(
         n_workers=args.jobs, threads_per_worker=1, processes=True, scheduler_port=0, dashboard_address=None
     ) as cluster:
         start_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        dask = run_tasks(run_one, tasks, scheduler=cluster.scheduler_address, desc="dask")
-        timings.append(
-            (
-                f"Dask LocalCluster (`--scheduler`; start-up {start_s:.1f} s apart)",
-                f"{args.jobs} x 1 thread",
-                time.perf_counter() - t0,
-                dask,
-            )
-        )
+        ways = [
+            ("in process (`--jobs 1`)", "1", {"jobs": 1}),
+            (f"process pool (`--jobs {args.jobs}`)", str(args.jobs), {"jobs": args.jobs}),
+            ("Dask LocalCluster (`--scheduler`)", f"{args.jobs} x 1 thread", {"scheduler": cluster.scheduler_address}),
+        ]
+        for round_no in range(args.repeat):
+            for name, _, how in ways:
+                t0 = time.perf_counter()
+                rows = run_tasks(run_one, tasks, desc=f"round {round_no + 1}, {name.split(' (')[0]}", **how)
+                walls.setdefault(name, []).append(time.perf_counter() - t0)
+                serial = serial or rows  # the first in-process rows are the reference
+                same[name] = same.get(name, True) and _results(rows) == _results(serial)
     print()
-    print("| engine | workers | wall s | runs per s | rows == in-process rows (but planning time) |")
-    print("|---|---|---|---|---|")
-    for name, workers, wall, rows in timings:
-        same = "yes" if _results(rows) == _results(serial) else "NO"
-        print(f"| {name} | {workers} | {wall:.1f} | {len(rows) / wall:.2f} | {same} |")
+    print(f"LocalCluster start-up {start_s:.1f} s (not in its wall times); {args.repeat} rounds")
+    print()
+    print(
+        "| engine | workers | wall s, best | wall s, median | runs per s (best) | rows == in-process rows (but planning time) |"
+    )
+    print("|---|---|---|---|---|---|")
+    for name, workers, _ in ways:
+        w = walls[name]
+        print(
+            f"| {name} | {workers} | {min(w):.1f} | {float(np.median(w)):.1f} | {len(tasks) / min(w):.2f} | "
+            f"{'yes' if same[name] else 'NO'} |"
+        )
     print()
     print("| H | " + " | ".join(str(h) for h in horizons) + " |")
     print("|---|" + "---|" * len(horizons))

@@ -279,8 +279,8 @@ def sweep_main(args: argparse.Namespace) -> int:
             check_output_path(plot_paths(args.plot, Path(map_name).stem)[0], option="--plot")
     base = load_config(args.config, stages=args.stages, optimizer=args.optimizer, fitness=args.fitness)
     tasks = build_tasks(maps, uavs, horizons, args.runs, base)
-    done_rows = read_rows(args.out)
     check_scheduler(args.scheduler)
+    done_rows = read_rows(args.out)
     done_keys = {row["run_key"] for row in done_rows}
     todo = [t for t in tasks if t.run_key not in done_keys]
     print(
@@ -303,8 +303,11 @@ def sweep_main(args: argparse.Namespace) -> int:
             out.flush()
 
         def append(task: SweepTask, row: dict[str, str]) -> None:
-            writer.writerow(row)
-            out.flush()
+            try:
+                writer.writerow(row)
+                out.flush()
+            except OSError as exc:  # a full disk: the runs not yet started are not started
+                raise PlannerError(f"--out {args.out}: cannot write ({exc.strerror or exc})") from None
 
         new_rows = run_tasks(run_one, todo, jobs=args.jobs, scheduler=args.scheduler, desc="sweep", on_result=append)
     wall_s = time.perf_counter() - started
