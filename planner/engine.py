@@ -108,8 +108,11 @@ def run_tasks(
 
 
 def _error_text(error: BaseException) -> str:
-    text = str(error).strip().splitlines()
-    return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
+    """``Type: message`` on one line (a long message cut)."""
+    text = " ".join(str(error).split())
+    if len(text) > 300:
+        text = text[:297] + "..."
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
 def _run_pool(fn: Callable[[Any], Any], tasks: list[Any], workers: int, done: Callable[..., None]) -> None:

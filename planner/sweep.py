@@ -268,6 +268,8 @@ def _parse_ints(text: str, option: str) -> list[int]:
 def sweep_main(args: argparse.Namespace) -> int:
     from planner.config import load_config
 
+    if args.jobs < 0:
+        raise PlannerError(f"--jobs {args.jobs}: must be >= 1 (0: every core)")
     uavs = _parse_ints(args.uavs, "--uavs")
     horizons = _parse_ints(args.horizon, "--horizon")
     maps = [m for text in args.maps for m in text.split(",") if m.strip()]

@@ -155,6 +155,8 @@ def test_sweep_keys_every_parameter_that_changes_a_result(tmp_path, tiny_cfg, ca
         (["--runs", "0"], "--runs 0"),
         (["--maps", "atlantis"], "atlantis"),
         (["--stages", "0"], "stages"),
+        (["--jobs", "-2"], "--jobs -2"),
+        (["--plot", "/nonexistent/fig6"], "--plot"),
     ],
 )
 def test_sweep_refuses_bad_input_in_one_line(tmp_path, capsys, argv, words):
@@ -183,6 +185,21 @@ def test_sweep_refuses_a_foreign_or_corrupt_csv(tmp_path, capsys, content, words
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0], err
     assert out.read_text() == content
+
+
+def test_sweep_with_an_unreachable_scheduler_is_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    import socket
+
+    pytest.importorskip("distributed")
+    monkeypatch.setattr("planner.engine.CONNECT_TIMEOUT_S", 1.0)
+    with socket.socket() as s:  # a port the OS gave and nobody listens on any more
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "s.csv"
+    assert main(["sweep", *TINY, "--out", str(out), "--scheduler", f"tcp://127.0.0.1:{port}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--scheduler tcp://127.0.0.1:{port}: cannot reach the Dask scheduler" in err[0], err
+    assert not out.exists()
 
 
 def test_read_rows_of_a_binary_file(tmp_path):
