@@ -277,7 +277,7 @@ def sweep_figure(summary: Mapping[tuple[int, int], Mapping[str, float]], metric:
         means = [summary[(n, h)][metric] for h in horizons]
         stds = [summary[(n, h)].get(std_key, 0.0) for h in horizons]
         ax.errorbar(horizons, means, yerr=stds, marker="o", capsize=3, color=colour, label=f"NU = {n}")
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xticks(sorted({h for _, h in summary}))  # the swept H, as the paper's Fig. 6
     ax.set_xlabel("plan steps H")
     ax.set_ylabel(ylabel)
     if metric == "coverage_pct":
