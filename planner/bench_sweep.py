@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 
+from mission_io.text import plural
 from planner.bench import _machine
 from planner.config import load_config
 from planner.engine import run_tasks
@@ -56,8 +57,9 @@ def _run(args: argparse.Namespace) -> int:
     horizons = _parse_ints(args.horizon, "--horizon")
     tasks = build_tasks(args.maps.split(","), _parse_ints(args.uavs, "--uavs"), horizons, args.runs, base)
     print(
-        f"sweep engine: {len(tasks)} runs ({args.maps}, NU {args.uavs}, H {args.horizon}, {args.runs} seeds, "
-        f"{args.stages} stages, {base.optimizer} + {base.fitness}); {_machine()}; {time.strftime('%Y-%m-%d %H:%M')}",
+        f"sweep engine: {plural(len(tasks), 'run')} ({args.maps}, NU {args.uavs}, H {args.horizon}, "
+        f"{plural(args.runs, 'seed')}, {plural(args.stages, 'stage')}, {base.optimizer} + {base.fitness}); {_machine()}; "
+        f"{time.strftime('%Y-%m-%d %H:%M')}",
         flush=True,
     )
     # The three ways in turn, --repeat rounds: on a shared machine the load drifts, so each way's
@@ -101,7 +103,7 @@ def _run(args: argparse.Namespace) -> int:
     ms = [np.mean([float(r["planning_ms_per_stage"]) for r in serial if int(r["horizon"]) == h]) for h in horizons]
     print("| planning ms per stage (mean over NU, seeds) | " + " | ".join(f"{m:.1f}" for m in ms) + " |")
     print(
-        f"| planning s per run ({args.stages} stages) | "
+        f"| planning s per run ({plural(args.stages, 'stage')}) | "
         + " | ".join(f"{m * args.stages / 1000:.2f}" for m in ms)
         + " |"
     )
