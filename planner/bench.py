@@ -158,7 +158,9 @@ def table1_main(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     outcomes: list[_Outcome] = run_tasks(_one_run, tasks, jobs=args.jobs, scheduler=scheduler, desc="bench")
     wall_s = time.perf_counter() - started
-    where = f"Dask cluster at {scheduler}" if scheduler else plural(jobs, "worker process", "worker processes")
+    where = "in process" if jobs == 1 else plural(jobs, "worker process", "worker processes")
+    if scheduler:
+        where = f"Dask cluster at {scheduler}"
     lines = [
         f"Table 1 protocol: {plural(args.runs, 'run')} (seeds 0-{args.runs - 1}) x {plural(base.stages, 'stage')}, "
         f"{plural(base.n_uavs, 'UAV')}, "

@@ -1,4 +1,4 @@
-"""The `planner` command: run (offline), serve, bench, sweep, keygen, replay. Every user error -> one line on stderr, exit 2."""
+"""The `planner` command: run, serve, bench, sweep, keygen, replay. A user error: one line on stderr, exit 2."""
 
 from __future__ import annotations
 
@@ -320,8 +320,8 @@ def _add_engine_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--scheduler",
         metavar="tcp://HOST:PORT",
-        help="run on this Dask distributed scheduler's workers instead (needs `pip install '.[cluster]'` here and on "
-        "every worker; README: Sweeps (Fig. 6) and clusters) (default: the local process pool)",
+        help="run on this Dask distributed scheduler's workers instead (needs `pip install '.[cluster]'` here, on the "
+        "scheduler and on every worker; README: Sweeps (Fig. 6) and clusters) (default: the local process pool)",
     )
 
 
