@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planner.config import PlannerConfig
-from planner.decsmu import Grid, coverage, fly_stage, initial_state, plan_stage
+from planner.decsmu import Grid, StagePlan, SwarmState, coverage, fly_stage, initial_state, plan_stage
 from planner.errors import PlannerError
 
 __all__ = ["RunResult", "run_offline"]
@@ -53,8 +53,12 @@ def run_offline(
     starts: np.ndarray,
     cfg: PlannerConfig,
     on_stage: Callable[[int, float], None] | None = None,
+    plan: Callable[[Grid, SwarmState, PlannerConfig, np.random.Generator], StagePlan] = plan_stage,
 ) -> RunResult:
-    """Run cfg.stages stages from `starts` (N, 3) (col, row, heading); on_stage(k, coverage) after each."""
+    """Run cfg.stages stages from `starts` (N, 3) (col, row, heading); on_stage(k, coverage) after each.
+
+    `plan` plans a stage: DECSMU's `plan_stage` by default; planner.baselines' planners fit in its
+    place, so a baseline's figures are measured by this same loop."""
     grid = Grid.for_config(mission, cfg)
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 3)
     for col, row, _ in starts:
@@ -67,15 +71,15 @@ def run_offline(
     turns = np.zeros(len(starts), dtype=np.int64)
     for k in range(cfg.stages):
         t0 = time.perf_counter()
-        plan = plan_stage(grid, state, cfg, rng)
+        stage = plan(grid, state, cfg, rng)
         result.planning_time_per_stage_s.append(time.perf_counter() - t0)
-        state = fly_stage(grid, state, plan.positions, plan.headings[:, -1], cfg)
-        trail.append(plan.positions)
-        turns += np.count_nonzero(plan.turns, axis=1)
-        result.infeasible_stages += int(np.count_nonzero(plan.violations))
-        if plan.de_found_optimum is not None:
-            result.de_optimum_stages += int(plan.de_found_optimum.sum())
-            result.de_checked_stages += len(plan.de_found_optimum)
+        state = fly_stage(grid, state, stage.positions, stage.headings[:, -1], cfg)
+        trail.append(stage.positions)
+        turns += np.count_nonzero(stage.turns, axis=1)
+        result.infeasible_stages += int(np.count_nonzero(stage.violations))
+        if stage.de_found_optimum is not None:
+            result.de_optimum_stages += int(stage.de_found_optimum.sum())
+            result.de_checked_stages += len(stage.de_found_optimum)
         result.coverage_per_stage.append(coverage(grid, state))
         if on_stage is not None:
             on_stage(k + 1, result.coverage_per_stage[-1])
