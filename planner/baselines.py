@@ -25,7 +25,8 @@ Boustrophedon (`Boustrophedon`, planned once, at the first stage, from the whole
   - Both lane orientations are planned (north-south, and east-west by transposing the map); the one
     with the shorter longest flight is flown.
   - A UAV whose band is done holds by shuttling between its last two lanes (U-turns at the lane
-    ends, on lanes at least 12 rows long, so nothing new is in sight: it does not help the others).
+    ends, the lanes stretched to the raster's height, so few turns and nothing new in sight: it does
+    not help the others).
     sd is not planned for: bands are
     disjoint, and the steps within sd of another UAV are counted in StagePlan.violations.
 Greedy one-step (`greedy_stage`): DECSMU's stage with a one-move horizon. UAVs plan in id order
@@ -33,8 +34,9 @@ with DECSMU's prediction step (the paths of UAVs in range that planned earlier t
 searched; all UAVs in range are kept farther than sd, later ones predicted straight); each of the H
 steps picks, of the 3 moves that keep the UAV in the flyable area for good, the one that reveals
 most unsearched cells of its own predicted map (updated with its own earlier steps), then the
-fewest sd conflicts first, ties broken by the chessboard distance from the new cell to the nearest
-unsearched cell, then straight, left, right. Maps are fused within cd by `decsmu.fly_stage`.
+fewest sd conflicts first, ties broken by the Euclidean distance from the new cell to the nearest
+unsearched cell (the chessboard distance would tie the three moves most of the time), then
+straight, left, right. Maps are fused within cd by `decsmu.fly_stage`.
 
 "In the flyable area for good" is a (cell, heading) state from which some infinite sequence of
 moves stays in the flyable rectangle (`safe_poses`): a UAV at the edge heading out has already
@@ -49,7 +51,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from scipy.ndimage import distance_transform_cdt
+from scipy.ndimage import distance_transform_edt
 
 from planner.config import PlannerConfig
 from planner.decsmu import Grid, StagePlan, SwarmState
@@ -67,7 +69,6 @@ __all__ = [
 
 _MOVE_ORDER = (0, 1, -1)  # straight, left, right: the fixed order of every tie-break
 _PERMUTE_MAX_UAVS = 5  # band assignment tries every permutation up to this fleet size
-_HOLD_ROWS = 12  # a finished UAV shuttles on lanes at least this long
 
 
 # --- the lower bound --------------------------------------------------------------------------
@@ -307,11 +308,8 @@ def _hold_lanes(band: list[_Lane], grid: Grid) -> list[_Lane]:
         col = last.col - 3 if last.col - 3 >= c0 + 1 else last.col + 3
         if not c0 + 1 <= col <= c1 - 1:
             return []
-    # at least _HOLD_ROWS long (fewer U-turns), inside the raster's rows so the U-turns stay flyable
-    rows = grid.mission.shape[0]
-    lo, hi = last.lo, last.hi
-    while hi - lo + 1 < min(_HOLD_ROWS, rows - 2):
-        lo, hi = max(lo - 1, 1), min(hi + 1, rows - 2)
+    # the raster's whole height (few U-turns; those stay inside the raster, so flyable), in the band's columns
+    lo, hi = 1, max(grid.mission.shape[0] - 2, 1)
     return [_Lane(col, lo, hi), _Lane(last.col, lo, hi)]
 
 
@@ -474,7 +472,7 @@ def _greedy_path(
     pad, radius, sd2 = grid.pad_cells, cfg.view_radius_cells, cfg.safety_distance_cells**2
     unsearched = grid.padded(grid.mission & ~predicted)
     offsets = window_offsets(radius)
-    distance = None  # chessboard distance to the nearest unsearched cell, recomputed after a reveal
+    distance = None  # Euclidean distance to the nearest unsearched cell, recomputed after a reveal
     col, row, heading = pose
     turns, positions, headings = [], [], []
     new_total = conflicts = 0
@@ -493,12 +491,10 @@ def _greedy_path(
         if len(tied) > 1:
             if distance is None:
                 distance = (
-                    distance_transform_cdt(~unsearched, metric="chessboard")
-                    if unsearched.any()
-                    else np.zeros(unsearched.shape, dtype=np.int32)
+                    distance_transform_edt(~unsearched) if unsearched.any() else np.zeros(unsearched.shape)
                 )
             for cand in tied:
-                cand[3] = int(distance[cand[8] + pad, cand[7] + pad])
+                cand[3] = float(distance[cand[8] + pad, cand[7] + pad])
         unsafe, sd_hits, neg_new, _, _, turn, heading, col, row = min(tied)
         if neg_new:
             unsearched[row + pad + offsets[:, 1], col + pad + offsets[:, 0]] = False
