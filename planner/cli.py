@@ -299,6 +299,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from planner import bench
 
+    if args.baselines or args.efficiency:
+        from planner import bench_efficiency
+
+        args.out = args.out or ("bench-baselines.md" if args.baselines else "bench-efficiency.md")
+        return bench_efficiency.baselines_main(args) if args.baselines else bench_efficiency.efficiency_main(args)
+    args.out = args.out or "bench-table1.md"
     if args.speed:
         return bench.speed_main(args)
     if args.serve_soak:
@@ -421,7 +427,9 @@ def build_parser() -> argparse.ArgumentParser:
     keygen.add_argument("--force", action="store_true", help="overwrite FILE if it exists (default: refuse)")
     keygen.set_defaults(func=_cmd_keygen)
 
-    bench = sub.add_parser("bench", help="the paper's Table 1 protocol (or --speed: timing and scaling)")
+    bench = sub.add_parser(
+        "bench", help="the paper's Table 1 protocol (or --speed: timing and scaling; --baselines, --efficiency)"
+    )
     bench.add_argument("--config", help="YAML config the variants start from (default: the defaults)")
     bench.add_argument("--runs", type=int, default=30, help="seeds 0..runs-1 per map and variant (default 30)")
     bench.add_argument(
@@ -431,7 +439,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="map names in maps/ or paths (default: the three canonical maps and both islands)",
     )
     bench.add_argument("--jobs", type=int, default=0, help="worker processes (default: every core)")
-    bench.add_argument("--out", default="bench-table1.md", help="write the table here too (default bench-table1.md)")
+    bench.add_argument(
+        "--out",
+        help="write the table here too (default bench-table1.md; --baselines: bench-baselines.md; "
+        "--efficiency: bench-efficiency.md)",
+    )
     bench.add_argument(
         "--speed",
         action="store_true",
@@ -447,6 +459,27 @@ def build_parser() -> argparse.ArgumentParser:
         "--serve-soak",
         action="store_true",
         help="memory soak: one long in-process serve (first of --maps), RSS every --every stages (default: Table 1)",
+    )
+    bench.add_argument(
+        "--baselines",
+        action="store_true",
+        help="DECSMU's modes beside the boustrophedon and greedy baselines and the lower bound: coverage after "
+        "--budget stages, stages to 95 and 99 %% (default: Table 1)",
+    )
+    bench.add_argument(
+        "--efficiency",
+        action="store_true",
+        help="coverage efficiency of every mode and baseline: stages to 95 / 99 / 99.9 %%, coverage at half the "
+        "budget and at it, turns per UAV, planning time, sd conflicts (default: Table 1)",
+    )
+    bench.add_argument(
+        "--budget", type=int, default=100, help="--baselines, --efficiency: the stage budget (default 100)"
+    )
+    bench.add_argument(
+        "--extend",
+        type=int,
+        default=200,
+        help="--baselines, --efficiency: stages flown to find the stages to 95 / 99 / 99.9 %% (default 200)",
     )
     bench.add_argument("--stages", type=int, default=1000, help="--serve-soak: stages (default 1000)")
     bench.add_argument("--every", type=int, default=50, help="--serve-soak: sample every N stages (default 50)")
