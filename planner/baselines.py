@@ -83,6 +83,8 @@ def lower_bound_stages(
     straight lane (3 for r = 1: K(9 + 3S) cells in S moves), or 4r+1 on a diagonal one (K(9 + 5S),
     the most any move can reveal). The bound is the smallest S/H stages whose moves reach
     ceil(fraction * mission_cells) cells: no overlap, no turns, no transit, no start outside.
+    Only the diagonal figure bounds every planner; the straight-lane one bounds lane sweeps (a
+    planner that flies diagonals over fresh ground, like the greedy one, can beat it).
     """
     side = 2 * radius_cells + 1
     per_move = 2 * side - 1 if diagonal else side
@@ -137,9 +139,7 @@ def _bfs(grid: Grid, col: int, row: int, heading: int) -> np.ndarray:
     while frontier.any():
         d += 1
         turned = np.roll(frontier, 1, axis=0) | frontier | np.roll(frontier, -1, axis=0)  # new heading h from h-1..h+1
-        nxt = np.stack(
-            [_shift(turned[h], int(HEADING_VECTORS[h][0]), int(HEADING_VECTORS[h][1])) for h in range(8)]
-        )
+        nxt = np.stack([_shift(turned[h], int(HEADING_VECTORS[h][0]), int(HEADING_VECTORS[h][1])) for h in range(8)])
         frontier = nxt & safe & (dist < 0)
         dist[frontier] = d
     return dist
@@ -490,9 +490,7 @@ def _greedy_path(
         tied = [cand for cand in candidates if cand[:3] == best_key]
         if len(tied) > 1:
             if distance is None:
-                distance = (
-                    distance_transform_edt(~unsearched) if unsearched.any() else np.zeros(unsearched.shape)
-                )
+                distance = distance_transform_edt(~unsearched) if unsearched.any() else np.zeros(unsearched.shape)
             for cand in tied:
                 cand[3] = float(distance[cand[8] + pad, cand[7] + pad])
         unsafe, sd_hits, neg_new, _, _, turn, heading, col, row = min(tied)

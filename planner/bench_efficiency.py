@@ -11,9 +11,12 @@ figures are those of the first `--budget` stages (100). The planners:
   - every baseline of planner.baselines.BASELINES, flown by the same `run_offline` loop;
   - the lower bound: straight 3-wide lanes, K(9 + 3S) cells in S moves, and the diagonal one,
     K(9 + 5S) (`baselines.lower_bound_stages`); its coverage at k stages is min(1, cells / M).
-Turns per UAV count the heading changes of the paths flown in the budget; "sd conflicts" counts
+Turns per UAV count the heading changes of the paths flown in the budget (after the area is covered
+a UAV flies on, and turns: DECSMU's circle, the boustrophedon shuttles on its last lanes), and
+until the stage that reached 99 % (the work itself); "sd conflicts" counts
 (step, pair of UAVs) closer than sd in the paths flown, whatever the UAVs knew of each other.
-The runs go to a process pool (`run_tasks`).
+The runs go to a process pool (`run_tasks`). The planning time per stage is the mean over the
+budget; the boustrophedon plans its whole mission in its first stage.
 """
 
 from __future__ import annotations
@@ -30,9 +33,9 @@ from typing import Any
 import numpy as np
 
 from mission_io.text import plural
+from planner import config
 from planner.baselines import BASELINES, lower_bound_stages
 from planner.bench import _machine, resolve_map
-from planner import config
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig, load_config
 from planner.errors import PlannerError
 from planner.maps import load_map
@@ -116,6 +119,7 @@ class _Outcome:
     mission_cells: int
     coverage_per_stage: tuple[float, ...]
     turns_per_uav: float
+    turns_to_99: float | None  # per UAV, until the stage that reached 99 % (None: never)
     stage_time_ms: float
     sd_conflicts: int
 
@@ -132,12 +136,14 @@ def _one(task: tuple[str, str, PlannerConfig, int]) -> _Outcome:
         cfg = base.replace(fitness=fitness, optimizer=optimizer)
         result = run_offline(mission_map.mission, starts, cfg)
     moves = budget * cfg.horizon_steps
+    s99 = stages_to(result.coverage_per_stage, 0.99)
     return _Outcome(
         map_name,
         planner,
         result.mission_cells,
         tuple(result.coverage_per_stage),
         float(turns_in(result.paths, starts[:, 2], moves).mean()),
+        float(turns_in(result.paths, starts[:, 2], s99 * cfg.horizon_steps).mean()) if s99 else None,
         1000.0 * float(np.mean(result.planning_time_per_stage_s[:budget])),
         sd_conflicts(result.paths, cfg.safety_distance_cells, moves),
     )
@@ -228,7 +234,9 @@ def baselines_main(args: argparse.Namespace) -> int:
                 lower_bound_stages(cells, x, base.n_uavs, base.horizon_steps, base.view_radius_cells, diagonal)
                 for x in (0.95, 0.99)
             )
-            lines.append(f"| {m} | {label} | {100 * _bound_coverage(cells, budget, base, per_move):.2f} | {s95} | {s99} |")
+            lines.append(
+                f"| {m} | {label} | {100 * _bound_coverage(cells, budget, base, per_move):.2f} | {s95} | {s99} |"
+            )
     _write("\n".join(lines) + "\n", args.out)
     return 0
 
@@ -243,8 +251,9 @@ def efficiency_main(args: argparse.Namespace) -> int:
         _header("Coverage efficiency", args, base, wall_s, jobs),
         "",
         f"| map | planner | stages to 95 % | stages to 99 % | stages to 99.9 % | coverage at {half} stages % | "
-        f"coverage at {budget} stages % | turns per UAV ({budget} stages) | planning ms/stage | sd conflicts |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"coverage at {budget} stages % | turns per UAV ({budget} stages) | turns per UAV to 99 % | planning ms/stage | "
+        "sd conflicts |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m in args.maps:
         rows = [o for o in outcomes if o.map_name == m]
@@ -253,7 +262,8 @@ def efficiency_main(args: argparse.Namespace) -> int:
             reach = " | ".join(_stages_text(stages_to(cov, x), extend) for x in THRESHOLDS)
             lines.append(
                 f"| {m} | {o.planner} | {reach} | {100 * cov[half - 1]:.2f} | {100 * cov[budget - 1]:.2f} | "
-                f"{o.turns_per_uav:.1f} | {o.stage_time_ms:.2f} | {o.sd_conflicts} |"
+                f"{o.turns_per_uav:.1f} | {'-' if o.turns_to_99 is None else f'{o.turns_to_99:.1f}'} | "
+                f"{o.stage_time_ms:.2f} | {o.sd_conflicts} |"
             )
         cells = rows[0].mission_cells
         for label, diagonal, per_move in _bounds(cells, base):
@@ -263,7 +273,7 @@ def efficiency_main(args: argparse.Namespace) -> int:
             )
             lines.append(
                 f"| {m} | {label} | {reach} | {100 * _bound_coverage(cells, half, base, per_move):.2f} | "
-                f"{100 * _bound_coverage(cells, budget, base, per_move):.2f} | - | - | - |"
+                f"{100 * _bound_coverage(cells, budget, base, per_move):.2f} | - | - | - | - |"
             )
     _write("\n".join(lines) + "\n", args.out)
     return 0

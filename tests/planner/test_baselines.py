@@ -158,9 +158,7 @@ def test_safe_poses_and_transit():
                 ((h + t) % 8, r + HEADING_VECTORS[(h + t) % 8][1], c + HEADING_VECTORS[(h + t) % 8][0])
                 for t in (-1, 0, 1)
             ]
-            assert any(
-                0 <= rr < safe.shape[1] and 0 <= cc < safe.shape[2] and safe[hh, rr, cc] for hh, rr, cc in succ
-            )
+            assert any(0 <= rr < safe.shape[1] and 0 <= cc < safe.shape[2] and safe[hh, rr, cc] for hh, rr, cc in succ)
     turns = transit_turns(grid, (0, 0, 0), (0, 0, 4))  # turn round onto the opposite heading, same cell
     positions, headings = fly(0, 0, 0, turns)
     assert positions[-1].tolist() == [0, 0] and headings[-1] == 4
@@ -228,5 +226,7 @@ def test_lower_bound_matches_its_formula_and_the_issue():
             assert k * (9 + per_move * horizon * s) >= math.ceil(fraction * cells - 1e-9)
             assert s == 0 or k * (9 + per_move * horizon * (s - 1)) < math.ceil(fraction * cells - 1e-9)
     # the issue's straight-lane figures for 99 % (4 UAVs, H = 7): circle, rectangle, non-convex, Oahu, Malta
-    cells = [int(load_map(resolve_map(m)).mission.sum()) for m in ("circle", "rectangle", "nonconvex", "island", "malta")]
+    cells = [
+        int(load_map(resolve_map(m)).mission.sum()) for m in ("circle", "rectangle", "nonconvex", "island", "malta")
+    ]
     assert [lower_bound_stages(c, 0.99, 4, 7) for c in cells] == [59, 50, 59, 30, 24]

@@ -15,7 +15,7 @@ def _table_rows(text):
     return [line.split(" | ") for line in text.splitlines() if line.startswith("| rectangle |")]
 
 
-@pytest.mark.parametrize("flag, columns", [("--baselines", 5), ("--efficiency", 10)])
+@pytest.mark.parametrize("flag, columns", [("--baselines", 5), ("--efficiency", 11)])
 def test_smoke_one_map_few_stages(tmp_path, capsys, flag, columns):
     out = tmp_path / "table.md"
     argv = ["bench", flag, "--maps", "rectangle", "--budget", "2", "--extend", "3", "--jobs", "1", "--out", str(out)]
