@@ -69,6 +69,7 @@ __all__ = [
 
 _MOVE_ORDER = (0, 1, -1)  # straight, left, right: the fixed order of every tie-break
 _PERMUTE_MAX_UAVS = 5  # band assignment tries every permutation up to this fleet size
+_UNREACHABLE = 10**9  # the transit cost of a state no flyable sequence reaches
 
 
 # --- the lower bound --------------------------------------------------------------------------
@@ -166,6 +167,18 @@ def _backtrack(grid: Grid, dist: np.ndarray, col: int, row: int, heading: int) -
     return np.array(turns[::-1], dtype=np.int64)
 
 
+def _nearest_reachable(dist: np.ndarray, grid: Grid, target: tuple[int, int, int]) -> tuple[int, int, int] | None:
+    """The reachable state nearest `target` (cell distance, then heading difference, then moves)."""
+    (c0, r0) = grid.flyable_min
+    h, r, c = np.nonzero(dist >= 0)
+    if not len(h):
+        return None
+    far = np.maximum(np.abs(c + c0 - target[0]), np.abs(r + r0 - target[1]))
+    turn = np.minimum((h - target[2]) % 8, (target[2] - h) % 8)
+    k = np.lexsort((dist[h, r, c], turn, far))[0]
+    return int(c[k] + c0), int(r[k] + r0), int(h[k])
+
+
 def transit_turns(grid: Grid, start: tuple[int, int, int], target: tuple[int, int, int]) -> np.ndarray:
     """The shortest turn sequence from pose `start` (col, row, heading) to pose `target` that stays
     in the flyable area for good; raises ValueError if there is none."""
@@ -212,8 +225,11 @@ def _entries(lane: _Lane) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
 
 def _entry_cost(dist: np.ndarray, grid: Grid, pose: tuple[int, int, int]) -> int:
     (c0, r0) = grid.flyable_min
-    d = int(dist[pose[2], pose[1] - r0, pose[0] - c0])
-    return d if d >= 0 else 10**9
+    col, row = pose[0] - c0, pose[1] - r0
+    if not (0 <= row < dist.shape[1] and 0 <= col < dist.shape[2]):
+        return _UNREACHABLE
+    d = int(dist[pose[2], row, col])
+    return d if d >= 0 else _UNREACHABLE
 
 
 def _partition(lanes: list[_Lane], transit: np.ndarray, order: tuple[int, ...]) -> tuple[int, list[int]]:
@@ -267,6 +283,19 @@ class _Flight:
     def straight_to_row(self, row: int) -> None:
         self.add(np.zeros(max(abs(row - self.pose[1]), 0), dtype=np.int64))
 
+    def go(self, grid: Grid, targets: tuple[tuple[int, int, int], ...], dist: np.ndarray | None = None) -> bool:
+        """Fly the shortest flyable sequence to the nearest of `targets`; when none can be reached
+        (a tiny flyable area), to the reachable state nearest the first. True if a target was reached."""
+        dist = _bfs(grid, *self.pose) if dist is None else dist
+        target = min(targets, key=lambda pose: _entry_cost(dist, grid, pose))
+        reached = _entry_cost(dist, grid, target) < _UNREACHABLE
+        if not reached:
+            target = _nearest_reachable(dist, grid, targets[0])
+            if target is None:
+                return False
+        self.add(_backtrack(grid, dist, *target))
+        return reached
+
     def length(self) -> int:
         return sum(len(t) for t in self.turns)
 
@@ -281,6 +310,9 @@ def _fly_lanes(grid: Grid, flight: _Flight, lanes: list[_Lane], until_moves: int
         if until_moves is not None and flight.length() >= until_moves:
             return
         nxt = lanes[i + 1] if i + 1 < len(lanes) else None
+        if flight.pose[0] != lane.col or flight.pose[2] not in (2, 6):  # not on the lane: go to it
+            if not flight.go(grid, _entries(lane)):
+                continue  # no flyable way onto this lane (a tiny flyable area): the next one
         col, row, heading = flight.pose
         north = heading == 2
         end = lane.lo if north else lane.hi
@@ -292,9 +324,7 @@ def _fly_lanes(grid: Grid, flight: _Flight, lanes: list[_Lane], until_moves: int
             end = min(end, row) if north else max(end, row)
             flight.straight_to_row(end)
             if nxt is not None:
-                dist = _bfs(grid, *flight.pose)
-                target = min(_entries(nxt), key=lambda pose: _entry_cost(dist, grid, pose))
-                flight.add(_backtrack(grid, dist, *target))
+                flight.go(grid, _entries(nxt))
 
 
 def _hold_lanes(band: list[_Lane], grid: Grid) -> list[_Lane]:
@@ -361,17 +391,39 @@ def _plan_orientation(grid: Grid, starts: np.ndarray, cfg: PlannerConfig, moves:
             continue
         options = [(band, pose) for pose in _entries(band[0])] + [(band[::-1], pose) for pose in _entries(band[-1])]
         band, pose = min(options, key=lambda option: _entry_cost(dists[u], grid, option[1]))
-        flight.add(_backtrack(grid, dists[u], *pose))
+        flight.go(grid, (pose,), dists[u])
         _fly_lanes(grid, flight, band)
         hold = _hold_lanes(band, grid)
         while hold and flight.length() < moves:
             # shuttle: from the end of the band's last lane back to the other lane and again
+            flown = flight.length()
             _fly_lanes(grid, flight, [hold[1], hold[0]] * 2 if flight.pose[0] == hold[1].col else hold * 2, moves)
-            if flight.pose[0] not in (hold[0].col, hold[1].col):  # pragma: no cover - lanes are 3 apart
+            if flight.length() == flown:  # the hold lanes do not fit the flyable area
                 break
         if flight.length() < moves:
             _hold_safe(grid, flight, moves - flight.length())
-    return int(best_cost), [f.all_turns() for f in flights]
+    return int(best_cost), [
+        _guard(grid, tuple(int(v) for v in s), f.all_turns(), moves) for s, f in zip(starts, flights)
+    ]
+
+
+def _guard(grid: Grid, start: tuple[int, int, int], turns: np.ndarray, moves: int) -> np.ndarray:
+    """The plan, cut where it would first leave the states that stay flyable for good (a lane
+    or U-turn that does not fit a small flyable area) and flown on from there by `_hold_safe`."""
+    safe = safe_poses(grid)
+    (c0, r0) = grid.flyable_min
+    positions, headings = fly(*start, turns)
+    cols, rows = positions[:, 0] - c0, positions[:, 1] - r0
+    inside = (cols >= 0) & (cols < safe.shape[2]) & (rows >= 0) & (rows < safe.shape[1])
+    ok = inside.copy()
+    ok[inside] = safe[headings[inside], rows[inside], cols[inside]]
+    if ok.all():
+        return turns
+    cut = int(np.argmin(ok))
+    flight = _Flight(*start)
+    flight.add(turns[:cut])
+    _hold_safe(grid, flight, max(moves - cut, 0))
+    return flight.all_turns()
 
 
 def _transposed_turns(turns: np.ndarray) -> np.ndarray:
@@ -484,7 +536,7 @@ def _greedy_path(
             inside = 0 <= r - r0 < safe.shape[1] and 0 <= c - c0 < safe.shape[2]
             unsafe = 0 if inside and safe[h, r - r0, c - c0] else 1
             sd_hits = sum(1 for track in tracks if (track[k, 0] - c) ** 2 + (track[k, 1] - r) ** 2 <= sd2)
-            new = int(unsearched[r + pad + offsets[:, 1], c + pad + offsets[:, 0]].sum()) if not unsafe else 0
+            new = 0 if unsafe else int(unsearched[r + pad + offsets[:, 1], c + pad + offsets[:, 0]].sum())
             candidates.append([unsafe, sd_hits, -new, 0, order, turn, h, c, r])
         best_key = min(cand[:3] for cand in candidates)
         tied = [cand for cand in candidates if cand[:3] == best_key]
@@ -492,7 +544,7 @@ def _greedy_path(
             if distance is None:
                 distance = distance_transform_edt(~unsearched) if unsearched.any() else np.zeros(unsearched.shape)
             for cand in tied:
-                cand[3] = float(distance[cand[8] + pad, cand[7] + pad])
+                cand[3] = _distance_at(distance, cand[8] + pad, cand[7] + pad)
         unsafe, sd_hits, neg_new, _, _, turn, heading, col, row = min(tied)
         if neg_new:
             unsearched[row + pad + offsets[:, 1], col + pad + offsets[:, 0]] = False
@@ -509,6 +561,14 @@ def _greedy_path(
         new_total,
         conflicts,
     )
+
+
+def _distance_at(distance: np.ndarray, row: int, col: int) -> float:
+    """distance[row, col]; beyond the padded grid (a UAV that started heading out of the flyable
+    area and had to leave it), the edge's value plus the way to the edge."""
+    rows, cols = distance.shape
+    r, c = min(max(row, 0), rows - 1), min(max(col, 0), cols - 1)
+    return float(distance[r, c]) + max(abs(row - r), abs(col - c))
 
 
 def greedy_stage(

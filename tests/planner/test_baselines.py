@@ -230,3 +230,32 @@ def test_lower_bound_matches_its_formula_and_the_issue():
         int(load_map(resolve_map(m)).mission.sum()) for m in ("circle", "rectangle", "nonconvex", "island", "malta")
     ]
     assert [lower_bound_stages(c, 0.99, 4, 7) for c in cells] == [59, 50, 59, 30, 24]
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_random_maps_fleets_and_margins_never_crash_nor_leave_the_flyable_area(seed):
+    """Random small rasters, starts, H, margin (0 too), sd and fleet sizes: both baselines fly legal
+    moves, and from a start that can stay in the flyable area for good they never leave it."""
+    rng = np.random.default_rng(seed)
+    rows, cols = (int(v) for v in rng.integers(6, 30, size=2))
+    mission = rng.random((rows, cols)) < rng.uniform(0.1, 0.9)
+    mission[rng.integers(rows), rng.integers(cols)] = True
+    n = int(rng.integers(1, 9))
+    cfg = PlannerConfig(
+        n_uavs=n,
+        horizon_steps=int(rng.integers(1, 9)),
+        margin_cells=int(rng.integers(0, 4)),
+        stages=int(rng.integers(1, 25)),
+        safety_distance_cells=float(rng.uniform(0, 3)),
+    )
+    grid = Grid.for_config(mission, cfg)
+    (c0, r0), (c1, r1) = grid.flyable_min, grid.flyable_max
+    safe = safe_poses(grid)
+    starts = np.column_stack([rng.integers(c0, c1 + 1, n), rng.integers(r0, r1 + 1, n), rng.integers(0, 8, n)])
+    starts = np.array([s for s in starts if safe[s[2], s[1] - r0, s[0] - c0]] or [[c0 + 1, r0 + 1, 6]])
+    if not safe[starts[0, 2], starts[0, 1] - r0, starts[0, 0] - c0]:
+        pytest.skip("the flyable area is too small for any state to stay in it")
+    for name in sorted(BASELINES):
+        result = run_offline(mission, starts, cfg.replace(n_uavs=len(starts)), plan=BASELINES[name]())
+        assert_legal_and_flyable(result, starts, grid)
+        assert (np.diff(result.coverage_per_stage) >= 0).all()
