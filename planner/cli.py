@@ -299,6 +299,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from planner import bench
 
+    if args.baselines and args.efficiency:
+        raise PlannerError("--baselines and --efficiency are two benches: give one")
     if args.baselines or args.efficiency:
         from planner import bench_efficiency
 

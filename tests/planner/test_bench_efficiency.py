@@ -48,6 +48,7 @@ def test_every_mode_and_baseline_is_listed_and_a_new_fitness_shows_up(monkeypatc
         (["--budget", "0"], "--budget 0"),
         (["--budget", "5", "--extend", "4"], "--extend 4"),
         (["--maps", "nowhere"], "nowhere"),
+        (["--baselines"], "give one"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(capsys, argv, what):
