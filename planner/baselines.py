@@ -27,10 +27,10 @@ Boustrophedon (`Boustrophedon`, planned once, at the first stage, from the whole
   - A UAV whose band is done holds by shuttling between its last two lanes (U-turns at the lane
     ends, the lanes stretched to the raster's height, so few turns and nothing new in sight: it does
     not help the others).
-    On a flyable area too small for a lane or a U-turn the plan is cut where it would leave it
-    for good and flown on straight where that stays flyable, else turning.
-    sd is not planned for: bands are
-    disjoint, and the steps within sd of another UAV are counted in StagePlan.violations.
+  - On a flyable area too small for a lane or a U-turn the plan is cut where it would leave the
+    area for good, and flown on straight where that stays flyable, else turning.
+  - sd is not planned for: bands are disjoint, and the steps within sd of another UAV are counted
+    in StagePlan.violations.
 Greedy one-step (`greedy_stage`): DECSMU's stage with a one-move horizon. UAVs plan in id order
 with DECSMU's prediction step (the paths of UAVs in range that planned earlier this stage count as
 searched; all UAVs in range are kept farther than sd, later ones predicted straight); each of the H
