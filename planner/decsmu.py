@@ -168,9 +168,11 @@ def plan_uav(
         return result.turns.astype(np.int64), int(dcov[best]), int(violations[best]), bool(result.score >= scores.max())
 
     def evaluate(genes: np.ndarray) -> np.ndarray:
-        return score_paths(path_geometry(decode_genes(genes), heading, radius, grid.width), ctx, cfg)[0]
+        geom = path_geometry(decode_genes(genes), heading, radius, grid.width, packed=False)
+        return score_paths(geom, ctx, cfg)[0]
 
-    result = run_de(evaluate, cfg, rng)
+    # Beyond the tables: each generation's new turn sequences through the batch geometry.
+    result = run_de(evaluate, cfg, rng, key=gene_index)
     _, dcov, violations = score_paths(path_geometry(result.turns[None], heading, radius, grid.width), ctx, cfg)
     return result.turns.astype(np.int64), int(dcov[0]), int(violations[0]), None
 

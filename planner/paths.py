@@ -78,28 +78,61 @@ class PathGeometry:
     end_flat: np.ndarray
 
 
-def path_geometry(turns: np.ndarray, heading: int, radius_cells: int, width: int) -> PathGeometry:
-    """Geometry of the sequences `turns` (n, H) flown from heading `heading` on a grid `width` cells wide."""
+@lru_cache(maxsize=32)
+def _window_parts(radius_cells: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat window offsets: the whole window (W,), and per heading (8, 4r+1) the cells a step along
+    that heading adds to the previous window (2r+1 straight, 4r+1 diagonal; straight rows repeat
+    their first cell, which de-duplication drops)."""
+    offsets = window_offsets(radius_cells)
+    whole = offsets[:, 1] * width + offsets[:, 0]
+    added = np.empty((8, 4 * radius_cells + 1), dtype=np.int64)
+    for heading, vector in enumerate(HEADING_VECTORS):
+        fresh = whole[np.abs(offsets + vector).max(axis=1) > radius_cells]
+        added[heading] = np.concatenate([fresh, np.repeat(fresh[:1], added.shape[1] - len(fresh))])
+    for arr in (whole, added):
+        arr.setflags(write=False)
+    return whole, added
+
+
+def path_geometry(
+    turns: np.ndarray, heading: int, radius_cells: int, width: int, packed: bool = True
+) -> PathGeometry:
+    """Geometry of the sequences `turns` (n, H) flown from heading `heading` on a grid `width` cells wide.
+
+    The window cells are the first step's whole window plus, for each later step, the cells it adds
+    to the previous step's window; duplicates (from non-adjacent steps) are found by a row sort.
+    packed: each row's distinct cells sorted at the front, cut at the largest count K (the tables'
+    layout); else window_flat keeps the sorted candidate columns with every repeat set to PAD_OFFSET
+    (no compaction: DE's batches, where the width costs nothing and the argsort would).
+    """
     turns = np.asarray(turns, dtype=np.int64)
     n, horizon = turns.shape
-    headings = (heading + np.cumsum(turns, axis=1)) % 8
-    steps = np.cumsum(HEADING_VECTORS[headings], axis=1)  # (n, H, 2)
-    cells = steps[:, :, None, :] + window_offsets(radius_cells)[None, None, :, :]
-    flat = (cells[..., 1] * width + cells[..., 0]).reshape(n, -1)
+    # `& 7` is `% 8` (two's complement) and np.take a row gather, both cheaper on DE's small batches.
+    headings = (np.cumsum(turns, axis=1) + heading) & 7
+    steps = np.cumsum(np.take(HEADING_VECTORS, headings, axis=0), axis=1)  # (n, H, 2)
+    step_flat = steps[..., 1] * width + steps[..., 0]
+    whole, added = _window_parts(radius_cells, width)
+    flat = np.empty((n, len(whole) + (horizon - 1) * added.shape[1]), dtype=np.int64)
+    flat[:, : len(whole)] = step_flat[:, :1] + whole
+    flat[:, len(whole) :] = (step_flat[:, 1:, None] + np.take(added, headings[:, 1:], axis=0)).reshape(n, -1)
     flat.sort(axis=1)
-    first = np.ones_like(flat, dtype=bool)
-    first[:, 1:] = flat[:, 1:] != flat[:, :-1]
-    k = int(first.sum(axis=1).max())
-    # Move each row's distinct cells to the front (stable keeps them sorted), then cut at K.
-    order = np.argsort(~first, axis=1, kind="stable")[:, :k]
-    window_flat = np.take_along_axis(flat, order, axis=1)
-    window_flat[~np.take_along_axis(first, order, axis=1)] = PAD_OFFSET
+    first = np.empty_like(flat, dtype=bool)
+    first[:, 0] = True
+    np.not_equal(flat[:, 1:], flat[:, :-1], out=first[:, 1:])
+    if packed:
+        k = int(first.sum(axis=1).max())
+        # Move each row's distinct cells to the front (stable keeps them sorted), then cut at K.
+        order = np.argsort(~first, axis=1, kind="stable")[:, :k]
+        window_flat = np.take_along_axis(flat, order, axis=1)
+        window_flat[~np.take_along_axis(first, order, axis=1)] = PAD_OFFSET
+    else:
+        window_flat = np.where(first, flat, PAD_OFFSET)
     return PathGeometry(
         steps=steps,
         end_heading=headings[:, -1],
         n_turns=np.count_nonzero(turns, axis=1),
         window_flat=window_flat,
-        end_flat=steps[:, -1, 1] * width + steps[:, -1, 0],
+        end_flat=step_flat[:, -1],
     )
 
 
