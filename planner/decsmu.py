@@ -20,7 +20,15 @@ from planner.de import run_de
 from planner.fitness import PlanContext, score_paths
 from planner.fusion import comm_matrix, fuse_maps
 from planner.motion import fly, mark_windows, straight_positions
-from planner.paths import all_sequences, decode_genes, gene_index, path_geometry, path_table, sequence_index
+from planner.paths import (
+    INDEX_MAX_HORIZON_STEPS,
+    all_sequences,
+    decode_genes,
+    gene_index,
+    path_geometry,
+    path_table,
+    sequence_index,
+)
 
 __all__ = [
     "Grid",
@@ -171,8 +179,9 @@ def plan_uav(
         geom = path_geometry(decode_genes(genes), heading, radius, grid.width, packed=False)
         return score_paths(geom, ctx, cfg)[0]
 
-    # Beyond the tables: each generation's new turn sequences through the batch geometry.
-    result = run_de(evaluate, cfg, rng, key=gene_index)
+    # Beyond the tables: each generation's trials with a new turn sequence (key: its index) through
+    # the unpacked batch geometry; the others keep their parent's score.
+    result = run_de(evaluate, cfg, rng, key=gene_index if horizon <= INDEX_MAX_HORIZON_STEPS else None)
     _, dcov, violations = score_paths(path_geometry(result.turns[None], heading, radius, grid.width), ctx, cfg)
     return result.turns.astype(np.int64), int(dcov[0]), int(violations[0]), None
 

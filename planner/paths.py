@@ -17,6 +17,7 @@ import numpy as np
 from planner.motion import HEADING_VECTORS, window_offsets
 
 __all__ = [
+    "INDEX_MAX_HORIZON_STEPS",
     "PAD_OFFSET",
     "PathGeometry",
     "all_sequences",
@@ -30,6 +31,8 @@ __all__ = [
 
 # Beyond any grid: np.take(..., mode="clip") maps it to the last element, a 0 sentinel.
 PAD_OFFSET = 2**40
+# The largest H whose 3^H sequence indices fit int64 (sequence_index and gene_index are exact).
+INDEX_MAX_HORIZON_STEPS = 39
 
 
 def decode_genes(genes: np.ndarray, x_max: float = 1.0) -> np.ndarray:
@@ -94,9 +97,7 @@ def _window_parts(radius_cells: int, width: int) -> tuple[np.ndarray, np.ndarray
     return whole, added
 
 
-def path_geometry(
-    turns: np.ndarray, heading: int, radius_cells: int, width: int, packed: bool = True
-) -> PathGeometry:
+def path_geometry(turns: np.ndarray, heading: int, radius_cells: int, width: int, packed: bool = True) -> PathGeometry:
     """Geometry of the sequences `turns` (n, H) flown from heading `heading` on a grid `width` cells wide.
 
     The window cells are the first step's whole window plus, for each later step, the cells it adds
@@ -106,27 +107,32 @@ def path_geometry(
     (no compaction: DE's batches, where the width costs nothing and the argsort would).
     """
     turns = np.asarray(turns, dtype=np.int64)
-    n, horizon = turns.shape
-    # `& 7` is `% 8` (two's complement) and np.take a row gather, both cheaper on DE's small batches.
-    headings = (np.cumsum(turns, axis=1) + heading) & 7
-    steps = np.cumsum(np.take(HEADING_VECTORS, headings, axis=0), axis=1)  # (n, H, 2)
-    step_flat = steps[..., 1] * width + steps[..., 0]
+    n, _ = turns.shape
+    # In place, `& 7` for `% 8` (two's complement) and take for fancy indexing: DE calls this on
+    # small batches every generation, where each numpy call's overhead is most of the cost.
+    headings = turns.cumsum(axis=1)
+    headings += heading
+    headings &= 7
+    steps = HEADING_VECTORS.take(headings, axis=0).cumsum(axis=1)  # (n, H, 2)
+    step_flat = steps[..., 1] * width
+    step_flat += steps[..., 0]
     whole, added = _window_parts(radius_cells, width)
-    flat = np.empty((n, len(whole) + (horizon - 1) * added.shape[1]), dtype=np.int64)
-    flat[:, : len(whole)] = step_flat[:, :1] + whole
-    flat[:, len(whole) :] = (step_flat[:, 1:, None] + np.take(added, headings[:, 1:], axis=0)).reshape(n, -1)
+    later = added.take(headings[:, 1:], axis=0)
+    later += step_flat[:, 1:, None]
+    flat = np.concatenate([step_flat[:, :1] + whole, later.reshape(n, -1)], axis=1)
     flat.sort(axis=1)
-    first = np.empty_like(flat, dtype=bool)
-    first[:, 0] = True
-    np.not_equal(flat[:, 1:], flat[:, :-1], out=first[:, 1:])
+    repeat = flat[:, 1:] == flat[:, :-1]
     if packed:
+        first = np.ones_like(flat, dtype=bool)
+        np.logical_not(repeat, out=first[:, 1:])
         k = int(first.sum(axis=1).max())
         # Move each row's distinct cells to the front (stable keeps them sorted), then cut at K.
         order = np.argsort(~first, axis=1, kind="stable")[:, :k]
         window_flat = np.take_along_axis(flat, order, axis=1)
         window_flat[~np.take_along_axis(first, order, axis=1)] = PAD_OFFSET
     else:
-        window_flat = np.where(first, flat, PAD_OFFSET)
+        window_flat = flat
+        window_flat[:, 1:][repeat] = PAD_OFFSET
     return PathGeometry(
         steps=steps,
         end_heading=headings[:, -1],

@@ -1,0 +1,165 @@
+"""`python -m planner.bench_de`: DE's stage time against H up to 15, the old direct path beside the new.
+
+Beyond H = 9 (EXACT_MAX_HORIZON_STEPS) there are no 3^H tables and DE scores each generation's
+paths directly. Until 2026-12-16 that was `path_geometry` (every window cell of every step, a row
+sort and an argsort to pack the distinct cells) on all NP trials of every generation. Now the
+batch geometry takes the first window plus the cells each later step adds (no packing), and a
+trial whose turn sequence is its parent's keeps the parent's score (`run_de(..., key=gene_index)`).
+
+The old path is kept here (`legacy_plan_uav`, a copy of main at e3ffb43) so that both run in one
+process under the same load, H by H, old then new: the ratio is the figure to read. Both must fly
+the same paths (same seed): the table says so per H. BENCHMARKS.md section 16.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import sys
+import time
+from collections.abc import Callable, Sequence
+from contextlib import contextmanager
+from unittest import mock
+
+import numpy as np
+
+from planner import decsmu
+from planner.bench import resolve_map
+from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
+from planner.de import run_de
+from planner.fitness import PlanContext, score_paths
+from planner.maps import load_map
+from planner.motion import HEADING_VECTORS, window_offsets
+from planner.offline import run_offline
+from planner.paths import PAD_OFFSET, PathGeometry, decode_genes
+from planner.progress import progress
+
+__all__ = ["legacy_path_geometry", "legacy_plan_uav", "main"]
+
+
+def legacy_path_geometry(turns: np.ndarray, heading: int, radius_cells: int, width: int) -> PathGeometry:
+    """`path_geometry` as it was: all H windows' cells, sorted, distinct cells packed by argsort."""
+    turns = np.asarray(turns, dtype=np.int64)
+    n, _ = turns.shape
+    headings = (heading + np.cumsum(turns, axis=1)) % 8
+    steps = np.cumsum(HEADING_VECTORS[headings], axis=1)
+    cells = steps[:, :, None, :] + window_offsets(radius_cells)[None, None, :, :]
+    flat = (cells[..., 1] * width + cells[..., 0]).reshape(n, -1)
+    flat.sort(axis=1)
+    first = np.ones_like(flat, dtype=bool)
+    first[:, 1:] = flat[:, 1:] != flat[:, :-1]
+    k = int(first.sum(axis=1).max())
+    order = np.argsort(~first, axis=1, kind="stable")[:, :k]
+    window_flat = np.take_along_axis(flat, order, axis=1)
+    window_flat[~np.take_along_axis(first, order, axis=1)] = PAD_OFFSET
+    return PathGeometry(
+        steps, headings[:, -1], np.count_nonzero(turns, axis=1), window_flat, steps[:, -1, 1] * width + steps[:, -1, 0]
+    )
+
+
+_PLAN_UAV = decsmu.plan_uav  # today's, for the tables' branch
+
+
+def legacy_plan_uav(
+    grid: decsmu.Grid, ctx: PlanContext, heading: int, cfg: PlannerConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, int, int, bool | None]:
+    """`plan_uav` as it was beyond the tables (every trial scored); the tables' branch is today's."""
+    horizon, radius = cfg.horizon_steps, cfg.view_radius_cells
+    if horizon <= EXACT_MAX_HORIZON_STEPS:
+        return _PLAN_UAV(grid, ctx, heading, cfg, rng)
+
+    def evaluate(genes: np.ndarray) -> np.ndarray:
+        return score_paths(legacy_path_geometry(decode_genes(genes), heading, radius, grid.width), ctx, cfg)[0]
+
+    result = run_de(evaluate, cfg, rng)
+    _, dcov, violations = score_paths(legacy_path_geometry(result.turns[None], heading, radius, grid.width), ctx, cfg)
+    return result.turns.astype(np.int64), int(dcov[0]), int(violations[0]), None
+
+
+@contextmanager
+def legacy_path():
+    """Within: the stage loop plans with `legacy_plan_uav`."""
+    with mock.patch.object(decsmu, "plan_uav", legacy_plan_uav):
+        yield
+
+
+def _run(mission: np.ndarray, starts: np.ndarray, cfg: PlannerConfig) -> tuple[float, str]:
+    result = run_offline(mission, starts, cfg)
+    digest = hashlib.sha256(np.ascontiguousarray(result.paths).tobytes()).hexdigest()
+    return 1000.0 * float(np.median(result.planning_time_per_stage_s)), digest
+
+
+def _evaluated_share(mission: np.ndarray, starts: np.ndarray, cfg: PlannerConfig) -> float:
+    """Share of DE's trials (after initialisation) the new path scores: one extra, untimed run."""
+    counts = {"trials": 0, "scored": 0}
+
+    def counting_run_de(evaluate: Callable, cfg_: PlannerConfig, rng: np.random.Generator, key: Callable | None = None):
+        calls = {"n": 0}
+
+        def counted(genes: np.ndarray) -> np.ndarray:
+            if calls["n"]:
+                counts["scored"] += len(genes)
+            calls["n"] += 1
+            return evaluate(genes)
+
+        counts["trials"] += cfg_.generations * cfg_.population_size
+        return run_de(counted, cfg_, rng, key=key)
+
+    with mock.patch.object(decsmu, "run_de", counting_run_de):
+        run_offline(mission, starts, cfg)
+    return counts["scored"] / counts["trials"]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """DE's median stage time per H, old direct path and new, in one process."""
+    parser = argparse.ArgumentParser(prog="python -m planner.bench_de", description=main.__doc__)
+    parser.add_argument("--horizons", type=int, nargs="+", default=list(range(3, 16)), metavar="H")
+    parser.add_argument("--stages", type=int, default=30)
+    parser.add_argument("--map", default="circle", help="a map name in maps/ or a path (default circle)")
+    args = parser.parse_args(argv)
+    if args.stages < 1 or min(args.horizons) < 1:
+        parser.error("--stages and every H must be at least 1")
+    mission_map = load_map(resolve_map(args.map))
+    mission, starts = mission_map.mission, mission_map.start_array(4)
+    old, new, same, share = {}, {}, {}, {}
+    print(
+        f"DE growth with H: 4 UAVs, {args.map}, its starts, {args.stages} stages, NP=100, T=100, seed 0, "
+        f"median ms per stage; {time.strftime('%Y-%m-%d')}; one process, old then new per H"
+    )
+    with progress(len(args.horizons), desc="bench_de", unit="H") as bar:
+        for horizon in args.horizons:
+            bar.set_postfix_str(f"H={horizon}")
+            cfg = PlannerConfig(n_uavs=4, stages=args.stages, horizon_steps=horizon, optimizer="de")
+            with legacy_path():
+                old[horizon], old_digest = _run(mission, starts, cfg)
+            new[horizon], new_digest = _run(mission, starts, cfg)
+            same[horizon] = old_digest == new_digest
+            if horizon > EXACT_MAX_HORIZON_STEPS:
+                share[horizon] = _evaluated_share(mission, starts, cfg)
+            bar.update(1)
+    hs = args.horizons
+    print()
+    print("| H | " + " | ".join(str(h) for h in hs) + " |")
+    print("|---|" + "---|" * len(hs))
+    print("| DE, old (every trial, packed geometry) | " + " | ".join(f"{old[h]:.2f}" for h in hs) + " |")
+    print("| DE, new | " + " | ".join(f"{new[h]:.2f}" for h in hs) + " |")
+    print("| old / new | " + " | ".join(f"{old[h] / new[h]:.2f}" for h in hs) + " |")
+    print("| same paths | " + " | ".join("yes" if same[h] else "**no**" for h in hs) + " |")
+    print(
+        "| trials scored (new) | " + " | ".join(f"{100 * share[h]:.0f} %" if h in share else "table" for h in hs) + " |"
+    )
+    reference = [h for h in hs if h <= EXACT_MAX_HORIZON_STEPS]
+    if reference:
+        h9 = max(reference)
+        beyond = [h for h in hs if h > EXACT_MAX_HORIZON_STEPS]
+        if beyond:
+            print()
+            print(
+                f"new at H > {EXACT_MAX_HORIZON_STEPS} / new at H = {h9}: "
+                + ", ".join(f"H={h}: {new[h] / new[h9]:.2f}x" for h in beyond)
+            )
+    return 0 if all(same.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
