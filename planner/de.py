@@ -72,7 +72,7 @@ def run_de(
     best = np.empty(cfg.generations + 1)
     best[0] = fitness.max()
     for g in range(cfg.generations):
-        picked = population[donors[g]]  # (NP, 3, H): rows r1, r2, r3
+        picked = population.take(donors[g], axis=0)  # (NP, 3, H): rows r1, r2, r3
         mutant = picked[:, 0] + factor * (picked[:, 1] - picked[:, 2])
         np.minimum(np.maximum(mutant, X_MIN, out=mutant), X_MAX, out=mutant)
         trial = np.where(take[g], mutant, population)

@@ -2,9 +2,11 @@
 
 A path is a sequence in {-1, 0, +1}^H. Its geometry relative to its start is what fitness needs:
 the step positions, and the de-duplicated cells its H view windows cover (dCov counts each cell
-once, Eq. 14-15). `path_geometry` computes it for any batch of sequences (DE's population when H
-is too large for tables); `path_table` computes it once for all 3^H sequences per heading, so a
-stage only gathers the map at precomputed offsets (DECSMU.md Sec. 5).
+once, Eq. 14-15). `path_geometry` computes it for any batch of sequences; `path_table` computes
+it once for all 3^H sequences per heading, so a stage only gathers the map at precomputed offsets
+(DECSMU.md Sec. 5). Beyond the tables (H > 9) DE calls `path_geometry(..., packed=False)` every
+generation on the trials with a new turn sequence: the cells are the first window plus what each
+later step adds (at most 4r + 1 cells, not (2r + 1)^2), and repeats are blanked, not packed away.
 """
 
 from __future__ import annotations
@@ -45,7 +47,14 @@ def gene_index(genes: np.ndarray, x_max: float = 1.0) -> np.ndarray:
     """sequence_index(decode_genes(genes)) in one pass: DE's hot path."""
     genes = np.asarray(genes)
     digits = (genes > x_max / 3.0).view(np.uint8) + (genes >= -x_max / 3.0).view(np.uint8)
-    return digits @ 3 ** np.arange(genes.shape[-1], dtype=np.int64)
+    return digits @ _powers_of_3(genes.shape[-1])
+
+
+@lru_cache(maxsize=64)
+def _powers_of_3(horizon_steps: int) -> np.ndarray:
+    powers = 3 ** np.arange(horizon_steps, dtype=np.int64)
+    powers.setflags(write=False)
+    return powers
 
 
 def sequence_index(turns: np.ndarray) -> np.ndarray:
@@ -69,8 +78,10 @@ class PathGeometry:
     """Geometry of n paths from one start and heading, in cells relative to the start.
 
     steps: (n, H, 2) (dcol, drow) after each step; end_heading: (n,); n_turns: (n,);
-    window_flat: (n, K) flat offsets (drow * width + dcol) of each path's distinct window cells,
-    padded to K with PAD_OFFSET (gather with mode="clip" from a grid ending in a 0 sentinel);
+    window_flat: (n, K) flat offsets (drow * width + dcol) of each path's distinct window cells, each
+    once, the rest of the row PAD_OFFSET (gather with mode="clip" from a grid ending in a 0
+    sentinel): packed (distinct cells sorted at the front, K their largest count) or, from
+    path_geometry(..., packed=False), sorted in place with the repeats blanked;
     end_flat: (n,) flat offset of the end cell.
     """
 
@@ -108,12 +119,13 @@ def path_geometry(turns: np.ndarray, heading: int, radius_cells: int, width: int
     """
     turns = np.asarray(turns, dtype=np.int64)
     n, _ = turns.shape
-    # In place, `& 7` for `% 8` (two's complement) and take for fancy indexing: DE calls this on
-    # small batches every generation, where each numpy call's overhead is most of the cost.
-    headings = turns.cumsum(axis=1)
+    # DE calls this on small batches every generation, where each numpy call's overhead is most of
+    # the cost: operations in place, `& 7` for `% 8` (two's complement), take and add.accumulate
+    # for fancy indexing and cumsum (the same numbers, fewer layers).
+    headings = np.add.accumulate(turns, axis=1)
     headings += heading
     headings &= 7
-    steps = HEADING_VECTORS.take(headings, axis=0).cumsum(axis=1)  # (n, H, 2)
+    steps = np.add.accumulate(HEADING_VECTORS.take(headings, axis=0), axis=1)  # (n, H, 2)
     step_flat = steps[..., 1] * width
     step_flat += steps[..., 0]
     whole, added = _window_parts(radius_cells, width)
@@ -136,7 +148,7 @@ def path_geometry(turns: np.ndarray, heading: int, radius_cells: int, width: int
     return PathGeometry(
         steps=steps,
         end_heading=headings[:, -1],
-        n_turns=np.count_nonzero(turns, axis=1),
+        n_turns=(turns != 0).sum(axis=1),
         window_flat=window_flat,
         end_flat=step_flat[:, -1],
     )
