@@ -6,9 +6,10 @@ sort and an argsort to pack the distinct cells) on all NP trials of every genera
 batch geometry takes the first window plus the cells each later step adds (no packing), and a
 trial whose turn sequence is its parent's keeps the parent's score (`run_de(..., key=gene_index)`).
 
-The old path is kept here (`legacy_plan_uav`, a copy of main at e3ffb43) so that both run in one
-process under the same load, H by H, old then new: the ratio is the figure to read. Both must fly
-the same paths (same seed): the table says so per H. BENCHMARKS.md section 16.
+The old path is kept here (`legacy_plan_uav`: main's geometry at e3ffb43, every trial scored,
+today's DE loop) so that both run in one process under the same load, H by H, old then new: the
+ratio is the figure to read. For H <= 9 both rows run the same table code (a gauge of the noise).
+Both must fly the same paths (same seed): the table says so per H. BENCHMARKS.md section 16.
 """
 
 from __future__ import annotations
@@ -141,7 +142,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print()
     print("| H | " + " | ".join(str(h) for h in hs) + " |")
     print("|---|" + "---|" * len(hs))
-    print("| DE, old (every trial, packed geometry) | " + " | ".join(f"{old[h]:.2f}" for h in hs) + " |")
+    print("| DE, old (every trial scored, packed geometry) | " + " | ".join(f"{old[h]:.2f}" for h in hs) + " |")
     print("| DE, new | " + " | ".join(f"{new[h]:.2f}" for h in hs) + " |")
     print("| old / new | " + " | ".join(f"{old[h] / new[h]:.2f}" for h in hs) + " |")
     print("| same paths | " + " | ".join("yes" if same[h] else "**no**" for h in hs) + " |")
