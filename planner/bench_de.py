@@ -28,6 +28,7 @@ from planner import decsmu
 from planner.bench import resolve_map
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
 from planner.de import run_de
+from planner.errors import PlannerError
 from planner.fitness import PlanContext, score_paths
 from planner.maps import load_map
 from planner.motion import HEADING_VECTORS, window_offsets
@@ -120,7 +121,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.stages < 1 or min(args.horizons) < 1:
         parser.error("--stages and every H must be at least 1")
-    mission_map = load_map(resolve_map(args.map))
+    try:
+        mission_map = load_map(resolve_map(args.map))
+    except PlannerError as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 2
     mission, starts = mission_map.mission, mission_map.start_array(4)
     old, new, same, share = {}, {}, {}, {}
     print(

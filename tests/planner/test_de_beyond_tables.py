@@ -3,6 +3,7 @@ never the result. The reference is the code as it was on main (e3ffb43), kept he
 path_geometry, run_de and plan_uav."""
 
 from functools import lru_cache
+from pathlib import Path
 from unittest import mock
 
 import numpy as np
@@ -30,7 +31,7 @@ from planner.paths import (
     sequence_index,
 )
 
-CIRCLE = load_map(__import__("pathlib").Path(__file__).resolve().parents[2] / "maps" / "circle.yaml")
+CIRCLE = load_map(Path(__file__).resolve().parents[2] / "maps" / "circle.yaml")
 FIELDS = ("steps", "end_heading", "n_turns", "window_flat", "end_flat")
 
 
@@ -271,3 +272,20 @@ def test_beyond_the_index_range_de_scores_every_trial_and_still_flies_the_refere
     cfg = PlannerConfig(optimizer="de", horizon_steps=horizon, population_size=10, generations=4, stages=1, n_uavs=2)
     starts = np.array([[50, 50, 0], [60, 60, 2]])
     _assert_same_run(*_runs(cfg, starts))
+
+
+def test_bench_de_prints_the_growth_table(capsys):
+    from planner import bench_de
+
+    assert bench_de.main(["--horizons", "3", "10", "--stages", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "| H | 3 | 10 |" in out and "| same paths | yes | yes |" in out
+    assert "| trials scored (new) | table | " in out and "new at H > 9 / new at H = 3: H=10: " in out
+
+
+def test_bench_de_bad_map_is_one_line_and_exit_2(capsys):
+    from planner import bench_de
+
+    assert bench_de.main(["--map", "no-such-map", "--stages", "1"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "no-such-map" in err
