@@ -8,7 +8,9 @@ trial whose turn sequence is its parent's keeps the parent's score (`run_de(...,
 
 The old path is kept here (`legacy_plan_uav`: main's geometry at e3ffb43, every trial scored,
 today's DE loop) so that both run in one process under the same load, H by H, old then new: the
-ratio is the figure to read. For H <= 9 both rows run the same table code (a gauge of the noise).
+ratio is the figure to read. Each stage is timed twice: the process's CPU time in plan_stage (what
+a shared, loaded machine disturbs least: waiting for a core is not counted) and run_offline's wall
+time. For H <= 9 both rows run the same table code (a gauge of the noise).
 Both must fly the same paths (same seed): the table says so per H. BENCHMARKS.md section 16.
 """
 
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -24,7 +27,7 @@ from unittest import mock
 
 import numpy as np
 
-from planner import decsmu
+from planner import decsmu, offline
 from planner.bench import resolve_map
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
 from planner.de import run_de
@@ -32,7 +35,6 @@ from planner.errors import PlannerError
 from planner.fitness import PlanContext, score_paths
 from planner.maps import load_map
 from planner.motion import HEADING_VECTORS, window_offsets
-from planner.offline import run_offline
 from planner.paths import PAD_OFFSET, PathGeometry, decode_genes
 from planner.progress import progress
 
@@ -85,10 +87,21 @@ def legacy_path():
         yield
 
 
-def _run(mission: np.ndarray, starts: np.ndarray, cfg: PlannerConfig) -> tuple[float, str]:
-    result = run_offline(mission, starts, cfg)
+def _run(mission: np.ndarray, starts: np.ndarray, cfg: PlannerConfig) -> tuple[float, float, str]:
+    """(median wall ms per stage, median CPU ms per stage, digest of the paths flown)."""
+    cpu_s: list[float] = []
+    plan_stage = offline.plan_stage
+
+    def timed(*args: object) -> decsmu.StagePlan:
+        t0 = time.process_time()
+        plan = plan_stage(*args)
+        cpu_s.append(time.process_time() - t0)
+        return plan
+
+    with mock.patch.object(offline, "plan_stage", timed):
+        result = offline.run_offline(mission, starts, cfg)
     digest = hashlib.sha256(np.ascontiguousarray(result.paths).tobytes()).hexdigest()
-    return 1000.0 * float(np.median(result.planning_time_per_stage_s)), digest
+    return 1000.0 * float(np.median(result.planning_time_per_stage_s)), 1000.0 * float(np.median(cpu_s)), digest
 
 
 def _evaluated_share(mission: np.ndarray, starts: np.ndarray, cfg: PlannerConfig) -> float:
@@ -108,7 +121,7 @@ def _evaluated_share(mission: np.ndarray, starts: np.ndarray, cfg: PlannerConfig
         return run_de(counted, cfg_, rng, key=key)
 
     with mock.patch.object(decsmu, "run_de", counting_run_de):
-        run_offline(mission, starts, cfg)
+        offline.run_offline(mission, starts, cfg)
     return counts["scored"] / counts["trials"]
 
 
@@ -127,29 +140,39 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 2
     mission, starts = mission_map.mission, mission_map.start_array(4)
-    old, new, same, share = {}, {}, {}, {}
+    wall: dict[str, dict[int, float]] = {"old": {}, "new": {}}
+    cpu: dict[str, dict[int, float]] = {"old": {}, "new": {}}
+    same, share = {}, {}
     print(
         f"DE growth with H: 4 UAVs, {args.map}, its starts, {args.stages} stages, NP=100, T=100, seed 0, "
-        f"median ms per stage; {time.strftime('%Y-%m-%d')}; one process, old then new per H"
+        f"median ms per stage (CPU: process time of plan_stage; wall: run_offline's); {time.strftime('%Y-%m-%d')}; "
+        f"one process, old then new per H; load average before {os.getloadavg()[0]:.2f}"
     )
     with progress(len(args.horizons), desc="bench_de", unit="H") as bar:
         for horizon in args.horizons:
             bar.set_postfix_str(f"H={horizon}")
             cfg = PlannerConfig(n_uavs=4, stages=args.stages, horizon_steps=horizon, optimizer="de")
             with legacy_path():
-                old[horizon], old_digest = _run(mission, starts, cfg)
-            new[horizon], new_digest = _run(mission, starts, cfg)
+                wall["old"][horizon], cpu["old"][horizon], old_digest = _run(mission, starts, cfg)
+            wall["new"][horizon], cpu["new"][horizon], new_digest = _run(mission, starts, cfg)
             same[horizon] = old_digest == new_digest
             if horizon > EXACT_MAX_HORIZON_STEPS:
                 share[horizon] = _evaluated_share(mission, starts, cfg)
             bar.update(1)
     hs = args.horizons
+
+    def row(label: str, values: dict[int, float]) -> str:
+        return f"| {label} | " + " | ".join(f"{values[h]:.2f}" for h in hs) + " |"
+
+    print(f"load average after {os.getloadavg()[0]:.2f}")
     print()
     print("| H | " + " | ".join(str(h) for h in hs) + " |")
     print("|---|" + "---|" * len(hs))
-    print("| DE, old (every trial scored, packed geometry) | " + " | ".join(f"{old[h]:.2f}" for h in hs) + " |")
-    print("| DE, new | " + " | ".join(f"{new[h]:.2f}" for h in hs) + " |")
-    print("| old / new | " + " | ".join(f"{old[h] / new[h]:.2f}" for h in hs) + " |")
+    print(row("DE, old (every trial scored, packed geometry), CPU ms", cpu["old"]))
+    print(row("DE, new, CPU ms", cpu["new"]))
+    print(row("old / new (CPU)", {h: cpu["old"][h] / cpu["new"][h] for h in hs}))
+    print(row("DE, old, wall ms", wall["old"]))
+    print(row("DE, new, wall ms", wall["new"]))
     print("| same paths | " + " | ".join("yes" if same[h] else "**no**" for h in hs) + " |")
     print(
         "| trials scored (new) | " + " | ".join(f"{100 * share[h]:.0f} %" if h in share else "table" for h in hs) + " |"
@@ -161,8 +184,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if beyond:
             print()
             print(
-                f"new at H > {EXACT_MAX_HORIZON_STEPS} / new at H = {h9}: "
-                + ", ".join(f"H={h}: {new[h] / new[h9]:.2f}x" for h in beyond)
+                f"new at H > {EXACT_MAX_HORIZON_STEPS} / new at H = {h9} (CPU): "
+                + ", ".join(f"H={h}: {cpu['new'][h] / cpu['new'][h9]:.2f}x" for h in beyond)
             )
     return 0 if all(same.values()) else 1
 
