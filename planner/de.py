@@ -7,8 +7,8 @@ trial when fit(trial) >= fit(parent). After T generations the best individual is
 
 When the fitness depends only on a key of the genes (the decoded turn sequence's index), `run_de`
 can be given that key: a trial whose key is its parent's then takes the parent's score without
-being evaluated (with CR = 0.1 that is 40-50 % of the trials at H = 11-15). The scores, hence the
-run, are the same as evaluating every trial; only the work differs.
+being evaluated (with CR = 0.1, 39-51 % of the trials at H = 11-15 on the circle: BENCHMARKS.md
+section 16). The scores, hence the run, are the same as evaluating every trial; only the work differs.
 """
 
 from __future__ import annotations
