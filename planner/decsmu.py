@@ -6,11 +6,28 @@ enter the sd check), the others are predicted to fly straight. Then every UAV fl
 marks its windows in its own map (Eq. 5), and the maps are fused (Eq. 6-7).
 
 No clocks and no I/O: callers time `plan_stage` themselves (planner.offline, planner.daemon).
+
+Large fleets and maps: nothing a UAV does in a stage touches the whole map.
+  - Maps are `fusion.PackedMaps`: a bit a cell per UAV, fused along the communication graph with
+    only what changed since the pair last shared (a new link compares two packed maps once).
+  - Planning reads a patch: a UAV's paths only see cells within H + r of it (`PlanContext`). The
+    guided fitness needs, at each path end, the chessboard distance to the nearest unsearched
+    mission cell. An outward search (boxes doubling from 3 (H + r)) finds d0, the start's distance;
+    every cell of the patch is within d0 + (H + r) of its nearest unsearched cell, which is within
+    d0 + 2 (H + r) of the start, so a distance transform on that box alone is exact on the patch.
+    The work grows with d0 (the end game, when the nearest unsearched cell is far), not the map.
+  - The predicted map (the UAV's map plus its neighbours' published windows) is never built: the
+    published cells not in the UAV's map are a short list laid over each box read.
+  - `fly_stage` marks the flown windows and updates `covered` and its count in place.
+A vehicle that leaves the flyable area (a fallback path: every path infeasible) is planned for
+where it is: patches beyond the raster read as searched non-mission cells and distances stay
+exact, so the steps outside count as violations and the least-violating path leads it back.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 from scipy.ndimage import distance_transform_cdt
@@ -18,17 +35,19 @@ from scipy.ndimage import distance_transform_cdt
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
 from planner.de import run_de
 from planner.fitness import PlanContext, score_paths
-from planner.fusion import comm_matrix, fuse_maps
-from planner.motion import fly, mark_windows, straight_positions
+from planner.fusion import PackedMaps, comm_matrix
+from planner.motion import fly, straight_positions, window_cells
 from planner.paths import all_sequences, decode_genes, gene_index, path_geometry, path_table, sequence_index
 
 __all__ = [
     "Grid",
+    "MapView",
     "StagePlan",
     "SwarmState",
     "UavPlan",
     "coverage",
     "covered_fraction",
+    "cut_patch",
     "fly_stage",
     "initial_state",
     "plan_one",
@@ -82,16 +101,76 @@ class Grid:
     def padded(self, raster: np.ndarray) -> np.ndarray:
         return np.pad(raster, self.pad_cells)
 
+    @cached_property
+    def n_mission_cells(self) -> int:
+        return int(np.count_nonzero(self.mission))
+
+    @property
+    def distance_max(self) -> float:
+        """The guided fitness's d_max: the padded grid's rows + cols (kept from the whole-map transform)."""
+        rows, cols = self.mission.shape
+        return float(rows + cols + 4 * self.pad_cells)
+
+
+def cut_patch(raster: np.ndarray, row0: int, col0: int, size: int, fill: bool = False) -> np.ndarray:
+    """raster[row0 : row0 + size, col0 : col0 + size], `fill` beyond the raster (any dtype)."""
+    out = np.full((size, size), fill, dtype=raster.dtype)
+    rows, cols = raster.shape
+    r0, r1, c0, c1 = max(row0, 0), min(row0 + size, rows), max(col0, 0), min(col0 + size, cols)
+    if r0 < r1 and c0 < c1:
+        out[r0 - row0 : r1 - row0, c0 - col0 : c1 - col0] = raster[r0:r1, c0:c1]
+    return out
+
+
+@dataclass(frozen=True)
+class MapView:
+    """UAV `index`'s map in a fleet's PackedMaps, read a box at a time."""
+
+    maps: PackedMaps
+    index: int
+
+    def box(self, row0: int, col0: int, size: int) -> np.ndarray:
+        return self.maps.box(self.index, row0, row0 + size, col0, col0 + size)
+
+    def get(self, flat: np.ndarray) -> np.ndarray:
+        return self.maps.get(self.index, flat)
+
+    def unsearched_cells(self, grid: "Grid") -> int:
+        return grid.n_mission_cells - int(self.maps.known[self.index])
+
+
+@dataclass(frozen=True)
+class _DenseMap:
+    """A (rows, cols) bool map (planner.scheduler keeps its maps so) behind MapView's interface."""
+
+    searched: np.ndarray
+
+    def box(self, row0: int, col0: int, size: int) -> np.ndarray:
+        return cut_patch(self.searched, row0, col0, size)
+
+    def get(self, flat: np.ndarray) -> np.ndarray:
+        return self.searched.ravel()[flat]
+
+    def unsearched_cells(self, grid: "Grid") -> int:
+        return int(np.count_nonzero(grid.mission & ~self.searched))
+
 
 @dataclass(frozen=True)
 class SwarmState:
-    """positions (N, 2) (col, row); headings (N,); local_searched (N, rows, cols): each UAV's map;
-    covered (rows, cols): the union of every window flown (what coverage counts)."""
+    """positions (N, 2) (col, row); headings (N,); maps: each UAV's map (bit-packed);
+    covered (rows, cols): the union of every window flown (what coverage counts), covered_cells
+    its count. `fly_stage` advances maps and covered in place: a state it was given is used up."""
 
     positions: np.ndarray
     headings: np.ndarray
-    local_searched: np.ndarray
+    maps: PackedMaps
     covered: np.ndarray
+    covered_cells: int
+
+    @property
+    def local_searched(self) -> np.ndarray:
+        """(N, rows, cols) bool: every UAV's map unpacked (tests, plots; whole maps)."""
+        return np.stack([self.maps.dense(i) for i in range(len(self.maps))])
 
 
 @dataclass(frozen=True)
@@ -110,7 +189,7 @@ class StagePlan:
 
 def coverage(grid: Grid, state: SwarmState) -> float:
     """Coverage ratio: mission cells searched by the union of all windows / mission cells."""
-    return covered_fraction(grid.mission, state.covered)
+    return float(state.covered_cells) / float(grid.n_mission_cells)
 
 
 def covered_fraction(mission: np.ndarray, covered: np.ndarray) -> float:
@@ -118,32 +197,86 @@ def covered_fraction(mission: np.ndarray, covered: np.ndarray) -> float:
     return float(np.count_nonzero(covered & mission)) / float(np.count_nonzero(mission))
 
 
+def _mark_covered(covered: np.ndarray, cells: np.ndarray) -> int:
+    """Mark flat `cells` in `covered` (in place); how many were not marked yet."""
+    flat = covered.reshape(-1)
+    new = cells[~flat[cells]]
+    flat[new] = True
+    return len(new)
+
+
 def initial_state(grid: Grid, starts: np.ndarray, cfg: PlannerConfig) -> SwarmState:
     """Every UAV at its start (col, row, heading) having seen its first window; maps fused once."""
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 3)
     positions, headings = starts[:, :2].copy(), starts[:, 2] % 8
-    local = np.zeros((len(starts),) + grid.mission.shape, dtype=bool)
+    maps = PackedMaps(len(starts), grid.mission.shape)
+    covered = np.zeros(grid.mission.shape, dtype=bool)
+    count = 0
     for i, position in enumerate(positions):
-        mark_windows(local[i], grid.mission, position[None], cfg.view_radius_cells)
-    covered = local.any(axis=0)
-    local = fuse_maps(local, comm_matrix(positions, cfg.comm_distance_cells), cfg.multi_hop_fusion)
-    return SwarmState(positions, headings, local, covered)
+        cells = window_cells(grid.mission, position[None], cfg.view_radius_cells)
+        maps.mark(i, cells)
+        count += _mark_covered(covered, cells)
+    maps.fuse(comm_matrix(positions, cfg.comm_distance_cells), cfg.multi_hop_fusion)
+    return SwarmState(positions, headings, maps, covered, count)
+
+
+def _unsearched_box(grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, row: int, col: int, radius: int):
+    """Unsearched mission cells of the predicted map on the box of `radius` around (col, row)."""
+    row0, col0, size = row - radius, col - radius, 2 * radius + 1
+    searched = known.box(row0, col0, size)
+    if len(extra):
+        er, ec = divmod(extra, grid.mission.shape[1])
+        inside = (er >= row0) & (er < row0 + size) & (ec >= col0) & (ec < col0 + size)
+        searched[er[inside] - row0, ec[inside] - col0] = True
+    return cut_patch(grid.mission, row0, col0, size) & ~searched
 
 
 def _context(
-    grid: Grid, predicted: np.ndarray, col: int, row: int, others: np.ndarray, cfg: PlannerConfig
+    grid: Grid,
+    known: np.ndarray | MapView,
+    col: int,
+    row: int,
+    others: np.ndarray,
+    cfg: PlannerConfig,
+    published_cells: np.ndarray | None = None,
 ) -> PlanContext:
-    unsearched = grid.padded(grid.mission & ~predicted)
+    """What UAV at (col, row) knows, as patches: `known` is its map (a MapView, or a (rows, cols)
+    bool array), `published_cells` the flat mission cells its neighbours' published paths search."""
+    known = known if isinstance(known, MapView) else _DenseMap(np.asarray(known, dtype=bool))
+    extra = np.zeros(0, dtype=np.int64)
+    if published_cells is not None and len(published_cells):
+        extra = published_cells[~known.get(published_cells)]
+    reach = cfg.horizon_steps + cfg.view_radius_cells  # every window cell and end of an H-step path
+    search = 3 * reach  # the first box: exact distances on the patch when d0 <= reach
+    box = _unsearched_box(grid, known, extra, row, col, search)
+    patch = slice(search - reach, search + reach + 1)
     distance = None
-    if cfg.fitness == "guided" and unsearched.any():
-        distance = distance_transform_cdt(~unsearched, metric="chessboard").ravel()
+    if cfg.fitness == "guided" and known.unsearched_cells(grid) > len(extra):
+        radius = search
+        rows, cols = grid.mission.shape
+        while not box.any():  # outward: boxes doubling until one holds an unsearched cell
+            if row - radius <= 0 and col - radius <= 0 and row + radius >= rows - 1 and col + radius >= cols - 1:
+                raise AssertionError("unsearched cells counted but none found")
+            radius *= 2
+            box = _unsearched_box(grid, known, extra, row, col, radius)
+        cells_r, cells_c = np.nonzero(box)
+        d0 = int(np.maximum(np.abs(cells_r - radius), np.abs(cells_c - radius)).min())
+        if d0 + 2 * reach > radius:
+            radius = d0 + 2 * reach
+            box = _unsearched_box(grid, known, extra, row, col, radius)
+        field = distance_transform_cdt(~box, metric="chessboard")
+        inner = slice(radius - reach, radius + reach + 1)
+        distance = np.append(field[inner, inner].ravel(), np.int32(grid.distance_max))
+        box = box[radius - search : radius + search + 1, radius - search : radius + search + 1]
     inside = 0 <= row < grid.mission.shape[0] and 0 <= col < grid.mission.shape[1]
+    width = 2 * reach + 1
     return PlanContext(
-        unsearched_flat=np.append(unsearched.ravel(), False).view(np.uint8),
+        unsearched_flat=np.append(box[patch, patch].ravel(), False).view(np.uint8),
         distance_flat=distance,
-        distance_max=float(sum(unsearched.shape)),
-        width=grid.width,
-        base_flat=grid.flat_index(col, row),
+        distance_max=grid.distance_max,
+        width=width,
+        base_flat=reach * width + reach,
+        patch_origin=(col - reach, row - reach),
         start=(col, row),
         on_mission_cell=bool(inside and grid.mission[row, col]),
         flyable_min=grid.flyable_min,
@@ -158,7 +291,7 @@ def plan_uav(
     """One UAV's decision: (turns (H,), dcov, violations, DE found the exact optimum or None)."""
     horizon, radius = cfg.horizon_steps, cfg.view_radius_cells
     if horizon <= EXACT_MAX_HORIZON_STEPS:
-        table = path_table(horizon, radius, grid.width, heading)
+        table = path_table(horizon, radius, ctx.width, heading)
         scores, dcov, violations = score_paths(table, ctx, cfg)
         if cfg.optimizer == "exact":
             best = int(np.argmax(scores))
@@ -168,10 +301,10 @@ def plan_uav(
         return result.turns.astype(np.int64), int(dcov[best]), int(violations[best]), bool(result.score >= scores.max())
 
     def evaluate(genes: np.ndarray) -> np.ndarray:
-        return score_paths(path_geometry(decode_genes(genes), heading, radius, grid.width), ctx, cfg)[0]
+        return score_paths(path_geometry(decode_genes(genes), heading, radius, ctx.width), ctx, cfg)[0]
 
     result = run_de(evaluate, cfg, rng)
-    _, dcov, violations = score_paths(path_geometry(result.turns[None], heading, radius, grid.width), ctx, cfg)
+    _, dcov, violations = score_paths(path_geometry(result.turns[None], heading, radius, ctx.width), ctx, cfg)
     return result.turns.astype(np.int64), int(dcov[0]), int(violations[0]), None
 
 
@@ -190,7 +323,7 @@ class UavPlan:
 
 def plan_one(
     grid: Grid,
-    local_searched: np.ndarray,
+    local_searched: np.ndarray | MapView,
     col: int,
     row: int,
     heading: int,
@@ -199,13 +332,14 @@ def plan_one(
     cfg: PlannerConfig,
     rng: np.random.Generator,
 ) -> UavPlan:
-    """Plan one UAV from (col, row, heading) with its own map. The cells of `published_paths`
-    (each (k, 2)) count as searched (the prediction step); `neighbour_tracks` (m, H, 2) are the
-    predicted positions of the UAVs in range, kept farther than sd step by step."""
-    predicted = local_searched.copy()
-    for cells in published_paths:
-        mark_windows(predicted, grid.mission, cells, cfg.view_radius_cells)
-    ctx = _context(grid, predicted, col, row, neighbour_tracks, cfg)
+    """Plan one UAV from (col, row, heading) with its own map (a MapView or a (rows, cols) bool
+    array). The cells of `published_paths` (each (k, 2)) count as searched (the prediction step);
+    `neighbour_tracks` (m, H, 2) are the predicted positions of the UAVs in range, kept farther
+    than sd step by step."""
+    published = None
+    if published_paths:
+        published = window_cells(grid.mission, np.concatenate(published_paths), cfg.view_radius_cells)
+    ctx = _context(grid, local_searched, col, row, neighbour_tracks, cfg, published)
     turns, new_cells, violations, de_ok = plan_uav(grid, ctx, heading, cfg, rng)
     positions, headings = fly(col, row, heading, turns)
     return UavPlan(turns, positions, headings, new_cells, violations, de_ok)
@@ -229,7 +363,7 @@ def plan_stage(grid: Grid, state: SwarmState, cfg: PlannerConfig, rng: np.random
         plans.append(
             plan_one(
                 grid,
-                state.local_searched[i],
+                MapView(state.maps, i),
                 col,
                 row,
                 int(state.headings[i]),
@@ -258,21 +392,22 @@ def fly_stage(
     """Every UAV has flown `flown_positions` (N, k, 2): mark its windows, move it, fuse the maps.
 
     The offline run passes the plan's positions; the daemon passes the cells the vehicles reported.
+    The maps and `covered` of `state` are advanced in place (no whole-map copy a stage): use the
+    returned state from here on.
     """
-    local = state.local_searched.copy()
-    covered = state.covered.copy()
+    count = state.covered_cells
     for i, cells in enumerate(flown_positions):
         if len(cells):
-            mark_windows(local[i], grid.mission, np.asarray(cells), cfg.view_radius_cells)
-            mark_windows(covered, grid.mission, np.asarray(cells), cfg.view_radius_cells)
+            flat = window_cells(grid.mission, np.asarray(cells), cfg.view_radius_cells)
+            state.maps.mark(i, flat)
+            count += _mark_covered(state.covered, flat)
     ends = np.array(
         [cells[-1] if len(cells) else p for cells, p in zip(flown_positions, state.positions)], dtype=np.int64
     )
-    local = fuse_maps(local, comm_matrix(ends, cfg.comm_distance_cells), cfg.multi_hop_fusion)
+    state.maps.fuse(comm_matrix(ends, cfg.comm_distance_cells), cfg.multi_hop_fusion)
     return replace(
         state,
         positions=ends,
         headings=np.asarray(end_headings, dtype=np.int64) % 8,
-        local_searched=local,
-        covered=covered,
+        covered_cells=count,
     )

@@ -48,13 +48,21 @@ def paper_fitness(dcov: np.ndarray, n_turns: np.ndarray, on_mission_cell: bool, 
 
 @dataclass(frozen=True)
 class PlanContext:
-    """What one UAV knows when it plans (padded flat grids, see decsmu.Grid).
+    """What one UAV knows when it plans, as patches around it (see decsmu._context).
 
-    unsearched_flat: uint8, 1 on unsearched mission cells of the UAV's predicted map, with a
-    trailing 0 sentinel; distance_flat: chessboard distance to the nearest such cell (guided
-    fitness only, else None); base_flat: the UAV's cell as a flat index; start: its (col, row);
-    flyable_min / flyable_max: inclusive (col, row) bounds of the flyable area;
-    others: (m, H, 2) predicted positions of the UAVs in range, for the sd check.
+    The flat arrays the paths gather from are one patch of the raster: `width` x `width` cells
+    (width = 2 (H + r) + 1, every cell an H-step path's windows or end can reach), row-major, the
+    raster cell (col, row) at patch_origin = (col0, row0) being element (row - row0) * width +
+    (col - col0); base_flat is the UAV's cell (the centre) and a path gathers at base_flat + its
+    PathGeometry offsets (built for this `width`). Each array ends in one sentinel element, what a
+    clipped gather (np.take mode="clip", PAD_OFFSET) reads. Cells beyond the raster are searched
+    non-mission cells. Another raster aligned the same way: decsmu.cut_patch(raster, row0, col0, width).
+
+    unsearched_flat: uint8, 1 on unsearched mission cells of the UAV's predicted map, sentinel 0;
+    distance_flat: exact chessboard distance to the nearest such cell anywhere in the map (guided
+    fitness only, and only while there is one, else None), sentinel distance_max (far);
+    start: the UAV's (col, row); flyable_min / flyable_max: inclusive (col, row) bounds of the
+    flyable area; others: (m, H, 2) predicted positions of the UAVs in range, for the sd check.
     """
 
     unsearched_flat: np.ndarray
@@ -62,6 +70,7 @@ class PlanContext:
     distance_max: float
     width: int
     base_flat: int
+    patch_origin: tuple[int, int]
     start: tuple[int, int]
     on_mission_cell: bool
     flyable_min: tuple[int, int]
@@ -88,7 +97,7 @@ def score_paths(geom: PathGeometry, ctx: PlanContext, cfg: PlannerConfig) -> tup
             gaps = geom.steps + (start - track)
             violations += np.count_nonzero((gaps * gaps).sum(axis=2) <= cfg.safety_distance_cells**2, axis=1)
     if ctx.distance_flat is not None:
-        d_end = ctx.distance_flat[ctx.base_flat + geom.end_flat] / ctx.distance_max
+        d_end = np.take(ctx.distance_flat, ctx.base_flat + geom.end_flat, mode="clip") / ctx.distance_max
         if ctx.distance_flat[ctx.base_flat] <= horizon + cfg.view_radius_cells:
             fit = fit - _TIE_BREAK * d_end
         else:

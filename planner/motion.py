@@ -13,7 +13,7 @@ import numpy as np
 
 from mission_io.headings import HEADING_STEPS
 
-__all__ = ["HEADING_VECTORS", "fly", "mark_windows", "straight_positions", "window_offsets"]
+__all__ = ["HEADING_VECTORS", "fly", "mark_windows", "straight_positions", "window_cells", "window_offsets"]
 
 # (dcol, drow) per heading: E, NE, N, NW, W, SW, S, SE (north is row - 1).
 HEADING_VECTORS = np.array(HEADING_STEPS, dtype=np.int64)
@@ -51,3 +51,14 @@ def mark_windows(searched: np.ndarray, mission: np.ndarray, positions: np.ndarra
     inside = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
     c, r = cells[inside, 0], cells[inside, 1]
     searched[r, c] |= mission[r, c]
+
+
+def window_cells(mission: np.ndarray, positions: np.ndarray, radius_cells: int) -> np.ndarray:
+    """The mission cells in the windows around `positions` (k, 2), as sorted unique flat indices
+    (row * cols + col): the cells mark_windows would mark, for maps kept in other forms."""
+    cells = (np.asarray(positions, dtype=np.int64).reshape(-1, 1, 2) + window_offsets(radius_cells)).reshape(-1, 2)
+    rows, cols = mission.shape
+    inside = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
+    c, r = cells[inside, 0], cells[inside, 1]
+    keep = mission[r, c]
+    return np.unique(r[keep] * cols + c[keep])

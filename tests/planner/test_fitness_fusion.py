@@ -45,7 +45,7 @@ def test_dcov_counts_each_new_cell_once_eq15():
     searched = np.zeros_like(mission)
     searched[:, 12] = True  # a searched column the straight path's windows cross
     grid, ctx = _ctx(mission, searched, 10, 10, cfg)
-    table = path_table(3, 1, grid.width, 0)
+    table = path_table(3, 1, ctx.width, 0)
     _, dcov, violations = score_paths(table, ctx, cfg)
     straight = sequence_index(np.zeros(3, dtype=int))
     # windows at cols 11, 12, 13 cover cols 10..14 over rows 9..11, minus the searched column
@@ -57,7 +57,7 @@ def test_leaving_the_flyable_area_is_infeasible_and_the_least_bad_path_wins():
     cfg = PAPER.replace(horizon_steps=3, margin_cells=0)
     mission = np.ones((10, 10), dtype=bool)
     grid, ctx = _ctx(mission, np.zeros_like(mission), 9, 5, cfg)  # at the east edge, heading east
-    scores, _, violations = score_paths(path_table(3, 1, grid.width, 0), ctx, cfg)
+    scores, _, violations = score_paths(path_table(3, 1, ctx.width, 0), ctx, cfg)
     assert violations.min() >= 1  # every path leaves for at least its first step
     best = int(np.argmax(scores))
     assert violations[best] == violations.min()
@@ -69,7 +69,7 @@ def test_sd_conflicts_count_as_violations():
     mission = np.ones((20, 20), dtype=bool)
     other = [(11, 11), (12, 11), (13, 11)]  # one row south of our straight path, in step
     grid, ctx = _ctx(mission, np.zeros_like(mission), 10, 10, cfg, others=[other])
-    scores, _, violations = score_paths(path_table(3, 1, grid.width, 0), ctx, cfg)
+    scores, _, violations = score_paths(path_table(3, 1, ctx.width, 0), ctx, cfg)
     straight = sequence_index(np.zeros(3, dtype=int))
     assert violations[straight] == 3
     assert violations[int(np.argmax(scores))] == 0
@@ -83,7 +83,7 @@ def test_guided_fitness_heads_for_unsearched_cells_when_the_landscape_is_flat():
     for fitness, expect_west in (("guided", True), ("paper", False)):
         cfg = PlannerConfig(fitness=fitness, horizon_steps=5)
         grid, ctx = _ctx(mission, searched, 30, 20, cfg)
-        table = path_table(5, 1, grid.width, 0)  # heading east, away from them
+        table = path_table(5, 1, ctx.width, 0)  # heading east, away from them
         scores, dcov, _ = score_paths(table, ctx, cfg)
         assert dcov.max() == 0  # no path reaches them: every R1 is 0
         best_end = table.steps[int(np.argmax(scores)), -1]
@@ -96,7 +96,7 @@ def test_guided_only_breaks_ties_when_coverage_is_in_reach():
     paper, guided = PlannerConfig(fitness="paper"), PlannerConfig(fitness="guided")
     grid, ctx_p = _ctx(mission, searched, 10, 10, paper)
     _, ctx_g = _ctx(mission, searched, 10, 10, guided)
-    table = path_table(7, 1, grid.width, 0)
+    table = path_table(7, 1, ctx_p.width, 0)
     sp, _, _ = score_paths(table, ctx_p, paper)
     sg, _, _ = score_paths(table, ctx_g, guided)
     assert np.abs(sp - sg).max() < 1e-5
@@ -150,7 +150,7 @@ def test_direct_geometry_scores_like_the_table(heading, horizon):
     mission = np.random.default_rng(heading).random((15, 15)) < 0.6
     searched = np.random.default_rng(horizon).random((15, 15)) < 0.3
     grid, ctx = _ctx(mission, searched, 7, 7, cfg)
-    table = path_table(horizon, 1, grid.width, heading)
+    table = path_table(horizon, 1, ctx.width, heading)
     seqs = np.random.default_rng(0).integers(-1, 2, size=(20, horizon))
-    direct = score_paths(path_geometry(seqs, heading, 1, grid.width), ctx, cfg)[0]
+    direct = score_paths(path_geometry(seqs, heading, 1, ctx.width), ctx, cfg)[0]
     assert np.allclose(direct, score_paths(table, ctx, cfg)[0][sequence_index(seqs)])
