@@ -1,7 +1,8 @@
 """Large fleets and maps (issue 10, parts 5 and 6): the patch-based, bit-packed core plans exactly
 as the whole-map core did, and a vehicle pushed beyond the grids is planned for, not a crash.
 
-The reference is the previous core (main before this change), kept here verbatim in `_Old`: dense
+The reference is the previous core (main before this change), kept verbatim as
+planner.bench_fleet.WholeMapCore (the benchmark runs it beside the new one): dense
 (N, rows, cols) maps, a whole-map distance transform per UAV, all-pairs fusion. Same seed -> the
 same turns, positions, planned new cells, violations, maps and coverage, stage by stage.
 """
@@ -16,133 +17,15 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from scipy.ndimage import distance_transform_cdt
 
-from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
-from planner.de import run_de
+from planner.bench_fleet import WholeMapCore
+from planner.config import PlannerConfig
 from planner.decsmu import Grid, _context, coverage, fly_stage, initial_state, plan_stage
-from planner.fitness import INFEASIBLE_PENALTY, _FLAT_PAPER_WEIGHT, _TIE_BREAK, paper_fitness
-from planner.fusion import PackedMaps, comm_matrix, fuse_maps
+from planner.fusion import PackedMaps, fuse_maps
 from planner.maps import load_map
-from planner.motion import fly, mark_windows, straight_positions
 from planner.offline import run_offline
-from planner.paths import all_sequences, decode_genes, gene_index, path_geometry, path_table, sequence_index
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-class _Old:
-    """The whole-map core as it was (planner/decsmu.py and fitness.py before the patch design)."""
-
-    @staticmethod
-    def score_paths(geom, ctx, cfg):
-        horizon = cfg.horizon_steps
-        window = np.take(ctx["unsearched_flat"], ctx["base_flat"] + geom.window_flat, mode="clip")
-        dcov = window.sum(axis=1, dtype=np.int64)
-        fit = paper_fitness(dcov, geom.n_turns, ctx["on_mission_cell"], cfg)
-        violations = np.zeros(len(dcov), dtype=np.int64)
-        start = np.asarray(ctx["start"])
-        lo, hi = np.asarray(ctx["flyable_min"]), np.asarray(ctx["flyable_max"])
-        if (start - lo).min() < horizon or (hi - start).min() < horizon:
-            positions = geom.steps + start
-            violations += np.count_nonzero(((positions < lo) | (positions > hi)).any(axis=2), axis=1)
-        reach = horizon + cfg.safety_distance_cells
-        for track in ctx["others"]:
-            if np.abs(track - start).max(axis=1).min() <= reach:
-                gaps = geom.steps + (start - track)
-                violations += np.count_nonzero((gaps * gaps).sum(axis=2) <= cfg.safety_distance_cells**2, axis=1)
-        if ctx["distance_flat"] is not None:
-            d_end = ctx["distance_flat"][ctx["base_flat"] + geom.end_flat] / ctx["distance_max"]
-            if ctx["distance_flat"][ctx["base_flat"]] <= horizon + cfg.view_radius_cells:
-                fit = fit - _TIE_BREAK * d_end
-            else:
-                fit = _FLAT_PAPER_WEIGHT * fit - d_end
-        return fit - INFEASIBLE_PENALTY * violations, dcov, violations
-
-    @staticmethod
-    def context(grid, predicted, col, row, others, cfg):
-        unsearched = grid.padded(grid.mission & ~predicted)
-        distance = None
-        if cfg.fitness == "guided" and unsearched.any():
-            distance = distance_transform_cdt(~unsearched, metric="chessboard").ravel()
-        inside = 0 <= row < grid.mission.shape[0] and 0 <= col < grid.mission.shape[1]
-        return {
-            "unsearched_flat": np.append(unsearched.ravel(), False).view(np.uint8),
-            "distance_flat": distance,
-            "distance_max": float(sum(unsearched.shape)),
-            "base_flat": grid.flat_index(col, row),
-            "start": (col, row),
-            "on_mission_cell": bool(inside and grid.mission[row, col]),
-            "flyable_min": grid.flyable_min,
-            "flyable_max": grid.flyable_max,
-            "others": others,
-        }
-
-    @classmethod
-    def plan_uav(cls, grid, ctx, heading, cfg, rng):
-        horizon, radius = cfg.horizon_steps, cfg.view_radius_cells
-        if horizon <= EXACT_MAX_HORIZON_STEPS:
-            table = path_table(horizon, radius, grid.width, heading)
-            scores, dcov, violations = cls.score_paths(table, ctx, cfg)
-            if cfg.optimizer == "exact":
-                best = int(np.argmax(scores))
-                return all_sequences(horizon)[best].astype(np.int64), int(dcov[best]), int(violations[best])
-            result = run_de(lambda genes: scores[gene_index(genes)], cfg, rng)
-            best = int(sequence_index(result.turns))
-            return result.turns.astype(np.int64), int(dcov[best]), int(violations[best])
-
-        def evaluate(genes):
-            return cls.score_paths(path_geometry(decode_genes(genes), heading, radius, grid.width), ctx, cfg)[0]
-
-        result = run_de(evaluate, cfg, rng)
-        _, dcov, violations = cls.score_paths(path_geometry(result.turns[None], heading, radius, grid.width), ctx, cfg)
-        return result.turns.astype(np.int64), int(dcov[0]), int(violations[0])
-
-    @classmethod
-    def plan_stage(cls, grid, state, cfg, rng):
-        positions, headings, local, _ = state
-        horizon = cfg.horizon_steps
-        linked = comm_matrix(positions, cfg.comm_distance_cells)
-        plans = []
-        for i in range(len(positions)):
-            in_range = np.flatnonzero(linked[i])
-            published = [plans[j][3] for j in in_range if j < i]
-            tracks = [
-                plans[j][3] if j < i else straight_positions(*(int(v) for v in positions[j]), int(headings[j]), horizon)
-                for j in in_range
-            ]
-            col, row = (int(v) for v in positions[i])
-            predicted = local[i].copy()
-            for cells in published:
-                mark_windows(predicted, grid.mission, cells, cfg.view_radius_cells)
-            others = np.array(tracks, dtype=np.int64).reshape(-1, horizon, 2)
-            ctx = cls.context(grid, predicted, col, row, others, cfg)
-            turns, new_cells, violations = cls.plan_uav(grid, ctx, int(headings[i]), cfg, rng)
-            pos, head = fly(col, row, int(headings[i]), turns)
-            plans.append((turns, new_cells, violations, pos, head))
-        return plans
-
-    @staticmethod
-    def initial_state(grid, starts, cfg):
-        starts = np.asarray(starts, dtype=np.int64).reshape(-1, 3)
-        positions, headings = starts[:, :2].copy(), starts[:, 2] % 8
-        local = np.zeros((len(starts),) + grid.mission.shape, dtype=bool)
-        for i, position in enumerate(positions):
-            mark_windows(local[i], grid.mission, position[None], cfg.view_radius_cells)
-        covered = local.any(axis=0)
-        local = fuse_maps(local, comm_matrix(positions, cfg.comm_distance_cells), cfg.multi_hop_fusion)
-        return positions, headings, local, covered
-
-    @staticmethod
-    def fly_stage(grid, state, flown, end_headings, cfg):
-        _, _, local, covered = state
-        local, covered = local.copy(), covered.copy()
-        for i, cells in enumerate(flown):
-            mark_windows(local[i], grid.mission, np.asarray(cells), cfg.view_radius_cells)
-            mark_windows(covered, grid.mission, np.asarray(cells), cfg.view_radius_cells)
-        ends = np.array([cells[-1] for cells in flown], dtype=np.int64)
-        local = fuse_maps(local, comm_matrix(ends, cfg.comm_distance_cells), cfg.multi_hop_fusion)
-        return ends, np.asarray(end_headings, dtype=np.int64) % 8, local, covered
 
 
 def _disc(size=40, radius=15):
@@ -176,12 +59,42 @@ CASES = [
     # (name, mission, starts, config keys, stages)
     ("disc guided exact", _disc(), _corner_starts(_disc(), 4), {}, 40),
     ("disc paper exact margin 0", _disc(), _corner_starts(_disc(), 6), {"fitness": "paper", "margin_cells": 0}, 30),
-    ("blobs guided de", _blobs(1), _corner_starts(_blobs(1), 5), {"optimizer": "de", "population_size": 20, "generations": 15}, 25),
+    (
+        "blobs guided de",
+        _blobs(1),
+        _corner_starts(_blobs(1), 5),
+        {"optimizer": "de", "population_size": 20, "generations": 15},
+        25,
+    ),
     ("blobs guided exact 8 uavs cd 12", _blobs(2), _corner_starts(_blobs(2), 8), {"comm_distance_cells": 12.0}, 40),
-    ("blobs multi-hop", _blobs(3), _corner_starts(_blobs(3), 7), {"multi_hop_fusion": True, "comm_distance_cells": 15.0}, 30),
-    ("blobs H=4 r=2 sd 2.5", _blobs(4), _corner_starts(_blobs(4), 4), {"horizon_steps": 4, "view_radius_cells": 2, "safety_distance_cells": 2.5}, 30),
-    ("two islands guided, far starts", _two_islands(), np.array([[70, 15, 0], [75, 10, 4], [60, 28, 2]]), {"comm_distance_cells": 8.0}, 40),
-    ("blobs H=10 de", _blobs(5), _corner_starts(_blobs(5), 3), {"optimizer": "de", "horizon_steps": 10, "population_size": 12, "generations": 8}, 12),
+    (
+        "blobs multi-hop",
+        _blobs(3),
+        _corner_starts(_blobs(3), 7),
+        {"multi_hop_fusion": True, "comm_distance_cells": 15.0},
+        30,
+    ),
+    (
+        "blobs H=4 r=2 sd 2.5",
+        _blobs(4),
+        _corner_starts(_blobs(4), 4),
+        {"horizon_steps": 4, "view_radius_cells": 2, "safety_distance_cells": 2.5},
+        30,
+    ),
+    (
+        "two islands guided, far starts",
+        _two_islands(),
+        np.array([[70, 15, 0], [75, 10, 4], [60, 28, 2]]),
+        {"comm_distance_cells": 8.0},
+        40,
+    ),
+    (
+        "blobs H=10 de",
+        _blobs(5),
+        _corner_starts(_blobs(5), 3),
+        {"optimizer": "de", "horizon_steps": 10, "population_size": 12, "generations": 8},
+        12,
+    ),
 ]
 
 
@@ -190,22 +103,24 @@ def test_plans_are_bit_identical_to_the_whole_map_core(name, mission, starts, ke
     cfg = PlannerConfig(**keys)
     grid = Grid.for_config(mission, cfg)
     rng_new, rng_old = np.random.default_rng(7), np.random.default_rng(7)
-    new, old = initial_state(grid, starts, cfg), _Old.initial_state(grid, starts, cfg)
+    new, old = initial_state(grid, starts, cfg), WholeMapCore.initial_state(grid, starts, cfg)
     inside_pad = True
     for _ in range(stages):
         plan = plan_stage(grid, new, cfg, rng_new)
-        plans = _Old.plan_stage(grid, old, cfg, rng_old)
+        plans = WholeMapCore.plan_stage(grid, old, cfg, rng_old)
         assert plan.turns.tolist() == [p[0].tolist() for p in plans]
         assert plan.new_cells.tolist() == [p[1] for p in plans]
         assert plan.violations.tolist() == [p[2] for p in plans]
         assert np.array_equal(plan.positions, np.array([p[3] for p in plans]))
         new = fly_stage(grid, new, plan.positions, plan.headings[:, -1], cfg)
-        old = _Old.fly_stage(grid, old, plan.positions, plan.headings[:, -1], cfg)
+        old = WholeMapCore.fly_stage(grid, old, plan.positions, plan.headings[:, -1], cfg)
         assert np.array_equal(new.local_searched, old[2])
         assert np.array_equal(new.covered, old[3])
         assert coverage(grid, new) == float(np.count_nonzero(old[3] & mission)) / float(np.count_nonzero(mission))
         # The old core read beyond its padded grid when a UAV left it; these cases never do.
-        inside_pad &= bool((np.abs(new.positions - np.array(mission.shape[::-1]) / 2).max() < grid.width / 2 - cfg.horizon_steps))
+        inside_pad &= bool(
+            (np.abs(new.positions - np.array(mission.shape[::-1]) / 2).max() < grid.width / 2 - cfg.horizon_steps)
+        )
     assert inside_pad
     assert 0.0 < coverage(grid, new) <= 1.0
 
@@ -258,12 +173,13 @@ def _random_case(seed):
     return mission, starts
 
 
-@settings(derandomize=True, max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(derandomize=True, max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
-    seed=st.integers(0, 2**31 - 1),
-    margin=st.sampled_from([0, 0, 1, None]),
-    sd=st.sampled_from([1.5, 2.5, 3.5]),
-    fitness=st.sampled_from(["guided", "paper"]),
+    # 7, 73, 115: _random_case seeds where the old core raised IndexError (margin 0, sd 3.5, 20 stages)
+    seed=st.one_of(st.sampled_from([7, 73, 115]), st.integers(0, 2**31 - 1)),
+    margin=st.sampled_from([0, 0, 0, 1, None]),
+    sd=st.sampled_from([1.5, 2.5, 3.5, 3.5]),
+    fitness=st.sampled_from(["guided", "guided", "paper"]),
 )
 def test_random_small_maps_never_crash_and_only_fallbacks_leave_the_flyable_area(seed, margin, sd, fitness):
     """The issue's search (random 12 x 12 maps and starts, margin 0: 16 of 200 runs crashed) as a
@@ -285,12 +201,30 @@ def test_random_small_maps_never_crash_and_only_fallbacks_leave_the_flyable_area
 
 def test_the_issue_cli_case_runs(tmp_path):
     """`planner run --map tiny16.yaml --uavs 12 --stages 40` with sd 3.5 and margin 0 ended in a traceback."""
-    (tmp_path / "tiny16.yaml").write_text("grid_size_cells: [16, 16]\nregion: {type: rectangle, min: [0, 0], max: [16, 16]}\n")
+    (tmp_path / "tiny16.yaml").write_text(
+        "grid_size_cells: [16, 16]\nregion: {type: rectangle, min: [0, 0], max: [16, 16]}\n"
+    )
     (tmp_path / "cfg.yaml").write_text("safety_distance_cells: 3.5\nmargin_cells: 0\n")
     proc = subprocess.run(
-        [sys.executable, "-m", "planner", "run", "--map", "tiny16.yaml", "--uavs", "12", "--stages", "40",
-         "--config", "cfg.yaml", "-q"],
-        cwd=tmp_path, capture_output=True, text=True, env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
+        [
+            sys.executable,
+            "-m",
+            "planner",
+            "run",
+            "--map",
+            "tiny16.yaml",
+            "--uavs",
+            "12",
+            "--stages",
+            "40",
+            "--config",
+            "cfg.yaml",
+            "-q",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
     )
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
@@ -304,9 +238,11 @@ def test_offline_runs_on_a_shipped_map_match_the_old_core():
     result = run_offline(mission_map.mission, mission_map.start_array(4), cfg)
     grid = Grid.for_config(mission_map.mission, cfg)
     rng = np.random.default_rng(cfg.seed)
-    old = _Old.initial_state(grid, mission_map.start_array(4), cfg)
+    old = WholeMapCore.initial_state(grid, mission_map.start_array(4), cfg)
     for k in range(cfg.stages):
-        plans = _Old.plan_stage(grid, old, cfg, rng)
-        old = _Old.fly_stage(grid, old, np.array([p[3] for p in plans]), np.array([p[4][-1] for p in plans]), cfg)
+        plans = WholeMapCore.plan_stage(grid, old, cfg, rng)
+        old = WholeMapCore.fly_stage(
+            grid, old, np.array([p[3] for p in plans]), np.array([p[4][-1] for p in plans]), cfg
+        )
         cov = float(np.count_nonzero(old[3] & grid.mission)) / float(np.count_nonzero(grid.mission))
         assert result.coverage_per_stage[k] == cov
