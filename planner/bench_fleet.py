@@ -169,13 +169,13 @@ def _child(core: str, size: int, n_uavs: int, stages: int) -> dict:
     grid = Grid.for_config(mission, cfg)
     rng = np.random.default_rng(cfg.seed)
     digest = hashlib.sha256()
-    plan_s, fly_s = [], []
+    plan_s, fly_s, plan_cpu_s = [], [], []
     if core == "new":
         state = initial_state(grid, starts, cfg)
     else:
         state = WholeMapCore.initial_state(grid, starts, cfg)
     for _ in range(stages):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         if core == "new":
             plan = plan_stage(grid, state, cfg, rng)
             turns, positions, end_headings = plan.turns, plan.positions, plan.headings[:, -1]
@@ -183,7 +183,8 @@ def _child(core: str, size: int, n_uavs: int, stages: int) -> dict:
             plans = WholeMapCore.plan_stage(grid, state, cfg, rng)
             turns = np.array([p[0] for p in plans])
             positions, end_headings = np.array([p[3] for p in plans]), np.array([p[4][-1] for p in plans])
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
+        plan_cpu_s.append(c1 - c0)
         if core == "new":
             state = fly_stage(grid, state, positions, end_headings, cfg)
         else:
@@ -195,6 +196,7 @@ def _child(core: str, size: int, n_uavs: int, stages: int) -> dict:
     digest.update(repr(cov).encode())
     return {
         "plan_ms": 1000.0 * float(np.median(plan_s)),
+        "plan_cpu_ms": 1000.0 * float(np.median(plan_cpu_s)),
         "fly_ms": 1000.0 * float(np.median(fly_s)),
         "coverage": cov,
         "digest": digest.hexdigest()[:16],
@@ -269,11 +271,14 @@ def main(argv: list[str] | None = None) -> int:
         f"large fleets and maps: {os.cpu_count()} cores, Python {sys.version.split()[0]}, numpy {np.__version__}; "
         f"{time.strftime('%Y-%m-%d')}; load average {os.getloadavg()[0]:.1f} at the end; wall {wall_s:.0f} s"
     )
-    print("all-mission square, corner starts, default config (guided + exact, H = 7), seed 0; medians over the stages")
+    print(
+        "all-mission square, corner starts, default config (guided + exact, H = 7), seed 0; medians over the stages; "
+        "plan: wall ms / CPU ms of the planning thread (CPU time is what a shared machine's load does not inflate)"
+    )
     print("")
     print(
-        "| map | UAVs | stages | plan ms/stage | fly ms/stage | peak RSS MB | old plan ms/stage | old fly ms/stage "
-        "| old peak RSS MB | plan old / new | same plans |"
+        "| map | UAVs | stages | plan ms wall / CPU | fly ms | peak RSS MB | old plan ms wall / CPU | old fly ms "
+        "| old peak RSS MB | plan CPU old / new | same plans |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for size in args.sizes:
@@ -282,21 +287,25 @@ def main(argv: list[str] | None = None) -> int:
             old = results.get((size, n, "old"), "not run")
             stages = args.stages or _stages_for(size)
             if isinstance(old, dict):
-                old_text = f"{old['plan_ms']:.1f} | {old['fly_ms']:.1f} | {old['rss_mb']:.0f} | {old['plan_ms'] / new['plan_ms']:.0f}x"
+                old_text = (
+                    f"{old['plan_ms']:.1f} / {old['plan_cpu_ms']:.1f} | {old['fly_ms']:.1f} | {old['rss_mb']:.0f} | "
+                    f"{old['plan_cpu_ms'] / new['plan_cpu_ms']:.1f}x"
+                )
                 same = "yes" if old["digest"] == new["digest"] else "NO"
             else:
                 old_text, same = f"{old} | | | ", "-"
             print(
-                f"| {size:,} x {size:,} | {n} | {stages} | {new['plan_ms']:.1f} | {new['fly_ms']:.1f} | "
-                f"{new['rss_mb']:.0f} | {old_text} | {same} |"
+                f"| {size:,} x {size:,} | {n} | {stages} | {new['plan_ms']:.1f} / {new['plan_cpu_ms']:.1f} | "
+                f"{new['fly_ms']:.1f} | {new['rss_mb']:.0f} | {old_text} | {same} |"
             )
     print("")
     for core in cores:
         big, small = results.get((1000, 64, core)), results.get((100, 4, core))
         if isinstance(big, dict) and isinstance(small, dict):
             print(
-                f"{core} core: 64 UAVs on 1,000 x 1,000 / 4 UAVs on 100 x 100: plan {big['plan_ms'] / small['plan_ms']:.1f}x, "
-                f"plan + fly {(big['plan_ms'] + big['fly_ms']) / (small['plan_ms'] + small['fly_ms']):.1f}x (target <= 24x)"
+                f"{core} core, 64 UAVs on 1,000 x 1,000 / 4 UAVs on 100 x 100 (target <= 24x): "
+                f"plan wall {big['plan_ms'] / small['plan_ms']:.1f}x, plan CPU {big['plan_cpu_ms'] / small['plan_cpu_ms']:.1f}x, "
+                f"plan + fly wall {(big['plan_ms'] + big['fly_ms']) / (small['plan_ms'] + small['fly_ms']):.1f}x"
             )
     return 0
 

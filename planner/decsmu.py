@@ -12,9 +12,10 @@ Large fleets and maps: nothing a UAV does in a stage touches the whole map.
     only what changed since the pair last shared (a new link compares two packed maps once).
   - Planning reads a patch: a UAV's paths only see cells within H + r of it (`PlanContext`). The
     guided fitness needs, at each path end, the chessboard distance to the nearest unsearched
-    mission cell. An outward search (boxes doubling from 3 (H + r)) finds d0, the start's distance;
-    every cell of the patch is within d0 + (H + r) of its nearest unsearched cell, which is within
-    d0 + 2 (H + r) of the start, so a distance transform on that box alone is exact on the patch.
+    mission cell. An outward search (boxes doubling from 2 (H + r) + r + 1) finds d0, the start's
+    distance; every cell of the patch is within d0 + (H + r) of its nearest unsearched cell, which
+    is within d0 + 2 (H + r) of the start, so distances computed on that box alone are exact on
+    the patch (min over the box's rows of max(row gap, gap along the row): `_chessboard`).
     The work grows with d0 (the end game, when the nearest unsearched cell is far), not the map.
   - The predicted map (the UAV's map plus its neighbours' published windows) is never built: the
     published cells not in the UAV's map are a short list laid over each box read.
@@ -30,13 +31,12 @@ from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
-from scipy.ndimage import distance_transform_cdt
 
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
 from planner.de import run_de
 from planner.fitness import PlanContext, score_paths
-from planner.fusion import PackedMaps, comm_matrix
-from planner.motion import fly, straight_positions, window_cells
+from planner.fusion import PackedMaps, comm_matrix, unique_cells
+from planner.motion import fly, straight_positions, window_cells, window_offsets
 from planner.paths import all_sequences, decode_genes, gene_index, path_geometry, path_table, sequence_index
 
 __all__ = [
@@ -211,13 +211,44 @@ def initial_state(grid: Grid, starts: np.ndarray, cfg: PlannerConfig) -> SwarmSt
     positions, headings = starts[:, :2].copy(), starts[:, 2] % 8
     maps = PackedMaps(len(starts), grid.mission.shape)
     covered = np.zeros(grid.mission.shape, dtype=bool)
-    count = 0
-    for i, position in enumerate(positions):
-        cells = window_cells(grid.mission, position[None], cfg.view_radius_cells)
-        maps.mark(i, cells)
-        count += _mark_covered(covered, cells)
+    uavs, cells = _flown_cells(grid, positions[:, None, :], cfg)
+    maps.mark(uavs, cells)
+    count = _mark_covered(covered, unique_cells(cells))
     maps.fuse(comm_matrix(positions, cfg.comm_distance_cells), cfg.multi_hop_fusion)
     return SwarmState(positions, headings, maps, covered, count)
+
+
+def _flown_cells(grid: Grid, flown_positions, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(uav, flat cell) of every mission cell in the windows each UAV flew (pairs may repeat)."""
+    offsets = window_offsets(cfg.view_radius_cells)
+    lengths = [len(cells) for cells in flown_positions]
+    if not sum(lengths):
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    positions = np.concatenate([np.asarray(c, dtype=np.int64).reshape(-1, 2) for c in flown_positions])
+    uavs = np.repeat(np.repeat(np.arange(len(lengths)), lengths), len(offsets))
+    cells = (positions[:, None, :] + offsets[None]).reshape(-1, 2)
+    rows, cols = grid.mission.shape
+    keep = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
+    keep[keep] = grid.mission[cells[keep, 1], cells[keep, 0]]
+    return uavs[keep], cells[keep, 1] * cols + cells[keep, 0]
+
+
+_FAR = 2**40  # beyond any distance: a row of a box with no unsearched cell
+
+
+def _row_gaps(box: np.ndarray) -> np.ndarray:
+    """For each cell of `box` (bool), the distance along its row to the nearest True (_FAR: none)."""
+    idx = np.arange(box.shape[1], dtype=np.int64)
+    before = np.maximum.accumulate(np.where(box, idx, -_FAR), axis=1)
+    after = np.minimum.accumulate(np.where(box, idx, 2 * _FAR)[:, ::-1], axis=1)[:, ::-1]
+    return np.minimum(idx - before, after - idx)
+
+
+def _chessboard(gaps: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Exact chessboard distance to the nearest True of the box at cells rows x cols of it, from
+    its `_row_gaps`: min over the box's rows u of max(|row - u|, gap along row u)."""
+    apart = np.abs(rows[:, None] - np.arange(len(gaps))[None, :])
+    return np.maximum(apart[:, :, None], gaps[:, cols][None, :, :]).min(axis=1)
 
 
 def _unsearched_box(grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, row: int, col: int, radius: int):
@@ -247,27 +278,29 @@ def _context(
     if published_cells is not None and len(published_cells):
         extra = published_cells[~known.get(published_cells)]
     reach = cfg.horizon_steps + cfg.view_radius_cells  # every window cell and end of an H-step path
-    search = 3 * reach  # the first box: exact distances on the patch when d0 <= reach
+    guided = cfg.fitness == "guided" and known.unsearched_cells(grid) > len(extra)
+    # The first box: exact distances on the patch when d0 <= r + 1 (a UAV along the frontier: its
+    # own window is searched, the next cell out is not).
+    search = 2 * reach + cfg.view_radius_cells + 1 if guided else reach
     box = _unsearched_box(grid, known, extra, row, col, search)
     patch = slice(search - reach, search + reach + 1)
     distance = None
-    if cfg.fitness == "guided" and known.unsearched_cells(grid) > len(extra):
+    if guided:
         radius = search
         rows, cols = grid.mission.shape
-        while not box.any():  # outward: boxes doubling until one holds an unsearched cell
+        gaps = _row_gaps(box)
+        while gaps.min() >= _FAR:  # outward: boxes doubling until one holds an unsearched cell
             if row - radius <= 0 and col - radius <= 0 and row + radius >= rows - 1 and col + radius >= cols - 1:
                 raise AssertionError("unsearched cells counted but none found")
             radius *= 2
-            box = _unsearched_box(grid, known, extra, row, col, radius)
-        cells_r, cells_c = np.nonzero(box)
-        d0 = int(np.maximum(np.abs(cells_r - radius), np.abs(cells_c - radius)).min())
+            gaps = _row_gaps(_unsearched_box(grid, known, extra, row, col, radius))
+        centre = np.array([radius])
+        d0 = int(_chessboard(gaps, centre, centre)[0, 0])
         if d0 + 2 * reach > radius:
             radius = d0 + 2 * reach
-            box = _unsearched_box(grid, known, extra, row, col, radius)
-        field = distance_transform_cdt(~box, metric="chessboard")
-        inner = slice(radius - reach, radius + reach + 1)
-        distance = np.append(field[inner, inner].ravel(), np.int32(grid.distance_max))
-        box = box[radius - search : radius + search + 1, radius - search : radius + search + 1]
+            gaps = _row_gaps(_unsearched_box(grid, known, extra, row, col, radius))
+        inner = np.arange(radius - reach, radius + reach + 1)
+        distance = np.append(_chessboard(gaps, inner, inner).ravel(), int(grid.distance_max))
     inside = 0 <= row < grid.mission.shape[0] and 0 <= col < grid.mission.shape[1]
     width = 2 * reach + 1
     return PlanContext(
@@ -395,12 +428,9 @@ def fly_stage(
     The maps and `covered` of `state` are advanced in place (no whole-map copy a stage): use the
     returned state from here on.
     """
-    count = state.covered_cells
-    for i, cells in enumerate(flown_positions):
-        if len(cells):
-            flat = window_cells(grid.mission, np.asarray(cells), cfg.view_radius_cells)
-            state.maps.mark(i, flat)
-            count += _mark_covered(state.covered, flat)
+    uavs, cells = _flown_cells(grid, flown_positions, cfg)
+    state.maps.mark(uavs, cells)
+    count = state.covered_cells + _mark_covered(state.covered, unique_cells(cells))
     ends = np.array(
         [cells[-1] if len(cells) else p for cells, p in zip(flown_positions, state.positions)], dtype=np.int64
     )

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["PackedMaps", "comm_matrix", "fuse_maps"]
+__all__ = ["PackedMaps", "comm_matrix", "fuse_maps", "unique_cells"]
 
 
 def comm_matrix(positions: np.ndarray, comm_distance_cells: float) -> np.ndarray:
@@ -35,54 +35,70 @@ def fuse_maps(searched: np.ndarray, linked: np.ndarray, multi_hop: bool = False)
     return np.stack([flat[row].any(axis=0) for row in share]).reshape(searched.shape)
 
 
+def unique_cells(cells: np.ndarray) -> np.ndarray:
+    """np.unique for int arrays by sorting (numpy 2's hash-based unique costs ~80 us a call here)."""
+    cells = np.sort(cells)
+    keep = np.ones(len(cells), dtype=bool)
+    keep[1:] = cells[1:] != cells[:-1]
+    return cells[keep]
+
+
 class PackedMaps:
     """Every UAV's searched map at one bit a cell, fused along the communication graph incrementally.
 
     bits: (N, rows, ceil(cols / 8)) uint8, np.packbits' order (the first cell of a byte is its top
     bit); known: (N,) mission cells each UAV knows as searched. Only mission cells are ever set.
+    A (UAV, cell) pair is one int64 key, uav * cells + row * cols + col.
 
     Fusion (Eq. 7) without whole maps: a UAV's map before a fusion round is A_i = M_i (its map after
     the last round) plus its new windows. If j shared with i in the last round, M_i already holds
     A_j as it was then, so what j can teach i now is within j's changes since then: what j gained
-    in the last round and its new cells (`delta`). Only a pair that did not share last time (a new
-    link: an event, not every stage) compares j's whole packed map with i's (bytes, ~N / 8 cells).
+    in the last round and its new cells (its delta). Only a pair that did not share last time (a
+    new link: an event, not every stage) compares j's whole packed map with i's (N / 8 bytes).
     Candidates are filtered against A_i, so the result is exactly fuse_maps on the dense maps.
     """
 
     def __init__(self, n_uavs: int, shape: tuple[int, int]) -> None:
         rows, cols = shape
         self.shape = (rows, cols)
+        self.cells = rows * cols
         self.bits = np.zeros((n_uavs, rows, (cols + 7) // 8), dtype=np.uint8)
         self.known = np.zeros(n_uavs, dtype=np.int64)
-        self._gained = [np.zeros(0, dtype=np.int64) for _ in range(n_uavs)]  # cells gained in the last round
-        self._fresh = [np.zeros(0, dtype=np.int64) for _ in range(n_uavs)]  # own new cells since it
+        self._gained = np.zeros(0, dtype=np.int64)  # keys gained in the last round
+        self._fresh = np.zeros(0, dtype=np.int64)  # keys marked since it
         self._shared = np.eye(n_uavs, dtype=bool)  # who shared with whom in the last round
 
     def __len__(self) -> int:
         return len(self.bits)
 
-    def _locate(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        rows, cols = divmod(np.asarray(flat, dtype=np.int64), self.shape[1])
-        return rows, cols >> 3, (np.uint8(128) >> (cols & 7).astype(np.uint8)).astype(np.uint8)
+    def _locate(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        uav, flat = np.divmod(np.asarray(keys, dtype=np.int64), self.cells)
+        rows, cols = np.divmod(flat, self.shape[1])
+        return uav, rows, cols >> 3, np.right_shift(np.uint8(128), (cols & 7).astype(np.uint8))
+
+    def _known_keys(self, keys: np.ndarray) -> np.ndarray:
+        uav, rows, byte, mask = self._locate(keys)
+        return (self.bits[uav, rows, byte] & mask) != 0
 
     def get(self, i: int, flat: np.ndarray) -> np.ndarray:
         """Whether UAV i knows each cell (flat raster indices row * cols + col) as searched."""
-        rows, byte, mask = self._locate(flat)
-        return (self.bits[i, rows, byte] & mask) != 0
+        return self._known_keys(np.asarray(flat, dtype=np.int64) + i * self.cells)
 
-    def _set(self, i: int, flat: np.ndarray) -> None:
-        rows, byte, mask = self._locate(flat)
-        np.bitwise_or.at(self.bits[i], (rows, byte), mask)
-        self.known[i] += len(flat)
+    def _set(self, keys: np.ndarray) -> None:
+        """Set the bits of `keys` (unique, not set yet)."""
+        uav, rows, byte, mask = self._locate(keys)
+        np.bitwise_or.at(self.bits, (uav, rows, byte), mask)
+        self.known += np.bincount(uav, minlength=len(self))
 
-    def mark(self, i: int, cells: np.ndarray) -> np.ndarray:
-        """Eq. 5 for UAV i: the mission cells `cells` (unique flat indices) become searched; returns
-        those that were not (they join what i tells its neighbours in the next round)."""
-        cells = np.asarray(cells, dtype=np.int64)
-        new = cells[~self.get(i, cells)]
-        self._set(i, new)
-        self._fresh[i] = np.union1d(self._fresh[i], new)
-        return new
+    def mark(self, uavs: np.ndarray, cells: np.ndarray) -> int:
+        """Eq. 5: mission cell cells[k] (flat) becomes searched in UAV uavs[k]'s map (pairs may repeat);
+        the pairs not yet set join what each UAV tells its neighbours in the next round. Returns
+        how many were new."""
+        keys = unique_cells(np.asarray(uavs, dtype=np.int64) * self.cells + np.asarray(cells, dtype=np.int64))
+        new = keys[~self._known_keys(keys)]
+        self._set(new)
+        self._fresh = unique_cells(np.concatenate([self._fresh, new]))
+        return len(new)
 
     def box(self, i: int, row0: int, row1: int, col0: int, col1: int) -> np.ndarray:
         """UAV i's map on rows row0..row1-1, cols col0..col1-1 as bool; False beyond the raster."""
@@ -100,30 +116,38 @@ class PackedMaps:
         return np.unpackbits(self.bits[i], axis=1, count=self.shape[1]).view(bool)
 
     def _difference(self, j: int, i: int) -> np.ndarray:
-        """Flat indices of the cells j knows and i does not (packed bytes, then only the bytes that differ)."""
+        """Keys for i of the cells j knows and i does not (packed bytes, then only the bytes that differ)."""
         diff = self.bits[j] & ~self.bits[i]
         rows, byte = np.nonzero(diff)
-        if not len(rows):
-            return np.zeros(0, dtype=np.int64)
         bits = np.unpackbits(diff[rows, byte][:, None], axis=1).view(bool)
         which, offset = np.nonzero(bits)
-        return rows[which].astype(np.int64) * self.shape[1] + byte[which].astype(np.int64) * 8 + offset
+        return i * self.cells + rows[which].astype(np.int64) * self.shape[1] + byte[which].astype(np.int64) * 8 + offset
 
     def fuse(self, linked: np.ndarray, multi_hop: bool = False) -> None:
         """Eq. 7 in place (synchronous: every new map from the maps before the round), like fuse_maps."""
-        share = _reachability(linked) if multi_hop else linked | np.eye(len(linked), dtype=bool)
-        delta = [np.union1d(g, f) for g, f in zip(self._gained, self._fresh)]
-        gained: list[np.ndarray] = []
-        cache: dict[bytes, np.ndarray] = {}  # multi-hop: a component's members share one row
-        for i, row in enumerate(share):
-            others = np.flatnonzero(row)
-            key = row.tobytes()
-            if key not in cache:
-                cache[key] = np.unique(np.concatenate([delta[j] for j in others]))
-            parts = [cache[key]] + [self._difference(j, i) for j in others if not self._shared[i, j]]
-            candidates = np.unique(np.concatenate(parts)) if len(parts) > 1 else parts[0]
-            gained.append(candidates[~self.get(i, candidates)])
-        for i, cells in enumerate(gained):
-            self._set(i, cells)
+        n = len(self)
+        share = _reachability(linked) if multi_hop else linked | np.eye(n, dtype=bool)
+        delta = unique_cells(np.concatenate([self._gained, self._fresh]))  # sorted: by UAV, then cell
+        bounds = np.searchsorted(delta, np.arange(n + 1, dtype=np.int64) * self.cells)
+        parts = [self._difference(int(j), int(i)) for i, j in zip(*np.nonzero(share & ~self._shared))]
+        if multi_hop:  # a component's members share one row: its deltas once, for every member
+            groups: dict[bytes, list[int]] = {}
+            for i, row in enumerate(share):
+                groups.setdefault(row.tobytes(), []).append(i)
+            for members in groups.values():
+                sources = np.flatnonzero(share[members[0]])
+                cells = unique_cells(
+                    np.concatenate([delta[bounds[j] : bounds[j + 1]] - j * self.cells for j in sources])
+                )
+                parts.append((np.asarray(members, dtype=np.int64)[:, None] * self.cells + cells).ravel())
+        else:  # j's changes since the last round, for each i that shared with j then and now
+            to, source = np.nonzero(share & self._shared & ~np.eye(n, dtype=bool))
+            lengths = bounds[source + 1] - bounds[source]
+            firsts = np.repeat(bounds[source] - (np.cumsum(lengths) - lengths), lengths)
+            picked = delta[np.arange(int(lengths.sum())) + firsts]
+            parts.append(picked + np.repeat((to - source) * self.cells, lengths))
+        candidates = unique_cells(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+        gained = candidates[~self._known_keys(candidates)]
+        self._set(gained)
         self._gained, self._shared = gained, share
-        self._fresh = [np.zeros(0, dtype=np.int64) for _ in range(len(self))]
+        self._fresh = np.zeros(0, dtype=np.int64)

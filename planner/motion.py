@@ -61,4 +61,7 @@ def window_cells(mission: np.ndarray, positions: np.ndarray, radius_cells: int) 
     inside = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
     c, r = cells[inside, 0], cells[inside, 1]
     keep = mission[r, c]
-    return np.unique(r[keep] * cols + c[keep])
+    flat = np.sort(r[keep] * cols + c[keep])
+    first = np.ones(len(flat), dtype=bool)
+    first[1:] = flat[1:] != flat[:-1]
+    return flat[first]

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.ndimage import distance_transform_cdt
 
 from planner.bench_fleet import WholeMapCore
 from planner.config import PlannerConfig
@@ -135,8 +136,8 @@ def test_packed_fusion_equals_dense_fusion_under_changing_links():
         for _ in range(25):
             for i in range(n):
                 cells = rng.integers(0, mission.size, size=rng.integers(0, 15))
-                cells = np.unique(cells[mission.ravel()[cells]])
-                packed.mark(i, cells)
+                cells = cells[mission.ravel()[cells]]  # repeats allowed
+                packed.mark(np.full(len(cells), i), cells)
                 dense[i].ravel()[cells] = True
             linked = rng.random((n, n)) < 0.15
             linked = (linked | linked.T) & ~np.eye(n, dtype=bool)
@@ -246,3 +247,26 @@ def test_offline_runs_on_a_shipped_map_match_the_old_core():
         )
         cov = float(np.count_nonzero(old[3] & grid.mission)) / float(np.count_nonzero(grid.mission))
         assert result.coverage_per_stage[k] == cov
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_patches_equal_the_whole_map_grids_around_the_uav(seed):
+    """unsearched_flat and distance_flat cell by cell against the old padded grid and its whole-map
+    transform, at random starts on random maps (sparse ones push d0 beyond the first box)."""
+    rng = np.random.default_rng(seed)
+    mission = rng.random((40, 60)) < 0.5
+    searched = rng.random(mission.shape) < [0.3, 0.9, 0.99, 0.999, 0.9995, 0.0][seed]
+    if not (mission & ~searched).any():
+        searched[np.nonzero(mission)[0][0], np.nonzero(mission)[1][0]] = False
+    cfg = PlannerConfig(horizon_steps=int(rng.integers(2, 8)), view_radius_cells=int(rng.integers(0, 3)))
+    grid = Grid.for_config(mission, cfg)
+    old_unsearched = grid.padded(mission & ~searched)
+    old_distance = distance_transform_cdt(~old_unsearched, metric="chessboard")
+    for col, row in rng.integers(-cfg.horizon_steps, [60 + cfg.horizon_steps, 40 + cfg.horizon_steps], size=(10, 2)):
+        ctx = _context(grid, searched, int(col), int(row), np.zeros((0, cfg.horizon_steps, 2), dtype=np.int64), cfg)
+        c0, r0 = ctx.patch_origin
+        p = grid.pad_cells
+        window = (slice(r0 + p, r0 + p + ctx.width), slice(c0 + p, c0 + p + ctx.width))
+        assert np.array_equal(ctx.unsearched_flat[:-1].reshape(ctx.width, ctx.width), old_unsearched[window])
+        assert np.array_equal(ctx.distance_flat[:-1].reshape(ctx.width, ctx.width), old_distance[window])
+        assert ctx.distance_max == float(sum(old_unsearched.shape))
