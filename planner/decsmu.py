@@ -233,21 +233,26 @@ def _flown_cells(grid: Grid, flown_positions, cfg: PlannerConfig) -> tuple[np.nd
     return uavs[keep], cells[keep, 1] * cols + cells[keep, 0]
 
 
-_FAR = 2**40  # beyond any distance: a row of a box with no unsearched cell
+_FAR = 2**29  # beyond any distance (int32): a row of a box with no unsearched cell
 
 
 def _row_gaps(box: np.ndarray) -> np.ndarray:
-    """For each cell of `box` (bool), the distance along its row to the nearest True (_FAR: none)."""
-    idx = np.arange(box.shape[1], dtype=np.int64)
-    before = np.maximum.accumulate(np.where(box, idx, -_FAR), axis=1)
-    after = np.minimum.accumulate(np.where(box, idx, 2 * _FAR)[:, ::-1], axis=1)[:, ::-1]
-    return np.minimum(idx - before, after - idx)
+    """For each cell of `box` (bool), the distance along its row to the nearest True (>= _FAR: none)."""
+    idx = np.arange(box.shape[1], dtype=np.int32)
+    before = np.where(box, idx, np.int32(-_FAR))
+    np.maximum.accumulate(before, axis=1, out=before)
+    np.subtract(idx, before, out=before)
+    after = np.where(box, idx, np.int32(_FAR))[:, ::-1]
+    np.minimum.accumulate(after, axis=1, out=after)
+    after = after[:, ::-1]
+    np.subtract(after, idx, out=after)
+    return np.minimum(before, after, out=before)
 
 
 def _chessboard(gaps: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     """Exact chessboard distance to the nearest True of the box at cells rows x cols of it, from
     its `_row_gaps`: min over the box's rows u of max(|row - u|, gap along row u)."""
-    apart = np.abs(rows[:, None] - np.arange(len(gaps))[None, :])
+    apart = np.abs(rows[:, None] - np.arange(len(gaps))[None, :]).astype(np.int32)
     return np.maximum(apart[:, :, None], gaps[:, cols][None, :, :]).min(axis=1)
 
 
@@ -288,19 +293,27 @@ def _context(
     if guided:
         radius = search
         rows, cols = grid.mission.shape
-        gaps = _row_gaps(box)
-        while gaps.min() >= _FAR:  # outward: boxes doubling until one holds an unsearched cell
+        found = box
+        while not found.any():  # outward: boxes doubling until one holds an unsearched cell
             if row - radius <= 0 and col - radius <= 0 and row + radius >= rows - 1 and col + radius >= cols - 1:
                 raise AssertionError("unsearched cells counted but none found")
             radius *= 2
-            gaps = _row_gaps(_unsearched_box(grid, known, extra, row, col, radius))
-        centre = np.array([radius])
-        d0 = int(_chessboard(gaps, centre, centre)[0, 0])
-        if d0 + 2 * reach > radius:
-            radius = d0 + 2 * reach
-            gaps = _row_gaps(_unsearched_box(grid, known, extra, row, col, radius))
-        inner = np.arange(radius - reach, radius + reach + 1)
-        distance = np.append(_chessboard(gaps, inner, inner).ravel(), int(grid.distance_max))
+            found = _unsearched_box(grid, known, extra, row, col, radius)
+        low, high = -1, radius  # d0: no unsearched cell within `low`, one within `high`
+        while high - low > 1:
+            mid = (low + high) // 2
+            if found[radius - mid : radius + mid + 1, radius - mid : radius + mid + 1].any():
+                high = mid
+            else:
+                low = mid
+        d0, need = high, high + 2 * reach
+        if need <= radius:
+            found = found[radius - need : radius + need + 1, radius - need : radius + need + 1]
+        else:
+            found = _unsearched_box(grid, known, extra, row, col, need)
+        inner = np.arange(need - reach, need + reach + 1)
+        distance = np.append(_chessboard(_row_gaps(found), inner, inner).ravel(), int(grid.distance_max))
+        assert distance[reach * (2 * reach + 1) + reach] == d0
     inside = 0 <= row < grid.mission.shape[0] and 0 <= col < grid.mission.shape[1]
     width = 2 * reach + 1
     return PlanContext(
