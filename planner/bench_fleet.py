@@ -9,7 +9,8 @@ starts: the corners, then midpoints of the border's longest free stretches), the
 `planner run` reports as planning time) and `fly_stage` (marking and fusion) separately; the
 table gives medians over the stages. Both cores must plan the same turns (a digest of every
 stage's turns and the final coverage): the table says so per cell. Old cells whose memory
-estimate (planner.budget) exceeds --old-max-gb are skipped.
+estimate (max(n + 17, 4.5 n + 2) bytes a cell, measured for it) exceeds --old-max-gb
+are skipped.
 """
 
 from __future__ import annotations
@@ -250,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.stages is not None and args.stages < 1:
         p.error(f"--stages {args.stages} must be >= 1")
-    from planner.budget import planner_bytes
+    from planner.budget import PROCESS_BYTES, padded_cells
     from planner.progress import progress
 
     cores = ("new",) if args.no_old else ("new", "old")
@@ -260,7 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     with progress(len(cells), desc="bench_fleet", unit="cell") as bar:
         for size, n, core in cells:
             bar.set_postfix_str(f"{core} {n} UAVs {size}^2")
-            estimate = planner_bytes(size, size, PlannerConfig()) + (size * size + 2 * size) * max(n - 4, 0) * 4.5
+            # The whole-map core's memory, measured (planner.budget before this core): max(n + 17, 4.5 n + 2) B a cell.
+            estimate = padded_cells(size, size, PlannerConfig()) * max(n + 17.0, 4.5 * n + 2.0) + PROCESS_BYTES
             if core == "old" and estimate > args.old_max_gb * 1e9:
                 results[size, n, core] = f"skipped (~{estimate / 1e9:.0f} GB)"
             else:

@@ -114,9 +114,13 @@ class Grid:
 
 def cut_patch(raster: np.ndarray, row0: int, col0: int, size: int, fill: bool = False) -> np.ndarray:
     """raster[row0 : row0 + size, col0 : col0 + size], `fill` beyond the raster (any dtype)."""
-    out = np.full((size, size), fill, dtype=raster.dtype)
+    return _cut(raster, row0, row0 + size, col0, col0 + size, fill)
+
+
+def _cut(raster: np.ndarray, row0: int, row1: int, col0: int, col1: int, fill: bool = False) -> np.ndarray:
+    out = np.full((row1 - row0, col1 - col0), fill, dtype=raster.dtype)
     rows, cols = raster.shape
-    r0, r1, c0, c1 = max(row0, 0), min(row0 + size, rows), max(col0, 0), min(col0 + size, cols)
+    r0, r1, c0, c1 = max(row0, 0), min(row1, rows), max(col0, 0), min(col1, cols)
     if r0 < r1 and c0 < c1:
         out[r0 - row0 : r1 - row0, c0 - col0 : c1 - col0] = raster[r0:r1, c0:c1]
     return out
@@ -129,8 +133,8 @@ class MapView:
     maps: PackedMaps
     index: int
 
-    def box(self, row0: int, col0: int, size: int) -> np.ndarray:
-        return self.maps.box(self.index, row0, row0 + size, col0, col0 + size)
+    def box(self, row0: int, row1: int, col0: int, col1: int) -> np.ndarray:
+        return self.maps.box(self.index, row0, row1, col0, col1)
 
     def get(self, flat: np.ndarray) -> np.ndarray:
         return self.maps.get(self.index, flat)
@@ -145,8 +149,8 @@ class _DenseMap:
 
     searched: np.ndarray
 
-    def box(self, row0: int, col0: int, size: int) -> np.ndarray:
-        return cut_patch(self.searched, row0, col0, size)
+    def box(self, row0: int, row1: int, col0: int, col1: int) -> np.ndarray:
+        return _cut(self.searched, row0, row1, col0, col1)
 
     def get(self, flat: np.ndarray) -> np.ndarray:
         return self.searched.ravel()[flat]
@@ -256,15 +260,27 @@ def _chessboard(gaps: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndar
     return np.maximum(apart[:, :, None], gaps[:, cols][None, :, :]).min(axis=1)
 
 
-def _unsearched_box(grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, row: int, col: int, radius: int):
-    """Unsearched mission cells of the predicted map on the box of `radius` around (col, row)."""
-    row0, col0, size = row - radius, col - radius, 2 * radius + 1
-    searched = known.box(row0, col0, size)
+def _unsearched_box(grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, rect: tuple[int, int, int, int]):
+    """Unsearched mission cells of the predicted map on rows rect[0]..rect[1]-1, cols rect[2]..rect[3]-1."""
+    row0, row1, col0, col1 = rect
+    searched = known.box(row0, row1, col0, col1)
     if len(extra):
         er, ec = divmod(extra, grid.mission.shape[1])
-        inside = (er >= row0) & (er < row0 + size) & (ec >= col0) & (ec < col0 + size)
+        inside = (er >= row0) & (er < row1) & (ec >= col0) & (ec < col1)
         searched[er[inside] - row0, ec[inside] - col0] = True
-    return cut_patch(grid.mission, row0, col0, size) & ~searched
+    return _cut(grid.mission, row0, row1, col0, col1) & ~searched
+
+
+def _box_around(grid: Grid, row: int, col: int, radius: int, reach: int) -> tuple[int, int, int, int]:
+    """The cells within `radius` of (col, row) that can be unsearched (the raster's part: nothing
+    beyond it can), with the patch of `reach` around it always inside: (row0, row1, col0, col1)."""
+    rows, cols = grid.mission.shape
+    return (
+        max(row - radius, min(0, row - reach)),
+        min(row + radius + 1, max(rows, row + reach + 1)),
+        max(col - radius, min(0, col - reach)),
+        min(col + radius + 1, max(cols, col + reach + 1)),
+    )
 
 
 def _context(
@@ -287,37 +303,43 @@ def _context(
     # The first box: exact distances on the patch when d0 <= r + 1 (a UAV along the frontier: its
     # own window is searched, the next cell out is not).
     search = 2 * reach + cfg.view_radius_cells + 1 if guided else reach
-    box = _unsearched_box(grid, known, extra, row, col, search)
-    patch = slice(search - reach, search + reach + 1)
+    rect = _box_around(grid, row, col, search, reach)
+    box = _unsearched_box(grid, known, extra, rect)
+    patch = (
+        slice(row - reach - rect[0], row + reach + 1 - rect[0]),
+        slice(col - reach - rect[2], col + reach + 1 - rect[2]),
+    )
+    unsearched = box[patch]
     distance = None
     if guided:
         radius = search
         rows, cols = grid.mission.shape
-        found = box
-        while not found.any():  # outward: boxes doubling until one holds an unsearched cell
-            if row - radius <= 0 and col - radius <= 0 and row + radius >= rows - 1 and col + radius >= cols - 1:
+        while not box.any():  # outward: boxes doubling until one holds an unsearched cell
+            if rect[0] <= 0 and rect[2] <= 0 and rect[1] >= rows and rect[3] >= cols:
                 raise AssertionError("unsearched cells counted but none found")
             radius *= 2
-            found = _unsearched_box(grid, known, extra, row, col, radius)
+            rect = _box_around(grid, row, col, radius, reach)
+            box = _unsearched_box(grid, known, extra, rect)
+        r, c = row - rect[0], col - rect[2]  # the start in the box
         low, high = -1, radius  # d0: no unsearched cell within `low`, one within `high`
         while high - low > 1:
             mid = (low + high) // 2
-            if found[radius - mid : radius + mid + 1, radius - mid : radius + mid + 1].any():
+            if box[max(r - mid, 0) : r + mid + 1, max(c - mid, 0) : c + mid + 1].any():
                 high = mid
             else:
                 low = mid
-        d0, need = high, high + 2 * reach
-        if need <= radius:
-            found = found[radius - need : radius + need + 1, radius - need : radius + need + 1]
+        need = _box_around(grid, row, col, high + 2 * reach, reach)
+        if high + 2 * reach <= radius:
+            box = box[need[0] - rect[0] : need[1] - rect[0], need[2] - rect[2] : need[3] - rect[2]]
         else:
-            found = _unsearched_box(grid, known, extra, row, col, need)
-        inner = np.arange(need - reach, need + reach + 1)
-        distance = np.append(_chessboard(_row_gaps(found), inner, inner).ravel(), int(grid.distance_max))
-        assert distance[reach * (2 * reach + 1) + reach] == d0
+            box = _unsearched_box(grid, known, extra, need)
+        rows_in = np.arange(row - reach, row + reach + 1) - need[0]
+        cols_in = np.arange(col - reach, col + reach + 1) - need[2]
+        distance = np.append(_chessboard(_row_gaps(box), rows_in, cols_in).ravel(), int(grid.distance_max))
     inside = 0 <= row < grid.mission.shape[0] and 0 <= col < grid.mission.shape[1]
     width = 2 * reach + 1
     return PlanContext(
-        unsearched_flat=np.append(box[patch, patch].ravel(), False).view(np.uint8),
+        unsearched_flat=np.append(unsearched.ravel(), False).view(np.uint8),
         distance_flat=distance,
         distance_max=grid.distance_max,
         width=width,
