@@ -2,31 +2,34 @@
 and planning time (told when long). The formulas are pure arithmetic on the grid and the config;
 ``available_memory_bytes`` is the one place that asks the machine.
 
-Memory, measured with tracemalloc (peak of ``run_offline`` over 2 stages on disc maps of 500^2 to
-3,000^2 cells, 1 to 32 UAVs, both fitnesses; 2026-12-14, 2 cores), per padded cell of the grid
-(the raster plus ``decsmu.Grid.pad_cells`` on every side):
+Memory, measured with tracemalloc (peak of ``run_offline`` over 2 stages on disc maps of 1,400^2
+to 3,000^2 cells, 1 to 128 UAVs; 2026-12-16, 2 cores), per padded cell of the grid (the raster
+plus ``decsmu.Grid.pad_cells`` on every side), for ``planner run``:
 
-    bytes a cell = max(n + 17, 4.5 n + 2)            n = UAVs
+    bytes a cell, planner run = n / 8 + 4            n = UAVs
 
-- planning, one UAV at a time (``decsmu.plan_one``): every UAV's map (n B a cell), the covered map
-  and the mission (2 B), and for the planning UAV its predicted map, the padded unsearched grid
-  and the chessboard distance transform with scipy's temporaries (~15 B, guided fitness; the
-  paper fitness has no distance transform and needs less, so the formula bounds both);
-- flying a stage (``decsmu.fly_stage``, ``fusion.fuse_maps``): the old maps, their copy, the
-  fused list and its stack, ~4.5 B a cell for each UAV.
+- every UAV's map at one bit a cell (``fusion.PackedMaps``), the mission and the covered map
+  (2 B), and the transients of a stage (a packed map's difference when two UAVs first link, the
+  search box of a UAV far from the unsearched cells). Measured 4.0 B at n = 1 (1,400^2), 7.2 at
+  n = 6, 18.5 at n = 128 (3,000^2); the path tables and their temporaries are ~10 MB more.
 
-Measured 17.2 B at n = 1 (2,000^2), 20.2-20.9 at n = 4, 32.9 at n = 8, 70.2 at n = 16 (1,000^2),
-122 at n = 32 (paper fitness). Plus ``PROCESS_BYTES`` for the interpreter, numpy, scipy, Pillow
-and the path tables. ``planner serve`` holds the same maps (``scheduler``), so one formula.
+``planner serve`` (``scheduler``) keeps every vehicle's map as a bool array and fuses whole maps,
+so it needs what the whole-map core needed (measured 2026-12-14 the same way, 500^2 to 3,000^2):
+
+    bytes a cell, planner serve = max(n + 17, 4.5 n + 2)
+
+``check_memory`` refuses a grid by the larger (serve's): one formula for both commands, never
+too small. Plus ``PROCESS_BYTES`` for the interpreter, numpy, scipy, Pillow and the path tables.
 
 Planning time per stage, measured the same way (median of the stages):
 
-    seconds a stage = n x (seconds a UAV + padded cells x seconds a cell)
+    seconds a stage = n x seconds a UAV
 
-seconds a cell: 12 ns with the guided fitness (the distance transform; 9.7-13.5 ns measured),
-1.5 ns with the paper fitness (0.7-2.5 ns); seconds a UAV, the path search: 1 ms for the exact
-optimiser at H = 7 (x 3 for each step of H beyond), 11 ms for DE at T x NP = 10,000 (in
-proportion). An estimate to within a factor of about 2; it says how long, not when.
+seconds a UAV, the path search and the UAV's patches (no per-UAV work grows with the map): 0.5 ms
+for the exact optimiser at H = 7 (x 3 for each step of H beyond), 11 ms for DE at T x NP = 10,000
+(in proportion). A UAV far from every unsearched cell (the end game, or a start far outside the
+mission) also searches a box of its distance d0 to the nearest one: ~10 ns per cell of (2 d0)^2.
+An estimate to within a factor of about 2; it says how long, not when.
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ __all__ = [
     "available_memory_bytes",
     "bytes_per_cell",
     "check_memory",
+    "offline_bytes_per_cell",
     "estimate_line",
     "padded_cells",
     "planner_bytes",
@@ -51,9 +55,7 @@ __all__ = [
 
 PROCESS_BYTES = 200_000_000  # a `planner run` on a 100 x 100 map peaks at 77 MB RSS (BENCHMARKS.md Sec. 2)
 LONG_RUN_S = 10.0  # a run whose planning is estimated longer than this says so when it starts
-_GUIDED_S_PER_CELL = 12e-9
-_PAPER_S_PER_CELL = 1.5e-9
-_EXACT_S_PER_UAV_AT_H7 = 1e-3
+_EXACT_S_PER_UAV_AT_H7 = 0.5e-3
 _DE_S_PER_UAV_PER_DRAW = 11e-3 / 10_000  # per T x NP
 
 
@@ -64,8 +66,13 @@ def padded_cells(cols: int, rows: int, cfg: PlannerConfig) -> int:
 
 
 def bytes_per_cell(n_uavs: int) -> float:
-    """Peak planner memory a padded cell, measured (module docstring)."""
-    return max(n_uavs + 17.0, 4.5 * n_uavs + 2.0)
+    """Peak planner memory a padded cell, measured (module docstring): serve's, the larger."""
+    return max(n_uavs + 17.0, 4.5 * n_uavs + 2.0, offline_bytes_per_cell(n_uavs))
+
+
+def offline_bytes_per_cell(n_uavs: int) -> float:
+    """Peak memory a padded cell of ``planner run`` (bit-packed maps), measured (module docstring)."""
+    return n_uavs / 8.0 + 4.0
 
 
 def planner_bytes(cols: int, rows: int, cfg: PlannerConfig) -> int:
@@ -103,12 +110,11 @@ def check_memory(cols: int, rows: int, cfg: PlannerConfig, what: str, available_
 
 def stage_time_s(cols: int, rows: int, cfg: PlannerConfig) -> float:
     """Estimated planning time of one stage (module docstring)."""
-    per_cell = _GUIDED_S_PER_CELL if cfg.fitness == "guided" else _PAPER_S_PER_CELL
     if cfg.optimizer == "exact":
         per_uav = _EXACT_S_PER_UAV_AT_H7 * 3.0 ** max(cfg.horizon_steps - 7, 0)
     else:
         per_uav = _DE_S_PER_UAV_PER_DRAW * cfg.generations * cfg.population_size
-    return cfg.n_uavs * (per_uav + padded_cells(cols, rows, cfg) * per_cell)
+    return cfg.n_uavs * per_uav
 
 
 def estimate_line(cols: int, rows: int, cfg: PlannerConfig) -> str | None:

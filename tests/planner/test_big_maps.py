@@ -279,8 +279,9 @@ def test_memory_formula_bounds_what_the_planner_holds():
         run_offline(mission, starts, cfg)
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        formula = budget.planner_bytes(side, side, cfg) - budget.PROCESS_BYTES
+        formula = budget.padded_cells(side, side, cfg) * budget.offline_bytes_per_cell(n_uavs)
         assert 0.7 * formula < peak < formula + 10_000_000, (n_uavs, peak, formula)  # 10 MB: path tables
+        assert peak < budget.planner_bytes(side, side, cfg) - budget.PROCESS_BYTES  # what check_memory asks
 
 
 # --- the estimate of a long run --------------------------------------------------------------------
@@ -293,9 +294,10 @@ def test_a_long_run_tells_its_estimate_when_it_starts(bomb, capsys, monkeypatch)
         raise KeyboardInterrupt  # the run would start here: the estimate is already out
 
     monkeypatch.setattr(planner.offline, "run_offline", stop)
-    assert main(["run", "--map", str(bomb), "--grid-size", "3000x2000", "--stages", "100", "-q"]) == 130
+    argv = ["run", "--map", str(bomb), "--grid-size", "3000x2000", "--optimizer", "de", "--stages", "1000", "-q"]
+    assert main(argv) == 130
     err = capsys.readouterr().err.splitlines()
-    assert err[0].startswith("planner: planning ~0.3 s a stage, ~30 s for 100 stages (4 UAVs on 3,000 x 2,000 cells")
+    assert err[0].startswith("planner: planning ~0.044 s a stage, ~44 s for 1000 stages (4 UAVs on 3,000 x 2,000 cells")
     assert err[1] == "planner: interrupted"
 
 
@@ -307,15 +309,17 @@ def test_a_short_run_tells_no_estimate(tmp_path, capsys):
 
 
 def test_the_estimate_is_near_a_measured_stage(tmp_path):
-    """A real 900 x 900 run: the estimate within a factor of 3 of the measured median stage."""
-    from planner.maps import MissionMap
+    """A real 900 x 900 run: the estimate within a factor of 3 of the measured median stage. The
+    UAVs start on the disc (from the corners, 167 cells off it, a guided UAV's first stages also
+    search the box out to the disc: the estimate leaves that out, budget's docstring says so)."""
     from planner.offline import run_offline
 
     side = 900
     yy, xx = np.mgrid[0:side, 0:side]
     mission = (xx - 450) ** 2 + (yy - 450) ** 2 < 400**2
+    starts = np.array([[300, 300, 0], [600, 300, 6], [600, 600, 4], [300, 600, 2]])
     for fitness in ("guided", "paper"):
-        cfg = PlannerConfig(stages=3, fitness=fitness)
-        result = run_offline(mission, MissionMap("d", mission, None, (), "d").start_array(4), cfg)
+        cfg = PlannerConfig(stages=11, fitness=fitness)  # the first stages build the path tables
+        result = run_offline(mission, starts, cfg)
         measured = float(np.median(result.planning_time_per_stage_s))
         assert measured / 3 < budget.stage_time_s(side, side, cfg) < 3 * measured, (fitness, measured)
