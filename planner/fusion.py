@@ -3,6 +3,9 @@
 Fusion is synchronous: every UAV's new map is computed from the maps as they stood before the
 round, so the result does not depend on the UAVs' order. Single hop by default (the paper: UAVs
 exchange maps with those in range but do not relay); multi-hop relays along chains of neighbours.
+
+Two forms of the same Eq. 7: `fuse_maps` on dense (N, rows, cols) bool maps (planner.scheduler's),
+and `PackedMaps.fuse` on bit-packed maps, incrementally (the offline stage loop, planner.decsmu).
 """
 
 from __future__ import annotations
