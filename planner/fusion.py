@@ -38,6 +38,9 @@ def fuse_maps(searched: np.ndarray, linked: np.ndarray, multi_hop: bool = False)
     return np.stack([flat[row].any(axis=0) for row in share]).reshape(searched.shape)
 
 
+_CHUNK_KEYS = 1 << 20  # candidate keys fused at once (8 MB)
+
+
 def unique_cells(cells: np.ndarray) -> np.ndarray:
     """np.unique for int arrays by sorting (numpy 2's hash-based unique costs ~80 us a call here)."""
     cells = np.sort(cells)
@@ -142,13 +145,22 @@ class PackedMaps:
                 cells = unique_cells(
                     np.concatenate([delta[bounds[j] : bounds[j + 1]] - j * self.cells for j in sources])
                 )
-                parts.append((np.asarray(members, dtype=np.int64)[:, None] * self.cells + cells).ravel())
+                keys = (np.asarray(members, dtype=np.int64)[:, None] * self.cells + cells).ravel()
+                parts.append(keys[~self._known_keys(keys)])
         else:  # j's changes since the last round, for each i that shared with j then and now
             to, source = np.nonzero(share & self._shared & ~np.eye(n, dtype=bool))
             lengths = bounds[source + 1] - bounds[source]
-            firsts = np.repeat(bounds[source] - (np.cumsum(lengths) - lengths), lengths)
-            picked = delta[np.arange(int(lengths.sum())) + firsts]
-            parts.append(picked + np.repeat((to - source) * self.cells, lengths))
+            # In chunks of edges of at most ~_CHUNK_KEYS candidates (a crowd: every UAV hears many).
+            ends = np.cumsum(lengths)
+            cuts = np.searchsorted(ends, np.arange(_CHUNK_KEYS, int(ends[-1]) if len(ends) else 0, _CHUNK_KEYS))
+            for edges in np.split(np.arange(len(to)), np.unique(cuts)):
+                if not len(edges):
+                    continue
+                chunk = lengths[edges]
+                firsts = np.repeat(bounds[source[edges]] - (np.cumsum(chunk) - chunk), chunk)
+                picked = delta[np.arange(int(chunk.sum())) + firsts]
+                picked = unique_cells(picked + np.repeat((to[edges] - source[edges]) * self.cells, chunk))
+                parts.append(picked[~self._known_keys(picked)])
         candidates = unique_cells(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
         gained = candidates[~self._known_keys(candidates)]
         self._set(gained)
