@@ -204,6 +204,47 @@ def _child(core: str, size: int, n_uavs: int, stages: int) -> dict:
     }
 
 
+def random_small_case(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Issue 10's crash search: a random 12 x 12 map (30-90 % mission cells) and 1-8 random starts."""
+    rng = np.random.default_rng(seed)
+    mission = rng.random((12, 12)) < rng.uniform(0.3, 0.9)
+    mission[6, 6] = True
+    n = int(rng.integers(1, 9))
+    return mission, np.column_stack([rng.integers(0, 12, n), rng.integers(0, 12, n), rng.integers(0, 8, n)])
+
+
+def crash_search(runs: int, cfg: PlannerConfig) -> dict[str, dict]:
+    """Both cores on random_small_case(0..runs-1): runs that raise, and how far beyond the raster
+    (cells, chessboard) a UAV got in the runs that finished."""
+    from planner.decsmu import Grid, fly_stage, initial_state, plan_stage
+
+    out = {}
+    for core in ("new", "old"):
+        crashes, beyond = 0, 0
+        for seed in range(runs):
+            mission, starts = random_small_case(seed)
+            grid, rng = Grid.for_config(mission, cfg), np.random.default_rng(seed)
+            try:
+                if core == "new":
+                    state = initial_state(grid, starts, cfg)
+                else:
+                    state = WholeMapCore.initial_state(grid, starts, cfg)
+                for _ in range(cfg.stages):
+                    if core == "new":
+                        plan = plan_stage(grid, state, cfg, rng)
+                        positions, ends = plan.positions, plan.headings[:, -1]
+                        state = fly_stage(grid, state, positions, ends, cfg)
+                    else:
+                        plans = WholeMapCore.plan_stage(grid, state, cfg, rng)
+                        positions = np.array([p[3] for p in plans])
+                        state = WholeMapCore.fly_stage(grid, state, positions, [p[4][-1] for p in plans], cfg)
+                    beyond = max(beyond, int(np.maximum(-positions, positions - 11).max()))
+            except IndexError:
+                crashes += 1
+        out[core] = {"crashes": crashes, "beyond_cells": beyond}
+    return out
+
+
 def _run_cell(core: str, size: int, n_uavs: int, stages: int) -> dict:
     """One cell in a fresh child; its peak RSS from os.wait4 (that child's own, not all children's)."""
     with tempfile.TemporaryFile(mode="w+") as err:
@@ -243,6 +284,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stages", type=int, help="stages a cell (default 20 at <= 100 cells, 8 at <= 1000, else 3)")
     p.add_argument("--no-old", action="store_true", help="skip the whole-map core")
     p.add_argument("--old-max-gb", type=float, default=6.0, help="skip old cells estimated above this (default 6)")
+    p.add_argument(
+        "--crash-search",
+        type=int,
+        metavar="RUNS",
+        help="instead: issue 10's random 12 x 12 search, RUNS maps, margin 0, sd 3.5, 20 stages, both cores",
+    )
     p.add_argument("--child", nargs=4, metavar=("CORE", "SIZE", "UAVS", "STAGES"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
@@ -251,6 +298,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.stages is not None and args.stages < 1:
         p.error(f"--stages {args.stages} must be >= 1")
+    if args.crash_search is not None:
+        cfg = PlannerConfig(margin_cells=0, safety_distance_cells=3.5, stages=args.stages or 20)
+        print(f"random 12 x 12 maps, seeds 0-{args.crash_search - 1}, margin 0, sd 3.5, {cfg.stages} stages:")
+        for core, row in crash_search(args.crash_search, cfg).items():
+            print(
+                f"  {core} core: {row['crashes']} runs raised IndexError; UAVs at most {row['beyond_cells']} cells beyond the raster"
+            )
+        return 0
     from planner.budget import PROCESS_BYTES, padded_cells
     from planner.progress import progress
 

@@ -19,7 +19,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.ndimage import distance_transform_cdt
 
-from planner.bench_fleet import WholeMapCore
+from planner import fusion
+from planner.bench_fleet import WholeMapCore, random_small_case
 from planner.config import PlannerConfig
 from planner.decsmu import Grid, _context, coverage, fly_stage, initial_state, plan_stage
 from planner.fusion import PackedMaps, fuse_maps
@@ -126,8 +127,11 @@ def test_plans_are_bit_identical_to_the_whole_map_core(name, mission, starts, ke
     assert 0.0 < coverage(grid, new) <= 1.0
 
 
-def test_packed_fusion_equals_dense_fusion_under_changing_links():
-    """Random walks of windows and links over many rounds: PackedMaps.fuse == fuse_maps every round."""
+@pytest.mark.parametrize("chunk_keys", [1 << 20, 7])
+def test_packed_fusion_equals_dense_fusion_under_changing_links(chunk_keys, monkeypatch):
+    """Random walks of windows and links over many rounds: PackedMaps.fuse == fuse_maps every round
+    (also with the candidates fused a few keys at a time)."""
+    monkeypatch.setattr(fusion, "_CHUNK_KEYS", chunk_keys)
     rng = np.random.default_rng(3)
     mission = rng.random((23, 37)) < 0.8
     for multi_hop in (False, True):
@@ -165,18 +169,9 @@ def test_a_uav_far_beyond_the_grids_gets_exact_patches():
     assert ctx.distance_flat[-1] == ctx.distance_max  # the sentinel: far
 
 
-def _random_case(seed):
-    rng = np.random.default_rng(seed)
-    mission = rng.random((12, 12)) < rng.uniform(0.3, 0.9)
-    mission[6, 6] = True
-    n = int(rng.integers(1, 9))
-    starts = np.column_stack([rng.integers(0, 12, n), rng.integers(0, 12, n), rng.integers(0, 8, n)])
-    return mission, starts
-
-
 @settings(derandomize=True, max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
-    # 7, 73, 115: _random_case seeds where the old core raised IndexError (margin 0, sd 3.5, 20 stages)
+    # 7, 73, 115: random_small_case seeds where the old core raised IndexError (margin 0, sd 3.5, 20 stages)
     seed=st.one_of(st.sampled_from([7, 73, 115]), st.integers(0, 2**31 - 1)),
     margin=st.sampled_from([0, 0, 0, 1, None]),
     sd=st.sampled_from([1.5, 2.5, 3.5, 3.5]),
@@ -186,7 +181,7 @@ def test_random_small_maps_never_crash_and_only_fallbacks_leave_the_flyable_area
     """The issue's search (random 12 x 12 maps and starts, margin 0: 16 of 200 runs crashed) as a
     property: every run finishes, coverage is a fraction, and a UAV ends a stage outside the
     flyable area only when its plan was a fallback (no feasible path)."""
-    mission, starts = _random_case(seed)
+    mission, starts = random_small_case(seed)
     cfg = PlannerConfig(margin_cells=margin, safety_distance_cells=sd, fitness=fitness, stages=20, seed=seed % 1000)
     grid = Grid.for_config(mission, cfg)
     state = initial_state(grid, starts, cfg)
