@@ -135,7 +135,16 @@ class PackedMaps:
         share = _reachability(linked) if multi_hop else linked | np.eye(n, dtype=bool)
         delta = unique_cells(np.concatenate([self._gained, self._fresh]))  # sorted: by UAV, then cell
         bounds = np.searchsorted(delta, np.arange(n + 1, dtype=np.int64) * self.cells)
-        parts = [self._difference(int(j), int(i)) for i, j in zip(*np.nonzero(share & ~self._shared))]
+        parts: list[np.ndarray] = []  # candidates for `gained`, each filtered and deduplicated
+        pending: list[np.ndarray] = []
+        held = 0
+        for i, j in zip(*np.nonzero(share & ~self._shared)):  # new links: whole packed maps, once
+            pending.append(self._difference(int(j), int(i)))
+            held += len(pending[-1])
+            if held > _CHUNK_KEYS:
+                parts, pending, held = parts + [unique_cells(np.concatenate(pending))], [], 0
+        if pending:
+            parts.append(unique_cells(np.concatenate(pending)))
         if multi_hop:  # a component's members share one row: its deltas once, for every member
             groups: dict[bytes, list[int]] = {}
             for i, row in enumerate(share):
