@@ -172,9 +172,28 @@ class SwarmState:
     covered_cells: int
 
     @property
-    def local_searched(self) -> np.ndarray:
-        """(N, rows, cols) bool: every UAV's map unpacked (tests, plots; whole maps)."""
-        return np.stack([self.maps.dense(i) for i in range(len(self.maps))])
+    def local_searched(self) -> "UnpackedMaps":
+        """Every UAV's map as (rows, cols) bool on demand: local_searched[i] unpacks UAV i's map
+        (a whole map: baselines, tests, plots; not the stage loop); np.asarray gives (N, rows, cols)."""
+        return UnpackedMaps(self.maps)
+
+
+class UnpackedMaps:
+    """PackedMaps read as dense bool maps, one UAV at a time (see SwarmState.local_searched)."""
+
+    def __init__(self, maps: PackedMaps) -> None:
+        self._maps = maps
+        self.shape = (len(maps),) + maps.shape
+
+    def __len__(self) -> int:
+        return len(self._maps)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self._maps.dense(range(len(self._maps))[i])
+
+    def __array__(self, dtype=None, copy=None) -> np.ndarray:
+        stacked = np.stack([self._maps.dense(i) for i in range(len(self._maps))])
+        return stacked if dtype is None else stacked.astype(dtype)
 
 
 @dataclass(frozen=True)

@@ -265,3 +265,16 @@ def test_the_patches_equal_the_whole_map_grids_around_the_uav(seed):
         assert np.array_equal(ctx.unsearched_flat[:-1].reshape(ctx.width, ctx.width), old_unsearched[window])
         assert np.array_equal(ctx.distance_flat[:-1].reshape(ctx.width, ctx.width), old_distance[window])
         assert ctx.distance_max == float(sum(old_unsearched.shape))
+
+
+def test_local_searched_reads_one_uav_at_a_time_like_the_dense_maps():
+    """state.local_searched[i] (what planner.baselines reads) is UAV i's dense map; np.asarray all."""
+    mission = _disc()
+    cfg = PlannerConfig()
+    grid = Grid.for_config(mission, cfg)
+    starts = _corner_starts(mission, 4)
+    new, old = initial_state(grid, starts, cfg), WholeMapCore.initial_state(grid, starts, cfg)
+    assert len(new.local_searched) == 4 and new.local_searched.shape == old[2].shape
+    assert all(np.array_equal(new.local_searched[i], old[2][i]) for i in range(4))
+    assert np.array_equal(new.local_searched[-1], old[2][-1])
+    assert np.array_equal(np.asarray(new.local_searched), old[2])
