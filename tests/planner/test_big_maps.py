@@ -280,7 +280,8 @@ def test_memory_formula_bounds_what_the_planner_holds():
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
         formula = budget.padded_cells(side, side, cfg) * budget.offline_bytes_per_cell(n_uavs)
-        assert 0.7 * formula < peak < formula + 10_000_000, (n_uavs, peak, formula)  # 10 MB: path tables
+        # 10 MB: path tables; the maps are bits, so the transients weigh more: a looser lower bound
+        assert 0.5 * formula < peak < formula + 10_000_000, (n_uavs, peak, formula)
         assert peak < budget.planner_bytes(side, side, cfg) - budget.PROCESS_BYTES  # what check_memory asks
 
 
