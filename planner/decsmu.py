@@ -169,7 +169,14 @@ class SwarmState:
     headings: np.ndarray
     maps: PackedMaps
     covered: np.ndarray
-    covered_cells: int
+    covered_cells: int | None = None
+
+    def __post_init__(self) -> None:
+        # Built by hand from dense (N, rows, cols) maps (tests, planner.baselines): packed here, once.
+        if not isinstance(self.maps, PackedMaps):
+            object.__setattr__(self, "maps", PackedMaps.from_dense(np.asarray(self.maps, dtype=bool)))
+        if self.covered_cells is None:
+            object.__setattr__(self, "covered_cells", int(np.count_nonzero(self.covered)))
 
     @property
     def local_searched(self) -> "UnpackedMaps":
@@ -190,6 +197,9 @@ class UnpackedMaps:
 
     def __getitem__(self, i: int) -> np.ndarray:
         return self._maps.dense(range(len(self._maps))[i])
+
+    def copy(self) -> np.ndarray:
+        return np.asarray(self)
 
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
         stacked = np.stack([self._maps.dense(i) for i in range(len(self._maps))])

@@ -74,6 +74,15 @@ class PackedMaps:
         self._fresh = np.zeros(0, dtype=np.int64)  # keys marked since it
         self._shared = np.eye(n_uavs, dtype=bool)  # who shared with whom in the last round
 
+    @classmethod
+    def from_dense(cls, searched: np.ndarray) -> "PackedMaps":
+        """From dense (N, rows, cols) bool maps (their True cells must be mission cells). No round
+        has been fused yet, so the first compares whole maps."""
+        maps = cls(len(searched), searched.shape[1:])
+        maps.bits[:] = np.packbits(searched, axis=-1)
+        maps.known[:] = searched.reshape(len(searched), -1).sum(axis=1)
+        return maps
+
     def __len__(self) -> int:
         return len(self.bits)
 

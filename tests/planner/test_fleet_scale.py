@@ -22,7 +22,7 @@ from scipy.ndimage import distance_transform_cdt
 from planner import fusion
 from planner.bench_fleet import WholeMapCore, random_small_case
 from planner.config import PlannerConfig
-from planner.decsmu import Grid, _context, coverage, fly_stage, initial_state, plan_stage
+from planner.decsmu import Grid, SwarmState, _context, coverage, fly_stage, initial_state, plan_stage
 from planner.fusion import PackedMaps, fuse_maps
 from planner.maps import load_map
 from planner.offline import run_offline
@@ -278,3 +278,25 @@ def test_local_searched_reads_one_uav_at_a_time_like_the_dense_maps():
     assert all(np.array_equal(new.local_searched[i], old[2][i]) for i in range(4))
     assert np.array_equal(new.local_searched[-1], old[2][-1])
     assert np.array_equal(np.asarray(new.local_searched), old[2])
+
+
+def test_a_state_built_from_dense_maps_plans_and_fuses_like_the_old_core():
+    """SwarmState(positions, headings, dense maps, covered) (planner.baselines' tests build them so)."""
+    mission = _blobs(6)
+    cfg = PlannerConfig(comm_distance_cells=30.0)
+    grid = Grid.for_config(mission, cfg)
+    starts = _corner_starts(mission, 4)
+    old = WholeMapCore.initial_state(grid, starts, cfg)
+    local = old[2].copy()
+    local[0] |= mission & (np.arange(mission.shape[1]) < 20)  # UAV 0 has searched the west
+    old = (old[0], old[1], local, old[3])
+    new = SwarmState(old[0], old[1], local.copy(), old[3].copy())
+    rng_new, rng_old = np.random.default_rng(1), np.random.default_rng(1)
+    for _ in range(6):
+        plan = plan_stage(grid, new, cfg, rng_new)
+        plans = WholeMapCore.plan_stage(grid, old, cfg, rng_old)
+        assert plan.turns.tolist() == [p[0].tolist() for p in plans]
+        new = fly_stage(grid, new, plan.positions, plan.headings[:, -1], cfg)
+        old = WholeMapCore.fly_stage(grid, old, plan.positions, plan.headings[:, -1], cfg)
+        assert np.array_equal(np.asarray(new.local_searched), old[2])
+    assert new.local_searched.copy().shape == old[2].shape
