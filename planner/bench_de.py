@@ -73,10 +73,10 @@ def legacy_plan_uav(
         return _PLAN_UAV(grid, ctx, heading, cfg, rng)
 
     def evaluate(genes: np.ndarray) -> np.ndarray:
-        return score_paths(legacy_path_geometry(decode_genes(genes), heading, radius, grid.width), ctx, cfg)[0]
+        return score_paths(legacy_path_geometry(decode_genes(genes), heading, radius, ctx.width), ctx, cfg)[0]
 
     result = run_de(evaluate, cfg, rng)
-    _, dcov, violations = score_paths(legacy_path_geometry(result.turns[None], heading, radius, grid.width), ctx, cfg)
+    _, dcov, violations = score_paths(legacy_path_geometry(result.turns[None], heading, radius, ctx.width), ctx, cfg)
     return result.turns.astype(np.int64), int(dcov[0]), int(violations[0]), None
 
 

@@ -94,7 +94,7 @@ def legacy_run_de(evaluate, cfg, rng):
 def legacy_plan_uav(grid, ctx, heading, cfg, rng):
     horizon, radius = cfg.horizon_steps, cfg.view_radius_cells
     if horizon <= EXACT_MAX_HORIZON_STEPS:
-        table = legacy_path_table(horizon, radius, grid.width, heading)
+        table = legacy_path_table(horizon, radius, ctx.width, heading)
         scores, dcov, violations = score_paths(table, ctx, cfg)
         if cfg.optimizer == "exact":
             best = int(np.argmax(scores))
@@ -104,10 +104,10 @@ def legacy_plan_uav(grid, ctx, heading, cfg, rng):
         return result.turns.astype(np.int64), int(dcov[best]), int(violations[best]), bool(result.score >= scores.max())
 
     def evaluate(genes):
-        return score_paths(legacy_path_geometry(decode_genes(genes), heading, radius, grid.width), ctx, cfg)[0]
+        return score_paths(legacy_path_geometry(decode_genes(genes), heading, radius, ctx.width), ctx, cfg)[0]
 
     result = legacy_run_de(evaluate, cfg, rng)
-    _, dcov, violations = score_paths(legacy_path_geometry(result.turns[None], heading, radius, grid.width), ctx, cfg)
+    _, dcov, violations = score_paths(legacy_path_geometry(result.turns[None], heading, radius, ctx.width), ctx, cfg)
     return result.turns.astype(np.int64), int(dcov[0]), int(violations[0]), None
 
 
@@ -169,12 +169,12 @@ def test_batch_scores_are_bit_identical_to_the_reference(turns, heading, radius,
     others = np.array([col, row]) + rng.integers(-horizon - 2, horizon + 3, size=(n_others, horizon, 2))
     grid = Grid.for_config(mission, cfg)
     ctx = _context(grid, searched, col, row, others.reshape(-1, horizon, 2), cfg)
-    expected = score_paths(legacy_path_geometry(turns, heading, radius, grid.width), ctx, cfg)
-    got = score_paths(path_geometry(turns, heading, radius, grid.width, packed=False), ctx, cfg)
+    expected = score_paths(legacy_path_geometry(turns, heading, radius, ctx.width), ctx, cfg)
+    got = score_paths(path_geometry(turns, heading, radius, ctx.width, packed=False), ctx, cfg)
     for want, have in zip(expected, got):
         assert want.dtype == have.dtype and np.array_equal(want, have)
     # A row's score does not depend on the batch it is in (what the parent-key skip relies on).
-    half = score_paths(path_geometry(turns[::2], heading, radius, grid.width, packed=False), ctx, cfg)[0]
+    half = score_paths(path_geometry(turns[::2], heading, radius, ctx.width, packed=False), ctx, cfg)[0]
     assert np.array_equal(half, expected[0][::2])
 
 
