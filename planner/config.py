@@ -23,7 +23,7 @@ from sim_vehicle.defaults import ACCEPTANCE_RADIUS_CELLS, AIRSPEED_M_S, MAX_TURN
 __all__ = ["EXACT_MAX_HORIZON_STEPS", "FITNESSES", "OPTIMIZERS", "PlannerConfig", "load_config"]
 
 OPTIMIZERS = ("exact", "de")
-FITNESSES = ("guided", "paper")
+FITNESSES = ("guided", "paper", "territory")
 MAX_SPEEDUP = 1000.0  # sim_vehicle's own limit
 MIN_SPEEDUP = 0.1
 # 3^9 = 19,683 paths; beyond that the precomputed tables outgrow the memory budget, so use DE.

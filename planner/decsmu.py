@@ -20,6 +20,7 @@ from planner.de import run_de
 from planner.fitness import PlanContext, score_paths
 from planner.fusion import comm_matrix, fuse_maps
 from planner.motion import fly, mark_windows, straight_positions
+from planner.territory import territory_context
 from planner.paths import all_sequences, decode_genes, gene_index, path_geometry, path_table, sequence_index
 
 __all__ = [
@@ -138,6 +139,11 @@ def _context(
     if cfg.fitness == "guided" and unsearched.any():
         distance = distance_transform_cdt(~unsearched, metric="chessboard").ravel()
     inside = 0 <= row < grid.mission.shape[0] and 0 <= col < grid.mission.shape[1]
+    territory = None
+    if cfg.fitness == "territory":  # the hook: planner.territory builds its own gather grids
+        territory = territory_context(
+            unsearched, grid.pad_cells, col, row, others, cfg.horizon_steps, cfg.view_radius_cells
+        )
     return PlanContext(
         unsearched_flat=np.append(unsearched.ravel(), False).view(np.uint8),
         distance_flat=distance,
@@ -149,6 +155,7 @@ def _context(
         flyable_min=grid.flyable_min,
         flyable_max=grid.flyable_max,
         others=others,
+        territory=territory,
     )
 
 

@@ -18,11 +18,15 @@ unsearched cell every R1 is 0 and the fitness says nothing about where to go. Gu
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from planner.config import PlannerConfig
 from planner.paths import PathGeometry
+
+if TYPE_CHECKING:
+    from planner.territory import TerritoryContext
 
 __all__ = ["INFEASIBLE_PENALTY", "PlanContext", "paper_fitness", "r1_normaliser", "score_paths"]
 
@@ -67,14 +71,18 @@ class PlanContext:
     flyable_min: tuple[int, int]
     flyable_max: tuple[int, int]
     others: np.ndarray
+    territory: "TerritoryContext | None" = None  # territory fitness only (planner.territory), else None
 
 
 def score_paths(geom: PathGeometry, ctx: PlanContext, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Score every path of `geom` for the UAV of `ctx`: (score, dcov, violations), each (n,)."""
     horizon = cfg.horizon_steps
-    window = np.take(ctx.unsearched_flat, ctx.base_flat + geom.window_flat, mode="clip")
-    dcov = window.sum(axis=1, dtype=np.int64)
-    fit = paper_fitness(dcov, geom.n_turns, ctx.on_mission_cell, cfg)
+    if ctx.territory is not None:  # territory fitness: its own coverage terms (planner.territory)
+        fit, dcov = ctx.territory.fitness(geom, ctx.base_flat, ctx.width)
+    else:
+        window = np.take(ctx.unsearched_flat, ctx.base_flat + geom.window_flat, mode="clip")
+        dcov = window.sum(axis=1, dtype=np.int64)
+        fit = paper_fitness(dcov, geom.n_turns, ctx.on_mission_cell, cfg)
     violations = np.zeros(len(dcov), dtype=np.int64)
     start = np.asarray(ctx.start)
     lo, hi = np.asarray(ctx.flyable_min), np.asarray(ctx.flyable_max)

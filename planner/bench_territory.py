@@ -1,0 +1,89 @@
+"""`python -m planner.bench_territory`: stages to 95 / 99 / 99.9 % coverage, guided vs territory.
+
+Each map is run offline (planner.offline.run_offline) with the default config (4 UAVs, H = 7,
+exact optimiser, cd = 20, sd = 1.5), seed 0, a budget of --stages stages, once per fitness; the
+canonical maps start from the starts in their files, the islands from the corners (as
+planner.bench does). Prints a Markdown table: stages to 95 / 99 / 99.9 %, coverage after 50 and
+100 stages, turns per UAV (mean) and the median planning time per stage (ms, all UAVs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from planner.bench import resolve_map
+from planner.config import PlannerConfig
+from planner.maps import load_map
+from planner.offline import run_offline
+
+__all__ = ["main", "stages_to"]
+
+TUNING_MAPS = ("circle", "rectangle", "nonconvex", "island", "malta")
+
+
+def stages_to(coverage_per_stage: list[float], fraction: float) -> int | None:
+    """The first stage (1-based) whose coverage is at least `fraction`, or None."""
+    reached = np.flatnonzero(np.asarray(coverage_per_stage) >= fraction - 1e-12)
+    return int(reached[0]) + 1 if len(reached) else None
+
+
+def _one(task: tuple[str, str, int, int, dict]) -> dict:
+    map_name, fitness, stages, seed, params = task
+    if params:
+        from planner import territory
+
+        territory.P.update(params)
+    mission_map = load_map(resolve_map(map_name))
+    cfg = PlannerConfig(stages=stages, fitness=fitness, seed=seed)
+    result = run_offline(mission_map.mission, mission_map.start_array(cfg.n_uavs), cfg)
+    c = result.coverage_per_stage
+    return {
+        "map": map_name,
+        "fitness": fitness,
+        "to95": stages_to(c, 0.95),
+        "to99": stages_to(c, 0.99),
+        "to999": stages_to(c, 0.999),
+        "at50": 100.0 * c[min(49, len(c) - 1)],
+        "at100": 100.0 * c[min(99, len(c) - 1)],
+        "turns": float(np.mean(result.turns_per_uav)),
+        "ms": 1000.0 * float(np.median(result.planning_time_per_stage_s)),
+    }
+
+
+def _cell(v: int | None) -> str:
+    return "-" if v is None else str(v)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m planner.bench_territory", description=__doc__.splitlines()[0])
+    p.add_argument("--maps", nargs="+", default=list(TUNING_MAPS), help="map names in maps/ or paths")
+    p.add_argument("--fitness", nargs="+", default=["guided", "territory"])
+    p.add_argument("--stages", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--params", default="", help="JSON overrides of planner.territory.P (tuning)")
+    args = p.parse_args(argv)
+    params = json.loads(args.params) if args.params else {}
+    tasks = [(m, f, args.stages, args.seed, params) for m in args.maps for f in args.fitness]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        rows = list(pool.map(_one, tasks))
+    print(f"{args.stages} stages, seed {args.seed}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s")
+    print("| map | fitness | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | ms/stage |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['map']} | {r['fitness']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
+            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['ms']:.2f} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
