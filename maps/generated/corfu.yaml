@@ -1,0 +1,11 @@
+# Corfu: GLOBE 30-arc-second land mask, 100 x 100 cells of 600 m (python -m planner.gen_islands).
+north_west_corner_lat_deg: 39.876046
+north_west_corner_lon_deg: 19.542194
+cell_size_m: 600
+altitude_m: 120.0
+# 3406 mission cells. Default starts: the raster's four corners, each heading into the map.
+starts:
+  - {cell: [0, 0], heading: SE}
+  - {cell: [99, 0], heading: SW}
+  - {cell: [99, 99], heading: NW}
+  - {cell: [0, 99], heading: NE}
