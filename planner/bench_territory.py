@@ -36,9 +36,11 @@ def stages_to(coverage_per_stage: list[float], fraction: float) -> int | None:
 def _one(task: tuple[str, str, int, int, dict]) -> dict:
     map_name, fitness, stages, seed, params = task
     if params:
+        from dataclasses import replace
+
         from planner import territory
 
-        territory.P.update(params)
+        territory.TERRITORY = replace(territory.TERRITORY, **params)
     mission_map = load_map(resolve_map(map_name))
     cfg = PlannerConfig(stages=stages, fitness=fitness, seed=seed)
     result = run_offline(mission_map.mission, mission_map.start_array(cfg.n_uavs), cfg)
@@ -67,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stages", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=2)
-    p.add_argument("--params", default="", help="JSON overrides of planner.territory.P (tuning)")
+    p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
     args = p.parse_args(argv)
     params = json.loads(args.params) if args.params else {}
     tasks = [(m, f, args.stages, args.seed, params) for m in args.maps for f in args.fitness]

@@ -20,8 +20,8 @@ from planner.de import run_de
 from planner.fitness import PlanContext, score_paths
 from planner.fusion import comm_matrix, fuse_maps
 from planner.motion import fly, mark_windows, straight_positions
-from planner.territory import territory_context
 from planner.paths import all_sequences, decode_genes, gene_index, path_geometry, path_table, sequence_index
+from planner.territory import territory_context
 
 __all__ = [
     "Grid",
@@ -140,10 +140,8 @@ def _context(
         distance = distance_transform_cdt(~unsearched, metric="chessboard").ravel()
     inside = 0 <= row < grid.mission.shape[0] and 0 <= col < grid.mission.shape[1]
     territory = None
-    if cfg.fitness == "territory":  # the hook: planner.territory builds its own gather grids
-        territory = territory_context(
-            unsearched, grid.pad_cells, col, row, others, cfg.horizon_steps, cfg.view_radius_cells
-        )
+    if cfg.fitness == "territory":  # the hook: planner.territory's gather grids, from what this UAV knows
+        territory = territory_context(unsearched, grid.pad_cells, col, row, others, cfg)
     return PlanContext(
         unsearched_flat=np.append(unsearched.ravel(), False).view(np.uint8),
         distance_flat=distance,

@@ -77,7 +77,7 @@ class PlanContext:
 def score_paths(geom: PathGeometry, ctx: PlanContext, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Score every path of `geom` for the UAV of `ctx`: (score, dcov, violations), each (n,)."""
     horizon = cfg.horizon_steps
-    if ctx.territory is not None:  # territory fitness: its own coverage terms (planner.territory)
+    if ctx.territory is not None:  # the territory fitness: its own coverage terms (planner.territory)
         fit, dcov = ctx.territory.fitness(geom, ctx.base_flat, ctx.width)
     else:
         window = np.take(ctx.unsearched_flat, ctx.base_flat + geom.window_flat, mode="clip")

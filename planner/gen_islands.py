@@ -95,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     for name in args.names:
         mission, georef = rasterise(ISLANDS[name])
-        Image.fromarray(np.where(mission, 0, 255).astype(np.uint8)).convert("1").save(args.out / f"{name}.png", optimize=True)
+        Image.fromarray(np.where(mission, 0, 255).astype(np.uint8)).convert("1").save(
+            args.out / f"{name}.png", optimize=True
+        )
         (args.out / f"{name}.yaml").write_text(
             _YAML.format(
                 title=name.replace("_", " ").title(),

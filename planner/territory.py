@@ -1,4 +1,44 @@
-"""Territory coverage mode (prototype)."""
+"""The `lanes` fitness: sweep alongside the searched ground, leave no holes, look one cell ahead.
+
+`guided` (the default) inherits the paper's Eq. 19: 0.6 R1 + 0.4 R2, where one turn costs as
+much as 3.7 new cells, plus a frontier attraction that only breaks ties while cells are in reach.
+The UAVs then sweep greedily, cut diagonals across open ground and leave single cells and thin
+slivers behind along every sweep; the last 5 % costs a third of the run (95 % at 60 stages on the
+circle, 99 % at 85). `lanes` scores a path by what it leaves behind as well as by what it finds:
+
+- Hole-first weights. An unsearched mission cell c is worth w(c) = 1 + ENCLOSURE (b(c) / 8)^2,
+  where b(c) counts its 8 neighbours that are not unsearched (searched, outside the mission, or
+  beyond the raster): an isolated hole is worth 1 + ENCLOSURE, a cell in open ground 1. A path
+  that runs alongside the searched boundary collects the boundary cells' bonus, so sweeps come
+  out as strips that close on the previous one (the lane reward), and a hole is taken while the
+  UAV passes instead of costing a detour at the end.
+- Score = sum of w over the path's distinct window cells / (5 H)
+          - TURN_COST turns / H
+          + LOOK_AHEAD V(end cell + LOOK_AHEAD_CELLS along the end heading)
+          - ATTRACTION d_end / d_max,
+  where V is the mean of w over a LOOK_BOX x LOOK_BOX box (the work waiting where the path
+  points), d_end the chessboard distance from the path's end to the nearest unsearched cell
+  (distance_transform_cdt) and d_max the padded grid's rows + cols. Turns are nearly free
+  (0.05 / H of a stage, a tenth of a cell): the target is stages to coverage, and turning is
+  what closes lanes.
+- Feasibility is `fitness.score_paths`'s: the flyable area and sd, the same penalty.
+
+What a UAV knows. The weights come from the UAV's own predicted map only (PlanContext's
+unsearched grid: its fused map, plus the windows of the paths published this stage by the UAVs
+in range; decsmu.plan_one builds it) and its own position. Nothing else: no other UAV's map,
+no global coverage, no position of a UAV out of range (sd uses the in-range tracks as every
+mode does). A Voronoi partition of the unsearched cells among the UAVs in range (cells nearer a
+neighbour's predicted position weighted lower) was measured and left out: with cd = 20 the UAVs
+are seldom in range, and weighting the neighbours' side down made 99 % later on 6 of the 8
+tuning maps (BENCHMARKS.md Sec. 19).
+
+Cost. Weights and box values are computed on a patch of radius H + LOOK_AHEAD_CELLS +
+LOOK_BOX // 2 + 1 around the UAV (15 cells for H = 7) and pasted into the padded flat grids the
+path tables gather from (decsmu.Grid indexing). The distance is taken within the patch when the
+patch holds an unsearched cell, else over the whole padded map (the flat landscape, as guided).
+One UAV costs about as much as with guided (one float gather of the window cells instead of a
+uint8 one; no whole-map distance transform while work is near).
+"""
 
 from __future__ import annotations
 
@@ -7,128 +47,142 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import distance_transform_cdt, uniform_filter
 
+from planner.config import PlannerConfig
 from planner.motion import HEADING_VECTORS
+from planner.paths import PathGeometry
 
-P = {
-    "lam": 0.3,  # weight of a cell in a known neighbour's territory
-    "enclose": 1.0,  # bonus per blocked neighbour share
-    "turn": 0.02,  # cost of a turn, in weighted new cells per stage normaliser
-    "look": 0.5,  # look-ahead weight
-    "look_size": 7,
-    "look_ahead": 3,
-    "attract": 1.0,
-}
+__all__ = ["TERRITORY", "TerritoryContext", "TerritoryWeights", "territory_context"]
 
-_AHEAD: dict[int, tuple[object, np.ndarray]] = {}
+
+@dataclass(frozen=True)
+class TerritoryWeights:
+    """The constants of the score (module docstring); tuned on BENCHMARKS.md Sec. 19's tuning maps."""
+
+    enclosure: float = 4.0
+    turn_cost: float = 0.05
+    look_ahead: float = 0.1
+    look_ahead_cells: int = 1
+    look_box_cells: int = 9
+    attraction: float = 1.0
+
+
+TERRITORY = TerritoryWeights()
+_AHEAD: dict[tuple[int, int, int], tuple[PathGeometry, np.ndarray]] = {}
 
 
 @dataclass(frozen=True)
 class TerritoryContext:
-    gain_flat: np.ndarray  # float32 padded flat, trailing 0
-    value_flat: np.ndarray  # float32 padded flat, look-ahead value
-    distance_flat: np.ndarray  # float padded flat
+    """One UAV's gather grids, in decsmu.Grid's padded flat indexing, each with a trailing 0.
+
+    gain_flat: w(c) (0 on searched and non-mission cells); value_flat: V; distance_flat: d_end.
+    """
+
+    gain_flat: np.ndarray
+    value_flat: np.ndarray
+    distance_flat: np.ndarray
     distance_max: float
     horizon: int
+    weights: TerritoryWeights
 
-    def fitness(self, geom, base_flat: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    def fitness(self, geom: PathGeometry, base_flat: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """(score without feasibility, dcov: the new cells) for every path of `geom`."""
         gains = np.take(self.gain_flat, base_flat + geom.window_flat, mode="clip")
         dcov = np.count_nonzero(gains, axis=1)
-        gain = gains.sum(axis=1)
-        ahead = _ahead_flat(geom, width, P["look_ahead"])
-        value = np.take(self.value_flat, base_flat + ahead, mode="clip")
+        k = self.weights
+        value = np.take(self.value_flat, base_flat + _ahead_flat(geom, width, k.look_ahead_cells), mode="clip")
         d_end = np.take(self.distance_flat, base_flat + geom.end_flat, mode="clip") / self.distance_max
-        norm = 5.0 * self.horizon
-        fit = gain / norm - P["turn"] * geom.n_turns / self.horizon + P["look"] * value - P["attract"] * d_end
-        return fit, dcov
+        fit = gains.sum(axis=1) / (5.0 * self.horizon) - k.turn_cost * geom.n_turns / self.horizon
+        return fit + k.look_ahead * value - k.attraction * d_end, dcov
 
 
-def _ahead_flat(geom, width: int, k: int) -> np.ndarray:
-    hit = _AHEAD.get(id(geom))
+def _ahead_flat(geom: PathGeometry, width: int, cells: int) -> np.ndarray:
+    """Flat offsets of the cell `cells` ahead of each path's end, along its end heading."""
+    key = (id(geom), width, cells)
+    hit = _AHEAD.get(key)
     if hit is not None and hit[0] is geom:
         return hit[1]
-    v = HEADING_VECTORS[geom.end_heading] * k
-    ahead = geom.end_flat + v[:, 1] * width + v[:, 0]
+    step = HEADING_VECTORS[geom.end_heading] * cells
+    ahead = geom.end_flat + step[:, 1] * width + step[:, 0]
     if not geom.end_flat.flags.writeable:  # a cached table (paths.path_table): keep its offsets
-        _AHEAD[id(geom)] = (geom, ahead)
+        _AHEAD[key] = (geom, ahead)
     return ahead
 
 
-def _window(arr: np.ndarray, r: int, c: int, radius: int, fill) -> np.ndarray:
-    """arr[r-radius : r+radius+1, c-radius : c+radius+1], `fill` beyond arr's edges."""
-    rows, cols = arr.shape
+def _window(grid: np.ndarray, r: int, c: int, radius: int) -> np.ndarray:
+    """grid[r - radius : r + radius + 1, c - radius : c + radius + 1], False beyond its edges."""
+    rows, cols = grid.shape
     r0, r1, c0, c1 = r - radius, r + radius + 1, c - radius, c + radius + 1
-    part = arr[max(r0, 0) : min(r1, rows), max(c0, 0) : min(c1, cols)]
+    part = grid[max(r0, 0) : min(r1, rows), max(c0, 0) : min(c1, cols)]
     if r0 < 0 or c0 < 0 or r1 > rows or c1 > cols:
-        part = np.pad(
-            part,
-            ((max(-r0, 0), max(r1 - rows, 0)), (max(-c0, 0), max(c1 - cols, 0))),
-            constant_values=fill,
-        )
+        part = np.pad(part, ((max(-r0, 0), max(r1 - rows, 0)), (max(-c0, 0), max(c1 - cols, 0))))
     return part
 
 
-def _paste(flat_size: int, shape, patch: np.ndarray, r: int, c: int, radius: int) -> np.ndarray:
-    """A zero float32 flat grid (+ trailing 0) with `patch` (centred on (r, c)) written in, clipped."""
-    out = np.zeros(flat_size + 1, dtype=np.float32)
+def _paste(shape: tuple[int, int], patch: np.ndarray, r: int, c: int) -> np.ndarray:
+    """A float32 flat grid of `shape` plus a trailing 0: `patch` centred on (r, c), 0 elsewhere."""
+    out = np.zeros(shape[0] * shape[1] + 1, dtype=np.float32)
     grid = out[:-1].reshape(shape)
-    rows, cols = shape
-    r0, c0 = r - radius, c - radius
+    r0, c0 = r - patch.shape[0] // 2, c - patch.shape[1] // 2
     a0, b0 = max(r0, 0), max(c0, 0)
-    a1, b1 = min(r0 + patch.shape[0], rows), min(c0 + patch.shape[1], cols)
+    a1, b1 = min(r0 + patch.shape[0], shape[0]), min(c0 + patch.shape[1], shape[1])
     grid[a0:a1, b0:b1] = patch[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0]
     return out
 
 
+def _own(rows: np.ndarray, cols: np.ndarray, neighbours: list[tuple[int, int]]) -> np.ndarray | None:
+    """Cells at (rows, cols) relative to the UAV that are no nearer (chessboard) to any neighbour
+    at a relative (dcol, drow) than to the UAV: its territory. None when it knows no neighbour."""
+    if not neighbours:
+        return None
+    mine = np.maximum(np.abs(rows), np.abs(cols))
+    own = np.ones(mine.shape, dtype=bool)
+    for dc, dr in neighbours:
+        own &= mine <= np.maximum(np.abs(rows - dr), np.abs(cols - dc))
+    return own
+
+
 def territory_context(
     padded_unsearched: np.ndarray,
-    pad: int,
+    pad_cells: int,
     col: int,
     row: int,
     others: np.ndarray,
-    horizon: int,
-    view_radius: int,
+    cfg: PlannerConfig,
+    weights: TerritoryWeights | None = None,
 ) -> TerritoryContext:
+    """The gather grids of the UAV at (col, row), from what it knows and nothing else:
+    `padded_unsearched` (bool, decsmu.Grid.padded): the unsearched mission cells of its predicted
+    map; `others` (m, H, 2): the predicted tracks of the UAVs in its range (their first cells
+    place them in the territory partition)."""
+    k = TERRITORY if weights is None else weights
     u = padded_unsearched
-    shape = u.shape
-    pr, pc = row + pad, col + pad
-    look_half = P["look_size"] // 2
-    r_gain = horizon + view_radius
-    r_val = horizon + P["look_ahead"]
-    radius = max(r_gain, r_val + look_half) + 1
-    up = _window(u, pr, pc, radius, False)
-    # ownership on the patch: own cell when no known UAV is closer (chessboard)
+    horizon = cfg.horizon_steps
+    pr, pc = row + pad_cells, col + pad_cells
+    r_gain = horizon + cfg.view_radius_cells
+    r_value = horizon + k.look_ahead_cells
+    radius = max(r_gain, r_value + k.look_box_cells // 2) + 1
+    patch = _window(u, pr, pc, radius)
+    near = patch.astype(np.float32)
+    blocked = 9.0 - 9.0 * uniform_filter(near, size=3, mode="constant", cval=0.0)
+    w = near * (1.0 + k.enclosure * (blocked / 8.0) ** 2)
+    value = uniform_filter(w, size=k.look_box_cells, mode="constant")
+    g, v = slice(radius - r_gain, radius + r_gain + 1), slice(radius - r_value, radius + r_value + 1)
+    gain_flat = _paste(u.shape, w[g, g], pr, pc)
+    value_flat = _paste(u.shape, value[v, v], pr, pc)
+    neighbours = [(int(track[0][0]) - col, int(track[0][1]) - row) for track in others]
     span = np.arange(-radius, radius + 1)
-    d0 = np.maximum(np.abs(span)[:, None], np.abs(span)[None, :])
-    own = np.ones(up.shape, dtype=bool)
-    starts = [(int(t[0][0]) - col, int(t[0][1]) - row) for t in others]
-    for dc, dr in starts:
-        own &= d0 <= np.maximum(np.abs(span - dr)[:, None], np.abs(span - dc)[None, :])
-    uf = up.astype(np.float32)
-    blocked = 9.0 - 9.0 * uniform_filter(uf, size=3, mode="constant", cval=0.0)
-    w = uf * (1.0 + P["enclose"] * blocked / 8.0)
-    w = np.where(own, w, np.float32(P["lam"]) * w)
-    value = uniform_filter(w, size=P["look_size"], mode="constant")
-    inner_g = slice(radius - r_gain, radius + r_gain + 1)
-    inner_v = slice(radius - r_val, radius + r_val + 1)
-    gain_flat = _paste(u.size, shape, w[inner_g, inner_g], pr, pc, r_gain)
-    value_flat = _paste(u.size, shape, value[inner_v, inner_v], pr, pc, r_val)
-    target = up & own
-    if target.any():  # work in the patch: distances within it
-        dist = distance_transform_cdt(~target, metric="chessboard").astype(np.float32)
-        distance_flat = _paste(u.size, shape, dist, pr, pc, radius)
-    else:  # nothing near: the whole map, own territory first
+    own = _own(span[:, None], span[None, :], neighbours)
+    target = patch if own is None else patch & own
+    if target.any():  # work of its own near: distances within the patch (every path ends inside it)
+        distance_flat = _paste(u.shape, distance_transform_cdt(~target, metric="chessboard"), pr, pc)
+    else:  # the flat landscape: the nearest unsearched cell of its territory anywhere, else any
         target = u
-        if len(starts):
-            rr = np.arange(shape[0])[:, None] - pr
-            cc = np.arange(shape[1])[None, :] - pc
-            d_me = np.maximum(np.abs(rr), np.abs(cc))
-            own_all = np.ones(shape, dtype=bool)
-            for dc, dr in starts:
-                own_all &= d_me <= np.maximum(np.abs(rr - dr), np.abs(cc - dc))
-            if (u & own_all).any():
-                target = u & own_all
+        own = _own(np.arange(u.shape[0])[:, None] - pr, np.arange(u.shape[1])[None, :] - pc, neighbours)
+        if own is not None and (u & own).any():
+            target = u & own
         if target.any():
-            distance_flat = np.append(distance_transform_cdt(~target, metric="chessboard").ravel(), 0).astype(np.float32)
+            distance_flat = np.append(distance_transform_cdt(~target, metric="chessboard").ravel(), 0)
         else:
-            distance_flat = np.zeros(u.size + 1, dtype=np.float32)
-    return TerritoryContext(gain_flat, value_flat, distance_flat, float(sum(shape)), horizon)
+            distance_flat = np.zeros(u.size + 1)
+        distance_flat = distance_flat.astype(np.float32)
+    return TerritoryContext(gain_flat, value_flat, distance_flat, float(sum(u.shape)), horizon, k)
