@@ -103,7 +103,8 @@ def check_memory(cols: int, rows: int, cfg: PlannerConfig, what: str, available_
 
 def stage_time_s(cols: int, rows: int, cfg: PlannerConfig) -> float:
     """Estimated planning time of one stage (module docstring)."""
-    per_cell = _GUIDED_S_PER_CELL if cfg.fitness == "guided" else _PAPER_S_PER_CELL
+    # territory reads the whole map only in the flat landscape (guided: every UAV, every stage): guided bounds it
+    per_cell = _PAPER_S_PER_CELL if cfg.fitness == "paper" else _GUIDED_S_PER_CELL
     if cfg.optimizer == "exact":
         per_uav = _EXACT_S_PER_UAV_AT_H7 * 3.0 ** max(cfg.horizon_steps - 7, 0)
     else:

@@ -1,43 +1,47 @@
-"""The `lanes` fitness: sweep alongside the searched ground, leave no holes, look one cell ahead.
+"""The `territory` fitness: own ground first, holes before open ground, lanes along the searched edge.
 
-`guided` (the default) inherits the paper's Eq. 19: 0.6 R1 + 0.4 R2, where one turn costs as
-much as 3.7 new cells, plus a frontier attraction that only breaks ties while cells are in reach.
-The UAVs then sweep greedily, cut diagonals across open ground and leave single cells and thin
-slivers behind along every sweep; the last 5 % costs a third of the run (95 % at 60 stages on the
-circle, 99 % at 85). `lanes` scores a path by what it leaves behind as well as by what it finds:
+`guided` (the default) inherits the paper's Eq. 19, 0.6 R1 + 0.4 R2, where one turn costs as
+much as 3.7 new cells, and a frontier attraction that only breaks ties while cells are in reach.
+Its UAVs sweep greedily, cut diagonals across open ground, leave single cells and slivers behind
+every sweep and, when their ground is done, all chase the nearest fragment: the last 5 % costs a
+third of the run (circle: 95 % at 60 stages, 99 % at 85). `territory` scores a path by what it
+leaves behind and by where it ends as well as by what it finds:
 
-- Hole-first weights. An unsearched mission cell c is worth w(c) = 1 + ENCLOSURE (b(c) / 8)^2,
-  where b(c) counts its 8 neighbours that are not unsearched (searched, outside the mission, or
-  beyond the raster): an isolated hole is worth 1 + ENCLOSURE, a cell in open ground 1. A path
-  that runs alongside the searched boundary collects the boundary cells' bonus, so sweeps come
-  out as strips that close on the previous one (the lane reward), and a hole is taken while the
-  UAV passes instead of costing a detour at the end.
-- Score = sum of w over the path's distinct window cells / (5 H)
+- Hole-first weights (the lane reward). An unsearched mission cell c is worth
+  w(c) = 1 + ENCLOSURE (b(c) / 8)^2, b(c) = its 8 neighbours that are not unsearched (searched,
+  outside the mission, beyond the raster): an isolated hole 1 + ENCLOSURE = 5, a cell of open
+  ground 1. A path alongside the searched edge collects the edge cells' bonus, so sweeps close on
+  the previous strip instead of leaving a sliver, and a hole is taken in passing, not in the end
+  game.
+- score = sum of w over the path's distinct window cells / (5 H)
           - TURN_COST turns / H
-          + LOOK_AHEAD V(end cell + LOOK_AHEAD_CELLS along the end heading)
-          - ATTRACTION d_end / d_max,
-  where V is the mean of w over a LOOK_BOX x LOOK_BOX box (the work waiting where the path
-  points), d_end the chessboard distance from the path's end to the nearest unsearched cell
-  (distance_transform_cdt) and d_max the padded grid's rows + cols. Turns are nearly free
-  (0.05 / H of a stage, a tenth of a cell): the target is stages to coverage, and turning is
-  what closes lanes.
-- Feasibility is `fitness.score_paths`'s: the flyable area and sd, the same penalty.
+          + LOOK_AHEAD V(the cell LOOK_AHEAD_CELLS beyond the path's end, along its end heading)
+          - ATTRACTION d_end / d_max
+  V: the mean of w over a LOOK_BOX x LOOK_BOX box (the work where the path points next);
+  d_end: the chessboard distance from the path's end to the nearest unsearched cell of the UAV's
+  own territory (distance_transform_cdt); d_max: the padded grid's rows + cols. Turns are nearly
+  free (a tenth of a cell each): the goal is stages to coverage, and turning is what closes lanes.
+- Territory. The UAV's territory is the set of cells no nearer (chessboard) to any UAV in its
+  range than to itself: a Voronoi partition among itself and its neighbours. It decides where the
+  UAV heads (d_end above, and in the flat landscape the nearest unsearched cell of its territory,
+  of any cell when its territory has none), so two UAVs in range stop chasing the same fragment.
+  Weighting the cells of a neighbour's side lower as well was measured and left out (99 % came
+  later on 6 of the 8 tuning maps).
+- Feasibility is fitness.score_paths's, as in every mode: the flyable area, sd, the same penalty.
 
-What a UAV knows. The weights come from the UAV's own predicted map only (PlanContext's
-unsearched grid: its fused map, plus the windows of the paths published this stage by the UAVs
-in range; decsmu.plan_one builds it) and its own position. Nothing else: no other UAV's map,
-no global coverage, no position of a UAV out of range (sd uses the in-range tracks as every
-mode does). A Voronoi partition of the unsearched cells among the UAVs in range (cells nearer a
-neighbour's predicted position weighted lower) was measured and left out: with cd = 20 the UAVs
-are seldom in range, and weighting the neighbours' side down made 99 % later on 6 of the 8
-tuning maps (BENCHMARKS.md Sec. 19).
+What a UAV knows, exactly. Its own predicted map (PlanContext's unsearched grid: its fused map
+plus the windows of the paths published this stage by the UAVs in range, decsmu.plan_one), its
+own cell, and the first cell of each in-range UAV's predicted track (its published path, or
+straight ahead for a UAV that has not planned yet; in `planner serve`, the not-yet-flown
+waypoints of the vehicles within cd). Nothing else: no other UAV's map, no global coverage, no
+position of a UAV out of range, no memory between stages.
 
-Cost. Weights and box values are computed on a patch of radius H + LOOK_AHEAD_CELLS +
-LOOK_BOX // 2 + 1 around the UAV (15 cells for H = 7) and pasted into the padded flat grids the
-path tables gather from (decsmu.Grid indexing). The distance is taken within the patch when the
-patch holds an unsearched cell, else over the whole padded map (the flat landscape, as guided).
-One UAV costs about as much as with guided (one float gather of the window cells instead of a
-uint8 one; no whole-map distance transform while work is near).
+Cost. Weights, box values and distances are computed on a patch of radius H + LOOK_AHEAD_CELLS +
+LOOK_BOX // 2 + 1 cells around the UAV (13 for H = 7; exact, since no path reads beyond it) and
+pasted into zero grids in decsmu.Grid's padded flat indexing, so the path tables gather from them
+as from the unsearched grid; the whole map is read only in the flat landscape (one
+distance_transform_cdt, as guided does for every UAV). The hook in the core is one branch in
+fitness.score_paths and one in decsmu._context (PlanContext.territory).
 """
 
 from __future__ import annotations
@@ -64,6 +68,8 @@ class TerritoryWeights:
     look_ahead_cells: int = 1
     look_box_cells: int = 9
     attraction: float = 1.0
+    own_territory: bool = True  # False: head for the nearest unsearched cell of anyone's (ablation)
+    neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
 
 
 TERRITORY = TerritoryWeights()
@@ -166,12 +172,15 @@ def territory_context(
     blocked = 9.0 - 9.0 * uniform_filter(near, size=3, mode="constant", cval=0.0)
     w = near * (1.0 + k.enclosure * (blocked / 8.0) ** 2)
     value = uniform_filter(w, size=k.look_box_cells, mode="constant")
+    neighbours = [(int(track[0][0]) - col, int(track[0][1]) - row) for track in others] if k.own_territory else []
+    span = np.arange(-radius, radius + 1)
+    own = _own(span[:, None], span[None, :], neighbours)
+    if own is not None and k.neighbour_weight != 1.0:
+        w = np.where(own, w, np.float32(k.neighbour_weight) * w)
+        value = uniform_filter(w, size=k.look_box_cells, mode="constant")
     g, v = slice(radius - r_gain, radius + r_gain + 1), slice(radius - r_value, radius + r_value + 1)
     gain_flat = _paste(u.shape, w[g, g], pr, pc)
     value_flat = _paste(u.shape, value[v, v], pr, pc)
-    neighbours = [(int(track[0][0]) - col, int(track[0][1]) - row) for track in others]
-    span = np.arange(-radius, radius + 1)
-    own = _own(span[:, None], span[None, :], neighbours)
     target = patch if own is None else patch & own
     if target.any():  # work of its own near: distances within the patch (every path ends inside it)
         distance_flat = _paste(u.shape, distance_transform_cdt(~target, metric="chessboard"), pr, pc)

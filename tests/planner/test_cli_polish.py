@@ -65,7 +65,7 @@ def test_config_option_defaults_come_from_planner_config(command, capsys):
     for option, default in [
         ("--seed SEED", d.seed),
         ("--optimizer {exact,de}", d.optimizer),
-        ("--fitness {guided,paper}", d.fitness),
+        ("--fitness {guided,paper,territory}", d.fitness),
         ("--uavs N", d.n_uavs),
         ("--stages N", d.stages),
     ]:

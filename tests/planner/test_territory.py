@@ -1,0 +1,198 @@
+"""The territory fitness (planner.territory): what a UAV's plan may depend on, sd, determinism,
+its weights, and `paper` / `guided` unchanged by its hook in fitness.score_paths and decsmu._context."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from planner import decsmu
+from planner.config import FITNESSES, PlannerConfig
+from planner.decsmu import Grid, _context, initial_state, plan_one, plan_stage
+from planner.fitness import INFEASIBLE_PENALTY, PlanContext, paper_fitness
+from planner.offline import run_offline
+from planner.territory import territory_context
+
+TERR = PlannerConfig(fitness="territory")
+NOBODY = np.zeros((0, 7, 2), dtype=np.int64)
+
+
+def disc(size=40, radius=15):
+    yy, xx = np.mgrid[0:size, 0:size]
+    return (xx + 0.5 - size / 2) ** 2 + (yy + 0.5 - size / 2) ** 2 <= radius**2
+
+
+def reference_score_paths(geom, ctx: PlanContext, cfg: PlannerConfig):
+    """fitness.score_paths as it stood before the territory hook (main at e3ffb43), verbatim."""
+    horizon = cfg.horizon_steps
+    window = np.take(ctx.unsearched_flat, ctx.base_flat + geom.window_flat, mode="clip")
+    dcov = window.sum(axis=1, dtype=np.int64)
+    fit = paper_fitness(dcov, geom.n_turns, ctx.on_mission_cell, cfg)
+    violations = np.zeros(len(dcov), dtype=np.int64)
+    start = np.asarray(ctx.start)
+    lo, hi = np.asarray(ctx.flyable_min), np.asarray(ctx.flyable_max)
+    if (start - lo).min() < horizon or (hi - start).min() < horizon:
+        positions = geom.steps + start
+        violations += np.count_nonzero(((positions < lo) | (positions > hi)).any(axis=2), axis=1)
+    reach = horizon + cfg.safety_distance_cells
+    for track in ctx.others:
+        if np.abs(track - start).max(axis=1).min() <= reach:
+            gaps = geom.steps + (start - track)
+            violations += np.count_nonzero((gaps * gaps).sum(axis=2) <= cfg.safety_distance_cells**2, axis=1)
+    if ctx.distance_flat is not None:
+        d_end = ctx.distance_flat[ctx.base_flat + geom.end_flat] / ctx.distance_max
+        if ctx.distance_flat[ctx.base_flat] <= horizon + cfg.view_radius_cells:
+            fit = fit - 1e-6 * d_end
+        else:
+            fit = 1e-3 * fit - d_end
+    return fit - INFEASIBLE_PENALTY * violations, dcov, violations
+
+
+def test_territory_is_a_fitness_of_the_config():
+    assert "territory" in FITNESSES and FITNESSES[:2] == ("guided", "paper")
+    assert PlannerConfig(fitness="territory").fitness == "territory"
+    assert PlannerConfig().fitness == "guided"  # the default is the lead's decision, unchanged
+
+
+@pytest.mark.parametrize("fitness", ["paper", "guided"])
+@pytest.mark.parametrize("optimizer", ["exact", "de"])
+def test_paper_and_guided_plan_exactly_as_before_the_hook(fitness, optimizer, monkeypatch):
+    mission = disc()
+    cfg = PlannerConfig(fitness=fitness, optimizer=optimizer, stages=15, population_size=20, generations=10)
+    starts = np.array([[5, 5, 7], [34, 5, 5], [34, 34, 3], [5, 34, 1]])
+    new = run_offline(mission, starts, cfg)
+    assert decsmu._context(Grid.for_config(mission, cfg), mission, 5, 5, NOBODY, cfg).territory is None
+    monkeypatch.setattr(decsmu, "score_paths", reference_score_paths)
+    old = run_offline(mission, starts, cfg)
+    assert np.array_equal(new.paths, old.paths)
+    assert new.coverage_per_stage == old.coverage_per_stage
+    assert new.coverage > 0.3  # the runs really searched
+
+
+def _two_groups(cfg):
+    """UAVs 0, 1 close together in the west, UAVs 2, 3 in the east, farther apart than cd."""
+    mission = np.zeros((40, 80), dtype=bool)
+    mission[5:35, 5:75] = True
+    grid = Grid.for_config(mission, cfg)
+    starts = np.array([[10, 10, 0], [10, 20, 0], [70, 10, 4], [70, 20, 4]])
+    return grid, initial_state(grid, starts, cfg)
+
+
+def test_a_uavs_plan_ignores_the_maps_and_positions_of_uavs_out_of_its_range():
+    grid, state = _two_groups(TERR)
+    assert not decsmu.comm_matrix(state.positions, TERR.comm_distance_cells)[:2, 2:].any()
+    base = plan_stage(grid, state, TERR, np.random.default_rng(0))
+    local = state.local_searched.copy()
+    local[3, 5:35, 40:75] = True  # UAV 3's own map (ground only it has heard of)
+    local[2, 5:35, 40:75] = True  # and UAV 2's
+    positions = state.positions.copy()
+    positions[2] = [66, 28]  # UAV 2 elsewhere in the east
+    changed = plan_stage(
+        grid, decsmu.replace(state, local_searched=local, positions=positions), TERR, np.random.default_rng(0)
+    )
+    assert np.array_equal(changed.positions[:2], base.positions[:2])  # the western pair sees none of it
+    assert not np.array_equal(changed.positions[2:], base.positions[2:])  # the eastern pair does
+
+
+def test_a_neighbour_in_range_moves_the_target_to_this_uavs_own_side():
+    mission = np.zeros((40, 60), dtype=bool)
+    mission[18:22, 2:6] = True  # a fragment in the west
+    mission[18:22, 54:58] = True  # and one in the east, both far beyond reach
+    grid = Grid.for_config(mission, TERR)
+    searched = np.zeros_like(mission)
+    alone = _context(grid, searched, 28, 20, NOBODY, TERR).territory  # 22 cells from the west one, 26 from the east
+    near_west = np.array([[21 - k, 20] for k in range(1, 8)], dtype=np.int64)[None]  # a UAV 8 cells west, in range
+    shared = _context(grid, searched, 28, 20, near_west, TERR).territory
+    east, west = grid.flat_index(36, 20), grid.flat_index(20, 20)
+    assert alone.distance_flat[west] < alone.distance_flat[east]  # alone: the nearer (western) fragment
+    assert shared.distance_flat[east] < shared.distance_flat[west]  # the west is the neighbour's: go east
+    # The weights (what a path finds) are this UAV's map only; the neighbour changes none of them.
+    assert np.array_equal(shared.gain_flat, alone.gain_flat)
+
+
+def test_a_hole_in_the_searched_ground_is_worth_more_than_open_ground():
+    mission = np.ones((40, 40), dtype=bool)
+    searched = np.zeros_like(mission)
+    searched[15:26, 15:26] = True
+    searched[20, 20] = False  # one unsearched cell inside searched ground
+    grid = Grid.for_config(mission, TERR)
+    gain = _context(grid, searched, 20, 22, NOBODY, TERR).territory.gain_flat
+    hole, edge, open_ground = (gain[grid.flat_index(c, r)] for c, r in [(20, 20), (26, 20), (28, 22)])
+    assert hole == pytest.approx(5.0) and open_ground == pytest.approx(1.0) and open_ground < edge < hole
+    assert gain[grid.flat_index(21, 21)] == 0  # searched: worth nothing
+    far = _context(grid, searched, 20, 22, NOBODY, TERR).territory.gain_flat[grid.flat_index(39, 39)]
+    assert far == 0  # beyond every path's reach nothing is computed
+
+
+def test_the_patch_gives_what_the_whole_map_would():
+    rng = np.random.default_rng(3)
+    mission = disc(60, 27)
+    searched = rng.random(mission.shape) < 0.5
+    grid = Grid.for_config(mission, TERR)
+    unsearched = grid.padded(mission & ~searched)
+    ctx = territory_context(unsearched, grid.pad_cells, 30, 31, NOBODY, TERR)
+    # the weights straight from the definition, on the whole padded map
+    u = unsearched
+    blocked = np.zeros(u.shape)
+    p = np.pad(u, 1)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            if dr or dc:
+                blocked += ~p[1 + dr : 1 + dr + u.shape[0], 1 + dc : 1 + dc + u.shape[1]]
+    w = u * (1.0 + 4.0 * (blocked / 8.0) ** 2)
+    pr, pc = 31 + grid.pad_cells, 30 + grid.pad_cells
+    near = slice(pr - 8, pr + 9), slice(pc - 8, pc + 9)
+    got = ctx.gain_flat[:-1].reshape(u.shape)
+    assert np.allclose(got[near], w[near])
+
+
+def test_territory_keeps_sd_between_every_pair_and_is_deterministic():
+    mission = disc(50, 20)
+    cfg = PlannerConfig(fitness="territory", stages=40)
+    starts = np.array([[10, 10, 7], [13, 10, 7], [40, 40, 3], [3, 46, 1]])  # two start side by side
+    a = run_offline(mission, starts, cfg)
+    b = run_offline(mission, starts, cfg)
+    assert np.array_equal(a.paths, b.paths) and a.coverage_per_stage == b.coverage_per_stage
+    assert a.infeasible_stages == 0
+    gaps = a.paths[:, None, 1:, :] - a.paths[None, :, 1:, :]
+    dist = np.sqrt((gaps**2).sum(axis=3))
+    assert dist[~np.eye(4, dtype=bool)].min() > cfg.safety_distance_cells  # every planned step, every pair
+    assert a.coverage > 0.95
+
+
+def test_territory_with_de_is_deterministic_for_a_seed():
+    mission = disc()
+    cfg = PlannerConfig(fitness="territory", optimizer="de", stages=6, population_size=20, generations=10)
+    starts = np.array([[5, 5, 7], [34, 34, 3]])
+    a, b = run_offline(mission, starts, cfg), run_offline(mission, starts, cfg)
+    assert np.array_equal(a.paths, b.paths)
+    assert a.coverage > 0.05
+
+
+def test_territory_covers_faster_than_guided_on_a_small_disc():
+    mission = disc(50, 22)
+    starts = np.array([[3, 3, 7], [46, 3, 5], [46, 46, 3], [3, 46, 1]])
+    runs = {f: run_offline(mission, starts, PlannerConfig(fitness=f, stages=60)) for f in ("guided", "territory")}
+
+    def to99(r):
+        return next(k for k, c in enumerate(r.coverage_per_stage + [1.0], 1) if c >= 0.99)
+
+    assert to99(runs["territory"]) < to99(runs["guided"])
+
+
+def test_plan_one_with_the_exact_optimiser_draws_no_random_number():
+    grid, state = _two_groups(TERR)
+    args = (grid, state.local_searched[0], 10, 10, 0, [], NOBODY, TERR)
+    assert np.array_equal(
+        plan_one(*args, np.random.default_rng(0)).turns, plan_one(*args, np.random.default_rng(5)).turns
+    )
+
+
+def test_weights_can_be_given_explicitly():
+    mission = np.ones((30, 30), dtype=bool)
+    grid = Grid.for_config(mission, TERR)
+    u = grid.padded(mission)
+    from planner.territory import TERRITORY
+
+    flat = territory_context(u, grid.pad_cells, 15, 15, NOBODY, TERR, replace(TERRITORY, enclosure=0.0))
+    assert flat.gain_flat.max() == pytest.approx(1.0)  # no hole bonus: every unsearched cell worth 1
