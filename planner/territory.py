@@ -49,7 +49,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import distance_transform_cdt, uniform_filter
+from scipy.ndimage import distance_transform_cdt
 
 from planner.config import PlannerConfig
 from planner.motion import HEADING_VECTORS
@@ -80,10 +80,15 @@ _AHEAD: dict[tuple[int, int, int], tuple[PathGeometry, np.ndarray]] = {}
 class TerritoryContext:
     """One UAV's gather grids, in decsmu.Grid's padded flat indexing, each with a trailing 0.
 
-    gain_flat: w(c) (0 on searched and non-mission cells); value_flat: V; distance_flat: d_end.
+    gain_flat: w(c) + offset on unsearched cells, 0 elsewhere: a path's sum over its window cells
+    is offset x dcov + its gain, so one gather and one sum give both. dcov is read back exactly
+    (offset, a power of two, exceeds any window's gain); so is the gain when every w is a dyadic
+    fraction (ENCLOSURE = 4: w = 1 + b^2 / 16), else within float32 rounding. value_flat: V;
+    distance_flat: d_end.
     """
 
     gain_flat: np.ndarray
+    offset: float
     value_flat: np.ndarray
     distance_flat: np.ndarray
     distance_max: float
@@ -92,13 +97,15 @@ class TerritoryContext:
 
     def fitness(self, geom: PathGeometry, base_flat: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """(score without feasibility, dcov: the new cells) for every path of `geom`."""
-        gains = np.take(self.gain_flat, base_flat + geom.window_flat, mode="clip")
-        dcov = np.count_nonzero(gains, axis=1)
+        total = np.take(self.gain_flat, base_flat + geom.window_flat, mode="clip").sum(axis=1)
+        offset = np.float32(self.offset)
+        cells = np.floor(total / offset)
+        gain = total - cells * offset
         k = self.weights
         value = np.take(self.value_flat, base_flat + _ahead_flat(geom, width, k.look_ahead_cells), mode="clip")
         d_end = np.take(self.distance_flat, base_flat + geom.end_flat, mode="clip") / self.distance_max
-        fit = gains.sum(axis=1) / (5.0 * self.horizon) - k.turn_cost * geom.n_turns / self.horizon
-        return fit + k.look_ahead * value - k.attraction * d_end, dcov
+        fit = gain / (5.0 * self.horizon) - k.turn_cost * geom.n_turns / self.horizon
+        return fit + k.look_ahead * value - k.attraction * d_end, cells.astype(np.int64)
 
 
 def _ahead_flat(geom: PathGeometry, width: int, cells: int) -> np.ndarray:
@@ -135,6 +142,16 @@ def _paste(shape: tuple[int, int], patch: np.ndarray, r: int, c: int) -> np.ndar
     return out
 
 
+def _box_sum(a: np.ndarray, size: int) -> np.ndarray:
+    """Sum of `a` over the size x size box centred on each cell, 0 beyond its edges (an integral
+    image: cheaper than scipy.ndimage.uniform_filter on a patch this small)."""
+    half = size // 2
+    s = np.zeros((a.shape[0] + 2 * half + 1, a.shape[1] + 2 * half + 1), dtype=np.float32)
+    s[half + 1 : half + 1 + a.shape[0], half + 1 : half + 1 + a.shape[1]] = a
+    s = s.cumsum(axis=0).cumsum(axis=1)
+    return s[size:, size:] - s[:-size, size:] - s[size:, :-size] + s[:-size, :-size]
+
+
 def _own(rows: np.ndarray, cols: np.ndarray, neighbours: list[tuple[int, int]]) -> np.ndarray | None:
     """Cells at (rows, cols) relative to the UAV that are no nearer (chessboard) to any neighbour
     at a relative (dcol, drow) than to the UAV: its territory. None when it knows no neighbour."""
@@ -169,17 +186,19 @@ def territory_context(
     radius = max(r_gain, r_value + k.look_box_cells // 2) + 1
     patch = _window(u, pr, pc, radius)
     near = patch.astype(np.float32)
-    blocked = 9.0 - 9.0 * uniform_filter(near, size=3, mode="constant", cval=0.0)
+    blocked = 9.0 - _box_sum(near, 3)  # beyond the patch counts as blocked; no path reads that far
     w = near * (1.0 + k.enclosure * (blocked / 8.0) ** 2)
-    value = uniform_filter(w, size=k.look_box_cells, mode="constant")
+    value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
     neighbours = [(int(track[0][0]) - col, int(track[0][1]) - row) for track in others] if k.own_territory else []
     span = np.arange(-radius, radius + 1)
     own = _own(span[:, None], span[None, :], neighbours)
     if own is not None and k.neighbour_weight != 1.0:
         w = np.where(own, w, np.float32(k.neighbour_weight) * w)
-        value = uniform_filter(w, size=k.look_box_cells, mode="constant")
+        value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
     g, v = slice(radius - r_gain, radius + r_gain + 1), slice(radius - r_value, radius + r_value + 1)
-    gain_flat = _paste(u.shape, w[g, g], pr, pc)
+    # a power of two above any window's gain: (2r + 1)^2 H cells at most, each worth 1 + ENCLOSURE at most
+    offset = 2.0 ** np.ceil(np.log2((1.0 + k.enclosure) * (2 * cfg.view_radius_cells + 1) ** 2 * horizon + 1.0))
+    gain_flat = _paste(u.shape, np.where(near[g, g] > 0, w[g, g] + np.float32(offset), 0), pr, pc)
     value_flat = _paste(u.shape, value[v, v], pr, pc)
     target = patch if own is None else patch & own
     if target.any():  # work of its own near: distances within the patch (every path ends inside it)
@@ -194,4 +213,4 @@ def territory_context(
         else:
             distance_flat = np.zeros(u.size + 1)
         distance_flat = distance_flat.astype(np.float32)
-    return TerritoryContext(gain_flat, value_flat, distance_flat, float(sum(u.shape)), horizon, k)
+    return TerritoryContext(gain_flat, float(offset), value_flat, distance_flat, float(sum(u.shape)), horizon, k)

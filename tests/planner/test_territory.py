@@ -48,6 +48,11 @@ def reference_score_paths(geom, ctx: PlanContext, cfg: PlannerConfig):
     return fit - INFEASIBLE_PENALTY * violations, dcov, violations
 
 
+def weights(ctx):
+    """w(c) on the padded flat grid (territory stores w + offset on unsearched cells)."""
+    return np.where(ctx.gain_flat > 0, ctx.gain_flat - ctx.offset, 0.0)
+
+
 def test_territory_is_a_fitness_of_the_config():
     assert "territory" in FITNESSES and FITNESSES[:2] == ("guided", "paper")
     assert PlannerConfig(fitness="territory").fitness == "territory"
@@ -107,7 +112,7 @@ def test_a_neighbour_in_range_moves_the_target_to_this_uavs_own_side():
     assert alone.distance_flat[west] < alone.distance_flat[east]  # alone: the nearer (western) fragment
     assert shared.distance_flat[east] < shared.distance_flat[west]  # the west is the neighbour's: go east
     # The weights (what a path finds) are this UAV's map only; the neighbour changes none of them.
-    assert np.array_equal(shared.gain_flat, alone.gain_flat)
+    assert np.array_equal(weights(shared), weights(alone))
 
 
 def test_a_hole_in_the_searched_ground_is_worth_more_than_open_ground():
@@ -116,12 +121,11 @@ def test_a_hole_in_the_searched_ground_is_worth_more_than_open_ground():
     searched[15:26, 15:26] = True
     searched[20, 20] = False  # one unsearched cell inside searched ground
     grid = Grid.for_config(mission, TERR)
-    gain = _context(grid, searched, 20, 22, NOBODY, TERR).territory.gain_flat
+    gain = weights(_context(grid, searched, 20, 22, NOBODY, TERR).territory)
     hole, edge, open_ground = (gain[grid.flat_index(c, r)] for c, r in [(20, 20), (26, 20), (28, 22)])
     assert hole == pytest.approx(5.0) and open_ground == pytest.approx(1.0) and open_ground < edge < hole
     assert gain[grid.flat_index(21, 21)] == 0  # searched: worth nothing
-    far = _context(grid, searched, 20, 22, NOBODY, TERR).territory.gain_flat[grid.flat_index(39, 39)]
-    assert far == 0  # beyond every path's reach nothing is computed
+    assert gain[grid.flat_index(39, 39)] == 0  # beyond every path's reach nothing is computed
 
 
 def test_the_patch_gives_what_the_whole_map_would():
@@ -142,7 +146,7 @@ def test_the_patch_gives_what_the_whole_map_would():
     w = u * (1.0 + 4.0 * (blocked / 8.0) ** 2)
     pr, pc = 31 + grid.pad_cells, 30 + grid.pad_cells
     near = slice(pr - 8, pr + 9), slice(pc - 8, pc + 9)
-    got = ctx.gain_flat[:-1].reshape(u.shape)
+    got = weights(ctx)[:-1].reshape(u.shape)
     assert np.allclose(got[near], w[near])
 
 
@@ -195,4 +199,4 @@ def test_weights_can_be_given_explicitly():
     from planner.territory import TERRITORY
 
     flat = territory_context(u, grid.pad_cells, 15, 15, NOBODY, TERR, replace(TERRITORY, enclosure=0.0))
-    assert flat.gain_flat.max() == pytest.approx(1.0)  # no hole bonus: every unsearched cell worth 1
+    assert weights(flat).max() == pytest.approx(1.0)  # no hole bonus: every unsearched cell worth 1
