@@ -4,7 +4,10 @@ Each map is run offline (planner.offline.run_offline) with the default config (4
 exact optimiser, cd = 20, sd = 1.5), seed 0, a budget of --stages stages, once per fitness; the
 canonical maps start from the starts in their files, the islands from the corners (as
 planner.bench does). Prints a Markdown table: stages to 95 / 99 / 99.9 %, coverage after 50 and
-100 stages, turns per UAV (mean) and the median planning time per stage (ms, all UAVs).
+100 stages, turns per UAV (mean) and the median planning time per stage (ms, all UAVs; with
+--repeat N the least of N runs' medians, and --jobs 1 runs every map's fitnesses one after the
+other in one process, so their times compare). --params '{"enclosure": 0}' overrides
+planner.territory.TerritoryWeights (the ablations of BENCHMARKS.md Sec. 19).
 """
 
 from __future__ import annotations
@@ -14,17 +17,28 @@ import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
 from planner.bench import resolve_map
 from planner.config import PlannerConfig
+from planner.gen_islands import HELD_OUT, TUNING
 from planner.maps import load_map
 from planner.offline import run_offline
 
 __all__ = ["main", "stages_to"]
 
-TUNING_MAPS = ("circle", "rectangle", "nonconvex", "island", "malta")
+GOAL_MAPS = ("circle", "rectangle", "nonconvex", "island", "malta")  # issue 11's maps (tuned on)
+GENERATED = Path(__file__).resolve().parent.parent / "maps" / "generated"
+DEFAULT_MAPS = GOAL_MAPS + tuple(str(GENERATED / f"{n}.png") for n in TUNING + HELD_OUT)
+
+
+def _map_set(name: str) -> str:
+    stem = Path(name).stem
+    if stem in HELD_OUT:
+        return "held out"
+    return "tuning" if stem in TUNING or name in GOAL_MAPS else "-"
 
 
 def stages_to(coverage_per_stage: list[float], fraction: float) -> int | None:
@@ -33,8 +47,8 @@ def stages_to(coverage_per_stage: list[float], fraction: float) -> int | None:
     return int(reached[0]) + 1 if len(reached) else None
 
 
-def _one(task: tuple[str, str, int, int, dict]) -> dict:
-    map_name, fitness, stages, seed, params = task
+def _one(task: tuple[str, str, int, int, dict, int]) -> dict:
+    map_name, fitness, stages, seed, params, repeat = task
     if params:
         from dataclasses import replace
 
@@ -43,10 +57,14 @@ def _one(task: tuple[str, str, int, int, dict]) -> dict:
         territory.TERRITORY = replace(territory.TERRITORY, **params)
     mission_map = load_map(resolve_map(map_name))
     cfg = PlannerConfig(stages=stages, fitness=fitness, seed=seed)
-    result = run_offline(mission_map.mission, mission_map.start_array(cfg.n_uavs), cfg)
+    medians = []
+    for _ in range(repeat):  # the same run (a seed fixes it) timed `repeat` times: the least median
+        result = run_offline(mission_map.mission, mission_map.start_array(cfg.n_uavs), cfg)
+        medians.append(float(np.median(result.planning_time_per_stage_s)))
     c = result.coverage_per_stage
     return {
-        "map": map_name,
+        "map": Path(map_name).stem if map_name not in GOAL_MAPS else map_name,
+        "set": _map_set(map_name),
         "fitness": fitness,
         "to95": stages_to(c, 0.95),
         "to99": stages_to(c, 0.99),
@@ -54,7 +72,7 @@ def _one(task: tuple[str, str, int, int, dict]) -> dict:
         "at50": 100.0 * c[min(49, len(c) - 1)],
         "at100": 100.0 * c[min(99, len(c) - 1)],
         "turns": float(np.mean(result.turns_per_uav)),
-        "ms": 1000.0 * float(np.median(result.planning_time_per_stage_s)),
+        "ms": 1000.0 * min(medians),
     }
 
 
@@ -64,24 +82,30 @@ def _cell(v: int | None) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m planner.bench_territory", description=__doc__.splitlines()[0])
-    p.add_argument("--maps", nargs="+", default=list(TUNING_MAPS), help="map names in maps/ or paths")
-    p.add_argument("--fitness", nargs="+", default=["guided", "territory"])
-    p.add_argument("--stages", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument(
+        "--maps",
+        nargs="+",
+        default=list(DEFAULT_MAPS),
+        help="map names in maps/ or paths (default: the five goal maps and maps/generated's six)",
+    )
+    p.add_argument("--fitness", nargs="+", default=["guided", "territory"], help="fitnesses (default guided territory)")
+    p.add_argument("--stages", type=int, default=200, help="stage budget of each run (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="planner seed (default 0)")
+    p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
     args = p.parse_args(argv)
     params = json.loads(args.params) if args.params else {}
-    tasks = [(m, f, args.stages, args.seed, params) for m in args.maps for f in args.fitness]
+    tasks = [(m, f, args.stages, args.seed, params, args.repeat) for m in args.maps for f in args.fitness]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(_one, tasks))
     print(f"{args.stages} stages, seed {args.seed}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s")
-    print("| map | fitness | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | ms/stage |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| map | set | fitness | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | ms/stage |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['map']} | {r['fitness']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
+            f"| {r['map']} | {r['set']} | {r['fitness']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
             f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['ms']:.2f} |"
         )
     return 0
