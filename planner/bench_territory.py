@@ -27,7 +27,7 @@ from planner.gen_islands import HELD_OUT, TUNING
 from planner.maps import load_map
 from planner.offline import run_offline
 
-__all__ = ["main", "stages_to"]
+__all__ = ["lane_bound_stages", "main", "stages_to"]
 
 GOAL_MAPS = ("circle", "rectangle", "nonconvex", "island", "malta")  # issue 11's maps (tuned on)
 GENERATED = Path(__file__).resolve().parent.parent / "maps" / "generated"
@@ -45,6 +45,14 @@ def stages_to(coverage_per_stage: list[float], fraction: float) -> int | None:
     """The first stage (1-based) whose coverage is at least `fraction`, or None."""
     reached = np.flatnonzero(np.asarray(coverage_per_stage) >= fraction - 1e-12)
     return int(reached[0]) + 1 if len(reached) else None
+
+
+def lane_bound_stages(mission_cells: int, cfg: PlannerConfig, fraction: float = 0.99) -> int:
+    """Stages K UAVs need to reveal `fraction` of the cells on straight 3-wide lanes, 9 + 3 cells a
+    move each (DECSMU.md Sec. 7), travel and turns free. Diagonal sweeps reveal up to 5 a move, so
+    this is a yardstick, not a true bound."""
+    per_uav = fraction * mission_cells / cfg.n_uavs - (2 * cfg.view_radius_cells + 1) ** 2
+    return int(np.ceil(per_uav / ((2 * cfg.view_radius_cells + 1) * cfg.horizon_steps)))
 
 
 def _one(task: tuple[str, str, int, int, dict, int]) -> dict:
@@ -73,6 +81,7 @@ def _one(task: tuple[str, str, int, int, dict, int]) -> dict:
         "at100": 100.0 * c[min(99, len(c) - 1)],
         "turns": float(np.mean(result.turns_per_uav)),
         "ms": 1000.0 * min(medians),
+        "bound": lane_bound_stages(result.mission_cells, cfg),
     }
 
 
@@ -101,11 +110,13 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(_one, tasks))
     print(f"{args.stages} stages, seed {args.seed}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s")
-    print("| map | set | fitness | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | ms/stage |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print(
+        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | ms/stage |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['map']} | {r['set']} | {r['fitness']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
+            f"| {r['map']} | {r['set']} | {r['fitness']} | {r['bound']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
             f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['ms']:.2f} |"
         )
     return 0

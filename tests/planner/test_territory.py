@@ -200,3 +200,19 @@ def test_weights_can_be_given_explicitly():
 
     flat = territory_context(u, grid.pad_cells, 15, 15, NOBODY, TERR, replace(TERRITORY, enclosure=0.0))
     assert weights(flat).max() == pytest.approx(1.0)  # no hole bonus: every unsearched cell worth 1
+
+
+def test_stages_to_and_the_lane_yardstick():
+    from planner.bench_territory import lane_bound_stages, stages_to
+
+    assert stages_to([0.5, 0.95, 0.99], 0.95) == 2 and stages_to([0.5, 0.9], 0.95) is None
+    # DECSMU.md Sec. 7's straight-lane figures for issue 11's maps (4 UAVs, H = 7, r = 1, 99 %)
+    assert [lane_bound_stages(n, PlannerConfig()) for n in (5024, 4200, 4983, 2562, 2024)] == [59, 50, 59, 30, 24]
+
+
+def test_bench_territory_prints_a_row_per_map_and_fitness(capsys):
+    from planner.bench_territory import main
+
+    assert main(["--maps", "malta", "--stages", "3", "--jobs", "1"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| malta |")]
+    assert [row.split(" | ")[2] for row in rows] == ["guided", "territory"]
