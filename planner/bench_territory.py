@@ -55,8 +55,8 @@ def lane_bound_stages(mission_cells: int, cfg: PlannerConfig, fraction: float = 
     return int(np.ceil(per_uav / ((2 * cfg.view_radius_cells + 1) * cfg.horizon_steps)))
 
 
-def _one(task: tuple[str, str, int, int, dict, int]) -> dict:
-    map_name, fitness, stages, seed, params, repeat = task
+def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
+    map_name, fitness, stages, seed, params, repeat, starts = task
     if params:
         from dataclasses import replace
 
@@ -67,7 +67,11 @@ def _one(task: tuple[str, str, int, int, dict, int]) -> dict:
     cfg = PlannerConfig(stages=stages, fitness=fitness, seed=seed)
     medians = []
     for _ in range(repeat):  # the same run (a seed fixes it) timed `repeat` times: the least median
-        result = run_offline(mission_map.mission, mission_map.start_array(cfg.n_uavs), cfg)
+        if starts == "corners":
+            start_cells = [(x.col, x.row, x.heading) for x in mission_map.corner_starts(cfg.n_uavs)]
+        else:
+            start_cells = mission_map.start_array(cfg.n_uavs)
+        result = run_offline(mission_map.mission, start_cells, cfg)
         medians.append(float(np.median(result.planning_time_per_stage_s)))
     c = result.coverage_per_stage
     return {
@@ -101,15 +105,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stages", type=int, default=200, help="stage budget of each run (default 200)")
     p.add_argument("--seed", type=int, default=0, help="planner seed (default 0)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument(
+        "--starts",
+        choices=("map", "corners"),
+        default="map",
+        help="map: the starts in the map's file (islands: corners); corners: the raster's corners (default map)",
+    )
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
     args = p.parse_args(argv)
     params = json.loads(args.params) if args.params else {}
-    tasks = [(m, f, args.stages, args.seed, params, args.repeat) for m in args.maps for f in args.fitness]
+    tasks = [(m, f, args.stages, args.seed, params, args.repeat, args.starts) for m in args.maps for f in args.fitness]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(_one, tasks))
-    print(f"{args.stages} stages, seed {args.seed}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s")
+    print(
+        f"{args.stages} stages, seed {args.seed}, starts {args.starts}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s"
+    )
     print(
         "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | ms/stage |"
     )
