@@ -4,7 +4,9 @@ Each map is run offline (planner.offline.run_offline) with the default config (4
 exact optimiser, cd = 20, sd = 1.5), seed 0, a budget of --stages stages, once per fitness; the
 canonical maps start from the starts in their files, the islands from the corners (as
 planner.bench does). Prints a Markdown table: stages to 95 / 99 / 99.9 %, coverage after 50 and
-100 stages, turns per UAV (mean) and the median planning time per stage (ms, all UAVs; with
+100 stages, turns per UAV (mean) and the median planning time per stage (ms, all UAVs), over the
+stages up to 99 % and over all stages (once all is searched a stage is mostly the sd and edge
+checks of UAVs with nothing to do; with
 --repeat N the least of N runs' medians, and --jobs 1 runs every map's fitnesses one after the
 other in one process, so their times compare). --params '{"enclosure": 0}' overrides
 planner.territory.TerritoryWeights (the ablations of BENCHMARKS.md Sec. 19).
@@ -65,14 +67,17 @@ def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
         territory.TERRITORY = replace(territory.TERRITORY, **params)
     mission_map = load_map(resolve_map(map_name))
     cfg = PlannerConfig(stages=stages, fitness=fitness, seed=seed)
-    medians = []
+    medians, medians_work = [], []
     for _ in range(repeat):  # the same run (a seed fixes it) timed `repeat` times: the least median
         if starts == "corners":
             start_cells = [(x.col, x.row, x.heading) for x in mission_map.corner_starts(cfg.n_uavs)]
         else:
             start_cells = mission_map.start_array(cfg.n_uavs)
         result = run_offline(mission_map.mission, start_cells, cfg)
-        medians.append(float(np.median(result.planning_time_per_stage_s)))
+        times = result.planning_time_per_stage_s
+        medians.append(float(np.median(times)))
+        to99 = stages_to(result.coverage_per_stage, 0.99) or len(times)
+        medians_work.append(float(np.median(times[:to99])))
     c = result.coverage_per_stage
     return {
         "map": Path(map_name).stem if map_name not in GOAL_MAPS else map_name,
@@ -85,6 +90,7 @@ def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
         "at100": 100.0 * c[min(99, len(c) - 1)],
         "turns": float(np.mean(result.turns_per_uav)),
         "ms": 1000.0 * min(medians),
+        "ms99": 1000.0 * min(medians_work),
         "bound": lane_bound_stages(result.mission_cells, cfg),
     }
 
@@ -125,11 +131,11 @@ def main(argv: list[str] | None = None) -> int:
     print(
         "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | ms/stage |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['map']} | {r['set']} | {r['fitness']} | {r['bound']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
-            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['ms']:.2f} |"
+            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['ms99']:.2f} | {r['ms']:.2f} |"
         )
     return 0
 

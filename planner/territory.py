@@ -203,14 +203,12 @@ def territory_context(
     target = patch if own is None else patch & own
     if target.any():  # work of its own near: distances within the patch (every path ends inside it)
         distance_flat = _paste(u.shape, distance_transform_cdt(~target, metric="chessboard"), pr, pc)
-    else:  # the flat landscape: the nearest unsearched cell of its territory anywhere, else any
+    elif u.any():  # the flat landscape: the nearest unsearched cell of its territory anywhere, else any
         target = u
         own = _own(np.arange(u.shape[0])[:, None] - pr, np.arange(u.shape[1])[None, :] - pc, neighbours)
         if own is not None and (u & own).any():
             target = u & own
-        if target.any():
-            distance_flat = np.append(distance_transform_cdt(~target, metric="chessboard").ravel(), 0)
-        else:
-            distance_flat = np.zeros(u.size + 1)
-        distance_flat = distance_flat.astype(np.float32)
+        distance_flat = np.append(distance_transform_cdt(~target, metric="chessboard").ravel(), 0).astype(np.float32)
+    else:  # all searched: nothing to head for
+        distance_flat = np.zeros(u.size + 1, dtype=np.float32)
     return TerritoryContext(gain_flat, float(offset), value_flat, distance_flat, float(sum(u.shape)), horizon, k)
