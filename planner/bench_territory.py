@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.stages} stages, seed {args.seed}, starts {args.starts}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s"
     )
     print(
-        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | ms/stage |"
+        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | ms/stage to 99 % | ms/stage |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
