@@ -99,6 +99,29 @@ def _cell(v: int | None) -> str:
     return "-" if v is None else str(v)
 
 
+def speed(maps: list[str], fitnesses: list[str], repeat: int, stages: int) -> None:
+    """Stage times of the fitnesses, interleaved run by run in this one process (a shared machine's
+    load hits them alike): per map and fitness the least, over `repeat` runs, of the median stage
+    time up to 99 % coverage, and the ratio to the first fitness."""
+    print(
+        f"speed: {stages} stages, {repeat} interleaved runs each, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
+    )
+    print("| map | " + " | ".join(f"{f} ms/stage to 99 %" for f in fitnesses) + " | ratio |")
+    print("|---|" + "---|" * (len(fitnesses) + 1))
+    for name in maps:
+        mission_map = load_map(resolve_map(name))
+        best = {f: float("inf") for f in fitnesses}
+        for _ in range(repeat):
+            for f in fitnesses:
+                cfg = PlannerConfig(stages=stages, fitness=f)
+                result = run_offline(mission_map.mission, mission_map.start_array(cfg.n_uavs), cfg)
+                to99 = stages_to(result.coverage_per_stage, 0.99) or stages
+                best[f] = min(best[f], 1000.0 * float(np.median(result.planning_time_per_stage_s[:to99])))
+        ratios = " / ".join(f"{best[f] / best[fitnesses[0]]:.2f}" for f in fitnesses[1:])
+        print(f"| {Path(name).stem} | " + " | ".join(f"{best[f]:.2f}" for f in fitnesses) + f" | {ratios} |")
+    print(f"load after: {os.getloadavg()[0]:.1f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m planner.bench_territory", description=__doc__.splitlines()[0])
     p.add_argument(
@@ -119,7 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
+    p.add_argument("--speed", action="store_true", help="only the stage times, fitnesses interleaved (see speed())")
     args = p.parse_args(argv)
+    if args.speed:
+        speed(args.maps, args.fitness, max(args.repeat, 1), args.stages)
+        return 0
     params = json.loads(args.params) if args.params else {}
     tasks = [(m, f, args.stages, args.seed, params, args.repeat, args.starts) for m in args.maps for f in args.fitness]
     t0 = time.perf_counter()
