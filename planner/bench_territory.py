@@ -122,6 +122,21 @@ def speed(maps: list[str], fitnesses: list[str], repeat: int, stages: int) -> No
     print(f"load after: {os.getloadavg()[0]:.1f}")
 
 
+def summarise(paths: list[str]) -> None:
+    """The table's coverage columns for `planner run` / `planner serve` --json files."""
+    print("| file | fitness | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | upload retries / failed |")
+    print("|---|---|---|---|---|---|---|---|")
+    for path in paths:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        c = data["coverage_per_stage"]
+        uploads = f"{data['upload_retries']} / {data['upload_failures']}" if "upload_retries" in data else "-"
+        print(
+            f"| {path} | {data['config']['fitness']} | {_cell(stages_to(c, 0.95))} | {_cell(stages_to(c, 0.99))} | "
+            f"{_cell(stages_to(c, 0.999))} | {100.0 * c[min(49, len(c) - 1)]:.2f} | {100.0 * c[min(99, len(c) - 1)]:.2f} | "
+            f"{uploads} |"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m planner.bench_territory", description=__doc__.splitlines()[0])
     p.add_argument(
@@ -143,7 +158,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
     p.add_argument("--speed", action="store_true", help="only the stage times, fitnesses interleaved (see speed())")
+    p.add_argument("--summarise", nargs="+", metavar="JSON", help="only summarise planner run / serve --json files")
     args = p.parse_args(argv)
+    if args.summarise:
+        summarise(args.summarise)
+        return 0
     if args.speed:
         speed(args.maps, args.fitness, max(args.repeat, 1), args.stages)
         return 0

@@ -216,3 +216,14 @@ def test_bench_territory_prints_a_row_per_map_and_fitness(capsys):
     assert main(["--maps", "malta", "--stages", "3", "--jobs", "1"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| malta |")]
     assert [row.split(" | ")[2] for row in rows] == ["guided", "territory"]
+
+
+def test_bench_territory_summarises_run_json(tmp_path, capsys):
+    import json
+
+    from planner.bench_territory import main
+
+    out = tmp_path / "r.json"
+    out.write_text(json.dumps({"coverage_per_stage": [0.5, 0.96, 0.991], "config": {"fitness": "territory"}}))
+    assert main(["--summarise", str(out)]) == 0
+    assert f"| {out} | territory | 2 | 3 | - | 99.10 | 99.10 | - |" in capsys.readouterr().out
