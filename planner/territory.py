@@ -25,8 +25,8 @@ leaves behind and by where it ends as well as by what it finds:
   range than to itself: a Voronoi partition among itself and its neighbours. It decides where the
   UAV heads (d_end above, and in the flat landscape the nearest unsearched cell of its territory,
   of any cell when its territory has none), so two UAVs in range stop chasing the same fragment.
-  Weighting the cells of a neighbour's side lower as well was measured and left out (99 % came
-  later on 6 of the 8 tuning maps).
+  Weighting the cells of a neighbour's side lower as well was measured and left out
+  (neighbour_weight 0.3: 99 % later on 6 of the 8 tuning maps, BENCHMARKS.md Sec. 19).
 - Feasibility is fitness.score_paths's, as in every mode: the flyable area, sd, the same penalty.
 
 What a UAV knows, exactly. Its own predicted map (PlanContext's unsearched grid: its fused map
@@ -60,7 +60,8 @@ __all__ = ["TERRITORY", "TerritoryContext", "TerritoryWeights", "territory_conte
 
 @dataclass(frozen=True)
 class TerritoryWeights:
-    """The constants of the score (module docstring); tuned on BENCHMARKS.md Sec. 19's tuning maps."""
+    """The constants of the score (module docstring), tuned on BENCHMARKS.md Sec. 19's tuning maps
+    by tests/tools/tune_territory.py."""
 
     enclosure: float = 4.0
     turn_cost: float = 0.05
