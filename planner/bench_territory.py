@@ -4,7 +4,8 @@ Each map is run offline (planner.offline.run_offline) with the default config (4
 exact optimiser, cd = 20, sd = 1.5), seed 0, a budget of --stages stages, once per fitness; the
 canonical maps start from the starts in their files, the islands from the corners (as
 planner.bench does). Prints a Markdown table: stages to 95 / 99 / 99.9 %, coverage after 50 and
-100 stages, turns per UAV (mean) and the median planning time per stage (ms, all UAVs), over the
+100 stages, turns per UAV (mean), the UAV-stages flown on the least-violating path because none
+was feasible (the core's fallback), the (step, pair) closer than sd in the paths flown, and the median planning time per stage (ms, all UAVs), over the
 stages up to 99 % and over all stages (once all is searched a stage is mostly the sd and edge
 checks of UAVs with nothing to do; with
 --repeat N the least of N runs' medians, and --jobs 1 runs every map's fitnesses one after the
@@ -29,7 +30,7 @@ from planner.gen_islands import HELD_OUT, TUNING
 from planner.maps import load_map
 from planner.offline import run_offline
 
-__all__ = ["lane_bound_stages", "main", "stages_to"]
+__all__ = ["lane_bound_stages", "main", "sd_conflicts", "stages_to"]
 
 GOAL_MAPS = ("circle", "rectangle", "nonconvex", "island", "malta")  # issue 11's maps (tuned on)
 GENERATED = Path(__file__).resolve().parent.parent / "maps" / "generated"
@@ -55,6 +56,14 @@ def lane_bound_stages(mission_cells: int, cfg: PlannerConfig, fraction: float = 
     this is a yardstick, not a true bound."""
     per_uav = fraction * mission_cells / cfg.n_uavs - (2 * cfg.view_radius_cells + 1) ** 2
     return int(np.ceil(per_uav / ((2 * cfg.view_radius_cells + 1) * cfg.horizon_steps)))
+
+
+def sd_conflicts(paths: np.ndarray, sd_cells: float) -> int:
+    """(step, pair of UAVs) closer than or at sd in the flown paths (N, 1 + moves, 2), starts excluded."""
+    p = np.asarray(paths[:, 1:], dtype=np.float64)
+    gaps = p[:, None] - p[None, :]
+    close = (gaps * gaps).sum(axis=3) <= sd_cells * sd_cells
+    return int(np.count_nonzero(np.triu(np.ones(len(p), dtype=bool), 1)[:, :, None] & close))
 
 
 def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
@@ -92,6 +101,8 @@ def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
         "ms": 1000.0 * min(medians),
         "ms99": 1000.0 * min(medians_work),
         "bound": lane_bound_stages(result.mission_cells, cfg),
+        "infeasible": result.infeasible_stages,
+        "conflicts": sd_conflicts(result.paths, cfg.safety_distance_cells),
     }
 
 
@@ -175,13 +186,13 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.stages} stages, seed {args.seed}, starts {args.starts}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s"
     )
     print(
-        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | ms/stage to 99 % | ms/stage |"
+        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | infeasible UAV-stages | sd conflicts | ms/stage to 99 % | ms/stage |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['map']} | {r['set']} | {r['fitness']} | {r['bound']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
-            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['ms99']:.2f} | {r['ms']:.2f} |"
+            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['infeasible']} | {r['conflicts']} | {r['ms99']:.2f} | {r['ms']:.2f} |"
         )
     return 0
 
