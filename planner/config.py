@@ -23,7 +23,7 @@ from sim_vehicle.defaults import ACCEPTANCE_RADIUS_CELLS, AIRSPEED_M_S, MAX_TURN
 __all__ = ["EXACT_MAX_HORIZON_STEPS", "FITNESSES", "OPTIMIZERS", "PlannerConfig", "load_config"]
 
 OPTIMIZERS = ("exact", "de")
-FITNESSES = ("guided", "paper")
+FITNESSES = ("guided", "paper", "territory")
 MAX_SPEEDUP = 1000.0  # sim_vehicle's own limit
 MIN_SPEEDUP = 0.1
 # 3^9 = 19,683 paths; beyond that the precomputed tables outgrow the memory budget, so use DE.
@@ -54,7 +54,7 @@ class PlannerConfig:
     margin_cells: int | None = None  # flyable band around the raster; None means H cells
     multi_hop_fusion: bool = False  # relay maps through chains of neighbours (the paper: single hop)
     optimizer: str = "exact"  # "exact" (all 3^H paths) or "de" (the paper's DE/rand/1)
-    fitness: str = "guided"  # "guided" (paper + frontier attraction) or "paper" (Eq. 19 exactly)
+    fitness: str = "guided"  # "guided" (paper + frontier attraction), "paper" (Eq. 19 exactly), "territory"
     seed: int = 0
     # planner serve: the simulated vehicles and the link (wall-clock seconds unless said otherwise)
     speedup: float | None = None  # simulated / wall time; None: one cell of flight takes 50 ms of wall time

@@ -46,6 +46,7 @@ from planner.paths import (
     path_table,
     sequence_index,
 )
+from planner.territory import territory_context, territory_radius_cells
 
 __all__ = [
     "Grid",
@@ -335,6 +336,8 @@ def _context(
     extra = np.zeros(0, dtype=np.int64)
     if published_cells is not None and len(published_cells):
         extra = published_cells[~known.get(published_cells)]
+    if cfg.fitness == "territory":
+        return _territory_context(grid, known, extra, col, row, others, cfg)
     reach = cfg.horizon_steps + cfg.view_radius_cells  # every window cell and end of an H-step path
     guided = cfg.fitness == "guided" and known.unsearched_cells(grid) > len(extra)
     # The first box: exact distances on the patch when d0 <= r + 1 (a UAV along the frontier: its
@@ -387,6 +390,36 @@ def _context(
         flyable_min=grid.flyable_min,
         flyable_max=grid.flyable_max,
         others=others,
+    )
+
+
+def _territory_context(
+    grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, col: int, row: int, others: np.ndarray, cfg: PlannerConfig
+) -> PlanContext:
+    """The territory fitness's context (planner.territory): it heads, in its flat landscape, for the
+    nearest unsearched cell of its territory anywhere, so it reads the UAV's whole predicted map:
+    one box over the raster and the patch around the UAV that planner.territory needs, every array
+    in that box's flat indexing. Whole-map work per UAV, like the guided core before the patches;
+    the fleet-scale figures (BENCHMARKS.md Sec. 18) are guided's."""
+    rows, cols = grid.mission.shape
+    radius = territory_radius_cells(cfg)
+    rect = (min(0, row - radius), max(rows, row + radius + 1), min(0, col - radius), max(cols, col + radius + 1))
+    unsearched = _unsearched_box(grid, known, extra, rect)
+    width = unsearched.shape[1]
+    inside = 0 <= row < rows and 0 <= col < cols
+    return PlanContext(
+        unsearched_flat=np.append(unsearched.ravel(), False).view(np.uint8),
+        distance_flat=None,
+        distance_max=grid.distance_max,
+        width=width,
+        base_flat=(row - rect[0]) * width + (col - rect[2]),
+        patch_origin=(rect[2], rect[0]),
+        start=(col, row),
+        on_mission_cell=bool(inside and grid.mission[row, col]),
+        flyable_min=grid.flyable_min,
+        flyable_max=grid.flyable_max,
+        others=others,
+        territory=territory_context(unsearched, (rect[0], rect[2]), col, row, others, cfg, grid.distance_max),
     )
 
 

@@ -1,0 +1,201 @@
+"""`python -m planner.bench_territory`: stages to 95 / 99 / 99.9 % coverage, guided vs territory.
+
+Each map is run offline (planner.offline.run_offline) with the default config (4 UAVs, H = 7,
+exact optimiser, cd = 20, sd = 1.5), seed 0, a budget of --stages stages, once per fitness; the
+canonical maps start from the starts in their files, the islands from the corners (as
+planner.bench does). Prints a Markdown table: stages to 95 / 99 / 99.9 %, coverage after 50 and
+100 stages, turns per UAV (mean), the UAV-stages flown on the least-violating path because none
+was feasible (the core's fallback), the (step, pair) closer than sd in the paths flown, and the median planning time per stage (ms, all UAVs), over the
+stages up to 99 % and over all stages (once all is searched a stage is mostly the sd and edge
+checks of UAVs with nothing to do; with
+--repeat N the least of N runs' medians, and --jobs 1 runs every map's fitnesses one after the
+other in one process, so their times compare). --params '{"enclosure": 0}' overrides
+planner.territory.TerritoryWeights (the ablations of BENCHMARKS.md Sec. 19).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from planner.bench import resolve_map
+from planner.config import PlannerConfig
+from planner.gen_islands import HELD_OUT, TUNING
+from planner.maps import load_map
+from planner.offline import run_offline
+
+__all__ = ["lane_bound_stages", "main", "sd_conflicts", "stages_to"]
+
+GOAL_MAPS = ("circle", "rectangle", "nonconvex", "island", "malta")  # issue 11's maps (tuned on)
+GENERATED = Path(__file__).resolve().parent.parent / "maps" / "generated"
+DEFAULT_MAPS = GOAL_MAPS + tuple(str(GENERATED / f"{n}.png") for n in TUNING + HELD_OUT)
+
+
+def _map_set(name: str) -> str:
+    stem = Path(name).stem
+    if stem in HELD_OUT:
+        return "held out"
+    return "tuning" if stem in TUNING or name in GOAL_MAPS else "-"
+
+
+def stages_to(coverage_per_stage: list[float], fraction: float) -> int | None:
+    """The first stage (1-based) whose coverage is at least `fraction`, or None."""
+    reached = np.flatnonzero(np.asarray(coverage_per_stage) >= fraction - 1e-12)
+    return int(reached[0]) + 1 if len(reached) else None
+
+
+def lane_bound_stages(mission_cells: int, cfg: PlannerConfig, fraction: float = 0.99) -> int:
+    """Stages K UAVs need to reveal `fraction` of the cells on straight 3-wide lanes, 9 + 3 cells a
+    move each (DECSMU.md Sec. 7), travel and turns free. Diagonal sweeps reveal up to 5 a move, so
+    this is a yardstick, not a true bound."""
+    per_uav = fraction * mission_cells / cfg.n_uavs - (2 * cfg.view_radius_cells + 1) ** 2
+    return int(np.ceil(per_uav / ((2 * cfg.view_radius_cells + 1) * cfg.horizon_steps)))
+
+
+def sd_conflicts(paths: np.ndarray, sd_cells: float) -> int:
+    """(step, pair of UAVs) closer than or at sd in the flown paths (N, 1 + moves, 2), starts excluded."""
+    p = np.asarray(paths[:, 1:], dtype=np.float64)
+    gaps = p[:, None] - p[None, :]
+    close = (gaps * gaps).sum(axis=3) <= sd_cells * sd_cells
+    return int(np.count_nonzero(np.triu(np.ones(len(p), dtype=bool), 1)[:, :, None] & close))
+
+
+def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
+    map_name, fitness, stages, seed, params, repeat, starts = task
+    if params:
+        from dataclasses import replace
+
+        from planner import territory
+
+        territory.TERRITORY = replace(territory.TERRITORY, **params)
+    mission_map = load_map(resolve_map(map_name))
+    cfg = PlannerConfig(stages=stages, fitness=fitness, seed=seed)
+    medians, medians_work = [], []
+    for _ in range(repeat):  # the same run (a seed fixes it) timed `repeat` times: the least median
+        if starts == "corners":
+            start_cells = [(x.col, x.row, x.heading) for x in mission_map.corner_starts(cfg.n_uavs)]
+        else:
+            start_cells = mission_map.start_array(cfg.n_uavs)
+        result = run_offline(mission_map.mission, start_cells, cfg)
+        times = result.planning_time_per_stage_s
+        medians.append(float(np.median(times)))
+        to99 = stages_to(result.coverage_per_stage, 0.99) or len(times)
+        medians_work.append(float(np.median(times[:to99])))
+    c = result.coverage_per_stage
+    return {
+        "map": Path(map_name).stem if map_name not in GOAL_MAPS else map_name,
+        "set": _map_set(map_name),
+        "fitness": fitness,
+        "to95": stages_to(c, 0.95),
+        "to99": stages_to(c, 0.99),
+        "to999": stages_to(c, 0.999),
+        "at50": 100.0 * c[min(49, len(c) - 1)],
+        "at100": 100.0 * c[min(99, len(c) - 1)],
+        "turns": float(np.mean(result.turns_per_uav)),
+        "ms": 1000.0 * min(medians),
+        "ms99": 1000.0 * min(medians_work),
+        "bound": lane_bound_stages(result.mission_cells, cfg),
+        "infeasible": result.infeasible_stages,
+        "conflicts": sd_conflicts(result.paths, cfg.safety_distance_cells),
+    }
+
+
+def _cell(v: int | None) -> str:
+    return "-" if v is None else str(v)
+
+
+def speed(maps: list[str], fitnesses: list[str], repeat: int, stages: int) -> None:
+    """Stage times of the fitnesses, interleaved run by run in this one process (a shared machine's
+    load hits them alike): per map and fitness the least, over `repeat` runs, of the median stage
+    time up to 99 % coverage, and the ratio to the first fitness."""
+    print(
+        f"speed: {stages} stages, {repeat} interleaved runs each, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}"
+    )
+    print("| map | " + " | ".join(f"{f} ms/stage to 99 %" for f in fitnesses) + " | ratio |")
+    print("|---|" + "---|" * (len(fitnesses) + 1))
+    for name in maps:
+        mission_map = load_map(resolve_map(name))
+        best = {f: float("inf") for f in fitnesses}
+        for _ in range(repeat):
+            for f in fitnesses:
+                cfg = PlannerConfig(stages=stages, fitness=f)
+                result = run_offline(mission_map.mission, mission_map.start_array(cfg.n_uavs), cfg)
+                to99 = stages_to(result.coverage_per_stage, 0.99) or stages
+                best[f] = min(best[f], 1000.0 * float(np.median(result.planning_time_per_stage_s[:to99])))
+        ratios = " / ".join(f"{best[f] / best[fitnesses[0]]:.2f}" for f in fitnesses[1:])
+        print(f"| {Path(name).stem} | " + " | ".join(f"{best[f]:.2f}" for f in fitnesses) + f" | {ratios} |")
+    print(f"load after: {os.getloadavg()[0]:.1f}")
+
+
+def summarise(paths: list[str]) -> None:
+    """The table's coverage columns for `planner run` / `planner serve` --json files."""
+    print("| file | fitness | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | upload retries / failed |")
+    print("|---|---|---|---|---|---|---|---|")
+    for path in paths:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        c = data["coverage_per_stage"]
+        uploads = f"{data['upload_retries']} / {data['upload_failures']}" if "upload_retries" in data else "-"
+        print(
+            f"| {path} | {data['config']['fitness']} | {_cell(stages_to(c, 0.95))} | {_cell(stages_to(c, 0.99))} | "
+            f"{_cell(stages_to(c, 0.999))} | {100.0 * c[min(49, len(c) - 1)]:.2f} | {100.0 * c[min(99, len(c) - 1)]:.2f} | "
+            f"{uploads} |"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m planner.bench_territory", description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--maps",
+        nargs="+",
+        default=list(DEFAULT_MAPS),
+        help="map names in maps/ or paths (default: the five goal maps and maps/generated's six)",
+    )
+    p.add_argument("--fitness", nargs="+", default=["guided", "territory"], help="fitnesses (default guided territory)")
+    p.add_argument("--stages", type=int, default=200, help="stage budget of each run (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="planner seed (default 0)")
+    p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument(
+        "--starts",
+        choices=("map", "corners"),
+        default="map",
+        help="map: the starts in the map's file (islands: corners); corners: the raster's corners (default map)",
+    )
+    p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
+    p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
+    p.add_argument("--speed", action="store_true", help="only the stage times, fitnesses interleaved (see speed())")
+    p.add_argument("--summarise", nargs="+", metavar="JSON", help="only summarise planner run / serve --json files")
+    args = p.parse_args(argv)
+    if args.summarise:
+        summarise(args.summarise)
+        return 0
+    if args.speed:
+        speed(args.maps, args.fitness, max(args.repeat, 1), args.stages)
+        return 0
+    params = json.loads(args.params) if args.params else {}
+    tasks = [(m, f, args.stages, args.seed, params, args.repeat, args.starts) for m in args.maps for f in args.fitness]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        rows = list(pool.map(_one, tasks))
+    print(
+        f"{args.stages} stages, seed {args.seed}, starts {args.starts}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s"
+    )
+    print(
+        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | infeasible UAV-stages | sd conflicts | ms/stage to 99 % | ms/stage |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {r['map']} | {r['set']} | {r['fitness']} | {r['bound']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
+            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['infeasible']} | {r['conflicts']} | {r['ms99']:.2f} | {r['ms']:.2f} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

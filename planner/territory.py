@@ -1,0 +1,226 @@
+"""The `territory` fitness: own ground first, holes before open ground, lanes along the searched edge.
+
+`guided` (the default) inherits the paper's Eq. 19, 0.6 R1 + 0.4 R2, where one turn costs as
+much as 3.7 new cells, and a frontier attraction that only breaks ties while cells are in reach.
+Its UAVs sweep greedily, cut diagonals across open ground, leave single cells and slivers behind
+every sweep and, when their ground is done, all chase the nearest fragment: the last 5 % costs a
+third of the run (circle: 95 % at 60 stages, 99 % at 85). `territory` scores a path by what it
+leaves behind and by where it ends as well as by what it finds:
+
+- Hole-first weights (the lane reward). An unsearched mission cell c is worth
+  w(c) = 1 + ENCLOSURE (b(c) / 8)^2, b(c) = its 8 neighbours that are not unsearched (searched,
+  outside the mission, beyond the raster): an isolated hole 1 + ENCLOSURE = 5, a cell of open
+  ground 1. A path alongside the searched edge collects the edge cells' bonus, so sweeps close on
+  the previous strip instead of leaving a sliver, and a hole is taken in passing, not in the end
+  game.
+- score = sum of w over the path's distinct window cells / (5 H)
+          - TURN_COST turns / H
+          + LOOK_AHEAD V(the cell LOOK_AHEAD_CELLS beyond the path's end, along its end heading)
+          - ATTRACTION d_end / d_max
+  V: the mean of w over a LOOK_BOX x LOOK_BOX box (the work where the path points next);
+  d_end: the chessboard distance from the path's end to the nearest unsearched cell of the UAV's
+  own territory (distance_transform_cdt); d_max: the padded grid's rows + cols. Turns are nearly
+  free (a tenth of a cell each): the goal is stages to coverage, and turning is what closes lanes.
+- Territory. The UAV's territory is the set of cells no nearer (chessboard) to any UAV in its
+  range than to itself: a Voronoi partition among itself and its neighbours. It decides where the
+  UAV heads (d_end above, and in the flat landscape the nearest unsearched cell of its territory,
+  of any cell when its territory has none), so two UAVs in range stop chasing the same fragment.
+  Weighting the cells of a neighbour's side lower as well was measured and left out
+  (neighbour_weight 0.3: 99 % later on 6 of the 8 tuning maps, BENCHMARKS.md Sec. 19).
+- Feasibility is fitness.score_paths's, as in every mode: the flyable area, sd, the same penalty.
+
+What a UAV knows, exactly. Its own predicted map (PlanContext's unsearched grid: its fused map
+plus the windows of the paths published this stage by the UAVs in range, decsmu.plan_one), its
+own cell, and the first cell of each in-range UAV's predicted track (its published path, or
+straight ahead for a UAV that has not planned yet; in `planner serve`, the not-yet-flown
+waypoints of the vehicles within cd). Nothing else: no other UAV's map, no global coverage, no
+position of a UAV out of range, no memory between stages.
+
+Cost. Weights, box values and distances are computed on a patch of radius H + LOOK_AHEAD_CELLS +
+LOOK_BOX // 2 + 1 cells around the UAV (13 for H = 7; exact, since no path reads beyond it) and
+pasted into zero grids in the flat indexing of the box decsmu._territory_context cuts, so the path tables gather from them
+as from the unsearched grid; the whole map is read only in the flat landscape (one
+distance_transform_cdt, as guided does for every UAV). The hook in the core is one branch in
+fitness.score_paths and one in decsmu._context (PlanContext.territory).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import distance_transform_cdt
+
+from planner.config import PlannerConfig
+from planner.motion import HEADING_VECTORS
+from planner.paths import PathGeometry
+
+__all__ = ["TERRITORY", "TerritoryContext", "TerritoryWeights", "territory_context", "territory_radius_cells"]
+
+
+@dataclass(frozen=True)
+class TerritoryWeights:
+    """The constants of the score (module docstring), tuned on BENCHMARKS.md Sec. 19's tuning maps
+    by tests/tools/tune_territory.py."""
+
+    enclosure: float = 4.0
+    turn_cost: float = 0.05
+    look_ahead: float = 0.1
+    look_ahead_cells: int = 1
+    look_box_cells: int = 9
+    attraction: float = 1.0
+    own_territory: bool = True  # False: head for the nearest unsearched cell of anyone's (ablation)
+    neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
+
+
+TERRITORY = TerritoryWeights()
+_AHEAD: dict[tuple[int, int, int], tuple[PathGeometry, np.ndarray]] = {}
+
+
+@dataclass(frozen=True)
+class TerritoryContext:
+    """One UAV's gather grids, in the flat indexing of its box (decsmu._territory_context), each with a trailing 0.
+
+    gain_flat: w(c) + offset on unsearched cells, 0 elsewhere: a path's sum over its window cells
+    is offset x dcov + its gain, so one gather and one sum give both. dcov is read back exactly
+    (offset, a power of two, exceeds any window's gain); so is the gain when every w is a dyadic
+    fraction (ENCLOSURE = 4: w = 1 + b^2 / 16), else within float32 rounding. value_flat: V;
+    distance_flat: d_end.
+    """
+
+    gain_flat: np.ndarray
+    offset: float
+    value_flat: np.ndarray
+    distance_flat: np.ndarray
+    distance_max: float
+    horizon: int
+    weights: TerritoryWeights
+
+    def fitness(self, geom: PathGeometry, base_flat: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """(score without feasibility, dcov: the new cells) for every path of `geom`."""
+        total = np.take(self.gain_flat, base_flat + geom.window_flat, mode="clip").sum(axis=1)
+        offset = np.float32(self.offset)
+        cells = np.floor(total / offset)
+        gain = total - cells * offset
+        k = self.weights
+        value = np.take(self.value_flat, base_flat + _ahead_flat(geom, width, k.look_ahead_cells), mode="clip")
+        d_end = np.take(self.distance_flat, base_flat + geom.end_flat, mode="clip") / self.distance_max
+        fit = gain / (5.0 * self.horizon) - k.turn_cost * geom.n_turns / self.horizon
+        return fit + k.look_ahead * value - k.attraction * d_end, cells.astype(np.int64)
+
+
+def _ahead_flat(geom: PathGeometry, width: int, cells: int) -> np.ndarray:
+    """Flat offsets of the cell `cells` ahead of each path's end, along its end heading."""
+    key = (id(geom), width, cells)
+    hit = _AHEAD.get(key)
+    if hit is not None and hit[0] is geom:
+        return hit[1]
+    step = HEADING_VECTORS[geom.end_heading] * cells
+    ahead = geom.end_flat + step[:, 1] * width + step[:, 0]
+    if not geom.end_flat.flags.writeable:  # a cached table (paths.path_table): keep its offsets
+        _AHEAD[key] = (geom, ahead)
+    return ahead
+
+
+def _window(grid: np.ndarray, r: int, c: int, radius: int) -> np.ndarray:
+    """grid[r - radius : r + radius + 1, c - radius : c + radius + 1], False beyond its edges."""
+    rows, cols = grid.shape
+    r0, r1, c0, c1 = r - radius, r + radius + 1, c - radius, c + radius + 1
+    part = grid[max(r0, 0) : min(r1, rows), max(c0, 0) : min(c1, cols)]
+    if r0 < 0 or c0 < 0 or r1 > rows or c1 > cols:
+        part = np.pad(part, ((max(-r0, 0), max(r1 - rows, 0)), (max(-c0, 0), max(c1 - cols, 0))))
+    return part
+
+
+def _paste(shape: tuple[int, int], patch: np.ndarray, r: int, c: int) -> np.ndarray:
+    """A float32 flat grid of `shape` plus a trailing 0: `patch` centred on (r, c), 0 elsewhere."""
+    out = np.zeros(shape[0] * shape[1] + 1, dtype=np.float32)
+    grid = out[:-1].reshape(shape)
+    r0, c0 = r - patch.shape[0] // 2, c - patch.shape[1] // 2
+    a0, b0 = max(r0, 0), max(c0, 0)
+    a1, b1 = min(r0 + patch.shape[0], shape[0]), min(c0 + patch.shape[1], shape[1])
+    grid[a0:a1, b0:b1] = patch[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0]
+    return out
+
+
+def _box_sum(a: np.ndarray, size: int) -> np.ndarray:
+    """Sum of `a` over the size x size box centred on each cell, 0 beyond its edges (an integral
+    image: cheaper than scipy.ndimage.uniform_filter on a patch this small)."""
+    half = size // 2
+    s = np.zeros((a.shape[0] + 2 * half + 1, a.shape[1] + 2 * half + 1), dtype=np.float32)
+    s[half + 1 : half + 1 + a.shape[0], half + 1 : half + 1 + a.shape[1]] = a
+    s = s.cumsum(axis=0).cumsum(axis=1)
+    return s[size:, size:] - s[:-size, size:] - s[size:, :-size] + s[:-size, :-size]
+
+
+def _own(rows: np.ndarray, cols: np.ndarray, neighbours: list[tuple[int, int]]) -> np.ndarray | None:
+    """Cells at (rows, cols) relative to the UAV that are no nearer (chessboard) to any neighbour
+    at a relative (dcol, drow) than to the UAV: its territory. None when it knows no neighbour."""
+    if not neighbours:
+        return None
+    mine = np.maximum(np.abs(rows), np.abs(cols))
+    own = np.ones(mine.shape, dtype=bool)
+    for dc, dr in neighbours:
+        own &= mine <= np.maximum(np.abs(rows - dr), np.abs(cols - dc))
+    return own
+
+
+def territory_radius_cells(cfg: PlannerConfig, weights: TerritoryWeights | None = None) -> int:
+    """The radius of the patch around the UAV that the weights, box values and distances need."""
+    k = TERRITORY if weights is None else weights
+    r_gain = cfg.horizon_steps + cfg.view_radius_cells
+    r_value = cfg.horizon_steps + k.look_ahead_cells
+    return max(r_gain, r_value + k.look_box_cells // 2) + 1
+
+
+def territory_context(
+    padded_unsearched: np.ndarray,
+    origin: tuple[int, int],
+    col: int,
+    row: int,
+    others: np.ndarray,
+    cfg: PlannerConfig,
+    distance_max: float,
+    weights: TerritoryWeights | None = None,
+) -> TerritoryContext:
+    """The gather grids of the UAV at (col, row), from what it knows and nothing else:
+    `padded_unsearched` (bool): the unsearched mission cells of its predicted map on a box that holds
+    the raster and the patch around the UAV, `origin` the raster (row, col) of its element [0, 0]
+    (decsmu._territory_context); the unsearched mission cells of its predicted
+    map; `others` (m, H, 2): the predicted tracks of the UAVs in its range (their first cells
+    place them in the territory partition)."""
+    k = TERRITORY if weights is None else weights
+    u = padded_unsearched
+    horizon = cfg.horizon_steps
+    pr, pc = row - origin[0], col - origin[1]
+    r_gain = horizon + cfg.view_radius_cells
+    r_value = horizon + k.look_ahead_cells
+    radius = territory_radius_cells(cfg, k)
+    patch = _window(u, pr, pc, radius)
+    near = patch.astype(np.float32)
+    blocked = 9.0 - _box_sum(near, 3)  # beyond the patch counts as blocked; no path reads that far
+    w = near * (1.0 + k.enclosure * (blocked / 8.0) ** 2)
+    value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
+    neighbours = [(int(track[0][0]) - col, int(track[0][1]) - row) for track in others] if k.own_territory else []
+    span = np.arange(-radius, radius + 1)
+    own = _own(span[:, None], span[None, :], neighbours)
+    if own is not None and k.neighbour_weight != 1.0:
+        w = np.where(own, w, np.float32(k.neighbour_weight) * w)
+        value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
+    g, v = slice(radius - r_gain, radius + r_gain + 1), slice(radius - r_value, radius + r_value + 1)
+    # a power of two above any window's gain: (2r + 1)^2 H cells at most, each worth 1 + ENCLOSURE at most
+    offset = 2.0 ** np.ceil(np.log2((1.0 + k.enclosure) * (2 * cfg.view_radius_cells + 1) ** 2 * horizon + 1.0))
+    gain_flat = _paste(u.shape, np.where(near[g, g] > 0, w[g, g] + np.float32(offset), 0), pr, pc)
+    value_flat = _paste(u.shape, value[v, v], pr, pc)
+    target = patch if own is None else patch & own
+    if target.any():  # work of its own near: distances within the patch (every path ends inside it)
+        distance_flat = _paste(u.shape, distance_transform_cdt(~target, metric="chessboard"), pr, pc)
+    elif u.any():  # the flat landscape: the nearest unsearched cell of its territory anywhere, else any
+        target = u
+        own = _own(np.arange(u.shape[0])[:, None] - pr, np.arange(u.shape[1])[None, :] - pc, neighbours)
+        if own is not None and (u & own).any():
+            target = u & own
+        distance_flat = np.append(distance_transform_cdt(~target, metric="chessboard").ravel(), 0).astype(np.float32)
+    else:  # all searched: nothing to head for
+        distance_flat = np.zeros(u.size + 1, dtype=np.float32)
+    return TerritoryContext(gain_flat, float(offset), value_flat, distance_flat, float(distance_max), horizon, k)
