@@ -12,17 +12,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner import decsmu
+from planner.bench_de import legacy_path_geometry  # main's geometry at e3ffb43, kept for the benchmark
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
 from planner.de import X_MAX, X_MIN, DeResult, distinct_donors, run_de
 from planner.decsmu import Grid, _context
 from planner.fitness import score_paths
 from planner.maps import load_map
-from planner.motion import HEADING_VECTORS, window_offsets
 from planner.offline import run_offline
 from planner.paths import (
     INDEX_MAX_HORIZON_STEPS,
     PAD_OFFSET,
-    PathGeometry,
     all_sequences,
     decode_genes,
     gene_index,
@@ -36,29 +35,6 @@ FIELDS = ("steps", "end_heading", "n_turns", "window_flat", "end_flat")
 
 
 # --- the reference: main at e3ffb43 ----------------------------------------------------------
-
-
-def legacy_path_geometry(turns, heading, radius_cells, width):
-    turns = np.asarray(turns, dtype=np.int64)
-    n, horizon = turns.shape
-    headings = (heading + np.cumsum(turns, axis=1)) % 8
-    steps = np.cumsum(HEADING_VECTORS[headings], axis=1)  # (n, H, 2)
-    cells = steps[:, :, None, :] + window_offsets(radius_cells)[None, None, :, :]
-    flat = (cells[..., 1] * width + cells[..., 0]).reshape(n, -1)
-    flat.sort(axis=1)
-    first = np.ones_like(flat, dtype=bool)
-    first[:, 1:] = flat[:, 1:] != flat[:, :-1]
-    k = int(first.sum(axis=1).max())
-    order = np.argsort(~first, axis=1, kind="stable")[:, :k]
-    window_flat = np.take_along_axis(flat, order, axis=1)
-    window_flat[~np.take_along_axis(first, order, axis=1)] = PAD_OFFSET
-    return PathGeometry(
-        steps=steps,
-        end_heading=headings[:, -1],
-        n_turns=np.count_nonzero(turns, axis=1),
-        window_flat=window_flat,
-        end_flat=steps[:, -1, 1] * width + steps[:, -1, 0],
-    )
 
 
 @lru_cache(maxsize=64)
