@@ -90,16 +90,14 @@ def legacy_path():
 def _run(mission: np.ndarray, starts: np.ndarray, cfg: PlannerConfig) -> tuple[float, float, str]:
     """(median wall ms per stage, median CPU ms per stage, digest of the paths flown)."""
     cpu_s: list[float] = []
-    plan_stage = offline.plan_stage
 
     def timed(*args: object) -> decsmu.StagePlan:
         t0 = time.process_time()
-        plan = plan_stage(*args)
+        plan = decsmu.plan_stage(*args)
         cpu_s.append(time.process_time() - t0)
         return plan
 
-    with mock.patch.object(offline, "plan_stage", timed):
-        result = offline.run_offline(mission, starts, cfg)
+    result = offline.run_offline(mission, starts, cfg, plan=timed)
     digest = hashlib.sha256(np.ascontiguousarray(result.paths).tobytes()).hexdigest()
     return 1000.0 * float(np.median(result.planning_time_per_stage_s)), 1000.0 * float(np.median(cpu_s)), digest
 

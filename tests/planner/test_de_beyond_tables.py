@@ -255,7 +255,7 @@ def test_bench_de_prints_the_growth_table(capsys):
 
     assert bench_de.main(["--horizons", "3", "10", "--stages", "1"]) == 0
     out = capsys.readouterr().out
-    assert "| H | 3 | 10 |" in out and "| same paths | yes | yes |" in out
+    assert "| H | 3 | 10 |" in out and "| same paths | yes | yes |" in out and "nan" not in out
     assert (
         "| trials scored (new) | table | " in out
         and "new at H > 9 / new at H = 3 (CPU): H=10: " in out
