@@ -68,12 +68,12 @@ def sd_conflicts(paths: np.ndarray, sd_cells: float) -> int:
 
 def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
     map_name, fitness, stages, seed, params, repeat, starts = task
-    if params:
-        from dataclasses import replace
+    from dataclasses import replace
 
-        from planner import territory
+    from planner import territory
 
-        territory.TERRITORY = replace(territory.TERRITORY, **params)
+    # from the defaults every time: a worker process runs many tasks, and the last one's overrides must not leak
+    territory.TERRITORY = replace(territory.TerritoryWeights(), **params)
     mission_map = load_map(resolve_map(map_name))
     cfg = PlannerConfig(stages=stages, fitness=fitness, seed=seed)
     medians, medians_work = [], []

@@ -49,7 +49,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import distance_transform_cdt
+from scipy.ndimage import distance_transform_cdt, label
+from scipy.ndimage import minimum as label_minimum
+from scipy.optimize import linear_sum_assignment
 
 from planner.config import PlannerConfig
 from planner.motion import HEADING_VECTORS
@@ -71,6 +73,11 @@ class TerritoryWeights:
     attraction: float = 1.0
     own_territory: bool = True  # False: head for the nearest unsearched cell of anyone's (ablation)
     neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
+    neighbour_at: str = "start"  # where a neighbour stands in the partition: "start" / "end" of its predicted track
+    margin_cells: float = 0.0  # keep this much farther than sd from the neighbours' predicted tracks ...
+    margin_cost: float = 0.0  # ... at this price per (step, neighbour) inside sd + margin, over H
+    end_game: str = "nearest"  # flat landscape: "nearest" cell of its territory, or "assign" fragments
+    fragment_cells: int = 100  # "assign": a fragment takes one UAV per this many cells (at most all)
 
 
 TERRITORY = TerritoryWeights()
@@ -95,6 +102,8 @@ class TerritoryContext:
     distance_max: float
     horizon: int
     weights: TerritoryWeights
+    near_tracks: np.ndarray | None = None  # (m, H, 2) in-reach neighbours' predicted tracks, relative to the UAV
+    margin_sq: float = 0.0  # (sd + margin)^2
 
     def fitness(self, geom: PathGeometry, base_flat: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """(score without feasibility, dcov: the new cells) for every path of `geom`."""
@@ -106,6 +115,12 @@ class TerritoryContext:
         value = np.take(self.value_flat, base_flat + _ahead_flat(geom, width, k.look_ahead_cells), mode="clip")
         d_end = np.take(self.distance_flat, base_flat + geom.end_flat, mode="clip") / self.distance_max
         fit = gain / (5.0 * self.horizon) - k.turn_cost * geom.n_turns / self.horizon
+        if self.near_tracks is not None:
+            close = np.zeros(len(fit), dtype=np.int64)
+            for track in self.near_tracks:
+                gaps = geom.steps - track
+                close += np.count_nonzero((gaps * gaps).sum(axis=2) <= self.margin_sq, axis=1)
+            fit = fit - k.margin_cost * close / self.horizon
         return fit + k.look_ahead * value - k.attraction * d_end, cells.astype(np.int64)
 
 
@@ -190,7 +205,8 @@ def territory_context(
     blocked = 9.0 - _box_sum(near, 3)  # beyond the patch counts as blocked; no path reads that far
     w = near * (1.0 + k.enclosure * (blocked / 8.0) ** 2)
     value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
-    neighbours = [(int(track[0][0]) - col, int(track[0][1]) - row) for track in others] if k.own_territory else []
+    at = 0 if k.neighbour_at == "start" else -1
+    neighbours = [(int(track[at][0]) - col, int(track[at][1]) - row) for track in others] if k.own_territory else []
     span = np.arange(-radius, radius + 1)
     own = _own(span[:, None], span[None, :], neighbours)
     if own is not None and k.neighbour_weight != 1.0:
@@ -207,9 +223,44 @@ def territory_context(
     elif u.any():  # the flat landscape: the nearest unsearched cell of its territory anywhere, else any
         target = u
         own = _own(np.arange(u.shape[0])[:, None] - pr, np.arange(u.shape[1])[None, :] - pc, neighbours)
-        if own is not None and (u & own).any():
+        if k.end_game == "assign":
+            target = _assigned(u, pr, pc, neighbours, k.fragment_cells)
+            if own is not None and (target & own).any():
+                target = target & own
+        elif own is not None and (u & own).any():
             target = u & own
         distance_flat = np.append(distance_transform_cdt(~target, metric="chessboard").ravel(), 0).astype(np.float32)
     else:  # all searched: nothing to head for
         distance_flat = np.zeros(u.size + 1, dtype=np.float32)
-    return TerritoryContext(gain_flat, float(offset), value_flat, distance_flat, float(sum(u.shape)), horizon, k)
+    near_tracks, margin_sq = None, 0.0
+    if k.margin_cost > 0.0 and len(others):
+        reach = horizon + cfg.safety_distance_cells + k.margin_cells
+        rel = np.asarray(others, dtype=np.int64) - np.array([col, row])
+        rel = rel[np.abs(rel).max(axis=2).min(axis=1) <= reach]
+        if len(rel):
+            near_tracks, margin_sq = rel, (cfg.safety_distance_cells + k.margin_cells) ** 2
+    return TerritoryContext(
+        gain_flat, float(offset), value_flat, distance_flat, float(sum(u.shape)), horizon, k, near_tracks, margin_sq
+    )
+
+
+def _assigned(u: np.ndarray, pr: int, pc: int, neighbours: list[tuple[int, int]], fragment_cells: int) -> np.ndarray:
+    """The unsearched fragment (8-connected) the UAV at padded (pr, pc) is assigned among itself and
+    its neighbours (relative (dcol, drow)): a least-total-distance assignment (Hungarian,
+    chessboard distance to a fragment's nearest cell), a fragment of s cells taking up to
+    ceil(s / fragment_cells) UAVs. Every UAV is assigned when there are enough fragments; one left
+    over heads for its nearest fragment."""
+    labels, n = label(u, structure=np.ones((3, 3), dtype=bool))
+    rr, cc = np.nonzero(u)
+    lab = labels[rr, cc]
+    index = np.arange(1, n + 1)
+    uavs = [(pr, pc)] + [(pr + dr, pc + dc) for dc, dr in neighbours]
+    cost = np.array([label_minimum(np.maximum(np.abs(rr - r), np.abs(cc - c)), lab, index) for r, c in uavs])
+    cost = cost.reshape(len(uavs), n)
+    sizes = np.bincount(lab, minlength=n + 1)[1:]
+    copies = np.minimum(len(uavs), np.ceil(sizes / fragment_cells)).astype(np.int64)
+    slots = np.repeat(np.arange(n), copies)
+    rows, cols = linear_sum_assignment(cost[:, slots])
+    mine = cols[rows == 0]
+    fragment = int(slots[mine[0]]) if len(mine) else int(np.argmin(cost[0]))
+    return labels == fragment + 1
