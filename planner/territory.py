@@ -78,6 +78,8 @@ class TerritoryWeights:
     margin_cost: float = 0.0  # ... at this price per (step, neighbour) inside sd + margin, over H
     end_game: str = "nearest"  # flat landscape: "nearest" cell of its territory, or "assign" fragments
     fragment_cells: int = 100  # "assign": a fragment takes one UAV per this many cells (at most all)
+    edge_ahead_cells: int = 0  # a path whose end, this many cells further along its end heading, ...
+    edge_cost: float = 0.0  # ... leaves the flyable area costs this much (0: off)
 
 
 TERRITORY = TerritoryWeights()
@@ -104,6 +106,7 @@ class TerritoryContext:
     weights: TerritoryWeights
     near_tracks: np.ndarray | None = None  # (m, H, 2) in-reach neighbours' predicted tracks, relative to the UAV
     margin_sq: float = 0.0  # (sd + margin)^2
+    edge_box: np.ndarray | None = None  # (lo col, lo row, hi col, hi row) of the flyable area relative to the UAV, when near
 
     def fitness(self, geom: PathGeometry, base_flat: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """(score without feasibility, dcov: the new cells) for every path of `geom`."""
@@ -121,6 +124,10 @@ class TerritoryContext:
                 gaps = geom.steps - track
                 close += np.count_nonzero((gaps * gaps).sum(axis=2) <= self.margin_sq, axis=1)
             fit = fit - k.margin_cost * close / self.horizon
+        if self.edge_box is not None:
+            ahead = geom.steps[:, -1] + k.edge_ahead_cells * HEADING_VECTORS[geom.end_heading]
+            out = ((ahead < self.edge_box[:2]) | (ahead > self.edge_box[2:])).any(axis=1)
+            fit = fit - k.edge_cost * out
         return fit + k.look_ahead * value - k.attraction * d_end, cells.astype(np.int64)
 
 
@@ -239,8 +246,24 @@ def territory_context(
         rel = rel[np.abs(rel).max(axis=2).min(axis=1) <= reach]
         if len(rel):
             near_tracks, margin_sq = rel, (cfg.safety_distance_cells + k.margin_cells) ** 2
+    edge_box = None
+    if k.edge_cost > 0.0:
+        margin = cfg.flyable_margin_cells
+        rows, cols = u.shape[0] - 2 * pad_cells, u.shape[1] - 2 * pad_cells
+        box = np.array([-margin - col, -margin - row, cols - 1 + margin - col, rows - 1 + margin - row])
+        if min(-box[0], -box[1], box[2], box[3]) < horizon + k.edge_ahead_cells:
+            edge_box = box
     return TerritoryContext(
-        gain_flat, float(offset), value_flat, distance_flat, float(sum(u.shape)), horizon, k, near_tracks, margin_sq
+        gain_flat,
+        float(offset),
+        value_flat,
+        distance_flat,
+        float(sum(u.shape)),
+        horizon,
+        k,
+        near_tracks,
+        margin_sq,
+        edge_box,
     )
 
 

@@ -227,3 +227,58 @@ def test_bench_territory_summarises_run_json(tmp_path, capsys):
     out.write_text(json.dumps({"coverage_per_stage": [0.5, 0.96, 0.991], "config": {"fitness": "territory"}}))
     assert main(["--summarise", str(out)]) == 0
     assert f"| {out} | territory | 2 | 3 | - | 99.10 | 99.10 | - |" in capsys.readouterr().out
+
+
+def test_the_end_game_assignment_sends_a_uav_where_its_neighbour_is_not_needed():
+    mission = np.zeros((40, 60), dtype=bool)
+    mission[4:6, 33:35] = True  # fragment A: 15 cells from this UAV and from its neighbour
+    mission[19:21, 9:11] = True  # fragment B: 20 from this UAV, 30 from its neighbour
+    grid = Grid.for_config(mission, TERR)
+    searched = np.zeros_like(mission)
+    east = np.array([[41 + k, 20] for k in range(7)], dtype=np.int64)[None]  # a UAV 10 cells east, in range
+    nearest = _context(grid, searched, 30, 20, east, TERR)
+    assign = PlannerConfig(fitness="territory")
+    from planner import territory
+
+    ctx = territory_context(
+        grid.padded(mission), grid.pad_cells, 30, 20, east, assign, replace(territory.TERRITORY, end_game="assign")
+    )
+    a, b, me = grid.flat_index(33, 5), grid.flat_index(10, 20), grid.flat_index(30, 20)
+    d = nearest.territory.distance_flat
+    assert d[a] == d[b] == 0 and d[me] == 15  # both on its side of the partition: it heads for the nearer, A
+    assert ctx.distance_flat[b] == 0 < ctx.distance_flat[a] and ctx.distance_flat[me] == 20  # B: 15 + 30 > 20 + 15
+
+
+def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flyable_area():
+    from planner import territory
+    from planner.motion import HEADING_VECTORS
+    from planner.paths import path_table
+
+    mission = np.ones((30, 30), dtype=bool)
+    grid = Grid.for_config(mission, TERR)
+    u, col, row, heading = grid.padded(mission), -5, 3, 4  # in the western margin, heading into it
+    table = path_table(TERR.horizon_steps, TERR.view_radius_cells, grid.width, heading)
+    base = grid.flat_index(col, row)
+    off = replace(territory.TERRITORY, edge_cost=0.0)
+    on = replace(territory.TERRITORY, edge_ahead_cells=3, edge_cost=1.0)
+    plain, _ = territory_context(u, grid.pad_cells, col, row, NOBODY, TERR, off).fitness(table, base, grid.width)
+    guarded, _ = territory_context(u, grid.pad_cells, col, row, NOBODY, TERR, on).fitness(table, base, grid.width)
+    ahead = table.steps[:, -1] + (col, row) + 3 * HEADING_VECTORS[table.end_heading]
+    lo, hi = np.array(grid.flyable_min), np.array(grid.flyable_max)
+    out = ((ahead < lo) | (ahead > hi)).any(axis=1)
+    assert out.any() and not out.all()
+    assert np.allclose(plain - guarded, out.astype(float))
+
+
+def test_bench_params_start_from_the_defaults_in_every_task(monkeypatch):
+    from planner import territory
+    from planner.bench_territory import _one
+
+    monkeypatch.setattr(territory, "TERRITORY", territory.TERRITORY)  # restored after the test
+
+    _one(("malta", "territory", 1, 0, {"enclosure": 0.0}, 1, "map"))
+    assert territory.TERRITORY.enclosure == 0.0
+    _one(("malta", "territory", 1, 0, {"turn_cost": 0.2}, 1, "map"))
+    assert territory.TERRITORY == replace(territory.TerritoryWeights(), turn_cost=0.2)  # enclosure back
+    _one(("malta", "territory", 1, 0, {}, 1, "map"))
+    assert territory.TERRITORY == territory.TerritoryWeights()
