@@ -16,7 +16,7 @@ leaves behind and by where it ends as well as by what it finds:
 - score = sum of w over the path's distinct window cells / (5 H)
           - TURN_COST turns / H
           + LOOK_AHEAD V(the cell LOOK_AHEAD_CELLS beyond the path's end, along its end heading)
-          - ATTRACTION d_end / d_max
+          - ATTRACTION d_end / d_max - EDGE_COST [its end headed out of the flyable area]
   V: the mean of w over a LOOK_BOX x LOOK_BOX box (the work where the path points next);
   d_end: the chessboard distance from the path's end to the nearest unsearched cell of the UAV's
   own territory (distance_transform_cdt); d_max: the padded grid's rows + cols. Turns are nearly
@@ -27,6 +27,21 @@ leaves behind and by where it ends as well as by what it finds:
   of any cell when its territory has none), so two UAVs in range stop chasing the same fragment.
   Weighting the cells of a neighbour's side lower as well was measured and left out
   (neighbour_weight 0.3: 99 % later on 6 of the 8 tuning maps, BENCHMARKS.md Sec. 19).
+- Edge guard. A path whose end, EDGE_AHEAD_CELLS (3) further along its end heading, lies beyond
+  the flyable area costs EDGE_COST (1, more than any path's coverage terms). Without it, the UAVs
+  that travel through the margin (flat landscape, look-ahead) ended stages at the flyable edge
+  headed out of it, where no H-step path of the three 45-degree moves stays inside: the core's
+  least-violating fallback then flew a path out of bounds. The guard takes territory's fallbacks
+  on the eight tuning maps from 29 UAV-stages to 11 and leaves every map's stages to 99 % as they
+  were (BENCHMARKS.md Sec. 19). The rest (guided's as well) are head-on meetings: two UAVs
+  sweeping toward the border between them end a stage face to face, adjacent, and the one
+  planning second finds no path keeping sd from the first one's. A soft margin on the neighbours'
+  predicted tracks and a cost on ending near a neighbour's predicted end were measured and left
+  out (Sec. 19: fewer conflicts on some maps, 99 % later on others).
+- End game, option `end_game="assign"` (default "nearest", measured worse in Sec. 19): in the flat
+  landscape the 8-connected fragments of its map are assigned among itself and its in-range
+  neighbours by least total chessboard distance (scipy.optimize.linear_sum_assignment), a fragment
+  of s cells taking up to ceil(s / FRAGMENT_CELLS) UAVs, and the UAV heads for its own fragment.
 - Feasibility is fitness.score_paths's, as in every mode: the flyable area, sd, the same penalty.
 
 What a UAV knows, exactly. Its own predicted map (PlanContext's unsearched grid: its fused map
@@ -34,7 +49,8 @@ plus the windows of the paths published this stage by the UAVs in range, decsmu.
 own cell, and the first cell of each in-range UAV's predicted track (its published path, or
 straight ahead for a UAV that has not planned yet; in `planner serve`, the not-yet-flown
 waypoints of the vehicles within cd). Nothing else: no other UAV's map, no global coverage, no
-position of a UAV out of range, no memory between stages.
+position of a UAV out of range, no memory between stages. The edge guard reads the flyable
+area's bounds (the config's margin around the raster, known to every UAV before take-off).
 
 Cost. Weights, box values and distances are computed on a patch of radius H + LOOK_AHEAD_CELLS +
 LOOK_BOX // 2 + 1 cells around the UAV (13 for H = 7; exact, since no path reads beyond it) and
@@ -73,13 +89,10 @@ class TerritoryWeights:
     attraction: float = 1.0
     own_territory: bool = True  # False: head for the nearest unsearched cell of anyone's (ablation)
     neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
-    neighbour_at: str = "start"  # where a neighbour stands in the partition: "start" / "end" of its predicted track
-    margin_cells: float = 0.0  # keep this much farther than sd from the neighbours' predicted tracks ...
-    margin_cost: float = 0.0  # ... at this price per (step, neighbour) inside sd + margin, over H
     end_game: str = "nearest"  # flat landscape: "nearest" cell of its territory, or "assign" fragments
     fragment_cells: int = 100  # "assign": a fragment takes one UAV per this many cells (at most all)
-    edge_ahead_cells: int = 0  # a path whose end, this many cells further along its end heading, ...
-    edge_cost: float = 0.0  # ... leaves the flyable area costs this much (0: off)
+    edge_ahead_cells: int = 3  # a path whose end, this many cells further along its end heading, ...
+    edge_cost: float = 1.0  # ... leaves the flyable area costs this much (0: off)
 
 
 TERRITORY = TerritoryWeights()
@@ -104,9 +117,7 @@ class TerritoryContext:
     distance_max: float
     horizon: int
     weights: TerritoryWeights
-    near_tracks: np.ndarray | None = None  # (m, H, 2) in-reach neighbours' predicted tracks, relative to the UAV
-    margin_sq: float = 0.0  # (sd + margin)^2
-    edge_box: np.ndarray | None = None  # (lo col, lo row, hi col, hi row) of the flyable area relative to the UAV, when near
+    edge_box: np.ndarray | None = None  # flyable (lo col, lo row, hi col, hi row) relative to the UAV, when near
 
     def fitness(self, geom: PathGeometry, base_flat: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """(score without feasibility, dcov: the new cells) for every path of `geom`."""
@@ -118,12 +129,6 @@ class TerritoryContext:
         value = np.take(self.value_flat, base_flat + _ahead_flat(geom, width, k.look_ahead_cells), mode="clip")
         d_end = np.take(self.distance_flat, base_flat + geom.end_flat, mode="clip") / self.distance_max
         fit = gain / (5.0 * self.horizon) - k.turn_cost * geom.n_turns / self.horizon
-        if self.near_tracks is not None:
-            close = np.zeros(len(fit), dtype=np.int64)
-            for track in self.near_tracks:
-                gaps = geom.steps - track
-                close += np.count_nonzero((gaps * gaps).sum(axis=2) <= self.margin_sq, axis=1)
-            fit = fit - k.margin_cost * close / self.horizon
         if self.edge_box is not None:
             ahead = geom.steps[:, -1] + k.edge_ahead_cells * HEADING_VECTORS[geom.end_heading]
             out = ((ahead < self.edge_box[:2]) | (ahead > self.edge_box[2:])).any(axis=1)
@@ -212,8 +217,7 @@ def territory_context(
     blocked = 9.0 - _box_sum(near, 3)  # beyond the patch counts as blocked; no path reads that far
     w = near * (1.0 + k.enclosure * (blocked / 8.0) ** 2)
     value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
-    at = 0 if k.neighbour_at == "start" else -1
-    neighbours = [(int(track[at][0]) - col, int(track[at][1]) - row) for track in others] if k.own_territory else []
+    neighbours = [(int(track[0][0]) - col, int(track[0][1]) - row) for track in others] if k.own_territory else []
     span = np.arange(-radius, radius + 1)
     own = _own(span[:, None], span[None, :], neighbours)
     if own is not None and k.neighbour_weight != 1.0:
@@ -239,13 +243,6 @@ def territory_context(
         distance_flat = np.append(distance_transform_cdt(~target, metric="chessboard").ravel(), 0).astype(np.float32)
     else:  # all searched: nothing to head for
         distance_flat = np.zeros(u.size + 1, dtype=np.float32)
-    near_tracks, margin_sq = None, 0.0
-    if k.margin_cost > 0.0 and len(others):
-        reach = horizon + cfg.safety_distance_cells + k.margin_cells
-        rel = np.asarray(others, dtype=np.int64) - np.array([col, row])
-        rel = rel[np.abs(rel).max(axis=2).min(axis=1) <= reach]
-        if len(rel):
-            near_tracks, margin_sq = rel, (cfg.safety_distance_cells + k.margin_cells) ** 2
     edge_box = None
     if k.edge_cost > 0.0:
         margin = cfg.flyable_margin_cells
@@ -261,8 +258,6 @@ def territory_context(
         float(sum(u.shape)),
         horizon,
         k,
-        near_tracks,
-        margin_sq,
         edge_box,
     )
 
