@@ -42,6 +42,10 @@ leaves behind and by where it ends as well as by what it finds:
   landscape the 8-connected fragments of its map are assigned among itself and its in-range
   neighbours by least total chessboard distance (scipy.optimize.linear_sum_assignment), a fragment
   of s cells taking up to ceil(s / FRAGMENT_CELLS) UAVs, and the UAV heads for its own fragment.
+- Balanced territories, option `balance_iterations` (default 0, off; measured worse in Sec. 19):
+  DARP-like, the partition of the unsearched cells of its whole map among itself and its in-range
+  neighbours by chessboard distance minus a per-UAV offset, the offsets stepped toward equal
+  counts; it replaces the Voronoi territory.
 - Feasibility is fitness.score_paths's, as in every mode: the flyable area, sd, the same penalty.
 
 What a UAV knows, exactly. Its own predicted map (PlanContext's unsearched grid: its fused map
@@ -91,6 +95,7 @@ class TerritoryWeights:
     neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
     end_game: str = "nearest"  # flat landscape: "nearest" cell of its territory, or "assign" fragments
     fragment_cells: int = 100  # "assign": a fragment takes one UAV per this many cells (at most all)
+    balance_iterations: int = 0  # > 0: territories balanced like DARP (whole map, this many offset steps)
     edge_ahead_cells: int = 3  # a path whose end, this many cells further along its end heading, ...
     edge_cost: float = 1.0  # ... leaves the flyable area costs this much (0: off)
 
@@ -228,12 +233,18 @@ def territory_context(
     offset = 2.0 ** np.ceil(np.log2((1.0 + k.enclosure) * (2 * cfg.view_radius_cells + 1) ** 2 * horizon + 1.0))
     gain_flat = _paste(u.shape, np.where(near[g, g] > 0, w[g, g] + np.float32(offset), 0), pr, pc)
     value_flat = _paste(u.shape, value[v, v], pr, pc)
+    balanced = None
+    if k.balance_iterations and neighbours and u.any():
+        balanced = _balanced(u, pr, pc, neighbours, k.balance_iterations)
+        own = _window(balanced, pr, pc, radius)
     target = patch if own is None else patch & own
     if target.any():  # work of its own near: distances within the patch (every path ends inside it)
         distance_flat = _paste(u.shape, distance_transform_cdt(~target, metric="chessboard"), pr, pc)
     elif u.any():  # the flat landscape: the nearest unsearched cell of its territory anywhere, else any
         target = u
         own = _own(np.arange(u.shape[0])[:, None] - pr, np.arange(u.shape[1])[None, :] - pc, neighbours)
+        if balanced is not None:
+            own = balanced
         if k.end_game == "assign":
             target = _assigned(u, pr, pc, neighbours, k.fragment_cells)
             if own is not None and (target & own).any():
@@ -260,6 +271,23 @@ def territory_context(
         k,
         edge_box,
     )
+
+
+def _balanced(u: np.ndarray, pr: int, pc: int, neighbours: list[tuple[int, int]], iterations: int) -> np.ndarray:
+    """The unsearched cells of `u` that are this UAV's in a partition balanced like DARP: each cell
+    to the UAV (itself, its neighbours) of least chessboard distance minus that UAV's offset, the
+    offsets moved `iterations` times toward equal counts of cells."""
+    rr, cc = np.nonzero(u)
+    uavs = [(pr, pc)] + [(pr + dr, pc + dc) for dc, dr in neighbours]
+    d = np.array([np.maximum(np.abs(rr - r), np.abs(cc - c)) for r, c in uavs], dtype=np.float64)
+    offset = np.zeros(len(uavs))
+    fair = len(rr) / len(uavs)
+    for _ in range(iterations):
+        counts = np.bincount(np.argmin(d - offset[:, None], axis=0), minlength=len(uavs))
+        offset += 2.0 * (fair - counts) / fair
+    out = np.zeros(u.shape, dtype=bool)
+    out[rr, cc] = np.argmin(d - offset[:, None], axis=0) == 0
+    return out
 
 
 def _assigned(u: np.ndarray, pr: int, pc: int, neighbours: list[tuple[int, int]], fragment_cells: int) -> np.ndarray:

@@ -282,3 +282,16 @@ def test_bench_params_start_from_the_defaults_in_every_task(monkeypatch):
     assert territory.TERRITORY == replace(territory.TerritoryWeights(), turn_cost=0.2)  # enclosure back
     _one(("malta", "territory", 1, 0, {}, 1, "map"))
     assert territory.TERRITORY == territory.TerritoryWeights()
+
+
+def test_balanced_territories_split_the_unsearched_cells_evenly():
+    from planner.territory import _balanced, _own
+
+    u = np.zeros((60, 60), dtype=bool)
+    u[10:50, 10:50] = True
+    pr, pc, west = 30, 20, [(-6, 0)]  # a neighbour 6 cells west: plain Voronoi gives this UAV most of it
+    rows, cols = np.arange(60)[:, None] - pr, np.arange(60)[None, :] - pc
+    plain = np.count_nonzero(u & _own(rows, cols, west)) / u.sum()
+    share = np.count_nonzero(_balanced(u, pr, pc, west, 40)) / u.sum()
+    assert plain > 0.8 and abs(share - 0.5) < 0.05
+    assert not (_balanced(u, pr, pc, west, 40) & ~u).any()  # only unsearched cells are handed out
