@@ -5,7 +5,8 @@ exact optimiser, cd = 20, sd = 1.5), seed 0, a budget of --stages stages, once p
 canonical maps start from the starts in their files, the islands from the corners (as
 planner.bench does). Prints a Markdown table: stages to 95 / 99 / 99.9 %, coverage after 50 and
 100 stages, turns per UAV (mean), the UAV-stages flown on the least-violating path because none
-was feasible (the core's fallback), the (step, pair) closer than sd in the paths flown, and the median planning time per stage (ms, all UAVs), over the
+was feasible (the core's fallback) and those of them flown out of the flyable area, the (step,
+pair) closer than sd in the paths flown, and the median planning time per stage (ms, all UAVs), over the
 stages up to 99 % and over all stages (once all is searched a stage is mostly the sd and edge
 checks of UAVs with nothing to do; with
 --repeat N the least of N runs' medians, and --jobs 1 runs every map's fitnesses one after the
@@ -66,6 +67,18 @@ def sd_conflicts(paths: np.ndarray, sd_cells: float) -> int:
     return int(np.count_nonzero(np.triu(np.ones(len(p), dtype=bool), 1)[:, :, None] & close))
 
 
+def off_area_stages(paths: np.ndarray, mission_shape: tuple[int, int], cfg: PlannerConfig) -> int:
+    """UAV-stages whose flown steps (paths (N, 1 + moves, 2)) leave the flyable area (the raster
+    plus cfg's margin): the least-violating fallbacks flown out of bounds (a feasible path never
+    leaves it)."""
+    margin = cfg.flyable_margin_cells
+    steps = np.asarray(paths[:, 1:], dtype=np.int64)
+    hi = np.array([mission_shape[1] - 1 + margin, mission_shape[0] - 1 + margin])
+    out = ((steps < -margin) | (steps > hi)).any(axis=2)
+    stages = out.shape[1] // cfg.horizon_steps
+    return int(np.count_nonzero(out[:, : stages * cfg.horizon_steps].reshape(len(out), stages, -1).any(axis=2)))
+
+
 def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
     map_name, fitness, stages, seed, params, repeat, starts = task
     from dataclasses import replace
@@ -103,6 +116,7 @@ def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
         "bound": lane_bound_stages(result.mission_cells, cfg),
         "infeasible": result.infeasible_stages,
         "conflicts": sd_conflicts(result.paths, cfg.safety_distance_cells),
+        "off_area": off_area_stages(result.paths, mission_map.mission.shape, cfg),
     }
 
 
@@ -186,13 +200,13 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.stages} stages, seed {args.seed}, starts {args.starts}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s"
     )
     print(
-        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | infeasible UAV-stages | sd conflicts | ms/stage to 99 % | ms/stage |"
+        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | infeasible UAV-stages | of which off the area | sd conflicts | ms/stage to 99 % | ms/stage |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['map']} | {r['set']} | {r['fitness']} | {r['bound']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
-            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['infeasible']} | {r['conflicts']} | {r['ms99']:.2f} | {r['ms']:.2f} |"
+            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['infeasible']} | {r['off_area']} | {r['conflicts']} | {r['ms99']:.2f} | {r['ms']:.2f} |"
         )
     return 0
 

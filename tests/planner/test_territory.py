@@ -295,3 +295,13 @@ def test_balanced_territories_split_the_unsearched_cells_evenly():
     share = np.count_nonzero(_balanced(u, pr, pc, west, 40)) / u.sum()
     assert plain > 0.8 and abs(share - 0.5) < 0.05
     assert not (_balanced(u, pr, pc, west, 40) & ~u).any()  # only unsearched cells are handed out
+
+
+def test_off_area_stages_counts_the_uav_stages_that_leave_the_flyable_area():
+    from planner.bench_territory import off_area_stages
+
+    cfg = PlannerConfig(horizon_steps=2, margin_cells=1)  # flyable cols -1..10, rows -1..5 of a 5 x 10 raster
+    paths = np.zeros((2, 5, 2), dtype=np.int64)  # start + 2 stages of 2 moves
+    paths[0, 1:] = [[0, 0], [-1, -1], [3, 3], [11, 2]]  # stage 1 inside (on the margin's edge), stage 2 out
+    paths[1, 1:] = [[4, 6], [4, 4], [4, 4], [4, 4]]  # stage 1 out (row 6), stage 2 inside
+    assert off_area_stages(paths, (5, 10), cfg) == 2
