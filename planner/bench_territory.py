@@ -124,6 +124,46 @@ def _cell(v: int | None) -> str:
     return "-" if v is None else str(v)
 
 
+def stage_log(name: str, fitness: str, stages: int, params: dict) -> None:
+    """Per stage of one run (the default config, the map's starts): the new cells each UAV found,
+    the cells each UAV's own map holds unsearched that another UAV has searched (what it cannot
+    know), the pairs in range (cd) after the stage, and the cells left."""
+    from dataclasses import replace
+
+    from planner import territory
+    from planner.decsmu import Grid, comm_matrix, fly_stage, initial_state, plan_stage
+
+    territory.TERRITORY = replace(territory.TerritoryWeights(), **params)
+    mission_map = load_map(resolve_map(name))
+    cfg = PlannerConfig(stages=stages, fitness=fitness)
+    grid = Grid.for_config(mission_map.mission, cfg)
+    state = initial_state(grid, mission_map.start_array(cfg.n_uavs), cfg)
+    rng = np.random.default_rng(cfg.seed)
+    m = grid.mission
+    print(
+        f"{Path(name).stem}, {fitness}: | stage | new cells per UAV | searched by others unknown, per UAV | pairs in range | cells left |"
+    )
+    print("|---|---|---|---|---|")
+    for k in range(stages):
+        before = state.covered.copy()
+        plan = plan_stage(grid, state, cfg, rng)
+        new = []
+        for cells in plan.positions:  # in UAV order, as fly_stage marks them
+            seen = np.zeros_like(m)
+            for c, r in cells:
+                seen[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2] = True
+            new.append(int(np.count_nonzero(seen & m & ~before)))
+            before |= seen & m
+        state = fly_stage(grid, state, plan.positions, plan.headings[:, -1], cfg)
+        unknown = [int(np.count_nonzero(m & state.covered & ~state.local_searched[i])) for i in range(len(new))]
+        linked = comm_matrix(state.positions, cfg.comm_distance_cells)
+        pairs = " ".join(f"{i + 1}-{j + 1}" for i in range(len(new)) for j in range(i + 1, len(new)) if linked[i, j])
+        left = int(np.count_nonzero(m & ~state.covered))
+        print(f"| {k + 1} | {' '.join(map(str, new))} | {' '.join(map(str, unknown))} | {pairs or '-'} | {left} |")
+        if not left:
+            break
+
+
 def speed(maps: list[str], fitnesses: list[str], repeat: int, stages: int) -> None:
     """Stage times of the fitnesses, interleaved run by run in this one process (a shared machine's
     load hits them alike): per map and fitness the least, over `repeat` runs, of the median stage
@@ -183,10 +223,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
     p.add_argument("--speed", action="store_true", help="only the stage times, fitnesses interleaved (see speed())")
+    p.add_argument("--stage-log", metavar="MAP", help="only one run's per-stage, per-UAV figures (see stage_log())")
     p.add_argument("--summarise", nargs="+", metavar="JSON", help="only summarise planner run / serve --json files")
     args = p.parse_args(argv)
     if args.summarise:
         summarise(args.summarise)
+        return 0
+    if args.stage_log:
+        stage_log(args.stage_log, args.fitness[-1], args.stages, json.loads(args.params) if args.params else {})
         return 0
     if args.speed:
         speed(args.maps, args.fitness, max(args.repeat, 1), args.stages)

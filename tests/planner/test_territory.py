@@ -305,3 +305,15 @@ def test_off_area_stages_counts_the_uav_stages_that_leave_the_flyable_area():
     paths[0, 1:] = [[0, 0], [-1, -1], [3, 3], [11, 2]]  # stage 1 inside (on the margin's edge), stage 2 out
     paths[1, 1:] = [[4, 6], [4, 4], [4, 4], [4, 4]]  # stage 1 out (row 6), stage 2 inside
     assert off_area_stages(paths, (5, 10), cfg) == 2
+
+
+def test_stage_log_prints_a_row_per_stage_with_a_figure_per_uav(capsys):
+    from planner.bench_territory import main
+
+    assert main(["--stage-log", "malta", "--stages", "3"]) == 0
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line[:3] in ("| 1", "| 2", "| 3")]
+    assert [r[0] for r in rows] == ["| 1", "| 2", "| 3"]
+    assert all(len(r[1].split()) == len(r[2].split()) == 4 for r in rows)
+    left = [int(r[4].rstrip(" |")) for r in rows]
+    for k in (1, 2):  # the new cells of a stage are exactly the cells it took off what is left
+        assert left[k - 1] - left[k] == sum(int(v) for v in rows[k][1].split())
