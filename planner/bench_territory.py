@@ -124,10 +124,15 @@ def _cell(v: int | None) -> str:
     return "-" if v is None else str(v)
 
 
+def _cell_heading(positions: np.ndarray, headings: np.ndarray, i: int) -> tuple[tuple[int, int], int]:
+    return (int(positions[i][0]), int(positions[i][1])), int(headings[i])
+
+
 def stage_log(name: str, fitness: str, stages: int, params: dict) -> None:
     """Per stage of one run (the default config, the map's starts): the new cells each UAV found,
-    the cells each UAV's own map holds unsearched that another UAV has searched (what it cannot
-    know), the pairs in range (cd) after the stage, and the cells left."""
+        the cells each UAV's own map holds unsearched that another UAV has searched (what it cannot
+        know), the pairs in range (cd) after the stage, and the cells left; then every (step, pair)
+    flown within sd, with the two UAVs' cells and headings at the start of that stage."""
     from dataclasses import replace
 
     from planner import territory
@@ -144,6 +149,8 @@ def stage_log(name: str, fitness: str, stages: int, params: dict) -> None:
         f"{Path(name).stem}, {fitness}: | stage | new cells per UAV | searched by others unknown, per UAV | pairs in range | cells left |"
     )
     print("|---|---|---|---|---|")
+    conflicts: list[str] = []
+    before_pos, before_heading = state.positions.copy(), state.headings.copy()
     for k in range(stages):
         before = state.covered.copy()
         plan = plan_stage(grid, state, cfg, rng)
@@ -160,8 +167,20 @@ def stage_log(name: str, fitness: str, stages: int, params: dict) -> None:
         pairs = " ".join(f"{i + 1}-{j + 1}" for i in range(len(new)) for j in range(i + 1, len(new)) if linked[i, j])
         left = int(np.count_nonzero(m & ~state.covered))
         print(f"| {k + 1} | {' '.join(map(str, new))} | {' '.join(map(str, unknown))} | {pairs or '-'} | {left} |")
+        for step in range(cfg.horizon_steps):  # the (step, pair) flown within sd, with where they came from
+            for i in range(len(new)):
+                for j in range(i + 1, len(new)):
+                    gap = plan.positions[i, step] - plan.positions[j, step]
+                    if float(gap @ gap) <= cfg.safety_distance_cells**2:
+                        conflicts.append(
+                            f"stage {k + 1} step {step + 1}: UAVs {i + 1} and {j + 1}, stage start (cell, heading) "
+                            f"{_cell_heading(before_pos, before_heading, i)} and "
+                            f"{_cell_heading(before_pos, before_heading, j)}"
+                        )
+        before_pos, before_heading = state.positions.copy(), state.headings.copy()
         if not left:
             break
+    print(f"sd conflicts ({len(conflicts)}):" + "".join(f"\n  {c}" for c in conflicts))
 
 
 def speed(maps: list[str], fitnesses: list[str], repeat: int, stages: int) -> None:
