@@ -33,11 +33,11 @@ leaves behind and by where it ends as well as by what it finds:
   headed out of it, where no H-step path of the three 45-degree moves stays inside: the core's
   least-violating fallback then flew a path out of bounds. The guard takes territory's fallbacks
   on the eight tuning maps from 29 UAV-stages to 11 and leaves every map's stages to 99 % as they
-  were (BENCHMARKS.md Sec. 19). The rest (guided's as well) are head-on meetings: two UAVs
-  sweeping toward the border between them end a stage face to face, adjacent, and the one
-  planning second finds no path keeping sd from the first one's. A soft margin on the neighbours'
-  predicted tracks and a cost on ending near a neighbour's predicted end were measured and left
-  out (Sec. 19: fewer conflicts on some maps, 99 % later on others).
+  were (BENCHMARKS.md Sec. 19). The rest are meetings of two UAVs at close range, mostly
+  head-on (two from opposite corners crossing the raster's centre), where the one planning
+  second finds no path keeping sd from the first one's. A soft margin on the neighbours'
+  predicted tracks and a cost on ending near a neighbour's predicted end were tried and left
+  out (fewer conflicts on some maps, 99 % later on others).
 - End game, option `end_game="assign"` (default "nearest", measured worse in Sec. 19): in the flat
   landscape the 8-connected fragments of its map are assigned among itself and its in-range
   neighbours by least total chessboard distance (scipy.optimize.linear_sum_assignment), a fragment

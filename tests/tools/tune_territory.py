@@ -6,7 +6,11 @@ guided's stages (measured here first) for the generated ones; 250 when 99 % neve
 200 stages. First N random points of SPACE (seeded), then a coordinate search from the best:
 each key through its values, keeping any change that lowers the objective. The held-out maps
 (gen_islands.HELD_OUT) are never run. The defaults came out of this search (2026-12-16; the
-neighbour weight and own-territory switches were added after it, at their neutral values).
+neighbour weight and own-territory switches were added after it, at their neutral values, and
+the edge guard, the end-game assignment and the balanced territories later still: the search
+runs with the guard on and the other two off, as the defaults have them). Every task sets every
+key of SPACE, so the override leak bench_territory._one had until the edge guard's revision did
+not touch this search.
 """
 
 from __future__ import annotations
