@@ -5,7 +5,8 @@ exact optimiser, cd = 20, sd = 1.5), seed 0, a budget of --stages stages, once p
 canonical maps start from the starts in their files, the islands from the corners (as
 planner.bench does). Prints a Markdown table: stages to 95 / 99 / 99.9 %, coverage after 50 and
 100 stages, turns per UAV (mean), the UAV-stages flown on the least-violating path because none
-was feasible (the core's fallback), the (step, pair) closer than sd in the paths flown, and the median planning time per stage (ms, all UAVs), over the
+was feasible (the core's fallback) and those of them flown out of the flyable area, the (step,
+pair) closer than sd in the paths flown, and the median planning time per stage (ms, all UAVs), over the
 stages up to 99 % and over all stages (once all is searched a stage is mostly the sd and edge
 checks of UAVs with nothing to do; with
 --repeat N the least of N runs' medians, and --jobs 1 runs every map's fitnesses one after the
@@ -66,14 +67,26 @@ def sd_conflicts(paths: np.ndarray, sd_cells: float) -> int:
     return int(np.count_nonzero(np.triu(np.ones(len(p), dtype=bool), 1)[:, :, None] & close))
 
 
+def off_area_stages(paths: np.ndarray, mission_shape: tuple[int, int], cfg: PlannerConfig) -> int:
+    """UAV-stages whose flown steps (paths (N, 1 + moves, 2)) leave the flyable area (the raster
+    plus cfg's margin): the least-violating fallbacks flown out of bounds (a feasible path never
+    leaves it)."""
+    margin = cfg.flyable_margin_cells
+    steps = np.asarray(paths[:, 1:], dtype=np.int64)
+    hi = np.array([mission_shape[1] - 1 + margin, mission_shape[0] - 1 + margin])
+    out = ((steps < -margin) | (steps > hi)).any(axis=2)
+    stages = out.shape[1] // cfg.horizon_steps
+    return int(np.count_nonzero(out[:, : stages * cfg.horizon_steps].reshape(len(out), stages, -1).any(axis=2)))
+
+
 def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
     map_name, fitness, stages, seed, params, repeat, starts = task
-    if params:
-        from dataclasses import replace
+    from dataclasses import replace
 
-        from planner import territory
+    from planner import territory
 
-        territory.TERRITORY = replace(territory.TERRITORY, **params)
+    # from the defaults every time: a worker process runs many tasks, and the last one's overrides must not leak
+    territory.TERRITORY = replace(territory.TerritoryWeights(), **params)
     mission_map = load_map(resolve_map(map_name))
     cfg = PlannerConfig(stages=stages, fitness=fitness, seed=seed)
     medians, medians_work = [], []
@@ -103,11 +116,71 @@ def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
         "bound": lane_bound_stages(result.mission_cells, cfg),
         "infeasible": result.infeasible_stages,
         "conflicts": sd_conflicts(result.paths, cfg.safety_distance_cells),
+        "off_area": off_area_stages(result.paths, mission_map.mission.shape, cfg),
     }
 
 
 def _cell(v: int | None) -> str:
     return "-" if v is None else str(v)
+
+
+def _cell_heading(positions: np.ndarray, headings: np.ndarray, i: int) -> tuple[tuple[int, int], int]:
+    return (int(positions[i][0]), int(positions[i][1])), int(headings[i])
+
+
+def stage_log(name: str, fitness: str, stages: int, params: dict) -> None:
+    """Per stage of one run (the default config, the map's starts): the new cells each UAV found,
+        the cells each UAV's own map holds unsearched that another UAV has searched (what it cannot
+        know), the pairs in range (cd) after the stage, and the cells left; then every (step, pair)
+    flown within sd, with the two UAVs' cells and headings at the start of that stage."""
+    from dataclasses import replace
+
+    from planner import territory
+    from planner.decsmu import Grid, comm_matrix, fly_stage, initial_state, plan_stage
+
+    territory.TERRITORY = replace(territory.TerritoryWeights(), **params)
+    mission_map = load_map(resolve_map(name))
+    cfg = PlannerConfig(stages=stages, fitness=fitness)
+    grid = Grid.for_config(mission_map.mission, cfg)
+    state = initial_state(grid, mission_map.start_array(cfg.n_uavs), cfg)
+    rng = np.random.default_rng(cfg.seed)
+    m = grid.mission
+    print(
+        f"{Path(name).stem}, {fitness}: | stage | new cells per UAV | searched by others unknown, per UAV | pairs in range | cells left |"
+    )
+    print("|---|---|---|---|---|")
+    conflicts: list[str] = []
+    before_pos, before_heading = state.positions.copy(), state.headings.copy()
+    for k in range(stages):
+        before = state.covered.copy()
+        plan = plan_stage(grid, state, cfg, rng)
+        new = []
+        for cells in plan.positions:  # in UAV order, as fly_stage marks them
+            seen = np.zeros_like(m)
+            for c, r in cells:
+                seen[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2] = True
+            new.append(int(np.count_nonzero(seen & m & ~before)))
+            before |= seen & m
+        state = fly_stage(grid, state, plan.positions, plan.headings[:, -1], cfg)
+        unknown = [int(np.count_nonzero(m & state.covered & ~state.local_searched[i])) for i in range(len(new))]
+        linked = comm_matrix(state.positions, cfg.comm_distance_cells)
+        pairs = " ".join(f"{i + 1}-{j + 1}" for i in range(len(new)) for j in range(i + 1, len(new)) if linked[i, j])
+        left = int(np.count_nonzero(m & ~state.covered))
+        print(f"| {k + 1} | {' '.join(map(str, new))} | {' '.join(map(str, unknown))} | {pairs or '-'} | {left} |")
+        for step in range(cfg.horizon_steps):  # the (step, pair) flown within sd, with where they came from
+            for i in range(len(new)):
+                for j in range(i + 1, len(new)):
+                    gap = plan.positions[i, step] - plan.positions[j, step]
+                    if float(gap @ gap) <= cfg.safety_distance_cells**2:
+                        conflicts.append(
+                            f"stage {k + 1} step {step + 1}: UAVs {i + 1} and {j + 1}, stage start (cell, heading) "
+                            f"{_cell_heading(before_pos, before_heading, i)} and "
+                            f"{_cell_heading(before_pos, before_heading, j)}"
+                        )
+        before_pos, before_heading = state.positions.copy(), state.headings.copy()
+        if not left:
+            break
+    print(f"sd conflicts ({len(conflicts)}):" + "".join(f"\n  {c}" for c in conflicts))
 
 
 def speed(maps: list[str], fitnesses: list[str], repeat: int, stages: int) -> None:
@@ -169,10 +242,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
     p.add_argument("--speed", action="store_true", help="only the stage times, fitnesses interleaved (see speed())")
+    p.add_argument("--stage-log", metavar="MAP", help="only one run's per-stage, per-UAV figures (see stage_log())")
     p.add_argument("--summarise", nargs="+", metavar="JSON", help="only summarise planner run / serve --json files")
     args = p.parse_args(argv)
     if args.summarise:
         summarise(args.summarise)
+        return 0
+    if args.stage_log:
+        stage_log(args.stage_log, args.fitness[-1], args.stages, json.loads(args.params) if args.params else {})
         return 0
     if args.speed:
         speed(args.maps, args.fitness, max(args.repeat, 1), args.stages)
@@ -186,13 +263,13 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.stages} stages, seed {args.seed}, starts {args.starts}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s"
     )
     print(
-        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | infeasible UAV-stages | sd conflicts | ms/stage to 99 % | ms/stage |"
+        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | infeasible UAV-stages | of which off the area | sd conflicts | ms/stage to 99 % | ms/stage |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['map']} | {r['set']} | {r['fitness']} | {r['bound']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
-            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['infeasible']} | {r['conflicts']} | {r['ms99']:.2f} | {r['ms']:.2f} |"
+            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['infeasible']} | {r['off_area']} | {r['conflicts']} | {r['ms99']:.2f} | {r['ms']:.2f} |"
         )
     return 0
 

@@ -394,7 +394,13 @@ def _context(
 
 
 def _territory_context(
-    grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, col: int, row: int, others: np.ndarray, cfg: PlannerConfig
+    grid: Grid,
+    known: MapView | _DenseMap,
+    extra: np.ndarray,
+    col: int,
+    row: int,
+    others: np.ndarray,
+    cfg: PlannerConfig,
 ) -> PlanContext:
     """The territory fitness's context (planner.territory): it heads, in its flat landscape, for the
     nearest unsearched cell of its territory anywhere, so it reads the UAV's whole predicted map:
@@ -419,7 +425,7 @@ def _territory_context(
         flyable_min=grid.flyable_min,
         flyable_max=grid.flyable_max,
         others=others,
-        territory=territory_context(unsearched, (rect[0], rect[2]), col, row, others, cfg, grid.distance_max),
+        territory=territory_context(unsearched, (rect[0], rect[2]), col, row, others, cfg, grid),
     )
 
 

@@ -16,7 +16,7 @@ leaves behind and by where it ends as well as by what it finds:
 - score = sum of w over the path's distinct window cells / (5 H)
           - TURN_COST turns / H
           + LOOK_AHEAD V(the cell LOOK_AHEAD_CELLS beyond the path's end, along its end heading)
-          - ATTRACTION d_end / d_max
+          - ATTRACTION d_end / d_max - EDGE_COST [its end headed out of the flyable area]
   V: the mean of w over a LOOK_BOX x LOOK_BOX box (the work where the path points next);
   d_end: the chessboard distance from the path's end to the nearest unsearched cell of the UAV's
   own territory (distance_transform_cdt); d_max: the padded grid's rows + cols. Turns are nearly
@@ -27,6 +27,25 @@ leaves behind and by where it ends as well as by what it finds:
   of any cell when its territory has none), so two UAVs in range stop chasing the same fragment.
   Weighting the cells of a neighbour's side lower as well was measured and left out
   (neighbour_weight 0.3: 99 % later on 6 of the 8 tuning maps, BENCHMARKS.md Sec. 19).
+- Edge guard. A path whose end, EDGE_AHEAD_CELLS (3) further along its end heading, lies beyond
+  the flyable area costs EDGE_COST (1, more than any path's coverage terms). Without it, the UAVs
+  that travel through the margin (flat landscape, look-ahead) ended stages at the flyable edge
+  headed out of it, where no H-step path of the three 45-degree moves stays inside: the core's
+  least-violating fallback then flew a path out of bounds. The guard takes territory's fallbacks
+  on the eight tuning maps from 29 UAV-stages to 11 and leaves every map's stages to 99 % as they
+  were (BENCHMARKS.md Sec. 19). The rest are meetings of two UAVs at close range, mostly
+  head-on (two from opposite corners crossing the raster's centre), where the one planning
+  second finds no path keeping sd from the first one's. A soft margin on the neighbours'
+  predicted tracks and a cost on ending near a neighbour's predicted end were tried and left
+  out (fewer conflicts on some maps, 99 % later on others).
+- End game, option `end_game="assign"` (default "nearest", measured worse in Sec. 19): in the flat
+  landscape the 8-connected fragments of its map are assigned among itself and its in-range
+  neighbours by least total chessboard distance (scipy.optimize.linear_sum_assignment), a fragment
+  of s cells taking up to ceil(s / FRAGMENT_CELLS) UAVs, and the UAV heads for its own fragment.
+- Balanced territories, option `balance_iterations` (default 0, off; measured worse in Sec. 19):
+  DARP-like, the partition of the unsearched cells of its whole map among itself and its in-range
+  neighbours by chessboard distance minus a per-UAV offset, the offsets stepped toward equal
+  counts; it replaces the Voronoi territory.
 - Feasibility is fitness.score_paths's, as in every mode: the flyable area, sd, the same penalty.
 
 What a UAV knows, exactly. Its own predicted map (PlanContext's unsearched grid: its fused map
@@ -34,7 +53,8 @@ plus the windows of the paths published this stage by the UAVs in range, decsmu.
 own cell, and the first cell of each in-range UAV's predicted track (its published path, or
 straight ahead for a UAV that has not planned yet; in `planner serve`, the not-yet-flown
 waypoints of the vehicles within cd). Nothing else: no other UAV's map, no global coverage, no
-position of a UAV out of range, no memory between stages.
+position of a UAV out of range, no memory between stages. The edge guard reads the flyable
+area's bounds (the config's margin around the raster, known to every UAV before take-off).
 
 Cost. Weights, box values and distances are computed on a patch of radius H + LOOK_AHEAD_CELLS +
 LOOK_BOX // 2 + 1 cells around the UAV (13 for H = 7; exact, since no path reads beyond it) and
@@ -47,13 +67,19 @@ fitness.score_paths and one in decsmu._context (PlanContext.territory).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.ndimage import distance_transform_cdt
+from scipy.ndimage import distance_transform_cdt, label
+from scipy.ndimage import minimum as label_minimum
+from scipy.optimize import linear_sum_assignment
 
 from planner.config import PlannerConfig
 from planner.motion import HEADING_VECTORS
 from planner.paths import PathGeometry
+
+if TYPE_CHECKING:
+    from planner.decsmu import Grid
 
 __all__ = ["TERRITORY", "TerritoryContext", "TerritoryWeights", "territory_context", "territory_radius_cells"]
 
@@ -71,6 +97,11 @@ class TerritoryWeights:
     attraction: float = 1.0
     own_territory: bool = True  # False: head for the nearest unsearched cell of anyone's (ablation)
     neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
+    end_game: str = "nearest"  # flat landscape: "nearest" cell of its territory, or "assign" fragments
+    fragment_cells: int = 100  # "assign": a fragment takes one UAV per this many cells (at most all)
+    balance_iterations: int = 0  # > 0: territories balanced like DARP (whole map, this many offset steps)
+    edge_ahead_cells: int = 3  # a path whose end, this many cells further along its end heading, ...
+    edge_cost: float = 1.0  # ... leaves the flyable area costs this much (0: off)
 
 
 TERRITORY = TerritoryWeights()
@@ -95,6 +126,7 @@ class TerritoryContext:
     distance_max: float
     horizon: int
     weights: TerritoryWeights
+    edge_box: np.ndarray | None = None  # flyable (lo col, lo row, hi col, hi row) relative to the UAV, when near
 
     def fitness(self, geom: PathGeometry, base_flat: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """(score without feasibility, dcov: the new cells) for every path of `geom`."""
@@ -106,6 +138,10 @@ class TerritoryContext:
         value = np.take(self.value_flat, base_flat + _ahead_flat(geom, width, k.look_ahead_cells), mode="clip")
         d_end = np.take(self.distance_flat, base_flat + geom.end_flat, mode="clip") / self.distance_max
         fit = gain / (5.0 * self.horizon) - k.turn_cost * geom.n_turns / self.horizon
+        if self.edge_box is not None:
+            ahead = geom.steps[:, -1] + k.edge_ahead_cells * HEADING_VECTORS[geom.end_heading]
+            out = ((ahead < self.edge_box[:2]) | (ahead > self.edge_box[2:])).any(axis=1)
+            fit = fit - k.edge_cost * out
         return fit + k.look_ahead * value - k.attraction * d_end, cells.astype(np.int64)
 
 
@@ -180,7 +216,7 @@ def territory_context(
     row: int,
     others: np.ndarray,
     cfg: PlannerConfig,
-    distance_max: float,
+    grid: Grid,
     weights: TerritoryWeights | None = None,
 ) -> TerritoryContext:
     """The gather grids of the UAV at (col, row), from what it knows and nothing else:
@@ -188,7 +224,8 @@ def territory_context(
     the raster and the patch around the UAV, `origin` the raster (row, col) of its element [0, 0]
     (decsmu._territory_context); the unsearched mission cells of its predicted
     map; `others` (m, H, 2): the predicted tracks of the UAVs in its range (their first cells
-    place them in the territory partition)."""
+    place them in the territory partition); `grid` the mission's decsmu.Grid (its raster's shape,
+    the flyable margin's bounds, distance_max)."""
     k = TERRITORY if weights is None else weights
     u = padded_unsearched
     horizon = cfg.horizon_steps
@@ -212,15 +249,80 @@ def territory_context(
     offset = 2.0 ** np.ceil(np.log2((1.0 + k.enclosure) * (2 * cfg.view_radius_cells + 1) ** 2 * horizon + 1.0))
     gain_flat = _paste(u.shape, np.where(near[g, g] > 0, w[g, g] + np.float32(offset), 0), pr, pc)
     value_flat = _paste(u.shape, value[v, v], pr, pc)
+    balanced = None
+    if k.balance_iterations and neighbours and u.any():
+        balanced = _balanced(u, pr, pc, neighbours, k.balance_iterations)
+        own = _window(balanced, pr, pc, radius)
     target = patch if own is None else patch & own
     if target.any():  # work of its own near: distances within the patch (every path ends inside it)
         distance_flat = _paste(u.shape, distance_transform_cdt(~target, metric="chessboard"), pr, pc)
     elif u.any():  # the flat landscape: the nearest unsearched cell of its territory anywhere, else any
         target = u
         own = _own(np.arange(u.shape[0])[:, None] - pr, np.arange(u.shape[1])[None, :] - pc, neighbours)
-        if own is not None and (u & own).any():
+        if balanced is not None:
+            own = balanced
+        if k.end_game == "assign":
+            target = _assigned(u, pr, pc, neighbours, k.fragment_cells)
+            if own is not None and (target & own).any():
+                target = target & own
+        elif own is not None and (u & own).any():
             target = u & own
         distance_flat = np.append(distance_transform_cdt(~target, metric="chessboard").ravel(), 0).astype(np.float32)
     else:  # all searched: nothing to head for
         distance_flat = np.zeros(u.size + 1, dtype=np.float32)
-    return TerritoryContext(gain_flat, float(offset), value_flat, distance_flat, float(distance_max), horizon, k)
+    edge_box = None
+    if k.edge_cost > 0.0:
+        margin = cfg.flyable_margin_cells
+        rows, cols = grid.mission.shape
+        box = np.array([-margin - col, -margin - row, cols - 1 + margin - col, rows - 1 + margin - row])
+        if min(-box[0], -box[1], box[2], box[3]) < horizon + k.edge_ahead_cells:
+            edge_box = box
+    return TerritoryContext(
+        gain_flat,
+        float(offset),
+        value_flat,
+        distance_flat,
+        grid.distance_max,
+        horizon,
+        k,
+        edge_box,
+    )
+
+
+def _balanced(u: np.ndarray, pr: int, pc: int, neighbours: list[tuple[int, int]], iterations: int) -> np.ndarray:
+    """The unsearched cells of `u` that are this UAV's in a partition balanced like DARP: each cell
+    to the UAV (itself, its neighbours) of least chessboard distance minus that UAV's offset, the
+    offsets moved `iterations` times toward equal counts of cells."""
+    rr, cc = np.nonzero(u)
+    uavs = [(pr, pc)] + [(pr + dr, pc + dc) for dc, dr in neighbours]
+    d = np.array([np.maximum(np.abs(rr - r), np.abs(cc - c)) for r, c in uavs], dtype=np.float64)
+    offset = np.zeros(len(uavs))
+    fair = len(rr) / len(uavs)
+    for _ in range(iterations):
+        counts = np.bincount(np.argmin(d - offset[:, None], axis=0), minlength=len(uavs))
+        offset += 2.0 * (fair - counts) / fair
+    out = np.zeros(u.shape, dtype=bool)
+    out[rr, cc] = np.argmin(d - offset[:, None], axis=0) == 0
+    return out
+
+
+def _assigned(u: np.ndarray, pr: int, pc: int, neighbours: list[tuple[int, int]], fragment_cells: int) -> np.ndarray:
+    """The unsearched fragment (8-connected) the UAV at padded (pr, pc) is assigned among itself and
+    its neighbours (relative (dcol, drow)): a least-total-distance assignment (Hungarian,
+    chessboard distance to a fragment's nearest cell), a fragment of s cells taking up to
+    ceil(s / fragment_cells) UAVs. Every UAV is assigned when there are enough fragments; one left
+    over heads for its nearest fragment."""
+    labels, n = label(u, structure=np.ones((3, 3), dtype=bool))
+    rr, cc = np.nonzero(u)
+    lab = labels[rr, cc]
+    index = np.arange(1, n + 1)
+    uavs = [(pr, pc)] + [(pr + dr, pc + dc) for dc, dr in neighbours]
+    cost = np.array([label_minimum(np.maximum(np.abs(rr - r), np.abs(cc - c)), lab, index) for r, c in uavs])
+    cost = cost.reshape(len(uavs), n)
+    sizes = np.bincount(lab, minlength=n + 1)[1:]
+    copies = np.minimum(len(uavs), np.ceil(sizes / fragment_cells)).astype(np.int64)
+    slots = np.repeat(np.arange(n), copies)
+    rows, cols = linear_sum_assignment(cost[:, slots])
+    mine = cols[rows == 0]
+    fragment = int(slots[mine[0]]) if len(mine) else int(np.argmin(cost[0]))
+    return labels == fragment + 1

@@ -92,11 +92,14 @@ def test_a_uavs_plan_ignores_the_maps_and_positions_of_uavs_out_of_its_range():
     local[2, 5:35, 40:75] = True  # and UAV 2's
     positions = state.positions.copy()
     positions[2] = [66, 28]  # UAV 2 elsewhere in the east
-    changed = plan_stage(
-        grid, decsmu.replace(state, maps=local, positions=positions), TERR, np.random.default_rng(0)
-    )
+    changed = plan_stage(grid, decsmu.replace(state, maps=local, positions=positions), TERR, np.random.default_rng(0))
     assert np.array_equal(changed.positions[:2], base.positions[:2])  # the western pair sees none of it
     assert not np.array_equal(changed.positions[2:], base.positions[2:])  # the eastern pair does
+
+
+def PADDED(grid) -> tuple[int, int]:
+    """The origin (row, col) of decsmu.Grid.padded's arrays, for territory_context."""
+    return (-grid.pad_cells, -grid.pad_cells)
 
 
 def at(ctx, col: int, row: int) -> int:
@@ -141,7 +144,7 @@ def test_the_patch_gives_what_the_whole_map_would():
     searched = rng.random(mission.shape) < 0.5
     grid = Grid.for_config(mission, TERR)
     unsearched = grid.padded(mission & ~searched)
-    ctx = territory_context(unsearched, (-grid.pad_cells, -grid.pad_cells), 30, 31, NOBODY, TERR, grid.distance_max)
+    ctx = territory_context(unsearched, (-grid.pad_cells, -grid.pad_cells), 30, 31, NOBODY, TERR, grid)
     # the weights straight from the definition, on the whole padded map
     u = unsearched
     blocked = np.zeros(u.shape)
@@ -206,7 +209,7 @@ def test_weights_can_be_given_explicitly():
     from planner.territory import TERRITORY
 
     flat = territory_context(
-        u, (-grid.pad_cells, -grid.pad_cells), 15, 15, NOBODY, TERR, grid.distance_max, replace(TERRITORY, enclosure=0.0)
+        u, (-grid.pad_cells, -grid.pad_cells), 15, 15, NOBODY, TERR, grid, replace(TERRITORY, enclosure=0.0)
     )
     assert weights(flat).max() == pytest.approx(1.0)  # no hole bonus: every unsearched cell worth 1
 
@@ -236,3 +239,94 @@ def test_bench_territory_summarises_run_json(tmp_path, capsys):
     out.write_text(json.dumps({"coverage_per_stage": [0.5, 0.96, 0.991], "config": {"fitness": "territory"}}))
     assert main(["--summarise", str(out)]) == 0
     assert f"| {out} | territory | 2 | 3 | - | 99.10 | 99.10 | - |" in capsys.readouterr().out
+
+
+def test_the_end_game_assignment_sends_a_uav_where_its_neighbour_is_not_needed():
+    mission = np.zeros((40, 60), dtype=bool)
+    mission[4:6, 33:35] = True  # fragment A: 15 cells from this UAV and from its neighbour
+    mission[19:21, 9:11] = True  # fragment B: 20 from this UAV, 30 from its neighbour
+    grid = Grid.for_config(mission, TERR)
+    searched = np.zeros_like(mission)
+    east = np.array([[41 + k, 20] for k in range(7)], dtype=np.int64)[None]  # a UAV 10 cells east, in range
+    nearest = _context(grid, searched, 30, 20, east, TERR)
+    assign = PlannerConfig(fitness="territory")
+    from planner import territory
+
+    ctx = territory_context(
+        grid.padded(mission), PADDED(grid), 30, 20, east, assign, grid, replace(territory.TERRITORY, end_game="assign")
+    )
+    d = nearest.territory.distance_flat
+    a, b, me = at(nearest, 33, 5), at(nearest, 10, 20), at(nearest, 30, 20)
+    assert d[a] == d[b] == 0 and d[me] == 15  # both on its side of the partition: it heads for the nearer, A
+    a, b, me = grid.flat_index(33, 5), grid.flat_index(10, 20), grid.flat_index(30, 20)
+    assert ctx.distance_flat[b] == 0 < ctx.distance_flat[a] and ctx.distance_flat[me] == 20  # B: 15 + 30 > 20 + 15
+
+
+def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flyable_area():
+    from planner import territory
+    from planner.motion import HEADING_VECTORS
+    from planner.paths import path_table
+
+    mission = np.ones((30, 30), dtype=bool)
+    grid = Grid.for_config(mission, TERR)
+    u, col, row, heading = grid.padded(mission), -5, 3, 4  # in the western margin, heading into it
+    table = path_table(TERR.horizon_steps, TERR.view_radius_cells, grid.width, heading)
+    base = grid.flat_index(col, row)
+    off = replace(territory.TERRITORY, edge_cost=0.0)
+    on = replace(territory.TERRITORY, edge_ahead_cells=3, edge_cost=1.0)
+    plain, _ = territory_context(u, PADDED(grid), col, row, NOBODY, TERR, grid, off).fitness(table, base, grid.width)
+    guarded, _ = territory_context(u, PADDED(grid), col, row, NOBODY, TERR, grid, on).fitness(table, base, grid.width)
+    ahead = table.steps[:, -1] + (col, row) + 3 * HEADING_VECTORS[table.end_heading]
+    lo, hi = np.array(grid.flyable_min), np.array(grid.flyable_max)
+    out = ((ahead < lo) | (ahead > hi)).any(axis=1)
+    assert out.any() and not out.all()
+    assert np.allclose(plain - guarded, out.astype(float))
+
+
+def test_bench_params_start_from_the_defaults_in_every_task(monkeypatch):
+    from planner import territory
+    from planner.bench_territory import _one
+
+    monkeypatch.setattr(territory, "TERRITORY", territory.TERRITORY)  # restored after the test
+
+    _one(("malta", "territory", 1, 0, {"enclosure": 0.0}, 1, "map"))
+    assert territory.TERRITORY.enclosure == 0.0
+    _one(("malta", "territory", 1, 0, {"turn_cost": 0.2}, 1, "map"))
+    assert territory.TERRITORY == replace(territory.TerritoryWeights(), turn_cost=0.2)  # enclosure back
+    _one(("malta", "territory", 1, 0, {}, 1, "map"))
+    assert territory.TERRITORY == territory.TerritoryWeights()
+
+
+def test_balanced_territories_split_the_unsearched_cells_evenly():
+    from planner.territory import _balanced, _own
+
+    u = np.zeros((60, 60), dtype=bool)
+    u[10:50, 10:50] = True
+    pr, pc, west = 30, 20, [(-6, 0)]  # a neighbour 6 cells west: plain Voronoi gives this UAV most of it
+    rows, cols = np.arange(60)[:, None] - pr, np.arange(60)[None, :] - pc
+    plain = np.count_nonzero(u & _own(rows, cols, west)) / u.sum()
+    share = np.count_nonzero(_balanced(u, pr, pc, west, 40)) / u.sum()
+    assert plain > 0.8 and abs(share - 0.5) < 0.05
+    assert not (_balanced(u, pr, pc, west, 40) & ~u).any()  # only unsearched cells are handed out
+
+
+def test_off_area_stages_counts_the_uav_stages_that_leave_the_flyable_area():
+    from planner.bench_territory import off_area_stages
+
+    cfg = PlannerConfig(horizon_steps=2, margin_cells=1)  # flyable cols -1..10, rows -1..5 of a 5 x 10 raster
+    paths = np.zeros((2, 5, 2), dtype=np.int64)  # start + 2 stages of 2 moves
+    paths[0, 1:] = [[0, 0], [-1, -1], [3, 3], [11, 2]]  # stage 1 inside (on the margin's edge), stage 2 out
+    paths[1, 1:] = [[4, 6], [4, 4], [4, 4], [4, 4]]  # stage 1 out (row 6), stage 2 inside
+    assert off_area_stages(paths, (5, 10), cfg) == 2
+
+
+def test_stage_log_prints_a_row_per_stage_with_a_figure_per_uav(capsys):
+    from planner.bench_territory import main
+
+    assert main(["--stage-log", "malta", "--stages", "3"]) == 0
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line[:3] in ("| 1", "| 2", "| 3")]
+    assert [r[0] for r in rows] == ["| 1", "| 2", "| 3"]
+    assert all(len(r[1].split()) == len(r[2].split()) == 4 for r in rows)
+    left = [int(r[4].rstrip(" |")) for r in rows]
+    for k in (1, 2):  # the new cells of a stage are exactly the cells it took off what is left
+        assert left[k - 1] - left[k] == sum(int(v) for v in rows[k][1].split())
