@@ -409,7 +409,15 @@ def _territory_context(
     the fleet-scale figures (BENCHMARKS.md Sec. 18) are guided's."""
     rows, cols = grid.mission.shape
     radius = territory_radius_cells(cfg)
-    rect = (min(0, row - radius), max(rows, row + radius + 1), min(0, col - radius), max(cols, col + radius + 1))
+    # One extent for every UAV in the flyable area (the raster, its margin and the patch beyond it),
+    # so the path tables, cached by width, are built once; a UAV a fallback took farther out widens it.
+    out = grid.margin_cells + radius
+    rect = (
+        min(-out, row - radius),
+        max(rows + out, row + radius + 1),
+        min(-out, col - radius),
+        max(cols + out, col + radius + 1),
+    )
     unsearched = _unsearched_box(grid, known, extra, rect)
     width = unsearched.shape[1]
     inside = 0 <= row < rows and 0 <= col < cols
