@@ -46,7 +46,7 @@ from planner.paths import (
     path_table,
     sequence_index,
 )
-from planner.territory import territory_context, territory_radius_cells
+from planner.territory import territory_context
 
 __all__ = [
     "Grid",
@@ -394,46 +394,36 @@ def _context(
 
 
 def _territory_context(
-    grid: Grid,
-    known: MapView | _DenseMap,
-    extra: np.ndarray,
-    col: int,
-    row: int,
-    others: np.ndarray,
-    cfg: PlannerConfig,
+    grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, col: int, row: int, others: np.ndarray, cfg: PlannerConfig
 ) -> PlanContext:
-    """The territory fitness's context (planner.territory): it heads, in its flat landscape, for the
-    nearest unsearched cell of its territory anywhere, so it reads the UAV's whole predicted map:
-    one box over the raster and the patch around the UAV that planner.territory needs, every array
-    in that box's flat indexing. Whole-map work per UAV, like the guided core before the patches;
-    the fleet-scale figures (BENCHMARKS.md Sec. 18) are guided's."""
-    rows, cols = grid.mission.shape
-    radius = territory_radius_cells(cfg)
-    # One extent for every UAV in the flyable area (the raster, its margin and the patch beyond it),
-    # so the path tables, cached by width, are built once; a UAV a fallback took farther out widens it.
-    out = grid.margin_cells + radius
-    rect = (
-        min(-out, row - radius),
-        max(rows + out, row + radius + 1),
-        min(-out, col - radius),
-        max(cols + out, col + radius + 1),
+    """The territory fitness's context (planner.territory): its grids on a patch around the UAV,
+    cut from the UAV's predicted map (its map and the published windows `extra`) square by square;
+    the whole raster is read only in its flat landscape."""
+
+    def around(radius: int) -> np.ndarray:
+        return _unsearched_box(grid, known, extra, (row - radius, row + radius + 1, col - radius, col + radius + 1))
+
+    territory = territory_context(
+        around, col, row, others, cfg, grid, unsearched_left=known.unsearched_cells(grid) > len(extra)
     )
-    unsearched = _unsearched_box(grid, known, extra, rect)
-    width = unsearched.shape[1]
+    patch = territory.unsearched_patch
+    radius = patch.shape[0] // 2
+    width = 2 * radius + 1
+    rows, cols = grid.mission.shape
     inside = 0 <= row < rows and 0 <= col < cols
     return PlanContext(
-        unsearched_flat=np.append(unsearched.ravel(), False).view(np.uint8),
+        unsearched_flat=np.append(patch.ravel(), False).view(np.uint8),
         distance_flat=None,
         distance_max=grid.distance_max,
         width=width,
-        base_flat=(row - rect[0]) * width + (col - rect[2]),
-        patch_origin=(rect[2], rect[0]),
+        base_flat=radius * width + radius,
+        patch_origin=(col - radius, row - radius),
         start=(col, row),
         on_mission_cell=bool(inside and grid.mission[row, col]),
         flyable_min=grid.flyable_min,
         flyable_max=grid.flyable_max,
         others=others,
-        territory=territory_context(unsearched, (rect[0], rect[2]), col, row, others, cfg, grid),
+        territory=territory,
     )
 
 

@@ -66,6 +66,7 @@ fitness.score_paths and one in decsmu._context (PlanContext.territory).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -110,7 +111,8 @@ _AHEAD: dict[tuple[int, int, int], tuple[PathGeometry, np.ndarray]] = {}
 
 @dataclass(frozen=True)
 class TerritoryContext:
-    """One UAV's gather grids, in the flat indexing of its box (decsmu._territory_context), each with a trailing 0.
+    """One UAV's gather grids, on the patch of territory_radius_cells around it (row-major, the UAV
+    at its centre: decsmu._territory_context), each with a trailing 0.
 
     gain_flat: w(c) + offset on unsearched cells, 0 elsewhere: a path's sum over its window cells
     is offset x dcov + its gain, so one gather and one sum give both. dcov is read back exactly
@@ -127,6 +129,7 @@ class TerritoryContext:
     horizon: int
     weights: TerritoryWeights
     edge_box: np.ndarray | None = None  # flyable (lo col, lo row, hi col, hi row) relative to the UAV, when near
+    unsearched_patch: np.ndarray | None = None  # the patch the grids are laid out on (its centre: the UAV)
 
     def fitness(self, geom: PathGeometry, base_flat: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """(score without feasibility, dcov: the new cells) for every path of `geom`."""
@@ -156,16 +159,6 @@ def _ahead_flat(geom: PathGeometry, width: int, cells: int) -> np.ndarray:
     if not geom.end_flat.flags.writeable:  # a cached table (paths.path_table): keep its offsets
         _AHEAD[key] = (geom, ahead)
     return ahead
-
-
-def _window(grid: np.ndarray, r: int, c: int, radius: int) -> np.ndarray:
-    """grid[r - radius : r + radius + 1, c - radius : c + radius + 1], False beyond its edges."""
-    rows, cols = grid.shape
-    r0, r1, c0, c1 = r - radius, r + radius + 1, c - radius, c + radius + 1
-    part = grid[max(r0, 0) : min(r1, rows), max(c0, 0) : min(c1, cols)]
-    if r0 < 0 or c0 < 0 or r1 > rows or c1 > cols:
-        part = np.pad(part, ((max(-r0, 0), max(r1 - rows, 0)), (max(-c0, 0), max(c1 - cols, 0))))
-    return part
 
 
 def _paste(shape: tuple[int, int], patch: np.ndarray, r: int, c: int) -> np.ndarray:
@@ -210,30 +203,42 @@ def territory_radius_cells(cfg: PlannerConfig, weights: TerritoryWeights | None 
 
 
 def territory_context(
-    padded_unsearched: np.ndarray,
-    origin: tuple[int, int],
+    around: Callable[[int], np.ndarray],
     col: int,
     row: int,
     others: np.ndarray,
     cfg: PlannerConfig,
     grid: Grid,
     weights: TerritoryWeights | None = None,
+    unsearched_left: bool = True,
 ) -> TerritoryContext:
     """The gather grids of the UAV at (col, row), from what it knows and nothing else:
-    `padded_unsearched` (bool): the unsearched mission cells of its predicted map on a box that holds
-    the raster and the patch around the UAV, `origin` the raster (row, col) of its element [0, 0]
-    (decsmu._territory_context); the unsearched mission cells of its predicted
-    map; `others` (m, H, 2): the predicted tracks of the UAVs in its range (their first cells
-    place them in the territory partition); `grid` the mission's decsmu.Grid (its raster's shape,
-    the flyable margin's bounds, distance_max)."""
+    `around(radius)` (bool, (2 radius + 1)^2, centred on the UAV, False beyond the raster): the
+    unsearched mission cells of its predicted map (decsmu._territory_context); `unsearched_left`:
+    whether that map has any; `others` (m, H, 2): the predicted tracks of the UAVs in its range
+    (their first cells place them in the territory partition); `grid` the mission's decsmu.Grid
+    (its raster's shape, the flyable margin's bounds, distance_max). The grids are laid out on the
+    patch of territory_radius_cells around the UAV; a square over the whole raster is read only in
+    the flat landscape (and by the options that partition the whole map)."""
     k = TERRITORY if weights is None else weights
-    u = padded_unsearched
     horizon = cfg.horizon_steps
-    pr, pc = row - origin[0], col - origin[1]
     r_gain = horizon + cfg.view_radius_cells
     r_value = horizon + k.look_ahead_cells
     radius = territory_radius_cells(cfg, k)
-    patch = _window(u, pr, pc, radius)
+    patch = around(radius)
+    shape = patch.shape
+    rows, cols = grid.mission.shape
+    # the flat landscape's square: centred on the UAV, holding the whole raster
+    whole_radius = max(row, rows - 1 - row, col, cols - 1 - col, radius)
+    whole: list[np.ndarray] = []
+
+    def whole_map() -> np.ndarray:
+        if not whole:
+            whole.append(around(whole_radius))
+        return whole[0]
+
+    pr = pc = whole_radius  # the UAV in the whole square
+    cut = slice(whole_radius - radius, whole_radius + radius + 1)
     near = patch.astype(np.float32)
     blocked = 9.0 - _box_sum(near, 3)  # beyond the patch counts as blocked; no path reads that far
     w = near * (1.0 + k.enclosure * (blocked / 8.0) ** 2)
@@ -247,16 +252,17 @@ def territory_context(
     g, v = slice(radius - r_gain, radius + r_gain + 1), slice(radius - r_value, radius + r_value + 1)
     # a power of two above any window's gain: (2r + 1)^2 H cells at most, each worth 1 + ENCLOSURE at most
     offset = 2.0 ** np.ceil(np.log2((1.0 + k.enclosure) * (2 * cfg.view_radius_cells + 1) ** 2 * horizon + 1.0))
-    gain_flat = _paste(u.shape, np.where(near[g, g] > 0, w[g, g] + np.float32(offset), 0), pr, pc)
-    value_flat = _paste(u.shape, value[v, v], pr, pc)
+    gain_flat = _paste(shape, np.where(near[g, g] > 0, w[g, g] + np.float32(offset), 0), radius, radius)
+    value_flat = _paste(shape, value[v, v], radius, radius)
     balanced = None
-    if k.balance_iterations and neighbours and u.any():
-        balanced = _balanced(u, pr, pc, neighbours, k.balance_iterations)
-        own = _window(balanced, pr, pc, radius)
+    if k.balance_iterations and neighbours and unsearched_left:
+        balanced = _balanced(whole_map(), pr, pc, neighbours, k.balance_iterations)
+        own = balanced[cut, cut]
     target = patch if own is None else patch & own
     if target.any():  # work of its own near: distances within the patch (every path ends inside it)
-        distance_flat = _paste(u.shape, distance_transform_cdt(~target, metric="chessboard"), pr, pc)
-    elif u.any():  # the flat landscape: the nearest unsearched cell of its territory anywhere, else any
+        distance_flat = _paste(shape, distance_transform_cdt(~target, metric="chessboard"), radius, radius)
+    elif unsearched_left:  # the flat landscape: the nearest unsearched cell of its territory anywhere, else any
+        u = whole_map()
         target = u
         own = _own(np.arange(u.shape[0])[:, None] - pr, np.arange(u.shape[1])[None, :] - pc, neighbours)
         if balanced is not None:
@@ -267,13 +273,13 @@ def territory_context(
                 target = target & own
         elif own is not None and (u & own).any():
             target = u & own
-        distance_flat = np.append(distance_transform_cdt(~target, metric="chessboard").ravel(), 0).astype(np.float32)
+        distance = distance_transform_cdt(~target, metric="chessboard")[cut, cut]
+        distance_flat = np.append(distance.ravel(), 0).astype(np.float32)
     else:  # all searched: nothing to head for
-        distance_flat = np.zeros(u.size + 1, dtype=np.float32)
+        distance_flat = np.zeros(patch.size + 1, dtype=np.float32)
     edge_box = None
     if k.edge_cost > 0.0:
         margin = cfg.flyable_margin_cells
-        rows, cols = grid.mission.shape
         box = np.array([-margin - col, -margin - row, cols - 1 + margin - col, rows - 1 + margin - row])
         if min(-box[0], -box[1], box[2], box[3]) < horizon + k.edge_ahead_cells:
             edge_box = box
@@ -286,6 +292,7 @@ def territory_context(
         horizon,
         k,
         edge_box,
+        patch,
     )
 
 

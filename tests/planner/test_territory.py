@@ -97,9 +97,25 @@ def test_a_uavs_plan_ignores_the_maps_and_positions_of_uavs_out_of_its_range():
     assert not np.array_equal(changed.positions[2:], base.positions[2:])  # the eastern pair does
 
 
-def PADDED(grid) -> tuple[int, int]:
-    """The origin (row, col) of decsmu.Grid.padded's arrays, for territory_context."""
-    return (-grid.pad_cells, -grid.pad_cells)
+def _window(grid: np.ndarray, r: int, c: int, radius: int) -> np.ndarray:
+    """grid[r - radius : r + radius + 1, c - radius : c + radius + 1], False beyond its edges."""
+    rows, cols = grid.shape
+    r0, r1, c0, c1 = r - radius, r + radius + 1, c - radius, c + radius + 1
+    part = grid[max(r0, 0) : min(r1, rows), max(c0, 0) : min(c1, cols)]
+    if r0 < 0 or c0 < 0 or r1 > rows or c1 > cols:
+        part = np.pad(part, ((max(-r0, 0), max(r1 - rows, 0)), (max(-c0, 0), max(c1 - cols, 0))))
+    return part
+
+
+def around_padded(grid, u, col: int, row: int):
+    """territory_context's `around` for a UAV at (col, row) on decsmu.Grid.padded's array `u`."""
+    return lambda radius: _window(u, row + grid.pad_cells, col + grid.pad_cells, radius)
+
+
+def patch_at(tctx, col: int, row: int, c: int, r: int) -> int:
+    """The flat index of raster cell (c, r) in the grids of `tctx`, the UAV at (col, row)."""
+    radius = tctx.unsearched_patch.shape[0] // 2
+    return (r - row + radius) * (2 * radius + 1) + (c - col + radius)
 
 
 def at(ctx, col: int, row: int) -> int:
@@ -135,7 +151,7 @@ def test_a_hole_in_the_searched_ground_is_worth_more_than_open_ground():
     hole, edge, open_ground = (gain[at(ctx, c, r)] for c, r in [(20, 20), (26, 20), (28, 22)])
     assert hole == pytest.approx(5.0) and open_ground == pytest.approx(1.0) and open_ground < edge < hole
     assert gain[at(ctx, 21, 21)] == 0  # searched: worth nothing
-    assert gain[at(ctx, 39, 39)] == 0  # beyond every path's reach nothing is computed
+    assert gain[at(ctx, 32, 34)] == 0  # beyond every path's reach (12 cells out) nothing is computed
 
 
 def test_the_patch_gives_what_the_whole_map_would():
@@ -144,7 +160,7 @@ def test_the_patch_gives_what_the_whole_map_would():
     searched = rng.random(mission.shape) < 0.5
     grid = Grid.for_config(mission, TERR)
     unsearched = grid.padded(mission & ~searched)
-    ctx = territory_context(unsearched, (-grid.pad_cells, -grid.pad_cells), 30, 31, NOBODY, TERR, grid)
+    ctx = territory_context(around_padded(grid, unsearched, 30, 31), 30, 31, NOBODY, TERR, grid)
     # the weights straight from the definition, on the whole padded map
     u = unsearched
     blocked = np.zeros(u.shape)
@@ -156,8 +172,10 @@ def test_the_patch_gives_what_the_whole_map_would():
     w = u * (1.0 + 4.0 * (blocked / 8.0) ** 2)
     pr, pc = 31 + grid.pad_cells, 30 + grid.pad_cells
     near = slice(pr - 8, pr + 9), slice(pc - 8, pc + 9)
-    got = weights(ctx)[:-1].reshape(u.shape)
-    assert np.allclose(got[near], w[near])
+    side = ctx.unsearched_patch.shape[0]
+    got = weights(ctx)[:-1].reshape(side, side)  # the patch, the UAV at its centre
+    mid = slice(side // 2 - 8, side // 2 + 9)
+    assert np.allclose(got[mid, mid], w[near])
 
 
 def test_territory_keeps_sd_between_every_pair_and_is_deterministic():
@@ -209,7 +227,7 @@ def test_weights_can_be_given_explicitly():
     from planner.territory import TERRITORY
 
     flat = territory_context(
-        u, (-grid.pad_cells, -grid.pad_cells), 15, 15, NOBODY, TERR, grid, replace(TERRITORY, enclosure=0.0)
+        around_padded(grid, u, 15, 15), 15, 15, NOBODY, TERR, grid, replace(TERRITORY, enclosure=0.0)
     )
     assert weights(flat).max() == pytest.approx(1.0)  # no hole bonus: every unsearched cell worth 1
 
@@ -253,13 +271,21 @@ def test_the_end_game_assignment_sends_a_uav_where_its_neighbour_is_not_needed()
     from planner import territory
 
     ctx = territory_context(
-        grid.padded(mission), PADDED(grid), 30, 20, east, assign, grid, replace(territory.TERRITORY, end_game="assign")
+        around_padded(grid, grid.padded(mission), 30, 20),
+        30,
+        20,
+        east,
+        assign,
+        grid,
+        replace(territory.TERRITORY, end_game="assign"),
     )
+    # The grids hold distances on the patch around the UAV: toward A (north) or toward B (west).
     d = nearest.territory.distance_flat
-    a, b, me = at(nearest, 33, 5), at(nearest, 10, 20), at(nearest, 30, 20)
-    assert d[a] == d[b] == 0 and d[me] == 15  # both on its side of the partition: it heads for the nearer, A
-    a, b, me = grid.flat_index(33, 5), grid.flat_index(10, 20), grid.flat_index(30, 20)
-    assert ctx.distance_flat[b] == 0 < ctx.distance_flat[a] and ctx.distance_flat[me] == 20  # B: 15 + 30 > 20 + 15
+    me, north, west = at(nearest, 30, 20), at(nearest, 30, 15), at(nearest, 25, 20)
+    assert d[me] == 15 and d[north] == 10 < d[west] == 15  # both on its side of the partition: the nearer, A
+    d = ctx.distance_flat
+    me, north, west = (patch_at(ctx, 30, 20, c, r) for c, r in [(30, 20), (30, 15), (25, 20)])
+    assert d[me] == 20 and d[west] == 15 < d[north] == 20  # assigned B: 15 + 30 > 20 + 15
 
 
 def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flyable_area():
@@ -270,12 +296,15 @@ def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flya
     mission = np.ones((30, 30), dtype=bool)
     grid = Grid.for_config(mission, TERR)
     u, col, row, heading = grid.padded(mission), -5, 3, 4  # in the western margin, heading into it
-    table = path_table(TERR.horizon_steps, TERR.view_radius_cells, grid.width, heading)
-    base = grid.flat_index(col, row)
+    radius = territory.territory_radius_cells(TERR)
+    width = 2 * radius + 1
+    table = path_table(TERR.horizon_steps, TERR.view_radius_cells, width, heading)
+    base = radius * width + radius
     off = replace(territory.TERRITORY, edge_cost=0.0)
     on = replace(territory.TERRITORY, edge_ahead_cells=3, edge_cost=1.0)
-    plain, _ = territory_context(u, PADDED(grid), col, row, NOBODY, TERR, grid, off).fitness(table, base, grid.width)
-    guarded, _ = territory_context(u, PADDED(grid), col, row, NOBODY, TERR, grid, on).fitness(table, base, grid.width)
+    around = around_padded(grid, u, col, row)
+    plain, _ = territory_context(around, col, row, NOBODY, TERR, grid, off).fitness(table, base, width)
+    guarded, _ = territory_context(around, col, row, NOBODY, TERR, grid, on).fitness(table, base, width)
     ahead = table.steps[:, -1] + (col, row) + 3 * HEADING_VECTORS[table.end_heading]
     lo, hi = np.array(grid.flyable_min), np.array(grid.flyable_max)
     out = ((ahead < lo) | (ahead > hi)).any(axis=1)
