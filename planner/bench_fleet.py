@@ -27,7 +27,7 @@ import time
 import numpy as np
 from scipy.ndimage import distance_transform_cdt
 
-from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
+from planner.config import EXACT_MAX_HORIZON_STEPS, FITNESSES, PlannerConfig
 from planner.de import run_de
 from planner.errors import PlannerError
 from planner.fitness import _FLAT_PAPER_WEIGHT, _TIE_BREAK, INFEASIBLE_PENALTY, paper_fitness
@@ -160,13 +160,13 @@ def _stages_for(size: int) -> int:
     return 20 if size <= 100 else 8 if size <= 1000 else 3
 
 
-def _child(core: str, size: int, n_uavs: int, stages: int) -> dict:
+def _child(core: str, size: int, n_uavs: int, stages: int, fitness: str = "guided") -> dict:
     from planner.decsmu import Grid, coverage, fly_stage, initial_state, plan_stage
     from planner.maps import MissionMap
 
     mission = np.ones((size, size), dtype=bool)
     starts = MissionMap("box", mission, None, (), "box").start_array(n_uavs)
-    cfg = PlannerConfig()
+    cfg = PlannerConfig(fitness=fitness)
     grid = Grid.for_config(mission, cfg)
     rng = np.random.default_rng(cfg.seed)
     digest = hashlib.sha256()
@@ -245,11 +245,11 @@ def crash_search(runs: int, cfg: PlannerConfig) -> dict[str, dict]:
     return out
 
 
-def _run_cell(core: str, size: int, n_uavs: int, stages: int) -> dict:
+def _run_cell(core: str, size: int, n_uavs: int, stages: int, fitness: str = "guided") -> dict:
     """One cell in a fresh child; its peak RSS from os.wait4 (that child's own, not all children's)."""
     with tempfile.TemporaryFile(mode="w+") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "planner.bench_fleet", "--child", core, str(size), str(n_uavs), str(stages)],
+            [sys.executable, "-m", "planner.bench_fleet", "--child", core, str(size), str(n_uavs), str(stages), fitness],
             stdout=subprocess.PIPE,
             stderr=err,
             text=True,
@@ -290,11 +290,17 @@ def main(argv: list[str] | None = None) -> int:
         metavar="RUNS",
         help="instead: issue 10's random 12 x 12 search, RUNS maps, margin 0, sd 3.5, 20 stages, both cores",
     )
-    p.add_argument("--child", nargs=4, metavar=("CORE", "SIZE", "UAVS", "STAGES"), help=argparse.SUPPRESS)
+    p.add_argument(
+        "--fitness",
+        choices=FITNESSES,
+        default="guided",
+        help="the new core's fitness (default guided; the whole-map core is guided's only: others imply --no-old)",
+    )
+    p.add_argument("--child", nargs=5, metavar=("CORE", "SIZE", "UAVS", "STAGES", "FITNESS"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        core, size, n, stages = args.child
-        print(json.dumps(_child(core, int(size), int(n), int(stages))))
+        core, size, n, stages, fitness = args.child
+        print(json.dumps(_child(core, int(size), int(n), int(stages), fitness)))
         return 0
     if args.stages is not None and args.stages < 1:
         p.error(f"--stages {args.stages} must be >= 1")
@@ -309,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     from planner.budget import PROCESS_BYTES, padded_cells
     from planner.progress import progress
 
-    cores = ("new",) if args.no_old else ("new", "old")
+    cores = ("new",) if args.no_old or args.fitness != "guided" else ("new", "old")
     cells = [(size, n, core) for size in args.sizes for n in args.uavs for core in cores]
     results: dict[tuple[int, int, str], dict | str] = {}
     started = time.perf_counter()
@@ -321,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
             if core == "old" and estimate > args.old_max_gb * 1e9:
                 results[size, n, core] = f"skipped (~{estimate / 1e9:.0f} GB)"
             else:
-                results[size, n, core] = _run_cell(core, size, n, args.stages or _stages_for(size))
+                results[size, n, core] = _run_cell(core, size, n, args.stages or _stages_for(size), args.fitness)
             bar.update(1)
     wall_s = time.perf_counter() - started
     print(
@@ -329,7 +335,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{time.strftime('%Y-%m-%d')}; load average {os.getloadavg()[0]:.1f} at the end; wall {wall_s:.0f} s"
     )
     print(
-        "all-mission square, corner starts, default config (guided + exact, H = 7), seed 0; medians over the stages; "
+        f"all-mission square, corner starts, default config but fitness {args.fitness} (exact, H = 7), seed 0; "
+        "medians over the stages; "
         "plan: wall ms / CPU ms of the planning thread (CPU time is what a shared machine's load does not inflate)"
     )
     print("")
