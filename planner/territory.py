@@ -57,10 +57,10 @@ position of a UAV out of range, no memory between stages. The edge guard reads t
 area's bounds (the config's margin around the raster, known to every UAV before take-off).
 
 Cost. Weights, box values and distances are computed on a patch of radius H + LOOK_AHEAD_CELLS +
-LOOK_BOX // 2 + 1 cells around the UAV (13 for H = 7; exact, since no path reads beyond it) and
-pasted into zero grids in the flat indexing of the box decsmu._territory_context cuts, so the path tables gather from them
-as from the unsearched grid; the whole map is read only in the flat landscape (one
-distance_transform_cdt, as guided does for every UAV). The hook in the core is one branch in
+LOOK_BOX // 2 + 1 cells around the UAV (13 for H = 7; exact, since no path reads beyond it), cut
+from the UAV's bit-packed map by decsmu._territory_context, and the path tables gather from them
+as from the unsearched patch; a square over the whole raster is read only in the flat landscape
+(one distance_transform_cdt) and by the options that partition the whole map. The hook in the core is one branch in
 fitness.score_paths and one in decsmu._context (PlanContext.territory).
 """
 
