@@ -46,7 +46,7 @@ from planner.paths import (
     path_table,
     sequence_index,
 )
-from planner.territory import territory_context
+from planner.territory import TerritoryContext, territory_context
 
 __all__ = [
     "Grid",
@@ -376,44 +376,26 @@ def _context(
         rows_in = np.arange(row - reach, row + reach + 1) - need[0]
         cols_in = np.arange(col - reach, col + reach + 1) - need[2]
         distance = np.append(_chessboard(_row_gaps(box), rows_in, cols_in).ravel(), int(grid.distance_max))
+    return _patch_context(grid, unsearched, col, row, others, distance_flat=distance)
+
+
+def _patch_context(
+    grid: Grid,
+    unsearched: np.ndarray,
+    col: int,
+    row: int,
+    others: np.ndarray,
+    distance_flat: np.ndarray | None = None,
+    territory: TerritoryContext | None = None,
+) -> PlanContext:
+    """The PlanContext of the UAV at (col, row) whose paths gather from `unsearched`, the square
+    patch centred on it (fitness.PlanContext's layout)."""
+    radius = unsearched.shape[0] // 2
+    width = 2 * radius + 1
     inside = 0 <= row < grid.mission.shape[0] and 0 <= col < grid.mission.shape[1]
-    width = 2 * reach + 1
     return PlanContext(
         unsearched_flat=np.append(unsearched.ravel(), False).view(np.uint8),
-        distance_flat=distance,
-        distance_max=grid.distance_max,
-        width=width,
-        base_flat=reach * width + reach,
-        patch_origin=(col - reach, row - reach),
-        start=(col, row),
-        on_mission_cell=bool(inside and grid.mission[row, col]),
-        flyable_min=grid.flyable_min,
-        flyable_max=grid.flyable_max,
-        others=others,
-    )
-
-
-def _territory_context(
-    grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, col: int, row: int, others: np.ndarray, cfg: PlannerConfig
-) -> PlanContext:
-    """The territory fitness's context (planner.territory): its grids on a patch around the UAV,
-    cut from the UAV's predicted map (its map and the published windows `extra`) square by square;
-    the whole raster is read only in its flat landscape."""
-
-    def around(radius: int) -> np.ndarray:
-        return _unsearched_box(grid, known, extra, (row - radius, row + radius + 1, col - radius, col + radius + 1))
-
-    territory = territory_context(
-        around, col, row, others, cfg, grid, unsearched_left=known.unsearched_cells(grid) > len(extra)
-    )
-    patch = territory.unsearched_patch
-    radius = patch.shape[0] // 2
-    width = 2 * radius + 1
-    rows, cols = grid.mission.shape
-    inside = 0 <= row < rows and 0 <= col < cols
-    return PlanContext(
-        unsearched_flat=np.append(patch.ravel(), False).view(np.uint8),
-        distance_flat=None,
+        distance_flat=distance_flat,
         distance_max=grid.distance_max,
         width=width,
         base_flat=radius * width + radius,
@@ -425,6 +407,28 @@ def _territory_context(
         others=others,
         territory=territory,
     )
+
+
+def _territory_context(
+    grid: Grid,
+    known: MapView | _DenseMap,
+    extra: np.ndarray,
+    col: int,
+    row: int,
+    others: np.ndarray,
+    cfg: PlannerConfig,
+) -> PlanContext:
+    """The territory fitness's context (planner.territory): its grids on a patch around the UAV,
+    cut from the UAV's predicted map (its map and the published windows `extra`) square by square;
+    the whole raster is read only in its flat landscape."""
+
+    def around(radius: int) -> np.ndarray:
+        return _unsearched_box(grid, known, extra, (row - radius, row + radius + 1, col - radius, col + radius + 1))
+
+    territory = territory_context(
+        around, col, row, others, cfg, grid, unsearched_left=known.unsearched_cells(grid) > len(extra)
+    )
+    return _patch_context(grid, territory.unsearched_patch, col, row, others, territory=territory)
 
 
 def plan_uav(
