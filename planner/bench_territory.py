@@ -25,13 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.baselines import lower_bound_stages
 from planner.bench import resolve_map
+from planner.bench_efficiency import sd_conflicts, stages_to
 from planner.config import PlannerConfig
 from planner.gen_islands import HELD_OUT, TUNING
 from planner.maps import load_map
 from planner.offline import run_offline
 
-__all__ = ["lane_bound_stages", "main", "sd_conflicts", "stages_to"]
+__all__ = ["main", "off_area_stages"]
 
 GOAL_MAPS = ("circle", "rectangle", "nonconvex", "island", "malta")  # issue 11's maps (tuned on)
 GENERATED = Path(__file__).resolve().parent.parent / "maps" / "generated"
@@ -43,28 +45,6 @@ def _map_set(name: str) -> str:
     if stem in HELD_OUT:
         return "held out"
     return "tuning" if stem in TUNING or name in GOAL_MAPS else "-"
-
-
-def stages_to(coverage_per_stage: list[float], fraction: float) -> int | None:
-    """The first stage (1-based) whose coverage is at least `fraction`, or None."""
-    reached = np.flatnonzero(np.asarray(coverage_per_stage) >= fraction - 1e-12)
-    return int(reached[0]) + 1 if len(reached) else None
-
-
-def lane_bound_stages(mission_cells: int, cfg: PlannerConfig, fraction: float = 0.99) -> int:
-    """Stages K UAVs need to reveal `fraction` of the cells on straight 3-wide lanes, 9 + 3 cells a
-    move each (DECSMU.md Sec. 7), travel and turns free. Diagonal sweeps reveal up to 5 a move, so
-    this is a yardstick, not a true bound."""
-    per_uav = fraction * mission_cells / cfg.n_uavs - (2 * cfg.view_radius_cells + 1) ** 2
-    return int(np.ceil(per_uav / ((2 * cfg.view_radius_cells + 1) * cfg.horizon_steps)))
-
-
-def sd_conflicts(paths: np.ndarray, sd_cells: float) -> int:
-    """(step, pair of UAVs) closer than or at sd in the flown paths (N, 1 + moves, 2), starts excluded."""
-    p = np.asarray(paths[:, 1:], dtype=np.float64)
-    gaps = p[:, None] - p[None, :]
-    close = (gaps * gaps).sum(axis=3) <= sd_cells * sd_cells
-    return int(np.count_nonzero(np.triu(np.ones(len(p), dtype=bool), 1)[:, :, None] & close))
 
 
 def off_area_stages(paths: np.ndarray, mission_shape: tuple[int, int], cfg: PlannerConfig) -> int:
@@ -113,9 +93,9 @@ def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
         "turns": float(np.mean(result.turns_per_uav)),
         "ms": 1000.0 * min(medians),
         "ms99": 1000.0 * min(medians_work),
-        "bound": lane_bound_stages(result.mission_cells, cfg),
+        "bound": lower_bound_stages(result.mission_cells, 0.99, cfg.n_uavs, cfg.horizon_steps, cfg.view_radius_cells),
         "infeasible": result.infeasible_stages,
-        "conflicts": sd_conflicts(result.paths, cfg.safety_distance_cells),
+        "conflicts": sd_conflicts(result.paths, cfg.safety_distance_cells, result.paths.shape[1] - 1),
         "off_area": off_area_stages(result.paths, mission_map.mission.shape, cfg),
     }
 

@@ -233,11 +233,12 @@ def test_weights_can_be_given_explicitly():
 
 
 def test_stages_to_and_the_lane_yardstick():
-    from planner.bench_territory import lane_bound_stages, stages_to
+    from planner.baselines import lower_bound_stages
+    from planner.bench_efficiency import stages_to
 
     assert stages_to([0.5, 0.95, 0.99], 0.95) == 2 and stages_to([0.5, 0.9], 0.95) is None
     # DECSMU.md Sec. 7's straight-lane figures for issue 11's maps (4 UAVs, H = 7, r = 1, 99 %)
-    assert [lane_bound_stages(n, PlannerConfig()) for n in (5024, 4200, 4983, 2562, 2024)] == [59, 50, 59, 30, 24]
+    assert [lower_bound_stages(n, 0.99, 4, 7) for n in (5024, 4200, 4983, 2562, 2024)] == [59, 50, 59, 30, 24]
 
 
 def test_bench_territory_prints_a_row_per_map_and_fitness(capsys):
