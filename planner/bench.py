@@ -139,12 +139,11 @@ def serve_figures(result: Any, cpu_s: float, wall_s: float) -> dict[str, Any]:
 
 
 def table1_main(args: argparse.Namespace) -> int:
-    from planner.engine import check_scheduler, run_tasks
+    from planner.engine import check_jobs, check_scheduler, run_tasks
 
     if args.runs < 1:
         raise PlannerError(f"--runs {args.runs} must be >= 1")
-    if args.jobs < 0:
-        raise PlannerError(f"--jobs {args.jobs} must be >= 1 (0: every core)")
+    check_jobs(args.jobs)
     check_output_path(args.out, option="--out")
     scheduler = getattr(args, "scheduler", None)
     base = load_config(args.config, stages=getattr(args, "stages", None))

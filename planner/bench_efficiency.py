@@ -35,7 +35,7 @@ from planner import config
 from planner.baselines import BASELINES, lower_bound_stages
 from planner.bench import _machine, resolve_map
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig, load_config
-from planner.engine import check_scheduler, run_tasks
+from planner.engine import check_jobs, check_scheduler, run_tasks
 from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.motion import HEADING_VECTORS
@@ -139,8 +139,7 @@ def _measure(args: argparse.Namespace, desc: str) -> tuple[PlannerConfig, list[_
         raise PlannerError(f"--budget {budget} must be >= 1")
     if extend < budget:
         raise PlannerError(f"--extend {extend} must be >= --budget ({budget})")
-    if args.jobs < 0:
-        raise PlannerError(f"--jobs {args.jobs} must be >= 1 (0: every core)")
+    check_jobs(args.jobs)
     check_output_path(args.out, option="--out")
     for name in args.maps:
         resolve_map(name)

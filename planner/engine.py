@@ -30,7 +30,7 @@ from typing import Any
 from planner.errors import PlannerError
 from planner.progress import progress
 
-__all__ = ["CONNECT_TIMEOUT_S", "TaskError", "check_scheduler", "describe_task", "run_tasks"]
+__all__ = ["CONNECT_TIMEOUT_S", "TaskError", "check_jobs", "check_scheduler", "describe_task", "run_tasks"]
 
 CONNECT_TIMEOUT_S = 10.0  # a scheduler that does not answer within this is unreachable
 
@@ -52,6 +52,13 @@ def describe_task(task: Any) -> str:
     return text if len(text) <= 120 else text[:117] + "..."
 
 
+def check_jobs(jobs: int) -> None:
+    """PlannerError unless `jobs` is a worker count run_tasks takes (0: every core); a command
+    calls it before it touches any file."""
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 0:
+        raise PlannerError(f"--jobs {jobs}: must be >= 1 (0: every core)")
+
+
 def run_tasks(
     fn: Callable[[Any], Any],
     tasks: Sequence[Any],
@@ -65,8 +72,7 @@ def run_tasks(
     every core) or on the Dask cluster at ``scheduler``; ``on_result(task, result)`` as each
     finishes. ``PlannerError`` for a bad ``jobs``, a missing ``[cluster]`` extra or an unreachable
     scheduler; ``TaskError`` after all others finished when any task raised."""
-    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 0:
-        raise PlannerError(f"--jobs {jobs}: must be >= 1 (0: every core)")
+    check_jobs(jobs)
     tasks = list(tasks)
     results: list[Any] = [None] * len(tasks)
     failures: list[tuple[int, Any, BaseException]] = []

@@ -41,7 +41,7 @@ import numpy as np
 
 from mission_io.text import plural
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
-from planner.engine import check_scheduler, run_tasks
+from planner.engine import check_jobs, check_scheduler, run_tasks
 from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.offline import run_offline
@@ -268,8 +268,7 @@ def _parse_ints(text: str, option: str) -> list[int]:
 def sweep_main(args: argparse.Namespace) -> int:
     from planner.config import load_config
 
-    if args.jobs < 0:
-        raise PlannerError(f"--jobs {args.jobs}: must be >= 1 (0: every core)")
+    check_jobs(args.jobs)
     uavs = _parse_ints(args.uavs, "--uavs")
     horizons = _parse_ints(args.horizon, "--horizon")
     maps = [m for text in args.maps for m in text.split(",") if m.strip()]
