@@ -108,11 +108,20 @@ def _cell_heading(positions: np.ndarray, headings: np.ndarray, i: int) -> tuple[
     return (int(positions[i][0]), int(positions[i][1])), int(headings[i])
 
 
+def _nearest(unsearched: np.ndarray, position: np.ndarray) -> str:
+    rows, cols = np.nonzero(unsearched)
+    if not len(rows):
+        return "-"
+    return str(int(np.maximum(np.abs(rows - position[1]), np.abs(cols - position[0])).min()))
+
+
 def stage_log(name: str, fitness: str, stages: int, params: dict) -> None:
     """Per stage of one run (the default config, the map's starts): the new cells each UAV found,
-        the cells each UAV's own map holds unsearched that another UAV has searched (what it cannot
-        know), the pairs in range (cd) after the stage, and the cells left; then every (step, pair)
-    flown within sd, with the two UAVs' cells and headings at the start of that stage."""
+    the cells each UAV's own map holds unsearched that another UAV has searched (what it cannot
+    know), each UAV's chessboard distance at the stage's start to the nearest unsearched cell of
+    its own map and of the truth (equal: it is not misled by what it cannot know), the pairs in
+    range (cd) after the stage, and the cells left; then every (step, pair) flown within sd, with
+    the two UAVs' cells and headings at the start of that stage."""
     from dataclasses import replace
 
     from planner import territory
@@ -126,13 +135,18 @@ def stage_log(name: str, fitness: str, stages: int, params: dict) -> None:
     rng = np.random.default_rng(cfg.seed)
     m = grid.mission
     print(
-        f"{Path(name).stem}, {fitness}: | stage | new cells per UAV | searched by others unknown, per UAV | pairs in range | cells left |"
+        f"{Path(name).stem}, {fitness}: | stage | new cells per UAV | searched by others unknown, per UAV "
+        "| nearest unsearched at the start, own map / truth, per UAV | pairs in range | cells left |"
     )
-    print("|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|")
     conflicts: list[str] = []
     before_pos, before_heading = state.positions.copy(), state.headings.copy()
     for k in range(stages):
         before = state.covered.copy()
+        nearest = " ".join(
+            f"{_nearest(m & ~state.local_searched[i], p)}/{_nearest(m & ~state.covered, p)}"
+            for i, p in enumerate(state.positions)
+        )
         plan = plan_stage(grid, state, cfg, rng)
         new = []
         for cells in plan.positions:  # in UAV order, as fly_stage marks them
@@ -146,7 +160,7 @@ def stage_log(name: str, fitness: str, stages: int, params: dict) -> None:
         linked = comm_matrix(state.positions, cfg.comm_distance_cells)
         pairs = " ".join(f"{i + 1}-{j + 1}" for i in range(len(new)) for j in range(i + 1, len(new)) if linked[i, j])
         left = int(np.count_nonzero(m & ~state.covered))
-        print(f"| {k + 1} | {' '.join(map(str, new))} | {' '.join(map(str, unknown))} | {pairs or '-'} | {left} |")
+        print(f"| {k + 1} | {' '.join(map(str, new))} | {' '.join(map(str, unknown))} | {nearest} | {pairs or '-'} | {left} |")
         for step in range(cfg.horizon_steps):  # the (step, pair) flown within sd, with where they came from
             for i in range(len(new)):
                 for j in range(i + 1, len(new)):

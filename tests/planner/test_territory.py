@@ -356,7 +356,11 @@ def test_stage_log_prints_a_row_per_stage_with_a_figure_per_uav(capsys):
     assert main(["--stage-log", "malta", "--stages", "3"]) == 0
     rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line[:3] in ("| 1", "| 2", "| 3")]
     assert [r[0] for r in rows] == ["| 1", "| 2", "| 3"]
-    assert all(len(r[1].split()) == len(r[2].split()) == 4 for r in rows)
-    left = [int(r[4].rstrip(" |")) for r in rows]
+    assert all(len(r[1].split()) == len(r[2].split()) == len(r[3].split()) == 4 for r in rows)
+    # nearest unsearched, own map / truth: the own map's is never farther (it knows less searched)
+    pairs = [tuple(int(v) for v in cell.split("/")) for r in rows for cell in r[3].split()]
+    assert all(own <= truth for own, truth in pairs)
+    assert rows[0][3].split() == ["12/12", "42/42", "16/16", "42/42"]  # stage 1: every map is the truth
+    left = [int(r[5].rstrip(" |")) for r in rows]
     for k in (1, 2):  # the new cells of a stage are exactly the cells it took off what is left
         assert left[k - 1] - left[k] == sum(int(v) for v in rows[k][1].split())
