@@ -160,7 +160,9 @@ def stage_log(name: str, fitness: str, stages: int, params: dict) -> None:
         linked = comm_matrix(state.positions, cfg.comm_distance_cells)
         pairs = " ".join(f"{i + 1}-{j + 1}" for i in range(len(new)) for j in range(i + 1, len(new)) if linked[i, j])
         left = int(np.count_nonzero(m & ~state.covered))
-        print(f"| {k + 1} | {' '.join(map(str, new))} | {' '.join(map(str, unknown))} | {nearest} | {pairs or '-'} | {left} |")
+        print(
+            f"| {k + 1} | {' '.join(map(str, new))} | {' '.join(map(str, unknown))} | {nearest} | {pairs or '-'} | {left} |"
+        )
         for step in range(cfg.horizon_steps):  # the (step, pair) flown within sd, with where they came from
             for i in range(len(new)):
                 for j in range(i + 1, len(new)):
