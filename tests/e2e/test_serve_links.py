@@ -444,3 +444,39 @@ def test_resume_after_the_planner_was_killed(tmp_path):
     assert len(result.coverage_per_stage) == len(crashed) + 3
     assert result.coverage_per_stage[: len(crashed)] == [d["coverage"] for d in crashed]
     assert result.coverage > crashed[-1]["coverage"] and result.upload_failures == 0
+
+
+def test_an_own_vehicle_that_answers_with_another_uid_is_refused():
+    """serve checks that whoever answers on its vehicle's port is the sim_vehicle it started (the uid
+    it gave it, read back from AUTOPILOT_VERSION): another program on that port ends serve."""
+    import pytest
+
+    from planner.errors import PlannerError
+    from planner.fleet import Fleet, FleetVehicle
+
+    vehicle = spawn_vehicle(sysid=1, uid=4242, extra_args=["--wait-for-gcs"])
+    try:
+        for expected_uid, refused in ((4242, False), (4243, True)):
+            fleet = Fleet(lambda url, name: Link(url), expected=1, warn=print)
+            v = FleetVehicle(
+                0, "vehicle1", Link(vehicle.url), sysid=1, expected_sysid=1, uid=expected_uid, process=vehicle
+            )
+            fleet.vehicles.append(v)
+            try:
+                deadline = time.monotonic() + 10
+                version = None
+                while version is None and time.monotonic() < deadline:
+                    fleet.request_identity()
+                    version = v.link.wait_for(lambda m: m.get_type() == "AUTOPILOT_VERSION", 0.5)
+                assert version is not None and version.uid == 4242
+                if refused:
+                    with pytest.raises(PlannerError, match="has uid 4242, not the 4243 serve started it with"):
+                        fleet.confirm_identity(v, version)
+                    assert not v.uid_confirmed
+                else:
+                    fleet.confirm_identity(v, version)
+                    assert v.uid_confirmed
+            finally:
+                v.link.close()
+    finally:
+        vehicle.stop()
