@@ -208,6 +208,7 @@ class Daemon:
         )
         self.result = ServeResult(cfg, mission_map.n_mission_cells, str(log_path))
         self._heard_any = False
+        self._closing = False  # in _shutdown: a failed recording (--log-errors stop) no longer raises
         self._sequence = SequenceCounter()
         n_listening = sum(1 for u in self.vehicle_urls if parse_endpoint(u).listens)
         n_direct = len(self.vehicle_urls) - n_listening
@@ -260,6 +261,10 @@ class Daemon:
 
     def _record(self, msg: mavlink2.MAVLink_message, direction: str, link: str, raw: bytes) -> None:
         self.result.frames[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type())] += 1
+        if self._closing and self.recorder.stopped:
+            # --log-errors stop: the mission is ending because the log failed; the cancels sent now
+            # must still go out (the recorder would raise before the Link sends), unrecorded
+            return
         self.recorder.record_mavlink(msg, direction=direction, link=link, log_time_ns=time.time_ns(), raw=raw)
 
     def _open_link(self, url: str, name: str) -> Link:
@@ -643,6 +648,7 @@ class Daemon:
         raise _Stop()
 
     def _shutdown(self) -> None:
+        self._closing = True
         if _main_thread():  # a second Ctrl-C must not leave vehicles running or the log unfinished
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)

@@ -184,29 +184,54 @@ def test_out_forwards_the_flight_to_a_ground_station_which_can_talk_to_the_vehic
     assert answered.get("count", 0) >= 2  # the vehicle answered the ground station's download through serve
 
 
-def test_a_full_disk_stops_the_log_with_one_warning_and_the_mission_goes_on(tmp_path):
+def fill_the_disk(daemon, after_bytes=20_000):
+    """The log's file fails with ENOSPC once `after_bytes` reached it -> [stages done when it first failed]."""
     import errno
 
-    cfg = PlannerConfig(n_uavs=2, stages=4)
-    said = []
-    daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "full.mcap", on_message=said.append)
     stream = daemon.recorder._stream
-    written = [0]
+    written, failed_at_stage = [0], []
     real_write = stream.write
 
     def write(data):
         written[0] += len(data)
-        if written[0] > 100_000:
+        if written[0] > after_bytes:
+            if not failed_at_stage:
+                failed_at_stage.append(len(daemon.scheduler.stages) if daemon.scheduler is not None else 0)
             raise OSError(errno.ENOSPC, "No space left on device")
         return real_write(data)
 
     stream.write = write
+    return failed_at_stage
+
+
+def test_a_full_disk_stops_the_log_with_one_warning_and_the_mission_goes_on(tmp_path):
+    cfg = PlannerConfig(n_uavs=2, stages=4)
+    said = []
+    daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "full.mcap", on_message=said.append)
+    failed_at_stage = fill_the_disk(daemon)
     result = daemon.run()
+    # the disk filled before the last stage ended (not only at the log's close), and the mission went on
+    assert failed_at_stage and failed_at_stage[0] < 4
     assert len(result.coverage_per_stage) == 4 and not result.interrupted
     assert result.log_error and "No space left" in result.log_error
     warnings = [s for s in said if "recording stopped" in s]
     assert len(warnings) == 1
     assert "coverage" in result.to_json()
+
+
+def test_log_errors_stop_ends_the_mission_when_the_disk_fills(tmp_path):
+    import pytest
+
+    from mission_io.recorder import RecorderError
+
+    cfg = PlannerConfig(n_uavs=2, stages=40)
+    daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "full.mcap", log_errors="stop")
+    failed_at_stage = fill_the_disk(daemon)
+    with pytest.raises(RecorderError, match="No space left"):
+        daemon.run()
+    assert failed_at_stage and failed_at_stage[0] < 40
+    assert len(daemon.scheduler.stages) < 40  # stopped there, not flown to the end
+    assert all(v.process.exit_code is not None for v in daemon.fleet.vehicles)  # its vehicles stopped
 
 
 def test_resume_continues_a_crashed_mission_from_its_log(tmp_path):
