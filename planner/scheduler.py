@@ -146,7 +146,7 @@ class VehicleState:
     replan_from_position: bool = False  # rejoined or resumed: its mission is unknown
     stages_planned: int = 0
     stages_done: int = 0
-    stage_ends: dict[int, tuple[float, int]] = field(default_factory=dict)  # stage -> (time, covered count)
+    stage_ends: dict[int, tuple[float, float]] = field(default_factory=dict)  # stage -> (time, coverage then)
     turns: int = 0
 
     def tracks_array(self) -> np.ndarray:
@@ -311,9 +311,9 @@ class Scheduler:
         stages = list(stages)
         if not stages:
             return []
-        count = int(np.count_nonzero(self.covered & self.grid.mission))
+        coverage = self.coverage()
         for stage in stages:
-            v.stage_ends.setdefault(stage, (now_s, count))
+            v.stage_ends.setdefault(stage, (now_s, coverage))
         v.stages_done = max(v.stages_done, *stages)
         return self._stage_progress(now_s)
 
@@ -325,21 +325,18 @@ class Scheduler:
     def _stage_progress(self, now_s: float) -> list[Action]:
         alive = self.alive()
         swarm_stage = min((v.stages_done for v in alive), default=0)
-        mission_cells = int(np.count_nonzero(self.grid.mission))
         actions: list[Action] = []
         while len(self.stages) < min(swarm_stage, self.cfg.stages):
             k = len(self.stages) + 1
             # The stage ended when its last live vehicle ended it: its coverage then.
             ends = [v.stage_ends.get(k) for v in alive]
             if any(e is None for e in ends):  # ended without a report (rejoined, resumed): now
-                ended_s, count = now_s, int(np.count_nonzero(self.covered & self.grid.mission))
-            else:  # messages of one batch share a time: the larger count is the later snapshot
-                ended_s, count = max(ends)
+                ended_s, coverage = now_s, self.coverage()
+            else:  # messages of one batch share a time: the larger coverage is the later snapshot
+                ended_s, coverage = max(ends)
             for v in self.vehicles:
                 v.stage_ends.pop(k, None)  # memory stays flat over long runs
-            record = StageRecord(
-                k, count / mission_cells, ended_s, self._stage_plan_time.pop(k, 0.0), now_s - ended_s > 0.5
-            )
+            record = StageRecord(k, coverage, ended_s, self._stage_plan_time.pop(k, 0.0), now_s - ended_s > 0.5)
             self.stages.append(record)
             actions.append(
                 Record(
