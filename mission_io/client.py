@@ -46,7 +46,11 @@ Rules (mavlink.io "Mission Protocol"; SYSTEM.md "Checked on 2026-12-14"):
   MISSION_REQUEST_INT ..., with its own retries, ended with MISSION_ACK ACCEPTED) and compares it
   with what it sent (`MissionItem.same_as`): equal -> success, `verified_by_download = True`;
   different -> `MissionVerifyError` (and a cancel, in case the vehicle still holds the upload
-  open). A late ACCEPTED during the read-back is success as well.
+  open). A late ACCEPTED during the read-back is success as well. A read-back that times out
+  (it sent its cancel) is started again, up to `read_attempts` downloads (default 3), each an
+  operation of its own with the spec's at most 5 retries: at 30 % loss each way one download of
+  10 items at 0.25 s steps times out about one time in five although the vehicle holds the
+  mission (MAVSDK 4.1 sends its final ACK once and never again).
 - Download: requests each item in order, ignores duplicates and out-of-order items (the timer
   re-requests), ends with MISSION_ACK ACCEPTED; a count of 0 is done at once (with the ACK); a
   MISSION_COUNT after the first is stale and ignored.
@@ -106,6 +110,8 @@ class TransferSettings:
     ACK); None -> min(item_timeout_s, 0.25 s). A download is idempotent, so a short step costs
     at most a duplicate; and vehicles serve one only briefly (MAVSDK 4.1's MissionRawServer stops
     answering 2.5 s after its last send: at the spec's 1.5 s a read-back gets one retry).
+    `read_attempts`: downloads tried, one after the other, to read back a mission whose final ACK
+    was lost, before the upload fails (each with its own `retries`).
     """
 
     own_system: int
@@ -117,6 +123,7 @@ class TransferSettings:
     vehicle_timeout_s: float | None = None
     settle_s: float = 0.0
     read_timeout_s: float | None = None
+    read_attempts: int = 3
 
     def __post_init__(self) -> None:
         if self.vehicle_timeout_s is None:
@@ -334,11 +341,13 @@ class UploadTransfer(MissionTransfer):
         self.items = renumbered(items)
         self.highest_sent = -1
         self.verified_by_download = False
+        self.read_attempts = 0  # read-backs started (the final ACK was lost)
         self._verify: DownloadTransfer | None = None
+        self._verify_resends = 0  # of the read-backs that timed out
 
     @property
     def retries(self) -> int:
-        return self._resends + (self._verify.retries if self._verify is not None else 0)
+        return self._resends + self._verify_resends + (self._verify.retries if self._verify is not None else 0)
 
     @property
     def verifying(self) -> bool:
@@ -395,9 +404,15 @@ class UploadTransfer(MissionTransfer):
 
     def _give_up(self, now_s: float) -> list[Message]:
         if self._all_sent:  # every item went out, the final ACK never came: read the mission back
-            self._verify = DownloadTransfer(self.settings)
-            return self._verify.start(now_s)
+            return self._read_back(now_s)
         return super()._give_up(now_s)
+
+    def _read_back(self, now_s: float) -> list[Message]:
+        if self._verify is not None:
+            self._verify_resends += self._verify.retries
+        self._verify = DownloadTransfer(self.settings)
+        self.read_attempts += 1
+        return self._verify.start(now_s)
 
     def _verify_step(self, out: list[Message], now_s: float) -> list[Message]:
         verify = self._verify
@@ -405,8 +420,18 @@ class UploadTransfer(MissionTransfer):
         if not verify.done:
             return out
         if verify.error is not None:  # its own retries are spent: it sent the cancel
+            if isinstance(verify.error, MissionTimeoutError) and self.read_attempts < self.settings.read_attempts:
+                return out + self._read_back(now_s)  # a new download, from its MISSION_REQUEST_LIST
             self.cancelled_at_s = verify.cancelled_at_s
-            self._finish(now_s, self._timeout_error(": no final ACK, and the read-back"))
+            self._finish(
+                now_s,
+                MissionTimeoutError(
+                    f"sysid {self.target[0]}: upload: no final ACK, and {plural(self.read_attempts, 'read-back')} "
+                    f"timed out ({plural(self.max_retries, 'retry')} of {verify.item_timeout_s * 1000:.0f} ms each)",
+                    self.operation,
+                    self.target[0],
+                ),
+            )
             return out
         if _same_mission(verify.items, self.items):
             self.verified_by_download = True

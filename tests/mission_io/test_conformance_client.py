@@ -534,10 +534,32 @@ def test_lost_final_ack_read_back_with_its_own_retries_then_timeout():
     t.start(0.0)
     feed(t, req(0), req(1), req(2), now=0.0)
     sent, end = run_until_done(t, 0.0, 0.25)
-    assert kinds(sent) == ["MISSION_ITEM_INT"] * 5 + ["MISSION_REQUEST_LIST"] * 6 + ["MISSION_ACK"]
-    assert sent[-1].type == M.MAV_MISSION_OPERATION_CANCELLED
-    assert isinstance(t.error, MissionTimeoutError) and t.retries == 10 and t.cancelled_at_s == end
-    assert end == pytest.approx(6 * 1.5 + 6 * 0.25)  # the read-back steps at read_timeout_s (0.25 s)
+    # read_attempts (3) downloads, one after the other, each cancelled after its own 5 retries
+    assert kinds(sent) == ["MISSION_ITEM_INT"] * 5 + (["MISSION_REQUEST_LIST"] * 6 + ["MISSION_ACK"]) * 3
+    assert all(m.type == M.MAV_MISSION_OPERATION_CANCELLED for m in sent if m.get_type() == "MISSION_ACK")
+    assert isinstance(t.error, MissionTimeoutError) and t.retries == 5 + 3 * 5 and t.cancelled_at_s == end
+    assert "3 read-backs timed out (5 retries of 250 ms each)" in str(t.error)
+    assert end == pytest.approx(6 * 1.5 + 3 * 6 * 0.25)  # the read-backs step at read_timeout_s (0.25 s)
+
+
+def test_lost_final_ack_a_read_back_that_timed_out_is_started_again_and_settles_it():
+    server = server_with(OLD)
+    t = UploadTransfer(A, S)
+    log = []
+    lost = {"items": 0}
+
+    def first_read_back_lost(msg):  # the final ACK, and every item of the first read-back
+        if msg.get_type() == "MISSION_ACK":
+            return False
+        if msg.get_type() == "MISSION_ITEM_INT" and t.read_attempts == 1:
+            lost["items"] += 1
+            return False
+        return True
+
+    exchange(t, server, to_ground=first_read_back_lost, log=log)
+    assert t.done and t.error is None and t.verified_by_download and t.read_attempts == 2
+    assert lost["items"] == 6 and kinds(log).count("MISSION_REQUEST_LIST") == 2
+    assert same(server.items, A)
 
 
 def test_lost_final_ack_of_an_empty_mission_is_verified_by_a_count_of_zero():
