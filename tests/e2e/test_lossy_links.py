@@ -262,9 +262,10 @@ def test_uploads_through_a_lossy_link_never_splice(lossy_runs):
             assert held["partial of new"] == 0, where + str(dict(held))
         # How often uploads fail is printed (pytest -s) and measured at scale by tests/tools/bench_links.py.
         # sim_vehicle at 30 %: both sides re-request every 0.15 s, so an upload should not fail.
-        # MAVSDK at 10 %: at most one failure. MAVSDK at 30 %: its receiver (5 re-requests 0.5 s apart
-        # per item, then it gives up and keeps the partial) loses about a quarter of 8-item uploads
-        # whatever the client does, so only the absence of splices is asserted there.
+        # MAVSDK at 10 %: at most one failure. MAVSDK at 30 %: its receiver (5 requests 0.5 s apart per
+        # item, then it gives up silently and keeps the partial; a re-sent earlier item only restarts
+        # its timer) gives up on ~5 % of 10-item uploads whatever a conformant client does (3 of 60
+        # measured at 0.6 s steps, 2026-12-18), so only the absence of splices is asserted there.
         if kind == "sim_vehicle":
             assert outcomes["ok"] == n_uploads, where + str(errors)
         elif loss <= 0.1:

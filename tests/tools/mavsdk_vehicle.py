@@ -37,8 +37,12 @@ What a planner sees from it (sniffed with `mission_io.link.Link` as a udpout gro
   learns of the waypoint only when a later one is reached, and of the last one never. Reports
   start as soon as MAVSDK has the last item, which may be before the ground station sees the
   (lost) final ACK: a planner that drops reports while its upload is unconfirmed loses them.
-- Mission protocol as MAVSDK's MissionRawServer speaks it: it re-requests an item every 0.5 s
-  (not the spec's 1.5 s) and gives up after 5 re-requests without a cancel ACK; a MISSION_COUNT
+- Mission protocol as MAVSDK's MissionRawServer speaks it: it requests an item every 0.5 s
+  (not the spec's 1.5 s), 5 requests in all (at 0, 0.5, 1.0, 1.5, 2.0 s), and gives up at 2.5 s
+  without a cancel ACK; an out-of-sequence item (a ground station's re-send of the item before)
+  is dropped without the re-request the spec asks for, but restarts that 0.5 s timer (measured
+  2026-12-18); a download it serves re-sends its last message every 0.5 s, 5 sends, and ignores
+  a MISSION_REQUEST_LIST while one is open; a MISSION_COUNT
   during an open transfer is ignored (the incoming-mission callback reports BUSY) and the open
   transfer goes on asking for ITS items, so a ground station that started a new upload and
   answers those requests with its new items splices two missions; MISSION_CLEAR_ALL ->
