@@ -505,3 +505,33 @@ def test_an_own_vehicle_that_answers_with_another_uid_is_refused():
                 v.link.close()
     finally:
         vehicle.stop()
+
+
+def test_protocol_timeouts_are_the_specs_wall_time_for_others_and_scaled_only_for_own_vehicles(tmp_path):
+    """Vehicles serve did not start run their protocol timers on their own (wall) clock: the spec's
+    1500 ms, whatever the speed-up; its own sim_vehicles run them at the speed-up."""
+    from planner.fleet import FleetVehicle
+
+    for speedup, config_timeout in ((160.0, None), (1.0, None), (160.0, 0.6)):
+        cfg = PlannerConfig(n_uavs=2, speedup=speedup, upload_item_timeout_s=config_timeout)
+        daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "t.mcap")
+        try:
+            links = [Link("udpout:127.0.0.1:9"), Link("udpout:127.0.0.1:9")]
+            own, other = (
+                FleetVehicle(0, "vehicle1", links[0], sysid=1, process=object()),
+                FleetVehicle(1, "link2", links[1], sysid=2),
+            )
+            daemon.fleet.vehicles[:] = [own, other]
+            daemon._make_scheduler(0.0)
+            own_s, other_s = (up.client.item_timeout_s for up in daemon.uplinks)
+            if config_timeout is not None:
+                assert own_s == other_s == config_timeout
+            else:
+                assert other_s == 1.5
+                cell_wall_s = CIRCLE.georef.cell_size_m / cfg.airspeed_m_s / speedup
+                assert own_s == min(1.5, max(0.05, 0.5 * cell_wall_s))
+                assert (own_s < 1.5) == (speedup > 1.0 and 0.5 * cell_wall_s < 1.5)
+        finally:
+            for link in links:
+                link.close()
+            daemon.recorder.close()
