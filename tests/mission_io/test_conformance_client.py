@@ -752,3 +752,22 @@ def test_randomized_lossy_wire_never_mixes_missions_and_success_means_the_vehicl
     # The sessions went through every path: plain success, success by read-back, failures.
     assert outcomes.count("ok") > len(outcomes) // 2
     assert "verified" in outcomes and "MissionTimeoutError" in outcomes, sorted(set(outcomes))
+
+
+def test_against_a_model_of_mavsdks_receiver_success_means_it_holds_the_mission():
+    """tests.tools.mavsdk_model (MAVSDK 4.1's MissionRawServer as measured): at 10 % loss each way
+    every upload completes; at 30 % an OK always means the vehicle holds the mission, and no
+    read-back runs out while it does (read_attempts); what fails is the vehicle giving up."""
+    from collections import Counter
+
+    from tests.tools.mavsdk_model import upload_once
+
+    items = path_to_items([(10 + i, 10 + i % 3) for i in range(10)], GEO)
+    settings = TransferSettings(255, 190, 1, 1, item_timeout_s=0.6)
+    for loss, uploads in ((0.1, 100), (0.3, 150)):
+        rng = random.Random(7)
+        kinds = Counter(upload_once(items, settings, rng, loss)[0] for _ in range(uploads))  # asserts OK => held
+        if loss == 0.1:
+            assert kinds == {"ok": uploads}, kinds
+        else:
+            assert kinds["ok"] >= 0.85 * uploads and kinds["client gave up"] <= 2 and kinds["read-back"] <= 1, kinds
