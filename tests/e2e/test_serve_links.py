@@ -184,29 +184,54 @@ def test_out_forwards_the_flight_to_a_ground_station_which_can_talk_to_the_vehic
     assert answered.get("count", 0) >= 2  # the vehicle answered the ground station's download through serve
 
 
-def test_a_full_disk_stops_the_log_with_one_warning_and_the_mission_goes_on(tmp_path):
+def fill_the_disk(daemon, after_bytes=20_000):
+    """The log's file fails with ENOSPC once `after_bytes` reached it -> [stages done when it first failed]."""
     import errno
 
-    cfg = PlannerConfig(n_uavs=2, stages=4)
-    said = []
-    daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "full.mcap", on_message=said.append)
     stream = daemon.recorder._stream
-    written = [0]
+    written, failed_at_stage = [0], []
     real_write = stream.write
 
     def write(data):
         written[0] += len(data)
-        if written[0] > 100_000:
+        if written[0] > after_bytes:
+            if not failed_at_stage:
+                failed_at_stage.append(len(daemon.scheduler.stages) if daemon.scheduler is not None else 0)
             raise OSError(errno.ENOSPC, "No space left on device")
         return real_write(data)
 
     stream.write = write
+    return failed_at_stage
+
+
+def test_a_full_disk_stops_the_log_with_one_warning_and_the_mission_goes_on(tmp_path):
+    cfg = PlannerConfig(n_uavs=2, stages=4)
+    said = []
+    daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "full.mcap", on_message=said.append)
+    failed_at_stage = fill_the_disk(daemon)
     result = daemon.run()
+    # the disk filled before the last stage ended (not only at the log's close), and the mission went on
+    assert failed_at_stage and failed_at_stage[0] < 4
     assert len(result.coverage_per_stage) == 4 and not result.interrupted
     assert result.log_error and "No space left" in result.log_error
     warnings = [s for s in said if "recording stopped" in s]
     assert len(warnings) == 1
     assert "coverage" in result.to_json()
+
+
+def test_log_errors_stop_ends_the_mission_when_the_disk_fills(tmp_path):
+    import pytest
+
+    from mission_io.recorder import RecorderError
+
+    cfg = PlannerConfig(n_uavs=2, stages=40)
+    daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "full.mcap", log_errors="stop")
+    failed_at_stage = fill_the_disk(daemon)
+    with pytest.raises(RecorderError, match="No space left"):
+        daemon.run()
+    assert failed_at_stage and failed_at_stage[0] < 40
+    assert len(daemon.scheduler.stages) < 40  # stopped there, not flown to the end
+    assert all(v.process.exit_code is not None for v in daemon.fleet.vehicles)  # its vehicles stopped
 
 
 def test_resume_continues_a_crashed_mission_from_its_log(tmp_path):
@@ -444,3 +469,69 @@ def test_resume_after_the_planner_was_killed(tmp_path):
     assert len(result.coverage_per_stage) == len(crashed) + 3
     assert result.coverage_per_stage[: len(crashed)] == [d["coverage"] for d in crashed]
     assert result.coverage > crashed[-1]["coverage"] and result.upload_failures == 0
+
+
+def test_an_own_vehicle_that_answers_with_another_uid_is_refused():
+    """serve checks that whoever answers on its vehicle's port is the sim_vehicle it started (the uid
+    it gave it, read back from AUTOPILOT_VERSION): another program on that port ends serve."""
+    import pytest
+
+    from planner.errors import PlannerError
+    from planner.fleet import Fleet, FleetVehicle
+
+    vehicle = spawn_vehicle(sysid=1, uid=4242, extra_args=["--wait-for-gcs"])
+    try:
+        for expected_uid, refused in ((4242, False), (4243, True)):
+            fleet = Fleet(lambda url, name: Link(url), expected=1, warn=print)
+            v = FleetVehicle(
+                0, "vehicle1", Link(vehicle.url), sysid=1, expected_sysid=1, uid=expected_uid, process=vehicle
+            )
+            fleet.vehicles.append(v)
+            try:
+                deadline = time.monotonic() + 10
+                version = None
+                while version is None and time.monotonic() < deadline:
+                    fleet.request_identity()
+                    version = v.link.wait_for(lambda m: m.get_type() == "AUTOPILOT_VERSION", 0.5)
+                assert version is not None and version.uid == 4242
+                if refused:
+                    with pytest.raises(PlannerError, match="has uid 4242, not the 4243 serve started it with"):
+                        fleet.confirm_identity(v, version)
+                    assert not v.uid_confirmed
+                else:
+                    fleet.confirm_identity(v, version)
+                    assert v.uid_confirmed
+            finally:
+                v.link.close()
+    finally:
+        vehicle.stop()
+
+
+def test_protocol_timeouts_are_the_specs_wall_time_for_others_and_scaled_only_for_own_vehicles(tmp_path):
+    """Vehicles serve did not start run their protocol timers on their own (wall) clock: the spec's
+    1500 ms, whatever the speed-up; its own sim_vehicles run them at the speed-up."""
+    from planner.fleet import FleetVehicle
+
+    for speedup, config_timeout in ((160.0, None), (1.0, None), (160.0, 0.6)):
+        cfg = PlannerConfig(n_uavs=2, speedup=speedup, upload_item_timeout_s=config_timeout)
+        daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "t.mcap")
+        try:
+            links = [Link("udpout:127.0.0.1:9"), Link("udpout:127.0.0.1:9")]
+            own, other = (
+                FleetVehicle(0, "vehicle1", links[0], sysid=1, process=object()),
+                FleetVehicle(1, "link2", links[1], sysid=2),
+            )
+            daemon.fleet.vehicles[:] = [own, other]
+            daemon._make_scheduler(0.0)
+            own_s, other_s = (up.client.item_timeout_s for up in daemon.uplinks)
+            if config_timeout is not None:
+                assert own_s == other_s == config_timeout
+            else:
+                assert other_s == 1.5
+                cell_wall_s = CIRCLE.georef.cell_size_m / cfg.airspeed_m_s / speedup
+                assert own_s == min(1.5, max(0.05, 0.5 * cell_wall_s))
+                assert (own_s < 1.5) == (speedup > 1.0 and 0.5 * cell_wall_s < 1.5)
+        finally:
+            for link in links:
+                link.close()
+            daemon.recorder.close()
