@@ -40,7 +40,7 @@ from mission_io.missions import path_to_items
 from mission_io.protocol import MissionClient
 from sim_vehicle.dynamics import compass_deg_to_theta
 from sim_vehicle.guidance import default_acceptance_radius_m, distance_m, turn_rate_command
-from sim_vehicle.launch import VehicleProcess, free_udp_port, spawn_vehicle
+from sim_vehicle.launch import VehicleProcess, spawn_vehicle
 
 __all__ = ["main"]
 
@@ -67,12 +67,19 @@ def kinematics() -> None:
     items = path_to_items([(0, 0), (1, 1), (2, 2), (3, 2), (4, 2), (5, 1), (6, 0)], georef)
     vehicle = spawn_vehicle(
         sysid=1,
-        port=free_udp_port(),
         lat_deg=START_LAT,
         lon_deg=START_LON,
         heading_deg=135.0,
         speedup=50.0,
-        extra_args=["--position-rate-hz", "10", "--attitude-rate-hz", "10"],
+        # the reference integration below flies at MAX_TURN_RATE_DEG_S: the vehicle must too
+        extra_args=[
+            "--position-rate-hz",
+            "10",
+            "--attitude-rate-hz",
+            "10",
+            "--max-turn-rate-deg-s",
+            repr(MAX_TURN_RATE_DEG_S),
+        ],
     )
     samples: dict[int, list[float]] = {}
     try:
@@ -153,7 +160,7 @@ def kinematics() -> None:
 def upload_latency(runs: int) -> None:
     georef = Georef(START_LAT, START_LON, 800.0, 120.0)
     items = path_to_items([(0, 0), (1, 1), (2, 2), (3, 2), (4, 2), (5, 1), (6, 0)], georef)
-    vehicle = spawn_vehicle(sysid=1, port=free_udp_port(), lat_deg=START_LAT, lon_deg=START_LON, speedup=1.0)
+    vehicle = spawn_vehicle(sysid=1, lat_deg=START_LAT, lon_deg=START_LON, speedup=1.0)
     try:
         with Link(vehicle.url) as link:
             link.wait_heartbeat(1, 10.0)
@@ -317,7 +324,6 @@ def run_fleet(n: int, speedup: float, *, pin_core: int | None, warmup_s: float, 
         for i in range(n):
             vehicle = spawn_vehicle(
                 sysid=i + 1,
-                port=free_udp_port(),
                 lat_deg=START_LAT,
                 lon_deg=START_LON + 0.01 * i,
                 heading_deg=90.0,

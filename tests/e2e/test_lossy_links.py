@@ -38,7 +38,7 @@ from planner.config import PlannerConfig  # noqa: E402
 from planner.daemon import resolve_speedup, serve  # noqa: E402
 from planner.errors import PlannerError  # noqa: E402
 from planner.maps import load_map  # noqa: E402
-from sim_vehicle.launch import free_udp_port, spawn_vehicle  # noqa: E402
+from sim_vehicle.launch import spawn_vehicle  # noqa: E402
 from tests.tools.mavsdk_vehicle import spawn_mavsdk_vehicle  # noqa: E402
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
@@ -72,7 +72,6 @@ def start_vehicle(kind, *, sysid, cell=(50, 50), heading_deg=90.0, speedup=1.0, 
         )
     vehicle = spawn_vehicle(
         sysid=sysid,
-        port=free_udp_port(),
         lat_deg=lat,
         lon_deg=lon,
         heading_deg=heading_deg,

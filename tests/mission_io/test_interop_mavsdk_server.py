@@ -13,17 +13,16 @@ from mission_io.georef import Georef  # noqa: E402
 from mission_io.link import Link  # noqa: E402
 from mission_io.missions import path_to_items  # noqa: E402
 from mission_io.protocol import MissionClient  # noqa: E402
-from sim_vehicle.launch import free_udp_port  # noqa: E402
+from tests.tools.mavsdk_vehicle import listen_udpin  # noqa: E402
 
 OAHU = Georef(21.829324, -158.366117, 800.0, 120.0)
 PATH = [(10, 10), (11, 11), (12, 12), (13, 12), (14, 12), (15, 11), (16, 10)]
 
 
 def test_our_client_uploads_exactly_our_items_to_mavsdk_mission_raw_server():
-    port = free_udp_port()
     vehicle = Mavsdk(Configuration.create_with_component_type(ComponentType.AUTOPILOT))
     try:
-        assert int(vehicle.add_any_connection(f"udpin://127.0.0.1:{port}")) == 0
+        port = listen_udpin(vehicle, "127.0.0.1")  # a port this socket alone holds (MAVSDK binds with SO_REUSEADDR)
         server = MissionRawServer(vehicle.server_component())
         received = []
         arrived = threading.Event()

@@ -198,6 +198,31 @@ def _probe_free_port(host: str) -> int:
         return int(sock.getsockname()[1])
 
 
+def listen_udpin(system: Any, host: str, port: int = 0) -> int:
+    """Make the MAVSDK `system` (a mavsdk.Mavsdk) listen on udp `host`:`port` and return the port;
+    port 0: a free one, checked to be held by this socket alone (module docstring), up to
+    PORT_TRIES tries. Raises VehicleError."""
+    from mavsdk.exceptions import ConnectionError as MavsdkConnectionError
+
+    tries = 1 if port else PORT_TRIES
+    last = ""
+    for _ in range(tries):
+        candidate = port or _probe_free_port(host)
+        try:
+            handle = system.add_any_connection_with_handle(f"udpin://{host}:{candidate}")
+        except MavsdkConnectionError as exc:
+            last = str(exc)
+            if "BIND_ERROR" in last:
+                continue
+            raise VehicleError(f"cannot listen on udp {host}:{candidate}: {last}") from None
+        sharers = _sockets_on_port(candidate)
+        if port or sharers is None or sharers <= 1:
+            return candidate
+        last = f"port {candidate} is shared with another socket"
+        system.remove_connection(handle)
+    raise VehicleError(f"no free UDP port on {host} after {tries} tries ({last})")
+
+
 class MavsdkVehicle:
     """One vehicle: `open()` binds (see the module docstring), `run(stop)` flies, `close()` ends."""
 
@@ -249,7 +274,7 @@ class MavsdkVehicle:
         set_type(config._handle, MAV_TYPE_FIXED_WING)
         self._mavsdk = Mavsdk(config)
         self._mavsdk.subscribe_on_new_system(lambda _ud: self._gcs_heard.set())
-        self.port = self._bind(self.options.host, self.options.port)
+        self.port = listen_udpin(self._mavsdk, self.options.host, self.options.port)
         component = self._mavsdk.server_component()
         self._server = MissionRawServer(component)
         self._telemetry = ts.TelemetryServer(component)
@@ -260,27 +285,6 @@ class MavsdkVehicle:
         lat, lon = self.home.xy_m_to_latlon(0.0, 0.0)
         self._telemetry.publish_home(ts.Position(lat, lon, 0.0, 0.0))
         return self.port
-
-    def _bind(self, host: str, port: int) -> int:
-        from mavsdk.exceptions import ConnectionError as MavsdkConnectionError
-
-        tries = 1 if port else PORT_TRIES
-        last = ""
-        for _ in range(tries):
-            candidate = port or _probe_free_port(host)
-            try:
-                handle = self._mavsdk.add_any_connection_with_handle(f"udpin://{host}:{candidate}")
-            except MavsdkConnectionError as exc:
-                last = str(exc)
-                if "BIND_ERROR" in last:
-                    continue
-                raise VehicleError(f"cannot listen on udp {host}:{candidate}: {last}") from None
-            sharers = _sockets_on_port(candidate)
-            if port or sharers is None or sharers <= 1:
-                return candidate
-            last = f"port {candidate} is shared with another socket"
-            self._mavsdk.remove_connection(handle)
-        raise VehicleError(f"no free UDP port on {host} after {tries} tries ({last})")
 
     def close(self) -> None:
         if self._mavsdk is not None:
