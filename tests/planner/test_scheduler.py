@@ -179,6 +179,33 @@ def test_neighbour_tracks_are_compared_at_the_same_times():
     assert np.array_equal(remaining, np.array(j.cells))
 
 
+def test_a_plan_on_its_mission_keeps_sd_from_the_neighbours_after_its_own_remaining_waypoints(monkeypatch):
+    """_maybe_plan hands plan_one the neighbours' positions at the times of the new stage's steps:
+    after the planning vehicle's remaining waypoints (not from the neighbour's next waypoint)."""
+    import planner.scheduler as scheduler_module
+
+    s = scheduler(starts=((30, 30), (34, 30)))  # in range of each other
+    for up in uploads(s.tick(0.0)):
+        s.upload_finished(up.index, 0.0)
+    v, neighbour = s.vehicles
+    fly_mission(s, 0, 1.0, upto=len(v.cells) - s.lead_waypoints)
+    remaining = len(v.cells) - v.target
+    assert remaining == s.lead_waypoints > 1  # an offset of 1 would be the bug the issue named
+    calls = []
+    real = scheduler_module.plan_one
+
+    def spy(grid, local, col, row, heading, published, tracks, *rest):
+        calls.append(((col, row), tracks.copy()))
+        return real(grid, local, col, row, heading, published, tracks, *rest)
+
+    monkeypatch.setattr(scheduler_module, "plan_one", spy)
+    assert uploads(s.tick(1.0))
+    (start, tracks), *_ = calls
+    assert start == tuple(v.cells[-1])  # the new stage starts after the remaining waypoints
+    assert np.array_equal(tracks[0], s._track_of(neighbour, offset=remaining)[1])
+    assert not np.array_equal(tracks[0], s._track_of(neighbour, offset=1)[1])
+
+
 def test_same_seed_same_plans_and_a_vehicle_plans_from_its_own_map_only():
     plans = []
     for _ in range(2):
