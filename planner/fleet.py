@@ -22,17 +22,23 @@ from __future__ import annotations
 
 import random
 import select
+import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from mission_io.georef import Georef
-from mission_io.link import Link, mavlink2
+from mission_io.headings import heading_to_compass_deg
+from mission_io.link import Link, mavlink2, parse_endpoint
+from mission_io.text import plural
 from planner.config import PlannerConfig
+from planner.decsmu import Grid
 from planner.errors import PlannerError
+from planner.maps import MissionMap
 from sim_vehicle.defaults import MAX_TELEMETRY_WALL_HZ
 
-__all__ = ["Fleet", "FleetVehicle", "sim_vehicle_args"]
+__all__ = ["Fleet", "FleetVehicle", "expected_vehicles", "own_vehicle_specs", "sim_vehicle_args"]
 
 Message = mavlink2.MAVLink_message
 
@@ -88,6 +94,44 @@ def sim_vehicle_args(cfg: PlannerConfig, georef: Georef, speedup: float | None =
         if speedup is not None and position_rate_hz * speedup > MAX_TELEMETRY_WALL_HZ
         else []
     )
+
+
+def own_vehicle_specs(
+    mission_map: MissionMap,
+    cfg: PlannerConfig,
+    speedup: float,
+    *,
+    item_timeout_s: float,
+    signing_key: Path | None = None,
+) -> list[dict[str, Any]]:
+    """`Fleet.start_own` specs for cfg.n_uavs sim_vehicles at the map's default starts, their
+    mission protocol timers at `item_timeout_s`, signing with `signing_key` if given."""
+    georef = mission_map.georef
+    flight = sim_vehicle_args(cfg, georef, speedup)
+    protocol = ["--attitude-rate-hz", "0", "--mission-item-timeout-s", repr(max(0.01, item_timeout_s))]
+    signing = ["--signing-key", str(signing_key)] if signing_key is not None else []
+    specs = []
+    for i, start in enumerate(mission_map.default_starts(cfg.n_uavs)):
+        lat, lon = georef.cell_to_latlon(start.col, start.row)
+        specs.append(
+            dict(
+                sysid=i + 1,
+                lat_deg=lat,
+                lon_deg=lon,
+                heading_deg=heading_to_compass_deg(start.heading),
+                speedup=speedup,
+                extra_args=flight + protocol + ["--wait-for-gcs", "--exit-with-parent"] + signing,
+            )
+        )
+    return specs
+
+
+def expected_vehicles(vehicle_urls: Sequence[str], n_uavs: int) -> int:
+    """How many vehicles serve waits for: one per direct URL (or n_uavs of its own, without URLs);
+    a listening URL brings as many as send to it, so with one serve waits for n_uavs in all."""
+    n_listening = sum(1 for u in vehicle_urls if parse_endpoint(u).listens)
+    n_direct = len(vehicle_urls) - n_listening
+    return max(n_uavs, n_direct) if n_listening else (n_direct or n_uavs)
 
 
 def _is_autopilot_heartbeat(msg: Message) -> bool:
@@ -231,6 +275,56 @@ class Fleet:
             code = v.exit_code()
             if code is not None:
                 yield v, code
+
+    def wait_until_complete(self, timeout_s: float, on_frame: Callable[[FleetVehicle | None, Message], None]) -> None:
+        """Heartbeat, ask for identities and read until `complete()`; `on_frame` sees every frame.
+
+        Positions count for coverage once planning starts (`early_positions`), those heard before
+        their vehicle's heartbeat said who it is too. PlannerError: a vehicle exited, `timeout_s`
+        passed, or two vehicles share a sysid."""
+        deadline = time.monotonic() + timeout_s
+        next_beat = 0.0
+        unclaimed: list[tuple[Link, Message]] = []
+        while not self.complete():
+            now = time.monotonic()
+            for v, code in self.exited():
+                raise PlannerError(
+                    f"{v.name} exited at start with code {code}: {v.process.stop().strip() or 'no message'}"
+                )
+            if now > deadline:
+                raise PlannerError(f"no heartbeat and position within {timeout_s:.0f} s from {self.missing()}")
+            if now >= next_beat:
+                self.heartbeat()  # vehicles start their clocks when they first hear us
+                self.request_identity()
+                next_beat = now + 0.05
+            self.select(0.05)
+            for v, link, msg in self.poll():
+                on_frame(v, msg)
+                if v is None:
+                    if msg.get_type() == "GLOBAL_POSITION_INT" and len(unclaimed) < 1000:
+                        unclaimed.append((link, msg))  # before its heartbeat said who it is
+                    continue
+                if msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
+                    v.early_positions.append(msg)
+                self.confirm_identity(v, msg)
+        for link, msg in unclaimed:  # they are in the log: they count for coverage too
+            for v in self.vehicles:
+                if v.link is link and v.sysid == msg.get_srcSystem():
+                    v.early_positions.insert(0, msg)
+        sysids = [v.sysid for v in self.vehicles]
+        if len(set(sysids)) != len(sysids):
+            raise PlannerError(f"two vehicles share a sysid: {sysids}")
+
+    def check_starts(self, grid: Grid, georef: Georef) -> None:
+        """PlannerError for a vehicle whose last reported position is outside the flyable area."""
+        for v in self.vehicles:
+            msg = v.early_positions[-1]  # where it is now
+            col, row = georef.latlon_to_cell(msg.lat / 1e7, msg.lon / 1e7)
+            if not grid.is_flyable(col, row):
+                raise PlannerError(
+                    f"{v.name} (sysid {v.sysid}) is at {msg.lat / 1e7:.6f}, {msg.lon / 1e7:.6f}, cell {(col, row)}: "
+                    f"outside the map's flyable area (the raster plus {plural(grid.margin_cells, 'cell')}); start it over the map"
+                )
 
     def heartbeat(self) -> None:
         for link in self.links:
