@@ -14,6 +14,7 @@ from mission_io.recorder import Recorder
 from planner.config import PlannerConfig
 from planner.errors import PlannerError
 from planner.maps import MissionMap
+from planner.scheduler import Scheduler
 
 __all__ = [
     "MASK_ATTACHMENT",
@@ -117,6 +118,15 @@ class ResumeState:
 
     positions: dict[int, list[tuple[float, float]]] = field(default_factory=dict)  # sysid -> [(lat, lon)]
     stages: list[tuple[int, float]] = field(default_factory=list)  # (stage, coverage)
+
+    def apply(self, scheduler: Scheduler, georef: Any, index_of_sysid: dict[int, int], now_s: float) -> None:
+        """Rebuild `scheduler`'s maps from the positions (a sysid not in `index_of_sysid`, a vehicle
+        of the crashed run that is not here: its search still counts) and continue after the stages."""
+        for sysid, positions in self.positions.items():
+            index = index_of_sysid.get(sysid)
+            for lat, lon in positions:
+                scheduler.see(index, *georef.latlon_to_cell_frac(lat, lon))
+        scheduler.resume(self.stages, now_s)
 
 
 def read_resume_state(path: str | Path) -> ResumeState:

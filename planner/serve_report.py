@@ -1,0 +1,203 @@
+"""What a `planner serve` run reports: its `ServeResult` (the --json), and per stage the status
+record, the searched map and the user's status line (`StageReporter`)."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mission_io.georef import Georef
+from mission_io.recorder import Recorder
+from mission_io.text import plural
+from planner.config import PlannerConfig
+from planner.decsmu import Grid
+from planner.scheduler import Scheduler
+from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, searched_geojson
+from planner.uplinks import Uplinks
+
+__all__ = ["ServeResult", "StageReporter"]
+
+
+@dataclass
+class ServeResult:
+    config: PlannerConfig
+    mission_cells: int
+    log_path: str
+    coverage_per_stage: list[float] = field(default_factory=list)
+    planning_time_per_stage_s: list[float] = field(default_factory=list)
+    turns_per_uav: list[int] = field(default_factory=list)
+    uploads: int = 0
+    upload_retries: int = 0
+    upload_failures: int = 0
+    gaps_s: list[float] = field(default_factory=list)  # simulated seconds, one per vehicle-stage
+    upload_latency_s: list[float] = field(default_factory=list)
+    uploads_verified: int = 0  # read back after the upload and found exactly as sent
+    missions_mismatched: int = 0  # read back and found different (spliced): re-planned and replaced
+    verifies_skipped: int = 0  # read-backs dropped because the next mission was ready first
+    vehicles_lost: int = 0  # vehicles lost at least once
+    vehicles_rejoined: int = 0
+    interrupted: bool = False
+    coverage: float = 0.0
+    tracks: list[np.ndarray] = field(default_factory=list)  # (k, 2) fractional cells flown
+    paths: list[list[tuple[int, int]]] = field(default_factory=list)  # the waypoints each vehicle was sent, in order
+    covered: np.ndarray | None = None
+    frames: Counter = field(default_factory=Counter)  # MAVLink frames sent and received, by topic
+    # frames refused by the links, by reason: "foreign address", "unsigned", "bad signature", "replayed"
+    frames_rejected: Counter = field(default_factory=Counter)
+    signing: bool = False
+    log_error: str | None = None  # the recording stopped (a full disk): why
+
+    def take(self, s: Scheduler, uplinks: Uplinks) -> None:
+        """The figures of the scheduler and the transfers, at the end of the run."""
+        self.coverage = s.coverage()
+        self.turns_per_uav = [v.turns for v in s.vehicles]
+        self.tracks = [v.tracks_array() for v in s.vehicles]
+        self.covered = s.covered.copy()
+        self.uploads, self.upload_retries, self.upload_failures = s.uploads, s.upload_retries, s.upload_failures
+        self.gaps_s, self.upload_latency_s = list(s.gaps_s), list(s.upload_latency_s)
+        self.vehicles_lost, self.vehicles_rejoined = len(s.vehicles_lost), s.rejoins
+        self.paths = uplinks.paths()
+        self.uploads_verified = uplinks.uploads_verified
+        self.missions_mismatched = uplinks.missions_mismatched
+        self.verifies_skipped = uplinks.verifies_skipped
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "coverage": self.coverage,
+            "coverage_per_stage": self.coverage_per_stage,
+            "planning_time_per_stage_s": self.planning_time_per_stage_s,
+            "turns_per_uav": self.turns_per_uav,
+            "mission_cells": self.mission_cells,
+            "uploads": self.uploads,
+            "upload_retries": self.upload_retries,
+            "upload_failures": self.upload_failures,
+            "uploads_verified": self.uploads_verified,
+            "missions_mismatched": self.missions_mismatched,
+            "verifies_skipped": self.verifies_skipped,
+            "gaps_s": self.gaps_s,
+            "gap_median_s": float(np.median(self.gaps_s)) if self.gaps_s else None,
+            "gap_max_s": float(np.max(self.gaps_s)) if self.gaps_s else None,
+            "upload_latency_median_s": float(np.median(self.upload_latency_s)) if self.upload_latency_s else None,
+            "vehicles_lost": self.vehicles_lost,
+            "vehicles_rejoined": self.vehicles_rejoined,
+            "signing": self.signing,
+            "frames_rejected": dict(sorted(self.frames_rejected.items())),
+            "interrupted": self.interrupted,
+            "paths": [[list(c) for c in p] for p in self.paths],
+            "log": self.log_path,
+            "log_error": self.log_error,
+            "config": self.config.to_dict(),
+        }
+
+
+class StageReporter:
+    """Each stage the scheduler completes: the searched map and a status record in the log (and so
+    the live view), its coverage and planning time in the result, a line for `on_status`.
+    `frames_rejected()`: how many frames the links refused so far."""
+
+    def __init__(
+        self,
+        scheduler: Scheduler,
+        recorder: Recorder,
+        result: ServeResult,
+        grid: Grid,
+        georef: Georef,
+        *,
+        frames_rejected: Callable[[], int],
+        on_status: Callable[[str, int], None] | None = None,
+    ) -> None:
+        self.scheduler = scheduler
+        self.recorder = recorder
+        self.result = result
+        self.grid = grid
+        self.georef = georef
+        self.frames_rejected = frames_rejected
+        self.on_status = on_status
+        self._reported_stages = 0
+        self._searched_worker: ThreadPoolExecutor | None = None
+        self._searched_job: Future | None = None
+
+    def resumed(self, log: str | Path, stages: list[tuple[int, float]], now_ns: int) -> None:
+        """`planner serve --resume log`: the crashed run's stages (stage, coverage) are in the result,
+        not reported again; the resume is in the log."""
+        self.result.coverage_per_stage = [c for _, c in stages]
+        self.result.planning_time_per_stage_s = [0.0] * len(stages)
+        self._reported_stages = len(stages)
+        self.recorder.record_event(
+            "/planner/resume",
+            {"log": str(log), "stages": len(stages), "coverage": self.scheduler.coverage()},
+            now_ns,
+            schema_name="decsmu.Event",
+        )
+
+    def report(self) -> None:
+        """The stages completed since the last call."""
+        scheduler = self.scheduler
+        if self._reported_stages < len(scheduler.stages):
+            now_ns = time.time_ns()
+            self._record_searched(now_ns)
+            self.record_status(now_ns)
+        while self._reported_stages < len(scheduler.stages):
+            record = scheduler.stages[self._reported_stages]
+            self._reported_stages += 1
+            self.result.coverage_per_stage.append(record.coverage)
+            self.result.planning_time_per_stage_s.append(record.planning_time_s)
+            if self.on_status is not None:
+                last = scheduler.upload_latency_s[-1] * 1000 if scheduler.upload_latency_s else 0.0
+                alive = len(scheduler.alive())
+                rejected = self.frames_rejected()
+                self.on_status(
+                    f"coverage {100 * record.coverage:.2f} %, vehicles alive {alive}/{len(scheduler.vehicles)}, "
+                    f"last upload {last:.0f} ms"
+                    + (f", {plural(rejected, 'frame')} rejected" if rejected else "")
+                    + (" (logged late: a vehicle stalled)" if record.late else ""),
+                    record.stage,
+                )
+
+    def record_status(self, now_ns: int) -> None:
+        """`STATUS_TOPIC`: each stage and each heartbeat period, for the live view and the log."""
+        s = self.scheduler
+        self.recorder.record_event(
+            STATUS_TOPIC,
+            {
+                "stage": len(s.stages),
+                "stages": s.cfg.stages,
+                "coverage": s.coverage(),
+                "vehicles_alive": len(s.alive()),
+                "vehicles": len(s.vehicles),
+                "uploads": s.uploads,
+                "upload_retries": s.upload_retries,
+                "upload_failures": s.upload_failures,
+                "last_upload_ms": s.upload_latency_s[-1] * 1000 if s.upload_latency_s else None,
+                "frames_rejected": self.frames_rejected(),
+                "log_error": self.result.log_error,
+            },
+            now_ns,
+            schema_name="decsmu.Status",
+        )
+
+    def _record_searched(self, now_ns: int) -> None:
+        """`SEARCHED_TOPIC`, built on a worker thread: shapely releases the GIL, and the 5-40 ms a
+        stage takes (100 x 100 cells, 2 cores) are not the loop's. A stage that ends while the last
+        one is still being built is skipped (the next has it); the end of the mission always has one."""
+        if self._searched_job is not None and not self._searched_job.done():
+            return
+        if self._searched_worker is None:
+            self._searched_worker = ThreadPoolExecutor(1, thread_name_prefix="searched-area")
+        self._searched_job = self._searched_worker.submit(self._build_searched, self.scheduler.covered.copy(), now_ns)
+
+    def _build_searched(self, covered: np.ndarray, now_ns: int) -> None:
+        self.recorder.record_geojson(SEARCHED_TOPIC, searched_geojson(covered, self.grid.mission, self.georef), now_ns)
+
+    def close(self, now_ns: int) -> None:
+        """The searched map where the mission ended (once one was recorded), the worker stopped."""
+        if self._searched_worker is not None:
+            self._searched_worker.shutdown(wait=True)
+            self._build_searched(self.scheduler.covered, now_ns)
