@@ -58,11 +58,11 @@ def _client(port: int, read: bool, ready, received, received_bytes) -> None:
 
 
 def _run(mission_map, cfg, *, live: str) -> dict:
-    import planner.daemon as daemon_module
+    import planner.serve_report as report_module
     from planner.daemon import Daemon
 
     geojson_s: list[float] = []
-    build = daemon_module.searched_geojson
+    build = report_module.searched_geojson
 
     def timed_searched(*args):
         t0 = time.perf_counter()
@@ -71,7 +71,7 @@ def _run(mission_map, cfg, *, live: str) -> dict:
         finally:
             geojson_s.append(time.perf_counter() - t0)
 
-    daemon_module.searched_geojson = timed_searched
+    report_module.searched_geojson = timed_searched
     spawn = multiprocessing.get_context("spawn")  # no fork of a process with threads and sockets
     received, received_bytes, ready = spawn.Value("q", 0), spawn.Value("q", 0), spawn.Event()
     client = None
@@ -112,7 +112,7 @@ def _run(mission_map, cfg, *, live: str) -> dict:
             worker.join()
             cpu_s, wall_s = time.process_time() - cpu0, time.monotonic() - wall0
     finally:
-        daemon_module.searched_geojson = build
+        report_module.searched_geojson = build
         if client is not None:
             client.join(5 if live == "client" else 0)
             if client.is_alive():

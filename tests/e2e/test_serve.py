@@ -191,14 +191,14 @@ def test_a_dead_vehicle_and_garbage_packets_do_not_stop_the_daemon(tmp_path):
 
 
 def test_a_vehicle_whose_mission_is_cleared_elsewhere_is_replanned_from_where_it_is(tmp_path, monkeypatch):
-    import planner.daemon
+    import planner.fleet
     from mission_io.link import Link, mavlink2
     from planner.daemon import Daemon
 
     # sim_vehicle takes mission writes from its owner only (here serve); a stock autopilot takes
     # them from any ground station, which is what this test needs.
-    flight_args = planner.daemon.sim_vehicle_args
-    monkeypatch.setattr(planner.daemon, "sim_vehicle_args", lambda *a: flight_args(*a) + ["--gcs-writes", "any"])
+    flight_args = planner.fleet.sim_vehicle_args
+    monkeypatch.setattr(planner.fleet, "sim_vehicle_args", lambda *a: flight_args(*a) + ["--gcs-writes", "any"])
 
     mission_map = load_map(MAPS / "circle.yaml")
     cfg = PlannerConfig(stages=6, n_uavs=2)
