@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from mission_io.client import MissionClient
-from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, SequenceCounter, mavlink2, target_of
+from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, mavlink2, target_of
 from mission_io.recorder import (
     GEOJSON_SCHEMA,
     LOCATION_FIX_SCHEMA,
@@ -41,7 +41,6 @@ from mission_io.recorder import (
     Recorder,
     RecorderError,
     location_topic,
-    mavlink_topic,
 )
 from mission_io.signing import Signing
 from mission_io.text import plural
@@ -51,14 +50,13 @@ from planner.errors import PlannerError
 from planner.fleet import Fleet, FleetVehicle, expected_vehicles, own_vehicle_specs
 from planner.maps import MissionMap
 from planner.scheduler import Record, Say, Scheduler, SetCurrent, Upload
-from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, read_resume_state, write_header
+from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, FrameRecorder, read_resume_state, write_header
 from planner.serve_report import ServeResult, StageReporter
 from planner.uplinks import SPEC_ITEM_TIMEOUT_S, Send, Uplinks, item_timeouts_s
 
 __all__ = ["Daemon", "ServeResult", "resolve_speedup", "serve"]
 
 HEARTBEAT_PERIOD_S = 1.0
-START_TIMEOUT_S = 15.0
 
 
 class _Stop(Exception):
@@ -145,11 +143,6 @@ class Daemon:
         )
         self.result = ServeResult(cfg, mission_map.n_mission_cells, str(log_path))
         self._heard_any = False
-        self._closing = False  # in _shutdown: a failed recording (--log-errors stop) no longer raises
-        self._sequence = SequenceCounter()
-        self._links_opened = 0
-        expected = expected_vehicles(self.vehicle_urls, cfg.n_uavs)
-        self.fleet = Fleet(self._open_link, expected=expected, warn=self._say)
         self.gcs: list[Link] = []
         self.scheduler: Scheduler | None = None
         self.uplinks: Uplinks | None = None
@@ -170,36 +163,18 @@ class Daemon:
             if self.live is not None:
                 self.live.close()
             raise
+        self.frame_recorder = FrameRecorder(
+            self.recorder, self.result.frames, cfg, signing=self.signing, warn=self._say
+        )
+        self.fleet = Fleet(
+            self.frame_recorder.open_link, expected=expected_vehicles(self.vehicle_urls, cfg.n_uavs), warn=self._say
+        )
 
     # --- recording ----------------------------------------------------------------------------
 
     def _log_failed(self, error: RecorderError) -> None:
         self.result.log_error = str(error)
         self._say(f"warning: recording stopped, the mission goes on: {error}")
-
-    def _record(self, msg: mavlink2.MAVLink_message, direction: str, link: str, raw: bytes) -> None:
-        self.result.frames[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type())] += 1
-        if self._closing and self.recorder.stopped:
-            # --log-errors stop: the mission is ending because the log failed; the cancels sent now
-            # must still go out (the recorder would raise before the Link sends), unrecorded
-            return
-        self.recorder.record_mavlink(msg, direction=direction, link=link, log_time_ns=time.time_ns(), raw=raw)
-
-    def _open_link(self, url: str, name: str) -> Link:
-        # Received frames are recorded as they are handled, sent ones as they go out, so the log's
-        # order is the order the planner saw and did things. One ground station: every link numbers
-        # its frames from one sequence, so a tlog of the whole run reads as one GCS stream to mavloss.
-        self._links_opened += 1
-        return Link(
-            url,
-            on_send=lambda msg, raw: self._record(msg, "tx", name, raw),
-            sequence=self._sequence,
-            loss_rate=self.cfg.link_loss_rate,
-            loss_seed=self.cfg.seed * 1000 + self._links_opened - 1,
-            signing=self.signing,
-            link_id=(self._links_opened - 1) % 256,
-            on_warning=lambda text: self._say(f"warning: {text}"),
-        )
 
     def _links(self) -> list[Link]:
         return [*self.fleet.links, *self.gcs]
@@ -231,11 +206,10 @@ class Daemon:
                     signing_key=self.signing_key,
                 )
             )
-        # Our own vehicles report positions in simulated time: at a low speed-up they come slowly.
         position_interval_s = (
             self.georef.cell_size_m / self.cfg.airspeed_m_s / self.cfg.positions_per_cell / self.speedup
         )
-        self.fleet.wait_until_complete(max(START_TIMEOUT_S, 5 * position_interval_s), self._received)
+        self.fleet.wait_until_complete(self._received, position_interval_s=position_interval_s)
         self.fleet.check_starts(self.grid, self.georef)
 
     def _make_scheduler(self, now: float) -> None:
@@ -321,7 +295,7 @@ class Daemon:
     def _received(self, v: FleetVehicle | None, msg: mavlink2.MAVLink_message) -> None:
         """Every frame received from a vehicle link: logged, forwarded to the ground stations (--out)."""
         raw = bytes(msg.get_msgbuf())
-        self._record(msg, "rx", v.name if v else "unknown", raw)
+        self.frame_recorder.record(msg, "rx", v.name if v else "unknown", raw)
         for gcs in self.gcs:
             gcs.send_raw(raw, target_system=0)  # a watching ground station sees everything
         if v is not None and msg.get_srcSystem() == v.sysid:
@@ -334,7 +308,7 @@ class Daemon:
         for gcs in self.gcs:
             for msg in gcs.poll():
                 raw = bytes(msg.get_msgbuf())
-                self._record(msg, "rx", "gcs", raw)
+                self.frame_recorder.record(msg, "rx", "gcs", raw)
                 target = target_of(msg)
                 for link in {id(v.link): v.link for v in self.fleet.vehicles if target in (0, v.sysid)}.values():
                     link.send_raw(raw, target_system=target)
@@ -384,7 +358,7 @@ class Daemon:
                 },
             )
             for url in self.out_urls:
-                self.gcs.append(self._open_link(url, "gcs"))
+                self.gcs.append(self.frame_recorder.open_link(url, "gcs"))
             self._start_vehicles()
             self._make_scheduler(time.monotonic())
             self._loop()
@@ -398,7 +372,7 @@ class Daemon:
                     self.live.close()
 
     def _shutdown(self) -> None:
-        self._closing = True
+        self.frame_recorder.closing = True  # a failed recording (--log-errors stop) no longer raises
         if _main_thread():  # a second Ctrl-C must not leave vehicles running or the log unfinished
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)

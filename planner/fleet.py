@@ -41,6 +41,7 @@ from sim_vehicle.defaults import MAX_TELEMETRY_WALL_HZ
 __all__ = ["Fleet", "FleetVehicle", "expected_vehicles", "own_vehicle_specs", "sim_vehicle_args"]
 
 Message = mavlink2.MAVLink_message
+START_TIMEOUT_S = 15.0
 
 
 @dataclass
@@ -276,12 +277,16 @@ class Fleet:
             if code is not None:
                 yield v, code
 
-    def wait_until_complete(self, timeout_s: float, on_frame: Callable[[FleetVehicle | None, Message], None]) -> None:
+    def wait_until_complete(
+        self, on_frame: Callable[[FleetVehicle | None, Message], None], *, position_interval_s: float
+    ) -> None:
         """Heartbeat, ask for identities and read until `complete()`; `on_frame` sees every frame.
 
         Positions count for coverage once planning starts (`early_positions`), those heard before
-        their vehicle's heartbeat said who it is too. PlannerError: a vehicle exited, `timeout_s`
-        passed, or two vehicles share a sysid."""
+        their vehicle's heartbeat said who it is too. PlannerError: a vehicle exited, two share a
+        sysid, or START_TIMEOUT_S (five position intervals if longer: serve's own vehicles report
+        in simulated time, slowly at a low speed-up) passed."""
+        timeout_s = max(START_TIMEOUT_S, 5 * position_interval_s)
         deadline = time.monotonic() + timeout_s
         next_beat = 0.0
         unclaimed: list[tuple[Link, Message]] = []

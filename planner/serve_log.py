@@ -1,22 +1,29 @@
-"""What `planner serve` writes into its MCAP log besides the frames: the header, the map, the mission
-area, the searched area, and the resume reader that rebuilds a crashed run's state from its log."""
+"""What `planner serve` writes into its MCAP log: the frames of its links (`FrameRecorder`), the
+header, the map, the mission area, the searched area; and the resume reader that rebuilds a crashed
+run's state from its log."""
 
 from __future__ import annotations
 
 import io
+import time
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mission_io.recorder import Recorder
+from mission_io.link import Link, SequenceCounter, mavlink2
+from mission_io.recorder import Recorder, mavlink_topic
+from mission_io.signing import Signing
 from planner.config import PlannerConfig
 from planner.errors import PlannerError
 from planner.maps import MissionMap
 from planner.scheduler import Scheduler
 
 __all__ = [
+    "FrameRecorder",
     "MASK_ATTACHMENT",
     "SEARCHED_TOPIC",
     "STATUS_TOPIC",
@@ -31,6 +38,54 @@ __all__ = [
 MASK_ATTACHMENT = "mission_mask.png"
 SEARCHED_TOPIC = "/map/searched"  # foxglove.GeoJSON, once per stage: the searched part of the mission area
 STATUS_TOPIC = "/planner/status"  # decsmu.Status, once per stage: vehicles alive, uploads, retries
+
+
+class FrameRecorder:
+    """Opens serve's links and records every frame they carry, counted by topic in `frames`.
+
+    Received frames are recorded as they are handled, sent ones as they go out, so the log's
+    order is the order the planner saw and did things. One ground station: every link numbers its
+    frames from one sequence, so a tlog of the whole run reads as one GCS stream to mavloss."""
+
+    def __init__(
+        self,
+        recorder: Recorder,
+        frames: Counter,
+        cfg: PlannerConfig,
+        *,
+        signing: Signing | None,
+        warn: Callable[[str], None],
+    ) -> None:
+        self.recorder = recorder
+        self.frames = frames
+        self.cfg = cfg
+        self.signing = signing
+        self.warn = warn
+        self.closing = False  # set when serve shuts down: see `record`
+        self._sequence = SequenceCounter()
+        self._links_opened = 0
+
+    def open_link(self, url: str, name: str) -> Link:
+        """A link to `url`, its frames recorded as `name`, with the config's loss injection."""
+        self._links_opened += 1
+        return Link(
+            url,
+            on_send=lambda msg, raw: self.record(msg, "tx", name, raw),
+            sequence=self._sequence,
+            loss_rate=self.cfg.link_loss_rate,
+            loss_seed=self.cfg.seed * 1000 + self._links_opened - 1,
+            signing=self.signing,
+            link_id=(self._links_opened - 1) % 256,
+            on_warning=lambda text: self.warn(f"warning: {text}"),
+        )
+
+    def record(self, msg: mavlink2.MAVLink_message, direction: str, link: str, raw: bytes) -> None:
+        self.frames[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type())] += 1
+        if self.closing and self.recorder.stopped:
+            # --log-errors stop: the mission is ending because the log failed; the cancels sent now
+            # must still go out (the recorder would raise before the Link sends), unrecorded
+            return
+        self.recorder.record_mavlink(msg, direction=direction, link=link, log_time_ns=time.time_ns(), raw=raw)
 
 
 def mask_geojson(mask: np.ndarray, georef: Any, name: str) -> dict[str, Any]:
