@@ -1,13 +1,15 @@
 """`planner serve`: DECSMU in closed loop over MAVLink, every frame recorded to MCAP.
 
-The thin I/O shell around three parts that tests drive on their own:
+The thin I/O shell around the parts that tests drive on their own:
 
 - `planner.fleet`: the vehicles (started here on OS-assigned ports, or connected to by
   udpout / udpin / tcp URLs), told apart by sysid, their processes watched;
 - `planner.scheduler`: the sans-IO DMPC loop (fed a vehicle, a message and the time; returns
   uploads, set-currents, log events and lines for the user);
-- `mission_io.client`: the mission protocol's client transfers, one at a time per vehicle, with
-  the vehicle's own timeout waited out after a cancelled one.
+- `planner.uplinks`: the mission transfers (`mission_io.client`), one at a time per vehicle,
+  with the vehicle's own timeout waited out after a cancelled one, and the read-back;
+- `planner.serve_log` and `planner.serve_report`: the frames and events recorded, the
+  ServeResult, the per-stage status.
 
 One thread, one select loop. Timeouts: for vehicles serve started, the mission protocol's item
 timeout is scaled to the speed-up (they run their timers at it too); for every other vehicle it
@@ -163,9 +165,7 @@ class Daemon:
             if self.live is not None:
                 self.live.close()
             raise
-        self.frame_recorder = FrameRecorder(
-            self.recorder, self.result.frames, cfg, signing=self.signing, warn=self._say
-        )
+        self.frame_recorder = FrameRecorder(self.recorder, self.result.frames, cfg, self.signing, self._say)
         self.fleet = Fleet(
             self.frame_recorder.open_link, expected=expected_vehicles(self.vehicle_urls, cfg.n_uavs), warn=self._say
         )

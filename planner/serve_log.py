@@ -40,6 +40,7 @@ SEARCHED_TOPIC = "/map/searched"  # foxglove.GeoJSON, once per stage: the search
 STATUS_TOPIC = "/planner/status"  # decsmu.Status, once per stage: vehicles alive, uploads, retries
 
 
+@dataclass(eq=False)
 class FrameRecorder:
     """Opens serve's links and records every frame they carry, counted by topic in `frames`.
 
@@ -47,23 +48,14 @@ class FrameRecorder:
     order is the order the planner saw and did things. One ground station: every link numbers its
     frames from one sequence, so a tlog of the whole run reads as one GCS stream to mavloss."""
 
-    def __init__(
-        self,
-        recorder: Recorder,
-        frames: Counter,
-        cfg: PlannerConfig,
-        *,
-        signing: Signing | None,
-        warn: Callable[[str], None],
-    ) -> None:
-        self.recorder = recorder
-        self.frames = frames
-        self.cfg = cfg
-        self.signing = signing
-        self.warn = warn
-        self.closing = False  # set when serve shuts down: see `record`
-        self._sequence = SequenceCounter()
-        self._links_opened = 0
+    recorder: Recorder
+    frames: Counter
+    cfg: PlannerConfig
+    signing: Signing | None
+    warn: Callable[[str], None]
+    closing: bool = False  # set when serve shuts down: see `record`
+    _sequence: SequenceCounter = field(default_factory=SequenceCounter, init=False)
+    _links_opened: int = field(default=0, init=False)
 
     def open_link(self, url: str, name: str) -> Link:
         """A link to `url`, its frames recorded as `name`, with the config's loss injection."""

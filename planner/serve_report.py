@@ -97,32 +97,22 @@ class ServeResult:
         }
 
 
+@dataclass(eq=False)
 class StageReporter:
     """Each stage the scheduler completes: the searched map and a status record in the log (and so
     the live view), its coverage and planning time in the result, a line for `on_status`.
     `frames_rejected()`: how many frames the links refused so far."""
 
-    def __init__(
-        self,
-        scheduler: Scheduler,
-        recorder: Recorder,
-        result: ServeResult,
-        grid: Grid,
-        georef: Georef,
-        *,
-        frames_rejected: Callable[[], int],
-        on_status: Callable[[str, int], None] | None = None,
-    ) -> None:
-        self.scheduler = scheduler
-        self.recorder = recorder
-        self.result = result
-        self.grid = grid
-        self.georef = georef
-        self.frames_rejected = frames_rejected
-        self.on_status = on_status
-        self._reported_stages = 0
-        self._searched_worker: ThreadPoolExecutor | None = None
-        self._searched_job: Future | None = None
+    scheduler: Scheduler
+    recorder: Recorder
+    result: ServeResult
+    grid: Grid
+    georef: Georef
+    frames_rejected: Callable[[], int]
+    on_status: Callable[[str, int], None] | None = None
+    _reported_stages: int = field(default=0, init=False)
+    _searched_worker: ThreadPoolExecutor | None = field(default=None, init=False)
+    _searched_job: Future | None = field(default=None, init=False)
 
     def resumed(self, log: str | Path, stages: list[tuple[int, float]], now_ns: int) -> None:
         """`planner serve --resume log`: the crashed run's stages (stage, coverage) are in the result,
