@@ -249,7 +249,17 @@ def _run_cell(core: str, size: int, n_uavs: int, stages: int, fitness: str = "gu
     """One cell in a fresh child; its peak RSS from os.wait4 (that child's own, not all children's)."""
     with tempfile.TemporaryFile(mode="w+") as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "planner.bench_fleet", "--child", core, str(size), str(n_uavs), str(stages), fitness],
+            [
+                sys.executable,
+                "-m",
+                "planner.bench_fleet",
+                "--child",
+                core,
+                str(size),
+                str(n_uavs),
+                str(stages),
+                fitness,
+            ],
             stdout=subprocess.PIPE,
             stderr=err,
             text=True,

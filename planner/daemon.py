@@ -35,6 +35,7 @@ from typing import Any
 
 from mission_io.client import MissionClient
 from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, mavlink2, target_of
+from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from mission_io.recorder import (
     GEOJSON_SCHEMA,
     LOCATION_FIX_SCHEMA,
@@ -54,7 +55,7 @@ from planner.maps import MissionMap
 from planner.scheduler import Record, Say, Scheduler, SetCurrent, Upload
 from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, FrameRecorder, read_resume_state, write_header
 from planner.serve_report import ServeResult, StageReporter
-from planner.uplinks import SPEC_ITEM_TIMEOUT_S, Send, Uplinks, item_timeouts_s
+from planner.uplinks import Send, Uplinks, item_timeouts_s
 
 __all__ = ["Daemon", "ServeResult", "resolve_speedup", "serve"]
 
@@ -223,7 +224,7 @@ class Daemon:
             speedup=self.speedup,
             names=[v.name for v in vehicles],
             # a back-off long enough for a vehicle's own transfer timeout
-            backoff_scale=1.0 if not own else max(0.05, self.own_item_timeout_s / SPEC_ITEM_TIMEOUT_S),
+            backoff_scale=1.0 if not own else max(0.05, self.own_item_timeout_s / DEFAULT_ITEM_TIMEOUT_S),
             keep_tracks=self.keep_tracks,
         )
         clients = []

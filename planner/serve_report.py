@@ -41,6 +41,7 @@ class ServeResult:
     uploads_verified: int = 0  # read back after the upload and found exactly as sent
     missions_mismatched: int = 0  # read back and found different (spliced): re-planned and replaced
     verifies_skipped: int = 0  # read-backs dropped because the next mission was ready first
+    uploads_superseded: int = 0  # uploads cancelled for a newer plan (the vehicle was lost and rejoined)
     vehicles_lost: int = 0  # vehicles lost at least once
     vehicles_rejoined: int = 0
     interrupted: bool = False
@@ -67,6 +68,7 @@ class ServeResult:
         self.uploads_verified = uplinks.uploads_verified
         self.missions_mismatched = uplinks.missions_mismatched
         self.verifies_skipped = uplinks.verifies_skipped
+        self.uploads_superseded = uplinks.uploads_superseded
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -81,6 +83,7 @@ class ServeResult:
             "uploads_verified": self.uploads_verified,
             "missions_mismatched": self.missions_mismatched,
             "verifies_skipped": self.verifies_skipped,
+            "uploads_superseded": self.uploads_superseded,
             "gaps_s": self.gaps_s,
             "gap_median_s": float(np.median(self.gaps_s)) if self.gaps_s else None,
             "gap_max_s": float(np.max(self.gaps_s)) if self.gaps_s else None,

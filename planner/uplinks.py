@@ -20,13 +20,13 @@ from dataclasses import dataclass
 
 from mission_io.client import MissionClient, MissionTransfer
 from mission_io.link import mavlink2
+from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.scheduler import Action, Scheduler, Upload
 
-__all__ = ["SPEC_ITEM_TIMEOUT_S", "Send", "Uplink", "Uplinks", "item_timeouts_s"]
+__all__ = ["Send", "Uplink", "Uplinks", "item_timeouts_s"]
 
-SPEC_ITEM_TIMEOUT_S = 1.5
 
 Message = mavlink2.MAVLink_message
 
@@ -35,8 +35,8 @@ def item_timeouts_s(cfg: PlannerConfig, cell_wall_s: float) -> tuple[float, floa
     """The mission protocol's item timeout (own vehicles, every other vehicle): serve's own vehicles
     run their protocol timers at the speed-up (half a cell of flight, 50 ms to the spec's 1.5 s),
     everyone else on the wall clock (the spec's 1.5 s); `upload_item_timeout_s` sets both."""
-    own_s = cfg.upload_item_timeout_s or min(SPEC_ITEM_TIMEOUT_S, max(0.05, 0.5 * cell_wall_s))
-    return own_s, cfg.upload_item_timeout_s or SPEC_ITEM_TIMEOUT_S
+    own_s = cfg.upload_item_timeout_s or min(DEFAULT_ITEM_TIMEOUT_S, max(0.05, 0.5 * cell_wall_s))
+    return own_s, cfg.upload_item_timeout_s or DEFAULT_ITEM_TIMEOUT_S
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,8 @@ class Uplink:
     def __init__(self, client: MissionClient) -> None:
         self.client = client
         self.transfer: MissionTransfer | None = None
-        self.queued: Upload | None = None
+        self.current: Upload | None = None  # the upload the running transfer carries
+        self.queued: Upload | None = None  # the next one, not started
         self.verifying: list | None = None  # the items the running download must find
         self.sent_paths = array("i")  # col, row, col, row, ...: the new cells of each mission sent
 
@@ -71,6 +72,7 @@ class Uplinks:
         self.uploads_verified = 0  # read back after the upload and found exactly as sent
         self.missions_mismatched = 0  # read back and found different (spliced): re-planned and replaced
         self.verifies_skipped = 0  # read-backs dropped because the next mission was ready first
+        self.uploads_superseded = 0  # uploads cancelled for a newer one (the vehicle was lost meanwhile)
 
     def __iter__(self) -> Iterator[Uplink]:
         return iter(self._uplinks)
@@ -79,7 +81,8 @@ class Uplinks:
         return self._uplinks[index]
 
     def queue(self, upload: Upload) -> None:
-        """The next mission for its vehicle: replaces one queued and not started."""
+        """The next mission for its vehicle: replaces one queued and not started; the next poll
+        starts it, and cancels a read-back or an older upload still running (see poll)."""
         self._uplinks[upload.index].queued = upload
 
     def paths(self) -> list[list[tuple[int, int]]]:
@@ -99,8 +102,17 @@ class Uplinks:
                 out.append(Send(index, [cancel]))
                 up.transfer = up.verifying = None
                 self.verifies_skipped += 1
+            elif up.current is not None and up.queued is not None:
+                # A newer plan while an upload runs: the scheduler has given the old one up (the
+                # vehicle was lost and rejoined), so its result must not be told against the new
+                # plan. Cancelled (the client then waits out the vehicle before the next count).
+                assert up.transfer is not None
+                out.append(Send(index, up.transfer.cancel(now_s)))
+                up.transfer = up.current = None
+                self.uploads_superseded += 1
             if up.transfer is None and up.queued is not None:
-                up.transfer = up.client.begin_upload(up.queued.items)
+                up.current, up.queued = up.queued, None
+                up.transfer = up.client.begin_upload(up.current.items)
                 out.append(Send(index, up.transfer.start(now_s)))
             if up.transfer is not None:
                 out.append(Send(index, up.transfer.poll(now_s)))
@@ -126,7 +138,8 @@ class Uplinks:
         up.transfer = None
         if up.verifying is not None:
             return self._verified(index, up, transfer, now_s)
-        upload, up.queued = up.queued, None
+        upload, up.current = up.current, None
+        assert upload is not None
         error = None if transfer.error is None else str(transfer.error)
         pending = self.scheduler.vehicles[index].pending
         if error is None and pending is not None:

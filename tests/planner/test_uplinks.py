@@ -67,7 +67,7 @@ def run(ups, server, now, *, until, dt=0.05, tamper=None, lost=(), max_s=60.0):
 
 
 def idle(ups):
-    return lambda _now: all(up.transfer is None and up.queued is None for up in ups)
+    return lambda _now: all(up.transfer is None and up.queued is None and up.current is None for up in ups)
 
 
 def test_an_upload_is_read_back_and_counted_verified():
@@ -129,3 +129,26 @@ def test_cancel_ends_every_running_transfer():
     assert [(m.get_type(), m.type) for m in send.messages] == [
         ("MISSION_ACK", mavlink2.MAV_MISSION_OPERATION_CANCELLED)
     ]
+
+
+def test_a_newer_plan_cancels_an_older_upload_still_running_and_is_told_alone():
+    """A vehicle lost during an upload and heard again is re-planned (the scheduler has dropped the
+    old plan): the old transfer is cancelled, its result is never told against the new plan, and
+    the vehicle ends holding the new mission."""
+    ups, scheduler = uplinks(cells=[(20, 20), (23, 23)])
+    server = MissionServer(1, 1)
+    ups.queue(Upload(0, 1, A))
+    run(ups, server, 0.0, until=lambda now: now >= 0.1, lost={"MISSION_ITEM_INT"})  # A's items lost
+    assert ups[0].current is not None and ups[0].transfer is not None
+    ups.queue(Upload(0, 2, B))
+    [cancel, *_] = ups.poll(0.2)
+    assert [(m.get_type(), m.type) for m in cancel.messages] == [
+        ("MISSION_ACK", mavlink2.MAV_MISSION_OPERATION_CANCELLED)
+    ]
+    for msg in GCS(cancel.messages):
+        server.handle(msg, 0.2)
+    run(ups, server, 0.25, until=idle(ups))
+    assert ups.uploads_superseded == 1
+    assert len(scheduler.finished) == 1 and scheduler.finished[0]["error"] is None  # B's, once
+    assert len(server.items) == len(B) and all(a.same_as(b) for a, b in zip(server.items, B))
+    assert ups.uploads_verified == 1 and ups.missions_mismatched == 0
