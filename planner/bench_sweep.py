@@ -69,7 +69,7 @@ def _run(args: argparse.Namespace) -> int:
     serial: list[dict[str, str]] = []
     t0 = time.perf_counter()
     with distributed.LocalCluster(
-        n_workers=args.jobs, threads_per_worker=1, processes=True, scheduler_port=0, dashboard_address=None
+        n_workers=args.jobs, threads_per_worker=1, processes=True, scheduler_port=0, dashboard_address=":0"
     ) as cluster:
         start_s = time.perf_counter() - t0
         ways = [

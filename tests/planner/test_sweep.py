@@ -231,7 +231,7 @@ def local_cluster():
     os.environ["PYTHONPATH"] = root + (os.pathsep + old if old else "")
     try:
         with distributed.LocalCluster(
-            n_workers=2, processes=True, threads_per_worker=1, scheduler_port=0, dashboard_address=None
+            n_workers=2, processes=True, threads_per_worker=1, scheduler_port=0, dashboard_address=":0"
         ) as cluster:
             yield cluster.scheduler_address
     finally:
