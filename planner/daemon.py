@@ -150,7 +150,9 @@ class Daemon:
         self.scheduler: Scheduler | None = None
         self.uplinks: Uplinks | None = None
         self.reporter: StageReporter | None = None
-        # The live view first: a port in use fails here, before a vehicle starts or a log is made.
+        # The vehicle URLs first, then the live view: a bad URL or a port in use fails here, before
+        # a vehicle starts or a log is made.
+        expected = expected_vehicles(self.vehicle_urls, cfg.n_uavs)
         self.live = None
         if foxglove_port is not None:
             own = [] if self.vehicle_urls else range(1, cfg.n_uavs + 1)  # others' sysids: known when heard
@@ -167,9 +169,7 @@ class Daemon:
                 self.live.close()
             raise
         self.frame_recorder = FrameRecorder(self.recorder, self.result.frames, cfg, self.signing, self._say)
-        self.fleet = Fleet(
-            self.frame_recorder.open_link, expected=expected_vehicles(self.vehicle_urls, cfg.n_uavs), warn=self._say
-        )
+        self.fleet = Fleet(self.frame_recorder.open_link, expected=expected, warn=self._say)
 
     # --- recording ----------------------------------------------------------------------------
 

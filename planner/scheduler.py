@@ -476,6 +476,10 @@ class Scheduler:
             Upload(v.index, stage, path_to_mission(cells, self.georef)),
         ]
 
+    def transfer_abandoned(self, retries: int) -> None:
+        """A transfer of a plan given up (its vehicle was lost) ended or was cancelled: its retries count."""
+        self.upload_retries += retries
+
     def upload_finished(
         self,
         index: int,
@@ -488,7 +492,8 @@ class Scheduler:
         """The transfer of the vehicle's pending mission ended (error None: the vehicle holds it)."""
         v = self.vehicles[index]
         pending, v.pending = v.pending, None
-        if pending is None:
+        if pending is None:  # given up when the vehicle was lost
+            self.transfer_abandoned(retries)
             return []
         self.upload_retries += retries
         if error is not None:

@@ -97,8 +97,8 @@ class Uplinks:
                 # The next mission replaces the one being read back: it must not wait for the check.
                 # The read-back is dropped with the ACK that ends a download, not cancelled through
                 # the client, whose cancel would hold the next upload for the vehicle's timeout.
-                sysid = up.client.target_system
-                cancel = mavlink2.MAVLink_mission_ack_message(sysid, 1, mavlink2.MAV_MISSION_OPERATION_CANCELLED, 0)
+                target = up.client.target_system, up.client.target_component
+                cancel = mavlink2.MAVLink_mission_ack_message(*target, mavlink2.MAV_MISSION_OPERATION_CANCELLED, 0)
                 out.append(Send(index, [cancel]))
                 up.transfer = up.verifying = None
                 self.verifies_skipped += 1
@@ -108,6 +108,7 @@ class Uplinks:
                 # plan. Cancelled (the client then waits out the vehicle before the next count).
                 assert up.transfer is not None
                 out.append(Send(index, up.transfer.cancel(now_s)))
+                self.scheduler.transfer_abandoned(up.transfer.retries)
                 up.transfer = up.current = None
                 self.uploads_superseded += 1
             if up.transfer is None and up.queued is not None:

@@ -182,6 +182,19 @@ def test_a_bad_option_value_names_the_option_not_the_config_key(tmp_path, capsys
     assert _error_line(capsys) == "planner: error: config key 'stages': must be >= 1 (got -5)"
 
 
+def test_a_bad_vehicle_url_is_one_line_and_leaves_no_log_and_no_thread(tmp_path, capsys):
+    import threading
+
+    log = tmp_path / "x.mcap"
+    argv = ["serve", "--map", CIRCLE, "--vehicle", "udpout:127.0.0.1:notaport", "--log", str(log), "--foxglove", "0"]
+    assert main(argv) == 2
+    assert (
+        _error_line(capsys) == "planner: error: endpoint 'udpout:127.0.0.1:notaport': port 'notaport' is not a number"
+    )
+    assert not log.exists()  # checked before the log (and the live view) is opened
+    assert [t.name for t in threading.enumerate() if t.name in ("foxglove-live", "mcap-flush")] == []
+
+
 # --- a damaged log ---------------------------------------------------------------------------------
 
 

@@ -25,7 +25,10 @@ class Scheduler:
 
     def __init__(self, cells):
         self.vehicles = [SimpleNamespace(pending=SimpleNamespace(cells=cells))]
-        self.finished, self.mismatched = [], []
+        self.finished, self.mismatched, self.abandoned = [], [], []
+
+    def transfer_abandoned(self, retries):
+        self.abandoned.append(retries)
 
     def upload_finished(self, index, now_s, **outcome):
         self.finished.append(outcome)
@@ -148,7 +151,7 @@ def test_a_newer_plan_cancels_an_older_upload_still_running_and_is_told_alone():
     for msg in GCS(cancel.messages):
         server.handle(msg, 0.2)
     run(ups, server, 0.25, until=idle(ups))
-    assert ups.uploads_superseded == 1
+    assert ups.uploads_superseded == 1 and scheduler.abandoned == [0]  # its retries still counted (none yet)
     assert len(scheduler.finished) == 1 and scheduler.finished[0]["error"] is None  # B's, once
     assert len(server.items) == len(B) and all(a.same_as(b) for a, b in zip(server.items, B))
     assert ups.uploads_verified == 1 and ups.missions_mismatched == 0
