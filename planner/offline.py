@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -12,7 +13,7 @@ from planner.config import PlannerConfig
 from planner.decsmu import Grid, StagePlan, SwarmState, coverage, fly_stage, initial_state, plan_stage
 from planner.errors import PlannerError
 
-__all__ = ["RunResult", "run_offline"]
+__all__ = ["RunResult", "run_figures", "run_offline"]
 
 
 @dataclass
@@ -36,16 +37,23 @@ class RunResult:
 
     def to_json(self) -> dict:
         return {
-            "coverage": self.coverage,
-            "coverage_per_stage": self.coverage_per_stage,
-            "planning_time_per_stage_s": self.planning_time_per_stage_s,
-            "turns_per_uav": self.turns_per_uav,
-            "mission_cells": self.mission_cells,
+            **run_figures(self),
             "de_optimum_share": self.de_optimum_stages / self.de_checked_stages if self.de_checked_stages else None,
             "infeasible_uav_stages": self.infeasible_stages,
             "paths": self.paths.tolist() if self.paths is not None else None,
             "config": self.config.to_dict(),
         }
+
+
+def run_figures(result: Any) -> dict:
+    """The figures `planner run --json` and `planner serve --json` (ServeResult) begin with."""
+    return {
+        "coverage": result.coverage,
+        "coverage_per_stage": result.coverage_per_stage,
+        "planning_time_per_stage_s": result.planning_time_per_stage_s,
+        "turns_per_uav": result.turns_per_uav,
+        "mission_cells": result.mission_cells,
+    }
 
 
 def run_offline(

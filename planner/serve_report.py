@@ -18,6 +18,7 @@ from mission_io.recorder import Recorder
 from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.decsmu import Grid
+from planner.offline import run_figures
 from planner.scheduler import Scheduler
 from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, searched_geojson
 from planner.uplinks import Uplinks
@@ -72,11 +73,7 @@ class ServeResult:
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "coverage": self.coverage,
-            "coverage_per_stage": self.coverage_per_stage,
-            "planning_time_per_stage_s": self.planning_time_per_stage_s,
-            "turns_per_uav": self.turns_per_uav,
-            "mission_cells": self.mission_cells,
+            **run_figures(self),
             "uploads": self.uploads,
             "upload_retries": self.upload_retries,
             "upload_failures": self.upload_failures,
