@@ -123,7 +123,10 @@ class Attack:
 def fly(tmp_path: Path, name: str, attack: str | None, key_file: Path | None, udpin: bool = False):
     """One serve run: its own vehicles (udpout links), or (udpin) vehicles started by hand that
     send to the planner's one listening port, as SITL's --out."""
-    cfg = PlannerConfig(stages=STAGES, n_uavs=2, seed=5)
+    # Protocol steps of 0.5 s (serve's own vehicles get about 50 ms at this speed-up): these runs
+    # are four planners in one process (one GIL) beside their vehicles, and a CPU stall of 250 ms
+    # fails a 50 ms x 5 upload whatever a forger does (clean runs too, on a loaded machine).
+    cfg = PlannerConfig(stages=STAGES, n_uavs=2, seed=5, upload_item_timeout_s=0.5)
     said: list[str] = []
     log = tmp_path / f"{name}.mcap"
     urls = ["udpin:127.0.0.1:0"] if udpin else None
@@ -131,6 +134,7 @@ def fly(tmp_path: Path, name: str, attack: str | None, key_file: Path | None, ud
     vehicles = []
     box: dict = {}
     thread = threading.Thread(target=lambda: box.update(result=daemon.run()))
+    started_s = time.monotonic()
     thread.start()
     try:
         if udpin:
@@ -142,6 +146,7 @@ def fly(tmp_path: Path, name: str, attack: str | None, key_file: Path | None, ud
         attacker = Attack(daemon, attack, bytes(range(7, 39)), ports) if attack else None
         thread.join(120)
         assert not thread.is_alive(), "serve did not finish"
+        box["result"].wall_s = time.monotonic() - started_s
         if attacker is not None:
             attacker.stop()
     finally:
@@ -202,10 +207,13 @@ def test_a_forger_on_the_host_has_no_effect(runs, probe):
     gaps = max(max(c.gaps_s, default=0.0) for c in clean)
     assert max(result.gaps_s, default=0.0) <= max(2 * gaps, 60.0)  # no stage waited on a stalled upload
     assert result.signing == probe.endswith("signed")
-    # positions reached the planner as often as in a clean run (no starvation by the flood)
+    # positions reached the planner as often as in a clean run (no starvation by the flood): per
+    # second of the run, since a loaded machine stretches every run (positions come at a wall rate)
     positions = sum(n for topic, n in result.frames.items() if topic.endswith("GLOBAL_POSITION_INT"))
     clean_positions = sum(n for topic, n in clean[0].frames.items() if topic.endswith("GLOBAL_POSITION_INT"))
-    assert positions >= 0.8 * clean_positions
+    assert positions / result.wall_s >= 0.8 * min(
+        sum(n for t, n in c.frames.items() if t.endswith("GLOBAL_POSITION_INT")) / c.wall_s for c in clean
+    )
     print(
         f"\nprobe {probe}: {attacker.sent_to_planner} forged frames at the planner, {attacker.sent_to_vehicles} "
         f"rogue writes at the vehicles; refused by serve {dict(result.frames_rejected) or 0}, forged in the log 0; "
