@@ -41,6 +41,9 @@ def test_mavproxy_wp_load_of_our_wpl_then_wp_list_shows_the_same_items(tmp_path)
     child = _mavproxy_on(mavproxy, vehicle.port, tmp_path)
     try:
         child.expect("online system 1")
+        # its own parameter fetch on connecting ends first: its lines, printed from another thread,
+        # otherwise land inside the listed waypoints' lines (seen once in five runs)
+        child.expect(r"Received \d+ parameters")
         _wp_load_then_list(child, wpl, len(items))
         text = ""
         while len(LIST_LINE.findall(text)) < len(items):
