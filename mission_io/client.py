@@ -64,7 +64,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 from mission_io.link import Link, mavlink2
-from mission_io.missions import MissionItem, renumbered
+from mission_io.missions import MissionItem, renumbered, same_mission
 from mission_io.protocol import (
     DEFAULT_ITEM_TIMEOUT_S,
     DEFAULT_RETRIES,
@@ -130,10 +130,6 @@ class TransferSettings:
             object.__setattr__(self, "vehicle_timeout_s", self.item_timeout_s * (self.retries + 1))
         if self.read_timeout_s is None:
             object.__setattr__(self, "read_timeout_s", min(self.item_timeout_s, 0.25))
-
-
-def _same_mission(a: Sequence[MissionItem], b: Sequence[MissionItem]) -> bool:
-    return len(a) == len(b) and all(x.same_as(y) for x, y in zip(a, b))
 
 
 class MissionTransfer:
@@ -433,7 +429,7 @@ class UploadTransfer(MissionTransfer):
                 ),
             )
             return out
-        if _same_mission(verify.items, self.items):
+        if same_mission(verify.items, self.items):
             self.verified_by_download = True
             self._finish(now_s)
             return out
@@ -587,7 +583,7 @@ class MissionClient:
 
     def verify(self, items: Sequence[MissionItem]) -> None:
         held = self.download()
-        if not _same_mission(held, items):
+        if not same_mission(held, items):
             raise MissionVerifyError(
                 f"sysid {self.target_system}: the vehicle holds {plural(len(held), 'item')} that differ from the "
                 f"{len(items)} uploaded",
@@ -639,7 +635,7 @@ def upload_missions(
         for (client, download), (_, upload) in zip(checks, to_check):
             if download.error is not None:
                 results[client.target_system] = download.error
-            elif not _same_mission(download.items, upload.items):
+            elif not same_mission(download.items, upload.items):
                 results[client.target_system] = MissionVerifyError(
                     f"sysid {client.target_system}: the vehicle holds a different mission",
                     "verify",

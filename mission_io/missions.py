@@ -34,6 +34,7 @@ __all__ = [
     "parse_wpl",
     "read_wpl",
     "renumbered",
+    "same_mission",
     "wpl_text",
     "write_wpl",
 ]
@@ -267,6 +268,11 @@ def read_wpl(path: str | Path) -> list[MissionItem]:
     except (OSError, UnicodeDecodeError) as exc:
         raise MissionFileError(f"{path}: cannot read: {exc}") from None
     return parse_wpl(text, str(path))
+
+
+def same_mission(a: Sequence[MissionItem], b: Sequence[MissionItem]) -> bool:
+    """The same items in the same order (`MissionItem.same_as` each)."""
+    return len(a) == len(b) and all(x.same_as(y) for x, y in zip(a, b))
 
 
 def renumbered(items: Sequence[MissionItem]) -> list[MissionItem]:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 from mission_io.client import MissionClient, MissionTransfer
 from mission_io.link import mavlink2
+from mission_io.missions import same_mission
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from mission_io.text import plural
 from planner.config import PlannerConfig
@@ -163,7 +164,7 @@ class Uplinks:
         if download.error is not None:
             return []  # could not read it back (a lossy link): the ACK said it holds it
         held = download.items
-        if len(held) == len(items) and all(a.same_as(b) for a, b in zip(held, items)):
+        if same_mission(held, items):
             self.uploads_verified += 1
             return []
         self.missions_mismatched += 1

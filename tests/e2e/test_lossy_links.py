@@ -31,7 +31,7 @@ pytest.importorskip("mavsdk")
 from mission_io.headings import heading_to_compass_deg  # noqa: E402
 from mission_io.link import Link, mavlink2  # noqa: E402
 from mission_io.logs import iter_log  # noqa: E402
-from mission_io.missions import path_to_mission  # noqa: E402
+from mission_io.missions import path_to_mission, same_mission  # noqa: E402
 from mission_io.protocol import MissionClient, MissionProtocolError  # noqa: E402
 from mission_io.proxy import Impairment, LossyProxy  # noqa: E402
 from planner.config import PlannerConfig  # noqa: E402
@@ -55,8 +55,7 @@ SERVE_WALL_LIMIT_S = 120.0
 STAGES = {"sim_vehicle": 6, "mavsdk": 3}
 
 
-def same(a, b):
-    return len(a) == len(b) and all(x.same_as(y) for x, y in zip(a, b))
+same = same_mission  # as mission_io compares a read-back
 
 
 def start_vehicle(kind, *, sysid, cell=(50, 50), heading_deg=90.0, speedup=1.0, extra=()):

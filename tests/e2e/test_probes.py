@@ -146,13 +146,13 @@ def fly(tmp_path: Path, name: str, attack: str | None, key_file: Path | None, ud
         attacker = Attack(daemon, attack, bytes(range(7, 39)), ports) if attack else None
         thread.join(120)
         assert not thread.is_alive(), "serve did not finish"
-        box["result"].wall_s = time.monotonic() - started_s
+        wall_s = time.monotonic() - started_s
         if attacker is not None:
             attacker.stop()
     finally:
         for v in vehicles:
             v.stop()
-    return box["result"], attacker, list(iter_log(log)), said
+    return box["result"], attacker, list(iter_log(log)), said, wall_s
 
 
 @pytest.fixture(scope="module")
@@ -188,7 +188,7 @@ def _forged_in_log(messages) -> int:
 @pytest.mark.parametrize("probe", ["positions", "progress", "positions signed", "progress signed", "positions udpin"])
 def test_a_forger_on_the_host_has_no_effect(runs, probe):
     clean = [runs["clean1"][0], runs["clean2"][0]]
-    result, attacker, messages, said = runs[probe]
+    result, attacker, messages, said, wall_s = runs[probe]
     assert attacker.sent_to_planner > 1000 and attacker.sent_to_vehicles > 100
     assert len(result.coverage_per_stage) == STAGES and not result.interrupted
     assert result.upload_failures == 0 and result.vehicles_lost == 0
@@ -211,8 +211,9 @@ def test_a_forger_on_the_host_has_no_effect(runs, probe):
     # second of the run, since a loaded machine stretches every run (positions come at a wall rate)
     positions = sum(n for topic, n in result.frames.items() if topic.endswith("GLOBAL_POSITION_INT"))
     clean_positions = sum(n for topic, n in clean[0].frames.items() if topic.endswith("GLOBAL_POSITION_INT"))
-    assert positions / result.wall_s >= 0.8 * min(
-        sum(n for t, n in c.frames.items() if t.endswith("GLOBAL_POSITION_INT")) / c.wall_s for c in clean
+    assert positions / wall_s >= 0.8 * min(
+        sum(n for t, n in runs[c][0].frames.items() if t.endswith("GLOBAL_POSITION_INT")) / runs[c][4]
+        for c in ("clean1", "clean2")
     )
     print(
         f"\nprobe {probe}: {attacker.sent_to_planner} forged frames at the planner, {attacker.sent_to_vehicles} "

@@ -14,7 +14,7 @@ import pytest
 from mission_io.client import DownloadTransfer, MissionClient, TransferSettings, UploadTransfer
 from mission_io.georef import Georef
 from mission_io.link import mavlink2, new_codec
-from mission_io.missions import path_to_items
+from mission_io.missions import path_to_items, same_mission
 from mission_io.protocol import (
     ClearTransfer,
     MissionProtocolError,
@@ -63,8 +63,7 @@ def kinds(msgs):
     return [m.get_type() for m in msgs]
 
 
-def same(held, items):
-    return len(held) == len(items) and all(a.same_as(b) for a, b in zip(held, items))
+same = same_mission  # as mission_io compares a read-back
 
 
 def run_until_done(transfer, now, step):

@@ -8,7 +8,7 @@ import pytest
 
 from mission_io.georef import Georef
 from mission_io.link import mavlink2
-from mission_io.missions import MissionItem, path_to_items
+from mission_io.missions import MissionItem, path_to_items, same_mission
 from mission_io.server import MissionServer
 from tests.tools.wire import Wire
 
@@ -74,8 +74,7 @@ def load(server, items, now=0.0, wire=GCS):
     return replies
 
 
-def same(held, items):
-    return len(held) == len(items) and all(a.same_as(b) for a, b in zip(held, items))
+same = same_mission  # as mission_io compares a read-back
 
 
 @pytest.fixture
