@@ -27,6 +27,7 @@ exact, so the steps outside count as violations and the least-violating path lea
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import cached_property
 
@@ -321,6 +322,58 @@ def _box_around(grid: Grid, row: int, col: int, radius: int, reach: int) -> tupl
     )
 
 
+def _reader(
+    grid: Grid, known: MapView | _DenseMap, extra: np.ndarray
+) -> Callable[[tuple[int, int, int, int]], np.ndarray]:
+    """rect -> the unsearched mission cells of the predicted map on it (_unsearched_box)."""
+    return lambda rect: _unsearched_box(grid, known, extra, rect)
+
+
+def _outward_distances(
+    grid: Grid,
+    read: Callable[[tuple[int, int, int, int]], np.ndarray],
+    row: int,
+    col: int,
+    reach: int,
+    radius: int,
+    select: Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None = None,
+    first: tuple[tuple[int, int, int, int], np.ndarray] | None = None,
+) -> np.ndarray | None:
+    """Exact chessboard distances, at the (2 reach + 1)^2 cells around (col, row), to the nearest
+    target cell (module docstring): the targets are select(box, rect) of each unsearched box
+    read(rect) (default: the box's cells); boxes doubling from `radius` (`first`: the first one,
+    already read) until one holds a target, then one box of d0 + 2 reach. None when no cell of the
+    raster is a target."""
+    pick = (lambda b, _: b) if select is None else select
+    rows, cols = grid.mission.shape
+    if first is None:
+        rect = _box_around(grid, row, col, radius, reach)
+        first = rect, read(rect)
+    rect, box = first[0], pick(first[1], first[0])
+    while not box.any():  # outward: boxes doubling until one holds a target
+        if rect[0] <= 0 and rect[2] <= 0 and rect[1] >= rows and rect[3] >= cols:
+            return None
+        radius *= 2
+        rect = _box_around(grid, row, col, radius, reach)
+        box = pick(read(rect), rect)
+    r, c = row - rect[0], col - rect[2]  # the start in the box
+    low, high = -1, radius  # d0: no target within `low`, one within `high`
+    while high - low > 1:
+        mid = (low + high) // 2
+        if box[max(r - mid, 0) : r + mid + 1, max(c - mid, 0) : c + mid + 1].any():
+            high = mid
+        else:
+            low = mid
+    need = _box_around(grid, row, col, high + 2 * reach, reach)
+    if high + 2 * reach <= radius:
+        box = box[need[0] - rect[0] : need[1] - rect[0], need[2] - rect[2] : need[3] - rect[2]]
+    else:
+        box = pick(read(need), need)
+    rows_in = np.arange(row - reach, row + reach + 1) - need[0]
+    cols_in = np.arange(col - reach, col + reach + 1) - need[2]
+    return _chessboard(_row_gaps(box), rows_in, cols_in)
+
+
 def _context(
     grid: Grid,
     known: np.ndarray | MapView,
@@ -352,30 +405,10 @@ def _context(
     unsearched = box[patch]
     distance = None
     if guided:
-        radius = search
-        rows, cols = grid.mission.shape
-        while not box.any():  # outward: boxes doubling until one holds an unsearched cell
-            if rect[0] <= 0 and rect[2] <= 0 and rect[1] >= rows and rect[3] >= cols:
-                raise AssertionError("unsearched cells counted but none found")
-            radius *= 2
-            rect = _box_around(grid, row, col, radius, reach)
-            box = _unsearched_box(grid, known, extra, rect)
-        r, c = row - rect[0], col - rect[2]  # the start in the box
-        low, high = -1, radius  # d0: no unsearched cell within `low`, one within `high`
-        while high - low > 1:
-            mid = (low + high) // 2
-            if box[max(r - mid, 0) : r + mid + 1, max(c - mid, 0) : c + mid + 1].any():
-                high = mid
-            else:
-                low = mid
-        need = _box_around(grid, row, col, high + 2 * reach, reach)
-        if high + 2 * reach <= radius:
-            box = box[need[0] - rect[0] : need[1] - rect[0], need[2] - rect[2] : need[3] - rect[2]]
-        else:
-            box = _unsearched_box(grid, known, extra, need)
-        rows_in = np.arange(row - reach, row + reach + 1) - need[0]
-        cols_in = np.arange(col - reach, col + reach + 1) - need[2]
-        distance = np.append(_chessboard(_row_gaps(box), rows_in, cols_in).ravel(), int(grid.distance_max))
+        near = _outward_distances(grid, _reader(grid, known, extra), row, col, reach, search, first=(rect, box))
+        if near is None:
+            raise AssertionError("unsearched cells counted but none found")
+        distance = np.append(near.ravel(), int(grid.distance_max))
     return _patch_context(grid, unsearched, col, row, others, distance_flat=distance)
 
 
@@ -420,13 +453,17 @@ def _territory_context(
 ) -> PlanContext:
     """The territory fitness's context (planner.territory): its grids on a patch around the UAV,
     cut from the UAV's predicted map (its map and the published windows `extra`) square by square;
-    the whole raster is read only in its flat landscape."""
+    in its flat landscape the distances come from the outward search guided uses."""
+    read = _reader(grid, known, extra)
 
     def around(radius: int) -> np.ndarray:
-        return _unsearched_box(grid, known, extra, (row - radius, row + radius + 1, col - radius, col + radius + 1))
+        return read((row - radius, row + radius + 1, col - radius, col + radius + 1))
+
+    def nearest(reach: int, select: Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None):
+        return _outward_distances(grid, read, row, col, reach, reach, select)
 
     territory = territory_context(
-        around, col, row, others, cfg, grid, unsearched_left=known.unsearched_cells(grid) > len(extra)
+        around, col, row, others, cfg, grid, unsearched_left=known.unsearched_cells(grid) > len(extra), nearest=nearest
     )
     return _patch_context(grid, territory.unsearched_patch, col, row, others, territory=territory)
 

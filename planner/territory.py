@@ -59,8 +59,13 @@ area's bounds (the config's margin around the raster, known to every UAV before 
 Cost. Weights, box values and distances are computed on a patch of radius H + LOOK_AHEAD_CELLS +
 LOOK_BOX // 2 + 1 cells around the UAV (13 for H = 7; exact, since no path reads beyond it), cut
 from the UAV's bit-packed map by decsmu._territory_context, and the path tables gather from them
-as from the unsearched patch; a square over the whole raster is read only in the flat landscape
-(one distance_transform_cdt) and by the options that partition the whole map. The hook in the core is one branch in
+as from the unsearched patch. In the flat landscape the distances come from guided's outward
+search (decsmu._outward_distances: boxes doubling around the UAV until one holds a cell of its
+territory, then one box of that distance + 2 x the patch radius), so the memory grows with the
+distance to the work, not with the map; only the options that partition the whole map read a
+square over the whole raster. (Before 2026-12-18 the flat landscape read that square too: 112 MB
+at the peak of a 2-stage run on 1,400 x 1,400 cells, against the 5.4 MB of planner.budget's
+formula; 5.8 MB now, tests/planner/test_big_maps.py.) The hook in the core is one branch in
 fitness.score_paths and one in decsmu._context (PlanContext.territory).
 """
 
@@ -106,6 +111,10 @@ class TerritoryWeights:
 
 
 TERRITORY = TerritoryWeights()
+# nearest(reach, select): exact chessboard distances ((2 reach + 1)^2, the UAV at the centre) to the
+# nearest cell of select(unsearched box, its rect (row0, row1, col0, col1)) (None: every unsearched
+# cell), by an outward search (decsmu._outward_distances); None when no cell is one
+Nearest = Callable[[int, Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None], np.ndarray | None]
 _AHEAD: dict[tuple[int, int, int], tuple[PathGeometry, np.ndarray]] = {}
 
 
@@ -211,6 +220,7 @@ def territory_context(
     grid: Grid,
     weights: TerritoryWeights | None = None,
     unsearched_left: bool = True,
+    nearest: Nearest | None = None,
 ) -> TerritoryContext:
     """The gather grids of the UAV at (col, row), from what it knows and nothing else:
     `around(radius)` (bool, (2 radius + 1)^2, centred on the UAV, False beyond the raster): the
@@ -218,8 +228,9 @@ def territory_context(
     whether that map has any; `others` (m, H, 2): the predicted tracks of the UAVs in its range
     (their first cells place them in the territory partition); `grid` the mission's decsmu.Grid
     (its raster's shape, the flyable margin's bounds, distance_max). The grids are laid out on the
-    patch of territory_radius_cells around the UAV; a square over the whole raster is read only in
-    the flat landscape (and by the options that partition the whole map)."""
+    patch of territory_radius_cells around the UAV; `nearest` (decsmu's outward search) gives the
+    flat landscape's distances; without it, and for the options that partition the whole map, a
+    square over the whole raster is read."""
     k = TERRITORY if weights is None else weights
     horizon = cfg.horizon_steps
     r_gain = horizon + cfg.view_radius_cells
@@ -261,7 +272,18 @@ def territory_context(
     target = patch if own is None else patch & own
     if target.any():  # work of its own near: distances within the patch (every path ends inside it)
         distance_flat = _paste(shape, distance_transform_cdt(~target, metric="chessboard"), radius, radius)
-    elif unsearched_left:  # the flat landscape: the nearest unsearched cell of its territory anywhere, else any
+    elif unsearched_left and nearest is not None and k.end_game == "nearest" and balanced is None:
+        # the flat landscape: the nearest unsearched cell of its territory anywhere, else any (an
+        # outward search: boxes around the UAV, not the whole raster)
+        distance = None
+        if neighbours:
+            distance = nearest(radius, lambda box, rect: box & _own(*_relative(rect, row, col), neighbours))
+        if distance is None:
+            distance = nearest(radius, None)
+        if distance is None:  # counted as left but none found: nothing to head for
+            distance = np.zeros(shape, dtype=np.int32)
+        distance_flat = np.append(distance.ravel(), 0).astype(np.float32)
+    elif unsearched_left:  # the options' flat landscape (and callers without `nearest`): the whole raster
         u = whole_map()
         target = u
         own = _own(np.arange(u.shape[0])[:, None] - pr, np.arange(u.shape[1])[None, :] - pc, neighbours)
@@ -294,6 +316,12 @@ def territory_context(
         edge_box,
         patch,
     )
+
+
+def _relative(rect: tuple[int, int, int, int], row: int, col: int) -> tuple[np.ndarray, np.ndarray]:
+    """The rows (column vector) and cols (row vector) of `rect` (row0, row1, col0, col1) relative to (col, row)."""
+    rows = np.arange(rect[0], rect[1], dtype=np.int32)[:, None] - np.int32(row)
+    return rows, np.arange(rect[2], rect[3], dtype=np.int32)[None, :] - np.int32(col)
 
 
 def _balanced(u: np.ndarray, pr: int, pc: int, neighbours: list[tuple[int, int]], iterations: int) -> np.ndarray:

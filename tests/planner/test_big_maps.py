@@ -262,8 +262,11 @@ def test_a_native_png_too_large_for_this_machine_is_refused_with_its_size(capsys
     assert "more than the 150 MB this machine has available" in line
 
 
-def test_memory_formula_bounds_what_the_planner_holds():
-    """tracemalloc's peak of a short run stays under the formula (without the process part)."""
+@pytest.mark.parametrize("fitness", ["guided", "territory"])
+def test_memory_formula_bounds_what_the_planner_holds(fitness):
+    """tracemalloc's peak of a short run stays under the formula (without the process part), in
+    either coverage mode (territory's flat landscape once read a square holding the whole raster:
+    112 MB here)."""
     import tracemalloc
 
     from planner.maps import MissionMap
@@ -273,7 +276,7 @@ def test_memory_formula_bounds_what_the_planner_holds():
     yy, xx = np.mgrid[0:side, 0:side]
     mission = (xx - 700) ** 2 + (yy - 700) ** 2 < 600**2
     for n_uavs in (1, 6):
-        cfg = PlannerConfig(n_uavs=n_uavs, stages=2)
+        cfg = PlannerConfig(n_uavs=n_uavs, stages=2, fitness=fitness)
         starts = MissionMap("disc", mission, None, (), "disc").start_array(n_uavs)
         tracemalloc.start()
         run_offline(mission, starts, cfg)
