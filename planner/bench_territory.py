@@ -11,7 +11,8 @@ stages up to 99 % and over all stages (once all is searched a stage is mostly th
 checks of UAVs with nothing to do; with
 --repeat N the least of N runs' medians, and --jobs 1 runs every map's fitnesses one after the
 other in one process, so their times compare). --params '{"enclosure": 0}' overrides
-planner.territory.TerritoryWeights (the ablations of BENCHMARKS.md Sec. 19).
+planner.territory.TerritoryWeights (the ablations of BENCHMARKS.md Sec. 19), --planner
+'{"comm_distance_cells": 1000}' the PlannerConfig.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import numpy as np
 from planner.baselines import lower_bound_stages
 from planner.bench import resolve_map
 from planner.bench_efficiency import sd_conflicts, stages_to
-from planner.config import PlannerConfig
+from planner.config import ConfigError, PlannerConfig
 from planner.gen_islands import HELD_OUT, TUNING
 from planner.maps import load_map
 from planner.offline import run_offline
@@ -59,8 +60,9 @@ def off_area_stages(paths: np.ndarray, mission_shape: tuple[int, int], cfg: Plan
     return int(np.count_nonzero(out[:, : stages * cfg.horizon_steps].reshape(len(out), stages, -1).any(axis=2)))
 
 
-def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
-    map_name, fitness, stages, seed, params, repeat, starts = task
+def _one(task: tuple[str, str, int, int, dict, int, str] | tuple[str, str, int, int, dict, int, str, dict]) -> dict:
+    map_name, fitness, stages, seed, params, repeat, starts = task[:7]
+    planner_keys = task[7] if len(task) > 7 else {}
     from dataclasses import replace
 
     from planner import territory
@@ -68,7 +70,7 @@ def _one(task: tuple[str, str, int, int, dict, int, str]) -> dict:
     # from the defaults every time: a worker process runs many tasks, and the last one's overrides must not leak
     territory.TERRITORY = replace(territory.TerritoryWeights(), **params)
     mission_map = load_map(resolve_map(map_name))
-    cfg = PlannerConfig(stages=stages, fitness=fitness, seed=seed)
+    cfg = PlannerConfig(**{**planner_keys, "stages": stages, "fitness": fitness, "seed": seed})
     medians, medians_work = [], []
     for _ in range(repeat):  # the same run (a seed fixes it) timed `repeat` times: the least median
         if starts == "corners":
@@ -237,10 +239,25 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
+    p.add_argument(
+        "--planner",
+        default="",
+        help="JSON overrides of the PlannerConfig (e.g. '{\"comm_distance_cells\": 1000}': every pair in range)",
+    )
     p.add_argument("--speed", action="store_true", help="only the stage times, fitnesses interleaved (see speed())")
     p.add_argument("--stage-log", metavar="MAP", help="only one run's per-stage, per-UAV figures (see stage_log())")
     p.add_argument("--summarise", nargs="+", metavar="JSON", help="only summarise planner run / serve --json files")
     args = p.parse_args(argv)
+    for option, text in (("--params", args.params), ("--planner", args.planner)):
+        try:
+            if not isinstance(json.loads(text) if text else {}, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as exc:
+            p.error(f"{option} {text!r}: {exc}")
+    try:
+        PlannerConfig(**json.loads(args.planner)) if args.planner else None
+    except (ConfigError, TypeError) as exc:
+        p.error(f"--planner {args.planner!r}: {exc}")
     if args.summarise:
         summarise(args.summarise)
         return 0
@@ -251,12 +268,16 @@ def main(argv: list[str] | None = None) -> int:
         speed(args.maps, args.fitness, max(args.repeat, 1), args.stages)
         return 0
     params = json.loads(args.params) if args.params else {}
-    tasks = [(m, f, args.stages, args.seed, params, args.repeat, args.starts) for m in args.maps for f in args.fitness]
+    keys = json.loads(args.planner) if args.planner else {}
+    tasks = [
+        (m, f, args.stages, args.seed, params, args.repeat, args.starts, keys) for m in args.maps for f in args.fitness
+    ]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(_one, tasks))
     print(
-        f"{args.stages} stages, seed {args.seed}, starts {args.starts}, {os.cpu_count()} cores, wall {time.perf_counter() - t0:.0f} s"
+        f"{args.stages} stages, seed {args.seed}, starts {args.starts}, config {keys or 'default'}, {os.cpu_count()} cores, "
+        f"wall {time.perf_counter() - t0:.0f} s"
     )
     print(
         "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | infeasible UAV-stages | of which off the area | sd conflicts | ms/stage to 99 % | ms/stage |"

@@ -54,7 +54,7 @@ class PlannerConfig:
     margin_cells: int | None = None  # flyable band around the raster; None means H cells
     multi_hop_fusion: bool = False  # relay maps through chains of neighbours (the paper: single hop)
     optimizer: str = "exact"  # "exact" (all 3^H paths) or "de" (the paper's DE/rand/1)
-    fitness: str = "guided"  # "guided" (paper + frontier attraction), "paper" (Eq. 19 exactly), "territory"
+    fitness: str = "territory"  # "territory" (planner/territory.py), "guided" (paper + frontier attraction), "paper" (Eq. 19 exactly)
     seed: int = 0
     # planner serve: the simulated vehicles and the link (wall-clock seconds unless said otherwise)
     speedup: float | None = None  # simulated / wall time; None: one cell of flight takes 50 ms of wall time

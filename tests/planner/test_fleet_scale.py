@@ -1,6 +1,7 @@
 """Large fleets and maps (issue 10, parts 5 and 6): the patch-based, bit-packed core plans exactly
 as the whole-map core did, and a vehicle pushed beyond the grids is planned for, not a crash.
 
+These are guided's (and paper's) cores: every config names its fitness, whatever the default.
 The reference is the previous core (main before this change), kept verbatim as
 planner.bench_fleet.WholeMapCore (the benchmark runs it beside the new one): dense
 (N, rows, cols) maps, a whole-map distance transform per UAV, all-pairs fusion. Same seed -> the
@@ -102,7 +103,7 @@ CASES = [
 
 @pytest.mark.parametrize("name, mission, starts, keys, stages", CASES, ids=[c[0] for c in CASES])
 def test_plans_are_bit_identical_to_the_whole_map_core(name, mission, starts, keys, stages):
-    cfg = PlannerConfig(**keys)
+    cfg = PlannerConfig(**{"fitness": "guided", **keys})
     grid = Grid.for_config(mission, cfg)
     rng_new, rng_old = np.random.default_rng(7), np.random.default_rng(7)
     new, old = initial_state(grid, starts, cfg), WholeMapCore.initial_state(grid, starts, cfg)
@@ -154,7 +155,7 @@ def test_packed_fusion_equals_dense_fusion_under_changing_links(chunk_keys, monk
 def test_a_uav_far_beyond_the_grids_gets_exact_patches():
     """Beyond the old padded grid (where the old gather wrapped rows or raised IndexError): the
     unsearched patch is empty and the distances are the exact chessboard distances."""
-    cfg = PlannerConfig(margin_cells=0)
+    cfg = PlannerConfig(margin_cells=0, fitness="guided")
     mission = np.zeros((12, 12), dtype=bool)
     mission[3:9, 2:5] = True
     grid = Grid.for_config(mission, cfg)
@@ -230,7 +231,7 @@ def test_the_issue_cli_case_runs(tmp_path):
 def test_offline_runs_on_a_shipped_map_match_the_old_core():
     """The rectangle map, default config, 4 UAVs from the file's starts: coverage per stage equal."""
     mission_map = load_map(REPO / "maps" / "rectangle.yaml")
-    cfg = PlannerConfig(stages=25)
+    cfg = PlannerConfig(stages=25, fitness="guided")
     result = run_offline(mission_map.mission, mission_map.start_array(4), cfg)
     grid = Grid.for_config(mission_map.mission, cfg)
     rng = np.random.default_rng(cfg.seed)
@@ -253,7 +254,9 @@ def test_the_patches_equal_the_whole_map_grids_around_the_uav(seed):
     searched = rng.random(mission.shape) < [0.3, 0.9, 0.99, 0.999, 0.9995, 0.0][seed]
     if not (mission & ~searched).any():
         searched[np.nonzero(mission)[0][0], np.nonzero(mission)[1][0]] = False
-    cfg = PlannerConfig(horizon_steps=int(rng.integers(2, 8)), view_radius_cells=int(rng.integers(0, 3)))
+    cfg = PlannerConfig(
+        horizon_steps=int(rng.integers(2, 8)), view_radius_cells=int(rng.integers(0, 3)), fitness="guided"
+    )
     grid = Grid.for_config(mission, cfg)
     old_unsearched = grid.padded(mission & ~searched)
     old_distance = distance_transform_cdt(~old_unsearched, metric="chessboard")
@@ -270,7 +273,7 @@ def test_the_patches_equal_the_whole_map_grids_around_the_uav(seed):
 def test_local_searched_reads_one_uav_at_a_time_like_the_dense_maps():
     """state.local_searched[i] (what planner.baselines reads) is UAV i's dense map; np.asarray all."""
     mission = _disc()
-    cfg = PlannerConfig()
+    cfg = PlannerConfig(fitness="guided")
     grid = Grid.for_config(mission, cfg)
     starts = _corner_starts(mission, 4)
     new, old = initial_state(grid, starts, cfg), WholeMapCore.initial_state(grid, starts, cfg)
@@ -283,7 +286,7 @@ def test_local_searched_reads_one_uav_at_a_time_like_the_dense_maps():
 def test_a_state_built_from_dense_maps_plans_and_fuses_like_the_old_core():
     """SwarmState(positions, headings, dense maps, covered) (planner.baselines' tests build them so)."""
     mission = _blobs(6)
-    cfg = PlannerConfig(comm_distance_cells=30.0)
+    cfg = PlannerConfig(comm_distance_cells=30.0, fitness="guided")
     grid = Grid.for_config(mission, cfg)
     starts = _corner_starts(mission, 4)
     old = WholeMapCore.initial_state(grid, starts, cfg)

@@ -56,7 +56,8 @@ def weights(ctx):
 def test_territory_is_a_fitness_of_the_config():
     assert "territory" in FITNESSES and FITNESSES[:2] == ("guided", "paper")
     assert PlannerConfig(fitness="territory").fitness == "territory"
-    assert PlannerConfig().fitness == "guided"  # the default is the lead's decision, unchanged
+    # the default since 2026-12-18: territory beats guided on every map, offline and served (issue 11)
+    assert PlannerConfig().fitness == "territory"
 
 
 @pytest.mark.parametrize("fitness", ["paper", "guided"])
@@ -247,6 +248,27 @@ def test_bench_territory_prints_a_row_per_map_and_fitness(capsys):
     assert main(["--maps", "malta", "--stages", "3", "--jobs", "1"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| malta |")]
     assert [row.split(" | ")[2] for row in rows] == ["guided", "territory"]
+
+
+def test_bench_territory_takes_planner_config_overrides_and_refuses_bad_ones(capsys):
+    from planner.bench_territory import main
+
+    args = ["--maps", "island", "--fitness", "territory", "--stages", "8", "--jobs", "1"]
+    assert main(args) == 0
+    near = capsys.readouterr().out
+    assert main([*args, "--planner", '{"comm_distance_cells": 1000}']) == 0
+    far = capsys.readouterr().out
+    assert "config {'comm_distance_cells': 1000}" in far and "config default" in near
+
+    def row(out):
+        return next(line for line in out.splitlines() if line.startswith("| island |")).split(" | ")[7]
+
+    assert row(near) != row(far)  # every pair in range from stage 1: another run (its % at 50 column here)
+    for bad in ('{"comm_distance_cells": -1}', '{"bogus": 1}', "[1", "3"):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*args, "--planner", bad])
+        assert exit_info.value.code == 2
+        assert "--planner" in capsys.readouterr().err
 
 
 def test_bench_territory_summarises_run_json(tmp_path, capsys):
