@@ -8,6 +8,7 @@ import time
 from collections import Counter, defaultdict
 from pathlib import Path
 
+import pytest
 from mcap.reader import make_reader
 
 from mission_io.headings import heading_to_compass_deg
@@ -137,14 +138,20 @@ def test_sigint_mid_run_leaves_a_complete_log(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONFAULTHANDLER": "1"},
     )
     try:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and (not log_path.exists() or log_path.stat().st_size < 200_000):
             time.sleep(0.2)
+        size = log_path.stat().st_size if log_path.exists() else None
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
+        try:
+            out, err = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:  # a hang: SIGABRT makes faulthandler print every thread's stack
+            proc.send_signal(signal.SIGABRT)
+            out, err = proc.communicate(timeout=30)
+            pytest.fail(f"serve still running 30 s after SIGINT (log {size} bytes then); its stacks:\n{err[-6000:]}")
     finally:
         if proc.poll() is None:
             proc.kill()
