@@ -179,6 +179,39 @@ def test_the_patch_gives_what_the_whole_map_would():
     assert np.allclose(got[mid, mid], w[near])
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_the_flat_landscapes_outward_search_gives_the_whole_rasters_distances(seed):
+    """In the flat landscape (no unsearched cell of its territory in its patch) the distances come
+    from decsmu's outward search; they equal those of the whole-raster square it replaced, with
+    and without neighbours (and when its territory holds no unsearched cell at all)."""
+    rng = np.random.default_rng(seed)
+    mission = np.zeros((70, 90), dtype=bool)
+    for _ in range(3):  # a few blobs far apart, the UAV in open sea or over searched ground
+        r, c = rng.integers(0, 60), rng.integers(0, 80)
+        mission[r : r + rng.integers(2, 10), c : c + rng.integers(2, 10)] = True
+    col, row = int(rng.integers(-5, 95)), int(rng.integers(-5, 75))
+    searched = np.zeros_like(mission)
+    searched[max(row - 14, 0) : row + 15, max(col - 14, 0) : col + 15] = True  # its patch: all searched
+    known = decsmu._DenseMap(searched)
+    grid = Grid.for_config(mission, TERR)
+    extra = np.zeros(0, dtype=np.int64)
+    read = decsmu._reader(grid, known, extra)
+    if not (mission & ~searched).any():
+        pytest.skip("the blobs fell inside the patch")
+    for n in (0, 1, 3):
+        others = rng.integers(-20, 20, size=(n, 7, 2)) + np.array([col, row])
+
+        def around(radius):
+            return read((row - radius, row + radius + 1, col - radius, col + radius + 1))
+
+        def nearest(reach, select):
+            return decsmu._outward_distances(grid, read, row, col, reach, reach, select)
+
+        whole = territory_context(around, col, row, others, TERR, grid)
+        outward = territory_context(around, col, row, others, TERR, grid, nearest=nearest)
+        assert np.array_equal(whole.distance_flat, outward.distance_flat), n
+
+
 def test_territory_keeps_sd_between_every_pair_and_is_deterministic():
     mission = disc(50, 20)
     cfg = PlannerConfig(fitness="territory", stages=40)
