@@ -265,13 +265,13 @@ def speed_main(args: argparse.Namespace) -> int:
         f"{plural(stages, 'stage')}, seed 0"
     )
     table = ["| figure | measured | target |", "|---|---|---|"]
-    targets = {("exact", "guided"): "<= 3 ms", ("de", "guided"): "<= 15 ms"}
+    targets = {("exact", f): "<= 3 ms" for f in ("guided", "territory")} | {("de", "guided"): "<= 15 ms"}
     name = {"exact": "exact", "de": "DE"}
     # One step of the bar per measurement; each table is printed (through bar.write) when it is complete.
-    total = 4 + 2 + 2 + len(SPEED_HORIZONS) + len(SPEED_FLEETS)
+    total = 6 + 2 + 2 + len(SPEED_HORIZONS) + len(SPEED_FLEETS)
     with progress(total, desc="bench --speed", unit="measurement") as bar:
         for optimizer in ("exact", "de"):
-            for fitness in ("guided", "paper"):
+            for fitness in ("territory", "guided", "paper"):
                 bar.set_postfix_str(f"stage time, {optimizer} {fitness}")
                 ms = _median_stage_ms(circle, 4, stages, optimizer=optimizer, fitness=fitness)
                 target = targets.get((optimizer, fitness))

@@ -46,6 +46,10 @@ leaves behind and by where it ends as well as by what it finds:
   DARP-like, the partition of the unsearched cells of its whole map among itself and its in-range
   neighbours by chessboard distance minus a per-UAV offset, the offsets stepped toward equal
   counts; it replaces the Voronoi territory.
+- Once its map is all searched, d_end is the distance to the raster: the UAV comes back over the
+  mission's raster and circles there. Before 2026-12-18 it had nothing to head for, flew on to the
+  flyable area's edge and followed it; every path then paid the edge checks (Malta after
+  coverage: 5.0 ms a stage, now 2.2). The stages up to 99.9 % are unchanged on all eleven maps.
 - Feasibility is fitness.score_paths's, as in every mode: the flyable area, sd, the same penalty.
 
 What a UAV knows, exactly. Its own predicted map (PlanContext's unsearched grid: its fused map
@@ -54,12 +58,14 @@ own cell, and the first cell of each in-range UAV's predicted track (its publish
 straight ahead for a UAV that has not planned yet; in `planner serve`, the not-yet-flown
 waypoints of the vehicles within cd). Nothing else: no other UAV's map, no global coverage, no
 position of a UAV out of range, no memory between stages. The edge guard reads the flyable
-area's bounds (the config's margin around the raster, known to every UAV before take-off).
+area's bounds (the config's margin around the raster, known to every UAV before take-off), and
+the UAV with nothing left the raster's.
 
 Cost. Weights, box values and distances are computed on a patch of radius H + LOOK_AHEAD_CELLS +
 LOOK_BOX // 2 + 1 cells around the UAV (13 for H = 7; exact, since no path reads beyond it), cut
 from the UAV's bit-packed map by decsmu._territory_context, and the path tables gather from them
-as from the unsearched patch. In the flat landscape the distances come from guided's outward
+as from the unsearched patch; with no unsearched cell in the patch (transit, or all searched) the
+gathers are skipped, every path's gain and look-ahead being 0. In the flat landscape the distances come from guided's outward
 search (decsmu._outward_distances: boxes doubling around the UAV until one holds a cell of its
 territory, then one box of that distance + 2 x the patch radius), so the memory grows with the
 distance to the work, not with the map; only the options that partition the whole map read a
@@ -139,15 +145,24 @@ class TerritoryContext:
     weights: TerritoryWeights
     edge_box: np.ndarray | None = None  # flyable (lo col, lo row, hi col, hi row) relative to the UAV, when near
     unsearched_patch: np.ndarray | None = None  # the patch the grids are laid out on (its centre: the UAV)
+    gain_any: bool = True  # False: gain_flat is all 0 (no unsearched cell in reach), so is every path's sum
+    value_any: bool = True  # False: value_flat is all 0
 
     def fitness(self, geom: PathGeometry, base_flat: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """(score without feasibility, dcov: the new cells) for every path of `geom`."""
-        total = np.take(self.gain_flat, base_flat + geom.window_flat, mode="clip").sum(axis=1)
-        offset = np.float32(self.offset)
-        cells = np.floor(total / offset)
-        gain = total - cells * offset
+        n = len(geom.end_flat)
         k = self.weights
-        value = np.take(self.value_flat, base_flat + _ahead_flat(geom, width, k.look_ahead_cells), mode="clip")
+        if self.gain_any:  # the main cost of a stage: skipped in transit and once all is searched
+            total = np.take(self.gain_flat, base_flat + geom.window_flat, mode="clip").sum(axis=1)
+            offset = np.float32(self.offset)
+            cells = np.floor(total / offset)
+            gain = total - cells * offset
+        else:
+            cells = gain = np.zeros(n, dtype=np.float32)
+        if self.value_any:
+            value = np.take(self.value_flat, base_flat + _ahead_flat(geom, width, k.look_ahead_cells), mode="clip")
+        else:
+            value = np.zeros(n, dtype=np.float32)
         d_end = np.take(self.distance_flat, base_flat + geom.end_flat, mode="clip") / self.distance_max
         fit = gain / (5.0 * self.horizon) - k.turn_cost * geom.n_turns / self.horizon
         if self.edge_box is not None:
@@ -250,21 +265,25 @@ def territory_context(
 
     pr = pc = whole_radius  # the UAV in the whole square
     cut = slice(whole_radius - radius, whole_radius + radius + 1)
-    near = patch.astype(np.float32)
-    blocked = 9.0 - _box_sum(near, 3)  # beyond the patch counts as blocked; no path reads that far
-    w = near * (1.0 + k.enclosure * (blocked / 8.0) ** 2)
-    value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
     neighbours = [(int(track[0][0]) - col, int(track[0][1]) - row) for track in others] if k.own_territory else []
     span = np.arange(-radius, radius + 1)
     own = _own(span[:, None], span[None, :], neighbours)
-    if own is not None and k.neighbour_weight != 1.0:
-        w = np.where(own, w, np.float32(k.neighbour_weight) * w)
-        value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
     g, v = slice(radius - r_gain, radius + r_gain + 1), slice(radius - r_value, radius + r_value + 1)
     # a power of two above any window's gain: (2r + 1)^2 H cells at most, each worth 1 + ENCLOSURE at most
     offset = 2.0 ** np.ceil(np.log2((1.0 + k.enclosure) * (2 * cfg.view_radius_cells + 1) ** 2 * horizon + 1.0))
-    gain_flat = _paste(shape, np.where(near[g, g] > 0, w[g, g] + np.float32(offset), 0), radius, radius)
-    value_flat = _paste(shape, value[v, v], radius, radius)
+    gain_any = value_any = False
+    if patch.any():
+        near = patch.astype(np.float32)
+        blocked = 9.0 - _box_sum(near, 3)  # beyond the patch counts as blocked; no path reads that far
+        w = near * (1.0 + k.enclosure * (blocked / 8.0) ** 2)
+        if own is not None and k.neighbour_weight != 1.0:
+            w = np.where(own, w, np.float32(k.neighbour_weight) * w)
+        value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
+        gain_flat = _paste(shape, np.where(near[g, g] > 0, w[g, g] + np.float32(offset), 0), radius, radius)
+        value_flat = _paste(shape, value[v, v], radius, radius)
+        gain_any, value_any = bool(near[g, g].any()), bool(value[v, v].any())
+    else:  # nothing unsearched near (transit, or all searched): every path finds nothing, sees nothing ahead
+        gain_flat = value_flat = np.zeros(patch.size + 1, dtype=np.float32)
     balanced = None
     if k.balance_iterations and neighbours and unsearched_left:
         balanced = _balanced(whole_map(), pr, pc, neighbours, k.balance_iterations)
@@ -297,8 +316,10 @@ def territory_context(
             target = u & own
         distance = distance_transform_cdt(~target, metric="chessboard")[cut, cut]
         distance_flat = np.append(distance.ravel(), 0).astype(np.float32)
-    else:  # all searched: nothing to head for
-        distance_flat = np.zeros(patch.size + 1, dtype=np.float32)
+    else:  # all searched: back over the raster, where it circles (not along the flyable area's edge)
+        r_abs, c_abs = row + span[:, None], col + span[None, :]
+        outside = np.maximum(np.maximum(-r_abs, r_abs - (rows - 1)), np.maximum(-c_abs, c_abs - (cols - 1)))
+        distance_flat = np.append(np.maximum(outside, 0).ravel(), 0).astype(np.float32)
     edge_box = None
     if k.edge_cost > 0.0:
         margin = cfg.flyable_margin_cells
@@ -315,6 +336,8 @@ def territory_context(
         k,
         edge_box,
         patch,
+        gain_any,
+        value_any,
     )
 
 

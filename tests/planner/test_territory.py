@@ -212,6 +212,26 @@ def test_the_flat_landscapes_outward_search_gives_the_whole_rasters_distances(se
         assert np.array_equal(whole.distance_flat, outward.distance_flat), n
 
 
+def test_once_all_is_searched_the_uavs_circle_over_the_raster_not_along_the_flyable_edge():
+    """Before 2026-12-18 a UAV whose map was all searched had nothing to head for: it flew on to
+    the flyable area's edge and followed it (every path then paid the edge checks: 5 ms a stage
+    on Malta after coverage against 2.2 now)."""
+    mission = disc()
+    grid = Grid.for_config(mission, TERR)
+    state = initial_state(grid, np.array([[-4, 20, 4], [43, 20, 0], [20, 42, 6], [20, 20, 1]]), TERR)
+    state.maps.mark(np.repeat(np.arange(4), mission.sum()), np.tile(np.flatnonzero(mission), 4))
+    rng = np.random.default_rng(0)
+    beyond = []
+    for _ in range(8):
+        plan = plan_stage(grid, state, TERR, rng)
+        assert not plan.violations.any()
+        state = decsmu.fly_stage(grid, state, plan.positions, plan.headings[:, -1], TERR)
+        col, row = plan.positions[..., 0], plan.positions[..., 1]
+        beyond.append(np.maximum(np.maximum(-col, col - 39), np.maximum(-row, row - 39)).max())
+    # the flyable edge is 7 cells beyond the raster; once back, at most a turn's width (1) beyond it
+    assert max(beyond[4:]) <= 1, beyond
+
+
 def test_territory_keeps_sd_between_every_pair_and_is_deterministic():
     mission = disc(50, 20)
     cfg = PlannerConfig(fitness="territory", stages=40)
