@@ -534,7 +534,9 @@ def build_parser() -> argparse.ArgumentParser:
         default="de",
         help="de (default, the paper's Fig. 6; overrides the config's) or exact (H <= 9 only)",
     )
-    sw.add_argument("--fitness", choices=FITNESSES, help="paper or guided (default: the config's, guided)")
+    sw.add_argument(
+        "--fitness", choices=FITNESSES, help=f"territory, guided or paper (default: the config's, {_DEFAULTS.fitness})"
+    )
     sw.add_argument(
         "--out",
         required=True,
