@@ -65,9 +65,10 @@ Cost. Weights, box values and distances are computed on a patch of radius H + LO
 LOOK_BOX // 2 + 1 cells around the UAV (13 for H = 7; exact, since no path reads beyond it), cut
 from the UAV's bit-packed map by decsmu._territory_context, and the path tables gather from them
 as from the unsearched patch; with no unsearched cell in the patch (transit, or all searched) the
-gathers are skipped, every path's gain and look-ahead being 0. In the flat landscape the distances come from guided's outward
-search (decsmu._outward_distances: boxes doubling around the UAV until one holds a cell of its
-territory, then one box of that distance + 2 x the patch radius), so the memory grows with the
+gathers are skipped, every path's gain and look-ahead being 0. In the flat landscape the
+distances come from guided's outward search (decsmu._outward_distances: boxes doubling around
+the UAV until one holds a cell of its territory, then one box of that distance + 2 x the patch
+radius), so the memory grows with the
 distance to the work, not with the map; only the options that partition the whole map read a
 square over the whole raster. (Before 2026-12-18 the flat landscape read that square too: 112 MB
 at the peak of a 2-stage run on 1,400 x 1,400 cells, against the 5.4 MB of planner.budget's
