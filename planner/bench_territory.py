@@ -60,9 +60,8 @@ def off_area_stages(paths: np.ndarray, mission_shape: tuple[int, int], cfg: Plan
     return int(np.count_nonzero(out[:, : stages * cfg.horizon_steps].reshape(len(out), stages, -1).any(axis=2)))
 
 
-def _one(task: tuple[str, str, int, int, dict, int, str] | tuple[str, str, int, int, dict, int, str, dict]) -> dict:
-    map_name, fitness, stages, seed, params, repeat, starts = task[:7]
-    planner_keys = task[7] if len(task) > 7 else {}
+def _one(task: tuple[str, str, int, int, dict, int, str, dict]) -> dict:
+    map_name, fitness, stages, seed, params, repeat, starts, planner_keys = task
     from dataclasses import replace
 
     from planner import territory
@@ -219,6 +218,17 @@ def summarise(paths: list[str]) -> None:
         )
 
 
+def _json_object(p: argparse.ArgumentParser, option: str, text: str) -> dict:
+    """The JSON object `text` of `option` ("": {}); anything else is a usage error (exit 2)."""
+    try:
+        value = json.loads(text) if text else {}
+        if not isinstance(value, dict):
+            raise ValueError("not a JSON object")
+    except ValueError as exc:
+        p.error(f"{option} {text!r}: {exc}")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m planner.bench_territory", description=__doc__.splitlines()[0])
     p.add_argument(
@@ -248,27 +258,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stage-log", metavar="MAP", help="only one run's per-stage, per-UAV figures (see stage_log())")
     p.add_argument("--summarise", nargs="+", metavar="JSON", help="only summarise planner run / serve --json files")
     args = p.parse_args(argv)
-    for option, text in (("--params", args.params), ("--planner", args.planner)):
-        try:
-            if not isinstance(json.loads(text) if text else {}, dict):
-                raise ValueError("not a JSON object")
-        except ValueError as exc:
-            p.error(f"{option} {text!r}: {exc}")
+    params, keys = _json_object(p, "--params", args.params), _json_object(p, "--planner", args.planner)
     try:
-        PlannerConfig(**json.loads(args.planner)) if args.planner else None
+        PlannerConfig(**keys)
     except (ConfigError, TypeError) as exc:
         p.error(f"--planner {args.planner!r}: {exc}")
     if args.summarise:
         summarise(args.summarise)
         return 0
     if args.stage_log:
-        stage_log(args.stage_log, args.fitness[-1], args.stages, json.loads(args.params) if args.params else {})
+        stage_log(args.stage_log, args.fitness[-1], args.stages, params)
         return 0
     if args.speed:
         speed(args.maps, args.fitness, max(args.repeat, 1), args.stages)
         return 0
-    params = json.loads(args.params) if args.params else {}
-    keys = json.loads(args.planner) if args.planner else {}
     tasks = [
         (m, f, args.stages, args.seed, params, args.repeat, args.starts, keys) for m in args.maps for f in args.fitness
     ]

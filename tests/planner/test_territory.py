@@ -394,11 +394,11 @@ def test_bench_params_start_from_the_defaults_in_every_task(monkeypatch):
 
     monkeypatch.setattr(territory, "TERRITORY", territory.TERRITORY)  # restored after the test
 
-    _one(("malta", "territory", 1, 0, {"enclosure": 0.0}, 1, "map"))
+    _one(("malta", "territory", 1, 0, {"enclosure": 0.0}, 1, "map", {}))
     assert territory.TERRITORY.enclosure == 0.0
-    _one(("malta", "territory", 1, 0, {"turn_cost": 0.2}, 1, "map"))
+    _one(("malta", "territory", 1, 0, {"turn_cost": 0.2}, 1, "map", {}))
     assert territory.TERRITORY == replace(territory.TerritoryWeights(), turn_cost=0.2)  # enclosure back
-    _one(("malta", "territory", 1, 0, {}, 1, "map"))
+    _one(("malta", "territory", 1, 0, {}, 1, "map", {}))
     assert territory.TERRITORY == territory.TerritoryWeights()
 
 

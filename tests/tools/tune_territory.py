@@ -38,7 +38,7 @@ SPACE = {
 
 
 def _to99(pool: ProcessPoolExecutor, maps: list[str], fitness: str, params: dict) -> dict[str, int]:
-    rows = pool.map(_one, [(m, fitness, 200, 0, params, 1, "map") for m in maps])
+    rows = pool.map(_one, [(m, fitness, 200, 0, params, 1, "map", {}) for m in maps])
     return {m: (row["to99"] or 250) for m, row in zip(maps, rows)}
 
 
