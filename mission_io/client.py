@@ -259,9 +259,9 @@ class MissionTransfer:
         self._finish(now_s, error)
         return [_ack(*self.target, mavlink2.MAV_MISSION_OPERATION_CANCELLED)]
 
-    def _timeout_error(self, what: str = "") -> MissionTimeoutError:
+    def _timeout_error(self) -> MissionTimeoutError:
         return MissionTimeoutError(
-            f"sysid {self.target[0]}: {self.operation}{what} timed out after {plural(self.max_retries, 'retry')} "
+            f"sysid {self.target[0]}: {self.operation} timed out after {plural(self.max_retries, 'retry')} "
             f"of {self.item_timeout_s * 1000:.0f} ms",
             self.operation,
             self.target[0],
@@ -290,6 +290,17 @@ class DownloadTransfer(MissionTransfer):
         self.item_timeout_s = float(settings.read_timeout_s)  # see TransferSettings
         self.count: int | None = None
         self.items: list[MissionItem] = []
+
+    def drop(self, now_s: float) -> list[Message]:
+        """End the download now, with no wait for the next upload: the MISSION_ACK(OPERATION_CANCELLED)
+        that ends the vehicle's side (it sends items; its mission stays as it was). `cancel` (for an
+        upload, whose vehicle may still be mid-transfer) holds the next upload for the vehicle's timeout."""
+        if self.done:
+            return []
+        self._finish(
+            now_s, MissionProtocolError(f"sysid {self.target[0]}: download dropped", self.operation, self.target[0])
+        )
+        return [_ack(*self.target, mavlink2.MAV_MISSION_OPERATION_CANCELLED)] if self.started else []
 
     def _begin(self, now_s: float) -> list[Message]:
         return [mavlink2.MAVLink_mission_request_list_message(*self.target, MISSION_TYPE_MISSION)]

@@ -237,8 +237,6 @@ class Daemon:
             scheduler,
             self.recorder,
             self.result,
-            self.grid,
-            self.georef,
             frames_rejected=self._frames_rejected,
             on_status=self.on_status,
         )

@@ -13,11 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from mission_io.georef import Georef
 from mission_io.recorder import Recorder
 from mission_io.text import plural
 from planner.config import PlannerConfig
-from planner.decsmu import Grid
 from planner.offline import run_figures
 from planner.scheduler import Scheduler
 from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, searched_geojson
@@ -106,8 +104,6 @@ class StageReporter:
     scheduler: Scheduler
     recorder: Recorder
     result: ServeResult
-    grid: Grid
-    georef: Georef
     frames_rejected: Callable[[], int]
     on_status: Callable[[str, int], None] | None = None
     _reported_stages: int = field(default=0, init=False)
@@ -184,7 +180,9 @@ class StageReporter:
         self._searched_job = self._searched_worker.submit(self._build_searched, self.scheduler.covered.copy(), now_ns)
 
     def _build_searched(self, covered: np.ndarray, now_ns: int) -> None:
-        self.recorder.record_geojson(SEARCHED_TOPIC, searched_geojson(covered, self.grid.mission, self.georef), now_ns)
+        self.recorder.record_geojson(
+            SEARCHED_TOPIC, searched_geojson(covered, self.scheduler.grid.mission, self.scheduler.georef), now_ns
+        )
 
     def close(self, now_ns: int) -> None:
         """The searched map where the mission ended (once one was recorded), the worker stopped."""

@@ -18,7 +18,7 @@ from array import array
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
-from mission_io.client import MissionClient, MissionTransfer
+from mission_io.client import DownloadTransfer, MissionClient, MissionTransfer
 from mission_io.link import mavlink2
 from mission_io.missions import same_mission
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
@@ -95,12 +95,10 @@ class Uplinks:
         out: list[Send | Action] = []
         for index, up in enumerate(self._uplinks):
             if up.verifying is not None and up.queued is not None and up.transfer is not None:
-                # The next mission replaces the one being read back: it must not wait for the check.
-                # The read-back is dropped with the ACK that ends a download, not cancelled through
-                # the client, whose cancel would hold the next upload for the vehicle's timeout.
-                target = up.client.target_system, up.client.target_component
-                cancel = mavlink2.MAVLink_mission_ack_message(*target, mavlink2.MAV_MISSION_OPERATION_CANCELLED, 0)
-                out.append(Send(index, [cancel]))
+                # The next mission replaces the one being read back: it must not wait for the check
+                # (dropped, not cancelled: a cancel would hold the next upload for the vehicle's timeout).
+                assert isinstance(up.transfer, DownloadTransfer)
+                out.append(Send(index, up.transfer.drop(now_s)))
                 up.transfer = up.verifying = None
                 self.verifies_skipped += 1
             elif up.current is not None and up.queued is not None:

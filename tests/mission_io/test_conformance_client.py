@@ -361,6 +361,20 @@ def test_cancel_by_the_caller_sends_operation_cancelled():
     assert t.ready_at_s == pytest.approx(12.0) and t.cancel(4.0) == []
 
 
+def test_a_dropped_download_ends_with_operation_cancelled_and_holds_nothing_back():
+    """`drop` (serve's read-back overtaken by the next mission): the ACK that ends the vehicle's
+    side, and no wait for the vehicle's timeout before the next upload, unlike `cancel`."""
+    t = DownloadTransfer(S)
+    t.start(0.0)
+    [cancel] = GCS(t.drop(2.0))
+    assert cancel.get_type() == "MISSION_ACK" and cancel.type == M.MAV_MISSION_OPERATION_CANCELLED
+    assert t.done and isinstance(t.error, MissionProtocolError) and t.cancelled_at_s is None
+    assert t.ready_at_s == 2.0 and t.drop(3.0) == []
+    unstarted = DownloadTransfer(S, not_before_s=10.0)
+    unstarted.start(0.0)
+    assert unstarted.drop(1.0) == [] and unstarted.done
+
+
 def test_cancel_of_a_transfer_that_never_sent_anything_sends_nothing():
     t = UploadTransfer(A, S, not_before_s=10.0)
     t.start(0.0)

@@ -6,7 +6,7 @@ from types import SimpleNamespace
 from mission_io.client import MissionClient
 from mission_io.georef import Georef
 from mission_io.link import mavlink2
-from mission_io.missions import path_to_items
+from mission_io.missions import path_to_items, same_mission
 from mission_io.server import MissionServer
 from planner.scheduler import Say, Upload
 from planner.uplinks import Send, Uplinks
@@ -78,7 +78,7 @@ def test_an_upload_is_read_back_and_counted_verified():
     server = MissionServer(1, 1)
     ups.queue(Upload(0, 1, A))
     actions, sent, _ = run(ups, server, 0.0, until=idle(ups))
-    assert len(server.items) == len(A) and all(a.same_as(b) for a, b in zip(server.items, A))
+    assert same_mission(server.items, A)
     assert scheduler.finished == [{"retries": 0, "error": None, "verified_by_download": False}]
     assert actions == [Say("uploaded")]
     assert "MISSION_REQUEST_LIST" in [m.get_type() for m in sent]  # the read-back
@@ -153,5 +153,5 @@ def test_a_newer_plan_cancels_an_older_upload_still_running_and_is_told_alone():
     run(ups, server, 0.25, until=idle(ups))
     assert ups.uploads_superseded == 1 and scheduler.abandoned == [0]  # its retries still counted (none yet)
     assert len(scheduler.finished) == 1 and scheduler.finished[0]["error"] is None  # B's, once
-    assert len(server.items) == len(B) and all(a.same_as(b) for a, b in zip(server.items, B))
+    assert same_mission(server.items, B)
     assert ups.uploads_verified == 1 and ups.missions_mismatched == 0

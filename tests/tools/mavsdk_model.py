@@ -29,7 +29,7 @@ from mission_io.client import TransferSettings, UploadTransfer
 from mission_io.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_items
-from mission_io.protocol import MissionVerifyError, _item_message
+from mission_io.protocol import MissionTimeoutError, MissionVerifyError, _item_message
 from tests.tools.wire import Wire
 
 M = mavlink2
@@ -123,7 +123,7 @@ def upload_once(items, settings: TransferSettings, rng: random.Random, loss: flo
         return "ok", now
     if isinstance(transfer.error, MissionVerifyError):
         return "verify", now
-    if "read-back" in str(transfer.error):
+    if isinstance(transfer.error, MissionTimeoutError) and transfer.read_attempts:  # read-backs timed out too
         return "read-back", now
     gave_up = vehicle.up is not None and vehicle.up["done"] and not vehicle.up.get("ok")
     return ("vehicle gave up" if gave_up else "client gave up"), now
