@@ -60,8 +60,11 @@ def off_area_stages(paths: np.ndarray, mission_shape: tuple[int, int], cfg: Plan
     return int(np.count_nonzero(out[:, : stages * cfg.horizon_steps].reshape(len(out), stages, -1).any(axis=2)))
 
 
-def _one(task: tuple[str, str, int, int, dict, int, str, dict]) -> dict:
-    map_name, fitness, stages, seed, params, repeat, starts, planner_keys = task
+def _one(task: tuple[str, str, int, int, dict, int, str, dict, int]) -> dict:
+    """One run: (map, fitness, stages, seed, TerritoryWeights overrides, repeat, starts, PlannerConfig
+    overrides, roll), roll the number of places the start list is rolled by (the same start cells,
+    another UAV order, so another planning order: the chaos probe of --orderings)."""
+    map_name, fitness, stages, seed, params, repeat, starts, planner_keys, roll = task
     from dataclasses import replace
 
     from planner import territory
@@ -76,7 +79,7 @@ def _one(task: tuple[str, str, int, int, dict, int, str, dict]) -> dict:
             start_cells = [(x.col, x.row, x.heading) for x in mission_map.corner_starts(cfg.n_uavs)]
         else:
             start_cells = mission_map.start_array(cfg.n_uavs)
-        result = run_offline(mission_map.mission, start_cells, cfg)
+        result = run_offline(mission_map.mission, np.roll(np.asarray(start_cells), roll, axis=0), cfg)
         times = result.planning_time_per_stage_s
         medians.append(float(np.median(times)))
         to99 = stages_to(result.coverage_per_stage, 0.99) or len(times)
@@ -203,6 +206,26 @@ def speed(maps: list[str], fitnesses: list[str], repeat: int, stages: int) -> No
     print(f"load after: {os.getloadavg()[0]:.1f}")
 
 
+def orderings(maps: list[str], fitnesses: list[str], k: int, jobs: int, run: tuple) -> None:
+    """Stages to 99 % of each map and fitness with the start list rolled by 0..k-1, and their
+    mean: the runs are chaotic (one different path early changes the whole sweep), and the UAVs'
+    order (who plans first, who takes which start) is the cheapest way to see how far one run's
+    figure is chance. `run`: (stages, seed, TerritoryWeights overrides, starts, PlannerConfig
+    overrides) of every run; a run not at 99 % within the stages counts as stages + 50."""
+    stages, seed, params, starts, keys = run
+    cases = [(m, f) for m in maps for f in fitnesses]
+    tasks = [(m, f, stages, seed, params, 1, starts, keys, roll) for m, f in cases for roll in range(k)]
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        rows = list(pool.map(_one, tasks))
+    print(f"{stages} stages, seed {seed}, starts {starts} rolled by 0..{k - 1}, params {params or 'default'}")
+    print("| map | fitness | " + " | ".join(f"to 99 %, roll {r}" for r in range(k)) + " | mean |")
+    print("|---|---|" + "---|" * (k + 1))
+    for i, (m, f) in enumerate(cases):
+        got = [r["to99"] for r in rows[i * k : (i + 1) * k]]
+        mean = sum(stages + 50 if g is None else g for g in got) / k
+        print(f"| {rows[i * k]['map']} | {f} | " + " | ".join(_cell(g) for g in got) + f" | {mean:.1f} |")
+
+
 def summarise(paths: list[str]) -> None:
     """The table's coverage columns for `planner run` / `planner serve` --json files."""
     print("| file | fitness | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | upload retries / failed |")
@@ -247,6 +270,14 @@ def main(argv: list[str] | None = None) -> int:
         default="map",
         help="map: the starts in the map's file (islands: corners); corners: the raster's corners (default map)",
     )
+    p.add_argument(
+        "--orderings",
+        type=int,
+        default=1,
+        metavar="K",
+        help="K > 1: only stages to 99 %% with the start list rolled by 0..K-1 (the same start cells, "
+        "K planning orders: how far one run's figure is chance) and their mean (default 1)",
+    )
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
     p.add_argument(
@@ -272,8 +303,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.speed:
         speed(args.maps, args.fitness, max(args.repeat, 1), args.stages)
         return 0
+    if args.orderings < 1:
+        p.error(f"--orderings {args.orderings}: must be at least 1")
+    if args.orderings > 1:
+        orderings(
+            args.maps, args.fitness, args.orderings, args.jobs, (args.stages, args.seed, params, args.starts, keys)
+        )
+        return 0
     tasks = [
-        (m, f, args.stages, args.seed, params, args.repeat, args.starts, keys) for m in args.maps for f in args.fitness
+        (m, f, args.stages, args.seed, params, args.repeat, args.starts, keys, 0)
+        for m in args.maps
+        for f in args.fitness
     ]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:

@@ -279,10 +279,14 @@ def territory_context(
         w = near * (1.0 + k.enclosure * (blocked / 8.0) ** 2)
         if own is not None and k.neighbour_weight != 1.0:
             w = np.where(own, w, np.float32(k.neighbour_weight) * w)
-        value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
         gain_flat = _paste(shape, np.where(near[g, g] > 0, w[g, g] + np.float32(offset), 0), radius, radius)
-        value_flat = _paste(shape, value[v, v], radius, radius)
-        gain_any, value_any = bool(near[g, g].any()), bool(value[v, v].any())
+        gain_any = bool(near[g, g].any())
+        if k.look_ahead > 0.0:
+            value = _box_sum(w, k.look_box_cells) / np.float32(k.look_box_cells**2)
+            value_flat = _paste(shape, value[v, v], radius, radius)
+            value_any = bool(value[v, v].any())
+        else:  # the look-ahead off: no box values to read
+            value_flat = np.zeros(patch.size + 1, dtype=np.float32)
     else:  # nothing unsearched near (transit, or all searched): every path finds nothing, sees nothing ahead
         gain_flat = value_flat = np.zeros(patch.size + 1, dtype=np.float32)
     balanced = None

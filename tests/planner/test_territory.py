@@ -324,6 +324,23 @@ def test_bench_territory_takes_planner_config_overrides_and_refuses_bad_ones(cap
         assert "--planner" in capsys.readouterr().err
 
 
+def test_bench_territory_orderings_roll_the_starts_and_refuse_fewer_than_one(capsys):
+    """--orderings K: one row per map and fitness, K runs from the same start cells in K UAV
+    orders (roll 0 is the ordinary run), and their mean; K < 1 is a usage error."""
+    from planner.bench_territory import _one, main
+
+    assert main(["--maps", "malta", "--fitness", "territory", "--stages", "6", "--jobs", "1", "--orderings", "2"]) == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| malta |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[:2] == ["malta", "territory"] and cells[2:] == ["-", "-", "56.0"]  # 6 + 50 each
+    plain = _one(("circle", "territory", 20, 0, {}, 1, "map", {}, 0))
+    rolled = _one(("circle", "territory", 20, 0, {}, 1, "map", {}, 1))
+    assert plain["at50"] != rolled["at50"]  # another planning order, another run (its coverage at stage 20)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--maps", "malta", "--orderings", "0"])
+    assert exit_info.value.code == 2 and "--orderings 0" in capsys.readouterr().err
+
+
 def test_bench_territory_summarises_run_json(tmp_path, capsys):
     import json
 
@@ -394,11 +411,11 @@ def test_bench_params_start_from_the_defaults_in_every_task(monkeypatch):
 
     monkeypatch.setattr(territory, "TERRITORY", territory.TERRITORY)  # restored after the test
 
-    _one(("malta", "territory", 1, 0, {"enclosure": 0.0}, 1, "map", {}))
+    _one(("malta", "territory", 1, 0, {"enclosure": 0.0}, 1, "map", {}, 0))
     assert territory.TERRITORY.enclosure == 0.0
-    _one(("malta", "territory", 1, 0, {"turn_cost": 0.2}, 1, "map", {}))
+    _one(("malta", "territory", 1, 0, {"turn_cost": 0.2}, 1, "map", {}, 0))
     assert territory.TERRITORY == replace(territory.TerritoryWeights(), turn_cost=0.2)  # enclosure back
-    _one(("malta", "territory", 1, 0, {}, 1, "map", {}))
+    _one(("malta", "territory", 1, 0, {}, 1, "map", {}, 0))
     assert territory.TERRITORY == territory.TerritoryWeights()
 
 

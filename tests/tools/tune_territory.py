@@ -1,22 +1,30 @@
-"""How planner.territory.TerritoryWeights was tuned: `python -m tests.tools.tune_territory [--random N]`.
+"""How planner.territory.TerritoryWeights was tuned: `python -m tests.tools.tune_territory [--random N] [--local N]`.
 
 Objective: the mean over the tuning maps (issue 11's five and maps/generated's TUNING three) of
 stages to 99 % / the goal, the goal being issue 11's figure for its maps and three quarters of
 guided's stages (measured here first) for the generated ones; 250 when 99 % never comes within
-200 stages. First N random points of SPACE (seeded), then a coordinate search from the best:
-each key through its values, keeping any change that lowers the objective. The held-out maps
-(gen_islands.HELD_OUT) are never run. The defaults came out of this search (2026-12-16; the
-neighbour weight and own-territory switches were added after it, at their neutral values, and
-the edge guard, the end-game assignment and the balanced territories later still: the search
-runs with the guard on and the other two off, as the defaults have them). Every task sets every
-key of SPACE, so the override leak bench_territory._one had until the edge guard's revision did
-not touch this search.
+200 stages. With --orderings K each map's figure is the mean over K runs with the start list
+rolled by 0..K-1 (the same start cells, another planning order: planner.bench_territory
+--orderings), so a weight is judged by more than one chaotic run. The search: first the --start
+points, then N random points of SPACE (seeded), then either the coordinate search from the best
+(each key through its values, keeping any change that lowers the objective) or, with --local N,
+N seeded perturbations of the best (one to three keys: a continuous weight times exp(N(0, 0.2)),
+a discrete one a value of SPACE), keeping any that lowers it. The held-out maps
+(gen_islands.HELD_OUT) are never run.
+
+The defaults of 2026-12-21 came out of `--orderings 4 --random 0 --local 40` started from the
+defaults before it and the two best points of a Malta-first random screen (BENCHMARKS.md Sec. 19);
+those of 2026-12-16 out of `--random 20` and the coordinate search (the neighbour weight and
+own-territory switches were added after it, at their neutral values, and the edge guard, the
+end-game assignment and the balanced territories later still: the search runs with the guard on
+and the other two off, as the defaults have them). Every task sets every key of SPACE.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import random
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
@@ -31,49 +39,73 @@ SPACE = {
     "enclosure": [0.5, 1.0, 2.0, 4.0, 6.0, 8.0],
     "turn_cost": [0.005, 0.02, 0.05, 0.1],
     "look_ahead": [0.0, 0.1, 0.25, 0.5, 1.0],
-    "look_box_cells": [5, 7, 9],
+    "look_box_cells": [5, 7, 9, 11],
     "look_ahead_cells": [1, 2, 3, 4],
     "attraction": [0.3, 1.0, 3.0],
+    "edge_ahead_cells": [2, 3, 4],
 }
+CONTINUOUS = ("enclosure", "turn_cost", "look_ahead", "attraction")
 
 
-def _to99(pool: ProcessPoolExecutor, maps: list[str], fitness: str, params: dict) -> dict[str, int]:
-    rows = pool.map(_one, [(m, fitness, 200, 0, params, 1, "map", {}) for m in maps])
-    return {m: (row["to99"] or 250) for m, row in zip(maps, rows)}
+def _to99(pool: ProcessPoolExecutor, maps: list[str], fitness: str, params: dict, orderings: int) -> dict[str, float]:
+    tasks = [(m, fitness, 200, 0, params, 1, "map", {}, roll) for m in maps for roll in range(orderings)]
+    got = [row["to99"] or 250 for row in pool.map(_one, tasks)]
+    return {m: sum(got[i * orderings : (i + 1) * orderings]) / orderings for i, m in enumerate(maps)}
+
+
+def _perturb(rnd: random.Random, params: dict) -> dict:
+    out = dict(params)
+    for key in rnd.sample(sorted(SPACE), rnd.choice([1, 2, 2, 3])):
+        if key in CONTINUOUS and out[key] > 0.0:
+            out[key] = round(out[key] * math.exp(rnd.gauss(0.0, 0.2)), 4)
+        else:
+            out[key] = rnd.choice(SPACE[key])
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tests.tools.tune_territory", description=__doc__.splitlines()[0])
-    p.add_argument("--random", type=int, default=20, help="random points before the coordinate search (default 20)")
+    p.add_argument("--random", type=int, default=20, help="random points before the local search (default 20)")
+    p.add_argument("--local", type=int, default=0, help="N > 0: N perturbations of the best, not the coordinate search")
+    p.add_argument("--orderings", type=int, default=1, help="runs per map, the start list rolled (default 1)")
+    p.add_argument("--start", action="append", default=[], help="a JSON point of SPACE to start from (repeatable)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--jobs", type=int, default=2)
     args = p.parse_args(argv)
     maps = list(ISSUE_GOALS) + [str(OUT_DIR / f"{n}.png") for n in TUNING]
     rnd = random.Random(args.seed)
+    defaults = {k: v for k, v in asdict(TERRITORY).items() if k in SPACE}
     with ProcessPoolExecutor(args.jobs) as pool:
-        guided = _to99(pool, maps, "guided", {})
+        guided = _to99(pool, maps, "guided", {}, 1)
         goals = {m: ISSUE_GOALS.get(m, int(0.75 * guided[m])) for m in maps}
 
         def score(params: dict) -> float:
-            got = _to99(pool, maps, "territory", params)
+            got = _to99(pool, maps, "territory", params, args.orderings)
             value = sum(got[m] / goals[m] for m in maps) / len(maps)
             print(json.dumps({"objective": round(value, 4), "params": params, "to99": list(got.values())}), flush=True)
             return value
 
-        start = {k: v for k, v in asdict(TERRITORY).items() if k in SPACE}
-        best, best_value = start, score(start)
+        starts = [defaults] + [dict(defaults, **json.loads(s)) for s in args.start]
+        best_value, best = min(((score(s), s) for s in starts), key=lambda x: x[0])
         for _ in range(args.random):
             params = {k: rnd.choice(v) for k, v in SPACE.items()}
             value = score(params)
             if value < best_value:
                 best, best_value = params, value
-        for key, values in SPACE.items():
-            for v in values:
-                if v != best[key]:
-                    params = dict(best, **{key: v})
-                    value = score(params)
-                    if value < best_value:
-                        best, best_value = params, value
+        if args.local:
+            for _ in range(args.local):
+                params = _perturb(rnd, best)
+                value = score(params)
+                if value < best_value:
+                    best, best_value = params, value
+        else:
+            for key, values in SPACE.items():
+                for v in values:
+                    if v != best[key]:
+                        params = dict(best, **{key: v})
+                        value = score(params)
+                        if value < best_value:
+                            best, best_value = params, value
     print("best", json.dumps(best), round(best_value, 4))
     return 0
 
