@@ -18,7 +18,9 @@ planner.territory.TerritoryWeights (the ablations of BENCHMARKS.md Sec. 19), --p
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -60,11 +62,22 @@ def off_area_stages(paths: np.ndarray, mission_shape: tuple[int, int], cfg: Plan
     return int(np.count_nonzero(out[:, : stages * cfg.horizon_steps].reshape(len(out), stages, -1).any(axis=2)))
 
 
+def ordering(n: int, k: int) -> tuple[int, ...]:
+    """The k-th order of n UAVs' starts: k < n the start list rolled by k, then the other
+    permutations in lexicographic order (n! in all; k = 0 is the list as it is)."""
+    rolls = [tuple(np.roll(np.arange(n), -r)) for r in range(n)]
+    rest = [p for p in itertools.permutations(range(n)) if p not in rolls]
+    orders = rolls + rest
+    if not 0 <= k < len(orders):
+        raise ValueError(f"ordering {k}: {n} UAVs have {len(orders)} orders")
+    return tuple(int(i) for i in orders[k])
+
+
 def _one(task: tuple[str, str, int, int, dict, int, str, dict, int]) -> dict:
     """One run: (map, fitness, stages, seed, TerritoryWeights overrides, repeat, starts, PlannerConfig
-    overrides, roll), roll the number of places the start list is rolled by (the same start cells,
-    another UAV order, so another planning order: the chaos probe of --orderings)."""
-    map_name, fitness, stages, seed, params, repeat, starts, planner_keys, roll = task
+    overrides, ordering): the start list reordered by ordering(n, ordering) (the same start cells,
+    another UAV order, so another planning order: the chaos probe of --orderings; 0 the file's)."""
+    map_name, fitness, stages, seed, params, repeat, starts, planner_keys, order = task
     from dataclasses import replace
 
     from planner import territory
@@ -79,7 +92,8 @@ def _one(task: tuple[str, str, int, int, dict, int, str, dict, int]) -> dict:
             start_cells = [(x.col, x.row, x.heading) for x in mission_map.corner_starts(cfg.n_uavs)]
         else:
             start_cells = mission_map.start_array(cfg.n_uavs)
-        result = run_offline(mission_map.mission, np.roll(np.asarray(start_cells), roll, axis=0), cfg)
+        start_cells = np.asarray(start_cells)[list(ordering(cfg.n_uavs, order))]
+        result = run_offline(mission_map.mission, start_cells, cfg)
         times = result.planning_time_per_stage_s
         medians.append(float(np.median(times)))
         to99 = stages_to(result.coverage_per_stage, 0.99) or len(times)
@@ -207,18 +221,18 @@ def speed(maps: list[str], fitnesses: list[str], repeat: int, stages: int) -> No
 
 
 def orderings(maps: list[str], fitnesses: list[str], k: int, jobs: int, run: tuple) -> None:
-    """Stages to 99 % of each map and fitness with the start list rolled by 0..k-1, and their
-    mean: the runs are chaotic (one different path early changes the whole sweep), and the UAVs'
+    """Stages to 99 % of each map and fitness in the first k orders of its starts (ordering():
+    the rolls of the start list first), and their mean: the runs are chaotic (one different path early changes the whole sweep), and the UAVs'
     order (who plans first, who takes which start) is the cheapest way to see how far one run's
     figure is chance. `run`: (stages, seed, TerritoryWeights overrides, starts, PlannerConfig
     overrides) of every run; a run not at 99 % within the stages counts as stages + 50."""
     stages, seed, params, starts, keys = run
     cases = [(m, f) for m in maps for f in fitnesses]
-    tasks = [(m, f, stages, seed, params, 1, starts, keys, roll) for m, f in cases for roll in range(k)]
+    tasks = [(m, f, stages, seed, params, 1, starts, keys, order) for m, f in cases for order in range(k)]
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         rows = list(pool.map(_one, tasks))
-    print(f"{stages} stages, seed {seed}, starts {starts} rolled by 0..{k - 1}, params {params or 'default'}")
-    print("| map | fitness | " + " | ".join(f"to 99 %, roll {r}" for r in range(k)) + " | mean |")
+    print(f"{stages} stages, seed {seed}, starts {starts} in orders 0..{k - 1}, params {params or 'default'}")
+    print("| map | fitness | " + " | ".join(f"order {r}" for r in range(k)) + " | mean |")
     print("|---|---|" + "---|" * (k + 1))
     for i, (m, f) in enumerate(cases):
         got = [r["to99"] for r in rows[i * k : (i + 1) * k]]
@@ -275,8 +289,9 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=1,
         metavar="K",
-        help="K > 1: only stages to 99 %% with the start list rolled by 0..K-1 (the same start cells, "
-        "K planning orders: how far one run's figure is chance) and their mean (default 1)",
+        help="K > 1: only stages to 99 %% in K orders of the starts (the same start cells, K planning orders: "
+        "the rolls of the list first, then the other permutations; how far one run's figure is chance) "
+        "and their mean (default 1)",
     )
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
@@ -303,8 +318,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.speed:
         speed(args.maps, args.fitness, max(args.repeat, 1), args.stages)
         return 0
-    if args.orderings < 1:
-        p.error(f"--orderings {args.orderings}: must be at least 1")
+    orders = math.factorial(PlannerConfig(**keys).n_uavs)
+    if not 1 <= args.orderings <= orders:
+        p.error(f"--orderings {args.orderings}: must be 1 to {orders} (the orders of the UAVs' starts)")
     if args.orderings > 1:
         orderings(
             args.maps, args.fitness, args.orderings, args.jobs, (args.stages, args.seed, params, args.starts, keys)

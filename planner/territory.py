@@ -1,6 +1,6 @@
 """The `territory` fitness: own ground first, holes before open ground, lanes along the searched edge.
 
-`guided` (the default) inherits the paper's Eq. 19, 0.6 R1 + 0.4 R2, where one turn costs as
+`guided` (the default until 2026-12-18) inherits the paper's Eq. 19, 0.6 R1 + 0.4 R2, where one turn costs as
 much as 3.7 new cells, and a frontier attraction that only breaks ties while cells are in reach.
 Its UAVs sweep greedily, cut diagonals across open ground, leave single cells and slivers behind
 every sweep and, when their ground is done, all chase the nearest fragment: the last 5 % costs a
@@ -19,8 +19,12 @@ leaves behind and by where it ends as well as by what it finds:
           - ATTRACTION d_end / d_max - EDGE_COST [its end headed out of the flyable area]
   V: the mean of w over a LOOK_BOX x LOOK_BOX box (the work where the path points next);
   d_end: the chessboard distance from the path's end to the nearest unsearched cell of the UAV's
-  own territory (distance_transform_cdt); d_max: the padded grid's rows + cols. Turns are nearly
-  free (a tenth of a cell each): the goal is stages to coverage, and turning is what closes lanes.
+  own territory (distance_transform_cdt); d_max: the padded grid's rows + cols (264 on 100 x 100,
+  where a cell of d_end weighs 0.13 of an open cell, 5 H ATTRACTION / d_max). Turns are nearly
+  free (5 TURN_COST = a quarter of an open cell each): the goal is stages to coverage, and
+  turning is what closes lanes. Weights that reach issue 11's Malta goal offline exist (a search
+  judged by four planning orders, 2026-12-21) but lose 1-6 stages on every goal map in
+  `planner serve`; they are not the default (BENCHMARKS.md Sec. 19, "Tuned for robustness").
 - Territory. The UAV's territory is the set of cells no nearer (chessboard) to any UAV in its
   range than to itself: a Voronoi partition among itself and its neighbours. It decides where the
   UAV heads (d_end above, and in the flat landscape the nearest unsearched cell of its territory,

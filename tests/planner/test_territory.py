@@ -324,10 +324,16 @@ def test_bench_territory_takes_planner_config_overrides_and_refuses_bad_ones(cap
         assert "--planner" in capsys.readouterr().err
 
 
-def test_bench_territory_orderings_roll_the_starts_and_refuse_fewer_than_one(capsys):
+def test_bench_territory_orderings_reorder_the_starts_and_refuse_what_is_not_an_order(capsys):
     """--orderings K: one row per map and fitness, K runs from the same start cells in K UAV
-    orders (roll 0 is the ordinary run), and their mean; K < 1 is a usage error."""
-    from planner.bench_territory import _one, main
+    orders (order 0 is the ordinary run), and their mean; the orders are the list's rolls, then
+    every other permutation once; K outside 1..n! is a usage error."""
+    from planner.bench_territory import _one, main, ordering
+
+    orders = [ordering(4, k) for k in range(24)]
+    assert orders[:4] == [(0, 1, 2, 3), (1, 2, 3, 0), (2, 3, 0, 1), (3, 0, 1, 2)] and len(set(orders)) == 24
+    with pytest.raises(ValueError):
+        ordering(4, 24)
 
     assert main(["--maps", "malta", "--fitness", "territory", "--stages", "6", "--jobs", "1", "--orderings", "2"]) == 0
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| malta |"))
@@ -336,9 +342,10 @@ def test_bench_territory_orderings_roll_the_starts_and_refuse_fewer_than_one(cap
     plain = _one(("circle", "territory", 20, 0, {}, 1, "map", {}, 0))
     rolled = _one(("circle", "territory", 20, 0, {}, 1, "map", {}, 1))
     assert plain["at50"] != rolled["at50"]  # another planning order, another run (its coverage at stage 20)
-    with pytest.raises(SystemExit) as exit_info:
-        main(["--maps", "malta", "--orderings", "0"])
-    assert exit_info.value.code == 2 and "--orderings 0" in capsys.readouterr().err
+    for bad in ("0", "25"):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--maps", "malta", "--orderings", bad])
+        assert exit_info.value.code == 2 and f"--orderings {bad}: must be 1 to 24" in capsys.readouterr().err
 
 
 def test_bench_territory_summarises_run_json(tmp_path, capsys):
