@@ -65,12 +65,13 @@ def off_area_stages(paths: np.ndarray, mission_shape: tuple[int, int], cfg: Plan
 def ordering(n: int, k: int) -> tuple[int, ...]:
     """The k-th order of n UAVs' starts: k < n the start list rolled by k, then the other
     permutations in lexicographic order (n! in all; k = 0 is the list as it is)."""
-    rolls = [tuple(np.roll(np.arange(n), -r)) for r in range(n)]
-    rest = [p for p in itertools.permutations(range(n)) if p not in rolls]
-    orders = rolls + rest
-    if not 0 <= k < len(orders):
-        raise ValueError(f"ordering {k}: {n} UAVs have {len(orders)} orders")
-    return tuple(int(i) for i in orders[k])
+    if not 0 <= k < math.factorial(n):
+        raise ValueError(f"ordering {k}: {n} UAVs have {math.factorial(n)} orders")
+    if k < n:  # a roll: no permutation is enumerated (every ordinary run is order 0, whatever n)
+        return tuple((i + k) % n for i in range(n))
+    rolls = {tuple((i + r) % n for i in range(n)) for r in range(n)}
+    rest = (p for p in itertools.permutations(range(n)) if p not in rolls)
+    return next(itertools.islice(rest, k - n, None))
 
 
 def _one(task: tuple[str, str, int, int, dict, int, str, dict, int]) -> dict:
@@ -222,9 +223,9 @@ def speed(maps: list[str], fitnesses: list[str], repeat: int, stages: int) -> No
 
 def orderings(maps: list[str], fitnesses: list[str], k: int, jobs: int, run: tuple) -> None:
     """Stages to 99 % of each map and fitness in the first k orders of its starts (ordering():
-    the rolls of the start list first), and their mean: the runs are chaotic (one different path early changes the whole sweep), and the UAVs'
-    order (who plans first, who takes which start) is the cheapest way to see how far one run's
-    figure is chance. `run`: (stages, seed, TerritoryWeights overrides, starts, PlannerConfig
+    the rolls of the start list first), and their mean: the runs are chaotic (one different path
+    early changes the whole sweep), and the UAVs' order (who plans first, who takes which start)
+    is the cheapest way to see how far one run's figure is chance. `run`: (stages, seed, TerritoryWeights overrides, starts, PlannerConfig
     overrides) of every run; a run not at 99 % within the stages counts as stages + 50."""
     stages, seed, params, starts, keys = run
     cases = [(m, f) for m in maps for f in fitnesses]

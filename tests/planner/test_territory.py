@@ -334,6 +334,7 @@ def test_bench_territory_orderings_reorder_the_starts_and_refuse_what_is_not_an_
     assert orders[:4] == [(0, 1, 2, 3), (1, 2, 3, 0), (2, 3, 0, 1), (3, 0, 1, 2)] and len(set(orders)) == 24
     with pytest.raises(ValueError):
         ordering(4, 24)
+    assert ordering(64, 0) == tuple(range(64)) and ordering(64, 1)[:2] == (1, 2)  # 64! orders, none enumerated
 
     assert main(["--maps", "malta", "--fitness", "territory", "--stages", "6", "--jobs", "1", "--orderings", "2"]) == 0
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| malta |"))

@@ -7,9 +7,9 @@ guided's stages (measured here first) for the generated ones; 250 when 99 % neve
 start list (the same start cells, another planning order: planner.bench_territory --orderings;
 the rolls of the list come first), so a weight is judged by more than one chaotic run. With
 --require-goals a point that misses one of issue 11's goals in its order-0 runs is never the
-best. The search: first the defaults and the --start points, then N random points of SPACE (seeded), then either the coordinate search from the best
-(each key through its values, keeping any change that lowers the objective) or, with --local N,
-N seeded perturbations of the best (one to three keys: a continuous weight times exp(N(0, 0.2)),
+best. The search: first the defaults and the --start points, then N random points of SPACE
+(seeded), then either the coordinate search from the best (each key through its values, keeping
+any change that lowers the objective) or, with --local N, N seeded perturbations of the best (one to three keys: a continuous weight times exp(N(0, 0.2)),
 a discrete one a value of SPACE), keeping any that lowers it. The held-out maps
 (gen_islands.HELD_OUT) are never run.
 
