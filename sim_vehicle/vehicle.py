@@ -122,16 +122,10 @@ from mission_io.link import LinkError, mavlink2, new_codec, parse_datagram, pars
 from mission_io.protocol import MissionServer, _addressed_to
 from mission_io.signing import Signing
 from sim_vehicle.defaults import AIRSPEED_M_S, MAX_TELEMETRY_WALL_HZ, MAX_TURN_RATE_DEG_S
-from sim_vehicle.dynamics import State, compass_deg_to_theta, step, theta_to_compass_deg
+from sim_vehicle.dynamics import State, compass_deg_to_theta, theta_to_compass_deg
 from sim_vehicle.errors import VehicleConfigError
-from sim_vehicle.guidance import (
-    default_acceptance_radius_m,
-    distance_m,
-    loiter_radius_m,
-    orbit_clockwise_for,
-    orbit_turn_rate_command,
-    turn_rate_command,
-)
+from sim_vehicle.flight import Flight, Orbit, Target
+from sim_vehicle.guidance import default_acceptance_radius_m
 
 __all__ = [
     "DEFAULT_PORT_BASE",
@@ -162,9 +156,6 @@ MIN_WAKE_S = 0.01
 MAX_STEPS_PER_WAKE = 2000
 MAV_CMD_NAV_WAYPOINT = mavlink2.MAV_CMD_NAV_WAYPOINT  # 16
 MAV_CMD_NAV_LOITER_UNLIM = mavlink2.MAV_CMD_NAV_LOITER_UNLIM  # 17
-# A loiter item is "reached" once the vehicle is this close to its circle (fraction of the radius, at least the floor).
-ORBIT_ARRIVAL_FRACTION = 0.05
-ORBIT_ARRIVAL_MIN_M = 5.0
 # SET_MESSAGE_INTERVAL: no stream faster than STREAM_RATE_FACTOR x its configured rate (or x the
 # default rate, for a stream configured off) nor than MAX_STREAM_WALL_HZ of wall time, whichever
 # is lower; never below the configured rate itself, and never faster than every
@@ -348,27 +339,6 @@ def _out_address(url: str) -> tuple[str, int]:
     return socket.gethostbyname(endpoint.host), endpoint.port
 
 
-@dataclass(frozen=True)
-class Orbit:
-    """A circle being flown: centre in the vehicle's local metres (x east, y north), z to hold (None: keep)."""
-
-    x_m: float
-    y_m: float
-    radius_m: float
-    clockwise: bool
-    z_m: float | None
-    seq: int | None  # the NAV_LOITER_UNLIM item's seq; None for the loiter after the mission / without one
-
-
-@dataclass(frozen=True)
-class _Target:
-    x_m: float
-    y_m: float
-    z_m: float
-    command: int
-    param3: float
-
-
 class SimVehicle:
     """The vehicle process body; `run()` loops until duration_s (wall) or SIGINT / SIGTERM."""
 
@@ -387,13 +357,16 @@ class SimVehicle:
             max_items=c.max_mission_items,
         )
         self.home = Georef(c.lat_deg, c.lon_deg, 1.0, c.altitude_m)
-        self.state = State(0.0, 0.0, compass_deg_to_theta(c.heading_deg))
-        self.altitude_m = c.altitude_m
-        self.turn_rate_rad_s = 0.0
-        self.climb_m_s = 0.0
         self.dt_s = 1.0 / c.sim_rate_hz
-        self.max_turn_rate_rad_s = math.radians(c.max_turn_rate_deg_s)
-        self.acceptance_radius_m = c.effective_acceptance_radius_m
+        self.flight = Flight(
+            State(0.0, 0.0, compass_deg_to_theta(c.heading_deg)),
+            c.altitude_m,
+            airspeed_m_s=c.airspeed_m_s,
+            max_turn_rate_rad_s=math.radians(c.max_turn_rate_deg_s),
+            acceptance_radius_m=c.effective_acceptance_radius_m,
+            climb_rate_m_s=c.climb_rate_m_s,
+            dt_s=self.dt_s,
+        )
         self.steps = 0
         self.bad_frames = 0
         self.max_lag_s = 0.0
@@ -404,10 +377,6 @@ class SimVehicle:
         self._param_queue: list[tuple[Address | None, int]] = []  # PARAM_REQUEST_LIST answers still to send
         self._next_param_s = 0.0  # wall
         self._mission_version = -1
-        self._targets: list[_Target] = []
-        self._plan: tuple[int, int] | None = None  # (mission version, current seq) the orbit below belongs to
-        self.orbit: Orbit | None = None
-        self._loiter_reached = False
         try:
             self._fixed_peer = _out_address(c.out) if c.out else None
         except OSError as exc:
@@ -487,7 +456,7 @@ class SimVehicle:
             self.send(msg, None if msg.get_type() == "MISSION_CURRENT" else to)
 
     def latlon(self) -> tuple[float, float]:
-        return self.home.xy_m_to_latlon(self.state.x_m, -self.state.y_m)
+        return self.home.xy_m_to_latlon(self.flight.state.x_m, -self.flight.state.y_m)
 
     def heartbeat(self) -> mavlink2.MAVLink_message:
         base_mode = (
@@ -502,9 +471,9 @@ class SimVehicle:
     def global_position_int(self) -> mavlink2.MAVLink_message:
         lat, lon = self.latlon()
         v = self.config.airspeed_m_s
-        theta = self.state.theta_rad
+        theta = self.flight.state.theta_rad
         hdg = int(round(theta_to_compass_deg(theta) * 100)) % 36000
-        alt_mm = int(round(self.altitude_m * 1000))
+        alt_mm = int(round(self.flight.altitude_m * 1000))
         return mavlink2.MAVLink_global_position_int_message(
             self._time_boot_ms(),
             int(round(lat * 1e7)),
@@ -513,15 +482,15 @@ class SimVehicle:
             alt_mm,
             int(round(v * math.sin(theta) * 100)),
             int(round(v * math.cos(theta) * 100)),
-            int(round(-self.climb_m_s * 100)),
+            int(round(-self.flight.climb_m_s * 100)),
             hdg,
         )
 
     def attitude(self) -> mavlink2.MAVLink_message:
-        yaw = math.radians(theta_to_compass_deg(self.state.theta_rad))
+        yaw = math.radians(theta_to_compass_deg(self.flight.state.theta_rad))
         yaw = yaw - 2 * math.pi if yaw > math.pi else yaw
         # Compass yaw turns clockwise, Eq. 4 theta counter-clockwise: a left turn is negative yaw rate.
-        yaw_rate = -self.turn_rate_rad_s
+        yaw_rate = -self.flight.turn_rate_rad_s
         roll = math.atan(self.config.airspeed_m_s * yaw_rate / GRAVITY_M_S2)
         return mavlink2.MAVLink_attitude_message(self._time_boot_ms(), roll, 0.0, yaw, 0.0, 0.0, yaw_rate)
 
@@ -785,7 +754,7 @@ class SimVehicle:
 
     def param(self, index: int) -> float:
         attr = PARAMS[index][1]
-        return self.acceptance_radius_m if attr == "acceptance_radius_m" else getattr(self.config, attr)
+        return self.flight.acceptance_radius_m if attr == "acceptance_radius_m" else getattr(self.config, attr)
 
     def param_value(self, index: int) -> mavlink2.MAVLink_message:
         return mavlink2.MAVLink_param_value_message(
@@ -837,19 +806,19 @@ class SimVehicle:
         except VehicleConfigError as exc:
             return f"{name} {str(exc).split(' ', 1)[1]}"
         setattr(self.config, attr, value)
-        if attr == "max_turn_rate_deg_s":
-            self.max_turn_rate_rad_s = math.radians(value)
+        if attr == "airspeed_m_s":
+            self.flight.airspeed_m_s = value
+        elif attr == "max_turn_rate_deg_s":
+            self.flight.max_turn_rate_rad_s = math.radians(value)
         elif attr == "acceptance_radius_m":
-            self.acceptance_radius_m = value
+            self.flight.acceptance_radius_m = value
         elif attr == "position_rate_hz":
             self.position_interval_s = self.position_interval(self.stream_interval_s(value))
             self._next_position_s = self.sim_time_s
         elif attr == "attitude_rate_hz":
             self.attitude_interval_s, self._next_attitude_s = self.stream_interval_s(value), self.sim_time_s
-        if self.orbit is not None and attr != "position_rate_hz" and attr != "attitude_rate_hz":
-            # The circle being flown must stay flyable with the new airspeed / turn rate.
-            requested = 0.0 if self.orbit.seq is None else self._targets[self.orbit.seq].param3
-            self.orbit = replace(self.orbit, radius_m=self._loiter_radius_m(requested))
+        if attr != "position_rate_hz" and attr != "attitude_rate_hz":
+            self.flight.refit_orbit()  # the circle being flown must stay flyable with the new airspeed / turn rate
         return None
 
     def _send_param_list(self, now: float) -> None:
@@ -929,93 +898,32 @@ class SimVehicle:
         if self.server.version == self._mission_version:
             return
         self._mission_version = self.server.version
-        self._targets = []
+        targets = []
         for item in self.server.items:
             east_m, south_m = self.home.latlon_to_xy_m(item.x / 1e7, item.y / 1e7)
-            self._targets.append(_Target(east_m, -south_m, item.z, item.command, item.param3))
+            targets.append(Target(east_m, -south_m, item.z, item.command, item.param3))
+        self.flight.set_targets(targets)
 
     # -- flying ----------------------------------------------------------------------------
 
-    def _loiter_radius_m(self, requested_m: float) -> float:
-        c = self.config
-        return loiter_radius_m(requested_m, c.airspeed_m_s, self.max_turn_rate_rad_s, self.acceptance_radius_m)
-
     def _update_plan(self) -> None:
-        """Work out what to fly whenever the mission or its current item changed (however it changed:
-        an upload, a clear, MISSION_SET_CURRENT, a command, an item reached)."""
+        """What to fly whenever the mission or its current item changed (Flight.update_plan)."""
         self._sync_mission()
-        seq = self.server.current_seq
-        plan = (self._mission_version, seq)
-        if plan == self._plan:
-            return
-        was_idle = self._plan is not None and self.orbit is not None and self.orbit.seq is None
-        self._plan = plan
-        self._loiter_reached = False
-        if seq < len(self._targets):
-            target = self._targets[seq]
-            if target.command == MAV_CMD_NAV_LOITER_UNLIM:
-                clockwise = not target.param3 < 0  # NaN and 0 read as the default: clockwise
-                self.orbit = Orbit(
-                    target.x_m, target.y_m, self._loiter_radius_m(target.param3), clockwise, target.z_m, seq
-                )
-            else:
-                self.orbit = None
-            return
-        if self._targets:
-            last = self._targets[-1]
-            cx, cy, cz = last.x_m, last.y_m, last.z_m
-        elif was_idle:
-            return  # a clear while loitering: keep the circle being flown
-        else:
-            cx, cy, cz = self.state.x_m, self.state.y_m, None
-        s = self.state
-        self.orbit = Orbit(
-            cx, cy, self._loiter_radius_m(0.0), orbit_clockwise_for(s.x_m, s.y_m, s.theta_rad, cx, cy), cz, None
-        )
-        lat, lon = self.home.xy_m_to_latlon(cx, -cy)
-        self.send(self.statustext(f"loitering at {lat:.6f},{lon:.6f} r={self.orbit.radius_m:.0f}m"))
+        orbit = self.flight.update_plan(self._mission_version, self.server.current_seq)
+        if orbit is not None:
+            lat, lon = self.home.xy_m_to_latlon(orbit.x_m, -orbit.y_m)
+            self.send(self.statustext(f"loitering at {lat:.6f},{lon:.6f} r={orbit.radius_m:.0f}m"))
 
     def _step(self) -> None:
         self._update_plan()
-        seq = self.server.current_seq
-        s = self.state
-        c = self.config
-        orbit = self.orbit
-        if orbit is not None:
-            self.turn_rate_rad_s = orbit_turn_rate_command(
-                s.x_m,
-                s.y_m,
-                s.theta_rad,
-                orbit.x_m,
-                orbit.y_m,
-                orbit.radius_m,
-                orbit.clockwise,
-                c.airspeed_m_s,
-                self.max_turn_rate_rad_s,
-            )
-            tz = orbit.z_m
-        else:
-            target = self._targets[seq]
-            self.turn_rate_rad_s = turn_rate_command(
-                s.x_m, s.y_m, s.theta_rad, target.x_m, target.y_m, self.max_turn_rate_rad_s
-            )
-            tz = target.z_m
-        climb = 0.0 if tz is None else max(-c.climb_rate_m_s, min(c.climb_rate_m_s, (tz - self.altitude_m) / self.dt_s))
-        self.state = step(s, self.turn_rate_rad_s, self.dt_s, c.airspeed_m_s, self.max_turn_rate_rad_s)
-        self.climb_m_s = climb
-        self.altitude_m += climb * self.dt_s
         self.steps += 1
-        if orbit is None:
-            if distance_m(self.state.x_m, self.state.y_m, target.x_m, target.y_m) <= self.acceptance_radius_m:
-                self.send(mavlink2.MAVLink_mission_item_reached_message(seq))
+        reached = self.flight.step(self.server.current_seq)
+        if reached is not None:
+            seq, waypoint = reached
+            self.send(mavlink2.MAVLink_mission_item_reached_message(seq))
+            if waypoint:
                 self.server.current_seq = seq + 1
-                self.send(self.server.mission_current())
-        elif orbit.seq is not None and not self._loiter_reached:
-            off_m = abs(distance_m(self.state.x_m, self.state.y_m, orbit.x_m, orbit.y_m) - orbit.radius_m)
-            if off_m <= max(ORBIT_ARRIVAL_FRACTION * orbit.radius_m, ORBIT_ARRIVAL_MIN_M):
-                self._loiter_reached = True  # once: a NAV_LOITER_UNLIM never completes, it stays current
-                self.send(mavlink2.MAVLink_mission_item_reached_message(orbit.seq))
-                self.send(self.server.mission_current())
+            self.send(self.server.mission_current())
         t = self.sim_time_s
         if t >= self._next_position_s:
             self.send(self.global_position_int())

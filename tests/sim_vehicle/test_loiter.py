@@ -52,7 +52,7 @@ class Flight:
         v = self.vehicle
         for _ in range(round(seconds / v.dt_s)):
             v._step()
-            self.track.append((v.state.x_m, v.state.y_m, v.turn_rate_rad_s))
+            self.track.append((v.flight.state.x_m, v.flight.state.y_m, v.flight.turn_rate_rad_s))
 
     def sent_of(self, kind):
         return [m for m in self.sent if m.get_type() == kind]
@@ -118,7 +118,7 @@ def test_without_a_mission_it_orbits_where_it_is(flight, heading_deg):
     assert all(abs(rate) <= W for _, _, rate in f.track)
     lat, lon = f.vehicle.home.xy_m_to_latlon(0.0, 0.0)
     assert f.loiter_texts() == [f"loitering at {lat:.6f},{lon:.6f} r={LOITER_R:.0f}m"]
-    assert f.vehicle.orbit.clockwise  # from the centre itself: clockwise, as ArduPilot's default
+    assert f.vehicle.flight.orbit.clockwise  # from the centre itself: clockwise, as ArduPilot's default
 
 
 def angular_direction(track, cx, cy):
@@ -138,7 +138,7 @@ def test_loiter_unlim_orbits_the_item_for_ever(flight, param3, radius, direction
     assert (current.seq, current.total, current.mission_state) == (0, 1, M.MISSION_STATE_ACTIVE)
     assert all(abs(math.hypot(x - 1200.0, y - 2000.0) - radius) < 0.5 for x, y, _ in f.track[-10000:])
     assert angular_direction(f.track, 1200.0, 2000.0) == direction  # param3 > 0 (and 0): clockwise
-    assert f.vehicle.altitude_m == pytest.approx(150.0)
+    assert f.vehicle.flight.altitude_m == pytest.approx(150.0)
     assert f.loiter_texts() == []  # the mission is not over: no "loitering at"
     assert all(abs(rate) <= W for _, _, rate in f.track)
 
@@ -170,24 +170,24 @@ def test_loiter_radius(flight, param3, acceptance, expected):
     f = flight(acceptance_radius_m=acceptance)
     f.set_mission([f.item(0, 5000.0, 0.0, command=17, param3=param3)])
     f.fly(0.02)
-    assert f.vehicle.orbit.radius_m == pytest.approx(expected)
+    assert f.vehicle.flight.orbit.radius_m == pytest.approx(expected)
 
 
 def test_a_clear_while_loitering_keeps_the_circle_and_a_new_mission_ends_it(flight):
     f = flight(heading_deg=90.0)
     f.set_mission([f.item(0, 1000.0, 0.0)])
     f.fly(120.0)
-    orbit = f.vehicle.orbit
+    orbit = f.vehicle.flight.orbit
     assert orbit is not None and (orbit.x_m, orbit.y_m) == (
         pytest.approx(1000.0, abs=0.02),
         pytest.approx(0.0, abs=0.02),
     )
     f.receive(M.MAVLink_mission_clear_all_message(1, 1, 0))
     f.fly(10.0)
-    assert f.vehicle.orbit == orbit and len(f.loiter_texts()) == 1
+    assert f.vehicle.flight.orbit == orbit and len(f.loiter_texts()) == 1
     f.set_mission([f.item(0, -3000.0, 0.0)])
     f.fly(0.02)
-    assert f.vehicle.orbit is None  # off to the new item 0
+    assert f.vehicle.flight.orbit is None  # off to the new item 0
     f.fly(300.0)
     assert f.reached() == [0, 0] and len(f.loiter_texts()) == 2
 
@@ -198,7 +198,7 @@ def test_a_clear_in_flight_loiters_where_the_vehicle_is(flight):
     f.fly(20.0)
     f.receive(M.MAVLink_mission_clear_all_message(1, 1, 0))
     f.fly(0.02)
-    orbit = f.vehicle.orbit
+    orbit = f.vehicle.flight.orbit
     assert (orbit.x_m, orbit.y_m) == (pytest.approx(V * 20.0, abs=1.0), pytest.approx(0.0, abs=0.1))
 
 

@@ -175,14 +175,14 @@ def test_a_slower_turn_rate_keeps_the_orbit_flyable():
     try:
         for _ in range(50):
             vehicle._step()
-        assert vehicle.orbit.radius_m == pytest.approx(1.5 * 25.0 / math.radians(45.0))
+        assert vehicle.flight.orbit.radius_m == pytest.approx(1.5 * 25.0 / math.radians(45.0))
         msg = M.MAVLink_param_set_message(1, 1, b"TURN_RATE_DEG_S", 5.0, REAL32)
         msg.pack(gcs)
         vehicle._dispatch(msg, time.monotonic())
-        assert vehicle.max_turn_rate_rad_s == pytest.approx(math.radians(5.0))
+        assert vehicle.flight.max_turn_rate_rad_s == pytest.approx(math.radians(5.0))
         # the acceptance radius keeps its value (48 m), the loiter radius is 1.5 new turn radii
-        assert vehicle.acceptance_radius_m == pytest.approx(1.5 * 25.0 / math.radians(45.0))
-        assert vehicle.orbit.radius_m == pytest.approx(1.5 * 25.0 / math.radians(5.0))
+        assert vehicle.flight.acceptance_radius_m == pytest.approx(1.5 * 25.0 / math.radians(45.0))
+        assert vehicle.flight.orbit.radius_m == pytest.approx(1.5 * 25.0 / math.radians(5.0))
         assert [(m.param_id, m.param_value) for m in sent if m.get_type() == "PARAM_VALUE"] == [
             ("TURN_RATE_DEG_S", 5.0)
         ]
