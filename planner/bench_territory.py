@@ -35,6 +35,7 @@ from planner.config import ConfigError, PlannerConfig
 from planner.gen_islands import HELD_OUT, TUNING
 from planner.maps import load_map
 from planner.offline import run_offline
+from planner.served import served_run
 
 __all__ = ["main", "off_area_stages"]
 
@@ -74,11 +75,13 @@ def ordering(n: int, k: int) -> tuple[int, ...]:
     return next(itertools.islice(rest, k - n, None))
 
 
-def _one(task: tuple[str, str, int, int, dict, int, str, dict, int]) -> dict:
+def _one(task: tuple[str, str, int, int, dict, int, str, dict, int, str]) -> dict:
     """One run: (map, fitness, stages, seed, TerritoryWeights overrides, repeat, starts, PlannerConfig
-    overrides, ordering): the start list reordered by ordering(n, ordering) (the same start cells,
-    another UAV order, so another planning order: the chaos probe of --orderings; 0 the file's)."""
-    map_name, fitness, stages, seed, params, repeat, starts, planner_keys, order = task
+    overrides, ordering, loop): the start list reordered by ordering(n, ordering) (the same start cells,
+    another UAV order, so another planning order: the chaos probe of --orderings; 0 the file's);
+    loop "offline" (planner.offline) or "served" (planner.served: serve's asynchronous scheduler
+    and Eq. 4 flight, in-process; the infeasible, off-area and sd columns are the offline loop's only)."""
+    map_name, fitness, stages, seed, params, repeat, starts, planner_keys, order, loop = task
     from dataclasses import replace
 
     from planner import territory
@@ -94,13 +97,16 @@ def _one(task: tuple[str, str, int, int, dict, int, str, dict, int]) -> dict:
         else:
             start_cells = mission_map.start_array(cfg.n_uavs)
         start_cells = np.asarray(start_cells)[list(ordering(cfg.n_uavs, order))]
-        result = run_offline(mission_map.mission, start_cells, cfg)
-        times = result.planning_time_per_stage_s
+        if loop == "served":
+            result = served_run(mission_map, cfg, start_cells)
+        else:
+            result = run_offline(mission_map.mission, start_cells, cfg)
+        times = np.asarray(result.planning_time_per_stage_s)
         medians.append(float(np.median(times)))
         to99 = stages_to(result.coverage_per_stage, 0.99) or len(times)
         medians_work.append(float(np.median(times[:to99])))
     c = result.coverage_per_stage
-    return {
+    row = {
         "map": Path(map_name).stem if map_name not in GOAL_MAPS else map_name,
         "set": _map_set(map_name),
         "fitness": fitness,
@@ -112,11 +118,18 @@ def _one(task: tuple[str, str, int, int, dict, int, str, dict, int]) -> dict:
         "turns": float(np.mean(result.turns_per_uav)),
         "ms": 1000.0 * min(medians),
         "ms99": 1000.0 * min(medians_work),
-        "bound": lower_bound_stages(result.mission_cells, 0.99, cfg.n_uavs, cfg.horizon_steps, cfg.view_radius_cells),
-        "infeasible": result.infeasible_stages,
-        "conflicts": sd_conflicts(result.paths, cfg.safety_distance_cells, result.paths.shape[1] - 1),
-        "off_area": off_area_stages(result.paths, mission_map.mission.shape, cfg),
+        "bound": lower_bound_stages(
+            mission_map.n_mission_cells, 0.99, cfg.n_uavs, cfg.horizon_steps, cfg.view_radius_cells
+        ),
+        "infeasible": None,
+        "conflicts": None,
+        "off_area": None,
     }
+    if loop == "offline":
+        row["infeasible"] = result.infeasible_stages
+        row["conflicts"] = sd_conflicts(result.paths, cfg.safety_distance_cells, result.paths.shape[1] - 1)
+        row["off_area"] = off_area_stages(result.paths, mission_map.mission.shape, cfg)
+    return row
 
 
 def _cell(v: int | None) -> str:
@@ -227,12 +240,14 @@ def orderings(maps: list[str], fitnesses: list[str], k: int, jobs: int, run: tup
     early changes the whole sweep), and the UAVs' order (who plans first, who takes which start)
     is the cheapest way to see how far one run's figure is chance. `run`: (stages, seed, TerritoryWeights overrides, starts, PlannerConfig
     overrides) of every run; a run not at 99 % within the stages counts as stages + 50."""
-    stages, seed, params, starts, keys = run
+    stages, seed, params, starts, keys, loop = run
     cases = [(m, f) for m in maps for f in fitnesses]
-    tasks = [(m, f, stages, seed, params, 1, starts, keys, order) for m, f in cases for order in range(k)]
+    tasks = [(m, f, stages, seed, params, 1, starts, keys, order, loop) for m, f in cases for order in range(k)]
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         rows = list(pool.map(_one, tasks))
-    print(f"{stages} stages, seed {seed}, starts {starts} in orders 0..{k - 1}, params {params or 'default'}")
+    print(
+        f"{loop} loop, {stages} stages, seed {seed}, starts {starts} in orders 0..{k - 1}, params {params or 'default'}"
+    )
     print("| map | fitness | " + " | ".join(f"order {r}" for r in range(k)) + " | mean |")
     print("|---|---|" + "---|" * (k + 1))
     for i, (m, f) in enumerate(cases):
@@ -294,6 +309,14 @@ def main(argv: list[str] | None = None) -> int:
         "the rolls of the list first, then the other permutations; how far one run's figure is chance) "
         "and their mean (default 1)",
     )
+    p.add_argument(
+        "--loop",
+        choices=("offline", "served"),
+        default="offline",
+        help="offline: planner.offline (synchronous stages, grid paths flown exactly; what the issue and planner bench "
+        "measure); served: planner.served (planner serve's asynchronous scheduler and Eq. 4 flight, in-process, "
+        "uploads instant) (default offline)",
+    )
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")
     p.add_argument(
@@ -324,11 +347,15 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--orderings {args.orderings}: must be 1 to {orders} (the orders of the UAVs' starts)")
     if args.orderings > 1:
         orderings(
-            args.maps, args.fitness, args.orderings, args.jobs, (args.stages, args.seed, params, args.starts, keys)
+            args.maps,
+            args.fitness,
+            args.orderings,
+            args.jobs,
+            (args.stages, args.seed, params, args.starts, keys, args.loop),
         )
         return 0
     tasks = [
-        (m, f, args.stages, args.seed, params, args.repeat, args.starts, keys, 0)
+        (m, f, args.stages, args.seed, params, args.repeat, args.starts, keys, 0, args.loop)
         for m in args.maps
         for f in args.fitness
     ]
@@ -336,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(_one, tasks))
     print(
-        f"{args.stages} stages, seed {args.seed}, starts {args.starts}, config {keys or 'default'}, {os.cpu_count()} cores, "
+        f"{args.loop} loop, {args.stages} stages, seed {args.seed}, starts {args.starts}, config {keys or 'default'}, {os.cpu_count()} cores, "
         f"wall {time.perf_counter() - t0:.0f} s"
     )
     print(
@@ -346,7 +373,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(
             f"| {r['map']} | {r['set']} | {r['fitness']} | {r['bound']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
-            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {r['infeasible']} | {r['off_area']} | {r['conflicts']} | {r['ms99']:.2f} | {r['ms']:.2f} |"
+            f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {_cell(r['infeasible'])} | {_cell(r['off_area'])} | {_cell(r['conflicts'])} | {r['ms99']:.2f} | {r['ms']:.2f} |"
         )
     return 0
 

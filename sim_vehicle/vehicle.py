@@ -135,6 +135,7 @@ __all__ = [
     "Orbit",
     "SimVehicle",
     "VehicleConfig",
+    "position_message",
 ]
 
 DEFAULT_PORT_BASE = 14560
@@ -339,6 +340,26 @@ def _out_address(url: str) -> tuple[str, int]:
     return socket.gethostbyname(endpoint.host), endpoint.port
 
 
+def position_message(flight: Flight, lat_deg: float, lon_deg: float, time_boot_ms: int) -> mavlink2.MAVLink_message:
+    """The GLOBAL_POSITION_INT of a flight at (lat, lon): velocity from its airspeed and heading,
+    altitude above home as both altitudes (home is at sea level), heading in centidegrees."""
+    v = flight.airspeed_m_s
+    theta = flight.state.theta_rad
+    hdg = int(round(theta_to_compass_deg(theta) * 100)) % 36000
+    alt_mm = int(round(flight.altitude_m * 1000))
+    return mavlink2.MAVLink_global_position_int_message(
+        time_boot_ms,
+        int(round(lat_deg * 1e7)),
+        int(round(lon_deg * 1e7)),
+        alt_mm,
+        alt_mm,
+        int(round(v * math.sin(theta) * 100)),
+        int(round(v * math.cos(theta) * 100)),
+        int(round(-flight.climb_m_s * 100)),
+        hdg,
+    )
+
+
 class SimVehicle:
     """The vehicle process body; `run()` loops until duration_s (wall) or SIGINT / SIGTERM."""
 
@@ -469,22 +490,7 @@ class SimVehicle:
         )
 
     def global_position_int(self) -> mavlink2.MAVLink_message:
-        lat, lon = self.latlon()
-        v = self.config.airspeed_m_s
-        theta = self.flight.state.theta_rad
-        hdg = int(round(theta_to_compass_deg(theta) * 100)) % 36000
-        alt_mm = int(round(self.flight.altitude_m * 1000))
-        return mavlink2.MAVLink_global_position_int_message(
-            self._time_boot_ms(),
-            int(round(lat * 1e7)),
-            int(round(lon * 1e7)),
-            alt_mm,
-            alt_mm,
-            int(round(v * math.sin(theta) * 100)),
-            int(round(v * math.cos(theta) * 100)),
-            int(round(-self.flight.climb_m_s * 100)),
-            hdg,
-        )
+        return position_message(self.flight, *self.latlon(), self._time_boot_ms())
 
     def attitude(self) -> mavlink2.MAVLink_message:
         yaw = math.radians(theta_to_compass_deg(self.flight.state.theta_rad))

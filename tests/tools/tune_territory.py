@@ -51,10 +51,10 @@ CONTINUOUS = ("enclosure", "turn_cost", "look_ahead", "attraction")
 
 
 def _to99(
-    pool: ProcessPoolExecutor, maps: list[str], fitness: str, params: dict, orderings: int
+    pool: ProcessPoolExecutor, maps: list[str], fitness: str, params: dict, orderings: int, loop: str = "offline"
 ) -> tuple[dict[str, float], dict[str, int]]:
     """Per map: the mean stages to 99 % over the orders, and those of order 0 (the runs as given)."""
-    tasks = [(m, fitness, 200, 0, params, 1, "map", {}, order) for m in maps for order in range(orderings)]
+    tasks = [(m, fitness, 200, 0, params, 1, "map", {}, order, loop) for m in maps for order in range(orderings)]
     got = [row["to99"] or 250 for row in pool.map(_one, tasks)]
     mean = {m: sum(got[i * orderings : (i + 1) * orderings]) / orderings for i, m in enumerate(maps)}
     return mean, {m: got[i * orderings] for i, m in enumerate(maps)}
@@ -83,6 +83,12 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="a point missing one of issue 11's goals in its order-0 runs (the runs as given) is never the best",
     )
+    p.add_argument(
+        "--loop",
+        choices=("offline", "served"),
+        default="offline",
+        help="the loop the objective runs (planner.bench_territory --loop; the goals and guided's figures stay offline)",
+    )
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--jobs", type=int, default=2)
     args = p.parse_args(argv)
@@ -94,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         goals = {m: ISSUE_GOALS.get(m, int(0.75 * guided[m])) for m in maps}
 
         def score(params: dict) -> float:
-            got, first = _to99(pool, maps, "territory", params, args.orderings)
+            got, first = _to99(pool, maps, "territory", params, args.orderings, args.loop)
             value = sum(got[m] / goals[m] for m in maps) / len(maps)
             met = all(first[m] <= goal for m, goal in ISSUE_GOALS.items())
             row = {"objective": round(value, 4), "goals_met": met, "params": params}
