@@ -340,8 +340,8 @@ def test_bench_territory_orderings_reorder_the_starts_and_refuse_what_is_not_an_
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| malta |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[:2] == ["malta", "territory"] and cells[2:] == ["-", "-", "56.0"]  # 6 + 50 each
-    plain = _one(("circle", "territory", 20, 0, {}, 1, "map", {}, 0))
-    rolled = _one(("circle", "territory", 20, 0, {}, 1, "map", {}, 1))
+    plain = _one(("circle", "territory", 20, 0, {}, 1, "map", {}, 0, "offline"))
+    rolled = _one(("circle", "territory", 20, 0, {}, 1, "map", {}, 1, "offline"))
     assert plain["at50"] != rolled["at50"]  # another planning order, another run (its coverage at stage 20)
     for bad in ("0", "25"):
         with pytest.raises(SystemExit) as exit_info:
@@ -419,11 +419,11 @@ def test_bench_params_start_from_the_defaults_in_every_task(monkeypatch):
 
     monkeypatch.setattr(territory, "TERRITORY", territory.TERRITORY)  # restored after the test
 
-    _one(("malta", "territory", 1, 0, {"enclosure": 0.0}, 1, "map", {}, 0))
+    _one(("malta", "territory", 1, 0, {"enclosure": 0.0}, 1, "map", {}, 0, "offline"))
     assert territory.TERRITORY.enclosure == 0.0
-    _one(("malta", "territory", 1, 0, {"turn_cost": 0.2}, 1, "map", {}, 0))
+    _one(("malta", "territory", 1, 0, {"turn_cost": 0.2}, 1, "map", {}, 0, "offline"))
     assert territory.TERRITORY == replace(territory.TerritoryWeights(), turn_cost=0.2)  # enclosure back
-    _one(("malta", "territory", 1, 0, {}, 1, "map", {}, 0))
+    _one(("malta", "territory", 1, 0, {}, 1, "map", {}, 0, "offline"))
     assert territory.TERRITORY == territory.TerritoryWeights()
 
 

@@ -7,7 +7,8 @@ guided's stages (measured here first) for the generated ones; 250 when 99 % neve
 start list (the same start cells, another planning order: planner.bench_territory --orderings;
 the rolls of the list come first), so a weight is judged by more than one chaotic run. With
 --require-goals a point that misses one of issue 11's goals in its order-0 runs is never the
-best. The search: first the defaults and the --start points, then N random points of SPACE
+best. --loop served runs the objective on planner.served (serve's asynchronous loop); the goals
+are still checked on the offline loop's order-0 runs, as the issue states them. The search: first the defaults and the --start points, then N random points of SPACE
 (seeded), then either the coordinate search from the best (each key through its values, keeping
 any change that lowers the objective) or, with --local N, N seeded perturbations of the best (one to three keys: a continuous weight times exp(N(0, 0.2)),
 a discrete one a value of SPACE), keeping any that lowers it. The held-out maps
@@ -102,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
         def score(params: dict) -> float:
             got, first = _to99(pool, maps, "territory", params, args.orderings, args.loop)
             value = sum(got[m] / goals[m] for m in maps) / len(maps)
+            if args.loop != "offline":  # the goals are the offline loop's (issue 11): its order-0 runs
+                first = _to99(pool, list(ISSUE_GOALS), "territory", params, 1)[1]
             met = all(first[m] <= goal for m, goal in ISSUE_GOALS.items())
             row = {"objective": round(value, 4), "goals_met": met, "params": params}
             print(json.dumps({**row, "to99": list(got.values()), "order0": list(first.values())}), flush=True)

@@ -1,0 +1,50 @@
+"""planner.served: planner serve's scheduler flying sim_vehicle's Flight in-process."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from planner.bench import resolve_map
+from planner.config import PlannerConfig
+from planner.maps import load_map
+from planner.served import served_run
+
+
+@pytest.fixture(scope="module")
+def circle():
+    return load_map(resolve_map("circle"))
+
+
+def test_a_served_run_flies_its_stages_asynchronously_and_a_seed_fixes_it(circle):
+    cfg = PlannerConfig(stages=8)
+    first, again = served_run(circle, cfg), served_run(circle, cfg)
+    assert first.coverage_per_stage == again.coverage_per_stage and first.turns_per_uav == again.turns_per_uav
+    c = first.coverage_per_stage
+    assert len(c) == 8 and all(a <= b for a, b in zip(c, c[1:])) and 0.0 < c[0] < c[-1] < 1.0
+    assert first.uploads == cfg.n_uavs * cfg.stages  # one mission per vehicle-stage: none is lost, none retried
+    # each stage is H cells of Eq. 4 flight: between H straight cells and H diagonal ones (plus the turns)
+    cell_s = circle.georef.cell_size_m / cfg.airspeed_m_s
+    per_stage_s = first.sim_time_s / cfg.stages
+    assert cfg.horizon_steps * cell_s * 0.9 < per_stage_s < cfg.horizon_steps * cell_s * math.sqrt(2.0) * 1.3
+
+
+def test_the_starts_given_are_the_starts_flown(circle):
+    cfg = PlannerConfig(stages=3)
+    starts = circle.start_array(cfg.n_uavs)
+    assert served_run(circle, cfg, starts).coverage_per_stage == served_run(circle, cfg).coverage_per_stage
+    moved = served_run(circle, cfg, starts + np.array([0, 5, 0]))  # every UAV 5 rows further south
+    assert moved.coverage_per_stage != served_run(circle, cfg).coverage_per_stage
+
+
+def test_bench_territory_runs_the_served_loop(capsys):
+    from planner.bench_territory import main
+
+    assert main(["--maps", "malta", "--fitness", "territory", "--stages", "4", "--jobs", "1", "--loop", "served"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("served loop, 4 stages")
+    row = next(line for line in out.splitlines() if line.startswith("| malta |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[2] == "territory" and cells[10:13] == ["-", "-", "-"]  # the offline loop's columns only
