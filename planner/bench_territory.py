@@ -80,7 +80,9 @@ def _one(task: tuple[str, str, int, int, dict, int, str, dict, int, str]) -> dic
     overrides, ordering, loop): the start list reordered by ordering(n, ordering) (the same start cells,
     another UAV order, so another planning order: the chaos probe of --orderings; 0 the file's);
     loop "offline" (planner.offline) or "served" (planner.served: serve's asynchronous scheduler
-    and Eq. 4 flight, in-process; the infeasible, off-area and sd columns are the offline loop's only)."""
+    and Eq. 4 flight, in-process, its upload latencies seeded with the ordering, so the orders
+    differ in the vehicles' phases too; the infeasible, off-area and sd columns are the offline
+    loop's only)."""
     map_name, fitness, stages, seed, params, repeat, starts, planner_keys, order, loop = task
     from dataclasses import replace
 
@@ -98,7 +100,7 @@ def _one(task: tuple[str, str, int, int, dict, int, str, dict, int, str]) -> dic
             start_cells = mission_map.start_array(cfg.n_uavs)
         start_cells = np.asarray(start_cells)[list(ordering(cfg.n_uavs, order))]
         if loop == "served":
-            result = served_run(mission_map, cfg, start_cells)
+            result = served_run(mission_map, cfg, start_cells, latency_seed=order)
         else:
             result = run_offline(mission_map.mission, start_cells, cfg)
         times = np.asarray(result.planning_time_per_stage_s)

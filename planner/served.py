@@ -9,12 +9,13 @@ weight set tuned offline can therefore be worse in serve (BENCHMARKS.md Sec. 19)
 serve's: the same Scheduler, fed real MAVLink messages (GLOBAL_POSITION_INT, MISSION_ITEM_REACHED,
 MISSION_CURRENT, encoded with each vehicle's sysid) from the same Flight sim_vehicle steps, at
 the same simulation rate, position rate, acceptance radius, speed-up and upload lead. What it
-leaves out is the radio: an upload is done the moment it is asked for (no latency, no loss), and
-time is simulated, so a run takes what its planning takes, about 1 s for Malta, and a seed fixes
-it. What serve adds on top is measured by serve itself (`planner serve --json`).
+leaves out is the radio: an upload is done after a latency drawn from a seeded generator
+(0.05-1 cell of flight, what planning and an upload take in serve, idle to loaded; the vehicle flies
+on meanwhile, and the waypoints it passed are skipped, as in serve), never lost; time is
+simulated, so a run takes what its planning takes (about 2 s for Malta) and the seeds fix it. What serve adds on top is measured by serve itself (`planner serve --json`).
 
 `served_run(mission_map, cfg, starts)` -> ServedRun: coverage per stage (the scheduler's stage
-records, as `planner serve --json` has them), turns, uploads, the median planning time.
+records, as `planner serve --json` has them), turns, uploads, planning times, the gaps.
 """
 
 from __future__ import annotations
@@ -40,6 +41,11 @@ from sim_vehicle.vehicle import COMPONENT_ID, VehicleConfig, position_message
 
 __all__ = ["ServedRun", "served_run"]
 
+# An upload is done this long after it is asked for, in cells of flight (drawn uniformly): in serve,
+# planning plus an upload and its read-back took a median 7 ms (idle) to 33-47 ms (loaded) of wall
+# time, at most 45-360 ms (BENCHMARKS.md Sec. 8), against 50 ms a cell at serve's default speed-up.
+# The vehicles circle until their first mission comes, so its latency sets their phases.
+UPLOAD_LATENCY_CELLS = (0.05, 1.0)
 # A run that has not ended its stages after this many simulated seconds per planned cell has stalled.
 STALL_FACTOR = 20.0
 
@@ -50,6 +56,8 @@ class ServedRun:
     turns_per_uav: list[int]
     uploads: int
     planning_time_per_stage_s: list[float]
+    gaps_s: list[float]  # simulated seconds a vehicle circled between two stages (0: its mission came in time)
+    skipped_waypoints: int  # waypoints passed while their upload ran (SetCurrent skipped them)
     sim_time_s: float
 
 
@@ -91,9 +99,18 @@ class _Vehicle:
         return [self.message(mavlink2.MAVLink_mission_item_reached_message(seq)), self.message(current)]
 
 
-def served_run(mission_map: MissionMap, cfg: PlannerConfig, starts: np.ndarray | None = None) -> ServedRun:
+def served_run(
+    mission_map: MissionMap,
+    cfg: PlannerConfig,
+    starts: np.ndarray | None = None,
+    *,
+    upload_latency_cells: tuple[float, float] = UPLOAD_LATENCY_CELLS,
+    latency_seed: int = 0,
+) -> ServedRun:
     """Fly cfg.stages stages the way `planner serve` does (the module docstring); `starts` (n, 3)
-    (col, row, heading) default to the map's (mission_map.start_array)."""
+    (col, row, heading) default to the map's (mission_map.start_array). Each upload is done after
+    a latency drawn uniformly from `upload_latency_cells` (cells of flight; (0, 0): at once) by a
+    generator seeded with `latency_seed`."""
     georef = mission_map.georef
     grid = Grid.for_config(mission_map.mission, cfg)
     speedup = resolve_speedup(cfg, georef.cell_size_m)
@@ -115,24 +132,26 @@ def served_run(mission_map: MissionMap, cfg: PlannerConfig, starts: np.ndarray |
         )
         vehicles.append(_Vehicle(i + 1, Georef(lat, lon, 1.0, georef.altitude_m), flight))
         scheduler.identify(i, i + 1, 0.0)
-    position_interval_s = georef.cell_size_m / cfg.airspeed_m_s / cfg.positions_per_cell
     cell_s = georef.cell_size_m / cfg.airspeed_m_s
+    position_interval_s = cell_s / cfg.positions_per_cell
     limit_s = STALL_FACTOR * cell_s * math.sqrt(2.0) * cfg.horizon_steps * (cfg.stages + 1)
+    link = _Link(scheduler, vehicles, np.random.default_rng(latency_seed), upload_latency_cells, cell_s / speedup)
     steps, next_position_s = 0, 0.0
     while not scheduler.finished:
         t_s = steps * dt_s  # simulated; the scheduler's clock is wall time: t / speed-up
         now_s = t_s / speedup
+        link.deliver(now_s)
         if steps:
             for i, v in enumerate(vehicles):
                 for msg in v.step():
-                    _apply(scheduler, vehicles, scheduler.on_message(i, msg, now_s), now_s)
+                    link.apply(scheduler.on_message(i, msg, now_s), now_s)
         if t_s >= next_position_s:
             for i, v in enumerate(vehicles):
                 lat, lon = v.home.xy_m_to_latlon(v.flight.state.x_m, -v.flight.state.y_m)
                 msg = v.message(position_message(v.flight, lat, lon, int(1000 * t_s)))
-                _apply(scheduler, vehicles, scheduler.on_message(i, msg, now_s), now_s)
+                link.apply(scheduler.on_message(i, msg, now_s), now_s)
             next_position_s += position_interval_s
-        _apply(scheduler, vehicles, scheduler.tick(now_s), now_s)
+        link.apply(scheduler.tick(now_s), now_s)
         if t_s > limit_s:
             raise PlannerError(f"served run: stage {len(scheduler.stages) + 1} not ended after {t_s:.0f} simulated s")
         steps += 1
@@ -141,15 +160,44 @@ def served_run(mission_map: MissionMap, cfg: PlannerConfig, starts: np.ndarray |
         [v.turns for v in scheduler.vehicles],
         scheduler.uploads,
         [s.planning_time_s for s in scheduler.stages],
+        list(scheduler.gaps_s),
+        link.skipped_waypoints,
         steps * dt_s,
     )
 
 
-def _apply(scheduler: Scheduler, vehicles: list[_Vehicle], actions: list, now_s: float) -> None:
-    """Perform the scheduler's actions at once: an upload is done the moment it is asked for."""
-    for action in actions:
-        if isinstance(action, Upload):
-            vehicles[action.index].load(action.items)
-            _apply(scheduler, vehicles, scheduler.upload_finished(action.index, now_s), now_s)
-        elif isinstance(action, SetCurrent):
-            vehicles[action.index].seq = action.seq
+class _Link:
+    """The uplink, without a radio: an upload is done `latency` later (the vehicle flies its old
+    mission meanwhile, as it does in serve), then the scheduler hears of it (upload_finished) and
+    a SetCurrent skips what the vehicle passed during the upload."""
+
+    def __init__(
+        self,
+        scheduler: Scheduler,
+        vehicles: list[_Vehicle],
+        rng: np.random.Generator,
+        latency_cells: tuple[float, float],
+        cell_wall_s: float,
+    ) -> None:
+        self.scheduler, self.vehicles, self.rng = scheduler, vehicles, rng
+        self.latency_cells, self.cell_wall_s = latency_cells, cell_wall_s
+        self.in_flight: list[tuple[float, Upload]] = []
+        self.skipped_waypoints = 0
+
+    def apply(self, actions: list, now_s: float) -> None:
+        for action in actions:
+            if isinstance(action, Upload):
+                latency_s = self.rng.uniform(*self.latency_cells) * self.cell_wall_s
+                self.in_flight.append((now_s + latency_s, action))
+            elif isinstance(action, SetCurrent):
+                self.vehicles[action.index].seq = action.seq
+                self.skipped_waypoints += action.seq
+
+    def deliver(self, now_s: float) -> None:
+        """Finish the uploads whose time has come (each vehicle has at most one in flight)."""
+        done = [u for t, u in self.in_flight if t <= now_s]
+        if done:
+            self.in_flight = [(t, u) for t, u in self.in_flight if t > now_s]
+            for upload in done:
+                self.vehicles[upload.index].load(upload.items)
+                self.apply(self.scheduler.upload_finished(upload.index, now_s), now_s)

@@ -85,7 +85,8 @@ turn rate or acceptance radius also resizes the orbit being flown (a loiter radi
 flyable); the acceptance radius keeps its value when the airspeed or turn rate changes. A rate set
 replaces what SET_MESSAGE_INTERVAL had set for that stream.
 
-Flight: constant airspeed, turn rate limited (Eq. 4); toward the current mission item.
+Flight (sim_vehicle.flight.Flight, pure, which planner.served flies too): constant airspeed, turn
+rate limited (Eq. 4); toward the current mission item.
 - NAV_WAYPOINT (16): reached inside acceptance_radius_m (MISSION_ITEM_REACHED, then the next).
 - NAV_LOITER_UNLIM (17): orbit the item's lat/lon at radius |param3|, clockwise for param3 >= 0
   (MAVLink: positive = clockwise; 0 takes the default radius, clockwise as ArduPilot), counter-
