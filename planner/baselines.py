@@ -67,6 +67,7 @@ __all__ = [
     "lower_bound_stages",
     "safe_poses",
     "transit_turns",
+    "travel_bound_stages",
 ]
 
 _MOVE_ORDER = (0, 1, -1)  # straight, left, right: the fixed order of every tie-break
@@ -95,6 +96,38 @@ def lower_bound_stages(
     if needed <= 0:
         return 0
     return math.ceil(needed / (n_uavs * per_move * horizon_steps))
+
+
+def travel_bound_stages(
+    mission: np.ndarray,
+    starts: np.ndarray,
+    fraction: float,
+    horizon_steps: int,
+    radius_cells: int = 1,
+    diagonal: bool = False,
+) -> int:
+    """lower_bound_stages with the flight to the mission counted: the UAV at start (col, row) sees
+    no mission cell before max(0, d - r) moves, d its chessboard distance to the nearest one (a
+    move changes each coordinate by at most 1), and is then given its whole first window and the
+    lane's (or diagonal's) new cells a move, as lower_bound_stages gives each UAV from move 0.
+    For starts over the mission it is lower_bound_stages; from the raster's corners of an island
+    it is what the transit costs on top (Malta from the corners: 28 stages to 99 %, against 24)."""
+    side = 2 * radius_cells + 1
+    per_move = 2 * side - 1 if diagonal else side
+    rows, cols = np.nonzero(mission)
+    if not len(rows):
+        return 0
+    starts = np.asarray(starts, dtype=np.int64).reshape(-1, 3)
+    d = np.maximum(np.abs(rows[None, :] - starts[:, 1:2]), np.abs(cols[None, :] - starts[:, 0:1])).min(axis=1)
+    travel_moves = np.maximum(0, d - radius_cells)
+    needed = math.ceil(fraction * len(rows) - 1e-9)
+    stage = 0
+    while True:
+        moves = stage * horizon_steps - travel_moves  # moves flown after its window first reaches the mission
+        arrived = moves >= 0
+        if int(np.sum(arrived * (side * side + per_move * np.maximum(moves, 0)))) >= needed:
+            return stage
+        stage += 1
 
 
 # --- flyable states and shortest move sequences ---------------------------------------------

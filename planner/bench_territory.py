@@ -3,7 +3,9 @@
 Each map is run offline (planner.offline.run_offline) with the default config (4 UAVs, H = 7,
 exact optimiser, cd = 20, sd = 1.5), seed 0, a budget of --stages stages, once per fitness; the
 canonical maps start from the starts in their files, the islands from the corners (as
-planner.bench does). Prints a Markdown table: stages to 95 / 99 / 99.9 %, coverage after 50 and
+planner.bench does). Prints a Markdown table: the lane yardstick to 99 % (baselines.lower_bound_stages)
+and the same with the flight from the starts to the mission counted (baselines.travel_bound_stages),
+stages to 95 / 99 / 99.9 %, coverage after 50 and
 100 stages, turns per UAV (mean), the UAV-stages flown on the least-violating path because none
 was feasible (the core's fallback) and those of them flown out of the flyable area, the (step,
 pair) closer than sd in the paths flown, and the median planning time per stage (ms, all UAVs), over the
@@ -28,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.baselines import lower_bound_stages
+from planner.baselines import lower_bound_stages, travel_bound_stages
 from planner.bench import resolve_map
 from planner.bench_efficiency import sd_conflicts, stages_to
 from planner.config import ConfigError, PlannerConfig
@@ -122,6 +124,9 @@ def _one(task: tuple[str, str, int, int, dict, int, str, dict, int, str]) -> dic
         "ms99": 1000.0 * min(medians_work),
         "bound": lower_bound_stages(
             mission_map.n_mission_cells, 0.99, cfg.n_uavs, cfg.horizon_steps, cfg.view_radius_cells
+        ),
+        "travel_bound": travel_bound_stages(
+            mission_map.mission, start_cells, 0.99, cfg.horizon_steps, cfg.view_radius_cells
         ),
         "infeasible": None,
         "conflicts": None,
@@ -369,12 +374,12 @@ def main(argv: list[str] | None = None) -> int:
         f"wall {time.perf_counter() - t0:.0f} s"
     )
     print(
-        "| map | set | fitness | lane bound 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | infeasible UAV-stages | of which off the area | sd conflicts | ms/stage to 99 % | ms/stage |"
+        "| map | set | fitness | lane bound 99 % | lane + travel 99 % | to 95 % | to 99 % | to 99.9 % | % at 50 | % at 100 | turns/UAV | infeasible UAV-stages | of which off the area | sd conflicts | ms/stage to 99 % | ms/stage |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['map']} | {r['set']} | {r['fitness']} | {r['bound']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
+            f"| {r['map']} | {r['set']} | {r['fitness']} | {r['bound']} | {r['travel_bound']} | {_cell(r['to95'])} | {_cell(r['to99'])} | {_cell(r['to999'])} | "
             f"{r['at50']:.2f} | {r['at100']:.2f} | {r['turns']:.0f} | {_cell(r['infeasible'])} | {_cell(r['off_area'])} | {_cell(r['conflicts'])} | {r['ms99']:.2f} | {r['ms']:.2f} |"
         )
     return 0

@@ -70,4 +70,4 @@ def test_bench_territory_runs_the_served_loop(capsys):
     assert out.startswith("served loop, 4 stages")
     row = next(line for line in out.splitlines() if line.startswith("| malta |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[2] == "territory" and cells[10:13] == ["-", "-", "-"]  # the offline loop's columns only
+    assert cells[2] == "territory" and cells[11:14] == ["-", "-", "-"]  # the offline loop's columns only

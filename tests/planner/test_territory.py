@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from planner import decsmu
+from planner.bench import resolve_map
 from planner.config import FITNESSES, PlannerConfig
 from planner.decsmu import Grid, _context, initial_state, plan_one, plan_stage
 from planner.fitness import INFEASIBLE_PENALTY, PlanContext, paper_fitness
+from planner.maps import load_map
 from planner.offline import run_offline
 from planner.territory import territory_context
 
@@ -295,6 +297,27 @@ def test_stages_to_and_the_lane_yardstick():
     assert [lower_bound_stages(n, 0.99, 4, 7) for n in (5024, 4200, 4983, 2562, 2024)] == [59, 50, 59, 30, 24]
 
 
+def test_the_lane_yardstick_with_travel_counts_the_flight_to_the_mission():
+    from planner.baselines import lower_bound_stages, travel_bound_stages
+
+    disc = load_map(resolve_map("circle"))
+    over = np.array([[30, 30, 0], [70, 30, 6], [70, 70, 4], [30, 70, 2]])  # every start over the disc
+    assert travel_bound_stages(disc.mission, over, 0.99, 7) == lower_bound_stages(int(disc.mission.sum()), 0.99, 4, 7)
+    # a UAV that never reaches the disc within the bound adds nothing: the bound of the other three
+    n = int(disc.mission.sum())
+    far = over.copy()
+    far[3] = (-5000, 50, 0)
+    assert travel_bound_stages(disc.mission, far, 0.99, 7) == lower_bound_stages(n, 0.99, 3, 7)
+    # one 10 H moves (+ r) away joins 10 stages late: between the two
+    near = over.copy()
+    rows, cols = np.nonzero(disc.mission)
+    near[3] = (int(cols.min()) - 1 - 70, int(rows[np.argmin(cols)]), 0)
+    got = travel_bound_stages(disc.mission, near, 0.99, 7)
+    assert lower_bound_stages(n, 0.99, 4, 7) < got < lower_bound_stages(n, 0.99, 3, 7)
+    malta = load_map(resolve_map("malta"))  # from the raster's corners, 2-6 stages off the islands
+    assert travel_bound_stages(malta.mission, malta.start_array(4), 0.99, 7) == 28
+
+
 def test_bench_territory_prints_a_row_per_map_and_fitness(capsys):
     from planner.bench_territory import main
 
@@ -314,7 +337,7 @@ def test_bench_territory_takes_planner_config_overrides_and_refuses_bad_ones(cap
     assert "config {'comm_distance_cells': 1000}" in far and "config default" in near
 
     def row(out):
-        return next(line for line in out.splitlines() if line.startswith("| island |")).split(" | ")[7]
+        return next(line for line in out.splitlines() if line.startswith("| island |")).split(" | ")[8]
 
     assert row(near) != row(far)  # every pair in range from stage 1: another run (its % at 50 column here)
     for bad in ('{"comm_distance_cells": -1}', '{"bogus": 1}', "[1", "3"):
