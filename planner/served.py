@@ -69,13 +69,12 @@ class _Vehicle:
         self.home = home
         self.flight = flight
         self.codec = new_codec(sysid, COMPONENT_ID)
-        self.items: list[MissionItem] = []
-        self.version = 0
+        self.version = 0  # of its mission, as MissionServer counts them
         self.seq = 0
 
     def load(self, items: list[MissionItem]) -> None:
         """A completed upload: the mission replaced, item 0 current (as MissionServer does)."""
-        self.items, self.version, self.seq = items, self.version + 1, 0
+        self.version, self.seq = self.version + 1, 0
         targets = []
         for item in items:
             east_m, south_m = self.home.latlon_to_xy_m(item.lat_deg, item.lon_deg)
