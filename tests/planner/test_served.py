@@ -62,6 +62,18 @@ def test_the_latency_seed_sets_the_vehicles_phases(circle):
     assert len({tuple(r) for r in runs}) > 1
 
 
+def test_territory_covers_faster_than_guided_in_serves_loop(circle):
+    """Issue 11's rule for the default, in serve's loop: territory ahead of guided (stage 45 of
+    the circle, 2 latency seeds; over 8 orders territory's worst reaches 99 % 16 stages before
+    guided's best, BENCHMARKS.md Sec. 19)."""
+    for seed in (0, 1):
+        got = {
+            f: served_run(circle, PlannerConfig(fitness=f, stages=45), latency_seed=seed).coverage_per_stage[-1]
+            for f in ("guided", "territory")
+        }
+        assert got["territory"] > got["guided"] + 0.02
+
+
 def test_bench_territory_runs_the_served_loop(capsys):
     from planner.bench_territory import main
 
