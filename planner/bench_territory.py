@@ -322,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         default="offline",
         help="offline: planner.offline (synchronous stages, grid paths flown exactly; what the issue and planner bench "
         "measure); served: planner.served (planner serve's asynchronous scheduler and Eq. 4 flight, in-process, "
-        "uploads instant) (default offline)",
+        "upload latencies seeded by the order) (default offline)",
     )
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
     p.add_argument("--params", default="", help="JSON overrides of planner.territory.TerritoryWeights (tuning)")

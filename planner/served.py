@@ -8,11 +8,13 @@ every UAV plans at each stage boundary, in a fixed order, and flies its grid pat
 weight set tuned offline can therefore be worse in serve (BENCHMARKS.md Sec. 19). This loop is
 serve's: the same Scheduler, fed real MAVLink messages (GLOBAL_POSITION_INT, MISSION_ITEM_REACHED,
 MISSION_CURRENT, encoded with each vehicle's sysid) from the same Flight sim_vehicle steps, at
-the same simulation rate, position rate, acceptance radius, speed-up and upload lead. What it
-leaves out is the radio: an upload is done after a latency drawn from a seeded generator
-(0.05-1 cell of flight, what planning and an upload take in serve, idle to loaded; the vehicle flies
-on meanwhile, and the waypoints it passed are skipped, as in serve), never lost; time is
-simulated, so a run takes what its planning takes (about 2 s for Malta) and the seeds fix it. What serve adds on top is measured by serve itself (`planner serve --json`).
+the same simulation rate, position rate, acceptance radius, speed-up and upload lead.
+
+What it leaves out is the radio. An upload is done after a latency drawn from a seeded generator
+(0.05-1 cell of flight: what planning and an upload take in serve, idle to loaded); the vehicle
+flies on meanwhile, and the waypoints it passed are skipped, as in serve. No upload is lost.
+Time is simulated, so a run takes what its planning takes (1.6 s for Malta's 60 stages) and the
+seeds fix it. What serve adds on top is measured by serve itself (`planner serve --json`).
 
 `served_run(mission_map, cfg, starts)` -> ServedRun: coverage per stage (the scheduler's stage
 records, as `planner serve --json` has them), turns, uploads, planning times, the gaps.
@@ -36,7 +38,7 @@ from planner.errors import PlannerError
 from planner.maps import MissionMap
 from planner.scheduler import Scheduler, SetCurrent, Upload
 from sim_vehicle.dynamics import State, compass_deg_to_theta
-from sim_vehicle.flight import Flight, Target
+from sim_vehicle.flight import Flight, mission_targets
 from sim_vehicle.vehicle import COMPONENT_ID, VehicleConfig, position_message
 
 __all__ = ["ServedRun", "served_run"]
@@ -75,11 +77,7 @@ class _Vehicle:
     def load(self, items: list[MissionItem]) -> None:
         """A completed upload: the mission replaced, item 0 current (as MissionServer does)."""
         self.version, self.seq = self.version + 1, 0
-        targets = []
-        for item in items:
-            east_m, south_m = self.home.latlon_to_xy_m(item.lat_deg, item.lon_deg)
-            targets.append(Target(east_m, -south_m, item.z, item.command, item.param3))
-        self.flight.set_targets(targets)
+        self.flight.set_targets(mission_targets(items, self.home))
 
     def message(self, msg: mavlink2.MAVLink_message) -> mavlink2.MAVLink_message:
         msg.pack(self.codec)  # the header: our sysid, as the scheduler checks

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from mission_io.missions import MAV_CMD_NAV_LOITER_UNLIM
+from mission_io.georef import Georef
+from mission_io.missions import MAV_CMD_NAV_LOITER_UNLIM, MissionItem
 from sim_vehicle.dynamics import State, step
 from sim_vehicle.guidance import (
     distance_m,
@@ -22,7 +23,7 @@ from sim_vehicle.guidance import (
     turn_rate_command,
 )
 
-__all__ = ["ORBIT_ARRIVAL_FRACTION", "ORBIT_ARRIVAL_MIN_M", "Flight", "Orbit", "Target"]
+__all__ = ["ORBIT_ARRIVAL_FRACTION", "ORBIT_ARRIVAL_MIN_M", "Flight", "Orbit", "Target", "mission_targets"]
 
 # A loiter item is "reached" once the vehicle is this close to its circle (fraction of the radius, at least the floor).
 ORBIT_ARRIVAL_FRACTION = 0.05
@@ -50,6 +51,15 @@ class Target:
     z_m: float
     command: int
     param3: float
+
+
+def mission_targets(items: list[MissionItem], home: Georef) -> list[Target]:
+    """A mission's items where the vehicle flies them: local metres about `home` (x east, y north)."""
+    targets = []
+    for item in items:
+        east_m, south_m = home.latlon_to_xy_m(item.lat_deg, item.lon_deg)
+        targets.append(Target(east_m, -south_m, item.z, item.command, item.param3))
+    return targets
 
 
 class Flight:

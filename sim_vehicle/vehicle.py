@@ -125,7 +125,7 @@ from mission_io.signing import Signing
 from sim_vehicle.defaults import AIRSPEED_M_S, MAX_TELEMETRY_WALL_HZ, MAX_TURN_RATE_DEG_S
 from sim_vehicle.dynamics import State, compass_deg_to_theta, theta_to_compass_deg
 from sim_vehicle.errors import VehicleConfigError
-from sim_vehicle.flight import Flight, Orbit, Target
+from sim_vehicle.flight import Flight, Orbit, mission_targets
 from sim_vehicle.guidance import default_acceptance_radius_m
 
 __all__ = [
@@ -905,11 +905,7 @@ class SimVehicle:
         if self.server.version == self._mission_version:
             return
         self._mission_version = self.server.version
-        targets = []
-        for item in self.server.items:
-            east_m, south_m = self.home.latlon_to_xy_m(item.x / 1e7, item.y / 1e7)
-            targets.append(Target(east_m, -south_m, item.z, item.command, item.param3))
-        self.flight.set_targets(targets)
+        self.flight.set_targets(mission_targets(self.server.items, self.home))
 
     # -- flying ----------------------------------------------------------------------------
 

@@ -8,8 +8,8 @@ start list (the same start cells, another planning order: planner.bench_territor
 the rolls of the list come first), so a weight is judged by more than one chaotic run. With
 --require-goals a point that misses one of issue 11's goals in its order-0 runs is never the
 best. --loop served runs the objective on planner.served (serve's asynchronous loop); the goals
-are still checked on the offline loop's order-0 runs, as the issue states them. The search: first the defaults and the --start points, then N random points of SPACE
-(seeded), then either the coordinate search from the best (each key through its values, keeping
+are still checked on the offline loop's order-0 runs, as the issue states them. The search:
+first the defaults and the --start points, then N random points of SPACE (seeded), then either the coordinate search from the best (each key through its values, keeping
 any change that lowers the objective) or, with --local N, N seeded perturbations of the best (one to three keys: a continuous weight times exp(N(0, 0.2)),
 a discrete one a value of SPACE), keeping any that lowers it. The held-out maps
 (gen_islands.HELD_OUT) are never run.
