@@ -31,6 +31,17 @@ leaves behind and by where it ends as well as by what it finds:
   of any cell when its territory has none), so two UAVs in range stop chasing the same fragment.
   Weighting the cells of a neighbour's side lower as well was measured and left out
   (neighbour_weight 0.3: 99 % later on 6 of the 8 tuning maps, BENCHMARKS.md Sec. 19).
+- Specks (2026-12-23). The nearest unsearched cell of its territory steers the UAV (d_end)
+  unless it lies in a speck: an 8-connected fragment of at most SPECK_CELLS (3) cells. Then d_end
+  is the distance to the fragments of its territory larger than that within SPECK_RADIUS_CELLS
+  (40) of it, and the specks wait until they are the nearest work left (a path that passes one
+  still takes it: its hole weight). Before, a UAV alone on an island flew a stage or two to each
+  speck its lanes had left before moving on (Malta's Gozo UAV: 0-7 new cells a stage for 8
+  stages). Over 24 planning orders the mean stages to 99 % summed over the eleven maps of
+  BENCHMARKS.md Sec. 19 fell from 552.6 to 542.6 offline, and from 546.5 to 544.8 in the served
+  loop (8 orders). A rate rule, the fragment that pays best for the trip (s / (d + 7 + s / 3)),
+  was measured worse (Malta 37.0 against 32.3 over 12 orders): it leaves the strips along a
+  sweep for the open ground beyond.
 - Edge guard. A path whose end, EDGE_AHEAD_CELLS (3) further along its end heading, lies beyond
   the flyable area costs EDGE_COST (1, more than any path's coverage terms). Without it, the UAVs
   that travel through the margin (flat landscape, look-ahead) ended stages at the flyable edge
@@ -76,8 +87,10 @@ radius), so the memory grows with the
 distance to the work, not with the map; only the options that partition the whole map read a
 square over the whole raster. (Before 2026-12-18 the flat landscape read that square too: 112 MB
 at the peak of a 2-stage run on 1,400 x 1,400 cells, against the 5.4 MB of planner.budget's
-formula; 5.8 MB now, tests/planner/test_big_maps.py.) The hook in the core is one branch in
-fitness.score_paths and one in decsmu._context (PlanContext.territory).
+formula; 5.8 MB now, tests/planner/test_big_maps.py.) The speck rule labels the patch's cells of
+its territory (scipy.ndimage.label) and, when they hold a piece of at most SPECK_CELLS or nothing,
+reads the 81 x 81 box of SPECK_RADIUS_CELLS: a fixed size, whatever the map's. The hook in the
+core is one branch in fitness.score_paths and one in decsmu._context (PlanContext.territory).
 """
 
 from __future__ import annotations
@@ -116,6 +129,8 @@ class TerritoryWeights:
     neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
     end_game: str = "nearest"  # flat landscape: "nearest" cell of its territory, or "assign" fragments
     fragment_cells: int = 100  # "assign": a fragment takes one UAV per this many cells (at most all)
+    speck_cells: int = 3  # a fragment of at most this many cells is headed for only when no larger one is near
+    speck_radius_cells: int = 40  # "near": within this many cells (a box around the UAV; 0: the speck rule off)
     balance_iterations: int = 0  # > 0: territories balanced like DARP (whole map, this many offset steps)
     edge_ahead_cells: int = 3  # a path whose end, this many cells further along its end heading, ...
     edge_cost: float = 1.0  # ... leaves the flyable area costs this much (0: off)
@@ -126,6 +141,7 @@ TERRITORY = TerritoryWeights()
 # nearest cell of select(unsearched box, its rect (row0, row1, col0, col1)) (None: every unsearched
 # cell), by an outward search (decsmu._outward_distances); None when no cell is one
 Nearest = Callable[[int, Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None], np.ndarray | None]
+_EIGHT = np.ones((3, 3), dtype=bool)  # 8-connectivity for scipy.ndimage.label
 _AHEAD: dict[tuple[int, int, int], tuple[PathGeometry, np.ndarray]] = {}
 
 
@@ -298,7 +314,24 @@ def territory_context(
         balanced = _balanced(whole_map(), pr, pc, neighbours, k.balance_iterations)
         own = balanced[cut, cut]
     target = patch if own is None else patch & own
-    if target.any():  # work of its own near: distances within the patch (every path ends inside it)
+    wide = None  # the speck rule's distances, from the box of speck_radius_cells around the UAV
+    if k.speck_radius_cells and unsearched_left and k.end_game == "nearest" and balanced is None:
+        if not target.any() or not np.array_equal(_without_specks(target, k.speck_cells, inside=False), target):
+            # pieces of at most speck_cells in the patch (specks, or the tips of larger fragments
+            # beyond it), or nothing of its own: the box tells which, and the larger ones come first
+            half = max(k.speck_radius_cells, radius)
+            span_box = np.arange(-half, half + 1)
+            mine = _own(span_box[:, None], span_box[None, :], neighbours)
+            box = around(half)
+            if mine is not None:
+                box &= mine
+            larger = _without_specks(box, k.speck_cells) if box.any() else box
+            if larger.any():
+                inner = slice(half - radius, half + radius + 1)
+                wide = distance_transform_cdt(~larger, metric="chessboard")[inner, inner]
+    if wide is not None:
+        distance_flat = np.append(wide.ravel(), 0).astype(np.float32)
+    elif target.any():  # work of its own near: distances within the patch (every path ends inside it)
         distance_flat = _paste(shape, distance_transform_cdt(~target, metric="chessboard"), radius, radius)
     elif unsearched_left and nearest is not None and k.end_game == "nearest" and balanced is None:
         # the flat landscape: the nearest unsearched cell of its territory anywhere, else any (an
@@ -356,6 +389,19 @@ def _relative(rect: tuple[int, int, int, int], row: int, col: int) -> tuple[np.n
     return rows, np.arange(rect[2], rect[3], dtype=np.int32)[None, :] - np.int32(col)
 
 
+def _without_specks(cells: np.ndarray, most: int, inside: bool = True) -> np.ndarray:
+    """`cells` without its specks: its 8-connected fragments of at most `most` cells; with
+    `inside`, only those that lie inside it (one touching its border may go on beyond: kept)."""
+    labels, n = label(cells, structure=_EIGHT)
+    if not n:
+        return cells
+    speck = np.bincount(labels.ravel(), minlength=n + 1) <= most
+    speck[0] = False
+    if inside:
+        speck[labels[0]] = speck[labels[-1]] = speck[labels[:, 0]] = speck[labels[:, -1]] = False
+    return cells & ~speck[labels]
+
+
 def _balanced(u: np.ndarray, pr: int, pc: int, neighbours: list[tuple[int, int]], iterations: int) -> np.ndarray:
     """The unsearched cells of `u` that are this UAV's in a partition balanced like DARP: each cell
     to the UAV (itself, its neighbours) of least chessboard distance minus that UAV's offset, the
@@ -379,7 +425,7 @@ def _assigned(u: np.ndarray, pr: int, pc: int, neighbours: list[tuple[int, int]]
     chessboard distance to a fragment's nearest cell), a fragment of s cells taking up to
     ceil(s / fragment_cells) UAVs. Every UAV is assigned when there are enough fragments; one left
     over heads for its nearest fragment."""
-    labels, n = label(u, structure=np.ones((3, 3), dtype=bool))
+    labels, n = label(u, structure=_EIGHT)
     rr, cc = np.nonzero(u)
     lab = labels[rr, cc]
     index = np.arange(1, n + 1)

@@ -143,6 +143,41 @@ def test_a_neighbour_in_range_moves_the_target_to_this_uavs_own_side():
     assert np.array_equal(weights(shared), weights(alone))
 
 
+def test_a_speck_near_waits_while_a_larger_fragment_is_in_the_box():
+    """The speck rule: a fragment of at most speck_cells cells is headed for only when no larger
+    one of its territory lies within speck_radius_cells; a speck alone is still headed for, and so
+    is a small piece of the patch that the box shows to be part of a larger fragment."""
+    from planner import territory
+
+    mission = np.zeros((60, 80), dtype=bool)
+    mission[20, 33] = True  # a speck of 1 cell, 3 cells east of the UAV at (30, 20)
+    mission[14:26, 52:60] = True  # a block of 96 cells, 22 cells east: beyond the patch (radius 13)
+    grid = Grid.for_config(mission, TERR)
+    u = grid.padded(mission)
+
+    def distances(weights, mission_u=u, others=NOBODY):
+        ctx = territory_context(around_padded(grid, mission_u, 30, 20), 30, 20, others, TERR, grid, weights)
+        return ctx, lambda c, r: ctx.distance_flat[patch_at(ctx, 30, 20, c, r)]
+
+    _, d = distances(territory.TERRITORY)
+    assert d(30, 20) == 22 and d(37, 20) == 15  # toward the block: the speck is not the target
+    _, d = distances(replace(territory.TERRITORY, speck_radius_cells=0))  # the rule off
+    assert d(30, 20) == 3 and d(33, 20) == 0
+    _, d = distances(replace(territory.TERRITORY, speck_radius_cells=20))  # the block beyond the box
+    assert d(30, 20) == 3
+    by_the_block = np.array([[50 + k, 20] for k in range(7)], dtype=np.int64)[None]  # a UAV in range there
+    _, d = distances(territory.TERRITORY, others=by_the_block)
+    assert d(30, 20) == 3  # the block is on the neighbour's side: the speck is this UAV's
+    only_speck = mission.copy()
+    only_speck[14:26, 52:60] = False
+    _, d = distances(territory.TERRITORY, grid.padded(only_speck))
+    assert d(30, 20) == 3  # nothing larger anywhere: the speck
+    tip = mission.copy()
+    tip[20, 34:52] = True  # the speck now leads to the block along a line out of the patch
+    _, d = distances(territory.TERRITORY, grid.padded(tip))
+    assert d(30, 20) == 3  # part of a larger fragment: the nearest cell again
+
+
 def test_a_hole_in_the_searched_ground_is_worth_more_than_open_ground():
     mission = np.ones((40, 40), dtype=bool)
     searched = np.zeros_like(mission)
