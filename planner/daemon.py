@@ -62,8 +62,10 @@ __all__ = ["Daemon", "ServeResult", "resolve_speedup", "serve"]
 HEARTBEAT_PERIOD_S = 1.0
 
 
-class _Stop(Exception):
-    """SIGTERM, turned into a clean stop like Ctrl-C."""
+class _Stop(BaseException):
+    """SIGTERM, turned into a clean stop like Ctrl-C (a BaseException, as KeyboardInterrupt is:
+    no `except Exception` on its way swallows it); also raised by the loop for a stop signal whose
+    own exception was dropped (_signals_stop)."""
 
 
 def resolve_speedup(cfg: PlannerConfig, cell_size_m: float) -> float:
@@ -148,6 +150,7 @@ class Daemon:
         self._heard_any = False
         self.gcs: list[Link] = []
         self.scheduler: Scheduler | None = None
+        self._stop_signalled = False  # set by SIGINT or SIGTERM (_signals_stop)
         self.uplinks: Uplinks | None = None
         self.reporter: StageReporter | None = None
         # The vehicle URLs first, then the live view: a bad URL or a port in use fails here, before
@@ -323,6 +326,8 @@ class Daemon:
     def _loop(self) -> None:
         next_beat = 0.0
         while True:
+            if self._stop_signalled:
+                raise _Stop()
             now = time.monotonic()
             if now >= next_beat:
                 self.fleet.heartbeat()
@@ -339,7 +344,7 @@ class Daemon:
             self._pump(0.005)
 
     def run(self) -> ServeResult:
-        with _sigterm_stops():
+        with _signals_stop(self):
             self._run()
         return self.result
 
@@ -413,17 +418,24 @@ def _main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
-def _raise_stop(*_: object) -> None:
-    raise _Stop()
-
-
 @contextmanager
-def _sigterm_stops() -> Iterator[None]:
-    """SIGTERM raises `_Stop` inside (on the main thread); both handlers are restored after."""
+def _signals_stop(daemon: Daemon) -> Iterator[None]:
+    """Inside (on the main thread), SIGINT raises KeyboardInterrupt (where Python's own handler had
+    it) and SIGTERM `_Stop`, and both
+    set daemon._stop_signalled, which its loop checks each turn: Python prints and drops an
+    exception raised while it runs a finalizer (__del__, a weakref callback), and a signal's
+    handler can run there. Both handlers are restored after."""
     if not _main_thread():
         yield
         return
-    handlers = signal.getsignal(signal.SIGINT), signal.signal(signal.SIGTERM, _raise_stop)
+
+    def stop(signum: int, _frame: object) -> None:
+        daemon._stop_signalled = True
+        raise KeyboardInterrupt() if signum == signal.SIGINT else _Stop()
+
+    handlers = signal.getsignal(signal.SIGINT), signal.signal(signal.SIGTERM, stop)
+    if handlers[0] is signal.default_int_handler:  # not where SIGINT is ignored (a background job) or taken
+        signal.signal(signal.SIGINT, stop)
     try:
         yield
     finally:

@@ -162,6 +162,35 @@ def test_sigint_mid_run_leaves_a_complete_log(tmp_path):
     assert sum(m.topic.endswith("GLOBAL_POSITION_INT") for m in messages) > 20
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the dropped interrupt
+def test_a_ctrl_c_that_lands_in_a_finalizer_still_stops_serve(tmp_path):
+    """Python prints and drops an exception raised while it runs a finalizer (__del__, a weakref
+    callback), a KeyboardInterrupt from Ctrl-C's handler too. That once left serve running 30 s
+    after SIGINT (test_sigint_mid_run_leaves_a_complete_log, 2026-12-23: the stacks showed its loop
+    running on). The handler also sets a flag the loop checks, so the stop is not lost."""
+    from planner.daemon import Daemon
+
+    class InterruptedFinalizer:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline:  # the handler runs here, between two bytecodes
+                pass
+
+    mission_map = load_map(MAPS / "circle.yaml")
+    cfg = PlannerConfig(stages=40, n_uavs=2)
+
+    def on_status(text, stage):
+        if stage == 2:
+            InterruptedFinalizer()  # made and dropped: its __del__ runs now, and swallows the interrupt
+
+    daemon = Daemon(mission_map, cfg, log_path=tmp_path / "cut.mcap", on_status=on_status)
+    result = daemon.run()
+    assert result.interrupted
+    assert len(result.coverage_per_stage) < 10, len(result.coverage_per_stage)
+    assert any(m.topic == "/planner/summary" for m in read_log(tmp_path / "cut.mcap"))
+
+
 def test_a_dead_vehicle_and_garbage_packets_do_not_stop_the_daemon(tmp_path):
     import os as _os
     import socket
