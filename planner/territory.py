@@ -31,17 +31,16 @@ leaves behind and by where it ends as well as by what it finds:
   of any cell when its territory has none), so two UAVs in range stop chasing the same fragment.
   Weighting the cells of a neighbour's side lower as well was measured and left out
   (neighbour_weight 0.3: 99 % later on 6 of the 8 tuning maps, BENCHMARKS.md Sec. 19).
-- Specks (2026-12-23). The nearest unsearched cell of its territory steers the UAV (d_end)
-  unless it lies in a speck: an 8-connected fragment of at most SPECK_CELLS (3) cells. Then d_end
-  is the distance to the fragments of its territory larger than that within SPECK_RADIUS_CELLS
-  (40) of it, and the specks wait until they are the nearest work left (a path that passes one
-  still takes it: its hole weight). Before, a UAV alone on an island flew a stage or two to each
-  speck its lanes had left before moving on (Malta's Gozo UAV: 0-7 new cells a stage for 8
-  stages). Over 24 planning orders the mean stages to 99 % summed over the eleven maps of
-  BENCHMARKS.md Sec. 19 fell from 552.6 to 542.6 offline, and from 546.5 to 544.8 in the served
-  loop (8 orders). A rate rule, the fragment that pays best for the trip (s / (d + 7 + s / 3)),
-  was measured worse (Malta 37.0 against 32.3 over 12 orders): it leaves the strips along a
-  sweep for the open ground beyond.
+- Specks (2026-12-23). In the end game, when the patch holds under a stage's work of its own
+  (5 H unsearched cells of its territory, or none), the nearest such cell steers the UAV (d_end)
+  only if it lies in no speck: an 8-connected fragment of at most SPECK_CELLS (3) cells. Else
+  d_end is the distance to the fragments of its territory larger than that within
+  SPECK_RADIUS_CELLS (40) of it, and the specks wait until they are the nearest work left (a path
+  that passes one still takes it: its hole weight). Before, a UAV alone on an island flew a stage
+  or two to each speck its lanes had left before moving on (Malta's Gozo UAV: 0-7 new cells a
+  stage for 8 stages). Measured by the mean over planning orders (BENCHMARKS.md Sec. 19, "Specks
+  wait"). A rate rule, the fragment that pays best for the trip (s / (d + 7 + s / 3)), was
+  measured worse: it leaves the strips along a sweep for the open ground beyond.
 - Edge guard. A path whose end, EDGE_AHEAD_CELLS (3) further along its end heading, lies beyond
   the flyable area costs EDGE_COST (1, more than any path's coverage terms). Without it, the UAVs
   that travel through the margin (flat landscape, look-ahead) ended stages at the flyable edge
@@ -87,10 +86,12 @@ radius), so the memory grows with the
 distance to the work, not with the map; only the options that partition the whole map read a
 square over the whole raster. (Before 2026-12-18 the flat landscape read that square too: 112 MB
 at the peak of a 2-stage run on 1,400 x 1,400 cells, against the 5.4 MB of planner.budget's
-formula; 5.8 MB now, tests/planner/test_big_maps.py.) The speck rule labels the patch's cells of
-its territory (scipy.ndimage.label) and, when they hold a piece of at most SPECK_CELLS or nothing,
-reads the 81 x 81 box of SPECK_RADIUS_CELLS: a fixed size, whatever the map's. The hook in the
-core is one branch in fitness.score_paths and one in decsmu._context (PlanContext.territory).
+formula; 5.8 MB now, tests/planner/test_big_maps.py.) The speck rule costs nothing while the
+patch holds a stage's work; in the end game it labels the patch's cells of its territory (scipy.ndimage.label) and, when they
+hold a piece of at most SPECK_CELLS or nothing, reads the 81 x 81 box of SPECK_RADIUS_CELLS: a
+fixed size, whatever the map's (planner bench --speed: 2.3 ms a stage of 4 UAVs; 3.4 ms with the
+rule on at every stage, over the 3 ms budget). The hook in the core is one branch in
+fitness.score_paths and one in decsmu._context (PlanContext.territory).
 """
 
 from __future__ import annotations
@@ -315,20 +316,26 @@ def territory_context(
         own = balanced[cut, cut]
     target = patch if own is None else patch & own
     wide = None  # the speck rule's distances, from the box of speck_radius_cells around the UAV
-    if k.speck_radius_cells and unsearched_left and k.end_game == "nearest" and balanced is None:
-        if not target.any() or not np.array_equal(_without_specks(target, k.speck_cells, inside=False), target):
-            # pieces of at most speck_cells in the patch (specks, or the tips of larger fragments
-            # beyond it), or nothing of its own: the box tells which, and the larger ones come first
-            half = max(k.speck_radius_cells, radius)
-            span_box = np.arange(-half, half + 1)
-            mine = _own(span_box[:, None], span_box[None, :], neighbours)
-            box = around(half)
-            if mine is not None:
-                box &= mine
-            larger = _without_specks(box, k.speck_cells) if box.any() else box
-            if larger.any():
-                inner = slice(half - radius, half + radius + 1)
-                wide = distance_transform_cdt(~larger, metric="chessboard")[inner, inner]
+    if (
+        k.speck_radius_cells
+        and unsearched_left
+        and k.end_game == "nearest"
+        and balanced is None
+        and np.count_nonzero(target) <= 5 * horizon  # under a stage's work of its own left in the patch
+        and (not target.any() or not np.array_equal(_without_specks(target, k.speck_cells, inside=False), target))
+    ):
+        # pieces of at most speck_cells in the patch (specks, or the tips of larger fragments
+        # beyond it), or nothing of its own: the box tells which, and the larger ones come first
+        half = max(k.speck_radius_cells, radius)
+        span_box = np.arange(-half, half + 1)
+        mine = _own(span_box[:, None], span_box[None, :], neighbours)
+        box = around(half)
+        if mine is not None:
+            box &= mine
+        larger = _without_specks(box, k.speck_cells) if box.any() else box
+        if larger.any():
+            inner = slice(half - radius, half + radius + 1)
+            wide = distance_transform_cdt(~larger, metric="chessboard")[inner, inner]
     if wide is not None:
         distance_flat = np.append(wide.ravel(), 0).astype(np.float32)
     elif target.any():  # work of its own near: distances within the patch (every path ends inside it)

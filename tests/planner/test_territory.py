@@ -144,9 +144,10 @@ def test_a_neighbour_in_range_moves_the_target_to_this_uavs_own_side():
 
 
 def test_a_speck_near_waits_while_a_larger_fragment_is_in_the_box():
-    """The speck rule: a fragment of at most speck_cells cells is headed for only when no larger
-    one of its territory lies within speck_radius_cells; a speck alone is still headed for, and so
-    is a small piece of the patch that the box shows to be part of a larger fragment."""
+    """The speck rule: with under a stage's work (5 H cells) of its own left in the patch, a
+    fragment of at most speck_cells cells is headed for only when no larger one of its territory
+    lies within speck_radius_cells; a speck alone is still headed for, and so is a small piece of
+    the patch that the box shows to be part of a larger fragment."""
     from planner import territory
 
     mission = np.zeros((60, 80), dtype=bool)
@@ -172,6 +173,10 @@ def test_a_speck_near_waits_while_a_larger_fragment_is_in_the_box():
     only_speck[14:26, 52:60] = False
     _, d = distances(territory.TERRITORY, grid.padded(only_speck))
     assert d(30, 20) == 3  # nothing larger anywhere: the speck
+    busy = mission.copy()
+    busy[8:14, 38:44] = True  # 36 cells of work in the patch as well: over a stage's (5 H = 35)
+    _, d = distances(territory.TERRITORY, grid.padded(busy))
+    assert d(30, 20) == 3  # the rule waits for the end game: the nearest cell, as without it
     tip = mission.copy()
     tip[20, 34:52] = True  # the speck now leads to the block along a line out of the patch
     _, d = distances(territory.TERRITORY, grid.padded(tip))
