@@ -87,10 +87,10 @@ distance to the work, not with the map; only the options that partition the whol
 square over the whole raster. (Before 2026-12-18 the flat landscape read that square too: 112 MB
 at the peak of a 2-stage run on 1,400 x 1,400 cells, against the 5.4 MB of planner.budget's
 formula; 5.8 MB now, tests/planner/test_big_maps.py.) The speck rule costs nothing while the
-patch holds a stage's work; in the end game it labels the patch's cells of its territory (scipy.ndimage.label) and, when they
-hold a piece of at most SPECK_CELLS or nothing, reads the 81 x 81 box of SPECK_RADIUS_CELLS: a
-fixed size, whatever the map's (planner bench --speed: 2.3 ms a stage of 4 UAVs; 3.4 ms with the
-rule on at every stage, over the 3 ms budget). The hook in the core is one branch in
+patch holds a stage's work; in the end game it labels the patch's cells of its territory
+(scipy.ndimage.label) and, when they hold a piece of at most SPECK_CELLS or nothing, reads the
+81 x 81 box of SPECK_RADIUS_CELLS: a fixed size, whatever the map's (planner bench --speed:
+2.1-2.3 ms a stage of 4 UAVs; 3.4 ms with the rule at every stage, over the 3 ms budget). The hook in the core is one branch in
 fitness.score_paths and one in decsmu._context (PlanContext.territory).
 """
 
@@ -130,7 +130,7 @@ class TerritoryWeights:
     neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
     end_game: str = "nearest"  # flat landscape: "nearest" cell of its territory, or "assign" fragments
     fragment_cells: int = 100  # "assign": a fragment takes one UAV per this many cells (at most all)
-    speck_cells: int = 3  # a fragment of at most this many cells is headed for only when no larger one is near
+    speck_cells: int = 3  # end game: a fragment of at most this many cells waits while a larger one is near
     speck_radius_cells: int = 40  # "near": within this many cells (a box around the UAV; 0: the speck rule off)
     balance_iterations: int = 0  # > 0: territories balanced like DARP (whole map, this many offset steps)
     edge_ahead_cells: int = 3  # a path whose end, this many cells further along its end heading, ...
