@@ -421,10 +421,9 @@ def _main_thread() -> bool:
 @contextmanager
 def _signals_stop(daemon: Daemon) -> Iterator[None]:
     """Inside (on the main thread), SIGINT raises KeyboardInterrupt (where Python's own handler had
-    it) and SIGTERM `_Stop`, and both
-    set daemon._stop_signalled, which its loop checks each turn: Python prints and drops an
-    exception raised while it runs a finalizer (__del__, a weakref callback), and a signal's
-    handler can run there. Both handlers are restored after."""
+    it) and SIGTERM `_Stop`, and both set daemon._stop_signalled, which its loop checks each turn:
+    Python prints and drops an exception raised while it runs a finalizer (__del__, a weakref
+    callback), and a signal's handler can run there. Both handlers are restored after."""
     if not _main_thread():
         yield
         return

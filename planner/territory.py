@@ -322,7 +322,7 @@ def territory_context(
         and k.end_game == "nearest"
         and balanced is None
         and np.count_nonzero(target) <= 5 * horizon  # under a stage's work of its own left in the patch
-        and (not target.any() or not np.array_equal(_without_specks(target, k.speck_cells, inside=False), target))
+        and (not target.any() or _specks(target, k.speck_cells, inside=False).any())
     ):
         # pieces of at most speck_cells in the patch (specks, or the tips of larger fragments
         # beyond it), or nothing of its own: the box tells which, and the larger ones come first
@@ -332,7 +332,7 @@ def territory_context(
         box = around(half)
         if mine is not None:
             box &= mine
-        larger = _without_specks(box, k.speck_cells) if box.any() else box
+        larger = box & ~_specks(box, k.speck_cells)
         if larger.any():
             inner = slice(half - radius, half + radius + 1)
             wide = distance_transform_cdt(~larger, metric="chessboard")[inner, inner]
@@ -396,17 +396,17 @@ def _relative(rect: tuple[int, int, int, int], row: int, col: int) -> tuple[np.n
     return rows, np.arange(rect[2], rect[3], dtype=np.int32)[None, :] - np.int32(col)
 
 
-def _without_specks(cells: np.ndarray, most: int, inside: bool = True) -> np.ndarray:
-    """`cells` without its specks: its 8-connected fragments of at most `most` cells; with
-    `inside`, only those that lie inside it (one touching its border may go on beyond: kept)."""
+def _specks(cells: np.ndarray, most: int, inside: bool = True) -> np.ndarray:
+    """The cells of `cells`' specks: its 8-connected fragments of at most `most` cells; with
+    `inside`, only those that lie inside it (one touching its border may go on beyond: not one)."""
     labels, n = label(cells, structure=_EIGHT)
     if not n:
-        return cells
+        return np.zeros(cells.shape, dtype=bool)
     speck = np.bincount(labels.ravel(), minlength=n + 1) <= most
     speck[0] = False
     if inside:
         speck[labels[0]] = speck[labels[-1]] = speck[labels[:, 0]] = speck[labels[:, -1]] = False
-    return cells & ~speck[labels]
+    return speck[labels]
 
 
 def _balanced(u: np.ndarray, pr: int, pc: int, neighbours: list[tuple[int, int]], iterations: int) -> np.ndarray:
