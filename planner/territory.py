@@ -9,8 +9,8 @@ leaves behind and by where it ends as well as by what it finds:
 
 - Hole-first weights (the lane reward). An unsearched mission cell c is worth
   w(c) = 1 + ENCLOSURE (b(c) / 8)^2, b(c) = its 8 neighbours that are not unsearched (searched,
-  outside the mission, beyond the raster): an isolated hole 1 + ENCLOSURE = 5, a cell of open
-  ground 1. A path alongside the searched edge collects the edge cells' bonus, so sweeps close on
+  outside the mission, beyond the raster): an isolated hole 1 + ENCLOSURE = 5.5625, a cell of
+  open ground 1 (ENCLOSURE 4.5625 = 73 / 16: every w is a multiple of 2^-10, exact in float32). A path alongside the searched edge collects the edge cells' bonus, so sweeps close on
   the previous strip instead of leaving a sliver, and a hole is taken in passing, not in the end
   game.
 - score = sum of w over the path's distinct window cells / (5 H)
@@ -20,11 +20,14 @@ leaves behind and by where it ends as well as by what it finds:
   V: the mean of w over a LOOK_BOX x LOOK_BOX box (the work where the path points next);
   d_end: the chessboard distance from the path's end to the nearest unsearched cell of the UAV's
   own territory (distance_transform_cdt); d_max: the padded grid's rows + cols (264 on 100 x 100,
-  where a cell of d_end weighs 0.13 of an open cell, 5 H ATTRACTION / d_max). Turns are nearly
-  free (5 TURN_COST = a quarter of an open cell each): the goal is stages to coverage, and
-  turning is what closes lanes. Weights that reach issue 11's Malta goal offline exist (a search
-  judged by four planning orders, 2026-12-21) but lose 1-6 stages on every goal map in
-  `planner serve`; they are not the default (BENCHMARKS.md Sec. 19, "Tuned for robustness").
+  where a cell of d_end weighs 0.28 of an open cell, 5 H ATTRACTION / d_max). Turns are nearly
+  free (5 TURN_COST = a sixth of an open cell each): the goal is stages to coverage, and turning
+  is what closes lanes. The look-ahead is off (LOOK_AHEAD 0). The constants (since 2026-12-23)
+  are weight set C of BENCHMARKS.md Sec. 19 (tests/tools/tune_territory.py, judged by four
+  planning orders, 2026-12-21), its ENCLOSURE 4.56 taken to the nearest multiple of 1/16. Alone,
+  C reached 99 % later than the weights before it in `planner serve`'s loop; with the speck rule
+  below it is level with them over all eleven maps and sooner on Malta (Sec. 19, "Weight set C
+  with specks waiting").
 - Territory. The UAV's territory is the set of cells no nearer (chessboard) to any UAV in its
   range than to itself: a Voronoi partition among itself and its neighbours. It decides where the
   UAV heads (d_end above, and in the flat landscape the nearest unsearched cell of its territory,
@@ -41,7 +44,7 @@ leaves behind and by where it ends as well as by what it finds:
   stage for 8 stages). Measured by the mean over planning orders (BENCHMARKS.md Sec. 19, "Specks
   wait"). A rate rule, the fragment that pays best for the trip (s / (d + 7 + s / 3)), was
   measured worse: it leaves the strips along a sweep for the open ground beyond.
-- Edge guard. A path whose end, EDGE_AHEAD_CELLS (3) further along its end heading, lies beyond
+- Edge guard. A path whose end, EDGE_AHEAD_CELLS (4) further along its end heading, lies beyond
   the flyable area costs EDGE_COST (1, more than any path's coverage terms). Without it, the UAVs
   that travel through the margin (flat landscape, look-ahead) ended stages at the flyable edge
   headed out of it, where no H-step path of the three 45-degree moves stays inside: the core's
@@ -76,7 +79,9 @@ area's bounds (the config's margin around the raster, known to every UAV before 
 the UAV with nothing left the raster's.
 
 Cost. Weights, box values and distances are computed on a patch of radius H + LOOK_AHEAD_CELLS +
-LOOK_BOX // 2 + 1 cells around the UAV (13 for H = 7; exact, since no path reads beyond it), cut
+LOOK_BOX // 2 + 1 cells around the UAV (15 for H = 7; exact, since no path reads beyond it; with
+the look-ahead off the patch keeps that size: it is also the end game's "near", the speck rule's
+gate, and C was tuned with it), cut
 from the UAV's bit-packed map by decsmu._territory_context, and the path tables gather from them
 as from the unsearched patch; with no unsearched cell in the patch (transit, or all searched) the
 gathers are skipped, every path's gain and look-ahead being 0. In the flat landscape the
@@ -120,12 +125,12 @@ class TerritoryWeights:
     """The constants of the score (module docstring), tuned on BENCHMARKS.md Sec. 19's tuning maps
     by tests/tools/tune_territory.py."""
 
-    enclosure: float = 4.0
-    turn_cost: float = 0.05
-    look_ahead: float = 0.1
-    look_ahead_cells: int = 1
-    look_box_cells: int = 9
-    attraction: float = 1.0
+    enclosure: float = 4.5625
+    turn_cost: float = 0.0335
+    look_ahead: float = 0.0
+    look_ahead_cells: int = 2
+    look_box_cells: int = 11
+    attraction: float = 2.1241
     own_territory: bool = True  # False: head for the nearest unsearched cell of anyone's (ablation)
     neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
     end_game: str = "nearest"  # flat landscape: "nearest" cell of its territory, or "assign" fragments
@@ -133,7 +138,7 @@ class TerritoryWeights:
     speck_cells: int = 3  # end game: a fragment of at most this many cells waits while a larger one is near
     speck_radius_cells: int = 40  # "near": within this many cells (a box around the UAV; 0: the speck rule off)
     balance_iterations: int = 0  # > 0: territories balanced like DARP (whole map, this many offset steps)
-    edge_ahead_cells: int = 3  # a path whose end, this many cells further along its end heading, ...
+    edge_ahead_cells: int = 4  # a path whose end, this many cells further along its end heading, ...
     edge_cost: float = 1.0  # ... leaves the flyable area costs this much (0: off)
 
 
@@ -153,8 +158,9 @@ class TerritoryContext:
 
     gain_flat: w(c) + offset on unsearched cells, 0 elsewhere: a path's sum over its window cells
     is offset x dcov + its gain, so one gather and one sum give both. dcov is read back exactly
-    (offset, a power of two, exceeds any window's gain); so is the gain when every w is a dyadic
-    fraction (ENCLOSURE = 4: w = 1 + b^2 / 16), else within float32 rounding. value_flat: V;
+    (offset, a power of two, exceeds any window's gain), and so is the gain: the float32 values are
+    summed in float64, exactly, so a path's score does not depend on the order of its window
+    cells (a path table's or DE's batch geometry beyond the tables). value_flat: V;
     distance_flat: d_end.
     """
 
@@ -175,8 +181,9 @@ class TerritoryContext:
         n = len(geom.end_flat)
         k = self.weights
         if self.gain_any:  # the main cost of a stage: skipped in transit and once all is searched
-            total = np.take(self.gain_flat, base_flat + geom.window_flat, mode="clip").sum(axis=1)
-            offset = np.float32(self.offset)
+            # float64: the float32 weights sum exactly, in any order of a path's window cells
+            total = np.take(self.gain_flat, base_flat + geom.window_flat, mode="clip").sum(axis=1, dtype=np.float64)
+            offset = self.offset
             cells = np.floor(total / offset)
             gain = total - cells * offset
         else:

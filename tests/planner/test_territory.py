@@ -6,7 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from planner import decsmu
+from planner import decsmu, territory
 from planner.bench import resolve_map
 from planner.config import FITNESSES, PlannerConfig
 from planner.decsmu import Grid, _context, initial_state, plan_one, plan_stage
@@ -192,7 +192,8 @@ def test_a_hole_in_the_searched_ground_is_worth_more_than_open_ground():
     ctx = _context(grid, searched, 20, 22, NOBODY, TERR)
     gain = weights(ctx.territory)
     hole, edge, open_ground = (gain[at(ctx, c, r)] for c, r in [(20, 20), (26, 20), (28, 22)])
-    assert hole == pytest.approx(5.0) and open_ground == pytest.approx(1.0) and open_ground < edge < hole
+    hole_worth = 1.0 + territory.TERRITORY.enclosure  # all 8 neighbours searched
+    assert hole == pytest.approx(hole_worth) and open_ground == pytest.approx(1.0) and open_ground < edge < hole
     assert gain[at(ctx, 21, 21)] == 0  # searched: worth nothing
     assert gain[at(ctx, 32, 34)] == 0  # beyond every path's reach (12 cells out) nothing is computed
 
@@ -212,7 +213,7 @@ def test_the_patch_gives_what_the_whole_map_would():
         for dc in (-1, 0, 1):
             if dr or dc:
                 blocked += ~p[1 + dr : 1 + dr + u.shape[0], 1 + dc : 1 + dc + u.shape[1]]
-    w = u * (1.0 + 4.0 * (blocked / 8.0) ** 2)
+    w = u * (1.0 + territory.TERRITORY.enclosure * (blocked / 8.0) ** 2)
     pr, pc = 31 + grid.pad_cells, 30 + grid.pad_cells
     near = slice(pr - 8, pr + 9), slice(pc - 8, pc + 9)
     side = ctx.unsearched_patch.shape[0]
@@ -369,7 +370,7 @@ def test_bench_territory_prints_a_row_per_map_and_fitness(capsys):
 def test_bench_territory_takes_planner_config_overrides_and_refuses_bad_ones(capsys):
     from planner.bench_territory import main
 
-    args = ["--maps", "island", "--fitness", "territory", "--stages", "8", "--jobs", "1"]
+    args = ["--maps", "island", "--fitness", "territory", "--stages", "20", "--jobs", "1"]
     assert main(args) == 0
     near = capsys.readouterr().out
     assert main([*args, "--planner", '{"comm_distance_cells": 1000}']) == 0
@@ -424,20 +425,21 @@ def test_bench_territory_summarises_run_json(tmp_path, capsys):
 
 
 def test_the_end_game_assignment_sends_a_uav_where_its_neighbour_is_not_needed():
-    mission = np.zeros((40, 60), dtype=bool)
-    mission[4:6, 33:35] = True  # fragment A: 15 cells from this UAV and from its neighbour
-    mission[19:21, 9:11] = True  # fragment B: 20 from this UAV, 30 from its neighbour
+    mission = np.zeros((45, 60), dtype=bool)
+    mission[7:9, 33:35] = True  # fragment A: 17 cells from this UAV and from its neighbour
+    mission[24:26, 7:9] = True  # fragment B: 22 from this UAV, 33 from its neighbour
     grid = Grid.for_config(mission, TERR)
     searched = np.zeros_like(mission)
-    east = np.array([[41 + k, 20] for k in range(7)], dtype=np.int64)[None]  # a UAV 10 cells east, in range
-    nearest = _context(grid, searched, 30, 20, east, TERR)
+    east = np.array([[41 + k, 25] for k in range(7)], dtype=np.int64)[None]  # a UAV 11 cells east, in range
+    nearest = _context(grid, searched, 30, 25, east, TERR)
     assign = PlannerConfig(fitness="territory")
     from planner import territory
 
+    assert territory.territory_radius_cells(TERR) < 17  # both fragments beyond the patch: the flat landscape
     ctx = territory_context(
-        around_padded(grid, grid.padded(mission), 30, 20),
+        around_padded(grid, grid.padded(mission), 30, 25),
         30,
-        20,
+        25,
         east,
         assign,
         grid,
@@ -445,11 +447,11 @@ def test_the_end_game_assignment_sends_a_uav_where_its_neighbour_is_not_needed()
     )
     # The grids hold distances on the patch around the UAV: toward A (north) or toward B (west).
     d = nearest.territory.distance_flat
-    me, north, west = at(nearest, 30, 20), at(nearest, 30, 15), at(nearest, 25, 20)
-    assert d[me] == 15 and d[north] == 10 < d[west] == 15  # both on its side of the partition: the nearer, A
+    me, north, west = at(nearest, 30, 25), at(nearest, 30, 20), at(nearest, 25, 25)
+    assert d[me] == 17 and d[north] == 12 < d[west] == 17  # both on its side of the partition: the nearer, A
     d = ctx.distance_flat
-    me, north, west = (patch_at(ctx, 30, 20, c, r) for c, r in [(30, 20), (30, 15), (25, 20)])
-    assert d[me] == 20 and d[west] == 15 < d[north] == 20  # assigned B: 15 + 30 > 20 + 15
+    me, north, west = (patch_at(ctx, 30, 25, c, r) for c, r in [(30, 25), (30, 20), (25, 25)])
+    assert d[me] == 22 and d[west] == 17 < d[north] == 22  # assigned B: 17 + 33 > 22 + 17
 
 
 def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flyable_area():
