@@ -95,7 +95,7 @@ formula; 5.8 MB now, tests/planner/test_big_maps.py.) The speck rule costs nothi
 patch holds a stage's work; in the end game it labels the patch's cells of its territory
 (scipy.ndimage.label) and, when they hold a piece of at most SPECK_CELLS or nothing, reads the
 81 x 81 box of SPECK_RADIUS_CELLS: a fixed size, whatever the map's (planner bench --speed:
-2.1-2.3 ms a stage of 4 UAVs; 3.4 ms with the rule at every stage, over the 3 ms budget). The hook in the core is one branch in
+2.1-2.4 ms a stage of 4 UAVs; 3.4 ms with the rule at every stage, over the 3 ms budget). The hook in the core is one branch in
 fitness.score_paths and one in decsmu._context (PlanContext.territory).
 """
 
