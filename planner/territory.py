@@ -10,9 +10,9 @@ leaves behind and by where it ends as well as by what it finds:
 - Hole-first weights (the lane reward). An unsearched mission cell c is worth
   w(c) = 1 + ENCLOSURE (b(c) / 8)^2, b(c) = its 8 neighbours that are not unsearched (searched,
   outside the mission, beyond the raster): an isolated hole 1 + ENCLOSURE = 5.5625, a cell of
-  open ground 1 (ENCLOSURE 4.5625 = 73 / 16: every w is a multiple of 2^-10, exact in float32). A path alongside the searched edge collects the edge cells' bonus, so sweeps close on
-  the previous strip instead of leaving a sliver, and a hole is taken in passing, not in the end
-  game.
+  open ground 1 (ENCLOSURE 4.5625 = 73 / 16: every w is a multiple of 2^-10, exact in float32).
+  A path alongside the searched edge collects the edge cells' bonus, so sweeps close on the
+  previous strip instead of leaving a sliver, and a hole is taken in passing, not in the end game.
 - score = sum of w over the path's distinct window cells / (5 H)
           - TURN_COST turns / H
           + LOOK_AHEAD V(the cell LOOK_AHEAD_CELLS beyond the path's end, along its end heading)
@@ -81,13 +81,12 @@ the UAV with nothing left the raster's.
 Cost. Weights, box values and distances are computed on a patch of radius H + LOOK_AHEAD_CELLS +
 LOOK_BOX // 2 + 1 cells around the UAV (15 for H = 7; exact, since no path reads beyond it; with
 the look-ahead off the patch keeps that size: it is also the end game's "near", the speck rule's
-gate, and C was tuned with it), cut
-from the UAV's bit-packed map by decsmu._territory_context, and the path tables gather from them
-as from the unsearched patch; with no unsearched cell in the patch (transit, or all searched) the
-gathers are skipped, every path's gain and look-ahead being 0. In the flat landscape the
-distances come from guided's outward search (decsmu._outward_distances: boxes doubling around
-the UAV until one holds a cell of its territory, then one box of that distance + 2 x the patch
-radius), so the memory grows with the
+gate, and C was tuned with it), cut from the UAV's bit-packed map by decsmu._territory_context,
+and the path tables gather from them as from the unsearched patch; with no unsearched cell in
+the patch (transit, or all searched) the gathers are skipped, every path's gain and look-ahead
+being 0. In the flat landscape the distances come from guided's outward search
+(decsmu._outward_distances: boxes doubling around the UAV until one holds a cell of its
+territory, then one box of that distance + 2 x the patch radius), so the memory grows with the
 distance to the work, not with the map; only the options that partition the whole map read a
 square over the whole raster. (Before 2026-12-18 the flat landscape read that square too: 112 MB
 at the peak of a 2-stage run on 1,400 x 1,400 cells, against the 5.4 MB of planner.budget's
@@ -95,8 +94,9 @@ formula; 5.8 MB now, tests/planner/test_big_maps.py.) The speck rule costs nothi
 patch holds a stage's work; in the end game it labels the patch's cells of its territory
 (scipy.ndimage.label) and, when they hold a piece of at most SPECK_CELLS or nothing, reads the
 81 x 81 box of SPECK_RADIUS_CELLS: a fixed size, whatever the map's (planner bench --speed:
-2.1-2.4 ms a stage of 4 UAVs; 3.4 ms with the rule at every stage, over the 3 ms budget). The hook in the core is one branch in
-fitness.score_paths and one in decsmu._context (PlanContext.territory).
+2.1-2.4 ms a stage of 4 UAVs; 3.4 ms with the rule at every stage, over the 3 ms budget). The
+hook in the core is one branch in fitness.score_paths and one in decsmu._context
+(PlanContext.territory).
 """
 
 from __future__ import annotations
