@@ -152,7 +152,7 @@ def test_a_speck_near_waits_while_a_larger_fragment_is_in_the_box():
 
     mission = np.zeros((60, 80), dtype=bool)
     mission[20, 33] = True  # a speck of 1 cell, 3 cells east of the UAV at (30, 20)
-    mission[14:26, 52:60] = True  # a block of 96 cells, 22 cells east: beyond the patch (radius 13)
+    mission[14:26, 52:60] = True  # a block of 96 cells, 22 cells east: beyond the patch (radius 15)
     grid = Grid.for_config(mission, TERR)
     u = grid.padded(mission)
 
