@@ -529,3 +529,32 @@ def test_stage_log_prints_a_row_per_stage_with_a_figure_per_uav(capsys):
     left = [int(r[5].rstrip(" |")) for r in rows]
     for k in (1, 2):  # the new cells of a stage are exactly the cells it took off what is left
         assert left[k - 1] - left[k] == sum(int(v) for v in rows[k][1].split())
+
+
+@pytest.mark.parametrize("enclosure", [4.5625, 4.56, 4.0])
+def test_a_paths_score_does_not_depend_on_the_order_of_its_window_cells(enclosure):
+    """The window sums are exact (float32 weights summed in float64), so a path's score is the
+    same whatever order its window cells are listed in: DE's batch geometry beyond the 3^H tables
+    lists them otherwise than the tables do. H = 13 and r = 2 make windows large enough that
+    float32 sums round differently in another order for the default enclosure (4.5625: weights in
+    steps of 2^-10) and a non-dyadic one (4.56); with 4 (steps of 1/16) they did not."""
+    from planner.paths import path_geometry
+
+    cfg = PlannerConfig(fitness="territory", optimizer="de", horizon_steps=13, view_radius_cells=2)
+    rng = np.random.default_rng(11)
+    mission = disc(90, 42)
+    grid = Grid.for_config(mission, cfg)
+    unsearched = grid.padded(mission & (rng.random(mission.shape) < 0.6))
+    weights_ = replace(territory.TERRITORY, enclosure=enclosure)
+    ctx = territory_context(
+        around_padded(grid, unsearched, 45, 45), 45, 45, np.zeros((0, 13, 2), np.int64), cfg, grid, weights_
+    )
+    side = ctx.unsearched_patch.shape[0]
+    turns = rng.integers(-1, 2, size=(400, 13))
+    geom = path_geometry(turns, 2, 2, side, packed=False)
+    shuffled = replace(geom, window_flat=geom.window_flat[:, rng.permutation(geom.window_flat.shape[1])])
+    base = (side // 2) * side + side // 2
+    score, cells = ctx.fitness(geom, base, side)
+    score_shuffled, cells_shuffled = ctx.fitness(shuffled, base, side)
+    assert np.array_equal(cells, cells_shuffled) and cells.max() > 50
+    assert np.array_equal(score, score_shuffled)
