@@ -214,6 +214,11 @@ def _ahead_flat(geom: PathGeometry, width: int, cells: int) -> np.ndarray:
     return ahead
 
 
+def _flat(grid: np.ndarray) -> np.ndarray:
+    """`grid` as a float32 flat grid plus a trailing 0 (the gathers' layout)."""
+    return np.append(grid.ravel(), 0).astype(np.float32)
+
+
 def _paste(shape: tuple[int, int], patch: np.ndarray, r: int, c: int) -> np.ndarray:
     """A float32 flat grid of `shape` plus a trailing 0: `patch` centred on (r, c), 0 elsewhere."""
     out = np.zeros(shape[0] * shape[1] + 1, dtype=np.float32)
@@ -344,7 +349,7 @@ def territory_context(
             inner = slice(half - radius, half + radius + 1)
             wide = distance_transform_cdt(~larger, metric="chessboard")[inner, inner]
     if wide is not None:
-        distance_flat = np.append(wide.ravel(), 0).astype(np.float32)
+        distance_flat = _flat(wide)
     elif target.any():  # work of its own near: distances within the patch (every path ends inside it)
         distance_flat = _paste(shape, distance_transform_cdt(~target, metric="chessboard"), radius, radius)
     elif unsearched_left and nearest is not None and k.end_game == "nearest" and balanced is None:
@@ -357,7 +362,7 @@ def territory_context(
             distance = nearest(radius, None)
         if distance is None:  # counted as left but none found: nothing to head for
             distance = np.zeros(shape, dtype=np.int32)
-        distance_flat = np.append(distance.ravel(), 0).astype(np.float32)
+        distance_flat = _flat(distance)
     elif unsearched_left:  # the options' flat landscape (and callers without `nearest`): the whole raster
         u = whole_map()
         target = u
@@ -371,11 +376,11 @@ def territory_context(
         elif own is not None and (u & own).any():
             target = u & own
         distance = distance_transform_cdt(~target, metric="chessboard")[cut, cut]
-        distance_flat = np.append(distance.ravel(), 0).astype(np.float32)
+        distance_flat = _flat(distance)
     else:  # all searched: back over the raster, where it circles (not along the flyable area's edge)
         r_abs, c_abs = row + span[:, None], col + span[None, :]
         outside = np.maximum(np.maximum(-r_abs, r_abs - (rows - 1)), np.maximum(-c_abs, c_abs - (cols - 1)))
-        distance_flat = np.append(np.maximum(outside, 0).ravel(), 0).astype(np.float32)
+        distance_flat = _flat(np.maximum(outside, 0))
     edge_box = None
     if k.edge_cost > 0.0:
         margin = cfg.flyable_margin_cells

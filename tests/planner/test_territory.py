@@ -148,8 +148,6 @@ def test_a_speck_near_waits_while_a_larger_fragment_is_in_the_box():
     fragment of at most speck_cells cells is headed for only when no larger one of its territory
     lies within speck_radius_cells; a speck alone is still headed for, and so is a small piece of
     the patch that the box shows to be part of a larger fragment."""
-    from planner import territory
-
     mission = np.zeros((60, 80), dtype=bool)
     mission[20, 33] = True  # a speck of 1 cell, 3 cells east of the UAV at (30, 20)
     mission[14:26, 52:60] = True  # a block of 96 cells, 22 cells east: beyond the patch (radius 15)
@@ -433,8 +431,6 @@ def test_the_end_game_assignment_sends_a_uav_where_its_neighbour_is_not_needed()
     east = np.array([[41 + k, 25] for k in range(7)], dtype=np.int64)[None]  # a UAV 11 cells east, in range
     nearest = _context(grid, searched, 30, 25, east, TERR)
     assign = PlannerConfig(fitness="territory")
-    from planner import territory
-
     assert territory.territory_radius_cells(TERR) < 17  # both fragments beyond the patch: the flat landscape
     ctx = territory_context(
         around_padded(grid, grid.padded(mission), 30, 25),
@@ -455,7 +451,6 @@ def test_the_end_game_assignment_sends_a_uav_where_its_neighbour_is_not_needed()
 
 
 def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flyable_area():
-    from planner import territory
     from planner.motion import HEADING_VECTORS
     from planner.paths import path_table
 
@@ -479,7 +474,6 @@ def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flya
 
 
 def test_bench_params_start_from_the_defaults_in_every_task(monkeypatch):
-    from planner import territory
     from planner.bench_territory import _one
 
     monkeypatch.setattr(territory, "TERRITORY", territory.TERRITORY)  # restored after the test
