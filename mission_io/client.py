@@ -51,6 +51,11 @@ Rules (mavlink.io "Mission Protocol"; SYSTEM.md "Checked on 2026-12-14"):
   operation of its own with the spec's at most 5 retries: at 30 % loss each way one download of
   10 items at 0.25 s steps times out about one time in five although the vehicle holds the
   mission (MAVSDK 4.1 sends its final ACK once and never again).
+- Mission types: a transfer moves one mission_type (0 MISSION, 1 FENCE; mavlink.io's transfer is
+  the same for each), and every MISSION_COUNT / MISSION_REQUEST_LIST / MISSION_REQUEST_INT /
+  MISSION_ITEM_INT / MISSION_ACK / MISSION_CLEAR_ALL it sends carries it; an upload takes its
+  items' own `mission_type` (all must share one; an empty upload takes `mission_type=`), a
+  download or clear the `mission_type` it is given. Messages of another mission_type are ignored.
 - Download: requests each item in order, ignores duplicates and out-of-order items (the timer
   re-requests), ends with MISSION_ACK ACCEPTED; a count of 0 is done at once (with the ACK); a
   MISSION_COUNT after the first is stale and ignored.
@@ -63,6 +68,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
+from mission_io.errors import MissionIoError
 from mission_io.link import Link, mavlink2
 from mission_io.missions import MissionItem, renumbered, same_mission
 from mission_io.protocol import (
@@ -143,8 +149,11 @@ class MissionTransfer:
     operation = "transfer"
     cancel_on_give_up = False  # uploads and downloads leave state on the vehicle: cancel it
 
-    def __init__(self, settings: TransferSettings, *, not_before_s: float = 0.0) -> None:
+    def __init__(
+        self, settings: TransferSettings, *, not_before_s: float = 0.0, mission_type: int = MISSION_TYPE_MISSION
+    ) -> None:
         self.settings = settings
+        self.mission_type = mission_type  # what every mission message of this transfer carries
         self.own = (settings.own_system, settings.own_component)
         self.target = (settings.target_system, settings.target_component)
         self.item_timeout_s = settings.item_timeout_s
@@ -257,7 +266,7 @@ class MissionTransfer:
     def _cancel(self, now_s: float, error: MissionProtocolError) -> list[Message]:
         self.cancelled_at_s = now_s
         self._finish(now_s, error)
-        return [_ack(*self.target, mavlink2.MAV_MISSION_OPERATION_CANCELLED)]
+        return [_ack(*self.target, mavlink2.MAV_MISSION_OPERATION_CANCELLED, self.mission_type)]
 
     def _timeout_error(self) -> MissionTimeoutError:
         return MissionTimeoutError(
@@ -285,8 +294,10 @@ class DownloadTransfer(MissionTransfer):
     operation = "download"
     cancel_on_give_up = True
 
-    def __init__(self, settings: TransferSettings, *, not_before_s: float = 0.0) -> None:
-        super().__init__(settings, not_before_s=not_before_s)
+    def __init__(
+        self, settings: TransferSettings, *, not_before_s: float = 0.0, mission_type: int = MISSION_TYPE_MISSION
+    ) -> None:
+        super().__init__(settings, not_before_s=not_before_s, mission_type=mission_type)
         self.item_timeout_s = float(settings.read_timeout_s)  # see TransferSettings
         self.count: int | None = None
         self.items: list[MissionItem] = []
@@ -300,23 +311,24 @@ class DownloadTransfer(MissionTransfer):
         self._finish(
             now_s, MissionProtocolError(f"sysid {self.target[0]}: download dropped", self.operation, self.target[0])
         )
-        return [_ack(*self.target, mavlink2.MAV_MISSION_OPERATION_CANCELLED)] if self.started else []
+        cancel = _ack(*self.target, mavlink2.MAV_MISSION_OPERATION_CANCELLED, self.mission_type)
+        return [cancel] if self.started else []
 
     def _begin(self, now_s: float) -> list[Message]:
-        return [mavlink2.MAVLink_mission_request_list_message(*self.target, MISSION_TYPE_MISSION)]
+        return [mavlink2.MAVLink_mission_request_list_message(*self.target, self.mission_type)]
 
     def _next(self, now_s: float) -> list[Message]:
         if len(self.items) == self.count:
             self._finish(now_s)
-            return [_ack(*self.target, mavlink2.MAV_MISSION_ACCEPTED)]
+            return [_ack(*self.target, mavlink2.MAV_MISSION_ACCEPTED, self.mission_type)]
         return self._emit(
-            [mavlink2.MAVLink_mission_request_int_message(*self.target, len(self.items), MISSION_TYPE_MISSION)],
+            [mavlink2.MAVLink_mission_request_int_message(*self.target, len(self.items), self.mission_type)],
             now_s,
         )
 
     def _handle(self, msg: Message, now_s: float) -> list[Message]:
         kind = msg.get_type()
-        if getattr(msg, "mission_type", MISSION_TYPE_MISSION) != MISSION_TYPE_MISSION:
+        if getattr(msg, "mission_type", MISSION_TYPE_MISSION) != self.mission_type:
             return []
         if kind == "MISSION_COUNT":
             if self.count is not None:
@@ -343,8 +355,15 @@ class UploadTransfer(MissionTransfer):
     operation = "upload"
     cancel_on_give_up = True
 
-    def __init__(self, items: Sequence[MissionItem], settings: TransferSettings, *, not_before_s: float = 0.0) -> None:
-        super().__init__(settings, not_before_s=not_before_s)
+    def __init__(
+        self,
+        items: Sequence[MissionItem],
+        settings: TransferSettings,
+        *,
+        not_before_s: float = 0.0,
+        mission_type: int | None = None,
+    ) -> None:
+        super().__init__(settings, not_before_s=not_before_s, mission_type=_items_type(items, mission_type))
         self.items = renumbered(items)
         self.highest_sent = -1
         self.verified_by_download = False
@@ -365,7 +384,7 @@ class UploadTransfer(MissionTransfer):
         return self.highest_sent == len(self.items) - 1
 
     def _begin(self, now_s: float) -> list[Message]:
-        return [mavlink2.MAVLink_mission_count_message(*self.target, len(self.items), MISSION_TYPE_MISSION)]
+        return [mavlink2.MAVLink_mission_count_message(*self.target, len(self.items), self.mission_type)]
 
     def poll(self, now_s: float) -> list[Message]:
         if self._verify is None or self.done:
@@ -377,7 +396,7 @@ class UploadTransfer(MissionTransfer):
         if kind in _REQUESTS:
             return self._on_request(msg, now_s)
         if kind == "MISSION_ACK":
-            if msg.mission_type != MISSION_TYPE_MISSION:
+            if msg.mission_type != self.mission_type:
                 return []
             if self._verify is not None:
                 if msg.type == mavlink2.MAV_MISSION_ACCEPTED:  # the final ACK after all: done
@@ -394,7 +413,7 @@ class UploadTransfer(MissionTransfer):
 
     def _on_request(self, msg: Message, now_s: float) -> list[Message]:
         seq = msg.seq
-        if msg.mission_type != MISSION_TYPE_MISSION or not 0 <= seq < len(self.items):
+        if msg.mission_type != self.mission_type or not 0 <= seq < len(self.items):
             return []
         if seq > self.highest_sent + 1:
             return []  # not ours: a vehicle asks in order, from 0
@@ -417,7 +436,7 @@ class UploadTransfer(MissionTransfer):
     def _read_back(self, now_s: float) -> list[Message]:
         if self._verify is not None:
             self._verify_resends += self._verify.retries
-        self._verify = DownloadTransfer(self.settings)
+        self._verify = DownloadTransfer(self.settings, mission_type=self.mission_type)
         self.read_attempts += 1
         return self._verify.start(now_s)
 
@@ -457,7 +476,7 @@ class UploadTransfer(MissionTransfer):
         assert verify is not None
         self._finish(now_s)
         if verify.count is not None:  # the vehicle may hold a download open: end it
-            return [_ack(*self.target, mavlink2.MAV_MISSION_OPERATION_CANCELLED)]
+            return [_ack(*self.target, mavlink2.MAV_MISSION_OPERATION_CANCELLED, self.mission_type)]
         return []
 
 
@@ -465,10 +484,10 @@ class ClearTransfer(MissionTransfer):
     operation = "clear"
 
     def _begin(self, now_s: float) -> list[Message]:
-        return [mavlink2.MAVLink_mission_clear_all_message(*self.target, MISSION_TYPE_MISSION)]
+        return [mavlink2.MAVLink_mission_clear_all_message(*self.target, self.mission_type)]
 
     def _handle(self, msg: Message, now_s: float) -> list[Message]:
-        if msg.get_type() != "MISSION_ACK" or msg.mission_type != MISSION_TYPE_MISSION:
+        if msg.get_type() != "MISSION_ACK" or msg.mission_type != self.mission_type:
             return []
         if msg.type != mavlink2.MAV_MISSION_ACCEPTED:
             return self._refused(msg, now_s)
@@ -550,21 +569,28 @@ class MissionClient:
         if transfer.ready_at_s is not None:
             self._ready_at_s = max(self._ready_at_s, transfer.ready_at_s)
 
-    def begin_upload(self, items: Sequence[MissionItem], *, not_before_s: float | None = None) -> UploadTransfer:
-        """An upload that holds its MISSION_COUNT back until `not_before_s` (default `ready_at_s`)."""
+    def begin_upload(
+        self, items: Sequence[MissionItem], *, not_before_s: float | None = None, mission_type: int | None = None
+    ) -> UploadTransfer:
+        """An upload that holds its MISSION_COUNT back until `not_before_s` (default `ready_at_s`).
+        Its mission_type is the items' own (all must share one: MissionIoError otherwise); an empty
+        upload (a clear) takes `mission_type` (default 0, MISSION)."""
         transfer = UploadTransfer(
-            items, self.settings(), not_before_s=self._ready_at_s if not_before_s is None else not_before_s
+            items,
+            self.settings(),
+            not_before_s=self._ready_at_s if not_before_s is None else not_before_s,
+            mission_type=mission_type,
         )
         self._track(transfer)
         return transfer
 
-    def begin_download(self) -> DownloadTransfer:
-        transfer = DownloadTransfer(self.settings())
+    def begin_download(self, mission_type: int = MISSION_TYPE_MISSION) -> DownloadTransfer:
+        transfer = DownloadTransfer(self.settings(), mission_type=mission_type)
         self._track(transfer)
         return transfer
 
-    def begin_clear(self) -> ClearTransfer:
-        transfer = ClearTransfer(self.settings())
+    def begin_clear(self, mission_type: int = MISSION_TYPE_MISSION) -> ClearTransfer:
+        transfer = ClearTransfer(self.settings(), mission_type=mission_type)
         self._track(transfer)
         return transfer
 
@@ -583,17 +609,20 @@ class MissionClient:
         if transfer.error is not None:
             raise transfer.error
 
-    def upload(self, items: Sequence[MissionItem], *, verify: bool = True) -> UploadTransfer:
-        """Upload `items` (seq renumbered 0..n-1), first waiting out `ready_at_s`; with verify,
-        read them back and compare (unless the upload already did). Returns the finished transfer."""
-        transfer = self.begin_upload(items)
+    def upload(
+        self, items: Sequence[MissionItem], *, verify: bool = True, mission_type: int | None = None
+    ) -> UploadTransfer:
+        """Upload `items` (seq renumbered 0..n-1; their mission_type, or `mission_type` for an empty
+        upload), first waiting out `ready_at_s`; with verify, read them back and compare (unless the
+        upload already did). Returns the finished transfer."""
+        transfer = self.begin_upload(items, mission_type=mission_type)
         self.run(transfer)
         if verify and not transfer.verified_by_download:
-            self.verify(transfer.items)
+            self.verify(transfer.items, transfer.mission_type)
         return transfer
 
-    def verify(self, items: Sequence[MissionItem]) -> None:
-        held = self.download()
+    def verify(self, items: Sequence[MissionItem], mission_type: int | None = None) -> None:
+        held = self.download(_items_type(items, mission_type))
         if not same_mission(held, items):
             raise MissionVerifyError(
                 f"sysid {self.target_system}: the vehicle holds {plural(len(held), 'item')} that differ from the "
@@ -602,16 +631,27 @@ class MissionClient:
                 self.target_system,
             )
 
-    def download(self) -> list[MissionItem]:
-        transfer = self.begin_download()
+    def download(self, mission_type: int = MISSION_TYPE_MISSION) -> list[MissionItem]:
+        transfer = self.begin_download(mission_type)
         self.run(transfer)
         return transfer.items
 
-    def clear(self) -> None:
-        self.run(self.begin_clear())
+    def clear(self, mission_type: int = MISSION_TYPE_MISSION) -> None:
+        self.run(self.begin_clear(mission_type))
 
     def set_current(self, seq: int) -> None:
         self.run(self.begin_set_current(seq))
+
+
+def _items_type(items: Sequence[MissionItem], mission_type: int | None) -> int:
+    """The one mission_type of `items` (MissionIoError if they mix types or contradict
+    `mission_type`); `mission_type` (default MISSION) when there are none."""
+    types = {item.mission_type for item in items}
+    if mission_type is not None:
+        types.add(mission_type)
+    if len(types) > 1:
+        raise MissionIoError(f"one transfer moves one mission_type, these items have {sorted(types)}")
+    return types.pop() if types else MISSION_TYPE_MISSION
 
 
 def _run_all(jobs: Sequence[tuple[MissionClient, MissionTransfer]]) -> None:
@@ -641,7 +681,7 @@ def upload_missions(
     }
     if verify:
         to_check = [(client, t) for client, t in uploads if t.error is None and not t.verified_by_download]
-        checks = [(client, client.begin_download()) for client, _ in to_check]
+        checks = [(client, client.begin_download(t.mission_type)) for client, t in to_check]
         _run_all(checks)
         for (client, download), (_, upload) in zip(checks, to_check):
             if download.error is not None:

@@ -8,6 +8,13 @@ x = lat * 1e7, y = lon * 1e7, z = altitude_m, seq 0..H-1, autocontinue 1, missio
 QGC WPL 110 (QGC, Mission Planner, MAVProxy `wp load/save`): a first line ``QGC WPL 110``, then
 one tab-separated line per item: seq, current, frame, command, param1..4, lat_deg, lon_deg, alt,
 autocontinue. Coordinates are degrees in the file and 1e7-scaled integers in `MissionItem`.
+
+Geofence items (mission_type 1, MAV_MISSION_TYPE_FENCE, moved by the same protocol as missions):
+`fence_polygon_items` makes one polygon, one item per vertex, command 5001 (inclusion: stay
+inside) or 5002 (exclusion: stay out), param1 = the polygon's vertex count, frame 0 (GLOBAL),
+x, y = lat, lon * 1e7; `fence_circle_items` one circle, command 5003 / 5004, param1 = radius (m).
+`fence_polygons` / `fence_circles` read them back. `home_item` is what an ArduPilot-style vehicle
+holds as mission item 0.
 """
 
 from __future__ import annotations
@@ -27,7 +34,21 @@ __all__ = [
     "MAV_CMD_NAV_LOITER_UNLIM",
     "MAV_CMD_NAV_WAYPOINT",
     "MissionFileError",
+    "MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION",
+    "MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION",
+    "MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION",
+    "MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION",
+    "MAV_CMD_NAV_LAND",
+    "MAV_CMD_NAV_TAKEOFF",
+    "MISSION_TYPE_FENCE",
+    "MISSION_TYPE_MISSION",
     "MissionItem",
+    "fence_circle_items",
+    "fence_circles",
+    "fence_polygon_items",
+    "fence_problem",
+    "fence_polygons",
+    "home_item",
     "items_to_cells",
     "path_to_items",
     "path_to_mission",
@@ -44,6 +65,16 @@ FRAME_GLOBAL_RELATIVE_ALT = 3
 FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 MAV_CMD_NAV_WAYPOINT = 16
 MAV_CMD_NAV_LOITER_UNLIM = 17
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION = 5001
+MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION = 5002
+MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION = 5003
+MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION = 5004
+FENCE_POLYGON_COMMANDS = (MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION)
+FENCE_CIRCLE_COMMANDS = (MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION)
+MISSION_TYPE_MISSION = 0
+MISSION_TYPE_FENCE = 1
 WPL_HEADER = "QGC WPL 110"
 
 
@@ -166,6 +197,92 @@ class MissionItem:
                 (other.param1, other.param2, other.param3, other.param4, other.z),
             )
         )
+
+
+def home_item(lat_deg: float, lon_deg: float, altitude_m: float = 0.0) -> MissionItem:
+    """Mission item 0 as an ArduPilot-style vehicle holds it (its home): NAV_WAYPOINT, frame 0
+    (GLOBAL), altitude above sea level. Upload it as item 0 and a read-back compares equal."""
+    return MissionItem.waypoint(0, lat_deg, lon_deg, altitude_m, frame=FRAME_GLOBAL)
+
+
+def _fence_item(seq: int, command: int, param1: float, lat_deg: float, lon_deg: float) -> MissionItem:
+    return MissionItem(
+        seq, FRAME_GLOBAL, command, 0, 1, float(param1), 0.0, 0.0, 0.0,
+        round(lat_deg * 1e7), round(lon_deg * 1e7), 0.0, MISSION_TYPE_FENCE,
+    )  # fmt: skip
+
+
+def fence_polygon_items(
+    vertices_latlon: Sequence[tuple[float, float]], *, inclusion: bool = True, seq0: int = 0
+) -> list[MissionItem]:
+    """One fence polygon (>= 3 vertices (lat, lon), degrees) -> its items, seq from seq0."""
+    if len(vertices_latlon) < 3:
+        raise MissionIoError(f"a fence polygon needs at least 3 vertices, got {len(vertices_latlon)}")
+    command = FENCE_POLYGON_COMMANDS[0 if inclusion else 1]
+    n = len(vertices_latlon)
+    return [_fence_item(seq0 + i, command, n, lat, lon) for i, (lat, lon) in enumerate(vertices_latlon)]
+
+
+def fence_circle_items(
+    lat_deg: float, lon_deg: float, radius_m: float, *, inclusion: bool = True, seq0: int = 0
+) -> list[MissionItem]:
+    """One fence circle (centre, radius in m) -> its one item, seq seq0."""
+    if not (math.isfinite(radius_m) and radius_m > 0):
+        raise MissionIoError(f"a fence circle needs a radius > 0 m, got {radius_m}")
+    return [_fence_item(seq0, FENCE_CIRCLE_COMMANDS[0 if inclusion else 1], radius_m, lat_deg, lon_deg)]
+
+
+def fence_polygons(items: Iterable[MissionItem]) -> list[tuple[bool, list[tuple[float, float]]]]:
+    """Fence items -> [(inclusion, [(lat, lon), ...]), ...], one per polygon, in order; circles
+    are skipped (`fence_circles`). A polygon whose vertices do not come as param1 consecutive items
+    of one command raises MissionIoError (`fence_problem` says why without raising)."""
+    items = list(items)
+    problem = fence_problem(items)
+    if problem is not None:
+        raise MissionIoError(problem)
+    polygons: list[tuple[bool, list[tuple[float, float]]]] = []
+    left = 0
+    for item in items:
+        if item.command not in FENCE_POLYGON_COMMANDS:
+            continue
+        if left == 0:
+            polygons.append((item.command == MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, []))
+            left = int(item.param1)
+        polygons[-1][1].append((item.lat_deg, item.lon_deg))
+        left -= 1
+    return polygons
+
+
+def fence_circles(items: Iterable[MissionItem]) -> list[tuple[bool, float, float, float]]:
+    """Fence items -> [(inclusion, lat, lon, radius_m), ...] for the circles among them."""
+    return [
+        (item.command == MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, item.lat_deg, item.lon_deg, item.param1)
+        for item in items
+        if item.command in FENCE_CIRCLE_COMMANDS
+    ]
+
+
+def fence_problem(items: Sequence[MissionItem]) -> str | None:
+    """Why a list of fence items is not a valid fence (None: it is): every polygon is param1 >= 3
+    consecutive vertices of one command with that same param1; a circle's radius is > 0."""
+    i = 0
+    while i < len(items):
+        item = items[i]
+        if item.command in FENCE_CIRCLE_COMMANDS:
+            if not (math.isfinite(item.param1) and item.param1 > 0):
+                return f"fence item {i}: circle radius {item.param1} is not > 0"
+            i += 1
+            continue
+        if item.command not in FENCE_POLYGON_COMMANDS:
+            return f"fence item {i}: command {item.command} is not a fence command"
+        n = item.param1
+        if not (math.isfinite(n) and n == int(n) and n >= 3):
+            return f"fence item {i}: vertex count {n} is not an integer >= 3"
+        run = items[i : i + int(n)]
+        if len(run) < n or any((v.command, v.param1) != (item.command, n) for v in run):
+            return f"fence item {i}: a polygon of {int(n)} vertices is not {int(n)} consecutive items"
+        i += int(n)
+    return None
 
 
 def path_to_items(path: Iterable[Sequence[int]], georef: Georef, altitude_m: float | None = None) -> list[MissionItem]:

@@ -48,7 +48,19 @@ Other operations
   (MAV_RESULT_ACCEPTED, [MISSION_CURRENT]) or (MAV_RESULT_FAILED, [STATUSTEXT]).
 - MISSION_CURRENT: total = number of items, UINT16_MAX when there is no mission.
 - Mission types other than MISSION (fence 1, rally 2) get MAV_MISSION_UNSUPPORTED, with that
-  mission_type in the ACK.
+  mission_type in the ACK, unless the server is made with `fence=True`: then fence uploads,
+  downloads and clears work as the mission's (the same rules, every message carrying
+  mission_type 1) on a store of their own, `fence` (and `fence_version`); the mission is never
+  touched by them. Fence items: commands 5001-5004 (polygon vertex inclusion / exclusion, circle
+  inclusion / exclusion), frames 0, 3, 6; a circle radius (param1) not > 0 gets
+  MAV_MISSION_INVALID_PARAM1 at that item, and polygons whose vertex counts (param1) do not match
+  their runs of consecutive vertices get MAV_MISSION_INVALID after the last item (the old fence
+  stays). One upload is open at a time, of either type. MISSION_CLEAR_ALL of type ALL clears both.
+  Rally (2) stays MAV_MISSION_UNSUPPORTED.
+- ArduPilot conventions (`home_item`, `keep_current`; sim_vehicle --conventions ardupilot): item
+  0 is the vehicle's home: an uploaded item 0 is replaced by `home_item()` (a download returns
+  it), the first item flown is 1 (a set-current to 0 goes to 1); an upload keeps the current seq
+  (at least 1) instead of restarting at item 0, as ArduPlane does while flying.
 - Messages addressed to another system or component (target not ours and not 0) are ignored.
 """
 
@@ -59,7 +71,13 @@ from collections.abc import Callable, Hashable, Sequence
 from dataclasses import replace
 
 from mission_io.link import mavlink2
-from mission_io.missions import MissionItem
+from mission_io.missions import (
+    FENCE_CIRCLE_COMMANDS,
+    FENCE_POLYGON_COMMANDS,
+    MISSION_TYPE_FENCE,
+    MissionItem,
+    fence_problem,
+)
 from mission_io.protocol import (
     ACCEPTED_COMMANDS,
     ACCEPTED_FRAMES,
@@ -86,6 +104,8 @@ class MissionServer:
 
     `items` is the active mission, `current_seq` the item being flown, `version` increments
     whenever the active mission is replaced or cleared (the vehicle restarts guidance then).
+    `fence` / `fence_version` the same for the geofence (with `fence=True`). `commands`: the
+    mission item commands accepted (default NAV_WAYPOINT, NAV_LOITER_UNLIM).
     `uploads_completed` / `uploads_failed` count uploads (failed: refused, timed out, cancelled
     or superseded).
     """
@@ -98,12 +118,22 @@ class MissionServer:
         item_timeout_s: float = DEFAULT_ITEM_TIMEOUT_S,
         retries: int = DEFAULT_RETRIES,
         max_items: int = 1000,
+        fence: bool = False,
+        commands: Sequence[int] = ACCEPTED_COMMANDS,
+        home_item: Callable[[], MissionItem] | None = None,
+        keep_current: bool = False,
     ) -> None:
         self.sysid = sysid
         self.compid = compid
         self.item_timeout_s = item_timeout_s
         self.retries = retries
         self.max_items = max_items
+        self.commands = tuple(commands)
+        self.home_item = home_item
+        self.keep_current = keep_current
+        self.mission_types = (MISSION_TYPE_MISSION, MISSION_TYPE_FENCE) if fence else (MISSION_TYPE_MISSION,)
+        self.fence: tuple[MissionItem, ...] = ()
+        self.fence_version = 0
         self.items: tuple[MissionItem, ...] = ()
         self.current_seq = 0
         self.version = 0
@@ -111,6 +141,7 @@ class MissionServer:
         self.uploads_failed = 0
         self._rx: list[MissionItem] | None = None
         self._rx_count = 0
+        self._rx_type = MISSION_TYPE_MISSION
         self._rx_partner: Partner = (0, 0)
         self._rx_source: Hashable = None  # where the partner's messages come from (the vehicle: its address)
         self._rx_last_s = 0.0
@@ -141,7 +172,14 @@ class MissionServer:
 
     # -- current item --------------------------------------------------------------------------
 
+    @property
+    def first_seq(self) -> int:
+        """The first item flown: 1 with ArduPilot conventions (item 0 is home), else 0."""
+        return 1 if self.home_item is not None else 0
+
     def set_current(self, seq: int) -> bool:
+        if seq == 0 and len(self.items) > 1:
+            seq = self.first_seq
         if 0 <= seq < len(self.items):
             self.current_seq = seq
             return True
@@ -196,14 +234,24 @@ class MissionServer:
 
     # -- upload --------------------------------------------------------------------------------
 
-    def _commit(self, items: Sequence[MissionItem]) -> None:
-        self.items = tuple(items)
-        self.current_seq = 0
+    def _commit(self, items: Sequence[MissionItem], mission_type: int = MISSION_TYPE_MISSION) -> None:
+        items = tuple(items)
+        if mission_type == MISSION_TYPE_FENCE:
+            self.fence = items
+            self.fence_version += 1
+            return
+        if self.home_item is not None and items:
+            items = (replace(self.home_item(), seq=0), *items[1:])  # ArduPilot keeps its own home
+        self.items = items
+        if not items or not self.keep_current:
+            self.current_seq = 0
+        else:
+            self.current_seq = max(self.current_seq, self.first_seq)  # kept, as ArduPlane does
         self.version += 1
 
     def _request(self, seq: int) -> Message:
         sysid, compid = self._rx_partner
-        return mavlink2.MAVLink_mission_request_int_message(sysid, compid, seq, MISSION_TYPE_MISSION)
+        return mavlink2.MAVLink_mission_request_int_message(sysid, compid, seq, self._rx_type)
 
     def _end_upload(self) -> None:
         if self._rx is not None:
@@ -213,23 +261,25 @@ class MissionServer:
     def _abort(self, result: int) -> list[Message]:
         partner = self._rx_partner
         self._end_upload()
-        return [_ack(*partner, result)]
+        return [_ack(*partner, result, self._rx_type)]
 
     def _on_count(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
-        if msg.mission_type != MISSION_TYPE_MISSION:
-            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        kind = msg.mission_type
+        if kind not in self.mission_types:
+            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, kind)]
         if self._rx is not None and (source, partner) != (self._rx_source, self._rx_partner):
-            return [_ack(*partner, mavlink2.MAV_MISSION_DENIED)]
+            return [_ack(*partner, mavlink2.MAV_MISSION_DENIED, kind)]
         # Idle, or the partner restarting: always from item 0, never resumed (no splicing).
         self._end_upload()
         self._last_done = None
         if msg.count == 0:
-            self._commit(())
-            return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED)]
+            self._commit((), kind)
+            return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED, kind)]
         if msg.count > self.max_items:
-            return [_ack(*partner, mavlink2.MAV_MISSION_NO_SPACE)]
+            return [_ack(*partner, mavlink2.MAV_MISSION_NO_SPACE, kind)]
         self._rx, self._rx_count, self._rx_partner, self._rx_source = [], msg.count, partner, source
+        self._rx_type = kind
         self._rx_last_s, self._rx_tries = now_s, 0
         return [self._request(0)]
 
@@ -239,7 +289,7 @@ class MissionServer:
             if self._rx is None and self._last_done is not None:
                 done_partner, last = self._last_done
                 if done_partner == (source, partner) and MissionItem.from_message(msg).same_as(last):
-                    return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED)]  # our final ACK was lost
+                    return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED, last.mission_type)]  # our final ACK was lost
             return []
         if msg.seq != len(self._rx):
             return [self._request(len(self._rx))]  # dropped; the stall timer keeps running
@@ -251,19 +301,28 @@ class MissionServer:
         self._rx_last_s, self._rx_tries = now_s, 0
         if len(self._rx) < self._rx_count:
             return [self._request(len(self._rx))]
-        self._commit(self._rx)
+        kind = self._rx_type
+        if kind == MISSION_TYPE_FENCE and fence_problem(self._rx) is not None:
+            return self._abort(mavlink2.MAV_MISSION_INVALID)  # a vertex count that does not match
+        self._commit(self._rx, kind)
         self._rx = None
         self.uploads_completed += 1
         self._last_done = ((source, partner), item)
+        if kind == MISSION_TYPE_FENCE:
+            return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED, kind)]
         return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED), self.mission_current()]
 
-    @staticmethod
-    def _refusal(item: MissionItem) -> int | None:
-        if item.mission_type != MISSION_TYPE_MISSION:
+    def _refusal(self, item: MissionItem) -> int | None:
+        if item.mission_type != self._rx_type:
             return mavlink2.MAV_MISSION_INVALID
         if item.frame not in ACCEPTED_FRAMES:
             return mavlink2.MAV_MISSION_UNSUPPORTED_FRAME
-        if item.command not in ACCEPTED_COMMANDS:
+        if self._rx_type == MISSION_TYPE_FENCE:
+            if item.command not in FENCE_POLYGON_COMMANDS + FENCE_CIRCLE_COMMANDS:
+                return mavlink2.MAV_MISSION_UNSUPPORTED
+            if item.command in FENCE_CIRCLE_COMMANDS and not (math.isfinite(item.param1) and item.param1 > 0):
+                return mavlink2.MAV_MISSION_INVALID_PARAM1
+        elif item.command not in self.commands:
             return mavlink2.MAV_MISSION_UNSUPPORTED
         if not -900_000_000 <= item.x <= 900_000_000:
             return mavlink2.MAV_MISSION_INVALID_PARAM5_X
@@ -278,7 +337,7 @@ class MissionServer:
         if (
             self._rx is not None
             and (source, partner) == (self._rx_source, self._rx_partner)
-            and msg.mission_type == MISSION_TYPE_MISSION
+            and msg.mission_type == self._rx_type
             and msg.type != mavlink2.MAV_MISSION_ACCEPTED
         ):
             self._end_upload()  # the ground station cancelled (or failed): idle, the old mission stays
@@ -286,31 +345,44 @@ class MissionServer:
 
     # -- download, clear, set current ------------------------------------------------------------
 
+    def _store(self, mission_type: int) -> tuple[MissionItem, ...]:
+        return self.fence if mission_type == MISSION_TYPE_FENCE else self.items
+
     def _on_request_list(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
-        if msg.mission_type != MISSION_TYPE_MISSION:
-            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
-        return [mavlink2.MAVLink_mission_count_message(*partner, len(self.items), MISSION_TYPE_MISSION)]
+        kind = msg.mission_type
+        if kind not in self.mission_types:
+            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, kind)]
+        return [mavlink2.MAVLink_mission_count_message(*partner, len(self._store(kind)), kind)]
 
     def _on_request(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
-        if msg.mission_type != MISSION_TYPE_MISSION:
-            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
-        if not 0 <= msg.seq < len(self.items):
-            return [_ack(*partner, mavlink2.MAV_MISSION_INVALID_SEQUENCE)]
-        item = replace(self.items[msg.seq], current=int(msg.seq == self.current_seq))
+        kind = msg.mission_type
+        if kind not in self.mission_types:
+            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, kind)]
+        store = self._store(kind)
+        if not 0 <= msg.seq < len(store):
+            return [_ack(*partner, mavlink2.MAV_MISSION_INVALID_SEQUENCE, kind)]
+        current = kind == MISSION_TYPE_MISSION and msg.seq == self.current_seq
+        item = replace(store[msg.seq], current=int(current))
         if msg.get_type() == "MISSION_REQUEST":
             return [_legacy_item_message(item, *partner)]
         return [_item_message(item, *partner)]
 
     def _on_clear_all(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         partner = (msg.get_srcSystem(), msg.get_srcComponent())
-        if msg.mission_type not in (MISSION_TYPE_MISSION, mavlink2.MAV_MISSION_TYPE_ALL):
-            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+        kind = msg.mission_type
+        if kind not in (*self.mission_types, mavlink2.MAV_MISSION_TYPE_ALL):
+            return [_ack(*partner, mavlink2.MAV_MISSION_UNSUPPORTED, kind)]
         self._end_upload()
         self._last_done = None
+        if kind == MISSION_TYPE_FENCE:
+            self._commit((), MISSION_TYPE_FENCE)
+            return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED, kind)]
+        if kind == mavlink2.MAV_MISSION_TYPE_ALL and MISSION_TYPE_FENCE in self.mission_types:
+            self._commit((), MISSION_TYPE_FENCE)
         self._commit(())
-        return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED, msg.mission_type), self.mission_current()]
+        return [_ack(*partner, mavlink2.MAV_MISSION_ACCEPTED, kind), self.mission_current()]
 
     def _on_set_current(self, msg: Message, now_s: float, source: Hashable) -> list[Message]:
         if self.set_current(msg.seq):
