@@ -29,6 +29,9 @@ _OPTION_OF_KEY = {
     "n_uavs": "--uavs",
     "stages": "--stages",
     "speedup": "--speedup",
+    "takeoff": "--takeoff",
+    "on_finish": "--on-finish",
+    "fence": "--fence",
 }
 
 
@@ -388,6 +391,26 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="URL",
         help="forward the vehicles' traffic to a ground station (repeatable), e.g. udpout:127.0.0.1:14550 for "
         "QGroundControl or MAVProxy; its commands reach the vehicles (default: none)",
+    )
+    srv.add_argument(
+        "--takeoff",
+        action="store_true",
+        default=None,
+        help="vehicles on the ground: upload home, a NAV_TAKEOFF and the first stage, ARM them and switch them to "
+        "their mission mode (README: Flying ArduPilot SITL; default: arm nothing, wait until each is armed and "
+        "flying and take it over in the air)",
+    )
+    srv.add_argument(
+        "--on-finish",
+        choices=("loiter", "rtl", "land"),
+        help="after the last stage: loiter at the last waypoint, return to launch, or land at home (default loiter)",
+    )
+    srv.add_argument(
+        "--fence",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="upload the flyable area (the map plus its margin) as an inclusion geofence and enable it "
+        "(default: on with --takeoff, off without)",
     )
     srv.add_argument(
         "--resume",

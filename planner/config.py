@@ -28,6 +28,7 @@ MAX_SPEEDUP = 1000.0  # sim_vehicle's own limit
 MIN_SPEEDUP = 0.1
 # 3^9 = 19,683 paths; beyond that the precomputed tables outgrow the memory budget, so use DE.
 EXACT_MAX_HORIZON_STEPS = 9
+ON_FINISH = ("loiter", "rtl", "land")
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,11 @@ class PlannerConfig:
     upload_verify: bool = True  # read each mission back after its upload; a mismatch (spliced) is re-planned
     vehicle_timeout_s: float = 5.0  # a vehicle silent this long is dead
     link_loss_rate: float = 0.0  # simulated loss of each planner link's datagrams, both ways (tests a lossy radio)
+    # the vehicle lifecycle (planner.lifecycle): take off from the ground (arms!), or take over in the air
+    takeoff: bool = False  # upload home + NAV_TAKEOFF + the first stage, arm, switch to the mission mode
+    on_finish: str = "loiter"  # after the last stage: loiter (the mission's last item), rtl or land
+    fence: bool | None = None  # upload the flyable area as an inclusion fence and enable it; None: with takeoff
+    ready_timeout_s: float = 300.0  # wall time a vehicle may take to have a fix, be ready, be flying, come home
 
     def __post_init__(self) -> None:
         def need(key: str, ok: bool, what: str) -> None:
@@ -81,7 +87,7 @@ class PlannerConfig:
         for f in fields(self):
             value = getattr(self, f.name)
             expected = _FIELD_TYPES[f.name]
-            if f.name in ("margin_cells", "speedup", "upload_item_timeout_s") and value is None:
+            if f.name in ("margin_cells", "speedup", "upload_item_timeout_s", "fence") and value is None:
                 continue
             if expected is float and isinstance(value, int) and not isinstance(value, bool):
                 try:
@@ -147,11 +153,17 @@ class PlannerConfig:
         need("upload_lead_waypoints", self.upload_lead_waypoints >= 1, "must be >= 1")
         need("upload_retries", self.upload_retries >= 0, "must be >= 0")
         need("link_loss_rate", 0.0 <= self.link_loss_rate <= 0.5, "must be in [0, 0.5]")
+        need("on_finish", self.on_finish in ON_FINISH, f"must be one of {', '.join(ON_FINISH)}")
+        need("ready_timeout_s", self.ready_timeout_s > 0, "must be > 0")
         need(
             "horizon_steps",
             self.optimizer != "exact" or self.horizon_steps <= EXACT_MAX_HORIZON_STEPS,
             f"the exact optimiser enumerates 3^H paths and stops at H = {EXACT_MAX_HORIZON_STEPS}; use optimizer: de",
         )
+
+    @property
+    def fence_on(self) -> bool:
+        return self.takeoff if self.fence is None else self.fence
 
     @property
     def flyable_margin_cells(self) -> int:
@@ -201,6 +213,10 @@ _FIELD_TYPES: dict[str, type] = {
     "upload_verify": bool,
     "vehicle_timeout_s": float,
     "link_loss_rate": float,
+    "takeoff": bool,
+    "on_finish": str,
+    "fence": bool,
+    "ready_timeout_s": float,
 }
 assert set(_FIELD_TYPES) == {f.name for f in fields(PlannerConfig)}
 

@@ -25,6 +25,7 @@ threads of its own, so the loop never waits for a viewer.
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import time
@@ -34,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from mission_io.client import MissionClient
+from mission_io.headings import compass_deg_to_heading
 from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, mavlink2, target_of
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from mission_io.recorder import (
@@ -51,6 +53,7 @@ from planner.config import MAX_SPEEDUP, PlannerConfig
 from planner.decsmu import Grid
 from planner.errors import PlannerError
 from planner.fleet import Fleet, FleetVehicle, expected_vehicles, own_vehicle_specs
+from planner.lifecycle import VehicleLife, climb_out_m, fence_items
 from planner.maps import MissionMap
 from planner.scheduler import Record, Say, Scheduler, SetCurrent, Upload
 from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, FrameRecorder, read_resume_state, write_header
@@ -153,6 +156,7 @@ class Daemon:
         self._stop_signalled = False  # set by SIGINT or SIGTERM (_signals_stop)
         self.uplinks: Uplinks | None = None
         self.reporter: StageReporter | None = None
+        self.lives: list[VehicleLife | None] = []  # planner.lifecycle, per vehicle (None: own, airborne)
         # The vehicle URLs first, then the live view: a bad URL or a port in use fails here, before
         # a vehicle starts or a log is made.
         expected = expected_vehicles(self.vehicle_urls, cfg.n_uavs)
@@ -213,8 +217,160 @@ class Daemon:
         position_interval_s = (
             self.georef.cell_size_m / self.cfg.airspeed_m_s / self.cfg.positions_per_cell / self.speedup
         )
-        self.fleet.wait_until_complete(self._received, position_interval_s=position_interval_s)
+        self.fleet.wait_until_complete(
+            self._received,
+            position_interval_s=position_interval_s,
+            timeout_s=max(15.0, self.cfg.ready_timeout_s if self.vehicle_urls else 0.0),
+        )
         self.fleet.check_starts(self.grid, self.georef)
+
+    # --- the vehicle lifecycle (planner.lifecycle) ----------------------------------------------
+
+    def _prepare(self) -> None:
+        """Each vehicle's parameters, fix, fence and readiness (takeoff) or flight (no takeoff),
+        before the first stage is planned. Serve's own airborne vehicles need none of it."""
+        cfg = self.cfg
+        fence = fence_items(self.grid, self.georef) if cfg.fence_on else None
+        for v in self.fleet.vehicles:
+            if v.own and not cfg.takeoff and fence is None:
+                self.lives.append(None)
+                continue
+            timeout = self.own_item_timeout_s if v.own else self.other_item_timeout_s
+            client = MissionClient(v.link, v.sysid, item_timeout_s=timeout, retries=cfg.upload_retries)
+            life = VehicleLife(
+                v.index, v.name, v.sysid, v.heartbeat, cfg, self.georef,
+                takeoff=cfg.takeoff, read_params=not v.own, fence_items=fence, client=client,
+            )  # fmt: skip
+            life.fix = v.fix
+            life.position = v.early_positions[-1]
+            self.lives.append(life)
+        lives = [life for life in self.lives if life is not None]
+        deadline = time.monotonic() + cfg.ready_timeout_s
+        next_beat = 0.0
+        while not all(life.prepared for life in lives):
+            if self._stop_signalled:
+                raise _Stop()
+            now = time.monotonic()
+            for v, code in self.fleet.exited():
+                raise PlannerError(f"{v.name} exited with code {code} before its mission")
+            late = [life for life in lives if not life.prepared]
+            if now > deadline:
+                raise PlannerError(
+                    f"{late[0].name} (sysid {late[0].sysid}): not ready within {cfg.ready_timeout_s:g} s: "
+                    f"waiting for {late[0].waiting_for()}"
+                )
+            if now >= next_beat:
+                self.fleet.heartbeat()
+                next_beat = now + HEARTBEAT_PERIOD_S
+            for life in lives:
+                self._apply_life(life, life.poll(now))
+            self.fleet.select(0.01, also=self.gcs)
+            now = time.monotonic()
+            for v, _link, msg in self.fleet.poll():
+                self._received(v, msg)
+                life = self.lives[v.index] if v is not None else None
+                if life is not None:
+                    self._apply_life(life, life.on_message(msg, now))
+            self._pump_gcs()
+        for life in lives:
+            v = self.fleet.vehicles[life.index]
+            # Where it stands or what it flew before serve took it over is not the search.
+            v.early_positions = [] if cfg.takeoff else [life.position]
+            self.result.vehicles.append(self._describe(life))
+
+    def _describe(self, life: VehicleLife) -> dict[str, Any]:
+        """The start line of one vehicle (what it is, what it flies and where each figure came from), logged."""
+        frame = "fixed wing" if life.autopilot.fixed_wing else f"MAV_TYPE {life.heartbeat.type}"
+        self._say(f"{life.name} (sysid {life.sysid}): {life.autopilot.name}, {frame}; {life.airframe.describe()}")
+        turn_radius_m, cell_m = life.airframe.turn_radius_m, self.georef.cell_size_m
+        if turn_radius_m * math.tan(math.radians(22.5)) > 0.5 * cell_m:
+            self._say(
+                f"warning: {life.name} turns on a radius of {turn_radius_m:.0f} m: a 45-degree grid turn needs more "
+                f"than half a {cell_m:g} m cell"
+            )
+        data = {"sysid": life.sysid, "autopilot": life.autopilot.name, "fixed_wing": life.autopilot.fixed_wing}
+        data.update(life.airframe.to_json())
+        self.recorder.record_event("/planner/vehicle", data, time.time_ns())
+        return data
+
+    def _configure_scheduler(self, scheduler: Scheduler) -> None:
+        """The lifecycle's figures and conventions into the scheduler, and the takeoffs' first stages."""
+        for life in self.lives:
+            if life is None:
+                continue
+            scheduler.set_airspeed(life.index, life.airframe.airspeed_m_s)
+            scheduler.set_conventions(
+                life.index,
+                home_is_item0=life.autopilot.home_is_item0,
+                keeps_current=life.autopilot.keeps_current_on_upload,
+                home=life.home,
+            )
+            life.client = self.uplinks[life.index].client  # one client a vehicle: one transfer at a time
+            if self.cfg.takeoff:
+                col, row, heading = self._climb_out(life)
+                scheduler.set_launch(life.index, col, row, heading)
+
+    def _climb_out(self, life: VehicleLife) -> tuple[int, int, int]:
+        """Where a takeoff along the vehicle's heading levels off at the mission's altitude (the cell
+        and the grid heading its first stage starts with)."""
+        p = life.position
+        compass_deg = p.hdg / 100.0 if p.hdg != 65535 else 0.0
+        col_f, row_f = self.georef.latlon_to_cell_frac(p.lat / 1e7, p.lon / 1e7)
+        d_cells = climb_out_m(self.georef.altitude_m) / self.georef.cell_size_m
+        col_f += d_cells * math.sin(math.radians(compass_deg))
+        row_f -= d_cells * math.cos(math.radians(compass_deg))
+        col, row = self.grid.clamp_flyable(math.floor(col_f), math.floor(row_f))
+        return col, row, compass_deg_to_heading(compass_deg)
+
+    def _apply_life(self, life: VehicleLife, actions: list) -> None:
+        now_ns = time.time_ns()
+        for action in actions:
+            if isinstance(action, Send):
+                life.client.send_all(action.messages)
+            elif isinstance(action, Record):
+                self.recorder.record_event(action.topic, action.data, now_ns, schema_name=action.schema)
+                if action.topic == "/planner/vehicle_auto" and self.scheduler is not None:
+                    self.scheduler.progress(life.index, time.monotonic())  # it starts flying its mission now
+                if action.topic == "/planner/fence_breach":
+                    self.result.fence_breaches += 1
+            elif isinstance(action, Say):
+                self._say(action.text, action.detail)
+
+    def _finish(self) -> None:
+        """After the last stage: each vehicle with a lifecycle does what --on-finish says, until done."""
+        lives = [life for life in self.lives if life is not None]
+        how = self.cfg.on_finish
+        if how == "loiter" or not lives:
+            return
+        now = time.monotonic()
+        for send in self.uplinks.cancel(now):  # a read-back still running: the vehicle holds its mission
+            self.uplinks[send.index].client.send_all(send.messages)
+        for life in lives:
+            self._apply_life(life, life.finish(how, now))
+        deadline = now + self.cfg.ready_timeout_s
+        next_beat = 0.0
+        while not all(life.phase == "done" for life in lives):
+            if self._stop_signalled:
+                raise _Stop()
+            now = time.monotonic()
+            if now > deadline:
+                late = [life.name for life in lives if life.phase != "done"]
+                self._say(f"warning: --on-finish {how}: {', '.join(late)} not done within {self.cfg.ready_timeout_s:g} s")
+                return
+            if now >= next_beat:
+                self.fleet.heartbeat()
+                next_beat = now + HEARTBEAT_PERIOD_S
+            for life in lives:
+                self._apply_life(life, life.poll(now))
+            self.fleet.select(0.01, also=self.gcs)
+            now = time.monotonic()
+            for v, _link, msg in self.fleet.poll():
+                self._received(v, msg)
+                life = self.lives[v.index] if v is not None else None
+                if life is not None:
+                    self._apply_life(life, life.on_message(msg, now))
+            self._pump_gcs()
+        self._say(f"--on-finish {how}: every vehicle done", detail=True)
 
     def _make_scheduler(self, now: float) -> None:
         vehicles = self.fleet.vehicles
@@ -236,6 +392,7 @@ class Daemon:
             timeout = self.own_item_timeout_s if v.own else self.other_item_timeout_s
             clients.append(MissionClient(v.link, v.sysid, item_timeout_s=timeout, retries=self.cfg.upload_retries))
         self.uplinks = Uplinks(scheduler, clients, verify=self.cfg.upload_verify, horizon_steps=self.cfg.horizon_steps)
+        self._configure_scheduler(scheduler)
         self.reporter = StageReporter(
             scheduler,
             self.recorder,
@@ -279,6 +436,10 @@ class Daemon:
                 self.recorder.record_event(action.topic, action.data, now_ns, schema_name=action.schema)
                 if action.topic == "/planner/upload" and action.data.get("ok"):
                     self.recorder.record_geojson("/plan/paths", self.scheduler.paths_geojson(), now_ns)
+                    index = self.scheduler.index_of(action.data["sysid"])
+                    life = self.lives[index] if self.lives else None
+                    if life is not None:  # its first mission (the takeoff) is on board: arm it
+                        self._apply_life(life, life.mission_uploaded(time.monotonic()))
             elif isinstance(action, Say):
                 self._say(action.text, action.detail)
         self.reporter.report()
@@ -292,6 +453,9 @@ class Daemon:
                 continue
             self._apply(self.uplinks.handle(v.index, msg, now))
             self._apply(self.scheduler.on_message(v.index, msg, now))
+            life = self.lives[v.index] if self.lives else None
+            if life is not None:
+                self._apply_life(life, life.on_message(msg, now))
         self._pump_gcs()
 
     def _received(self, v: FleetVehicle | None, msg: mavlink2.MAVLink_message) -> None:
@@ -339,6 +503,9 @@ class Daemon:
             self._apply(self.uplinks.poll(now))
             self._apply(self.scheduler.tick(now))
             self._apply(self.uplinks.poll(now))
+            for life in self.lives:
+                if life is not None:
+                    self._apply_life(life, life.poll(now))
             if self.scheduler.finished:
                 return
             self._pump(0.005)
@@ -364,8 +531,10 @@ class Daemon:
             for url in self.out_urls:
                 self.gcs.append(self.frame_recorder.open_link(url, "gcs"))
             self._start_vehicles()
+            self._prepare()
             self._make_scheduler(time.monotonic())
             self._loop()
+            self._finish()
         except (KeyboardInterrupt, _Stop):
             self.result.interrupted = True
         finally:

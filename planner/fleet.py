@@ -35,6 +35,7 @@ from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.decsmu import Grid
 from planner.errors import PlannerError
+from planner.fix import FixState
 from planner.maps import MissionMap
 from sim_vehicle.defaults import MAX_TELEMETRY_WALL_HZ
 
@@ -56,6 +57,8 @@ class FleetVehicle:
     early_positions: list[Message] = field(default_factory=list)  # reported before the fleet was complete
     uid_confirmed: bool = False
     warned: set[str] = field(default_factory=set)
+    heartbeat: Message | None = None  # its last autopilot HEARTBEAT
+    fix: FixState = field(default_factory=lambda: FixState(needs_home=False))  # a position is a fix
 
     @property
     def own(self) -> bool:
@@ -110,6 +113,8 @@ def own_vehicle_specs(
     georef = mission_map.georef
     flight = sim_vehicle_args(cfg, georef, speedup)
     protocol = ["--attitude-rate-hz", "0", "--mission-item-timeout-s", repr(max(0.01, item_timeout_s))]
+    if cfg.takeoff:  # on the ground, disarmed: serve's lifecycle takes it up (planner.lifecycle)
+        protocol += ["--start", "ground"]
     signing = ["--signing-key", str(signing_key)] if signing_key is not None else []
     specs = []
     for i, start in enumerate(mission_map.default_starts(cfg.n_uavs)):
@@ -219,6 +224,13 @@ class Fleet:
             return vehicle
         return None
 
+    def observe(self, v: FleetVehicle, msg: Message) -> None:
+        """What a vehicle's own frame says of its state: its last heartbeat, its fix."""
+        if _is_autopilot_heartbeat(msg):
+            v.heartbeat = msg
+            v.fix.needs_home = msg.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA  # home before a position
+        v.fix.update(msg)
+
     def _warn_once(self, v: FleetVehicle, key: str, text: str) -> None:
         if key not in v.warned:
             v.warned.add(key)
@@ -263,7 +275,9 @@ class Fleet:
 
     def missing(self) -> str:
         names = [
-            v.name for v in self.vehicles if v.sysid is None or not v.early_positions or (v.own and not v.uid_confirmed)
+            v.name + (f" ({v.fix.why_not()})" if v.sysid is not None and v.fix.why_not() else "")
+            for v in self.vehicles
+            if v.sysid is None or not v.early_positions or (v.own and not v.uid_confirmed)
         ]
         if len(self.vehicles) < self.expected:
             names.append(
@@ -278,7 +292,11 @@ class Fleet:
                 yield v, code
 
     def wait_until_complete(
-        self, on_frame: Callable[[FleetVehicle | None, Message], None], *, position_interval_s: float
+        self,
+        on_frame: Callable[[FleetVehicle | None, Message], None],
+        *,
+        position_interval_s: float,
+        timeout_s: float = START_TIMEOUT_S,
     ) -> None:
         """Heartbeat, ask for identities and read until `complete()`; `on_frame` sees every frame.
 
@@ -286,7 +304,7 @@ class Fleet:
         their vehicle's heartbeat said who it is too. PlannerError: a vehicle exited, two share a
         sysid, or START_TIMEOUT_S (five position intervals if longer: serve's own vehicles report
         in simulated time, slowly at a low speed-up) passed."""
-        timeout_s = max(START_TIMEOUT_S, 5 * position_interval_s)
+        timeout_s = max(timeout_s, 5 * position_interval_s)
         deadline = time.monotonic() + timeout_s
         next_beat = 0.0
         unclaimed: list[tuple[Link, Message]] = []
@@ -297,7 +315,7 @@ class Fleet:
                     f"{v.name} exited at start with code {code}: {v.process.stop().strip() or 'no message'}"
                 )
             if now > deadline:
-                raise PlannerError(f"no heartbeat and position within {timeout_s:.0f} s from {self.missing()}")
+                raise PlannerError(f"no heartbeat and position fix within {timeout_s:.0f} s from {self.missing()}")
             if now >= next_beat:
                 self.heartbeat()  # vehicles start their clocks when they first hear us
                 self.request_identity()
@@ -306,15 +324,17 @@ class Fleet:
             for v, link, msg in self.poll():
                 on_frame(v, msg)
                 if v is None:
-                    if msg.get_type() == "GLOBAL_POSITION_INT" and len(unclaimed) < 1000:
+                    if msg.get_type() == "GLOBAL_POSITION_INT" and (msg.lat or msg.lon) and len(unclaimed) < 1000:
                         unclaimed.append((link, msg))  # before its heartbeat said who it is
                     continue
-                if msg.get_type() == "GLOBAL_POSITION_INT" and msg.get_srcSystem() == v.sysid:
+                if msg.get_srcSystem() == v.sysid:
+                    self.observe(v, msg)
+                if msg.get_srcSystem() == v.sysid and v.fix.is_position(msg):
                     v.early_positions.append(msg)
                 self.confirm_identity(v, msg)
         for link, msg in unclaimed:  # they are in the log: they count for coverage too
             for v in self.vehicles:
-                if v.link is link and v.sysid == msg.get_srcSystem():
+                if v.link is link and v.sysid == msg.get_srcSystem() and not v.fix.needs_home:
                     v.early_positions.insert(0, msg)
         sysids = [v.sysid for v in self.vehicles]
         if len(set(sysids)) != len(sysids):

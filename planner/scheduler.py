@@ -53,6 +53,7 @@ from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_mission
 from mission_io.text import plural
 from planner.config import PlannerConfig
+from planner.conventions import vehicle_items
 from planner.decsmu import Grid, UavPlan, covered_fraction, plan_one
 from planner.fusion import comm_matrix, fuse_maps
 from planner.motion import HEADING_VECTORS, mark_windows, straight_positions
@@ -118,6 +119,7 @@ class _Pending:
     stage: int
     target_at_start: int | None  # where the vehicle was in its mission, when the prefix is its remaining waypoints
     started_s: float
+    takeoff: bool = False  # its first item is the NAV_TAKEOFF (the first mission of a vehicle on the ground)
 
 
 @dataclass
@@ -144,10 +146,22 @@ class VehicleState:
     next_attempt_s: float = 0.0  # no new upload before this (back-off after a failure)
     failures_in_row: int = 0
     replan_from_position: bool = False  # rejoined or resumed: its mission is unknown
+    relaunch: bool = False  # its first stage is planned again after the climb (it replaces, not ends, stage 1)
     stages_planned: int = 0
     stages_done: int = 0
     stage_ends: dict[int, tuple[float, float]] = field(default_factory=dict)  # stage -> (time, coverage then)
     turns: int = 0
+    airspeed_m_s: float = 0.0  # what it flies (its own parameter, or the config's)
+    stall_s: float = math.inf  # no waypoint reached for this long (wall time): it cannot follow its plan
+    # Vehicle conventions (planner.lifecycle): its mission seq = our item index + seq_offset (1 where
+    # item 0 is its home); keeps_current: a new mission keeps its current index, so every upload is
+    # followed by a set-current, and its progress reports count only once that is confirmed.
+    seq_offset: int = 0
+    keeps_current: bool = False
+    home: tuple[float, float, float] | None = None  # lat, lon (deg), altitude AMSL (m): item 0 where seq_offset is 1
+    awaiting_current: int | None = None  # the item index a set-current must confirm
+    launch: tuple[int, int, int] | None = None  # takeoff: the first stage starts at this cell and heading
+    launched_at: tuple[int, int] | None = None  # takeoff: the predicted climb-out cell, until it is reached
 
     def tracks_array(self) -> np.ndarray:
         return np.frombuffer(self.track, dtype=np.float64).reshape(-1, 2).copy()
@@ -196,8 +210,11 @@ class Scheduler:
         self.vehicles = [
             VehicleState(i, (names or [f"vehicle{k + 1}" for k in range(n_vehicles)])[i]) for i in range(n_vehicles)
         ]
-        # No waypoint reached for this long (wall time) means the vehicle cannot follow its plan.
+        # No waypoint reached for this long (wall time) means the vehicle cannot follow its plan
+        # (at the config's airspeed; `set_airspeed` gives a vehicle its own).
         self.stall_s = STALL_CELLS * math.sqrt(2.0) * georef.cell_size_m / cfg.airspeed_m_s / speedup
+        for v in self.vehicles:
+            self.set_airspeed(v.index, cfg.airspeed_m_s)
         self.stages: list[StageRecord] = []
         self._stage_plan_time: dict[int, float] = {}
         self.uploads = 0
@@ -211,11 +228,43 @@ class Scheduler:
 
     # --- identity, liveness -------------------------------------------------------------------
 
+    def set_airspeed(self, index: int, airspeed_m_s: float) -> None:
+        """What vehicle `index` flies (its own parameter): its stall time follows."""
+        v = self.vehicles[index]
+        v.airspeed_m_s = airspeed_m_s
+        # No waypoint reached for this long (wall time) means the vehicle cannot follow its plan.
+        v.stall_s = STALL_CELLS * math.sqrt(2.0) * self.georef.cell_size_m / airspeed_m_s / self.speedup
+
+    def set_conventions(
+        self, index: int, *, home_is_item0: bool, keeps_current: bool, home: tuple[float, float, float] | None
+    ) -> None:
+        """How vehicle `index` numbers its mission (planner.conventions)."""
+        v = self.vehicles[index]
+        v.seq_offset, v.keeps_current, v.home = int(home_is_item0), keeps_current, home
+
+    def set_launch(self, index: int, col: int, row: int, heading: int) -> None:
+        """Takeoff: vehicle `index` levels off at cell (col, row) flying `heading`; its first stage
+        starts there (the mission's first item, a NAV_TAKEOFF, is that cell)."""
+        v = self.vehicles[index]
+        v.launch = (col, row, heading)
+        v.cell = v.cell or (col, row)
+
+    def progress(self, index: int, now_s: float) -> None:
+        """The vehicle starts flying its mission now (armed, in its mission mode): stall time counts from here."""
+        self.vehicles[index].progress_s = now_s
+
+    def current_confirmed(self, index: int) -> None:
+        """The set-current after its upload arrived: its progress reports count again."""
+        self.vehicles[index].awaiting_current = None
+
     def identify(self, index: int, sysid: int, now_s: float) -> None:
         v = self.vehicles[index]
         v.sysid, v.last_heard_s = sysid, now_s
         if self.t0_s is None:
             self.t0_s = now_s
+
+    def index_of(self, sysid: int) -> int:
+        return next(v.index for v in self.vehicles if v.sysid == sysid)
 
     def alive(self) -> list[VehicleState]:
         return [v for v in self.vehicles if v.alive and v.sysid is not None]
@@ -269,11 +318,15 @@ class Scheduler:
         if not v.alive:  # heard again: it is back
             actions += self._rejoin(v, now_s)
         if kind == "GLOBAL_POSITION_INT":
-            self._position(v, msg)
+            if msg.lat or msg.lon:  # (0, 0): a vehicle without a fix
+                self._position(v, msg)
+        elif v.awaiting_current is not None and kind in ("MISSION_ITEM_REACHED", "MISSION_CURRENT"):
+            pass  # about the numbering before the set-current that follows its upload
         elif kind == "MISSION_ITEM_REACHED":
-            actions += self._reached(v, msg.seq, now_s)
-        elif kind == "MISSION_CURRENT" and v.pending is None and msg.seq > v.target:
-            actions += self._reached(v, msg.seq - 1, now_s)  # it flies to seq: a lost MISSION_ITEM_REACHED
+            actions += self._reached(v, msg.seq - v.seq_offset, now_s)
+        elif kind == "MISSION_CURRENT" and v.pending is None and msg.seq - v.seq_offset > v.target:
+            # it flies to seq: a lost MISSION_ITEM_REACHED
+            actions += self._reached(v, msg.seq - v.seq_offset - 1, now_s)
         return actions
 
     def see(self, index: int | None, col_f: float, row_f: float) -> None:
@@ -301,11 +354,42 @@ class Scheduler:
             return []  # a duplicate, the loiter at the end, or a report about a mission it no longer holds
         # Every item up to seq is behind it, including those whose reports the link lost.
         ends = [v.item_stage[k] for k in range(v.target, seq + 1) if v.item_ends_stage[k]]
+        actions: list[Action] = []
+        if v.launched_at is not None and v.target == 0:  # the takeoff item: it is up
+            actions = self._climbed(v)
         v.target = max(v.target, seq + 1)
         v.progress_s = now_s
         if seq == len(v.cells) - 1 and v.final_reached_s is None:
             v.final_reached_s = now_s
-        return self._end_stages(v, ends, now_s)
+        return actions + self._end_stages(v, ends, now_s)
+
+    def _climbed(self, v: VehicleState) -> list[Action]:
+        """The takeoff item is reached: compare where it levelled off with the prediction; more than a
+        cell away, its first stage is planned again from where it really is."""
+        predicted, v.launched_at = v.launched_at, None
+        assert predicted is not None
+        off_cells = max(abs(a - b) for a, b in zip(predicted, v.cell)) if v.cell is not None else 0
+        replan = off_cells > 1
+        if replan:
+            v.replan_from_position, v.relaunch = True, True
+        return [
+            Record(
+                "/planner/climbed",
+                {
+                    "sysid": v.sysid,
+                    "predicted_cell": list(predicted),
+                    "reported_cell": list(v.cell) if v.cell is not None else None,
+                    "off_cells": off_cells,
+                    "replanned": replan,
+                },
+                "decsmu.Event",
+            ),
+            Say(
+                f"{v.name}: up at cell {v.cell} (predicted {predicted})"
+                + ("; first stage re-planned from there" if replan else ""),
+                detail=True,
+            ),
+        ]
 
     def _end_stages(self, v: VehicleState, stages: Iterable[int], now_s: float) -> list[Action]:
         stages = list(stages)
@@ -390,8 +474,10 @@ class Scheduler:
         cfg = self.cfg
         if not v.alive or v.sysid is None or v.pending is not None or v.cell is None or now_s < v.next_attempt_s:
             return []
+        if v.awaiting_current is not None:
+            return []
         remaining = len(v.cells) - v.target
-        stalled = v.stages_planned and now_s - v.progress_s > self.stall_s
+        stalled = v.stages_planned and now_s - v.progress_s > v.stall_s
         if v.stages_planned >= cfg.stages:
             # Its last stage: nothing more to plan, but a stage-end report that never comes (lost, and
             # a vehicle circling at its end repeats none) must not keep the mission from ending.
@@ -407,7 +493,17 @@ class Scheduler:
             and max(abs(a - b) for a, b in zip(v.cells[v.target], v.cell)) <= OFF_PLAN_CELLS
         )
         ended: list[Action] = []
-        if on_plan:
+        takeoff = v.launch is not None
+        if v.launch is not None:  # takeoff: from where the climb ends, not from where it stands
+            col, row, heading = v.launch
+            prefix, prefix_stage, prefix_ends = [(col, row)], [0], [False]
+        elif v.relaunch:  # up, but not where predicted: stage 1 again, from the cell ahead of it
+            v.relaunch = False
+            heading = compass_deg_to_heading(v.heading_deg)
+            col, row = self.grid.clamp_flyable(*(np.array(v.cell) + HEADING_VECTORS[heading]).tolist())
+            prefix, prefix_stage, prefix_ends = [(col, row)], [v.stages_done], [False]
+            v.stages_planned = v.stages_done
+        elif on_plan:
             prefix = v.cells[v.target :]
             prefix_stage, prefix_ends = v.item_stage[v.target :], v.item_ends_stage[v.target :]
             (col, row), heading = prefix[-1], v.end_heading
@@ -455,6 +551,7 @@ class Scheduler:
             stage,
             v.target if on_plan else None,
             now_s,
+            takeoff,
         )
         return ended + [
             Record(
@@ -473,7 +570,16 @@ class Scheduler:
                 },
                 "decsmu.Plan",
             ),
-            Upload(v.index, stage, path_to_mission(cells, self.georef)),
+            Upload(
+                v.index,
+                stage,
+                vehicle_items(
+                    path_to_mission(cells, self.georef),
+                    home=v.home,
+                    home_is_item0=v.seq_offset == 1,
+                    takeoff=takeoff,
+                ),
+            ),
         ]
 
     def transfer_abandoned(self, retries: int) -> None:
@@ -520,6 +626,8 @@ class Scheduler:
                 ),
             ]
         v.failures_in_row = 0
+        if pending.takeoff and v.launch is not None:  # on board: the climb-out cell is what it must reach
+            v.launched_at, v.launch = v.launch[:2], None
         # Waypoints of the prefix it reached while the upload ran are behind it now.
         skipped = 0
         if pending.target_at_start is not None:
@@ -536,7 +644,9 @@ class Scheduler:
         self.uploads += 1
         latency_s = now_s - pending.started_s
         self.upload_latency_s.append(latency_s)
-        actions: list[Action] = [SetCurrent(index, skipped)] if skipped else []
+        actions: list[Action] = [SetCurrent(index, skipped)] if skipped or v.keeps_current else []
+        if v.keeps_current:  # its reports count again once the vehicle says it flies to item `skipped`
+            v.awaiting_current = skipped
         return actions + [
             Say(
                 f"{v.name} stage {pending.stage}: {plural(len(pending.cells), 'waypoint')} in {1000 * latency_s:.1f} ms, "

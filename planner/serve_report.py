@@ -53,6 +53,9 @@ class ServeResult:
     frames_rejected: Counter = field(default_factory=Counter)
     signing: bool = False
     log_error: str | None = None  # the recording stopped (a full disk): why
+    # planner.lifecycle: each vehicle's autopilot and airframe (and where each figure came from)
+    vehicles: list[dict[str, Any]] = field(default_factory=list)
+    fence_breaches: int = 0
 
     def take(self, s: Scheduler, uplinks: Uplinks) -> None:
         """The figures of the scheduler and the transfers, at the end of the run."""
@@ -85,6 +88,8 @@ class ServeResult:
             "upload_latency_median_s": float(np.median(self.upload_latency_s)) if self.upload_latency_s else None,
             "vehicles_lost": self.vehicles_lost,
             "vehicles_rejoined": self.vehicles_rejoined,
+            "vehicles": self.vehicles,
+            "fence_breaches": self.fence_breaches,
             "signing": self.signing,
             "frames_rejected": dict(sorted(self.frames_rejected.items())),
             "interrupted": self.interrupted,

@@ -16,20 +16,33 @@ from __future__ import annotations
 
 from array import array
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from mission_io.client import DownloadTransfer, MissionClient, MissionTransfer
 from mission_io.link import mavlink2
-from mission_io.missions import same_mission
+from mission_io.missions import MissionItem, same_mission
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from mission_io.text import plural
 from planner.config import PlannerConfig
-from planner.scheduler import Action, Scheduler, Upload
+from planner.scheduler import Action, Scheduler, SetCurrent, Upload
 
 __all__ = ["Send", "Uplink", "Uplinks", "item_timeouts_s"]
 
 
 Message = mavlink2.MAVLink_message
+
+
+def _normal(item: MissionItem) -> MissionItem:
+    """An item as compared after a read-back: the _INT frames as their float twins (ArduPilot
+    returns frame 3 for an uploaded 6)."""
+    return replace(item, frame=_FLOAT_FRAME.get(item.frame, item.frame))
+
+
+_FLOAT_FRAME = {
+    mavlink2.MAV_FRAME_GLOBAL_INT: mavlink2.MAV_FRAME_GLOBAL,
+    mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: mavlink2.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+}
 
 
 def item_timeouts_s(cfg: PlannerConfig, cell_wall_s: float) -> tuple[float, float]:
@@ -57,6 +70,7 @@ class Uplink:
         self.current: Upload | None = None  # the upload the running transfer carries
         self.queued: Upload | None = None  # the next one, not started
         self.verifying: list | None = None  # the items the running download must find
+        self.setting_current: list | None = None  # a set-current runs (keeps_current vehicles); then verify these
         self.sent_paths = array("i")  # col, row, col, row, ...: the new cells of each mission sent
 
 
@@ -138,6 +152,12 @@ class Uplinks:
         up.transfer = None
         if up.verifying is not None:
             return self._verified(index, up, transfer, now_s)
+        if up.setting_current is not None:
+            items, up.setting_current = up.setting_current, None
+            self.scheduler.current_confirmed(index)
+            if transfer.error is not None:
+                return self.scheduler.mission_mismatch(index, now_s, f"its current item was not confirmed: {transfer.error}")
+            return self._begin_verify(index, up, items, now_s)
         upload, up.current = up.current, None
         assert upload is not None
         error = None if transfer.error is None else str(transfer.error)
@@ -149,20 +169,36 @@ class Uplinks:
                 index, now_s, retries=transfer.retries, error=error, verified_by_download=transfer.verified_by_download
             )
         )
-        if error is None and self.verify and not transfer.verified_by_download:
-            # Read it back while the vehicle flies it: a mission spliced by a late duplicate on a
-            # lossy link (MAVLink items carry no transfer id) is caught and replaced.
-            up.verifying = upload.items
-            up.transfer = up.client.begin_download()
+        v = self.scheduler.vehicles[index]
+        if error is None and v.awaiting_current is not None:
+            # A vehicle that keeps its current index over an upload (ArduPilot): the mission was
+            # renumbered, so set the item it must fly to, until MISSION_CURRENT says so.
+            out = [a for a in out if not isinstance(a, SetCurrent)]
+            up.setting_current = upload.items
+            up.transfer = up.client.begin_set_current(v.awaiting_current + v.seq_offset)
             out.append(Send(index, up.transfer.start(now_s)))
+            return out
+        if error is None and not transfer.verified_by_download:
+            out += self._begin_verify(index, up, upload.items, now_s)
         return out
+
+    def _begin_verify(self, index: int, up: Uplink, items: list, now_s: float) -> list[Send | Action]:
+        """Read it back while the vehicle flies it: a mission spliced by a late duplicate on a
+        lossy link (MAVLink items carry no transfer id) is caught and replaced."""
+        if not self.verify:
+            return []
+        up.verifying = items
+        up.transfer = up.client.begin_download()
+        return [Send(index, up.transfer.start(now_s))]
 
     def _verified(self, index: int, up: Uplink, download: MissionTransfer, now_s: float) -> list[Action]:
         items, up.verifying = up.verifying, None
         if download.error is not None:
             return []  # could not read it back (a lossy link): the ACK said it holds it
         held = download.items
-        if same_mission(held, items):
+        if self.scheduler.vehicles[index].seq_offset:  # item 0 is the vehicle's home: its own, not ours
+            held, items = held[1:], items[1:]
+        if same_mission([_normal(i) for i in held], [_normal(i) for i in items]):
             self.uploads_verified += 1
             return []
         self.missions_mismatched += 1

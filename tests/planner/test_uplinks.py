@@ -24,7 +24,7 @@ class Scheduler:
     """What Uplinks asks of the scheduler: the pending plan's cells, told when a transfer ends."""
 
     def __init__(self, cells):
-        self.vehicles = [SimpleNamespace(pending=SimpleNamespace(cells=cells))]
+        self.vehicles = [SimpleNamespace(pending=SimpleNamespace(cells=cells), awaiting_current=None, seq_offset=0)]
         self.finished, self.mismatched, self.abandoned = [], [], []
 
     def transfer_abandoned(self, retries):
