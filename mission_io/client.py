@@ -83,7 +83,6 @@ from mission_io.protocol import (
     _ack,
     _addressed_to,
     _item_message,
-    _legacy_item_message,
 )
 from mission_io.text import plural
 
@@ -418,11 +417,11 @@ class UploadTransfer(MissionTransfer):
         if seq > self.highest_sent + 1:
             return []  # not ours: a vehicle asks in order, from 0
         item = self.items[seq]
-        out = [
-            _item_message(item, *self.target)
-            if msg.get_type() == "MISSION_REQUEST_INT"
-            else _legacy_item_message(item, *self.target)
-        ]
+        # A legacy MISSION_REQUEST is answered with MISSION_ITEM_INT too: MISSION_ITEM is deprecated
+        # (mavlink/mavlink#1389: "a GCS receiving non-_INT requests always responds with _INT"), and its
+        # float32 degrees would move a waypoint by up to a metre (ArduPilot asks for fence items so and
+        # warns "GCS should send MISSION_ITEM_INT").
+        out = [_item_message(item, *self.target)]
         if seq > self.highest_sent:
             self.highest_sent = seq
             return self._emit(out, now_s)

@@ -161,10 +161,12 @@ def _command(sysid: int, command: int, *params: float, confirmation: int = 0) ->
 
 
 class _Repeat:
-    """A command repeated every COMMAND_INTERVAL_S until `done` is set (by what the vehicle shows)."""
+    """A command repeated every COMMAND_INTERVAL_S until its owner sees the vehicle do it; the
+    result of the last COMMAND_ACK for `command` is kept (a refusal may be temporary: it is retried)."""
 
-    def __init__(self, build: Any) -> None:
+    def __init__(self, build: Any, command: int | None = None) -> None:
         self.build = build
+        self.command = command
         self.next_s = 0.0
         self.sent = 0
         self.last_result: int | None = None
@@ -315,8 +317,10 @@ class VehicleLife:
                     ),
                 ]
             self._breached = bool(msg.breach_status)
-        elif kind == "COMMAND_ACK" and self._repeat is not None:
-            self._repeat.last_result = msg.result
+        elif kind == "COMMAND_ACK":
+            for repeat in (self._repeat, self._fence_enable):
+                if repeat is not None and repeat.command == msg.command:
+                    repeat.last_result = msg.result
         elif kind == "MISSION_CURRENT" and self.finish_how == "land" and self.landing_transfer is None:
             if self._repeat is not None and msg.seq >= (1 if self.autopilot.home_is_item0 else 0):
                 self._repeat.next_s = math.inf  # the landing mission is current: stop sending, wait for the touchdown
@@ -370,7 +374,9 @@ class VehicleLife:
                 self._enter("prepared", now_s)
             elif not self._said_waiting:
                 self._said_waiting = True
-                out.append(Say(f"{self.name}: waiting for it to be armed and flying (serve arms nothing without --takeoff)"))
+                out.append(
+                    Say(f"{self.name}: waiting for it to be armed and flying (serve arms nothing without --takeoff)")
+                )
         if self.phase == "arm" and self.heartbeat.base_mode & ARMED:
             self._repeat = self._mode_repeat(self.autopilot.auto_mode)
             self._enter("auto", now_s)
@@ -393,9 +399,9 @@ class VehicleLife:
                 raise PlannerError(f"{self.name} (sysid {self.sysid}): fence upload failed: {t.error}")
             self.fence_uploaded = True
             self._fence_enable = _Repeat(
-                lambda c: _command(self.sysid, mavlink2.MAV_CMD_DO_FENCE_ENABLE, 1.0, confirmation=c)
+                lambda c: _command(self.sysid, mavlink2.MAV_CMD_DO_FENCE_ENABLE, 1.0, confirmation=c),
+                mavlink2.MAV_CMD_DO_FENCE_ENABLE,
             )
-            self._repeat = self._fence_enable
             out.append(
                 Record(
                     "/planner/fence",
@@ -406,21 +412,26 @@ class VehicleLife:
         if self._fence_transfer is None and self._fence_enable is not None:
             result = self._fence_enable.last_result
             if result == mavlink2.MAV_RESULT_ACCEPTED:
-                self._fence_enable = self._repeat = None
-            elif result is not None and result != mavlink2.MAV_RESULT_IN_PROGRESS:
-                raise PlannerError(f"{self.name} (sysid {self.sysid}): refused to enable its fence (MAV_RESULT {result})")
+                self._fence_enable = None
             elif self._fence_enable.sent > 10:
-                raise PlannerError(f"{self.name} (sysid {self.sysid}): no answer to MAV_CMD_DO_FENCE_ENABLE")
+                answer = "no answer" if result is None else f"refused (MAV_RESULT {result})"
+                raise PlannerError(f"{self.name} (sysid {self.sysid}): MAV_CMD_DO_FENCE_ENABLE {answer}, 10 times")
         if self._fence_transfer is None and self._fence_enable is None:
             self._enter("ready" if self.takeoff else "airborne", now_s)
         return out
 
     def _mode_repeat(self, mode: tuple[int, int] | None) -> _Repeat:
         if mode is None:
-            return _Repeat(lambda c: _command(self.sysid, mavlink2.MAV_CMD_MISSION_START, 0.0, 0.0, confirmation=c))
+            return _Repeat(
+                lambda c: _command(self.sysid, mavlink2.MAV_CMD_MISSION_START, 0.0, 0.0, confirmation=c),
+                mavlink2.MAV_CMD_MISSION_START,
+            )
         main, sub = mode
         return _Repeat(
-            lambda c: _command(self.sysid, mavlink2.MAV_CMD_DO_SET_MODE, float(CUSTOM_MODE), float(main), float(sub), confirmation=c)
+            lambda c: _command(
+                self.sysid, mavlink2.MAV_CMD_DO_SET_MODE, float(CUSTOM_MODE), float(main), float(sub), confirmation=c
+            ),
+            mavlink2.MAV_CMD_DO_SET_MODE,
         )
 
     def mission_uploaded(self, now_s: float) -> list[Any]:
@@ -428,7 +439,8 @@ class VehicleLife:
         if self.phase != "prepared" or not self.takeoff:
             return []
         self._repeat = _Repeat(
-            lambda c: _command(self.sysid, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, confirmation=c)
+            lambda c: _command(self.sysid, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, confirmation=c),
+            mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
         )
         self._enter("arm", now_s)
         return [Say(f"{self.name}: arming", detail=True)] + self._advance(now_s)
@@ -449,7 +461,10 @@ class VehicleLife:
         self._enter("finishing", now_s)
         if how == "rtl":
             if self.autopilot.rtl_mode is None:
-                self._repeat = _Repeat(lambda c: _command(self.sysid, mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH, confirmation=c))
+                self._repeat = _Repeat(
+                    lambda c: _command(self.sysid, mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH, confirmation=c),
+                    mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+                )
             else:
                 self._repeat = self._mode_repeat(self.autopilot.rtl_mode)
             return [Say(f"{self.name}: returning home", detail=True)]
@@ -479,12 +494,16 @@ class VehicleLife:
     def _finish_step(self, now_s: float) -> list[Any]:
         out: list[Any] = []
         if self.finish_how == "rtl":
-            if self._repeat is not None and self.autopilot.rtl_mode is not None and self.autopilot.in_mode(
-                self.heartbeat, self.autopilot.rtl_mode
+            if (
+                self._repeat is not None
+                and self.autopilot.rtl_mode is not None
+                and self.autopilot.in_mode(self.heartbeat, self.autopilot.rtl_mode)
             ):
                 self._repeat = None
-            elif self._repeat is not None and self._repeat.last_result == mavlink2.MAV_RESULT_ACCEPTED and (
-                self.autopilot.rtl_mode is None
+            elif (
+                self._repeat is not None
+                and self._repeat.last_result == mavlink2.MAV_RESULT_ACCEPTED
+                and (self.autopilot.rtl_mode is None)
             ):
                 self._repeat = None
             if self._repeat is None and self._near_home():
@@ -499,9 +518,7 @@ class VehicleLife:
                     self._enter("done", now_s)
                     return [Say(f"{self.name}: {self.finish_error}")]
                 first = 1 if self.autopilot.home_is_item0 else 0
-                self._repeat = _Repeat(
-                    lambda c: mavlink2.MAVLink_mission_set_current_message(self.sysid, 1, first)
-                )
+                self._repeat = _Repeat(lambda c: mavlink2.MAVLink_mission_set_current_message(self.sysid, 1, first))
             if self._repeat is not None and self.landing_transfer is None and not self.heartbeat.base_mode & ARMED:
                 self._repeat = None
                 self._enter("done", now_s)

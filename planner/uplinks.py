@@ -203,4 +203,8 @@ class Uplinks:
             return []
         self.missions_mismatched += 1
         why = f"holds {plural(len(held), 'item')} unlike the {len(items)} sent"
+        differ = [(h, i) for h, i in zip(held, items) if not _normal(h).same_as(_normal(i))]
+        if differ:
+            h, i = differ[0]
+            why += f"; item {i.seq}: held {h}, sent {i}"
         return self.scheduler.mission_mismatch(index, now_s, why)

@@ -150,11 +150,12 @@ def test_upload_of_count_zero_succeeds_on_its_ack():
     assert t.done and t.error is None
 
 
-def test_upload_legacy_request_gets_the_legacy_float_item():
+def test_upload_legacy_request_gets_the_int_item():
+    # mavlink/mavlink#1389 deprecates MISSION_ITEM: a GCS answers a legacy request with MISSION_ITEM_INT
     t = UploadTransfer(A, S)
     t.start(0.0)
     [it] = feed(t, req(0, legacy=True))
-    assert it.get_type() == "MISSION_ITEM" and it.x == pytest.approx(A[0].x / 1e7, abs=1e-5)
+    assert it.get_type() == "MISSION_ITEM_INT" and it.x == A[0].x
 
 
 def test_upload_against_the_server_replaces_its_mission():
