@@ -5,6 +5,7 @@
     sim_vehicle --cell 0 0 --map-georef maps/island.yaml --heading-deg 135
     sim_vehicle --out udpout:127.0.0.1:14550       # also send to a listening ground station
     sim_vehicle --sysid 3 --port 0 --uid 77       # the OS picks a free port; stdout says which
+    sim_vehicle --start ground --conventions ardupilot   # on the ground, disarmed, as ArduPlane
 
 As soon as the socket is bound, stdout gets exactly one line (flushed), the only one it ever gets:
     sim_vehicle: sysid N listening on udp HOST:PORT
@@ -27,7 +28,17 @@ from mission_io.errors import MissionIoError
 from mission_io.georef import read_georef_yaml
 from sim_vehicle.defaults import ACCEPTANCE_RADIUS_CELLS
 from sim_vehicle.errors import SimVehicleError
-from sim_vehicle.vehicle import DEFAULT_PORT_BASE, GCS_WRITES, PORT_STRIDE, SimVehicle, VehicleConfig, main_loop
+from sim_vehicle.vehicle import (
+    CONVENTIONS,
+    DEFAULT_PORT_BASE,
+    GCS_WRITES,
+    PORT_STRIDE,
+    PREARM_S,
+    STARTS,
+    SimVehicle,
+    VehicleConfig,
+    main_loop,
+)
 
 __all__ = ["build_parser", "config_from_args", "main"]
 
@@ -190,6 +201,22 @@ def build_parser() -> argparse.ArgumentParser:
         "station heard, or --out's; the others only read and watch) or 'any' (any ground station while no "
         "upload runs, as stock autopilots) (default %(default)s)",
     )
+    p.add_argument(
+        "--start",
+        choices=STARTS,
+        default=d.start,
+        help="'air': born flying at --altitude-m, armed, in its mission mode (the default); 'ground': standing "
+        "at its position, disarmed, in MANUAL, ready to arm %g s of simulated time after start; it takes off "
+        "when armed in AUTO with a NAV_TAKEOFF current (or in TAKEOFF mode, to --altitude-m)" % PREARM_S,
+    )
+    p.add_argument(
+        "--conventions",
+        choices=CONVENTIONS,
+        default=d.conventions,
+        help="'generic' (the default): MAV_AUTOPILOT_GENERIC, the mission from item 0; 'ardupilot': "
+        "MAV_AUTOPILOT_ARDUPILOTMEGA, mission item 0 is home (the first flown is 1), an upload keeps the "
+        "current item, ArduPlane's mode numbers in custom_mode, and AIRSPEED_CRUISE, ROLL_LIMIT_DEG, WP_RADIUS",
+    )
     return p
 
 
@@ -263,6 +290,8 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         uid=args.uid,
         signing_key=args.signing_key,
         gcs_writes=args.gcs_writes,
+        start=args.start,
+        conventions=args.conventions,
     ).validate()
 
 
@@ -297,7 +326,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     where = f"UDP {c.host}:{vehicle.port}" + (f", sending to {c.out}" if c.out else "")
     print(
         f"{PROG}: sysid {c.sysid} at {c.lat_deg:.7f}, {c.lon_deg:.7f} heading {c.heading_deg:g} deg, "
-        f"{where}, speedup {c.speedup:g}",
+        f"{where}, speedup {c.speedup:g}"
+        + (f", start {c.start}, {c.conventions} conventions" if c.autopilot_life else ""),
         file=sys.stderr,
         flush=True,
     )

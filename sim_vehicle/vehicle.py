@@ -105,6 +105,55 @@ autocontinue is not honoured: a fixed-wing cannot wait. Altitude follows the cur
 up to climb_rate_m_s (frames 0, 3 and 6 all read as metres above home; home is at sea level);
 the loiter after the last item keeps the last item's z, the loiter without a mission the
 altitude it had.
+
+Geofence (always): a fence (mission_type 1: polygons 5001/5002, circles 5003/5004) is uploaded,
+downloaded and cleared beside the mission, which it never touches (MissionServer(fence=True)).
+MAV_CMD_DO_FENCE_ENABLE (param1 1 / 0; a write) or the FENCE_ENABLE parameter (with the autopilot
+life, below) switch it on and off. While it is on and the vehicle airborne, FENCE_STATUS goes out
+at 1 Hz of wall time (breach_status, breach_count, breach_type FENCE_BREACH_BOUNDARY while outside
+an inclusion polygon / circle or inside an exclusion one, breach_time = time_boot_ms of the last
+breach, breach_mitigation NONE) and a breach that starts sends one STATUSTEXT "Fence breached"
+(CRITICAL). It only reports: nothing is done about a breach.
+
+Autopilot life (on with --start ground or --conventions ardupilot; off, the default, the vehicle
+is born flying, armed, in its mission mode, and all of this is as before):
+- --start ground: it stands at its position (relative altitude 0, speed 0), DISARMED, in MANUAL.
+  It is "ready" PREARM_S (1 s) of simulated time after start: before, ARM fails (MAV_RESULT_FAILED
+  and a CRITICAL STATUSTEXT "PreArm: ..."), SYS_STATUS health lacks MAV_SYS_STATUS_PREARM_CHECK
+  (present and enabled have it), GPS_RAW_INT has fix_type 0 and lat/lon 0, GLOBAL_POSITION_INT
+  lat/lon 0 (as ArduPlane before its EKF has an origin), HOME_POSITION is refused. Once ready:
+  fix_type 3, HOME_POSITION at 1 Hz of wall time. --start air is ready from the start.
+- HEARTBEAT: base_mode MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, + SAFETY_ARMED when armed, + AUTO_ENABLED
+  in AUTO, + GUIDED_ENABLED in AUTO, RTL, LOITER, TAKEOFF, GUIDED; system_status STANDBY disarmed,
+  ACTIVE armed; custom_mode ArduPlane's number with --conventions ardupilot (MANUAL 0, AUTO 10,
+  RTL 11, LOITER 12, TAKEOFF 13, GUIDED 15), 0 with generic. A change of mode or arming sends one
+  HEARTBEAT at once. GPS_RAW_INT goes with every GLOBAL_POSITION_INT.
+- Commands (writes; COMMAND_ACK): COMPONENT_ARM_DISARM param1 1 arms once ready (STATUSTEXT
+  "Arming motors"), param1 0 disarms on the ground only (else FAILED); DO_SET_MODE with
+  MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in param1 and param2 an ArduPlane mode number above (either
+  conventions; without the custom flag, MAV_MODE_FLAG_AUTO_ENABLED in param1 means AUTO), also as
+  the SET_MODE message (COMMAND_ACK with command 11, as ArduPilot answers it); an unknown mode is
+  FAILED; MISSION_START: AUTO (param1 > 0 also makes that item current; in AUTO already nothing
+  changes); NAV_RETURN_TO_LAUNCH: RTL.
+- Flight by mode: MANUAL straight and level (standing on the ground); AUTO the mission; RTL orbits
+  home at its altitude, LOITER and GUIDED where the mode began (the default loiter radius);
+  TAKEOFF climbs out to --altitude-m on its heading, then LOITER. Disarmed, or not in AUTO /
+  TAKEOFF, or in AUTO without a NAV_TAKEOFF current, it stays on the ground.
+  Mission items beside 16 and 17: NAV_TAKEOFF (22) takes off (on the ground, or climbs in the air)
+  to its z at the climb angle param1 (0: 15 deg) along its heading (sim_vehicle.flight has the
+  figures: a 100 m ground roll, then a straight climb), then MISSION_ITEM_REACHED and the next
+  item; NAV_LAND (21) glides (4 deg) to its lat/lon, touches down (MISSION_ITEM_REACHED), rolls to
+  a stop, disarms and says "Land complete". Waypoints are flown at their z.
+- --conventions ardupilot (HEARTBEAT autopilot MAV_AUTOPILOT_ARDUPILOTMEGA; generic keeps
+  MAV_AUTOPILOT_GENERIC): mission item 0 is home: an uploaded item 0 is replaced by the vehicle's
+  home (NAV_WAYPOINT, frame 0, its start lat/lon, altitude 0: home is at sea level), which a
+  download returns; the first item flown is 1; an upload keeps the current seq (at least 1), as
+  ArduPlane does in flight: the new mission's item at that seq is flown next, or, when the upload
+  is shorter, the item being flown is finished first (MISSION_CURRENT keeps its seq): a ground
+  station that renumbers sends MISSION_SET_CURRENT after the upload. Parameters AIRSPEED_CRUISE
+  (= AIRSPEED_M_S), ROLL_LIMIT_DEG (the bank of a coordinated turn at the turn-rate limit,
+  tan(roll) = omega V / g; setting it sets the turn rate), WP_RADIUS (= ACCEPT_RADIUS_M) and
+  FENCE_ENABLE (0 / 1) follow the others in the list.
 """
 
 from __future__ import annotations
@@ -120,6 +169,14 @@ from dataclasses import dataclass, replace
 
 from mission_io.georef import Georef
 from mission_io.link import LinkError, mavlink2, new_codec, parse_datagram, parse_endpoint
+from mission_io.missions import (
+    MAV_CMD_NAV_LAND,
+    MAV_CMD_NAV_TAKEOFF,
+    fence_circles,
+    fence_polygons,
+    fence_problem,
+    home_item,
+)
 from mission_io.protocol import MissionServer, _addressed_to
 from mission_io.signing import Signing
 from sim_vehicle.defaults import AIRSPEED_M_S, MAX_TELEMETRY_WALL_HZ, MAX_TURN_RATE_DEG_S
@@ -129,10 +186,14 @@ from sim_vehicle.flight import Flight, Orbit, mission_targets
 from sim_vehicle.guidance import default_acceptance_radius_m
 
 __all__ = [
+    "ARDUPLANE_MODES",
+    "CONVENTIONS",
     "DEFAULT_PORT_BASE",
     "MAV_CMD_NAV_LOITER_UNLIM",
     "MAV_CMD_NAV_WAYPOINT",
     "PORT_STRIDE",
+    "PREARM_S",
+    "STARTS",
     "Orbit",
     "SimVehicle",
     "VehicleConfig",
@@ -149,6 +210,18 @@ OWNER_TIMEOUT_S = 5.0  # an owner silent this long may be replaced by the next s
 PEER_TIMEOUT_S = 5.0  # a watcher silent this long gives its place to a newcomer when the list is full
 REFUSAL_REPORT_S = 10.0  # refused newcomers: at most one stderr line + STATUSTEXT per this period
 GCS_WRITES = ("owner", "any")  # who may write the mission, the current item and stream intervals
+STARTS = ("air", "ground")  # --start
+CONVENTIONS = ("generic", "ardupilot")  # --conventions
+PREARM_S = 1.0  # --start ground: simulated seconds until the vehicle is ready to arm (GPS fix, home)
+ARDUPLANE_MODES = {"MANUAL": 0, "AUTO": 10, "RTL": 11, "LOITER": 12, "TAKEOFF": 13, "GUIDED": 15}
+_MODE_NAMES = {number: name for name, number in ARDUPLANE_MODES.items()}
+_GUIDED_MODES = {"AUTO", "RTL", "LOITER", "TAKEOFF", "GUIDED"}
+_LIFE_COMMANDS = (
+    mavlink2.MAV_CMD_NAV_WAYPOINT,
+    mavlink2.MAV_CMD_NAV_LOITER_UNLIM,
+    MAV_CMD_NAV_LAND,
+    MAV_CMD_NAV_TAKEOFF,
+)
 # A flood of datagrams is read in batches, with simulation steps between them.
 MAX_DATAGRAMS_PER_WAKE = 200
 # Timers closer together than this are batched, so a vehicle at high speed-up wakes at most
@@ -177,6 +250,13 @@ PARAMS = (
     ("POSITION_RATE_HZ", "position_rate_hz"),
     ("ATTITUDE_RATE_HZ", "attitude_rate_hz"),
 )
+# With the autopilot life, ArduPlane's names follow (ROLL_LIMIT_DEG stands for the turn rate; FENCE_ENABLE 0 / 1).
+ARDUPILOT_PARAMS = (
+    ("AIRSPEED_CRUISE", "airspeed_m_s"),
+    ("ROLL_LIMIT_DEG", "roll_limit_deg"),
+    ("WP_RADIUS", "acceptance_radius_m"),
+    ("FENCE_ENABLE", "fence_enable"),
+)
 PARAM_LIST_INTERVAL_S = 0.02  # PARAM_REQUEST_LIST: one PARAM_VALUE per this many wall seconds, not a burst
 _PARAM_MESSAGES = {"PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"}
 _WARNING = mavlink2.MAV_SEVERITY_WARNING
@@ -194,6 +274,12 @@ _WRITE_COMMANDS = {
     mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL,
     mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT,
     mavlink2.MAV_CMD_MISSION_START,
+    mavlink2.MAV_CMD_DO_FENCE_ENABLE,
+}
+_LIFE_WRITE_COMMANDS = {
+    mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+    mavlink2.MAV_CMD_DO_SET_MODE,
+    mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH,
 }
 
 _REQUESTABLE = {
@@ -236,6 +322,8 @@ class VehicleConfig:
     uid: int = 0  # AUTOPILOT_VERSION.uid: lets a planner check that whoever answers is the vehicle it started
     signing_key: str | None = None  # a key file: sign what is sent, refuse what is not signed with it
     gcs_writes: str = "owner"  # "owner": only the owner writes; "any": any ground station (stock autopilots)
+    start: str = "air"  # "air": born flying, armed (as before); "ground": standing, disarmed, MANUAL
+    conventions: str = "generic"  # "ardupilot": item 0 is home, ArduPlane's modes and parameter names
 
     def validate(self) -> VehicleConfig:
         def need(ok: bool, option: str, text: str) -> None:
@@ -310,6 +398,12 @@ class VehicleConfig:
         need(
             self.gcs_writes in GCS_WRITES, "--gcs-writes", f"{self.gcs_writes!r} is not one of {', '.join(GCS_WRITES)}"
         )
+        need(self.start in STARTS, "--start", f"{self.start!r} is not one of {', '.join(STARTS)}")
+        need(
+            self.conventions in CONVENTIONS,
+            "--conventions",
+            f"{self.conventions!r} is not one of {', '.join(CONVENTIONS)}",
+        )
         need(0 <= self.mission_retries <= 100, "--mission-retries", f"{self.mission_retries} must be in 0..100")
         need(
             self.duration_s is None or (math.isfinite(self.duration_s) and self.duration_s > 0),
@@ -329,6 +423,11 @@ class VehicleConfig:
         return self
 
     @property
+    def autopilot_life(self) -> bool:
+        """Arming, modes, takeoff and landing (the module docstring): --start ground or ardupilot conventions."""
+        return self.start == "ground" or self.conventions == "ardupilot"
+
+    @property
     def effective_acceptance_radius_m(self) -> float:
         if self.acceptance_radius_m is not None:
             return self.acceptance_radius_m
@@ -342,9 +441,9 @@ def _out_address(url: str) -> tuple[str, int]:
 
 
 def position_message(flight: Flight, lat_deg: float, lon_deg: float, time_boot_ms: int) -> mavlink2.MAVLink_message:
-    """The GLOBAL_POSITION_INT of a flight at (lat, lon): velocity from its airspeed and heading,
-    altitude above home as both altitudes (home is at sea level), heading in centidegrees."""
-    v = flight.airspeed_m_s
+    """The GLOBAL_POSITION_INT of a flight at (lat, lon): velocity from its speed (the airspeed in the
+    air) and heading, altitude above home as both altitudes (home is at sea level), heading in centidegrees."""
+    v = flight.speed_m_s
     theta = flight.state.theta_rad
     hdg = int(round(theta_to_compass_deg(theta) * 100)) % 36000
     alt_mm = int(round(flight.altitude_m * 1000))
@@ -371,24 +470,45 @@ class SimVehicle:
         self._rx_codec = new_codec(0, 0)  # decodes what we receive (`_decode`); never holds the key
         # Signing: the key's state (timestamps, streams) is kept beside it, per sysid (mission_io.signing).
         self.signing = Signing.from_key_file(c.signing_key, sysid=c.sysid) if c.signing_key else None
+        self.life = c.autopilot_life  # arming, modes, takeoff, landing (the module docstring)
+        ardupilot = c.conventions == "ardupilot"
         self.server = MissionServer(
             c.sysid,
             COMPONENT_ID,
             item_timeout_s=c.mission_item_timeout_s,
             retries=c.mission_retries,
             max_items=c.max_mission_items,
+            fence=True,
+            commands=_LIFE_COMMANDS
+            if self.life
+            else (mavlink2.MAV_CMD_NAV_WAYPOINT, mavlink2.MAV_CMD_NAV_LOITER_UNLIM),
+            home_item=(lambda: home_item(c.lat_deg, c.lon_deg, 0.0)) if ardupilot else None,
+            keep_current=ardupilot,
         )
         self.home = Georef(c.lat_deg, c.lon_deg, 1.0, c.altitude_m)
         self.dt_s = 1.0 / c.sim_rate_hz
+        ground = c.start == "ground"
         self.flight = Flight(
             State(0.0, 0.0, compass_deg_to_theta(c.heading_deg)),
-            c.altitude_m,
+            0.0 if ground else c.altitude_m,
             airspeed_m_s=c.airspeed_m_s,
             max_turn_rate_rad_s=math.radians(c.max_turn_rate_deg_s),
             acceptance_radius_m=c.effective_acceptance_radius_m,
             climb_rate_m_s=c.climb_rate_m_s,
             dt_s=self.dt_s,
+            phase="ground" if ground else "air",
         )
+        self.params = PARAMS + ARDUPILOT_PARAMS if self.life else PARAMS
+        self.armed = not ground
+        self.mode = "MANUAL" if ground else "AUTO"
+        self._life_changed = False  # a mode or arming change: one HEARTBEAT at once
+        # Geofence (the module docstring): its polygons / circles in local metres, and the breach state.
+        self.fence_enabled = False
+        self._fence_version = -1
+        self._fence_shapes: list[tuple[bool, list[tuple[float, float]] | tuple[float, float, float]]] = []
+        self.breached = False
+        self.breach_count = 0
+        self._breach_time_ms = 0
         self.steps = 0
         self.bad_frames = 0
         self.max_lag_s = 0.0
@@ -480,18 +600,67 @@ class SimVehicle:
     def latlon(self) -> tuple[float, float]:
         return self.home.xy_m_to_latlon(self.flight.state.x_m, -self.flight.state.y_m)
 
+    @property
+    def ready(self) -> bool:
+        """Ready to arm (GPS fix, home known): at once in the air, PREARM_S after a ground start."""
+        return self.config.start == "air" or self.sim_time_s >= PREARM_S
+
     def heartbeat(self) -> mavlink2.MAVLink_message:
-        base_mode = (
-            mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-            | mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
-            | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
-        )
+        if not self.life:
+            base_mode = (
+                mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+                | mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+                | mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+            )
+            return mavlink2.MAVLink_heartbeat_message(
+                mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_GENERIC, base_mode, 0, mavlink2.MAV_STATE_ACTIVE, 3
+            )
+        base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base_mode |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        if self.mode == "AUTO":
+            base_mode |= mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+        if self.mode in _GUIDED_MODES:
+            base_mode |= mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+        ardupilot = self.config.conventions == "ardupilot"
         return mavlink2.MAVLink_heartbeat_message(
-            mavlink2.MAV_TYPE_FIXED_WING, mavlink2.MAV_AUTOPILOT_GENERIC, base_mode, 0, mavlink2.MAV_STATE_ACTIVE, 3
+            mavlink2.MAV_TYPE_FIXED_WING,
+            mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA if ardupilot else mavlink2.MAV_AUTOPILOT_GENERIC,
+            base_mode,
+            ARDUPLANE_MODES[self.mode] if ardupilot else 0,
+            mavlink2.MAV_STATE_ACTIVE if self.armed else mavlink2.MAV_STATE_STANDBY,
+            3,
         )
 
     def global_position_int(self) -> mavlink2.MAVLink_message:
-        return position_message(self.flight, *self.latlon(), self._time_boot_ms())
+        lat, lon = self.latlon() if self.ready else (0.0, 0.0)  # no origin yet: ArduPlane sends 0, 0
+        return position_message(self.flight, lat, lon, self._time_boot_ms())
+
+    def gps_raw_int(self) -> mavlink2.MAVLink_message:
+        """GPS_RAW_INT (autopilot life): a 3D fix once ready, none (fix_type 0, lat/lon 0) before."""
+        f, ready = self.flight, self.ready
+        lat, lon = self.latlon() if ready else (0.0, 0.0)
+        return mavlink2.MAVLink_gps_raw_int_message(
+            round(self.sim_time_s * 1e6),
+            mavlink2.GPS_FIX_TYPE_3D_FIX if ready else mavlink2.GPS_FIX_TYPE_NO_GPS,
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            int(round(f.altitude_m * 1000)),
+            121 if ready else 65535,
+            200 if ready else 65535,
+            int(round(f.speed_m_s * 100)),
+            int(round(theta_to_compass_deg(f.state.theta_rad) * 100)) % 36000,
+            10 if ready else 0,
+        )
+
+    def fence_status(self) -> mavlink2.MAVLink_message:
+        return mavlink2.MAVLink_fence_status_message(
+            int(self.breached),
+            min(self.breach_count, 65535),
+            mavlink2.FENCE_BREACH_BOUNDARY if self.breached else mavlink2.FENCE_BREACH_NONE,
+            self._breach_time_ms,
+            mavlink2.FENCE_MITIGATE_NONE,
+        )
 
     def attitude(self) -> mavlink2.MAVLink_message:
         yaw = math.radians(theta_to_compass_deg(self.flight.state.theta_rad))
@@ -502,8 +671,17 @@ class SimVehicle:
         return mavlink2.MAVLink_attitude_message(self._time_boot_ms(), roll, 0.0, yaw, 0.0, 0.0, yaw_rate)
 
     def sys_status(self) -> mavlink2.MAVLink_message:
+        present = health = 0
+        if self.life:  # as ArduPilot: the pre-arm check is present and enabled, healthy once ready
+            present = mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+            health = present if self.ready else 0
+        enabled = present
+        if self.server.fence:
+            present |= mavlink2.MAV_SYS_STATUS_GEOFENCE
+            enabled |= mavlink2.MAV_SYS_STATUS_GEOFENCE if self.fence_enabled else 0
+            health |= 0 if self.breached else mavlink2.MAV_SYS_STATUS_GEOFENCE
         return mavlink2.MAVLink_sys_status_message(
-            0, 0, 0, 0, 12600, -1, -1, 0, min(self.bad_frames, 65535), 0, 0, 0, 0
+            present, enabled, health, 0, 12600, -1, -1, 0, min(self.bad_frames, 65535), 0, 0, 0, 0
         )
 
     def autopilot_version(self) -> mavlink2.MAVLink_message:
@@ -712,6 +890,9 @@ class SimVehicle:
         if kind in _PARAM_MESSAGES:
             self._on_param(msg, addr, owner)
             return
+        if kind == "SET_MODE":
+            self._on_set_mode(msg, addr, owner)
+            return
         if kind in _MISSION_WRITES and not self._may_write(msg, addr, owner):
             self._reply(self._write_refusal(msg), addr)
             return
@@ -747,25 +928,183 @@ class SimVehicle:
             result, replies = mavlink2.MAV_RESULT_ACCEPTED, [self.autopilot_version()]
         elif command == mavlink2.MAV_CMD_GET_HOME_POSITION:
             result, replies = mavlink2.MAV_RESULT_ACCEPTED, [self.home_position()]
-        elif command in _WRITE_COMMANDS and not self._may_write(msg, addr, owner):
+        elif (command in _WRITE_COMMANDS or self.life and command in _LIFE_WRITE_COMMANDS) and not self._may_write(
+            msg, addr, owner
+        ):
             self.denied_writes += 1
             result = mavlink2.MAV_RESULT_DENIED
         elif command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(int(msg.param1), msg.param2)
+        elif command == mavlink2.MAV_CMD_DO_FENCE_ENABLE:
+            result = self._enable_fence(msg.param1)
+        elif self.life and command in _LIFE_WRITE_COMMANDS | {mavlink2.MAV_CMD_MISSION_START}:
+            result, replies = self._life_command(command, msg.param1, msg.param2)
         elif command in (mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT, mavlink2.MAV_CMD_MISSION_START):
             result, replies = self._set_current(command, msg.param1)
+        if (
+            command == mavlink2.MAV_CMD_REQUEST_MESSAGE
+            and int(msg.param1) == mavlink2.MAVLINK_MSG_ID_HOME_POSITION
+            or (command == mavlink2.MAV_CMD_GET_HOME_POSITION)
+        ):
+            if not self.ready:  # no home before the GPS fix
+                result, replies = mavlink2.MAV_RESULT_FAILED, []
         ack = mavlink2.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         self._reply([ack, *replies], addr)
+        self._send_life_heartbeat()
+
+    # -- the autopilot's life: arming, modes (the module docstring) --------------------------
+
+    def _life_command(self, command: int, param1: float, param2: float) -> tuple[int, list[mavlink2.MAVLink_message]]:
+        """ARM_DISARM, DO_SET_MODE, NAV_RETURN_TO_LAUNCH, MISSION_START -> (MAV_RESULT, messages after the ACK)."""
+        if command == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
+            return self._arm(param1)
+        if command == mavlink2.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self._set_mode("RTL")
+        if command == mavlink2.MAV_CMD_MISSION_START:
+            if self.mode == "AUTO":
+                return mavlink2.MAV_RESULT_ACCEPTED, []  # a repeated start changes nothing
+            replies: list[mavlink2.MAVLink_message] = []
+            if math.isfinite(param1) and int(param1) > 0:
+                result, replies = self._set_current(mavlink2.MAV_CMD_DO_SET_MISSION_CURRENT, param1)
+                if result != mavlink2.MAV_RESULT_ACCEPTED:
+                    return result, replies
+            result, more = self._set_mode("AUTO")
+            return result, replies + more
+        return self._set_mode_from(param1, param2)
+
+    def _set_mode_from(self, base_mode: float, custom_mode: float) -> tuple[int, list[mavlink2.MAVLink_message]]:
+        """DO_SET_MODE's param1 / param2, SET_MODE's base_mode / custom_mode -> (MAV_RESULT, messages)."""
+        if not (math.isfinite(base_mode) and math.isfinite(custom_mode)):
+            return mavlink2.MAV_RESULT_FAILED, []
+        if int(base_mode) & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            name = _MODE_NAMES.get(int(custom_mode))
+            if name is None:
+                return mavlink2.MAV_RESULT_FAILED, [self.statustext(f"Unknown mode {int(custom_mode)}", _WARNING)]
+            return self._set_mode(name)
+        if int(base_mode) & mavlink2.MAV_MODE_FLAG_AUTO_ENABLED:
+            return self._set_mode("AUTO")
+        return mavlink2.MAV_RESULT_UNSUPPORTED, []
+
+    def _set_mode(self, name: str) -> tuple[int, list[mavlink2.MAVLink_message]]:
+        if name == self.mode:
+            return mavlink2.MAV_RESULT_ACCEPTED, []
+        self.mode, self._life_changed = name, True
+        f = self.flight
+        if not f.on_ground:
+            if name == "RTL":
+                f.hold_orbit(0.0, 0.0)
+            elif name in ("LOITER", "GUIDED"):
+                f.hold_orbit(f.state.x_m, f.state.y_m)
+            elif name == "AUTO":
+                f.phase = "air" if f.phase in ("land", "flare") else f.phase
+        return mavlink2.MAV_RESULT_ACCEPTED, [self.statustext(f"Mode {name}")]
+
+    def _arm(self, param1: float) -> tuple[int, list[mavlink2.MAVLink_message]]:
+        if param1 == 1.0:
+            if self.armed:
+                return mavlink2.MAV_RESULT_ACCEPTED, []
+            if not self.ready:
+                text = "PreArm: AHRS: waiting for home"
+                return mavlink2.MAV_RESULT_FAILED, [self.statustext(text, mavlink2.MAV_SEVERITY_CRITICAL)]
+            self.armed, self._life_changed = True, True
+            return mavlink2.MAV_RESULT_ACCEPTED, [self.statustext("Arming motors")]
+        if param1 == 0.0:
+            if not self.armed:
+                return mavlink2.MAV_RESULT_ACCEPTED, []
+            if not self.flight.on_ground:
+                return mavlink2.MAV_RESULT_FAILED, [self.statustext("Disarm refused: flying", _WARNING)]
+            self._disarm()
+            return mavlink2.MAV_RESULT_ACCEPTED, [self.statustext("Disarming motors")]
+        return mavlink2.MAV_RESULT_FAILED, []
+
+    def _disarm(self) -> None:
+        self.armed, self._life_changed = False, True
+        self.flight.step_still()
+
+    def _send_life_heartbeat(self) -> None:
+        if self._life_changed:
+            self._life_changed = False
+            self.send(self.heartbeat())
+
+    def _on_set_mode(self, msg: mavlink2.MAVLink_message, addr: Address | None, owner: bool) -> None:
+        """The SET_MODE message (autopilot life): as DO_SET_MODE, answered as ArduPilot does (COMMAND_ACK 11)."""
+        if not self.life or msg.target_system != self.config.sysid:
+            return
+        if not self._may_write(msg, addr, owner):
+            self.denied_writes += 1
+            result, replies = mavlink2.MAV_RESULT_DENIED, []
+        else:
+            result, replies = self._set_mode_from(msg.base_mode, msg.custom_mode)
+        ack = mavlink2.MAVLink_command_ack_message(
+            mavlink2.MAVLINK_MSG_ID_SET_MODE, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
+        )
+        self._reply([ack, *replies], addr)
+        self._send_life_heartbeat()
+
+    # -- the geofence ----------------------------------------------------------------------
+
+    def _enable_fence(self, param1: float) -> int:
+        if param1 not in (0.0, 1.0):
+            return mavlink2.MAV_RESULT_FAILED
+        self.fence_enabled = param1 == 1.0
+        return mavlink2.MAV_RESULT_ACCEPTED
+
+    def _fence_shapes_now(self) -> list:
+        """The fence's polygons and circles in local metres (x east, y north), worked out once per upload."""
+        if self._fence_version != self.server.fence_version:
+            self._fence_version = self.server.fence_version
+            items = list(self.server.fence)
+            shapes: list = []
+            if fence_problem(items) is None:
+                for inclusion, vertices in fence_polygons(items):
+                    local = [self.home.latlon_to_xy_m(lat, lon) for lat, lon in vertices]
+                    shapes.append((inclusion, [(east, -south) for east, south in local]))
+                for inclusion, lat, lon, radius_m in fence_circles(items):
+                    east, south = self.home.latlon_to_xy_m(lat, lon)
+                    shapes.append((inclusion, (east, -south, radius_m)))
+            self._fence_shapes = shapes
+        return self._fence_shapes
+
+    def _outside_fence(self) -> bool:
+        x, y = self.flight.state.x_m, self.flight.state.y_m
+        for inclusion, shape in self._fence_shapes_now():
+            if isinstance(shape, tuple):
+                inside = math.hypot(x - shape[0], y - shape[1]) <= shape[2]
+            else:
+                inside = _inside_polygon(x, y, shape)
+            if inside != inclusion:
+                return True
+        return False
+
+    def _check_fence(self) -> None:
+        """One breach check per step while the fence is on and the vehicle airborne."""
+        if not self.fence_enabled or self.flight.on_ground or not self.server.fence:
+            self.breached = False
+            return
+        breached = self._outside_fence()
+        if breached and not self.breached:
+            self.breach_count += 1
+            self._breach_time_ms = self._time_boot_ms()
+            self.send(self.statustext("Fence breached", mavlink2.MAV_SEVERITY_CRITICAL))
+        self.breached = breached
 
     # -- parameters ----------------------------------------------------------------------
 
     def param(self, index: int) -> float:
-        attr = PARAMS[index][1]
+        attr = self.params[index][1]
+        if attr == "roll_limit_deg":
+            return _roll_limit_deg(self.config.max_turn_rate_deg_s, self.config.airspeed_m_s)
+        if attr == "fence_enable":
+            return float(self.fence_enabled)
         return self.flight.acceptance_radius_m if attr == "acceptance_radius_m" else getattr(self.config, attr)
 
     def param_value(self, index: int) -> mavlink2.MAVLink_message:
         return mavlink2.MAVLink_param_value_message(
-            PARAMS[index][0].encode("ascii"), self.param(index), mavlink2.MAV_PARAM_TYPE_REAL32, len(PARAMS), index
+            self.params[index][0].encode("ascii"),
+            self.param(index),
+            mavlink2.MAV_PARAM_TYPE_REAL32,
+            len(self.params),
+            index,
         )
 
     def _on_param(self, msg: mavlink2.MAVLink_message, addr: Address | None, owner: bool) -> None:
@@ -775,25 +1114,27 @@ class SimVehicle:
             return
         kind = msg.get_type()
         if kind == "PARAM_REQUEST_LIST":  # a repeated request restarts that asker's list
-            self._param_queue = [q for q in self._param_queue if q[0] != addr] + [(addr, i) for i in range(len(PARAMS))]
+            self._param_queue = [q for q in self._param_queue if q[0] != addr] + [
+                (addr, i) for i in range(len(self.params))
+            ]
             return
         index = msg.param_index if kind == "PARAM_REQUEST_READ" and msg.param_index != -1 else None
         if index is None:
             name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii", "replace")
             name = name.rstrip("\x00")
-            index = next((i for i, (n, _) in enumerate(PARAMS) if n == name), None)
+            index = next((i for i, (n, _) in enumerate(self.params) if n == name), None)
             if index is None:
                 if kind == "PARAM_SET":
                     self._reply([self.statustext(f"Param set: no parameter {name[:16]}", _WARNING)], addr)
                 return
-        if not 0 <= index < len(PARAMS):
+        if not 0 <= index < len(self.params):
             return
         if kind == "PARAM_REQUEST_READ":
             self._reply([self.param_value(index)], addr)
             return
         if not self._may_write(msg, addr, owner):
             self.denied_writes += 1
-            refusal = f"Param set {PARAMS[index][0]} denied: not the owner"
+            refusal = f"Param set {self.params[index][0]} denied: not the owner"
         else:
             refusal = self._set_param(index, msg.param_value, msg.param_type)
         if refusal is not None:  # as autopilots do: the unchanged value, and why
@@ -803,9 +1144,19 @@ class SimVehicle:
 
     def _set_param(self, index: int, value: float, param_type: int) -> str | None:
         """Validate (VehicleConfig's rules) and apply at once -> None, or why the value is refused."""
-        name, attr = PARAMS[index]
+        name, attr = self.params[index]
         if param_type != mavlink2.MAV_PARAM_TYPE_REAL32:
             return f"{name}: type {param_type} refused, REAL32 only"
+        if attr == "fence_enable":
+            if value not in (0.0, 1.0):
+                return f"{name} {value:g}: 0 or 1"
+            self.fence_enabled = value == 1.0
+            return None
+        if attr == "roll_limit_deg":
+            if not (math.isfinite(value) and 0.0 < value < 89.0):
+                return f"{name} {value:g} must be in (0, 89)"
+            attr = "max_turn_rate_deg_s"
+            value = math.degrees(GRAVITY_M_S2 * math.tan(math.radians(value)) / self.config.airspeed_m_s)
         if attr == "position_rate_hz" and value == 0:
             return f"{name} 0: positions cannot be off"
         try:
@@ -905,7 +1256,12 @@ class SimVehicle:
         if self.server.version == self._mission_version:
             return
         self._mission_version = self.server.version
-        self.flight.set_targets(mission_targets(self.server.items, self.home))
+        targets = mission_targets(list(self.server.items), self.home)
+        seq, old = self.server.current_seq, self.flight.targets
+        if self.server.keep_current and len(targets) <= seq < len(old):
+            # ArduPlane: an upload shorter than the current index changes nothing it flies (it ends that item first)
+            targets += old[len(targets) : seq + 1]
+        self.flight.set_targets(targets)
 
     # -- flying ----------------------------------------------------------------------------
 
@@ -917,19 +1273,68 @@ class SimVehicle:
             lat, lon = self.home.xy_m_to_latlon(orbit.x_m, -orbit.y_m)
             self.send(self.statustext(f"loitering at {lat:.6f},{lon:.6f} r={orbit.radius_m:.0f}m"))
 
-    def _step(self) -> None:
-        self._update_plan()
-        self.steps += 1
-        reached = self.flight.step(self.server.current_seq)
+    def _reached(self, reached: tuple[int, bool] | None) -> None:
         if reached is not None:
             seq, waypoint = reached
             self.send(mavlink2.MAVLink_mission_item_reached_message(seq))
             if waypoint:
                 self.server.current_seq = seq + 1
             self.send(self.server.mission_current())
+
+    def _step_life(self) -> None:
+        """One step with the autopilot life (the module docstring, "Flight by mode")."""
+        f, mode = self.flight, self.mode
+        self._sync_mission()
+        self.steps += 1
+        if f.phase == "rollout":  # whatever the mode: it rolls to a stop, then disarms
+            if f.step_rollout():
+                self._disarm()
+                self.send(self.statustext("Land complete"))
+                self._send_life_heartbeat()
+        elif not self.armed or (f.on_ground and mode not in ("AUTO", "TAKEOFF")):
+            f.step_still()
+        elif mode == "AUTO":
+            self._step_auto()
+        elif mode == "TAKEOFF":
+            if f.step_takeoff(self.config.altitude_m):
+                self._set_mode("LOITER")
+                self._send_life_heartbeat()
+        elif mode == "MANUAL":
+            f.step_straight()
+        else:  # RTL, LOITER, GUIDED: the orbit taken when the mode began
+            if f.orbit is None or f.orbit.seq is not None:
+                f.hold_orbit(*((0.0, 0.0) if mode == "RTL" else (f.state.x_m, f.state.y_m)))
+            f.step(self.server.current_seq)
+
+    def _step_auto(self) -> None:
+        f, seq = self.flight, self.server.current_seq
+        target = f.targets[seq] if seq < len(f.targets) else None
+        command = None if target is None else target.command
+        if command == MAV_CMD_NAV_TAKEOFF:
+            if f.step_takeoff(target.z_m, target.param1):
+                self._reached((seq, True))
+        elif f.on_ground:
+            f.step_still()  # AUTO on the ground flies nothing but a takeoff
+        elif command == MAV_CMD_NAV_LAND:
+            if f.step_land(target):
+                self._reached((seq, True))
+        else:
+            self._update_plan()
+            self._reached(f.step(seq))
+
+    def _step(self) -> None:
+        if self.life:
+            self._step_life()
+        else:
+            self._update_plan()
+            self.steps += 1
+            self._reached(self.flight.step(self.server.current_seq))
+        self._check_fence()
         t = self.sim_time_s
         if t >= self._next_position_s:
             self.send(self.global_position_int())
+            if self.life:
+                self.send(self.gps_raw_int())
             self._next_position_s = max(self._next_position_s + self.position_interval_s, t - self.position_interval_s)
         if t >= self._next_attitude_s:
             self.send(self.attitude())
@@ -972,6 +1377,10 @@ class SimVehicle:
                 self.send(self.heartbeat())
                 self.send(self.sys_status())
                 self.send(self.server.mission_current())
+                if self.life and self.ready:
+                    self.send(self.home_position())
+                if self.fence_enabled and not self.flight.on_ground:
+                    self.send(self.fence_status())
                 next_beat = max(next_beat + 1.0, now + 0.5)
             partner = self.server.transfer_source
             self._reply(self.server.poll(now), partner)
@@ -1003,6 +1412,20 @@ class SimVehicle:
                 else ""
             )
         )
+
+
+def _roll_limit_deg(turn_rate_deg_s: float, airspeed_m_s: float) -> float:
+    """The bank angle of a coordinated turn at turn_rate_deg_s and airspeed_m_s: tan(roll) = omega V / g."""
+    return math.degrees(math.atan(math.radians(turn_rate_deg_s) * airspeed_m_s / GRAVITY_M_S2))
+
+
+def _inside_polygon(x: float, y: float, vertices: list[tuple[float, float]]) -> bool:
+    """Even-odd rule (a ray to +x)."""
+    inside = False
+    for (x1, y1), (x2, y2) in zip(vertices, vertices[1:] + vertices[:1]):
+        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
+            inside = not inside
+    return inside
 
 
 def install_signal_handlers(vehicle: SimVehicle) -> None:

@@ -3,6 +3,7 @@ and ArduPilot's item-0-is-home conventions, sans-IO through real MAVLink 2 bytes
 
 import pytest
 
+from mission_io.client import ClearTransfer, DownloadTransfer, TransferSettings, UploadTransfer
 from mission_io.errors import MissionIoError
 from mission_io.georef import Georef
 from mission_io.link import mavlink2
@@ -18,7 +19,6 @@ from mission_io.missions import (
     renumbered,
     same_mission,
 )
-from mission_io.client import ClearTransfer, DownloadTransfer, TransferSettings, UploadTransfer
 from mission_io.server import MissionServer
 from tests.tools.wire import Wire
 
