@@ -108,8 +108,8 @@ altitude it had.
 
 Geofence (always): a fence (mission_type 1: polygons 5001/5002, circles 5003/5004) is uploaded,
 downloaded and cleared beside the mission, which it never touches (MissionServer(fence=True)).
-MAV_CMD_DO_FENCE_ENABLE (param1 1 / 0; a write) or the FENCE_ENABLE parameter (with the autopilot
-life, below) switch it on and off. While it is on and the vehicle airborne, FENCE_STATUS goes out
+MAV_CMD_DO_FENCE_ENABLE (param1 1 / 0; a write) or the FENCE_ENABLE parameter (with
+--conventions ardupilot, below) switch it on and off. While it is on and the vehicle airborne, FENCE_STATUS goes out
 at 1 Hz of wall time (breach_status, breach_count, breach_type FENCE_BREACH_BOUNDARY while outside
 an inclusion polygon / circle or inside an exclusion one, breach_time = time_boot_ms of the last
 breach, breach_mitigation NONE) and a breach that starts sends one STATUSTEXT "Fence breached"
@@ -250,7 +250,7 @@ PARAMS = (
     ("POSITION_RATE_HZ", "position_rate_hz"),
     ("ATTITUDE_RATE_HZ", "attitude_rate_hz"),
 )
-# With the autopilot life, ArduPlane's names follow (ROLL_LIMIT_DEG stands for the turn rate; FENCE_ENABLE 0 / 1).
+# With --conventions ardupilot, ArduPlane's names follow (ROLL_LIMIT_DEG stands for the turn rate; FENCE_ENABLE 0 / 1).
 ARDUPILOT_PARAMS = (
     ("AIRSPEED_CRUISE", "airspeed_m_s"),
     ("ROLL_LIMIT_DEG", "roll_limit_deg"),
@@ -498,7 +498,7 @@ class SimVehicle:
             dt_s=self.dt_s,
             phase="ground" if ground else "air",
         )
-        self.params = PARAMS + ARDUPILOT_PARAMS if self.life else PARAMS
+        self.params = PARAMS + ARDUPILOT_PARAMS if ardupilot else PARAMS
         self.armed = not ground
         self.mode = "MANUAL" if ground else "AUTO"
         self._life_changed = False  # a mode or arming change: one HEARTBEAT at once

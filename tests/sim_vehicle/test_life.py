@@ -254,6 +254,11 @@ def test_ardupilot_parameters(vehicles):
     link.send(M.MAVLink_param_request_read_message(1, 1, b"TURN_RATE_DEG_S", -1))
     rate = wait(link, lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "TURN_RATE_DEG_S", 5.0)
     assert rate.param_value == pytest.approx(math.degrees(9.80665 / 25.0), rel=1e-5)  # tan 45 = 1
+    link.send(M.MAVLink_param_set_message(1, 1, b"FENCE_ENABLE", 1.0, M.MAV_PARAM_TYPE_REAL32))
+    assert wait(link, lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "FENCE_ENABLE", 5.0).param_value == 1
+    link.send(M.MAVLink_param_set_message(1, 1, b"FENCE_ENABLE", 2.0, M.MAV_PARAM_TYPE_REAL32))
+    refused = wait(link, lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "FENCE_ENABLE", 5.0)
+    assert refused.param_value == 1.0  # unchanged: 0 or 1 only
 
 
 def test_fence_round_trip_leaves_the_mission_and_a_breach_is_reported(vehicles):
@@ -287,3 +292,26 @@ def test_fence_round_trip_leaves_the_mission_and_a_breach_is_reported(vehicles):
     with pytest.raises(MissionUploadError) as info:
         client.upload([], mission_type=2)  # rally: unsupported
     assert info.value.result == M.MAV_MISSION_UNSUPPORTED
+
+
+def test_generic_ground_start_takes_off_on_mission_start(vehicles):
+    vehicle, link = vehicles(speedup=40.0, extra_args=["--start", "ground"])
+    beat = heartbeat_where(link, lambda m: True)
+    assert (beat.autopilot, beat.custom_mode, beat.system_status) == (M.MAV_AUTOPILOT_GENERIC, 0, M.MAV_STATE_STANDBY)
+    assert beat.base_mode == CUSTOM  # disarmed, not in AUTO
+    arm_when_ready(link)
+    items = takeoff_mission([(1500.0, 0.0)])[1:]  # generic: no home item, the mission starts at 0
+    MissionClient(link, 1).upload(items)
+    assert command(link, M.MAV_CMD_MISSION_START) == M.MAV_RESULT_ACCEPTED
+    beat = heartbeat_where(link, lambda m: m.base_mode & M.MAV_MODE_FLAG_AUTO_ENABLED)
+    assert beat.custom_mode == 0 and beat.system_status == M.MAV_STATE_ACTIVE
+    seen = []
+    wait(link, lambda m: m.get_type() == "MISSION_ITEM_REACHED" and m.seq == len(items) - 1, 60.0, seen)
+    assert [m.seq for m in seen if m.get_type() == "MISSION_ITEM_REACHED"] == [0, 1, 2]
+    assert max(m.relative_alt for m in seen if m.get_type() == "GLOBAL_POSITION_INT") == ALT_M * 1000
+    # LOITER by ArduPlane's number (generic accepts them too), and a disarm in the air is refused
+    assert command(link, M.MAV_CMD_DO_SET_MODE, CUSTOM, 12) == M.MAV_RESULT_ACCEPTED
+    beat = heartbeat_where(link, lambda m: not m.base_mode & M.MAV_MODE_FLAG_AUTO_ENABLED)
+    assert beat.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    assert command(link, M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0) == M.MAV_RESULT_FAILED
+    assert command(link, M.MAV_CMD_DO_SET_MODE, CUSTOM, 99) == M.MAV_RESULT_FAILED
