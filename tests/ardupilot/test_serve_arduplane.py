@@ -1,0 +1,121 @@
+"""`planner serve --takeoff` flies the real ArduPlane SITL: from the ground, through the stages, and home.
+
+Each test starts ArduPlane instances on the ground at the first start cells of maps/circle.yaml
+(headings E, S, W), every one sending to one UDP port (`--serial0 udpclient:...`), runs `planner
+serve` on that port as a user would (a subprocess), then listens to the autopilots itself: they
+must be armed, in AUTO and up, with the fence left on board; or, with `--on-finish rtl`, back
+over their home.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mission_io.client import MissionClient
+from mission_io.georef import load_georef
+from mission_io.link import Link, mavlink2
+
+from .sitl import free_udp_port
+
+pytestmark = pytest.mark.arduplane
+
+REPO = Path(__file__).resolve().parents[2]
+CIRCLE = REPO / "maps" / "circle.yaml"
+STARTS = [((30, 30), 90.0), ((70, 30), 180.0), ((70, 70), 270.0)]  # maps/circle.yaml's first three
+ARDUPLANE_AUTO, ARDUPLANE_RTL = 10, 11
+
+
+def _homes(n: int) -> list[tuple[float, float, float, float]]:
+    georef = load_georef(CIRCLE)
+    return [(*georef.cell_to_latlon(*cell), 400.0, heading) for cell, heading in STARTS[:n]]
+
+
+def _serve(tmp_path: Path, args: list[str], timeout_s: float = 600.0) -> tuple[subprocess.CompletedProcess, dict]:
+    out = tmp_path / f"serve-{time.monotonic_ns()}.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "planner", "serve", "--map", str(CIRCLE), "-q", "--json", str(out),
+         "--log", str(tmp_path / f"serve-{time.monotonic_ns()}.mcap"), *args],
+        cwd=tmp_path, capture_output=True, text=True, timeout=timeout_s,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc, json.loads(out.read_text())
+
+
+def _listen(port: int, sysids: list[int], seconds: float) -> dict[int, dict]:
+    """What each autopilot says of itself for a while: last heartbeat, last position, its fence."""
+    link = Link(f"udpin:127.0.0.1:{port}")
+    state: dict[int, dict] = {s: {} for s in sysids}
+    try:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline and not all("hb" in s and "pos" in s for s in state.values()):
+            link.send_heartbeat()
+            for msg in link.poll():
+                s = state.get(msg.get_srcSystem())
+                if s is None:
+                    continue
+                if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                    s["hb"] = msg
+                elif msg.get_type() == "GLOBAL_POSITION_INT":
+                    s["pos"] = msg
+            time.sleep(0.02)
+        for sysid in sysids:
+            state[sysid]["fence"] = MissionClient(link, sysid).download(mission_type=1)
+    finally:
+        link.close()
+    return state
+
+
+def test_three_arduplanes_take_off_search_and_stay_up_in_auto(arduplanes, tmp_path):
+    stages = 8
+    sock = free_udp_port()
+    port = sock.getsockname()[1]
+    sock.close()  # serve listens there; the autopilots send there
+    arduplanes(_homes(3), gcs_port=port, speedup=10)
+    _, flown = _serve(
+        tmp_path,
+        ["--uavs", "3", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", "10", "--stages", str(stages), "--takeoff"],
+    )
+    assert flown["upload_failures"] == 0
+    assert len(flown["coverage_per_stage"]) == stages
+    kinds = {v["sysid"]: v for v in flown["vehicles"]}
+    assert set(kinds) == {1, 2, 3}
+    for v in kinds.values():  # the airframe came from the autopilot's own parameters
+        assert v["autopilot"].startswith("ArduPilot") and v["fixed_wing"]
+        assert v["sources"]["airspeed"].startswith("AIRSPEED_CRUISE") and v["airspeed_m_s"] == pytest.approx(22.0)
+        assert v["sources"]["acceptance_radius"].startswith("WP_RADIUS")
+    state = _listen(port, [1, 2, 3], seconds=20.0)
+    for sysid, s in state.items():
+        hb, pos = s["hb"], s["pos"]
+        assert hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, f"sysid {sysid} is not armed"
+        assert hb.custom_mode == ARDUPLANE_AUTO, f"sysid {sysid} is in mode {hb.custom_mode}, not AUTO"
+        assert pos.relative_alt / 1000.0 > 50.0, f"sysid {sysid} is at {pos.relative_alt / 1000.0} m"
+        assert len(s["fence"]) >= 3 and all(item.command == 5001 for item in s["fence"])
+    # the same mission with serve's own simulated vehicles, born in the air
+    _, simulated = _serve(tmp_path, ["--uavs", "3", "--stages", str(stages)])
+    assert flown["coverage"] >= 0.85 * simulated["coverage"], (flown["coverage"], simulated["coverage"])
+
+
+def test_on_finish_rtl_brings_an_arduplane_home(arduplanes, tmp_path):
+    sock = free_udp_port()
+    port = sock.getsockname()[1]
+    sock.close()
+    home = _homes(1)[0]
+    arduplanes([home], gcs_port=port, speedup=10)
+    _serve(
+        tmp_path,
+        ["--uavs", "1", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", "10", "--stages", "2", "--takeoff",
+         "--on-finish", "rtl"],
+    )  # fmt: skip
+    state = _listen(port, [1], seconds=20.0)[1]
+    assert state["hb"].custom_mode == ARDUPLANE_RTL
+    georef = load_georef(CIRCLE)
+    here = georef.latlon_to_cell_frac(state["pos"].lat / 1e7, state["pos"].lon / 1e7)
+    there = georef.latlon_to_cell_frac(home[0], home[1])
+    assert math.dist(here, there) <= 2.5, f"{math.dist(here, there):.1f} cells from home"
