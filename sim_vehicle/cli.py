@@ -124,7 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--altitude-m",
         type=float,
         default=None,
-        help=f"start altitude above home, m (default the georef's altitude_m, else {d.altitude_m})",
+        help=f"start altitude above home, m (default the georef's altitude_m, else {d.altitude_m}); with "
+        "--start ground the altitude TAKEOFF mode climbs to",
     )
     p.add_argument(
         "--airspeed-m-s", type=float, default=d.airspeed_m_s, help="constant airspeed, m/s (default %(default)s)"
@@ -215,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=d.conventions,
         help="'generic' (the default): MAV_AUTOPILOT_GENERIC, the mission from item 0; 'ardupilot': "
         "MAV_AUTOPILOT_ARDUPILOTMEGA, mission item 0 is home (the first flown is 1), an upload keeps the "
-        "current item, ArduPlane's mode numbers in custom_mode, and AIRSPEED_CRUISE, ROLL_LIMIT_DEG, WP_RADIUS",
+        "current item, ArduPlane's mode numbers in custom_mode, and AIRSPEED_CRUISE, ROLL_LIMIT_DEG, WP_RADIUS, FENCE_ENABLE",
     )
     return p
 
