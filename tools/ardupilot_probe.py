@@ -31,8 +31,17 @@ from tests.ardupilot.sitl import ArduPlaneSitl, free_udp_port, missing_reason  #
 HOME = (47.0, 8.0, 400.0, 90.0)  # lat, lon, alt AMSL, heading (east)
 R_EARTH = 6378137.0
 PREARM = mav.MAV_SYS_STATUS_PREARM_CHECK
-MODES = {0: "MANUAL", 10: "AUTO", 11: "RTL", 12: "LOITER", 15: "GUIDED", 16: "INITIALISING", 5: "FBWA",
-         2: "STABILIZE", 13: "TAKEOFF"}
+MODES = {
+    0: "MANUAL",
+    10: "AUTO",
+    11: "RTL",
+    12: "LOITER",
+    15: "GUIDED",
+    16: "INITIALISING",
+    5: "FBWA",
+    2: "STABILIZE",
+    13: "TAKEOFF",
+}
 ACK = {v.name.replace("MAV_RESULT_", ""): k for k, v in mav.enums["MAV_RESULT"].items()}
 ACK_NAME = {k: v.name.replace("MAV_RESULT_", "") for k, v in mav.enums["MAV_RESULT"].items()}
 MISSION_ACK_NAME = {k: v.name.replace("MAV_MISSION_", "") for k, v in mav.enums["MAV_MISSION_RESULT"].items()}
@@ -40,14 +49,12 @@ MISSION_ACK_NAME = {k: v.name.replace("MAV_MISSION_", "") for k, v in mav.enums[
 
 def xy(lat, lon):
     lat0, lon0 = HOME[0], HOME[1]
-    return (math.radians(lon - lon0) * R_EARTH * math.cos(math.radians(lat0)),
-            math.radians(lat - lat0) * R_EARTH)
+    return (math.radians(lon - lon0) * R_EARTH * math.cos(math.radians(lat0)), math.radians(lat - lat0) * R_EARTH)
 
 
 def latlon(x, y):
     lat0, lon0 = HOME[0], HOME[1]
-    return (lat0 + math.degrees(y / R_EARTH),
-            lon0 + math.degrees(x / (R_EARTH * math.cos(math.radians(lat0)))))
+    return (lat0 + math.degrees(y / R_EARTH), lon0 + math.degrees(x / (R_EARTH * math.cos(math.radians(lat0)))))
 
 
 def seg_dist(p, a, b):
@@ -72,10 +79,10 @@ class Vehicle:
         sock = free_udp_port()
         port = sock.getsockname()[1]
         sock.close()
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
-                                               source_component=190, dialect="ardupilotmega")
-        self.sitl = ArduPlaneSitl(HOME, gcs_port=port, sysid=sysid, speedup=speedup,
-                                  extra_params=extra_params)
+        self.conn = mavutil.mavlink_connection(
+            f"udpin:127.0.0.1:{port}", source_system=255, source_component=190, dialect="ardupilotmega"
+        )
+        self.sitl = ArduPlaneSitl(HOME, gcs_port=port, sysid=sysid, speedup=speedup, extra_params=extra_params)
         self.wall0 = time.monotonic()
         self.sitl.start()
         self.sysid = sysid
@@ -240,6 +247,7 @@ class Vehicle:
         def ready():
             s = self.last.get("SYS_STATUS")
             return s is not None and s.onboard_control_sensors_health & PREARM
+
         return self.wait(ready, timeout_sim)
 
     def dist_home(self):
@@ -249,14 +257,16 @@ class Vehicle:
 def item(seq, cmd, x=0.0, y=0.0, alt=0.0, p1=0.0, p2=0.0, p3=0.0, p4=0.0, frame=3, current=0):
     lat, lon = latlon(x, y)
     return mav.MAVLink_mission_item_int_message(
-        1, 1, seq, frame, cmd, current, 1, p1, p2, p3, p4, int(round(lat * 1e7)), int(round(lon * 1e7)),
-        alt, 0)
+        1, 1, seq, frame, cmd, current, 1, p1, p2, p3, p4, int(round(lat * 1e7)), int(round(lon * 1e7)), alt, 0
+    )
 
 
 def mission(wps, *, takeoff_alt=100.0, pitch=15.0, frame=3, loiter=None, alt=100.0):
     """[home, NAV_TAKEOFF, waypoints..., NAV_LOITER_UNLIM at `loiter` (default: last wp)]."""
-    items = [item(0, mav.MAV_CMD_NAV_WAYPOINT, 0, 0, 0, frame=0),
-             item(1, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, takeoff_alt, p1=pitch, frame=frame)]
+    items = [
+        item(0, mav.MAV_CMD_NAV_WAYPOINT, 0, 0, 0, frame=0),
+        item(1, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, takeoff_alt, p1=pitch, frame=frame),
+    ]
     for x, y in wps:
         items.append(item(len(items), mav.MAV_CMD_NAV_WAYPOINT, x, y, alt, frame=frame))
     lx, ly = loiter if loiter is not None else wps[-1]
@@ -317,6 +327,7 @@ def sec_startup(args):
             mark("GLOBAL_POSITION_INT lat/lon != 0", m.lat != 0 or m.lon != 0)
         elif typ == "SYS_STATUS":
             mark("SYS_STATUS health PREARM_CHECK", m.onboard_control_sensors_health & PREARM)
+
     v.hooks.append(hook)
     try:
         v.wait(lambda: "HEARTBEAT first" in firsts, 30)
@@ -339,8 +350,10 @@ def sec_startup(args):
             print("    " + line)
         print("  PreArm texts:", sorted({s for _, s in v.texts if s.startswith("PreArm")}))
         st = v.last.get("SYS_STATUS")
-        print(f"  SYS_STATUS present/enabled/health: 0x{st.onboard_control_sensors_present:08x} "
-              f"0x{st.onboard_control_sensors_enabled:08x} 0x{st.onboard_control_sensors_health:08x}")
+        print(
+            f"  SYS_STATUS present/enabled/health: 0x{st.onboard_control_sensors_present:08x} "
+            f"0x{st.onboard_control_sensors_enabled:08x} 0x{st.onboard_control_sensors_health:08x}"
+        )
         r = v.arm()
         print(f"  arm when ready: {ACK_NAME.get(r, r)}; heartbeat armed={v.wait(lambda: v.armed, 3)}")
     finally:
@@ -352,12 +365,38 @@ def sec_params(args):
     v = Vehicle(args.speedup)
     try:
         v.wait_ready()
-        for name in ("AIRSPEED_CRUISE", "AIRSPEED_MIN", "AIRSPEED_MAX", "ROLL_LIMIT_DEG", "PTCH_LIM_MAX_DEG",
-                     "PTCH_LIM_MIN_DEG", "WP_RADIUS", "WP_LOITER_RAD", "WP_MAX_RADIUS", "NAVL1_PERIOD",
-                     "TKOFF_ALT", "TKOFF_PITCH", "TKOFF_DIST", "TKOFF_LVL_ALT", "TKOFF_THR_MAX",
-                     "RTL_ALTITUDE", "RTL_RADIUS", "RTL_AUTOLAND", "ALT_HOLD_RTL", "LOG_BACKEND_TYPE",
-                     "SR0_POSITION", "SR0_EXTRA1", "SR0_EXT_STAT", "MIS_TOTAL", "MIS_RESTART",
-                     "FENCE_ENABLE", "TRIM_ARSPD_CM", "THR_MAX", "SYSID_THISMAV", "MAV_SYSID"):
+        for name in (
+            "AIRSPEED_CRUISE",
+            "AIRSPEED_MIN",
+            "AIRSPEED_MAX",
+            "ROLL_LIMIT_DEG",
+            "PTCH_LIM_MAX_DEG",
+            "PTCH_LIM_MIN_DEG",
+            "WP_RADIUS",
+            "WP_LOITER_RAD",
+            "WP_MAX_RADIUS",
+            "NAVL1_PERIOD",
+            "TKOFF_ALT",
+            "TKOFF_PITCH",
+            "TKOFF_DIST",
+            "TKOFF_LVL_ALT",
+            "TKOFF_THR_MAX",
+            "RTL_ALTITUDE",
+            "RTL_RADIUS",
+            "RTL_AUTOLAND",
+            "ALT_HOLD_RTL",
+            "LOG_BACKEND_TYPE",
+            "SR0_POSITION",
+            "SR0_EXTRA1",
+            "SR0_EXT_STAT",
+            "MIS_TOTAL",
+            "MIS_RESTART",
+            "FENCE_ENABLE",
+            "TRIM_ARSPD_CM",
+            "THR_MAX",
+            "SYSID_THISMAV",
+            "MAV_SYSID",
+        ):
             val = v.param(name, 2.0)
             print(f"  {name:18s} {val if val is not None else '(no such parameter)'}")
 
@@ -365,17 +404,24 @@ def sec_params(args):
             n0, t0 = v.counts.get(msg, 0), v.t
             v.sleep_sim(sim_s)
             return (v.counts.get(msg, 0) - n0) / (v.t - t0)
+
         print(f"  GLOBAL_POSITION_INT default rate: {rate('GLOBAL_POSITION_INT'):.2f} /sim s")
-        print(f"  HEARTBEAT rate: {rate('HEARTBEAT'):.2f} /sim s; GPS_RAW_INT "
-              f"{rate('GPS_RAW_INT', 5):.2f}; MISSION_CURRENT {rate('MISSION_CURRENT', 5):.2f}")
+        print(
+            f"  HEARTBEAT rate: {rate('HEARTBEAT'):.2f} /sim s; GPS_RAW_INT "
+            f"{rate('GPS_RAW_INT', 5):.2f}; MISSION_CURRENT {rate('MISSION_CURRENT', 5):.2f}"
+        )
         for hz in (10.0, 4.0):
             r = v.set_interval(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, hz)
             v.sleep_sim(1)
-            print(f"  SET_MESSAGE_INTERVAL GLOBAL_POSITION_INT {hz} Hz: ACK {ACK_NAME.get(r, r)}, "
-                  f"measured {rate('GLOBAL_POSITION_INT'):.2f} /sim s")
+            print(
+                f"  SET_MESSAGE_INTERVAL GLOBAL_POSITION_INT {hz} Hz: ACK {ACK_NAME.get(r, r)}, "
+                f"measured {rate('GLOBAL_POSITION_INT'):.2f} /sim s"
+            )
         r = v.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_FENCE_STATUS, 1e6)
-        print(f"  SET_MESSAGE_INTERVAL FENCE_STATUS 1 Hz: ACK {ACK_NAME.get(r, r)}, measured "
-              f"{rate('FENCE_STATUS', 5):.2f} /sim s")
+        print(
+            f"  SET_MESSAGE_INTERVAL FENCE_STATUS 1 Hz: ACK {ACK_NAME.get(r, r)}, measured "
+            f"{rate('FENCE_STATUS', 5):.2f} /sim s"
+        )
         # the whole list
         v.params.clear()
         v.mav.param_request_list_send(v.sysid, 1)
@@ -423,20 +469,25 @@ def sec_flight(args):
             for thr in (1.0, 50.0, 90.0, 98.0):
                 if alt >= thr and thr not in first:
                     first[thr] = (t, x, y)
+
         v.hooks.append(hook)
         n = len(items)
         v.wait(lambda: v.current == n - 1, 400)
         v.wait(lambda: math.hypot(v.pos[1] - GRID_LOITER[0], v.pos[2] - GRID_LOITER[1]) < 120, 100)
         v.sleep_sim(60)
         for thr, (t, x, y) in sorted(first.items()):
-            print(f"  altitude {thr:5.1f} m first at sim +{t - t_auto:5.1f} s, {math.hypot(x, y):6.0f} m from home"
-                  f" (x {x:.0f}, y {y:.0f})")
+            print(
+                f"  altitude {thr:5.1f} m first at sim +{t - t_auto:5.1f} s, {math.hypot(x, y):6.0f} m from home"
+                f" (x {x:.0f}, y {y:.0f})"
+            )
         print("  ground roll ~ distance at 1 m altitude (above)")
         targets = {it.seq: xy(it.x / 1e7, it.y / 1e7) for it in items}
         for t, seq, x, y, alt in v.reached:
             tx, ty = targets.get(seq, (0, 0))
-            print(f"  MISSION_ITEM_REACHED {seq}: sim +{t - t_auto:6.1f} s, at ({x:.0f},{y:.0f}) alt {alt:.1f} m, "
-                  f"{math.hypot(x, y):.0f} m from home, {math.hypot(x - tx, y - ty):.0f} m from the item")
+            print(
+                f"  MISSION_ITEM_REACHED {seq}: sim +{t - t_auto:6.1f} s, at ({x:.0f},{y:.0f}) alt {alt:.1f} m, "
+                f"{math.hypot(x, y):.0f} m from home, {math.hypot(x - tx, y - ty):.0f} m from the item"
+            )
         print("  waypoint texts:", [f"+{t - t_auto:.1f}s {x}" for t, x in v.texts if t >= t_auto and "aypoint" in x])
         print("  other texts:", [f"+{t - t_auto:.1f}s {x}" for t, x in v.texts if t >= t_auto and "aypoint" not in x])
         # ground speed in cruise: between reaching seq 3 and seq 4 (straight east at 100 m)
@@ -445,8 +496,10 @@ def sec_flight(args):
             seg = [p for p in v.track if rt[3] <= p[0] <= rt[4]]
             gs = [math.hypot(p[4], p[5]) for p in seg]
             alts = [p[3] for p in seg]
-            print(f"  cruise (seq 3->4, east): ground speed mean {sum(gs) / len(gs):.1f} m/s "
-                  f"(min {min(gs):.1f}, max {max(gs):.1f}); altitude {min(alts):.1f}..{max(alts):.1f} m")
+            print(
+                f"  cruise (seq 3->4, east): ground speed mean {sum(gs) / len(gs):.1f} m/s "
+                f"(min {min(gs):.1f}, max {max(gs):.1f}); altitude {min(alts):.1f}..{max(alts):.1f} m"
+            )
         # turns: cross-track error from the polyline around each 45-degree corner
         wp = {it.seq: xy(it.x / 1e7, it.y / 1e7) for it in items}
         for corner in (4, 5, 6):
@@ -462,13 +515,17 @@ def sec_flight(args):
                     d = d1 if abs(d1) < abs(d2) else d2
                     if abs(d) > abs(worst):
                         worst = d
-            print(f"  45-degree turn at seq {corner} {b}: max cross-track error {worst:+.0f} m "
-                  f"(+ = left of the path, i.e. inside of a left turn)")
+            print(
+                f"  45-degree turn at seq {corner} {b}: max cross-track error {worst:+.0f} m "
+                f"(+ = left of the path, i.e. inside of a left turn)"
+            )
         # loiter
         lx, ly = GRID_LOITER
         ds = [math.hypot(p[1] - lx, p[2] - ly) for p in v.track if p[0] > v.t - 40]
-        print(f"  loiter: MISSION_CURRENT {v.current}, distance from loiter point {min(ds):.0f}..{max(ds):.0f} m "
-              f"over the last 40 s; mode {MODES.get(v.mode, v.mode)}")
+        print(
+            f"  loiter: MISSION_CURRENT {v.current}, distance from loiter point {min(ds):.0f}..{max(ds):.0f} m "
+            f"over the last 40 s; mode {MODES.get(v.mode, v.mode)}"
+        )
         print("  MISSION_CURRENT changes:", [(round(t - t_auto, 1), s) for t, s in v.current_log if t >= t_auto])
     finally:
         v.close()
@@ -502,8 +559,10 @@ def sec_updates(args):
         ack, t_ack = v.upload(items_i)
         v.sleep_sim(3)
         after = [(round(t - t_ack, 2), s) for t, s in v.current_log if t >= t_ack - 0.5]
-        print(f"  (i) same first items, {len(items_i)} items, flying to {cur0}: ACK {ack}; MISSION_CURRENT "
-              f"now {v.current}; changes since {after}; texts {fmt_texts(v.texts, t_ack - 1, prefix='Flight')}")
+        print(
+            f"  (i) same first items, {len(items_i)} items, flying to {cur0}: ACK {ack}; MISSION_CURRENT "
+            f"now {v.current}; changes since {after}; texts {fmt_texts(v.texts, t_ack - 1, prefix='Flight')}"
+        )
         # (ii) renumbered: [home, remaining..., new ones turning north, loiter] + MISSION_SET_CURRENT 1
         v.wait(lambda: v.current == 5, 200)
         cur0 = v.current
@@ -521,14 +580,18 @@ def sec_updates(args):
         ok = v.wait(lambda: v.current == 1, 10)
         t_one = v.t
         v.sleep_sim(4)
-        print(f"  (ii) renumbered upload while flying to seq {cur0} {tgt}: {len(items_ii)} items, ACK {ack} at "
-              f"sim +{t_ack - t_before:.2f} s; MISSION_CURRENT right after the ACK {cur_at_ack} "
-              f"(seq {cur0} is now {wrong}); MISSION_SET_CURRENT 1 sent at +{t_set - t_ack:.2f} s after "
-              f"the ACK; MISSION_CURRENT==1 {'at +%.2f s' % (t_one - t_set) if ok else 'never'} after it")
+        print(
+            f"  (ii) renumbered upload while flying to seq {cur0} {tgt}: {len(items_ii)} items, ACK {ack} at "
+            f"sim +{t_ack - t_before:.2f} s; MISSION_CURRENT right after the ACK {cur_at_ack} "
+            f"(seq {cur0} is now {wrong}); MISSION_SET_CURRENT 1 sent at +{t_set - t_ack:.2f} s after "
+            f"the ACK; MISSION_CURRENT==1 {'at +%.2f s' % (t_one - t_set) if ok else 'never'} after it"
+        )
         print(f"       MISSION_CURRENT changes: {[(round(t - t_ack, 2), s) for t, s in v.current_log[n_cur:]]}")
         print(f"       track (t after ACK, x, y, course deg): {track_summary(v, t_ack - 1, t_ack + 4)}")
-        print(f"       bearing to right target {bearing(tgt[0] - v.pos[1], tgt[1] - v.pos[2]):.0f}, to the wrong "
-              f"seq-{cur0} item {bearing(wrong[0] - v.pos[1], wrong[1] - v.pos[2]):.0f}")
+        print(
+            f"       bearing to right target {bearing(tgt[0] - v.pos[1], tgt[1] - v.pos[2]):.0f}, to the wrong "
+            f"seq-{cur0} item {bearing(wrong[0] - v.pos[1], wrong[1] - v.pos[2]):.0f}"
+        )
         # the same again, but waiting 3 s before the set-current (shows what the index alone does)
         v.wait(lambda: v.current == 2, 60)
         cur0 = v.current
@@ -542,8 +605,10 @@ def sec_updates(args):
         v.mav.mission_set_current_send(v.sysid, 1, 1)
         t_set = v.t
         ok = v.wait(lambda: v.current == 1, 10)
-        print(f"  (ii-b) renumbered upload flying to seq {cur0}, set-current 1 only after 3 s: ACK {ack}; "
-              f"MISSION_CURRENT during the 3 s {cur_mid}; ==1 {'%.2f s after' % (v.t - t_set) if ok else 'never'}")
+        print(
+            f"  (ii-b) renumbered upload flying to seq {cur0}, set-current 1 only after 3 s: ACK {ack}; "
+            f"MISSION_CURRENT during the 3 s {cur_mid}; ==1 {'%.2f s after' % (v.t - t_set) if ok else 'never'}"
+        )
         print(f"       MISSION_CURRENT changes: {[(round(t - t_ack, 2), s) for t, s in v.current_log[n_cur:]]}")
         print(f"       track (t after ACK, x, y, course): {track_summary(v, t_ack - 1, v.t + 0.1)}")
         print(f"       texts: {fmt_texts(v.texts, t_ack - 1)}")
@@ -555,9 +620,11 @@ def sec_updates(args):
         t0 = v.t
         r = v.command(mav.MAV_CMD_DO_SET_MISSION_CURRENT, cur0 + 1)
         ok = v.wait(lambda: v.current == cur0 + 1, 10)
-        print(f"  (iii) COMMAND_LONG 224 param1={cur0 + 1} while at {cur0}: ACK {ACK_NAME.get(r, r)}; "
-              f"MISSION_CURRENT {v.current} {'%.2f s after' % (v.t - t0) if ok else ''}; "
-              f"changes {[(round(t - t0, 2), s) for t, s in v.current_log[n_cur:]]}")
+        print(
+            f"  (iii) COMMAND_LONG 224 param1={cur0 + 1} while at {cur0}: ACK {ACK_NAME.get(r, r)}; "
+            f"MISSION_CURRENT {v.current} {'%.2f s after' % (v.t - t0) if ok else ''}; "
+            f"changes {[(round(t - t0, 2), s) for t, s in v.current_log[n_cur:]]}"
+        )
         r = v.command(mav.MAV_CMD_DO_SET_MISSION_CURRENT, 99)
         print(f"       224 with seq 99 (past the end): ACK {ACK_NAME.get(r, r)}, MISSION_CURRENT {v.current}")
         # (iv) partial write within the count and past it
@@ -573,29 +640,36 @@ def sec_updates(args):
         v.wait(lambda: "MISSION_ITEM_INT" in v.last, 3)
         back = v.last.get("MISSION_ITEM_INT")
         bx = xy(back.x / 1e7, back.y / 1e7) if back else None
-        print(f"  (iv) WRITE_PARTIAL_LIST ({seq},{seq}) within count {n}, flying to {cur0}: ACK {ack}; item read "
-              f"back at {tuple(round(c) for c in bx) if bx else None} (sent {old[0] - 300:.0f},{old[1]:.0f}); "
-              f"MISSION_CURRENT {v.current}")
+        print(
+            f"  (iv) WRITE_PARTIAL_LIST ({seq},{seq}) within count {n}, flying to {cur0}: ACK {ack}; item read "
+            f"back at {tuple(round(c) for c in bx) if bx else None} (sent {old[0] - 300:.0f},{old[1]:.0f}); "
+            f"MISSION_CURRENT {v.current}"
+        )
         cur0 = v.current
-        ack, t_ack = v.upload({cur0: item(cur0, mav.MAV_CMD_NAV_WAYPOINT, *xy(cur_items[cur0].x / 1e7,
-                                                                              cur_items[cur0].y / 1e7), 100)},
-                              partial=(cur0, cur0))
+        ack, t_ack = v.upload(
+            {cur0: item(cur0, mav.MAV_CMD_NAV_WAYPOINT, *xy(cur_items[cur0].x / 1e7, cur_items[cur0].y / 1e7), 100)},
+            partial=(cur0, cur0),
+        )
         print(f"       partial rewrite of the current item {cur0}: ACK {ack}; MISSION_CURRENT {v.current}")
         reqs = []
-        v.hooks.append(lambda m: reqs.append(m.seq) if m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST")
-                       else None)
+        v.hooks.append(
+            lambda m: reqs.append(m.seq) if m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST") else None
+        )
         extra = {s: item(s, mav.MAV_CMD_NAV_WAYPOINT, 0, 0, 100) for s in (n, n + 1)}
         ack, t_ack = v.upload(extra, partial=(n, n + 1), timeout_sim=5)
         v.mav.mission_request_list_send(v.sysid, 1, 0)
         v.wait(lambda: "MISSION_COUNT" in v.last, 3)
-        print(f"       WRITE_PARTIAL_LIST ({n},{n + 1}) past the count: ACK {ack}; requests {reqs}; "
-              f"MISSION_COUNT now {v.last['MISSION_COUNT'].count if 'MISSION_COUNT' in v.last else '?'}")
+        print(
+            f"       WRITE_PARTIAL_LIST ({n},{n + 1}) past the count: ACK {ack}; requests {reqs}; "
+            f"MISSION_COUNT now {v.last['MISSION_COUNT'].count if 'MISSION_COUNT' in v.last else '?'}"
+        )
         v.hooks.pop()
         # (ii-c) renumbered upload and no set-current at all: what does it fly next?
         cur0 = v.current
         tgt = xy(cur_items[cur0].x / 1e7, cur_items[cur0].y / 1e7)
-        items_iic = renumber([tgt] + [(tgt[0] - 400 * k, tgt[1] + 400 * k) for k in range(1, 7)],
-                             loiter=(tgt[0] - 3200, tgt[1] + 3200))
+        items_iic = renumber(
+            [tgt] + [(tgt[0] - 400 * k, tgt[1] + 400 * k) for k in range(1, 7)], loiter=(tgt[0] - 3200, tgt[1] + 3200)
+        )
         n_r, n_cur = len(v.reached), len(v.current_log)
         ack, t_ack = v.upload(items_iic)
         v.wait(lambda: len(v.reached) > n_r, 120)
@@ -605,12 +679,14 @@ def sec_updates(args):
         rp = v.reached[n_r][2:4] if r_seq is not None else (0, 0)
         nxt = v.current
         nx = xy(items_iic[nxt].x / 1e7, items_iic[nxt].y / 1e7) if nxt < len(items_iic) else None
-        print(f"  (ii-c) renumbered upload, no set-current, flying to seq {cur0} {tuple(round(c) for c in tgt)} "
-              f"(new seq 1; new seq {cur0} is {tuple(round(c) for c in xy(items_iic[cur0].x / 1e7, items_iic[cur0].y / 1e7))}): "
-              f"ACK {ack}; next MISSION_ITEM_REACHED seq {r_seq} at {tuple(round(c) for c in rp)} "
-              f"(+{t_r - t_ack:.1f} s); MISSION_CURRENT then {[(round(t - t_ack, 1), s) for t, s in v.current_log[n_cur:]]}; "
-              f"15 s later course {bearing(v.pos[4], v.pos[5]):.0f} (bearing to seq {nxt} "
-              f"{bearing(nx[0] - v.pos[1], nx[1] - v.pos[2]) if nx else float('nan'):.0f})")
+        print(
+            f"  (ii-c) renumbered upload, no set-current, flying to seq {cur0} {tuple(round(c) for c in tgt)} "
+            f"(new seq 1; new seq {cur0} is {tuple(round(c) for c in xy(items_iic[cur0].x / 1e7, items_iic[cur0].y / 1e7))}): "
+            f"ACK {ack}; next MISSION_ITEM_REACHED seq {r_seq} at {tuple(round(c) for c in rp)} "
+            f"(+{t_r - t_ack:.1f} s); MISSION_CURRENT then {[(round(t - t_ack, 1), s) for t, s in v.current_log[n_cur:]]}; "
+            f"15 s later course {bearing(v.pos[4], v.pos[5]):.0f} (bearing to seq {nxt} "
+            f"{bearing(nx[0] - v.pos[1], nx[1] - v.pos[2]) if nx else float('nan'):.0f})"
+        )
         cur_items = items_iic
         # (vi) at the loiter
         last = len(cur_items) - 1
@@ -621,10 +697,12 @@ def sec_updates(args):
         t_l = v.t
         v.sleep_sim(100)
         ds = [math.hypot(p[1] - lpos[0], p[2] - lpos[1]) for p in v.track if p[0] > v.t - 30]
-        print(f"  (vi) loiter seq {last}: MISSION_ITEM_REACHED since {[(round(t - t_l, 1), s) for t, s, *_ in v.reached[n_r:]]}"
-              f" (t from MISSION_CURRENT=={last}); MISSION_CURRENT changes "
-              f"{[(round(t - t_l, 1), s) for t, s in v.current_log[n_cur:]]}; circling {min(ds):.0f}..{max(ds):.0f} m "
-              f"from the loiter point; texts {fmt_texts(v.texts, t_l - 1)}")
+        print(
+            f"  (vi) loiter seq {last}: MISSION_ITEM_REACHED since {[(round(t - t_l, 1), s) for t, s, *_ in v.reached[n_r:]]}"
+            f" (t from MISSION_CURRENT=={last}); MISSION_CURRENT changes "
+            f"{[(round(t - t_l, 1), s) for t, s in v.current_log[n_cur:]]}; circling {min(ds):.0f}..{max(ds):.0f} m "
+            f"from the loiter point; texts {fmt_texts(v.texts, t_l - 1)}"
+        )
         # (v) uploads while loitering at the last item
         p = v.pos
         n_cur = len(v.current_log)
@@ -633,37 +711,59 @@ def sec_updates(args):
         v.sleep_sim(40)
         new_l = xy(same_len[-1].x / 1e7, same_len[-1].y / 1e7)
         c = centre(v, 25)
-        print(f"  (v) upload while loitering at {last}, {len(same_len)} items (same count, loiter item moved 2 km "
-              f"south): ACK {ack}; MISSION_CURRENT {v.current}; changes "
-              f"{[(round(t - t_ack, 1), s) for t, s in v.current_log[n_cur:]]}; 40 s later circling around "
-              f"({c[0]:.0f},{c[1]:.0f}): {math.hypot(c[0] - lpos[0], c[1] - lpos[1]):.0f} m from the old loiter point, "
-              f"{math.hypot(c[0] - new_l[0], c[1] - new_l[1]):.0f} m from the new one")
+        print(
+            f"  (v) upload while loitering at {last}, {len(same_len)} items (same count, loiter item moved 2 km "
+            f"south): ACK {ack}; MISSION_CURRENT {v.current}; changes "
+            f"{[(round(t - t_ack, 1), s) for t, s in v.current_log[n_cur:]]}; 40 s later circling around "
+            f"({c[0]:.0f},{c[1]:.0f}): {math.hypot(c[0] - lpos[0], c[1] - lpos[1]):.0f} m from the old loiter point, "
+            f"{math.hypot(c[0] - new_l[0], c[1] - new_l[1]):.0f} m from the new one"
+        )
         longer = renumber([(p[1] + 300 * (k + 1), p[2] + 500) for k in range(last + 2)], loiter=(p[1], p[2] + 2000))
         n_cur = len(v.current_log)
         ack, t_ack = v.upload(longer)
         v.sleep_sim(40)
         c = centre(v, 25)
-        print(f"      upload of {len(longer)} items (seq {last} is now a waypoint): ACK {ack}; MISSION_CURRENT "
-              f"{v.current}; changes {[(round(t - t_ack, 1), s) for t, s in v.current_log[n_cur:]]}; "
-              f"reached {[s for t, s, *_ in v.reached if t >= t_ack]}; 40 s later circling around "
-              f"({c[0]:.0f},{c[1]:.0f}), {math.hypot(c[0] - lpos[0], c[1] - lpos[1]):.0f} m from the old loiter point")
+        print(
+            f"      upload of {len(longer)} items (seq {last} is now a waypoint): ACK {ack}; MISSION_CURRENT "
+            f"{v.current}; changes {[(round(t - t_ack, 1), s) for t, s in v.current_log[n_cur:]]}; "
+            f"reached {[s for t, s, *_ in v.reached if t >= t_ack]}; 40 s later circling around "
+            f"({c[0]:.0f},{c[1]:.0f}), {math.hypot(c[0] - lpos[0], c[1] - lpos[1]):.0f} m from the old loiter point"
+        )
         n_cur = len(v.current_log)
         t0 = v.t
         v.mav.mission_set_current_send(v.sysid, 1, 1)
         v.sleep_sim(15)
         w1 = xy(longer[1].x / 1e7, longer[1].y / 1e7)
-        print(f"      then MISSION_SET_CURRENT 1: changes {[(round(t - t0, 2), s) for t, s in v.current_log[n_cur:]]};"
-              f" course {bearing(v.pos[4], v.pos[5]):.0f} (bearing to seq 1 "
-              f"{bearing(w1[0] - v.pos[1], w1[1] - v.pos[2]):.0f}); mode {MODES.get(v.mode, v.mode)}")
+        print(
+            f"      then MISSION_SET_CURRENT 1: changes {[(round(t - t0, 2), s) for t, s in v.current_log[n_cur:]]};"
+            f" course {bearing(v.pos[4], v.pos[5]):.0f} (bearing to seq 1 "
+            f"{bearing(w1[0] - v.pos[1], w1[1] - v.pos[2]):.0f}); mode {MODES.get(v.mode, v.mode)}"
+        )
     finally:
         v.close()
 
 
 def fence_items(corners):
-    return [mav.MAVLink_mission_item_int_message(
-        1, 1, i, 0, mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 0, 1, len(corners), 0, 0, 0,
-        int(round(latlon(x, y)[0] * 1e7)), int(round(latlon(x, y)[1] * 1e7)), 0, mav.MAV_MISSION_TYPE_FENCE)
-        for i, (x, y) in enumerate(corners)]
+    return [
+        mav.MAVLink_mission_item_int_message(
+            1,
+            1,
+            i,
+            0,
+            mav.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+            0,
+            1,
+            len(corners),
+            0,
+            0,
+            0,
+            int(round(latlon(x, y)[0] * 1e7)),
+            int(round(latlon(x, y)[1] * 1e7)),
+            0,
+            mav.MAV_MISSION_TYPE_FENCE,
+        )
+        for i, (x, y) in enumerate(corners)
+    ]
 
 
 def sec_fence(args):
@@ -672,9 +772,20 @@ def sec_fence(args):
     try:
         v.wait_ready()
         v.set_interval(mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10)
-        names = ("FENCE_ENABLE", "FENCE_TYPE", "FENCE_ACTION", "FENCE_ALT_MAX", "FENCE_ALT_MIN", "FENCE_MARGIN",
-                 "FENCE_RADIUS", "FENCE_TOTAL", "FENCE_AUTOENABLE", "FENCE_RET_RALLY", "FENCE_RET_ALT",
-                 "FENCE_OPTIONS")
+        names = (
+            "FENCE_ENABLE",
+            "FENCE_TYPE",
+            "FENCE_ACTION",
+            "FENCE_ALT_MAX",
+            "FENCE_ALT_MIN",
+            "FENCE_MARGIN",
+            "FENCE_RADIUS",
+            "FENCE_TOTAL",
+            "FENCE_AUTOENABLE",
+            "FENCE_RET_RALLY",
+            "FENCE_RET_ALT",
+            "FENCE_OPTIONS",
+        )
         print("  defaults:", {n: v.param(n, 2) for n in names})
         # a polygon that does not contain home
         away = [(1000, -500), (3000, -500), (3000, 500), (1000, 500)]
@@ -687,8 +798,7 @@ def sec_fence(args):
         r = v.arm()
         v.sleep_sim(1)
         print(f"  arm while outside the enabled fence: {ACK_NAME.get(r, r)}; texts {fmt_texts(v.texts[n_t:])}")
-        print(f"  FENCE_STATUS messages so far: {len(v.fence)}"
-              + (f", last {v.fence[-1][1]}" if v.fence else ""))
+        print(f"  FENCE_STATUS messages so far: {len(v.fence)}" + (f", last {v.fence[-1][1]}" if v.fence else ""))
         r = v.command(mav.MAV_CMD_DO_FENCE_ENABLE, 0)
         print(f"  MAV_CMD_DO_FENCE_ENABLE 0: ACK {ACK_NAME.get(r, r)}; FENCE_ENABLE {v.param('FENCE_ENABLE')}")
         # a polygon around home, 2.4 km east; a waypoint outside it
@@ -710,25 +820,43 @@ def sec_fence(args):
         v.sleep_sim(200)
         bx = [p for p in v.track if p[0] >= t_auto and p[1] > 1800]
         print(f"  breach: first position east of the fence (x>1800) at sim +{bx[0][0] - t_auto:.1f} s" if bx else "")
-        print(f"  mode changes: {[(round(t - t_auto, 1), MODES.get(md, md), arm) for t, md, arm in v.mode_log[n_mode:]]}")
+        print(
+            f"  mode changes: {[(round(t - t_auto, 1), MODES.get(md, md), arm) for t, md, arm in v.mode_log[n_mode:]]}"
+        )
         print(f"  texts: {fmt_texts(v.texts[n_t:], t_auto)}")
-        fs = [(round(t - t_auto, 1), f.breach_status, f.breach_count, f.breach_type, f.breach_time,
-               getattr(f, 'breach_mitigation', None)) for t, f in v.fence if t >= t_auto]
+        fs = [
+            (
+                round(t - t_auto, 1),
+                f.breach_status,
+                f.breach_count,
+                f.breach_type,
+                f.breach_time,
+                getattr(f, "breach_mitigation", None),
+            )
+            for t, f in v.fence
+            if t >= t_auto
+        ]
         changes = [fs[i] for i in range(len(fs)) if i == 0 or fs[i][1:4] != fs[i - 1][1:4]]
-        print(f"  FENCE_STATUS {len(fs)} messages (~{len(fs) / max(1e-9, v.t - t_auto):.2f}/s); changes "
-              f"(t, breach_status, count, type, breach_time ms, mitigation): {changes}")
+        print(
+            f"  FENCE_STATUS {len(fs)} messages (~{len(fs) / max(1e-9, v.t - t_auto):.2f}/s); changes "
+            f"(t, breach_status, count, type, breach_time ms, mitigation): {changes}"
+        )
         xs = [p for p in v.track if p[0] >= t_b]
         if xs:
-            print(f"  after the breach: x max {max(p[1] for p in xs):.0f} m, last position ({xs[-1][1]:.0f},"
-                  f"{xs[-1][2]:.0f}) alt {xs[-1][3]:.0f} m, {math.hypot(xs[-1][1], xs[-1][2]):.0f} m from home, "
-                  f"distance from home over the last 30 s "
-                  f"{min(math.hypot(p[1], p[2]) for p in xs if p[0] > v.t - 30):.0f}.."
-                  f"{max(math.hypot(p[1], p[2]) for p in xs if p[0] > v.t - 30):.0f} m; mode {MODES.get(v.mode)}")
+            print(
+                f"  after the breach: x max {max(p[1] for p in xs):.0f} m, last position ({xs[-1][1]:.0f},"
+                f"{xs[-1][2]:.0f}) alt {xs[-1][3]:.0f} m, {math.hypot(xs[-1][1], xs[-1][2]):.0f} m from home, "
+                f"distance from home over the last 30 s "
+                f"{min(math.hypot(p[1], p[2]) for p in xs if p[0] > v.t - 30):.0f}.."
+                f"{max(math.hypot(p[1], p[2]) for p in xs if p[0] > v.t - 30):.0f} m; mode {MODES.get(v.mode)}"
+            )
             c = centre(v, 40)
             rr = [math.hypot(p[1] - c[0], p[2] - c[1]) for p in xs if p[0] > v.t - 40]
-            print(f"  200 s after the breach: circling around ({c[0]:.0f},{c[1]:.0f}), radius {min(rr):.0f}..{max(rr):.0f}"
-                  f" m, {math.hypot(*c):.0f} m from home; track every 10 s: "
-                  f"{[(round(p[0] - t_b), round(p[1]), round(p[2]), round(p[3])) for p in xs[::100]]}")
+            print(
+                f"  200 s after the breach: circling around ({c[0]:.0f},{c[1]:.0f}), radius {min(rr):.0f}..{max(rr):.0f}"
+                f" m, {math.hypot(*c):.0f} m from home; track every 10 s: "
+                f"{[(round(p[0] - t_b), round(p[1]), round(p[2]), round(p[3])) for p in xs[::100]]}"
+            )
     finally:
         v.close()
 
@@ -739,25 +867,31 @@ def sec_rtl(args):
     try:
         items = mission([(2000, 0), (3000, 0)], loiter=(4000, 0))
         up, a, m = fly_start(v, items)
-        print(f"  RTL_ALTITUDE {v.param('RTL_ALTITUDE')}, RTL_RADIUS {v.param('RTL_RADIUS')}, WP_LOITER_RAD "
-              f"{v.param('WP_LOITER_RAD')}, RTL_AUTOLAND {v.param('RTL_AUTOLAND')}")
+        print(
+            f"  RTL_ALTITUDE {v.param('RTL_ALTITUDE')}, RTL_RADIUS {v.param('RTL_RADIUS')}, WP_LOITER_RAD "
+            f"{v.param('WP_LOITER_RAD')}, RTL_AUTOLAND {v.param('RTL_AUTOLAND')}"
+        )
         v.wait(lambda: any(r[1] == 3 for r in v.reached), 300)
         t0 = v.t
         p0 = v.pos
         r = v.set_mode(11)
         v.sleep_sim(1)
-        print(f"  DO_SET_MODE 11 at ({p0[1]:.0f},{p0[2]:.0f}) alt {p0[3]:.0f} m, {math.hypot(p0[1], p0[2]):.0f} m "
-              f"from home: ACK {ACK_NAME.get(r, r)}; mode {MODES.get(v.mode)}; MISSION_CURRENT {v.current}")
+        print(
+            f"  DO_SET_MODE 11 at ({p0[1]:.0f},{p0[2]:.0f}) alt {p0[3]:.0f} m, {math.hypot(p0[1], p0[2]):.0f} m "
+            f"from home: ACK {ACK_NAME.get(r, r)}; mode {MODES.get(v.mode)}; MISSION_CURRENT {v.current}"
+        )
         v.wait(lambda: v.dist_home() < 300, 300)
         t_h = v.t
         print(f"  within 300 m of home after {t_h - t0:.1f} s")
         v.sleep_sim(80)
         last = [p for p in v.track if p[0] > v.t - 40]
         alts = [p[3] for p in v.track if t0 <= p[0]]
-        print(f"  RTL: altitude from {min(alts):.0f} to {max(alts):.0f} m (last 40 s {min(p[3] for p in last):.0f}.."
-              f"{max(p[3] for p in last):.0f}); distance from home last 40 s "
-              f"{min(math.hypot(p[1], p[2]) for p in last):.0f}..{max(math.hypot(p[1], p[2]) for p in last):.0f} m; "
-              f"mode {MODES.get(v.mode)}; texts {fmt_texts(v.texts, t0)}")
+        print(
+            f"  RTL: altitude from {min(alts):.0f} to {max(alts):.0f} m (last 40 s {min(p[3] for p in last):.0f}.."
+            f"{max(p[3] for p in last):.0f}); distance from home last 40 s "
+            f"{min(math.hypot(p[1], p[2]) for p in last):.0f}..{max(math.hypot(p[1], p[2]) for p in last):.0f} m; "
+            f"mode {MODES.get(v.mode)}; texts {fmt_texts(v.texts, t0)}"
+        )
         r = v.set_mode(10)
         v.sleep_sim(10)
         cur_auto = v.current
@@ -767,11 +901,13 @@ def sec_rtl(args):
         r2 = v.command(mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
         v.sleep_sim(40)
         seg = [p for p in v.track if p[0] >= t0]
-        print(f"  back to AUTO {ACK_NAME.get(r, r)} (MISSION_CURRENT {cur_auto}); at {seg[0][1]:.0f} m east, "
-              f"RTL_ALTITUDE set to {rtl_alt}, MAV_CMD_NAV_RETURN_TO_LAUNCH: ACK {ACK_NAME.get(r2, r2)}, mode "
-              f"{MODES.get(v.mode)}; altitude after 10/20/40 s: "
-              f"{[round(next(p[3] for p in seg if p[0] >= t0 + dt)) for dt in (10, 20, 39)]} m; distance from "
-              f"home {seg[0][1]:.0f} -> {v.dist_home():.0f} m")
+        print(
+            f"  back to AUTO {ACK_NAME.get(r, r)} (MISSION_CURRENT {cur_auto}); at {seg[0][1]:.0f} m east, "
+            f"RTL_ALTITUDE set to {rtl_alt}, MAV_CMD_NAV_RETURN_TO_LAUNCH: ACK {ACK_NAME.get(r2, r2)}, mode "
+            f"{MODES.get(v.mode)}; altitude after 10/20/40 s: "
+            f"{[round(next(p[3] for p in seg if p[0] >= t0 + dt)) for dt in (10, 20, 39)]} m; distance from "
+            f"home {seg[0][1]:.0f} -> {v.dist_home():.0f} m"
+        )
         v.param_set("RTL_ALTITUDE", 100)
         r = v.set_mode(10)
         v.wait(lambda: v.dist_home() > 1200, 200)
@@ -782,23 +918,30 @@ def sec_rtl(args):
         last = [p for p in v.track if p[0] > v.t - 40]
         cx = sum(p[1] for p in last) / len(last)
         cy = sum(p[2] for p in last) / len(last)
-        print(f"  DO_SET_MODE 12 (LOITER) at ({p0[1]:.0f},{p0[2]:.0f}) course {bearing(p0[4], p0[5]):.0f}: ACK "
-              f"{ACK_NAME.get(r, r)}; mode {MODES.get(v.mode)}; circle centre ~({cx:.0f},{cy:.0f}), "
-              f"{math.hypot(cx - p0[1], cy - p0[2]):.0f} m from where it switched; radius "
-              f"{min(math.hypot(p[1] - cx, p[2] - cy) for p in last):.0f}..{max(math.hypot(p[1] - cx, p[2] - cy) for p in last):.0f} m;"
-              f" alt {min(p[3] for p in last):.0f}..{max(p[3] for p in last):.0f} m")
+        print(
+            f"  DO_SET_MODE 12 (LOITER) at ({p0[1]:.0f},{p0[2]:.0f}) course {bearing(p0[4], p0[5]):.0f}: ACK "
+            f"{ACK_NAME.get(r, r)}; mode {MODES.get(v.mode)}; circle centre ~({cx:.0f},{cy:.0f}), "
+            f"{math.hypot(cx - p0[1], cy - p0[2]):.0f} m from where it switched; radius "
+            f"{min(math.hypot(p[1] - cx, p[2] - cy) for p in last):.0f}..{max(math.hypot(p[1] - cx, p[2] - cy) for p in last):.0f} m;"
+            f" alt {min(p[3] for p in last):.0f}..{max(p[3] for p in last):.0f} m"
+        )
     finally:
         v.close()
 
 
-SECTIONS = {"startup": sec_startup, "params": sec_params, "flight": sec_flight, "updates": sec_updates,
-            "fence": sec_fence, "rtl": sec_rtl}
+SECTIONS = {
+    "startup": sec_startup,
+    "params": sec_params,
+    "flight": sec_flight,
+    "updates": sec_updates,
+    "fence": sec_fence,
+    "rtl": sec_rtl,
+}
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("sections", nargs="*", default=[],
-                    help=f"which to run (default all): {', '.join(SECTIONS)}")
+    ap.add_argument("sections", nargs="*", default=[], help=f"which to run (default all): {', '.join(SECTIONS)}")
     ap.add_argument("--speedup", type=float, default=10.0, help="SITL speed-up (default 10)")
     args = ap.parse_args(argv)
     bad = [s for s in args.sections if s not in SECTIONS]

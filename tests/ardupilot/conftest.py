@@ -39,8 +39,9 @@ def arduplanes(tmp_path):
     fleets = []
 
     def start(homes, *, gcs_port, speedup=10.0, workdir_root=None, **kwargs):
-        fleet = start_arduplanes(homes, gcs_port=gcs_port, speedup=speedup,
-                                 workdir_root=workdir_root or tmp_path, **kwargs)
+        fleet = start_arduplanes(
+            homes, gcs_port=gcs_port, speedup=speedup, workdir_root=workdir_root or tmp_path, **kwargs
+        )
         fleets.append(fleet)
         return fleet
 

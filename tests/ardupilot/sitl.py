@@ -3,9 +3,9 @@ for tests and benchmarks.
 
 The binary is an external test tool (GPLv3, not part of this project); this module only runs it.
 
-Finding it: :func:`find_arduplane` looks at the environment variable ``ARDUPLANE_SITL``, then for
-``arduplane`` on ``PATH``, then for ``<repo root>/../shared/sitl/arduplane``. Its parameter file is ``ARDUPLANE_PARM`` or
-``plane.parm`` beside the binary (:func:`find_plane_parm`).
+Finding it: :func:`find_arduplane` looks at the environment variable ``ARDUPLANE_SITL``, then
+for ``arduplane`` on ``PATH``, then for ``<repo root>/../shared/sitl/arduplane``. Its parameter
+file is ``ARDUPLANE_PARM`` or ``plane.parm`` beside the binary (:func:`find_plane_parm`).
 
 Each instance:
 
@@ -100,8 +100,10 @@ def missing_reason() -> str | None:
     """Why ArduPlane SITL cannot run here (for pytest.skip), or None when it can."""
     binary = find_arduplane()
     if binary is None:
-        return (f"ArduPlane SITL binary not found (set {ENV_BINARY}, put `arduplane` on PATH, "
-                f"or place it at <repo root>/../shared/sitl/arduplane)")
+        return (
+            f"ArduPlane SITL binary not found (set {ENV_BINARY}, put `arduplane` on PATH, "
+            f"or place it at <repo root>/../shared/sitl/arduplane)"
+        )
     if find_plane_parm(binary) is None:
         return f"plane.parm not found beside {binary} (set {ENV_PARM})"
     return None
@@ -245,13 +247,20 @@ class ArduPlaneSitl:
         lat, lon, alt, hdg = self.home
         return [
             str(self.binary),
-            "--model", "plane",
-            "--home", f"{lat:.8f},{lon:.8f},{alt:.2f},{hdg:.1f}",
-            "--speedup", f"{self.speedup:g}",
-            "-I", str(self.instance),
-            "--sysid", str(self.sysid),
-            "--defaults", f"{self.parm},{self.workdir / 'nolog.parm'}",
-            "--serial0", f"udpclient:{self.gcs_host}:{self.gcs_port}",
+            "--model",
+            "plane",
+            "--home",
+            f"{lat:.8f},{lon:.8f},{alt:.2f},{hdg:.1f}",
+            "--speedup",
+            f"{self.speedup:g}",
+            "-I",
+            str(self.instance),
+            "--sysid",
+            str(self.sysid),
+            "--defaults",
+            f"{self.parm},{self.workdir / 'nolog.parm'}",
+            "--serial0",
+            f"udpclient:{self.gcs_host}:{self.gcs_port}",
             "-w",
             *self.extra_args,
         ]
@@ -277,8 +286,12 @@ class ArduPlaneSitl:
             self.log_path = self.workdir / "arduplane.log"
             self._log_fh = open(self.log_path, "wb")  # noqa: SIM115
             self.process = subprocess.Popen(
-                self.command(), cwd=self.workdir, stdin=subprocess.DEVNULL,
-                stdout=self._log_fh, stderr=subprocess.STDOUT, start_new_session=True,
+                self.command(),
+                cwd=self.workdir,
+                stdin=subprocess.DEVNULL,
+                stdout=self._log_fh,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
             )
             state = self._wait_bound()
             if state == "ok":
@@ -340,8 +353,10 @@ class ArduPlaneSitl:
         self.stop()
 
     def __repr__(self) -> str:
-        return (f"ArduPlaneSitl(sysid={self.sysid}, instance={self.instance}, home={self.home}, "
-                f"gcs_port={self.gcs_port}, pid={self.pid})")
+        return (
+            f"ArduPlaneSitl(sysid={self.sysid}, instance={self.instance}, home={self.home}, "
+            f"gcs_port={self.gcs_port}, pid={self.pid})"
+        )
 
 
 class ArduPlaneFleet(list):
@@ -380,8 +395,9 @@ def start_arduplanes(
     fleet = ArduPlaneFleet()
     try:
         for i, home in enumerate(homes):
-            plane = ArduPlaneSitl(home, gcs_port=gcs_port, sysid=first_sysid + i, speedup=speedup,
-                                  workdir_root=workdir_root, **kwargs)
+            plane = ArduPlaneSitl(
+                home, gcs_port=gcs_port, sysid=first_sysid + i, speedup=speedup, workdir_root=workdir_root, **kwargs
+            )
             fleet.append(plane)
             plane.start()
     except BaseException:
@@ -399,6 +415,14 @@ def free_udp_port(host: str = "127.0.0.1") -> socket.socket:
 
 
 __all__ = [
-    "ArduPlaneFleet", "ArduPlaneSitl", "SitlStartError", "find_arduplane", "find_plane_parm",
-    "free_udp_port", "instance_ports", "missing_reason", "ports_free", "start_arduplanes",
+    "ArduPlaneFleet",
+    "ArduPlaneSitl",
+    "SitlStartError",
+    "find_arduplane",
+    "find_plane_parm",
+    "free_udp_port",
+    "instance_ports",
+    "missing_reason",
+    "ports_free",
+    "start_arduplanes",
 ]
