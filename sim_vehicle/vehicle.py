@@ -28,7 +28,9 @@ answered and takes no place.
   ground station) and frames from watchers are read-only: they may read the mission
   (MISSION_REQUEST_LIST / MISSION_REQUEST_INT) and request messages (REQUEST_MESSAGE, ...).
 - Writes: MISSION_COUNT (an upload; 0 clears), MISSION_CLEAR_ALL, MISSION_SET_CURRENT, PARAM_SET and
-  the commands DO_SET_MISSION_CURRENT, MISSION_START and SET_MESSAGE_INTERVAL. With gcs_writes
+  the commands DO_SET_MISSION_CURRENT, MISSION_START, SET_MESSAGE_INTERVAL and DO_FENCE_ENABLE
+  (with the autopilot life, below, also COMPONENT_ARM_DISARM, DO_SET_MODE, NAV_RETURN_TO_LAUNCH and
+  the SET_MODE message). With gcs_writes
   "owner" (the default, --gcs-writes) only the owner writes; with "any" (stock autopilots, per
   mavlink.io) anyone does. Either way, while an upload is open only its partner (address +
   sysid/compid; MissionServer) writes. A refused write gets MISSION_ACK MAV_MISSION_DENIED
