@@ -273,6 +273,27 @@ class Fleet:
                     )
                 )
 
+    def request_home(self) -> None:
+        """Ask for HOME_POSITION where a position waits for it (an ArduPilot sends it unasked only
+        around its start: a vehicle found later must be asked)."""
+        for v in self.vehicles:
+            if v.sysid is not None and v.fix.needs_home and v.fix.home is None:
+                v.link.send(
+                    mavlink2.MAVLink_command_long_message(
+                        v.sysid,
+                        1,
+                        mavlink2.MAV_CMD_REQUEST_MESSAGE,
+                        0,
+                        mavlink2.MAVLINK_MSG_ID_HOME_POSITION,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                    )
+                )
+
     def missing(self) -> str:
         names = [
             v.name + (f" ({v.fix.why_not()})" if v.sysid is not None and v.fix.why_not() else "")
@@ -306,7 +327,7 @@ class Fleet:
         in simulated time, slowly at a low speed-up) passed."""
         timeout_s = max(timeout_s, 5 * position_interval_s)
         deadline = time.monotonic() + timeout_s
-        next_beat = 0.0
+        next_beat = next_home = 0.0
         unclaimed: list[tuple[Link, Message]] = []
         while not self.complete():
             now = time.monotonic()
@@ -320,6 +341,9 @@ class Fleet:
                 self.heartbeat()  # vehicles start their clocks when they first hear us
                 self.request_identity()
                 next_beat = now + 0.05
+            if now >= next_home:
+                self.request_home()
+                next_home = now + 1.0
             self.select(0.05)
             for v, link, msg in self.poll():
                 on_frame(v, msg)

@@ -65,10 +65,11 @@ PARAM_TRIES = 6
 COMMAND_INTERVAL_S = 1.0  # arm / mode / fence commands are repeated until the vehicle shows the result
 AIRBORNE_M = 20.0  # relative altitude above which an armed vehicle is flying (never above half the mission's)
 HOME_REACHED_CELLS = 2.0
-# Climb-out of a fixed-wing takeoff: a ground roll, then a straight climb at the takeoff pitch's
-# flight-path angle. ArduPlane SITL's plane model (AIRSPEED_CRUISE 22): see docs/ardupilot.md.
-GROUND_ROLL_M = 150.0
-CLIMB_ANGLE_DEG = 10.0
+# Climb-out of a fixed-wing takeoff: a ground roll, then a straight climb. Measured on ArduPlane
+# SITL's plane model (docs/ardupilot.md): a 37 m roll, the takeoff item reached at 299 m from home
+# at 99.5 m, i.e. about 21 degrees of flight path.
+GROUND_ROLL_M = 40.0
+CLIMB_ANGLE_DEG = 21.0
 PREARM_CHECK = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
 CUSTOM_MODE = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -324,8 +325,9 @@ class VehicleLife:
         elif kind == "MISSION_CURRENT" and self.finish_how == "land" and self.landing_transfer is None:
             if self._repeat is not None and msg.seq >= (1 if self.autopilot.home_is_item0 else 0):
                 self._repeat.next_s = math.inf  # the landing mission is current: stop sending, wait for the touchdown
-        if self._fence_transfer is not None:
-            out.append(Send(self.index, self._fence_transfer.handle(msg, now_s)))
+        for transfer in (self._fence_transfer, self.landing_transfer):
+            if transfer is not None:
+                out.append(Send(self.index, transfer.handle(msg, now_s)))
         return out + self._advance(now_s)
 
     def poll(self, now_s: float) -> list[Any]:
@@ -343,8 +345,9 @@ class VehicleLife:
                     ],
                 )
             )
-        if self._fence_transfer is not None:
-            out.append(Send(self.index, self._fence_transfer.poll(now_s)))
+        for transfer in (self._fence_transfer, self.landing_transfer):
+            if transfer is not None:
+                out.append(Send(self.index, transfer.poll(now_s)))
         for repeat in (self._fence_enable, self._repeat):
             if repeat is not None:
                 out.append(Send(self.index, repeat.poll(now_s)))

@@ -119,3 +119,82 @@ def test_on_finish_rtl_brings_an_arduplane_home(arduplanes, tmp_path):
     here = georef.latlon_to_cell_frac(state["pos"].lat / 1e7, state["pos"].lon / 1e7)
     there = georef.latlon_to_cell_frac(home[0], home[1])
     assert math.dist(here, there) <= 2.5, f"{math.dist(here, there):.1f} cells from home"
+
+
+def _command(link: Link, sysid: int, command: int, *params: float) -> None:
+    p = list(params) + [0.0] * (7 - len(params))
+    link.send(mavlink2.MAVLink_command_long_message(sysid, 1, command, 0, *p))
+
+
+def test_without_takeoff_serve_arms_nothing_it_waits_and_says_why(arduplanes, tmp_path):
+    sock = free_udp_port()
+    port = sock.getsockname()[1]
+    sock.close()
+    arduplanes(_homes(1), gcs_port=port, speedup=10)
+    config = tmp_path / "impatient.yaml"
+    config.write_text("ready_timeout_s: 6\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "planner", "serve", "--map", str(CIRCLE), "-q", "--uavs", "1", "--config", str(config),
+         "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", "10", "--stages", "2",
+         "--log", str(tmp_path / "waited.mcap")],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert "waiting for it to be armed and flying (serve arms nothing without --takeoff)" in proc.stdout + proc.stderr
+    assert "not ready within 6 s: waiting for being armed and flying" in proc.stderr.splitlines()[-1]
+    hb = _listen(port, [1], seconds=10.0)[1]["hb"]
+    assert not hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 0  # disarmed, MANUAL
+
+
+def test_an_arduplane_flown_up_by_its_operator_is_taken_over_in_the_air(arduplanes, tmp_path):
+    from mission_io.missions import MissionItem, home_item
+    from planner.conventions import takeoff_item
+
+    sock = free_udp_port()
+    port = sock.getsockname()[1]
+    sock.close()
+    home = _homes(1)[0]
+    arduplanes([home], gcs_port=port, speedup=10)
+    # The operator: a takeoff and a loiter ahead, armed when ready, AUTO.
+    link = Link(f"udpin:127.0.0.1:{port}")
+    try:
+        lat, lon = home[0], home[1] + 0.01
+        mission = [
+            home_item(home[0], home[1]),
+            takeoff_item(1, lat, lon, 120.0),
+            MissionItem.loiter_unlimited(2, lat, lon, 120.0),
+        ]
+        deadline = time.monotonic() + 60
+        ready = False
+        while not ready and time.monotonic() < deadline:
+            link.send_heartbeat()
+            for msg in link.poll():
+                if msg.get_type() == "SYS_STATUS" and msg.onboard_control_sensors_health & 0x10000000:
+                    ready = True
+            time.sleep(0.05)
+        assert ready
+        MissionClient(link, 1).upload(mission, verify=False)
+        armed = up = False
+        while not up and time.monotonic() < deadline:
+            link.send_heartbeat()
+            if not armed:
+                _command(link, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            _command(link, 1, mavlink2.MAV_CMD_DO_SET_MODE, 1.0, float(ARDUPLANE_AUTO))
+            t = time.monotonic() + 0.5
+            while time.monotonic() < t:
+                for msg in link.poll():
+                    if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                        armed = bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+                    if msg.get_type() == "GLOBAL_POSITION_INT" and msg.relative_alt > 60_000:
+                        up = True
+                time.sleep(0.02)
+        assert up, "the operator's takeoff did not get it up"
+    finally:
+        link.close()
+    proc, flown = _serve(
+        tmp_path, ["--uavs", "1", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", "10", "--stages", "3"]
+    )
+    assert "waiting for it to be armed and flying" not in proc.stdout + proc.stderr  # it was: taken over at once
+    assert flown["upload_failures"] == 0 and len(flown["coverage_per_stage"]) == 3
+    state = _listen(port, [1], seconds=10.0)[1]
+    assert state["hb"].custom_mode == ARDUPLANE_AUTO and state["pos"].relative_alt > 50_000
