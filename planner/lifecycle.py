@@ -65,6 +65,7 @@ PARAM_TRIES = 6
 COMMAND_INTERVAL_S = 1.0  # arm / mode / fence commands are repeated until the vehicle shows the result
 AIRBORNE_M = 20.0  # relative altitude above which an armed vehicle is flying (never above half the mission's)
 HOME_REACHED_CELLS = 2.0
+SYS_STATUS_WAIT_S = 3.0  # a vehicle that sends no SYS_STATUS is taken as ready to arm after this
 # Climb-out of a fixed-wing takeoff: a ground roll, then a straight climb. Measured on ArduPlane
 # SITL's plane model (docs/ardupilot.md): a 37 m roll, the takeoff item reached at 299 m from home
 # at 99.5 m, i.e. about 21 degrees of flight path.
@@ -230,6 +231,7 @@ class VehicleLife:
         self.phase_since_s = 0.0
         self._prearm_reported = False
         self._prearm_ok = False
+        self._sys_status_seen = False
 
     # --- state ------------------------------------------------------------------------------
 
@@ -296,8 +298,9 @@ class VehicleLife:
             pid = msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id
             if pid in self.autopilot.params:
                 self.params[pid] = float(msg.param_value)
-        elif kind == "SYS_STATUS" and msg.onboard_control_sensors_present & PREARM_CHECK:
-            self._prearm_reported = True
+        elif kind == "SYS_STATUS":
+            self._sys_status_seen = True
+            self._prearm_reported = bool(msg.onboard_control_sensors_present & PREARM_CHECK)
             self._prearm_ok = bool(msg.onboard_control_sensors_health & PREARM_CHECK)
         elif kind == "STATUSTEXT":
             text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else str(msg.text)
@@ -370,7 +373,7 @@ class VehicleLife:
                 out.append(Send(self.index, self._fence_transfer.start(now_s)))
         if self.phase == "fence":
             out += self._fence_step(now_s)
-        if self.phase == "ready" and (self._prearm_ok or not self._prearm_reported):
+        if self.phase == "ready" and self._ready_to_arm(now_s):
             self._enter("prepared", now_s)
         if self.phase == "airborne":
             if self.flying:
@@ -392,6 +395,13 @@ class VehicleLife:
         if self.phase == "finishing":
             out += self._finish_step(now_s)
         return out
+
+    def _ready_to_arm(self, now_s: float) -> bool:
+        """Its SYS_STATUS says the pre-arm checks pass; a vehicle that reports no such check is ready
+        with its fix, one that sends no SYS_STATUS at all after SYS_STATUS_WAIT_S."""
+        if self._prearm_reported:
+            return self._prearm_ok
+        return self._sys_status_seen or now_s - self.phase_since_s > SYS_STATUS_WAIT_S
 
     def _fence_step(self, now_s: float) -> list[Any]:
         out: list[Any] = []
