@@ -198,3 +198,26 @@ def test_an_arduplane_flown_up_by_its_operator_is_taken_over_in_the_air(arduplan
     assert flown["upload_failures"] == 0 and len(flown["coverage_per_stage"]) == 3
     state = _listen(port, [1], seconds=10.0)[1]
     assert state["hb"].custom_mode == ARDUPLANE_AUTO and state["pos"].relative_alt > 50_000
+
+
+def test_two_arduplanes_through_a_lossy_radio_take_off_and_fly_every_stage(arduplanes, tmp_path):
+    """10 % of the datagrams lost each way between the autopilots and serve (one proxy: the planes
+    send to it, it forwards to serve's port); ArduPlane's protocol timers run at its own speed-up."""
+    from mission_io.proxy import Impairment, LossyProxy
+
+    sock = free_udp_port()
+    port = sock.getsockname()[1]
+    sock.close()
+    with LossyProxy(("127.0.0.1", port), impairment=Impairment(drop=0.1), seed=3) as proxy:
+        arduplanes(_homes(2), gcs_port=proxy.port, speedup=10)
+        _, flown = _serve(
+            tmp_path,
+            ["--uavs", "2", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", "10", "--stages", "4", "--takeoff",
+             "-v"],
+        )  # fmt: skip
+        assert len(flown["coverage_per_stage"]) == 4
+        assert proxy.stats.up.dropped > 0 and proxy.stats.down.dropped > 0
+        state = _listen(port, [1, 2], seconds=30.0)
+    for sysid, s in state.items():
+        assert s["hb"].base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED and s["hb"].custom_mode == ARDUPLANE_AUTO
+        assert s["pos"].relative_alt / 1000.0 > 50.0
