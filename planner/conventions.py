@@ -93,23 +93,10 @@ class Autopilot:
         return heartbeat.custom_mode == mode[0]
 
 
-
 def takeoff_item(seq: int, lat_deg: float, lon_deg: float, altitude_m: float) -> MissionItem:
     """NAV_TAKEOFF (param1: minimum pitch, z: the altitude to climb to, relative to home)."""
-    return MissionItem(
-        seq,
-        mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-        mavlink2.MAV_CMD_NAV_TAKEOFF,
-        0,
-        1,
-        TAKEOFF_PITCH_DEG,
-        0.0,
-        0.0,
-        0.0,
-        round(lat_deg * 1e7),
-        round(lon_deg * 1e7),
-        float(altitude_m),
-    )
+    waypoint = MissionItem.waypoint(seq, lat_deg, lon_deg, altitude_m)
+    return replace(waypoint, command=mavlink2.MAV_CMD_NAV_TAKEOFF, param1=TAKEOFF_PITCH_DEG)
 
 
 def vehicle_items(

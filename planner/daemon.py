@@ -245,33 +245,18 @@ class Daemon:
             life.position = v.early_positions[-1]
             self.lives.append(life)
         lives = [life for life in self.lives if life is not None]
-        deadline = time.monotonic() + cfg.ready_timeout_s
-        next_beat = 0.0
-        while not all(life.prepared for life in lives):
-            if self._stop_signalled:
-                raise _Stop()
-            now = time.monotonic()
+
+        def waiting() -> list[VehicleLife]:
             for v, code in self.fleet.exited():
                 raise PlannerError(f"{v.name} exited with code {code} before its mission")
-            late = [life for life in lives if not life.prepared]
-            if now > deadline:
-                raise PlannerError(
-                    f"{late[0].name} (sysid {late[0].sysid}): not ready within {cfg.ready_timeout_s:g} s: "
-                    f"waiting for {late[0].waiting_for()}"
-                )
-            if now >= next_beat:
-                self.fleet.heartbeat()
-                next_beat = now + HEARTBEAT_PERIOD_S
-            for life in lives:
-                self._apply_life(life, life.poll(now))
-            self.fleet.select(0.01, also=self.gcs)
-            now = time.monotonic()
-            for v, _link, msg in self.fleet.poll():
-                self._received(v, msg)
-                life = self.lives[v.index] if v is not None else None
-                if life is not None:
-                    self._apply_life(life, life.on_message(msg, now))
-            self._pump_gcs()
+            return [life for life in lives if not life.prepared]
+
+        late = self._run_lives(lives, waiting)
+        if late:
+            raise PlannerError(
+                f"{late[0].name} (sysid {late[0].sysid}): not ready within {cfg.ready_timeout_s:g} s: "
+                f"waiting for {late[0].waiting_for()}"
+            )
         for life in lives:
             v = self.fleet.vehicles[life.index]
             # Where it stands or what it flew before serve took it over is not the search.
@@ -347,16 +332,25 @@ class Daemon:
             self.uplinks[send.index].client.send_all(send.messages)
         for life in lives:
             self._apply_life(life, life.finish(how, now))
-        deadline = now + self.cfg.ready_timeout_s
+
+        late = self._run_lives(lives, lambda: [life for life in lives if life.phase != "done"])
+        if late:
+            names = ", ".join(life.name for life in late)
+            self._say(f"warning: --on-finish {how}: {names} not done within {self.cfg.ready_timeout_s:g} s")
+            return
+        self._say(f"--on-finish {how}: every vehicle done", detail=True)
+
+    def _run_lives(self, lives: list[VehicleLife], waiting: Callable[[], list[VehicleLife]]) -> list[VehicleLife]:
+        """Feed the lifecycles the vehicles' frames (recorded, forwarded) and the time until
+        `waiting()` is empty, or ready_timeout_s of wall time passed: those still waiting then."""
+        deadline = time.monotonic() + self.cfg.ready_timeout_s
         next_beat = 0.0
-        while not all(life.phase == "done" for life in lives):
+        while late := waiting():
             if self._stop_signalled:
                 raise _Stop()
             now = time.monotonic()
             if now > deadline:
-                late = [life.name for life in lives if life.phase != "done"]
-                self._say(f"warning: --on-finish {how}: {', '.join(late)} not done within {self.cfg.ready_timeout_s:g} s")
-                return
+                return late
             if now >= next_beat:
                 self.fleet.heartbeat()
                 next_beat = now + HEARTBEAT_PERIOD_S
@@ -370,7 +364,7 @@ class Daemon:
                 if life is not None:
                     self._apply_life(life, life.on_message(msg, now))
             self._pump_gcs()
-        self._say(f"--on-finish {how}: every vehicle done", detail=True)
+        return []
 
     def _make_scheduler(self, now: float) -> None:
         vehicles = self.fleet.vehicles

@@ -156,7 +156,9 @@ class Uplinks:
             items, up.setting_current = up.setting_current, None
             self.scheduler.current_confirmed(index)
             if transfer.error is not None:
-                return self.scheduler.mission_mismatch(index, now_s, f"its current item was not confirmed: {transfer.error}")
+                return self.scheduler.mission_mismatch(
+                    index, now_s, f"its current item was not confirmed: {transfer.error}"
+                )
             return self._begin_verify(index, up, items, now_s)
         upload, up.current = up.current, None
         assert upload is not None
