@@ -220,7 +220,7 @@ class Daemon:
         self.fleet.wait_until_complete(
             self._received,
             position_interval_s=position_interval_s,
-            timeout_s=max(15.0, self.cfg.ready_timeout_s if self.vehicle_urls else 0.0),
+            fix_timeout_s=self.cfg.ready_timeout_s if self.vehicle_urls else 0.0,
         )
         self.fleet.check_starts(self.grid, self.georef)
 

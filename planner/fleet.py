@@ -317,7 +317,7 @@ class Fleet:
         on_frame: Callable[[FleetVehicle | None, Message], None],
         *,
         position_interval_s: float,
-        timeout_s: float = START_TIMEOUT_S,
+        fix_timeout_s: float = START_TIMEOUT_S,
     ) -> None:
         """Heartbeat, ask for identities and read until `complete()`; `on_frame` sees every frame.
 
@@ -325,8 +325,10 @@ class Fleet:
         their vehicle's heartbeat said who it is too. PlannerError: a vehicle exited, two share a
         sysid, or START_TIMEOUT_S (five position intervals if longer: serve's own vehicles report
         in simulated time, slowly at a low speed-up) passed."""
-        timeout_s = max(timeout_s, 5 * position_interval_s)
+        timeout_s = max(START_TIMEOUT_S, 5 * position_interval_s)
         deadline = time.monotonic() + timeout_s
+        # A vehicle that answers but has no fix yet (a real GPS, a SITL starting) may take longer.
+        fix_deadline = time.monotonic() + max(timeout_s, fix_timeout_s)
         next_beat = next_home = 0.0
         unclaimed: list[tuple[Link, Message]] = []
         while not self.complete():
@@ -335,8 +337,10 @@ class Fleet:
                 raise PlannerError(
                     f"{v.name} exited at start with code {code}: {v.process.stop().strip() or 'no message'}"
                 )
-            if now > deadline:
-                raise PlannerError(f"no heartbeat and position fix within {timeout_s:.0f} s from {self.missing()}")
+            heard = len(self.vehicles) >= self.expected and all(v.sysid is not None for v in self.vehicles)
+            if now > (fix_deadline if heard else deadline):
+                waited = max(timeout_s, fix_timeout_s) if heard else timeout_s
+                raise PlannerError(f"no heartbeat and position fix within {waited:.0f} s from {self.missing()}")
             if now >= next_beat:
                 self.heartbeat()  # vehicles start their clocks when they first hear us
                 self.request_identity()

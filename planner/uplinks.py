@@ -206,7 +206,7 @@ class Uplinks:
         self.missions_mismatched += 1
         why = f"holds {plural(len(held), 'item')} unlike the {len(items)} sent"
         differ = [(h, i) for h, i in zip(held, items) if not _normal(h).same_as(_normal(i))]
-        if differ:
+        if differ and len(held) == len(items):
             h, i = differ[0]
             why += f"; item {i.seq}: held {h}, sent {i}"
         return self.scheduler.mission_mismatch(index, now_s, why)
