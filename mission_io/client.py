@@ -369,6 +369,7 @@ class UploadTransfer(MissionTransfer):
         self.read_attempts = 0  # read-backs started (the final ACK was lost)
         self._verify: DownloadTransfer | None = None
         self._verify_resends = 0  # of the read-backs that timed out
+        self._out_of_sequence_s: float | None = None  # a MISSION_ACK(INVALID_SEQUENCE) came then
 
     @property
     def retries(self) -> int:
@@ -386,6 +387,16 @@ class UploadTransfer(MissionTransfer):
         return [mavlink2.MAVLink_mission_count_message(*self.target, len(self.items), self.mission_type)]
 
     def poll(self, now_s: float) -> list[Message]:
+        if (
+            self._out_of_sequence_s is not None
+            and not self.done
+            and now_s - self._out_of_sequence_s >= self.item_timeout_s
+        ):
+            # It said "out of sequence" and has asked for nothing since: it ended the upload.
+            self._finish(
+                now_s, MissionUploadError(mavlink2.MAV_MISSION_INVALID_SEQUENCE, self.operation, self.target[0])
+            )
+            return []
         if self._verify is None or self.done:
             return super().poll(now_s)
         return self._verify_step(self._verify.poll(now_s), now_s)
@@ -401,6 +412,11 @@ class UploadTransfer(MissionTransfer):
                 if msg.type == mavlink2.MAV_MISSION_ACCEPTED:  # the final ACK after all: done
                     return self._verified_late(now_s)
                 return []  # the read-back decides
+            if msg.type == mavlink2.MAV_MISSION_INVALID_SEQUENCE:
+                # Our answer to a request it had repeated reached it after it moved on: ArduPilot says
+                # so and goes on asking. Ended only if no request follows within the item timeout.
+                self._out_of_sequence_s = now_s
+                return []
             if msg.type != mavlink2.MAV_MISSION_ACCEPTED:
                 return self._refused(msg, now_s)
             if self._all_sent:  # an ACCEPTED before our last item went out is stale
@@ -416,6 +432,7 @@ class UploadTransfer(MissionTransfer):
             return []
         if seq > self.highest_sent + 1:
             return []  # not ours: a vehicle asks in order, from 0
+        self._out_of_sequence_s = None  # it goes on: an INVALID_SEQUENCE before was about a duplicate
         item = self.items[seq]
         # A legacy MISSION_REQUEST is answered with MISSION_ITEM_INT too: MISSION_ITEM is deprecated
         # (mavlink/mavlink#1389: "a GCS receiving non-_INT requests always responds with _INT"), and its

@@ -275,7 +275,6 @@ def test_result_an_accepted_before_the_last_item_went_out_is_stale():
         M.MAV_MISSION_DENIED,
         M.MAV_MISSION_NO_SPACE,
         M.MAV_MISSION_UNSUPPORTED,
-        M.MAV_MISSION_INVALID_SEQUENCE,
         M.MAV_MISSION_OPERATION_CANCELLED,
         M.MAV_MISSION_ERROR,
     ],
@@ -289,6 +288,25 @@ def test_result_an_error_ack_ends_the_upload_with_its_result(result):
     assert t.error.result_name in str(t.error) and t.cancelled_at_s is None
     # DENIED: the vehicle is busy with another transfer; wait out its timeout before trying again.
     assert t.ready_at_s == pytest.approx(0.2 + (9.0 if result == M.MAV_MISSION_DENIED else 0.0))
+
+
+def test_an_out_of_sequence_ack_ends_the_upload_only_if_the_vehicle_stops_asking():
+    # ArduPlane asked for item 0 twice; our second answer came when it wanted item 1: it sent
+    # MISSION_ACK(INVALID_SEQUENCE) and went on asking (measured at speed-up 40).
+    t = UploadTransfer(A, S)
+    t.start(0.0)
+    feed(t, req(0), now=0.1)
+    assert feed(t, vack(M.MAV_MISSION_INVALID_SEQUENCE), now=0.11) == [] and not t.done
+    feed(t, req(1), now=0.12)
+    assert not t.done
+    feed(t, req(2), vack(M.MAV_MISSION_ACCEPTED), now=0.13)
+    assert t.done and t.error is None
+    silent = UploadTransfer(A, S)
+    silent.start(0.0)
+    feed(silent, req(0), vack(M.MAV_MISSION_INVALID_SEQUENCE), now=0.1)
+    assert silent.poll(0.1 + S.item_timeout_s / 2) == [] and not silent.done
+    assert silent.poll(0.1 + S.item_timeout_s) == []  # nothing asked since: it ended the upload
+    assert silent.done and silent.error.result == M.MAV_MISSION_INVALID_SEQUENCE
 
 
 def test_result_acks_from_another_sysid_or_mission_type_are_ignored():
