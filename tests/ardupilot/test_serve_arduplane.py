@@ -30,6 +30,9 @@ REPO = Path(__file__).resolve().parents[2]
 CIRCLE = REPO / "maps" / "circle.yaml"
 STARTS = [((30, 30), 90.0), ((70, 30), 180.0), ((70, 70), 270.0)]  # maps/circle.yaml's first three
 ARDUPLANE_AUTO, ARDUPLANE_RTL = 10, 11
+# Three SITLs and serve held speed-up 30 on 2 cores (BENCHMARKS.md Sec. 20); the tests fly at 20,
+# the issue's own check (and the benchmark) at 10.
+SPEEDUP = 20
 
 
 def _homes(n: int) -> list[tuple[float, float, float, float]]:
@@ -77,10 +80,20 @@ def test_three_arduplanes_take_off_search_and_stay_up_in_auto(arduplanes, tmp_pa
     sock = free_udp_port()
     port = sock.getsockname()[1]
     sock.close()  # serve listens there; the autopilots send there
-    arduplanes(_homes(3), gcs_port=port, speedup=10)
+    arduplanes(_homes(3), gcs_port=port, speedup=SPEEDUP)
     _, flown = _serve(
         tmp_path,
-        ["--uavs", "3", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", "10", "--stages", str(stages), "--takeoff"],
+        [
+            "--uavs",
+            "3",
+            "--vehicle",
+            f"udpin:127.0.0.1:{port}",
+            "--speedup",
+            str(SPEEDUP),
+            "--stages",
+            str(stages),
+            "--takeoff",
+        ],
     )
     assert flown["upload_failures"] == 0
     assert len(flown["coverage_per_stage"]) == stages
@@ -107,10 +120,10 @@ def test_on_finish_rtl_brings_an_arduplane_home(arduplanes, tmp_path):
     port = sock.getsockname()[1]
     sock.close()
     home = _homes(1)[0]
-    arduplanes([home], gcs_port=port, speedup=10)
+    arduplanes([home], gcs_port=port, speedup=SPEEDUP)
     _serve(
         tmp_path,
-        ["--uavs", "1", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", "10", "--stages", "2", "--takeoff",
+        ["--uavs", "1", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", str(SPEEDUP), "--stages", "2", "--takeoff",
          "--on-finish", "rtl"],
     )  # fmt: skip
     state = _listen(port, [1], seconds=20.0)[1]
@@ -130,12 +143,12 @@ def test_without_takeoff_serve_arms_nothing_it_waits_and_says_why(arduplanes, tm
     sock = free_udp_port()
     port = sock.getsockname()[1]
     sock.close()
-    arduplanes(_homes(1), gcs_port=port, speedup=10)
+    arduplanes(_homes(1), gcs_port=port, speedup=SPEEDUP)
     config = tmp_path / "impatient.yaml"
     config.write_text("ready_timeout_s: 6\n")
     proc = subprocess.run(
         [sys.executable, "-m", "planner", "serve", "--map", str(CIRCLE), "-q", "--uavs", "1", "--config", str(config),
-         "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", "10", "--stages", "2",
+         "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", str(SPEEDUP), "--stages", "2",
          "--log", str(tmp_path / "waited.mcap")],
         cwd=tmp_path, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
@@ -154,7 +167,7 @@ def test_an_arduplane_flown_up_by_its_operator_is_taken_over_in_the_air(arduplan
     port = sock.getsockname()[1]
     sock.close()
     home = _homes(1)[0]
-    arduplanes([home], gcs_port=port, speedup=10)
+    arduplanes([home], gcs_port=port, speedup=SPEEDUP)
     # The operator: a takeoff and a loiter ahead, armed when ready, AUTO.
     link = Link(f"udpin:127.0.0.1:{port}")
     try:
@@ -192,7 +205,7 @@ def test_an_arduplane_flown_up_by_its_operator_is_taken_over_in_the_air(arduplan
     finally:
         link.close()
     proc, flown = _serve(
-        tmp_path, ["--uavs", "1", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", "10", "--stages", "3"]
+        tmp_path, ["--uavs", "1", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", str(SPEEDUP), "--stages", "3"]
     )
     assert "waiting for it to be armed and flying" not in proc.stdout + proc.stderr  # it was: taken over at once
     assert flown["upload_failures"] == 0 and len(flown["coverage_per_stage"]) == 3
@@ -209,10 +222,10 @@ def test_two_arduplanes_through_a_lossy_radio_take_off_and_fly_every_stage(ardup
     port = sock.getsockname()[1]
     sock.close()
     with LossyProxy(("127.0.0.1", port), impairment=Impairment(drop=0.1), seed=3) as proxy:
-        arduplanes(_homes(2), gcs_port=proxy.port, speedup=10)
+        arduplanes(_homes(2), gcs_port=proxy.port, speedup=SPEEDUP)
         _, flown = _serve(
             tmp_path,
-            ["--uavs", "2", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", "10", "--stages", "4", "--takeoff",
+            ["--uavs", "2", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", str(SPEEDUP), "--stages", "4", "--takeoff",
              "-v"],
         )  # fmt: skip
         assert len(flown["coverage_per_stage"]) == 4
