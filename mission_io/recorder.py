@@ -157,6 +157,25 @@ def _stoppable(method: _Method) -> _Method:
     return wrapper  # type: ignore[return-value]
 
 
+MAX_SUFFIX = 10_000
+
+
+def _create(path: Path, exists: str) -> BinaryIO:
+    """The recording's file, opened for writing as `Recorder`'s ``exists`` says; its ``name`` is
+    the path created (a suffixed one for "suffix")."""
+    if exists == "replace":
+        return open(path, "wb")
+    if exists == "fail":
+        return open(path, "xb")
+    for n in range(1, MAX_SUFFIX + 1):
+        candidate = path if n == 1 else path.with_name(f"{path.stem}-{n}{path.suffix}")
+        try:
+            return open(candidate, "xb")
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{path} and its {MAX_SUFFIX - 1} suffixed names exist")
+
+
 def _write_failure(path: Path, error: OSError) -> str:
     return f"cannot write recording {path}: {error.strerror or error}"
 
@@ -346,7 +365,11 @@ class Recorder:
     Parameters
     ----------
     path
-        The file to create (parent directories are created); an existing file is replaced.
+        The file to create (parent directories are created). What happens when it exists is
+        ``exists``'s: "replace" it (the default), "fail" (`RecorderError`, the file untouched) or
+        "suffix": the first free one of ``name-2.mcap``, ``name-3.mcap`` ... is created instead
+        (``path`` then names the file written). "fail" and "suffix" create the file exclusively
+        (O_EXCL): two recorders never write one file, whatever runs beside them.
     chunk_size_bytes
         Uncompressed size at which a chunk is closed. A killed process loses its open chunk.
     flush_interval_s
@@ -380,7 +403,10 @@ class Recorder:
         profile: str = "",
         on_error: Callable[[RecorderError], None] | None = None,
         on_record: Callable[[str, str, bytes, int], None] | None = None,
+        exists: str = "replace",
     ) -> None:
+        if exists not in ("replace", "fail", "suffix"):
+            raise RecorderError(f"exists must be replace, fail or suffix, not {exists!r}")
         if compression not in _COMPRESSION:
             raise RecorderError(f"compression must be one of {sorted(_COMPRESSION)}, not {compression!r}")
         if chunk_size_bytes <= 0:
@@ -390,9 +416,17 @@ class Recorder:
         self.path = Path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._stream: BinaryIO = open(self.path, "wb")
         except OSError as error:
             raise RecorderError(f"cannot create recording {self.path}: {error.strerror or error}") from error
+        try:
+            self._stream: BinaryIO = _create(self.path, exists)
+        except FileExistsError:
+            raise RecorderError(
+                f"recording {self.path} exists: it is not overwritten (give another path, or remove it)"
+            ) from None
+        except OSError as error:
+            raise RecorderError(f"cannot create recording {self.path}: {error.strerror or error}") from error
+        self.path = Path(self._stream.name)
         self._writer = Writer(self._stream, chunk_size=chunk_size_bytes, compression=_COMPRESSION[compression])
         # The Writer keeps one ChunkIndex object per chunk (a dict of per-channel offsets, ~2.9 KB)
         # until finish() writes them into the summary; kept as their encoded bytes (~0.55 KB) memory

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,7 @@ from planner.bench import DEFAULT_MAPS
 from planner.config import FITNESSES, OPTIMIZERS, PlannerConfig, load_config
 from planner.errors import ConfigError, PlannerError
 from planner.maps import DEFAULT_THRESHOLD, MissionMap, load_map
-from planner.outputs import check_output_path, write_json
+from planner.outputs import check_not_input, check_output_path, write_json
 
 __all__ = ["main"]
 
@@ -202,7 +203,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import time
 
-    from planner.daemon import serve
+    from planner.daemon import Daemon, check_not_resumed_log
     from planner.progress import progress
 
     _check_outputs(args)
@@ -211,6 +212,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         raise PlannerError("--foxglove-host is empty: give an address, e.g. 127.0.0.1")
     if args.foxglove_host is not None and args.foxglove is None:
         raise PlannerError("--foxglove-host is the live view's address: give --foxglove [PORT] too")
+    if args.log:
+        check_not_resumed_log(args.resume, args.log)
+    inputs = [p for p in (args.map, args.config, args.resume, args.signing_key) if p]
+    for option in ("json", "plot", "log"):
+        check_not_input(getattr(args, option, None), inputs, option=f"--{option}")
+    if args.log and os.path.lexists(args.log):
+        raise PlannerError(f"--log {args.log}: exists; it is not overwritten (give another path, or remove it)")
     cfg = _config(args)
     mission_map = _map(args, cfg)
     log_path = (
@@ -228,33 +236,48 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         from mission_io.signing import Signing, load_key
 
         signing = f", signing on (key {Signing(load_key(args.signing_key)).fingerprint})"
-    print(
-        f"planner serve: map {mission_map.source} ({plural(mission_map.n_mission_cells, 'mission cell')}), {who}, "
-        f"{plural(cfg.stages, 'stage')}, log {log_path}{signing}",
-        flush=True,
-    )
-    with progress(cfg.stages, desc="stage", unit="stage", disable=args.quiet) as bar:
+    bar = None
+    early: list[str] = []
 
-        def on_status(text: str, stage: int) -> None:
+    def on_status(text: str, stage: int) -> None:
+        if bar is not None:
             bar.set_postfix_str(text, refresh=False)
             bar.update(stage - bar.n)
 
-        result = serve(
-            mission_map,
-            cfg,
-            log_path=log_path,
-            vehicle_urls=args.vehicle or None,
-            out_urls=args.out or None,
-            resume_log=args.resume,
-            log_errors=args.log_errors,
-            keep_tracks=bool(args.plot),  # every position, only for the plot: memory stays flat otherwise
-            on_status=on_status,
-            verbose=args.verbose,
-            on_message=bar.write,
-            signing_key=args.signing_key,
-            foxglove_port=args.foxglove,
-            foxglove_host=args.foxglove_host,
-        )
+    def on_message(text: str) -> None:
+        if bar is not None:
+            bar.write(text)
+        else:
+            early.append(text)
+
+    # The log is created here, exclusively (a default name that is taken gets a suffix, an explicit
+    # --log that exists is refused), before any vehicle starts: the line below names the file written.
+    daemon = Daemon(
+        mission_map,
+        cfg,
+        log_path=log_path,
+        log_exists="fail" if args.log else "suffix",
+        vehicle_urls=args.vehicle or None,
+        out_urls=args.out or None,
+        resume_log=args.resume,
+        log_errors=args.log_errors,
+        keep_tracks=bool(args.plot),  # every position, only for the plot: memory stays flat otherwise
+        on_status=on_status,
+        verbose=args.verbose,
+        on_message=on_message,
+        signing_key=args.signing_key,
+        foxglove_port=args.foxglove,
+        foxglove_host=args.foxglove_host,
+    )
+    print(
+        f"planner serve: map {mission_map.source} ({plural(mission_map.n_mission_cells, 'mission cell')}), {who}, "
+        f"{plural(cfg.stages, 'stage')}, log {daemon.result.log_path}{signing}",
+        flush=True,
+    )
+    with progress(cfg.stages, desc="stage", unit="stage", disable=args.quiet) as bar:
+        for text in early:
+            bar.write(text)
+        result = daemon.run()
     times_ms = 1000.0 * np.asarray(result.planning_time_per_stage_s or [0.0])
     gaps = np.asarray(result.gaps_s or [0.0])
     latency_ms = 1000.0 * np.asarray(result.upload_latency_s or [0.0])

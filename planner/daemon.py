@@ -25,6 +25,7 @@ threads of its own, so the loop never waits for a viewer.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -57,7 +58,7 @@ from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, FrameRecorder, read_
 from planner.serve_report import ServeResult, StageReporter
 from planner.uplinks import Send, Uplinks, item_timeouts_s
 
-__all__ = ["Daemon", "ServeResult", "resolve_speedup", "serve"]
+__all__ = ["Daemon", "ServeResult", "check_not_resumed_log", "resolve_speedup", "serve"]
 
 HEARTBEAT_PERIOD_S = 1.0
 
@@ -115,7 +116,9 @@ class Daemon:
         signing_key: str | Path | None = None,
         foxglove_port: int | None = None,
         foxglove_host: str | None = None,
+        log_exists: str = "fail",
     ) -> None:
+        check_not_resumed_log(resume_log, log_path)
         if mission_map.georef is None:
             raise PlannerError(
                 f"map {mission_map.source}: serve needs a georeference (a YAML beside the map, see README)"
@@ -166,7 +169,10 @@ class Daemon:
                 profile="decsmu",
                 on_error=self._log_failed if log_errors == "warn" else None,
                 on_record=self.live.publish if self.live is not None else None,
+                exists=log_exists,
             )
+            self.result.log_path = str(self.recorder.path)  # the file written (a suffixed name: see Recorder)
+            self._log_created = _file_identity(self.recorder.path)
         except BaseException:
             if self.live is not None:
                 self.live.close()
@@ -409,7 +415,40 @@ class Daemon:
         except RecorderError as exc:  # --log-errors stop: the mission stopped with the log
             r.log_error = str(exc)
         if not self._heard_any:  # nobody ever answered: a log of our own heartbeats helps no one
-            Path(self.result.log_path).unlink(missing_ok=True)
+            self._remove_own_log()
+
+    def _remove_own_log(self) -> None:
+        """Unlink the log, only if it is still the file this run created (never one it read, or
+        one that replaced it meanwhile)."""
+        path = Path(self.result.log_path)
+        if self._log_created is not None and _file_identity(path) == self._log_created:
+            path.unlink(missing_ok=True)
+
+
+def _file_identity(path: str | Path) -> tuple[int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def check_not_resumed_log(resume_log: str | Path | None, log_path: str | Path) -> None:
+    """`--resume X --log X` (or X through a symlink, another spelling): the log a run continues is
+    read, never written; refused before anything is opened."""
+    if resume_log is None:
+        return
+    same = Path(resume_log).resolve() == Path(log_path).resolve()
+    if not same and os.path.exists(resume_log) and os.path.lexists(log_path):
+        try:
+            same = os.path.samefile(resume_log, log_path)
+        except OSError:
+            same = False
+    if same:
+        raise PlannerError(
+            f"--log {log_path} is the log --resume {resume_log} continues: it is read, never written; "
+            "give another --log (or none: a new name is chosen)"
+        )
 
 
 def _main_thread() -> bool:

@@ -10,7 +10,7 @@ import numpy as np
 
 from mission_io.text import plural
 from planner.errors import PlannerError
-from planner.outputs import check_output_path, write_json
+from planner.outputs import check_not_input, check_output_path, write_json
 from planner.plot import plot_compare, plot_replay
 from planner.replay import Cut, ReplaySummary, replay
 from planner.replay_export import export_csv, export_geojson, export_tlog, recover
@@ -161,6 +161,8 @@ def run_cli(args: argparse.Namespace) -> int:
     check_output_path(args.json, option="--json")
     check_output_path(args.geojson, option="--geojson")
     check_output_path(args.tlog, option="--tlog")
+    for option in ("plot", "json", "geojson", "tlog"):
+        check_not_input(getattr(args, option), logs, option=f"--{option}")
     if args.csv and Path(args.csv).exists() and not Path(args.csv).is_dir():
         raise PlannerError(f"--csv {args.csv}: exists and is not a folder")
     cut = Cut(args.at, args.from_s, args.to_s)
