@@ -54,13 +54,25 @@ from planner.errors import PlannerError
 from planner.fleet import Fleet, FleetVehicle, expected_vehicles, own_vehicle_specs
 from planner.maps import MissionMap
 from planner.scheduler import Record, Say, Scheduler, SetCurrent, Upload
-from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, FrameRecorder, read_resume_state, write_header
+from planner.serve_log import (
+    SEARCHED_TOPIC,
+    STATUS_TOPIC,
+    VEHICLES_TOPIC,
+    FrameRecorder,
+    read_resume_state,
+    write_header,
+)
 from planner.serve_report import ServeResult, StageReporter
 from planner.uplinks import Send, Uplinks, item_timeouts_s
 
 __all__ = ["Daemon", "ServeResult", "check_not_resumed_log", "resolve_speedup", "serve"]
 
 HEARTBEAT_PERIOD_S = 1.0
+UNSIGNED_WARNING = (
+    "warning: telemetry is unauthenticated (no --signing-key): anyone who can reach these links can forge "
+    "what the vehicles report; implausible positions and progress are refused, forgery is stopped by "
+    "signing (README.md, Security: MAVLink 2 signing)"
+)
 
 
 class _Stop(BaseException):
@@ -250,12 +262,18 @@ class Daemon:
             on_status=self.on_status,
         )
         self.scheduler = scheduler
+        self._record_vehicles()
         if self.resume_state is not None:
             self._resume(now)
         for v in vehicles:
             for msg in v.early_positions:
                 self._apply(scheduler.on_message(v.index, msg, now))
             v.early_positions = []
+
+    def _record_vehicles(self) -> None:
+        """`VEHICLES_TOPIC`: which frames are whose (replay marks the same positions serve applies)."""
+        vehicles = [{"sysid": v.sysid, "link": v.name, "own": v.own} for v in self.fleet.vehicles]
+        self.recorder.record_event(VEHICLES_TOPIC, {"vehicles": vehicles}, time.time_ns(), schema_name="decsmu.Event")
 
     def _resume(self, now: float) -> None:
         state, scheduler = self.resume_state, self.scheduler
@@ -358,6 +376,8 @@ class Daemon:
         try:
             if self.live is not None:
                 self._say(f"live view: {self.live.url} (Foxglove: Open connection, Foxglove WebSocket)")
+            if self.signing is None:
+                self._say(UNSIGNED_WARNING)
             write_header(self.recorder, self.map, self.cfg, self.speedup, time.time_ns())
             # the key's public fingerprint only: the key itself never reaches the log
             self.recorder.add_metadata(

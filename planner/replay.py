@@ -14,9 +14,16 @@ metres, from a reported position to the raster's bounds (the mission grid's rows
 position lay over the raster. Per vehicle, and the largest of them.
 
 Coverage is rebuilt as the daemon built it (planner/scheduler.py ``_position``): every received
-GLOBAL_POSITION_INT whose source is the vehicle on that link marks the view window around the
-cell that contains it. Per-stage coverage is the grid as it stood when the planner recorded each
-``/planner/stage`` event, so it can be checked against the planner's own figure.
+GLOBAL_POSITION_INT from one of the vehicles serve planned for (``/planner/vehicles``: link and
+sysid, any compid; those heard before planning started too) marks the view window around the
+cell that contains it, unless the planner refused it (``/planner/position_refused``, recorded
+right after the frame). A stage's coverage is serve's definition: the searched map after the
+first ``positions`` positions the planner had applied when the stage's last vehicle ended it
+(the ``/planner/stage`` event says how many), not when it was logged, which is later for a late
+stage. A resumed run starts from the searched map its ``/planner/resume`` event holds, and its
+first stages are those of the log it continues (rebuilt from that log when it is there). Where
+replay cannot rebuild a stage as serve knew it (an older log, positions lost to damage, a
+continued log not found) ``stages_not_rebuilt`` says which and why.
 
 The rest of the command lives beside it: planner/replay_report.py (the text report, the
 comparison, the command), planner/replay_export.py (csv, geojson, tlog, --recover),
@@ -26,6 +33,7 @@ planner/plot.py (the figures), planner/bench_replay.py (`--times`: seconds and p
 from __future__ import annotations
 
 import base64
+import bisect
 import math
 import tempfile
 from array import array
@@ -41,8 +49,8 @@ from mission_io.recorder import BAD_DATA_TOPIC
 from planner.decsmu import covered_fraction
 from planner.errors import PlannerError
 from planner.maps import load_map
-from planner.motion import mark_windows
-from planner.serve_log import MASK_ATTACHMENT
+from planner.motion import window_offsets
+from planner.serve_log import MASK_ATTACHMENT, VEHICLES_TOPIC, unpack_mask
 
 __all__ = ["Cut", "ReplaySummary", "StreamLoss", "VehicleStats", "replay"]
 
@@ -133,6 +141,9 @@ class ReplaySummary:
     stage_numbers: list[int] = field(default_factory=list)
     coverage_per_stage: list[float] = field(default_factory=list)  # rebuilt from positions
     planner_coverage_per_stage: list[float] = field(default_factory=list)  # the planner's /planner/stage
+    # stages whose coverage replay could not rebuild as serve knew it: [{"stages": [...], "why": ...}]
+    stages_not_rebuilt: list[dict[str, Any]] = field(default_factory=list)
+    resumed_from: str | None = None  # the log a resumed run continued
     coverage: float = 0.0
     positions_marked: int = 0
     planner_summary: dict[str, Any] | None = None
@@ -141,13 +152,55 @@ class ReplaySummary:
     upload_failures: int = 0
     gaps_s: list[float] = field(default_factory=list)
     upload_latency_s: list[float] = field(default_factory=list)
-    vehicles_lost: list[int] = field(default_factory=list)
+    # The counters of serve's --json (planner/serve_report.py ServeResult), from the planner's
+    # events, with the same meaning: uploads and failures are /planner/upload events, retries those
+    # of every transfer (given-up and superseded ones too), vehicles lost those lost at least once.
+    uploads_verified: int = 0
+    missions_mismatched: int = 0
+    verifies_skipped: int = 0
+    uploads_superseded: int = 0
+    vehicles_lost_sysids: list[int] = field(default_factory=list)
+    vehicles_rejoined: int = 0
+    positions_refused: int = 0
+    progress_refused: int = 0
     mission: np.ndarray | None = None
     covered: np.ndarray | None = None
     georef: Georef | None = None
     planned: list[tuple[int, int, list[list[int]]]] = field(default_factory=list)  # (sysid, stage, cells) when kept
     area_geojson: str | None = None
     lost_ranges: list[LostRange] = field(default_factory=list)  # byte ranges the reader skipped
+
+    @property
+    def vehicles_lost(self) -> int:
+        return len(self.vehicles_lost_sysids)
+
+    def counters(self) -> dict[str, Any]:
+        """The counters serve's --json and the log's /planner/summary have, by the same names."""
+        return {
+            "uploads": self.uploads,
+            "upload_retries": self.upload_retries,
+            "upload_failures": self.upload_failures,
+            "uploads_verified": self.uploads_verified,
+            "missions_mismatched": self.missions_mismatched,
+            "verifies_skipped": self.verifies_skipped,
+            "uploads_superseded": self.uploads_superseded,
+            "vehicles_lost": self.vehicles_lost,
+            "vehicles_lost_sysids": self.vehicles_lost_sysids,
+            "vehicles_rejoined": self.vehicles_rejoined,
+            "positions_refused": self.positions_refused,
+            "progress_refused": self.progress_refused,
+        }
+
+    @property
+    def counters_disagree(self) -> dict[str, tuple[Any, Any]]:
+        """Counter -> (replay's, the summary's) where the log's /planner/summary says otherwise."""
+        if not self.planner_summary:
+            return {}
+        return {
+            k: (v, self.planner_summary[k])
+            for k, v in self.counters().items()
+            if k in self.planner_summary and self.planner_summary[k] != v
+        }
 
     @property
     def max_outside_map_m(self) -> float | None:
@@ -218,17 +271,17 @@ class ReplaySummary:
             "stages": self.stage_numbers,
             "coverage_per_stage": self.coverage_per_stage,
             "planner_coverage_per_stage": self.planner_coverage_per_stage,
+            "stages_not_rebuilt": self.stages_not_rebuilt,
+            "resumed_from": self.resumed_from,
             "coverage": self.coverage,
             "planner_coverage": self.planner_summary.get("coverage") if self.planner_summary else None,
             "coverage_agrees": self.coverage_agrees,
             "turns_per_uav": self.turns_per_uav,
             "planner_turns_per_uav": self.planner_summary.get("turns_per_uav") if self.planner_summary else None,
-            "uploads": self.uploads,
-            "upload_retries": self.upload_retries,
-            "upload_failures": self.upload_failures,
+            **self.counters(),
+            "counters_disagree": {k: list(v) for k, v in self.counters_disagree.items()},
             "gaps_s": self.gaps_s,
             "upload_latency_s": self.upload_latency_s,
-            "vehicles_lost": self.vehicles_lost,
             "signing": self.planner_summary.get("signing") if self.planner_summary else None,
             "frames_rejected": self.planner_summary.get("frames_rejected", {}) if self.planner_summary else {},
             "max_outside_map_m": self.max_outside_map_m,
@@ -270,20 +323,51 @@ def _load_mission(log: LogReader, meta: dict[str, str]) -> np.ndarray:
 
 
 class _CoverageGrid:
-    """The searched map, rebuilt from positions in the order the daemon recorded and applied them."""
+    """The searched map, rebuilt from positions in the order the daemon recorded and applied them.
+
+    It also keeps how many mission cells were searched after each position that searched a new
+    one (at most one entry per mission cell: memory is the map's, not the log's), so the coverage
+    after the first p positions (a stage's end, `coverage_at`) is known after the fact too."""
 
     def __init__(self, mission: np.ndarray, view_radius_cells: int) -> None:
         self.mission = mission
         self.covered = np.zeros_like(mission)
         self.mission_cells = int(np.count_nonzero(mission))
         self.view_radius_cells = view_radius_cells
+        self._offsets = window_offsets(view_radius_cells)
+        self.positions = 0  # positions marked
+        self.searched = 0  # mission cells marked
+        self._change_p = array("q", [0])  # after this many positions ...
+        self._change_n = array("q", [0])  # ... this many mission cells were searched
 
     def position(self, cell: tuple[int, int]) -> None:
-        mark_windows(self.covered, self.mission, np.array([cell]), self.view_radius_cells)
+        cells = np.asarray(cell) + self._offsets
+        rows, cols = self.mission.shape
+        inside = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
+        c, r = cells[inside, 0], cells[inside, 1]
+        new = self.mission[r, c] & ~self.covered[r, c]  # a window's cells are distinct
+        self.positions += 1
+        n = int(np.count_nonzero(new))
+        if n:
+            self.covered[r[new], c[new]] = True
+            self.searched += n
+            self._change_p.append(self.positions)
+            self._change_n.append(self.searched)
+
+    def add_base(self, searched: np.ndarray) -> None:
+        """A resumed run's searched map (serve's, when it started), under every position of this log."""
+        self.covered |= searched & self.mission
+        self.searched = int(np.count_nonzero(self.covered))
+        self._change_p, self._change_n = array("q", [self.positions]), array("q", [self.searched])
 
     def coverage(self) -> float:
         # The core's one formula (the scheduler's too), so equal grids give bit-equal floats.
         return covered_fraction(self.mission, self.covered)
+
+    def coverage_at(self, positions: int) -> float:
+        """The coverage after the first `positions` positions (covered_fraction's float, exactly)."""
+        k = bisect.bisect_right(self._change_p, positions) - 1
+        return float(self._change_n[max(k, 0)]) / float(self.mission_cells)
 
 
 class _MapBounds:
@@ -313,7 +397,7 @@ def _vehicle_of_link(link: str) -> int | None:
     return None
 
 
-def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> ReplaySummary:
+def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False, _depth: int = 0) -> ReplaySummary:
     """Summarise one log in one streaming pass (see the module docstring).
 
     Raises
@@ -336,6 +420,82 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
     senders: dict[tuple[str, int], VehicleStats] = {}
     from_ns = to_ns = None
     ranges_seen = 0
+    identified: set[tuple[str, int]] | None = None  # VEHICLES_TOPIC: the (link, sysid) pairs serve applies
+    planning = False  # past the start-up (VEHICLES_TOPIC or a stage)
+    # positions before planning started: (link, sysid, lat, lon, time_boot_ms, old rule, counting)
+    early: list[tuple[str, int, float, float, int, bool, bool]] = []
+    early_chosen = False  # VEHICLES_TOPIC came: `early` holds those serve applies, until refusals follow
+    pending: tuple[float, float, bool] | None = None  # the last position, until no refusal follows it
+    pending_sysid = None
+    notes: dict[str, list[int]] = {}  # why -> stages whose coverage is not rebuilt as serve knew it
+
+    def mark(lat: float, lon: float, counting: bool) -> None:
+        if grid is None:
+            raise PlannerError(f"{path}: the log has positions but no map metadata (not recorded by planner serve?)")
+        col_f, row_f = georef.latlon_to_cell_frac(lat, lon)
+        grid.position((math.floor(col_f), math.floor(row_f)))
+        if counting:
+            s.positions_marked += 1
+
+    def flush_pending() -> None:
+        nonlocal pending
+        if pending is not None:
+            mark(*pending)
+            pending = None
+
+    def choose_early(pairs: set[tuple[str, int]]) -> None:
+        """Serve's start-up positions (planner/fleet.py wait_until_complete): its vehicles', and
+        the first UNCLAIMED_POSITIONS heard before a heartbeat said whose they are ("unknown")."""
+        nonlocal early_chosen
+        sysids = {sysid for _, sysid in pairs}
+        unknown = 0
+        chosen = []
+        for entry in early:
+            link, sysid = entry[0], entry[1]
+            if link == "unknown":
+                unknown += 1
+                if unknown <= UNCLAIMED_POSITIONS and sysid in sysids:
+                    chosen.append(entry)
+            elif (link, sysid) in pairs:
+                chosen.append(entry)
+        early[:] = chosen
+        early_chosen = True
+
+    def flush_early() -> None:
+        """Mark the start-up positions: those serve chose (no refusal follows any more), or (a log
+        without VEHICLES_TOPIC) those of each link's vehicle."""
+        nonlocal early_chosen
+        for _link, _sysid, lat, lon, _boot, old_rule, counting in early:
+            if early_chosen or old_rule:
+                mark(lat, lon, counting)
+        early.clear()
+        early_chosen = False
+
+    def refuse_early(data: dict[str, Any]) -> bool:
+        key = (data.get("sysid"), data.get("lat"), data.get("lon"), data.get("time_boot_ms"))
+        for k, entry in enumerate(early):
+            if (entry[1], round(entry[2] * 1e7), round(entry[3] * 1e7), entry[4]) == key:
+                del early[k]
+                return True
+        return False
+
+    def stage_coverage(stage: int, positions: Any) -> float:
+        """Serve's definition (planner/scheduler.py): the searched map after the positions the
+        planner had applied when the stage's last vehicle ended it (`positions`)."""
+        if grid is None:
+            return 0.0
+        why = None
+        if positions is None:
+            why = "the log records no stage ends (an older serve): the coverage when the stage was logged"
+        elif log.lost_ranges:
+            why = "positions lost with the log's damaged bytes before it: rebuilt from those that remain"
+        elif int(positions) > grid.positions:
+            why = f"the planner had applied {int(positions)} positions, the log holds {grid.positions}"
+        if why is not None:
+            notes.setdefault(why, []).append(stage)
+            return grid.coverage()
+        return grid.coverage_at(int(positions))
+
     with log:
         for topic, _schema, ns, data in log:
             if len(log.lost_ranges) != ranges_seen:
@@ -372,6 +532,9 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
             if topic.startswith("/mavlink/"):
                 if not isinstance(data, dict) or data.get("_direction") != "rx" or topic == BAD_DATA_TOPIC:
                     continue
+                flush_pending()  # the planner handles each frame before it records the next one
+                if early_chosen:
+                    flush_early()
                 _, _, sys_text, comp_text, kind = topic.split("/", 4)
                 sysid, compid = int(sys_text), int(comp_text)
                 link = data.get("_link", "")
@@ -418,23 +581,47 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                             sender.max_outside_map_m = outside
                     if keep_tracks:
                         sender.track.extend((lat, lon))
-                # The daemon marks only the positions of a vehicle it knows (by sysid, any compid).
-                if sysid == link_sysid[link]:
-                    if grid is None:
-                        raise PlannerError(
-                            f"{path}: the log has positions but no map metadata (not recorded by planner serve?)"
-                        )
-                    col_f, row_f = georef.latlon_to_cell_frac(lat, lon)
-                    grid.position((math.floor(col_f), math.floor(row_f)))
-                    if counting:
-                        s.positions_marked += 1
+                # The daemon applies the positions of the vehicles it knows (by link and sysid, any
+                # compid), those heard before planning started too: VEHICLES_TOPIC says which they
+                # are (a log without it: the link's vehicle as its first autopilot heartbeat says).
+                old_rule = sysid == link_sysid[link]
+                if identified is None and not planning:
+                    early.append((link, sysid, lat, lon, int(data.get("time_boot_ms", 0)), old_rule, counting))
+                elif (link, sysid) in identified if identified is not None else old_rule:
+                    flush_pending()
+                    pending = (lat, lon, counting)  # marked unless the planner refused it (next event)
+                    pending_sysid = sysid
             elif topic == "/planner/stage":
+                flush_pending()
+                flush_early()
+                planning = True
                 if counting:
                     s.stage_numbers.append(int(data["stage"]))
                     s.planner_coverage_per_stage.append(float(data["coverage"]))
-                    s.coverage_per_stage.append(grid.coverage() if grid is not None else 0.0)
+                    s.coverage_per_stage.append(stage_coverage(int(data["stage"]), data.get("positions")))
                 if cut.at_stage is not None and data["stage"] >= cut.at_stage:
                     break
+            elif topic == VEHICLES_TOPIC:
+                identified = {(str(v["link"]), int(v["sysid"])) for v in data.get("vehicles", [])}
+                choose_early(identified)
+                planning = True
+            elif topic == "/planner/resume":
+                flush_pending()
+                resumed = _resumed_stages(path, data, _depth)
+                if grid is not None and "searched" in data:
+                    grid.add_base(unpack_mask(data["searched"]))
+                s.resumed_from = str(data.get("log"))
+                if counting and resumed is not None:
+                    numbers, planner_cov, rebuilt, why = resumed
+                    s.stage_numbers += numbers
+                    s.planner_coverage_per_stage += planner_cov
+                    s.coverage_per_stage += rebuilt
+                    if why:
+                        s.stages_not_rebuilt.append({"stages": numbers, "why": why})
+                elif counting:
+                    s.stages_not_rebuilt.append(
+                        {"stages": list(range(1, int(data.get("stages", 0)) + 1)), "why": "resumed stages not recorded in the resume event (an older log)"}
+                    )
             elif topic == "/planner/plan":
                 # The daemon counts a plan's turns when its upload succeeds.
                 pending_turns[(data["sysid"], data["stage"])] = sum(1 for t in data["turns"] if t)
@@ -454,14 +641,37 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
                     s.upload_failures += 1
                     s.upload_retries += int(data.get("retries", 0))
             elif topic == "/planner/vehicle_lost":
+                if counting and int(data["sysid"]) not in s.vehicles_lost_sysids:
+                    s.vehicles_lost_sysids = sorted([*s.vehicles_lost_sysids, int(data["sysid"])])
+            elif topic == "/planner/vehicle_rejoined":
+                s.vehicles_rejoined += counting
+            elif topic in ("/planner/upload_abandoned", "/planner/upload_superseded"):
+                if counting:  # a transfer given up (its vehicle lost) or replaced: its retries count
+                    s.upload_retries += int(data.get("retries", 0))
+                    s.uploads_superseded += topic == "/planner/upload_superseded"
+            elif topic == "/planner/verify":
                 if counting:
-                    s.vehicles_lost.append(int(data["sysid"]))
+                    s.uploads_verified += data.get("result") == "verified"
+                    s.verifies_skipped += data.get("result") == "skipped"
+            elif topic == "/planner/mission_mismatch":
+                s.missions_mismatched += counting
+            elif topic == "/planner/position_refused":
+                if early_chosen and refuse_early(data):
+                    pass  # a start-up position, refused when planning started
+                elif pending is not None and pending_sysid == data.get("sysid"):
+                    pending = None  # the position just recorded: never applied
+                s.positions_refused += counting
+            elif topic == "/planner/progress_refused":
+                s.progress_refused += counting
             elif topic == "/planner/summary" and counting:
                 s.planner_summary = data
             elif topic == "/map/area" and keep_tracks:
                 s.area_geojson = data.get("geojson")
     if s is None:
         raise PlannerError(f"{path}: the log holds no messages" + (f" ({log.damage})" if log.damage else ""))
+    flush_pending()
+    flush_early()
+    s.stages_not_rebuilt += [{"stages": stages, "why": why} for why, stages in notes.items()]
     s.messages_read = log.message_count
     s.lost_ranges = list(log.lost_ranges)
     # A cut ends the pass early: what was skipped before it is still reported, but not as the whole story.
@@ -484,6 +694,39 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False) -> 
         s.mission, s.covered = grid.mission, grid.covered
     s.georef = georef
     return s
+
+
+MAX_RESUME_DEPTH = 8
+UNCLAIMED_POSITIONS = 1000  # planner/fleet.py keeps this many positions heard before their vehicle's heartbeat
+
+
+def _resumed_stages(
+    path: str | Path, event: dict[str, Any], depth: int
+) -> tuple[list[int], list[float], list[float], str | None] | None:
+    """A resumed run's first stages (serve's --json starts with them): their numbers, serve's
+    coverage, replay's coverage (rebuilt from the log they continue when it is there) and, when
+    not rebuilt, why. None: the event is an older serve's, without them."""
+    if "stage_numbers" not in event:
+        return None
+    numbers = [int(k) for k in event["stage_numbers"]]
+    planner = [float(c) for c in event["coverage_per_stage"]]
+    continued = Path(str(event.get("log", "")))
+    if not continued.is_absolute() and not continued.exists():
+        continued = Path(path).parent / continued.name  # moved beside this log
+    if not continued.is_file():
+        return numbers, planner, list(planner), f"resumed from {event.get('log')}, not found: serve's figures"
+    if depth >= MAX_RESUME_DEPTH:
+        return numbers, planner, list(planner), f"resumed from {continued}: more than {MAX_RESUME_DEPTH} resumes deep"
+    try:
+        before = replay(continued, _depth=depth + 1)
+    except (PlannerError, OSError, ValueError) as exc:
+        return numbers, planner, list(planner), f"resumed from {continued}, unreadable ({exc}): serve's figures"
+    rebuilt = dict(zip(before.stage_numbers, before.coverage_per_stage))
+    if any(k not in rebuilt for k in numbers):
+        return numbers, planner, list(planner), f"resumed from {continued}, which lacks some of them: serve's figures"
+    missing = [st for note in before.stages_not_rebuilt for st in note["stages"] if st in numbers]
+    why = f"resumed from {continued}, where they are not rebuilt either" if missing else None
+    return numbers, planner, [rebuilt[k] for k in numbers], why
 
 
 def _log_georef(path: str | Path, map_meta: dict[str, str]) -> Georef:

@@ -33,6 +33,18 @@ def _sampled(n: int, k: int = 10) -> list[int]:
     return sorted({round(i * (n - 1) / (k - 1)) for i in range(k)})
 
 
+def _stage_list(stages: list[int]) -> str:
+    """[1, 2, 3, 7] -> 'stages 1-3, 7'."""
+    runs: list[list[int]] = []
+    for k in stages:
+        if runs and k == runs[-1][1] + 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs)
+    return f"stage{'s' if len(stages) != 1 else ''} {text}"
+
+
 def summary_text(s: ReplaySummary) -> str:
     size = Path(s.path).stat().st_size
     lines = [f"log            {s.path} ({size / 1e6:.1f} MB, {plural(s.messages_read, 'message')})"]
@@ -107,7 +119,14 @@ def summary_text(s: ReplaySummary) -> str:
             f"{np.count_nonzero(gaps > 0)} of {len(gaps)} stage changes waited for their mission"
         )
     if s.vehicles_lost:
-        lines.append(f"vehicles lost  {' '.join(map(str, s.vehicles_lost))}")
+        rejoined = f", {s.vehicles_rejoined} rejoined" if s.vehicles_rejoined else ""
+        lines.append(f"vehicles lost  {s.vehicles_lost} (sysid {' '.join(map(str, s.vehicles_lost_sysids))}){rejoined}")
+    if s.positions_refused:
+        lines.append(f"refused        {plural(s.positions_refused, 'position')} the vehicle could not have flown to: not used")
+    for note in s.stages_not_rebuilt:
+        lines.append(f"not rebuilt    {_stage_list(note['stages'])}: {note['why']}")
+    for name, (ours, theirs) in s.counters_disagree.items():
+        lines.append(f"DISAGREE       {name}: {ours} from the events, {theirs} in the planner's summary")
     lines.append("lost packets   (MAVLink sequence gaps of received frames, as mavloss counts them)")
     for _, st in sorted(s.streams.items()):
         lines.append(

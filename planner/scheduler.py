@@ -56,6 +56,7 @@ from planner.config import PlannerConfig
 from planner.decsmu import Grid, UavPlan, covered_fraction, plan_one
 from planner.fusion import comm_matrix, fuse_maps
 from planner.motion import HEADING_VECTORS, mark_windows, straight_positions
+from planner.plausibility import PositionGate, mission_distance_m, progress_refusal
 
 __all__ = ["Record", "Say", "Scheduler", "SetCurrent", "Upload", "VehicleState"]
 
@@ -140,13 +141,15 @@ class VehicleState:
     target: int = 0  # index of the waypoint it flies to
     final_reached_s: float | None = None
     progress_s: float = 0.0  # when it last reached a waypoint or got a mission
+    mission_planned_s: float = 0.0  # when the mission it holds was planned (it was near its first waypoint)
     pending: _Pending | None = None
     next_attempt_s: float = 0.0  # no new upload before this (back-off after a failure)
     failures_in_row: int = 0
     replan_from_position: bool = False  # rejoined or resumed: its mission is unknown
     stages_planned: int = 0
     stages_done: int = 0
-    stage_ends: dict[int, tuple[float, float]] = field(default_factory=dict)  # stage -> (time, coverage then)
+    # stage -> (time, positions applied then, coverage then): see Scheduler.positions_applied
+    stage_ends: dict[int, tuple[float, int, float]] = field(default_factory=dict)
     turns: int = 0
 
     def tracks_array(self) -> np.ndarray:
@@ -160,6 +163,7 @@ class StageRecord:
     ended_s: float
     planning_time_s: float
     late: bool
+    positions: int | None = None  # Scheduler.positions_applied when it ended; None: a resumed stage
 
 
 class Scheduler:
@@ -208,6 +212,15 @@ class Scheduler:
         self.vehicles_lost: set[int] = set()
         self.rejoins = 0
         self.t0_s: float | None = None
+        # Reported positions applied to the maps so far (not those of --resume): a stage's coverage
+        # is the searched map after its first `positions` positions, which replay rebuilds exactly.
+        self.positions_applied = 0
+        # planner.plausibility: reports a vehicle cannot have flown are refused, counted, logged
+        self.positions_refused = 0
+        self.progress_refused = 0
+        self._gates = [PositionGate() for _ in range(n_vehicles)]
+        self._warned_refused: set[tuple[int, str]] = set()
+        self._planning_started = False  # the first tick: positions before it were heard at start-up
 
     # --- identity, liveness -------------------------------------------------------------------
 
@@ -216,6 +229,10 @@ class Scheduler:
         v.sysid, v.last_heard_s = sysid, now_s
         if self.t0_s is None:
             self.t0_s = now_s
+
+    def airspeed_m_s(self, v: VehicleState) -> float:
+        """The airspeed vehicle `v` flies at (the plausibility gate's measure)."""
+        return self.cfg.airspeed_m_s
 
     def alive(self) -> list[VehicleState]:
         return [v for v in self.vehicles if v.alive and v.sysid is not None]
@@ -246,6 +263,7 @@ class Scheduler:
         v.replan_from_position, v.progress_s, v.next_attempt_s, v.failures_in_row = True, now_s, now_s, 0
         v.cells, v.item_stage, v.item_ends_stage, v.target, v.final_reached_s = [], [], [], 0, None
         v.cell = None  # where it was before it went is no start: wait for the position it reports now
+        self._gates[v.index].reset()  # nor for the plausibility gate: its first position now is
         # It does not hold back the others: it joins at the swarm's stage.
         swarm = len(self.stages)
         v.stages_done = max(v.stages_done, swarm)
@@ -269,7 +287,11 @@ class Scheduler:
         if not v.alive:  # heard again: it is back
             actions += self._rejoin(v, now_s)
         if kind == "GLOBAL_POSITION_INT":
-            self._position(v, msg)
+            refused = self._refused_position(v, msg, now_s)
+            if refused:
+                actions += refused
+            else:
+                self._position(v, msg)
         elif kind == "MISSION_ITEM_REACHED":
             actions += self._reached(v, msg.seq, now_s)
         elif kind == "MISSION_CURRENT" and v.pending is None and msg.seq > v.target:
@@ -295,10 +317,53 @@ class Scheduler:
             v.heading_deg = msg.hdg / 100.0
         col_f, row_f = self.georef.latlon_to_cell_frac(v.lat_deg, v.lon_deg)
         self.see(v.index, col_f, row_f)
+        self.positions_applied += 1
+
+    def _refused_position(self, v: VehicleState, msg: Message, now_s: float) -> list[Action]:
+        """planner.plausibility's position gate: [] when the position is plausible, else the refusal."""
+        why = self._gates[v.index].check(
+            msg.lat / 1e7,
+            msg.lon / 1e7,
+            int(msg.time_boot_ms),
+            now_s if self._planning_started else None,
+            airspeed_m_s=self.airspeed_m_s(v),
+            speedup=self.speedup,
+        )
+        if why is None:
+            return []
+        self.positions_refused += 1
+        data = {"sysid": v.sysid, "lat": msg.lat, "lon": msg.lon, "time_boot_ms": int(msg.time_boot_ms), "why": why}
+        return self._refusal(v, "position", why, Record("/planner/position_refused", data, "decsmu.Event"))
+
+    def _refusal(self, v: VehicleState, what: str, why: str, record: Record) -> list[Action]:
+        actions: list[Action] = [record]
+        if (v.index, what) not in self._warned_refused:  # said once per vehicle and kind; every one is counted
+            self._warned_refused.add((v.index, what))
+            actions.append(
+                Say(f"warning: {v.name} (sysid {v.sysid}): {what} refused, {why}; further ones are counted, not said")
+            )
+        return actions
+
+    def _implausible_progress(self, v: VehicleState, seq: int, now_s: float) -> str | None:
+        """Why reaching waypoint `seq` now is more than the vehicle can have flown (None: it can)."""
+        size = self.georef.cell_size_m
+        slack_m = (OFF_PLAN_CELLS * math.sqrt(2.0) + 1.0 + self.cfg.acceptance_radius_cells) * size
+        return progress_refusal(
+            mission_distance_m(v.cells, seq, size),
+            (now_s - v.mission_planned_s) * self.speedup,
+            airspeed_m_s=self.airspeed_m_s(v),
+            start_slack_m=slack_m,
+        )
 
     def _reached(self, v: VehicleState, seq: int, now_s: float) -> list[Action]:
         if not 0 <= seq < len(v.cells) or seq < v.target - 1:
             return []  # a duplicate, the loiter at the end, or a report about a mission it no longer holds
+        if seq >= v.target:
+            why = self._implausible_progress(v, seq, now_s)
+            if why is not None:
+                self.progress_refused += 1
+                record = Record("/planner/progress_refused", {"sysid": v.sysid, "seq": seq, "why": why}, "decsmu.Event")
+                return self._refusal(v, "mission progress", why, record)
         # Every item up to seq is behind it, including those whose reports the link lost.
         ends = [v.item_stage[k] for k in range(v.target, seq + 1) if v.item_ends_stage[k]]
         v.target = max(v.target, seq + 1)
@@ -313,7 +378,7 @@ class Scheduler:
             return []
         coverage = self.coverage()
         for stage in stages:
-            v.stage_ends.setdefault(stage, (now_s, coverage))
+            v.stage_ends.setdefault(stage, (now_s, self.positions_applied, coverage))
         v.stages_done = max(v.stages_done, *stages)
         return self._stage_progress(now_s)
 
@@ -331,12 +396,14 @@ class Scheduler:
             # The stage ended when its last live vehicle ended it: its coverage then.
             ends = [v.stage_ends.get(k) for v in alive]
             if any(e is None for e in ends):  # ended without a report (rejoined, resumed): now
-                ended_s, coverage = now_s, self.coverage()
-            else:  # messages of one batch share a time: the larger coverage is the later snapshot
-                ended_s, coverage = max(ends)
+                ended_s, positions, coverage = now_s, self.positions_applied, self.coverage()
+            else:  # messages of one batch share a time: the later snapshot has applied more positions
+                ended_s, positions, coverage = max(ends, key=lambda e: (e[1], e[0]))
             for v in self.vehicles:
                 v.stage_ends.pop(k, None)  # memory stays flat over long runs
-            record = StageRecord(k, coverage, ended_s, self._stage_plan_time.pop(k, 0.0), now_s - ended_s > 0.5)
+            record = StageRecord(
+                k, coverage, ended_s, self._stage_plan_time.pop(k, 0.0), now_s - ended_s > 0.5, positions
+            )
             self.stages.append(record)
             actions.append(
                 Record(
@@ -349,6 +416,7 @@ class Scheduler:
                         "planning_time_s": record.planning_time_s,
                         "ended_s": ended_s - (ended_s if self.t0_s is None else self.t0_s),
                         "late": record.late,
+                        "positions": positions,
                     },
                     "decsmu.Stage",
                 )
@@ -381,6 +449,7 @@ class Scheduler:
 
     def tick(self, now_s: float) -> list[Action]:
         """Plan whoever is due (see the module docstring)."""
+        self._planning_started = True
         actions: list[Action] = []
         for v in self.vehicles:
             actions += self._maybe_plan(v, now_s)
@@ -494,7 +563,13 @@ class Scheduler:
         pending, v.pending = v.pending, None
         if pending is None:  # given up when the vehicle was lost
             self.transfer_abandoned(retries)
-            return []
+            return [
+                Record(
+                    "/planner/upload_abandoned",
+                    {"sysid": v.sysid, "retries": retries, "error": error},
+                    "decsmu.Upload",
+                )
+            ]
         self.upload_retries += retries
         if error is not None:
             self.upload_failures += 1
@@ -530,6 +605,7 @@ class Scheduler:
         v.cells, v.item_stage, v.item_ends_stage = pending.cells, pending.item_stage, pending.item_ends_stage
         v.end_heading = int(pending.plan.headings[-1])
         v.target, v.final_reached_s, v.progress_s = skipped, None, now_s
+        v.mission_planned_s = pending.started_s
         v.replan_from_position = False
         v.stages_planned = pending.stage
         v.turns += int(np.count_nonzero(pending.plan.turns))

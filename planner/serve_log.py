@@ -4,6 +4,7 @@ run's state from its log."""
 
 from __future__ import annotations
 
+import base64
 import io
 import time
 from collections import Counter
@@ -27,17 +28,25 @@ __all__ = [
     "MASK_ATTACHMENT",
     "SEARCHED_TOPIC",
     "STATUS_TOPIC",
+    "VEHICLES_TOPIC",
     "ResumeState",
     "area_geojson",
     "mask_geojson",
+    "pack_mask",
     "read_resume_state",
     "searched_geojson",
+    "unpack_mask",
     "write_header",
 ]
 
 MASK_ATTACHMENT = "mission_mask.png"
 SEARCHED_TOPIC = "/map/searched"  # foxglove.GeoJSON, once per stage: the searched part of the mission area
 STATUS_TOPIC = "/planner/status"  # decsmu.Status, once per stage: vehicles alive, uploads, retries
+# decsmu.Event, once when planning starts: the vehicles planned for, by sysid and the name their
+# frames are recorded under (`_link`). Every position received from one of them is applied to the
+# maps, those heard before planning started too (recorded as "unknown" before a vehicle's first
+# heartbeat said who it is).
+VEHICLES_TOPIC = "/planner/vehicles"
 
 
 @dataclass(eq=False)
@@ -121,6 +130,18 @@ def area_geojson(mission_map: MissionMap) -> dict[str, Any]:
 def searched_geojson(covered: np.ndarray, mission: np.ndarray, georef: Any) -> dict[str, Any]:
     """The searched part of the mission area (``covered & mission``) as GeoJSON, for `SEARCHED_TOPIC`."""
     return mask_geojson(np.asarray(covered, dtype=bool) & mission, georef, "searched")
+
+
+def pack_mask(mask: np.ndarray) -> dict[str, Any]:
+    """A boolean (rows, cols) mask as JSON: its shape and its bits, packed, in base64."""
+    mask = np.asarray(mask, dtype=bool)
+    return {"shape": list(mask.shape), "bits_base64": base64.b64encode(np.packbits(mask).tobytes()).decode("ascii")}
+
+
+def unpack_mask(packed: dict[str, Any]) -> np.ndarray:
+    rows, cols = (int(n) for n in packed["shape"])
+    bits = np.frombuffer(base64.b64decode(packed["bits_base64"]), dtype=np.uint8)
+    return np.unpackbits(bits, count=rows * cols).astype(bool).reshape(rows, cols)
 
 
 def mask_png(mission: np.ndarray) -> bytes:

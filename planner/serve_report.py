@@ -18,7 +18,7 @@ from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.offline import run_figures
 from planner.scheduler import Scheduler
-from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, searched_geojson
+from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, pack_mask, searched_geojson
 from planner.uplinks import Uplinks
 
 __all__ = ["ServeResult", "StageReporter"]
@@ -42,7 +42,10 @@ class ServeResult:
     verifies_skipped: int = 0  # read-backs dropped because the next mission was ready first
     uploads_superseded: int = 0  # uploads cancelled for a newer plan (the vehicle was lost and rejoined)
     vehicles_lost: int = 0  # vehicles lost at least once
+    vehicles_lost_sysids: list[int] = field(default_factory=list)  # their sysids, sorted
     vehicles_rejoined: int = 0
+    positions_refused: int = 0  # positions a vehicle cannot have flown to (planner.plausibility): not used
+    progress_refused: int = 0  # mission progress it cannot have flown: not used
     interrupted: bool = False
     coverage: float = 0.0
     tracks: list[np.ndarray] = field(default_factory=list)  # (k, 2) fractional cells flown
@@ -63,6 +66,8 @@ class ServeResult:
         self.uploads, self.upload_retries, self.upload_failures = s.uploads, s.upload_retries, s.upload_failures
         self.gaps_s, self.upload_latency_s = list(s.gaps_s), list(s.upload_latency_s)
         self.vehicles_lost, self.vehicles_rejoined = len(s.vehicles_lost), s.rejoins
+        self.vehicles_lost_sysids = sorted(s.vehicles[i].sysid for i in s.vehicles_lost)
+        self.positions_refused, self.progress_refused = s.positions_refused, s.progress_refused
         self.paths = uplinks.paths()
         self.uploads_verified = uplinks.uploads_verified
         self.missions_mismatched = uplinks.missions_mismatched
@@ -84,7 +89,10 @@ class ServeResult:
             "gap_max_s": float(np.max(self.gaps_s)) if self.gaps_s else None,
             "upload_latency_median_s": float(np.median(self.upload_latency_s)) if self.upload_latency_s else None,
             "vehicles_lost": self.vehicles_lost,
+            "vehicles_lost_sysids": self.vehicles_lost_sysids,
             "vehicles_rejoined": self.vehicles_rejoined,
+            "positions_refused": self.positions_refused,
+            "progress_refused": self.progress_refused,
             "signing": self.signing,
             "frames_rejected": dict(sorted(self.frames_rejected.items())),
             "interrupted": self.interrupted,
@@ -118,7 +126,16 @@ class StageReporter:
         self._reported_stages = len(stages)
         self.recorder.record_event(
             "/planner/resume",
-            {"log": str(log), "stages": len(stages), "coverage": self.scheduler.coverage()},
+            {
+                "log": str(log),
+                "stages": len(stages),
+                "coverage": self.scheduler.coverage(),
+                # the continued log's stages as serve counts them, and the searched map it starts
+                # from: replay of this log starts where serve did (planner.replay)
+                "stage_numbers": [k for k, _ in stages],
+                "coverage_per_stage": [c for _, c in stages],
+                "searched": pack_mask(self.scheduler.covered & self.scheduler.grid.mission),
+            },
             now_ns,
             schema_name="decsmu.Event",
         )

@@ -24,7 +24,7 @@ from mission_io.missions import same_mission
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from mission_io.text import plural
 from planner.config import PlannerConfig
-from planner.scheduler import Action, Scheduler, Upload
+from planner.scheduler import Action, Record, Scheduler, Upload
 
 __all__ = ["Send", "Uplink", "Uplinks", "item_timeouts_s"]
 
@@ -101,6 +101,7 @@ class Uplinks:
                 out.append(Send(index, up.transfer.drop(now_s)))
                 up.transfer = up.verifying = None
                 self.verifies_skipped += 1
+                out.append(self._verify_record(index, "skipped"))
             elif up.current is not None and up.queued is not None:
                 # A newer plan while an upload runs: the scheduler has given the old one up (the
                 # vehicle was lost and rejoined), so its result must not be told against the new
@@ -108,6 +109,17 @@ class Uplinks:
                 assert up.transfer is not None
                 out.append(Send(index, up.transfer.cancel(now_s)))
                 self.scheduler.transfer_abandoned(up.transfer.retries)
+                out.append(
+                    Record(
+                        "/planner/upload_superseded",
+                        {
+                            "sysid": self.scheduler.vehicles[index].sysid,
+                            "stage": up.current.stage,
+                            "retries": up.transfer.retries,
+                        },
+                        "decsmu.Upload",
+                    )
+                )
                 up.transfer = up.current = None
                 self.uploads_superseded += 1
             if up.transfer is None and up.queued is not None:
@@ -160,11 +172,15 @@ class Uplinks:
     def _verified(self, index: int, up: Uplink, download: MissionTransfer, now_s: float) -> list[Action]:
         items, up.verifying = up.verifying, None
         if download.error is not None:
-            return []  # could not read it back (a lossy link): the ACK said it holds it
+            return [self._verify_record(index, "unread")]  # a lossy link: the ACK said it holds it
         held = download.items
         if same_mission(held, items):
             self.uploads_verified += 1
-            return []
+            return [self._verify_record(index, "verified")]
         self.missions_mismatched += 1
         why = f"holds {plural(len(held), 'item')} unlike the {len(items)} sent"
-        return self.scheduler.mission_mismatch(index, now_s, why)
+        return [self._verify_record(index, "mismatched"), *self.scheduler.mission_mismatch(index, now_s, why)]
+
+    def _verify_record(self, index: int, result: str) -> Record:
+        """`/planner/verify`: how a read-back ended (verified, mismatched, unread, skipped), for replay's counts."""
+        return Record("/planner/verify", {"sysid": self.scheduler.vehicles[index].sysid, "result": result}, "decsmu.Event")
