@@ -1,5 +1,6 @@
 """The serve scheduler without sockets: fed vehicles, messages and times, it returns actions."""
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +25,14 @@ def frame(sysid, msg):
     return decoded
 
 
-def position(sysid, cell, heading_deg=90.0):
+_BOOT_MS = itertools.count(0, 60_000)  # a vehicle's clock: a minute of flight between two reports
+
+
+def position(sysid, cell, heading_deg=90.0, time_boot_ms=None):
     lat, lon = CIRCLE.georef.cell_to_latlon(*cell)
+    boot = next(_BOOT_MS) if time_boot_ms is None else time_boot_ms
     msg = mavlink2.MAVLink_global_position_int_message(
-        0, round(lat * 1e7), round(lon * 1e7), 120000, 120000, 0, 0, 0, round(heading_deg * 100) % 36000
+        boot, round(lat * 1e7), round(lon * 1e7), 120000, 120000, 0, 0, 0, round(heading_deg * 100) % 36000
     )
     return frame(sysid, msg)
 
