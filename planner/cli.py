@@ -274,7 +274,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         f"{plural(cfg.stages, 'stage')}, log {daemon.result.log_path}{signing}",
         flush=True,
     )
-    with progress(cfg.stages, desc="stage", unit="stage", disable=args.quiet) as bar:
+    with progress(cfg.stages, desc="stage", unit="stage", disable=args.quiet) as progress_bar:
+        bar = progress_bar
         for text in early:
             bar.write(text)
         result = daemon.run()
@@ -298,7 +299,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     )
     if result.vehicles_lost:
         rejoined = f", {result.vehicles_rejoined} rejoined" if result.vehicles_rejoined else ""
-        print(f"vehicles lost   {result.vehicles_lost} (sysid {' '.join(map(str, result.vehicles_lost_sysids))}){rejoined}")
+        print(
+            f"vehicles lost   {result.vehicles_lost} (sysid {' '.join(map(str, result.vehicles_lost_sysids))}){rejoined}"
+        )
     if result.signing or result.frames_rejected:
         refused = ", ".join(f"{n} {why}" for why, n in sorted(result.frames_rejected.items())) or "none"
         print(f"frames refused  {refused}" + (" (signing on)" if result.signing else " (signing off)"))

@@ -95,9 +95,7 @@ def mission_distance_m(cells: Sequence[tuple[int, int]], upto: int, cell_size_m:
     return total * cell_size_m
 
 
-def progress_refusal(
-    along_m: float, elapsed_sim_s: float, *, airspeed_m_s: float, start_slack_m: float
-) -> str | None:
+def progress_refusal(along_m: float, elapsed_sim_s: float, *, airspeed_m_s: float, start_slack_m: float) -> str | None:
     """Why reaching a waypoint `along_m` along the mission, `elapsed_sim_s` after it was planned,
     is impossible (None: it is possible)."""
     limit_m = max_ground_speed_m_s(airspeed_m_s) * max(0.0, elapsed_sim_s) + start_slack_m

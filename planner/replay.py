@@ -620,7 +620,10 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False, _de
                         s.stages_not_rebuilt.append({"stages": numbers, "why": why})
                 elif counting:
                     s.stages_not_rebuilt.append(
-                        {"stages": list(range(1, int(data.get("stages", 0)) + 1)), "why": "resumed stages not recorded in the resume event (an older log)"}
+                        {
+                            "stages": list(range(1, int(data.get("stages", 0)) + 1)),
+                            "why": "resumed stages not recorded in the resume event (an older log)",
+                        }
                     )
             elif topic == "/planner/plan":
                 # The daemon counts a plan's turns when its upload succeeds.

@@ -122,7 +122,9 @@ def summary_text(s: ReplaySummary) -> str:
         rejoined = f", {s.vehicles_rejoined} rejoined" if s.vehicles_rejoined else ""
         lines.append(f"vehicles lost  {s.vehicles_lost} (sysid {' '.join(map(str, s.vehicles_lost_sysids))}){rejoined}")
     if s.positions_refused:
-        lines.append(f"refused        {plural(s.positions_refused, 'position')} the vehicle could not have flown to: not used")
+        lines.append(
+            f"refused        {plural(s.positions_refused, 'position')} the vehicle could not have flown to: not used"
+        )
     for note in s.stages_not_rebuilt:
         lines.append(f"not rebuilt    {_stage_list(note['stages'])}: {note['why']}")
     for name, (ours, theirs) in s.counters_disagree.items():

@@ -183,4 +183,6 @@ class Uplinks:
 
     def _verify_record(self, index: int, result: str) -> Record:
         """`/planner/verify`: how a read-back ended (verified, mismatched, unread, skipped), for replay's counts."""
-        return Record("/planner/verify", {"sysid": self.scheduler.vehicles[index].sysid, "result": result}, "decsmu.Event")
+        return Record(
+            "/planner/verify", {"sysid": self.scheduler.vehicles[index].sysid, "result": result}, "decsmu.Event"
+        )

@@ -110,7 +110,9 @@ def test_resume_x_log_x_is_refused_and_x_stays_byte_for_byte(crashed_log, tmp_pa
     assert out == "" and err.count("\n") == 1 and "--resume" in err and "never written" in err, err
     # the library refuses it as well, before it opens anything
     with pytest.raises(PlannerError, match="never written"):
-        Daemon(CIRCLE, PlannerConfig(stages=3), log_path=log, resume_log=crashed_log, vehicle_urls=["udpout:127.0.0.1:9"])
+        Daemon(
+            CIRCLE, PlannerConfig(stages=3), log_path=log, resume_log=crashed_log, vehicle_urls=["udpout:127.0.0.1:9"]
+        )
     assert crashed_log.read_bytes() == before and crashed_log.stat().st_mtime_ns == stat.st_mtime_ns
 
 
@@ -137,7 +139,9 @@ def test_a_failed_start_removes_its_own_log_and_nothing_else(crashed_log, tmp_pa
     monkeypatch.setattr(planner.fleet, "START_TIMEOUT_S", 0.5)
     before = crashed_log.read_bytes()
     log = tmp_path / "new.mcap"
-    daemon = Daemon(CIRCLE, PlannerConfig(stages=3), log_path=log, resume_log=crashed_log, vehicle_urls=[silent_vehicle])
+    daemon = Daemon(
+        CIRCLE, PlannerConfig(stages=3), log_path=log, resume_log=crashed_log, vehicle_urls=[silent_vehicle]
+    )
     assert log.exists()
     with pytest.raises(PlannerError, match="no heartbeat"):
         daemon.run()

@@ -1,7 +1,6 @@
 """The plausibility gate (planner/plausibility.py) alone and in the scheduler: a position or a
 mission progress the vehicle cannot have flown is refused, counted, logged, and never searched."""
 
-import itertools
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +9,7 @@ from mission_io.link import mavlink2
 from planner.config import PlannerConfig
 from planner.plausibility import PositionGate, distance_m, mission_distance_m, progress_refusal
 from planner.scheduler import Record, Say
-from tests.planner.test_scheduler import CIRCLE, SPEEDUP, frame, position, reached, scheduler, uploads
+from tests.planner.test_scheduler import SPEEDUP, frame, position, reached, scheduler, uploads
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 AIRSPEED = 25.0
