@@ -514,7 +514,8 @@ def test_protocol_timeouts_are_the_specs_wall_time_for_others_and_scaled_only_fo
 
     for speedup, config_timeout in ((160.0, None), (1.0, None), (160.0, 0.6)):
         cfg = PlannerConfig(n_uavs=2, speedup=speedup, upload_item_timeout_s=config_timeout)
-        daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "t.mcap")
+        log = tmp_path / f"t-{speedup:g}-{config_timeout}.mcap"  # one log per run: a log is never reused
+        daemon = Daemon(CIRCLE, cfg, log_path=log)
         try:
             links = [Link("udpout:127.0.0.1:9"), Link("udpout:127.0.0.1:9")]
             own, other = (

@@ -8,7 +8,7 @@ from mission_io.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import path_to_items, same_mission
 from mission_io.server import MissionServer
-from planner.scheduler import Say, Upload
+from planner.scheduler import Record, Say, Upload
 from planner.uplinks import Send, Uplinks
 from tests.tools.wire import Wire
 
@@ -80,7 +80,8 @@ def test_an_upload_is_read_back_and_counted_verified():
     actions, sent, _ = run(ups, server, 0.0, until=idle(ups))
     assert same_mission(server.items, A)
     assert scheduler.finished == [{"retries": 0, "error": None, "verified_by_download": False}]
-    assert actions == [Say("uploaded")]
+    # the read-back's outcome is logged for replay's counts
+    assert actions == [Say("uploaded"), Record("/planner/verify", {"sysid": 1, "result": "verified"}, "decsmu.Event")]
     assert "MISSION_REQUEST_LIST" in [m.get_type() for m in sent]  # the read-back
     assert ups.uploads_verified == 1 and ups.missions_mismatched == 0
     assert ups.paths() == [CELLS_A[-2:]]  # the plan's last horizon_steps cells: the new ones
@@ -116,7 +117,8 @@ def test_the_next_mission_drops_a_running_read_back_with_a_cancel_not_a_wait():
     run(ups, server, 0.0, until=lambda _now: ups[0].verifying is not None, lost={"MISSION_REQUEST_LIST"})
     scheduler.vehicles[0].pending = SimpleNamespace(cells=[(20, 20), (23, 23)])
     ups.queue(Upload(0, 2, B))
-    [cancel, *start] = ups.poll(1.0)
+    [cancel, skipped, *start] = ups.poll(1.0)
+    assert skipped == Record("/planner/verify", {"sysid": 1, "result": "skipped"}, "decsmu.Event")
     assert cancel.index == 0 and [(m.get_type(), m.type) for m in cancel.messages] == [
         ("MISSION_ACK", mavlink2.MAV_MISSION_OPERATION_CANCELLED)
     ]
