@@ -16,7 +16,9 @@ Pure, no I/O, no clock: the scheduler (planner/scheduler.py) hands each check th
   signing (README, Security) is what stops forgery, the gate bounds what a forgery can do.
 - `progress_refusal`: a MISSION_ITEM_REACHED / MISSION_CURRENT whose waypoint lies farther along
   the mission than the vehicle could have flown since the mission was planned (near its first
-  waypoint, within `start_slack_m`) is refused. The budget counts from the plan, not from the
+  waypoint, within `start_slack_m`) is refused. The time since the plan is the planner's wall
+  time x the speed-up, or the vehicle's own clock (its positions' time_boot_ms) when that says
+  more: a vehicle that lagged behind its clock on a loaded machine catches up after the plan. The budget counts from the plan, not from the
   last report, so a burst of forged reports gains nothing, and a planner that reads reports late
   only gives more.
 """

@@ -119,6 +119,7 @@ class _Pending:
     stage: int
     target_at_start: int | None  # where the vehicle was in its mission, when the prefix is its remaining waypoints
     started_s: float
+    started_boot_ms: int | None = None  # the vehicle's clock then (its last accepted position's time_boot_ms)
 
 
 @dataclass
@@ -142,6 +143,8 @@ class VehicleState:
     final_reached_s: float | None = None
     progress_s: float = 0.0  # when it last reached a waypoint or got a mission
     mission_planned_s: float = 0.0  # when the mission it holds was planned (it was near its first waypoint)
+    mission_planned_boot_ms: int | None = None  # and its clock then
+    boot_ms: int | None = None  # time_boot_ms of its last accepted position
     pending: _Pending | None = None
     next_attempt_s: float = 0.0  # no new upload before this (back-off after a failure)
     failures_in_row: int = 0
@@ -291,6 +294,7 @@ class Scheduler:
             if refused:
                 actions += refused
             else:
+                v.boot_ms = int(msg.time_boot_ms)
                 self._position(v, msg)
         elif kind == "MISSION_ITEM_REACHED":
             actions += self._reached(v, msg.seq, now_s)
@@ -348,9 +352,13 @@ class Scheduler:
         """Why reaching waypoint `seq` now is more than the vehicle can have flown (None: it can)."""
         size = self.georef.cell_size_m
         slack_m = (OFF_PLAN_CELLS * math.sqrt(2.0) + 1.0 + self.cfg.acceptance_radius_cells) * size
+        elapsed_s = (now_s - v.mission_planned_s) * self.speedup
+        if v.boot_ms is not None and v.mission_planned_boot_ms is not None and v.boot_ms >= v.mission_planned_boot_ms:
+            # its own clock, when it says more: a vehicle that lagged at the plan catches up after it
+            elapsed_s = max(elapsed_s, (v.boot_ms - v.mission_planned_boot_ms) / 1000.0)
         return progress_refusal(
             mission_distance_m(v.cells, seq, size),
-            (now_s - v.mission_planned_s) * self.speedup,
+            elapsed_s,
             airspeed_m_s=self.airspeed_m_s(v),
             start_slack_m=slack_m,
         )
@@ -524,6 +532,7 @@ class Scheduler:
             stage,
             v.target if on_plan else None,
             now_s,
+            v.boot_ms,
         )
         return ended + [
             Record(
@@ -605,7 +614,7 @@ class Scheduler:
         v.cells, v.item_stage, v.item_ends_stage = pending.cells, pending.item_stage, pending.item_ends_stage
         v.end_heading = int(pending.plan.headings[-1])
         v.target, v.final_reached_s, v.progress_s = skipped, None, now_s
-        v.mission_planned_s = pending.started_s
+        v.mission_planned_s, v.mission_planned_boot_ms = pending.started_s, pending.started_boot_ms
         v.replan_from_position = False
         v.stages_planned = pending.stage
         v.turns += int(np.count_nonzero(pending.plan.turns))

@@ -113,7 +113,7 @@ class Uplinks:
                     Record(
                         "/planner/upload_superseded",
                         {
-                            "sysid": self.scheduler.vehicles[index].sysid,
+                            "sysid": up.client.target_system,
                             "stage": up.current.stage,
                             "retries": up.transfer.retries,
                         },
@@ -184,5 +184,5 @@ class Uplinks:
     def _verify_record(self, index: int, result: str) -> Record:
         """`/planner/verify`: how a read-back ended (verified, mismatched, unread, skipped), for replay's counts."""
         return Record(
-            "/planner/verify", {"sysid": self.scheduler.vehicles[index].sysid, "result": result}, "decsmu.Event"
+            "/planner/verify", {"sysid": self._uplinks[index].client.target_system, "result": result}, "decsmu.Event"
         )
