@@ -408,3 +408,12 @@ def test_serve_through_lossy_proxies_leaves_each_vehicle_holding_its_last_missio
     # 4.1 even that cannot hold at 30 % loss (its receiver gives up after 5 re-requests 0.5 s apart
     # and keeps the partial mission): there only the re-upload, checked above, is asserted.
     assert outcomes["sim_vehicle"][0].upload_failures <= 1
+
+
+def test_replay_of_serve_through_lossy_proxies_agrees_stage_by_stage(lossy_runs):
+    """30 % loss each way, sim_vehicle and MAVSDK vehicles: replay's per-stage coverage and counters are serve's."""
+    from tests.e2e.test_replay_agrees import assert_replay_agrees
+
+    for kind, future in lossy_runs["serve"].items():
+        result = future.result()[0]
+        assert_replay_agrees(result, result.log_path)
