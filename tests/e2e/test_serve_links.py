@@ -469,6 +469,10 @@ def test_resume_after_the_planner_was_killed(tmp_path):
     assert len(result.coverage_per_stage) == len(crashed) + 3
     assert result.coverage_per_stage[: len(crashed)] == [d["coverage"] for d in crashed]
     assert result.coverage > crashed[-1]["coverage"] and result.upload_failures == 0
+    # replay of the resumed log counts the crashed run's stages, rebuilt from the crashed log
+    from tests.e2e.test_replay_agrees import assert_replay_agrees
+
+    assert_replay_agrees(result, tmp_path / "resumed.mcap")
 
 
 def test_an_own_vehicle_that_answers_with_another_uid_is_refused():
