@@ -129,10 +129,11 @@ def test_own_vehicle_killed(tmp_path):
 
 
 def test_vehicle_started_by_hand_killed_its_stages_logged_late(tmp_path):
-    cfg = PlannerConfig(stages=8, n_uavs=2, vehicle_timeout_s=1.0)
+    # 2 s of silence before it is lost: the survivor ends several stages meanwhile (~0.4 s each)
+    cfg = PlannerConfig(stages=10, n_uavs=2, vehicle_timeout_s=2.0)
     vehicles, _ = start_vehicles(CIRCLE, cfg, 2)
     result, log, _ = run_killing(tmp_path, "hand-killed", cfg, vehicles)
-    assert result.vehicles_lost == 1 and len(result.coverage_per_stage) == 8
+    assert result.vehicles_lost == 1 and len(result.coverage_per_stage) == 10
     # the survivor ended stages while serve still waited for the silent one: logged late, with
     # the coverage of when they ended, which replay rebuilds
     events = stage_events(log)
