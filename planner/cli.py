@@ -302,6 +302,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print(
             f"vehicles lost   {result.vehicles_lost} (sysid {' '.join(map(str, result.vehicles_lost_sysids))}){rejoined}"
         )
+    if result.positions_refused or result.progress_refused:
+        print(
+            f"refused         {plural(result.positions_refused, 'position')}, "
+            f"{plural(result.progress_refused, 'mission progress report')} the vehicles could not have flown (not used)"
+        )
     if result.signing or result.frames_rejected:
         refused = ", ".join(f"{n} {why}" for why, n in sorted(result.frames_rejected.items())) or "none"
         print(f"frames refused  {refused}" + (" (signing on)" if result.signing else " (signing off)"))
