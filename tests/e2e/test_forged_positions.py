@@ -72,7 +72,6 @@ class ForgingRelay:
 
 def test_positions_13_km_away_are_refused_counted_and_never_searched(tmp_path):
     cfg = PlannerConfig(n_uavs=1, stages=4)
-    [vehicle], _ = start_vehicles(CIRCLE, cfg, 1)
     start = CIRCLE.default_starts(1)[0]
     # the mission cell farthest from the start, 13.5 km (the vehicle flies ~30 cells, 6 km, in 4 stages)
     rows, cols = np.nonzero(CIRCLE.mission)
@@ -80,6 +79,7 @@ def test_positions_13_km_away_are_refused_counted_and_never_searched(tmp_path):
     k = int(np.argmax(far))
     assert far[k] > 13_000
     cell = (int(cols[k]), int(rows[k]))
+    [vehicle], _ = start_vehicles(CIRCLE, cfg, 1)
     relay = ForgingRelay(vehicle.port, vehicle.sysid, cell)
     said = []
     log = tmp_path / "forged.mcap"
