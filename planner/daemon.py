@@ -272,7 +272,16 @@ class Daemon:
 
     def _record_vehicles(self) -> None:
         """`VEHICLES_TOPIC`: which frames are whose (replay marks the same positions serve applies)."""
-        vehicles = [{"sysid": v.sysid, "link": v.name, "own": v.own} for v in self.fleet.vehicles]
+        vehicles = [
+            {
+                "sysid": v.sysid,
+                "link": v.name,
+                "own": v.own,
+                # the positions heard before planning that serve applies now: [lat e7, lon e7, time_boot_ms]
+                "early": [[m.lat, m.lon, m.time_boot_ms] for m in v.early_positions],
+            }
+            for v in self.fleet.vehicles
+        ]
         self.recorder.record_event(VEHICLES_TOPIC, {"vehicles": vehicles}, time.time_ns(), schema_name="decsmu.Event")
 
     def _resume(self, now: float) -> None:

@@ -15,7 +15,7 @@ position lay over the raster. Per vehicle, and the largest of them.
 
 Coverage is rebuilt as the daemon built it (planner/scheduler.py ``_position``): every received
 GLOBAL_POSITION_INT from one of the vehicles serve planned for (``/planner/vehicles``: link and
-sysid, any compid; those heard before planning started too) marks the view window around the
+sysid, any compid; of those heard before planning started, the ones it lists) marks the view window around the
 cell that contains it, unless the planner refused it (``/planner/position_refused``, recorded
 right after the frame). A stage's coverage is serve's definition: the searched map after the
 first ``positions`` positions the planner had applied when the stage's last vehicle ended it
@@ -602,8 +602,17 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False, _de
                 if cut.at_stage is not None and data["stage"] >= cut.at_stage:
                     break
             elif topic == VEHICLES_TOPIC:
-                identified = {(str(v["link"]), int(v["sysid"])) for v in data.get("vehicles", [])}
-                choose_early(identified)
+                vehicles = data.get("vehicles", [])
+                identified = {(str(v["link"]), int(v["sysid"])) for v in vehicles}
+                if all("early" in v for v in vehicles):  # the start-up positions serve applies, as it says
+                    early[:] = [
+                        (str(v["link"]), int(v["sysid"]), lat_e7 / 1e7, lon_e7 / 1e7, int(boot), True, counting)
+                        for v in vehicles
+                        for lat_e7, lon_e7, boot in v["early"]
+                    ]
+                    early_chosen = True
+                else:
+                    choose_early(identified)
                 planning = True
             elif topic == "/planner/resume":
                 flush_pending()

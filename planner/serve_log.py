@@ -43,9 +43,8 @@ MASK_ATTACHMENT = "mission_mask.png"
 SEARCHED_TOPIC = "/map/searched"  # foxglove.GeoJSON, once per stage: the searched part of the mission area
 STATUS_TOPIC = "/planner/status"  # decsmu.Status, once per stage: vehicles alive, uploads, retries
 # decsmu.Event, once when planning starts: the vehicles planned for, by sysid and the name their
-# frames are recorded under (`_link`). Every position received from one of them is applied to the
-# maps, those heard before planning started too (recorded as "unknown" before a vehicle's first
-# heartbeat said who it is).
+# frames are recorded under (`_link`), with the positions heard before planning that serve applies
+# then (`early`). Every position received from one of them after it is applied to the maps.
 VEHICLES_TOPIC = "/planner/vehicles"
 
 
