@@ -26,6 +26,7 @@ threads of its own, so the loop never waits for a viewer.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import time
@@ -56,13 +57,25 @@ from planner.fleet import Fleet, FleetVehicle, expected_vehicles, own_vehicle_sp
 from planner.lifecycle import VehicleLife, climb_out_m, fence_items
 from planner.maps import MissionMap
 from planner.scheduler import Record, Say, Scheduler, SetCurrent, Upload
-from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, FrameRecorder, read_resume_state, write_header
+from planner.serve_log import (
+    SEARCHED_TOPIC,
+    STATUS_TOPIC,
+    VEHICLES_TOPIC,
+    FrameRecorder,
+    read_resume_state,
+    write_header,
+)
 from planner.serve_report import ServeResult, StageReporter
 from planner.uplinks import Send, Uplinks, item_timeouts_s
 
-__all__ = ["Daemon", "ServeResult", "resolve_speedup", "serve"]
+__all__ = ["Daemon", "ServeResult", "check_not_resumed_log", "resolve_speedup", "serve"]
 
 HEARTBEAT_PERIOD_S = 1.0
+UNSIGNED_WARNING = (
+    "warning: telemetry is unauthenticated (no --signing-key): anyone who can reach these links can forge "
+    "what the vehicles report; implausible positions and progress are refused, forgery is stopped by "
+    "signing (README.md, Security: MAVLink 2 signing)"
+)
 
 
 class _Stop(BaseException):
@@ -118,7 +131,9 @@ class Daemon:
         signing_key: str | Path | None = None,
         foxglove_port: int | None = None,
         foxglove_host: str | None = None,
+        log_exists: str = "fail",
     ) -> None:
+        check_not_resumed_log(resume_log, log_path)
         if mission_map.georef is None:
             raise PlannerError(
                 f"map {mission_map.source}: serve needs a georeference (a YAML beside the map, see README)"
@@ -170,7 +185,10 @@ class Daemon:
                 profile="decsmu",
                 on_error=self._log_failed if log_errors == "warn" else None,
                 on_record=self.live.publish if self.live is not None else None,
+                exists=log_exists,
             )
+            self.result.log_path = str(self.recorder.path)  # the file written (a suffixed name: see Recorder)
+            self._log_created = _file_identity(self.recorder.path)
         except BaseException:
             if self.live is not None:
                 self.live.close()
@@ -395,12 +413,27 @@ class Daemon:
             on_status=self.on_status,
         )
         self.scheduler = scheduler
+        self._record_vehicles()
         if self.resume_state is not None:
             self._resume(now)
         for v in vehicles:
             for msg in v.early_positions:
                 self._apply(scheduler.on_message(v.index, msg, now))
             v.early_positions = []
+
+    def _record_vehicles(self) -> None:
+        """`VEHICLES_TOPIC`: which frames are whose (replay marks the same positions serve applies)."""
+        vehicles = [
+            {
+                "sysid": v.sysid,
+                "link": v.name,
+                "own": v.own,
+                # the positions heard before planning that serve applies now: [lat e7, lon e7, time_boot_ms]
+                "early": [[m.lat, m.lon, m.time_boot_ms] for m in v.early_positions],
+            }
+            for v in self.fleet.vehicles
+        ]
+        self.recorder.record_event(VEHICLES_TOPIC, {"vehicles": vehicles}, time.time_ns(), schema_name="decsmu.Event")
 
     def _resume(self, now: float) -> None:
         state, scheduler = self.resume_state, self.scheduler
@@ -513,6 +546,8 @@ class Daemon:
         try:
             if self.live is not None:
                 self._say(f"live view: {self.live.url} (Foxglove: Open connection, Foxglove WebSocket)")
+            if self.signing is None:
+                self._say(UNSIGNED_WARNING)
             write_header(self.recorder, self.map, self.cfg, self.speedup, time.time_ns())
             # the key's public fingerprint only: the key itself never reaches the log
             self.recorder.add_metadata(
@@ -572,7 +607,40 @@ class Daemon:
         except RecorderError as exc:  # --log-errors stop: the mission stopped with the log
             r.log_error = str(exc)
         if not self._heard_any:  # nobody ever answered: a log of our own heartbeats helps no one
-            Path(self.result.log_path).unlink(missing_ok=True)
+            self._remove_own_log()
+
+    def _remove_own_log(self) -> None:
+        """Unlink the log, only if it is still the file this run created (never one it read, or
+        one that replaced it meanwhile)."""
+        path = Path(self.result.log_path)
+        if self._log_created is not None and _file_identity(path) == self._log_created:
+            path.unlink(missing_ok=True)
+
+
+def _file_identity(path: str | Path) -> tuple[int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def check_not_resumed_log(resume_log: str | Path | None, log_path: str | Path) -> None:
+    """`--resume X --log X` (or X through a symlink, another spelling): the log a run continues is
+    read, never written; refused before anything is opened."""
+    if resume_log is None:
+        return
+    same = Path(resume_log).resolve() == Path(log_path).resolve()
+    if not same and os.path.exists(resume_log) and os.path.lexists(log_path):
+        try:
+            same = os.path.samefile(resume_log, log_path)
+        except OSError:
+            same = False
+    if same:
+        raise PlannerError(
+            f"--log {log_path} is the log --resume {resume_log} continues: it is read, never written; "
+            "give another --log (or none: a new name is chosen)"
+        )
 
 
 def _main_thread() -> bool:

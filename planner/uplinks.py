@@ -24,7 +24,7 @@ from mission_io.missions import MissionItem, same_mission
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from mission_io.text import plural
 from planner.config import PlannerConfig
-from planner.scheduler import Action, Scheduler, SetCurrent, Upload
+from planner.scheduler import Action, Record, Scheduler, SetCurrent, Upload
 
 __all__ = ["Send", "Uplink", "Uplinks", "item_timeouts_s"]
 
@@ -115,6 +115,7 @@ class Uplinks:
                 out.append(Send(index, up.transfer.drop(now_s)))
                 up.transfer = up.verifying = None
                 self.verifies_skipped += 1
+                out.append(self._verify_record(index, "skipped"))
             elif up.current is not None and up.queued is not None:
                 # A newer plan while an upload runs: the scheduler has given the old one up (the
                 # vehicle was lost and rejoined), so its result must not be told against the new
@@ -122,6 +123,17 @@ class Uplinks:
                 assert up.transfer is not None
                 out.append(Send(index, up.transfer.cancel(now_s)))
                 self.scheduler.transfer_abandoned(up.transfer.retries)
+                out.append(
+                    Record(
+                        "/planner/upload_superseded",
+                        {
+                            "sysid": up.client.target_system,
+                            "stage": up.current.stage,
+                            "retries": up.transfer.retries,
+                        },
+                        "decsmu.Upload",
+                    )
+                )
                 up.transfer = up.current = None
                 self.uploads_superseded += 1
             if up.transfer is None and up.queued is not None:
@@ -196,17 +208,23 @@ class Uplinks:
     def _verified(self, index: int, up: Uplink, download: MissionTransfer, now_s: float) -> list[Action]:
         items, up.verifying = up.verifying, None
         if download.error is not None:
-            return []  # could not read it back (a lossy link): the ACK said it holds it
+            return [self._verify_record(index, "unread")]  # a lossy link: the ACK said it holds it
         held = download.items
         if self.scheduler.vehicles[index].seq_offset:  # item 0 is the vehicle's home: its own, not ours
             held, items = held[1:], items[1:]
         if same_mission([_normal(i) for i in held], [_normal(i) for i in items]):
             self.uploads_verified += 1
-            return []
+            return [self._verify_record(index, "verified")]
         self.missions_mismatched += 1
         why = f"holds {plural(len(held), 'item')} unlike the {len(items)} sent"
         differ = [(h, i) for h, i in zip(held, items) if not _normal(h).same_as(_normal(i))]
         if differ and len(held) == len(items):
             h, i = differ[0]
             why += f"; item {i.seq}: held {h}, sent {i}"
-        return self.scheduler.mission_mismatch(index, now_s, why)
+        return [self._verify_record(index, "mismatched"), *self.scheduler.mission_mismatch(index, now_s, why)]
+
+    def _verify_record(self, index: int, result: str) -> Record:
+        """`/planner/verify`: how a read-back ended (verified, mismatched, unread, skipped), for replay's counts."""
+        return Record(
+            "/planner/verify", {"sysid": self._uplinks[index].client.target_system, "result": result}, "decsmu.Event"
+        )

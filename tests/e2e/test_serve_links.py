@@ -469,6 +469,10 @@ def test_resume_after_the_planner_was_killed(tmp_path):
     assert len(result.coverage_per_stage) == len(crashed) + 3
     assert result.coverage_per_stage[: len(crashed)] == [d["coverage"] for d in crashed]
     assert result.coverage > crashed[-1]["coverage"] and result.upload_failures == 0
+    # replay of the resumed log counts the crashed run's stages, rebuilt from the crashed log
+    from tests.e2e.test_replay_agrees import assert_replay_agrees
+
+    assert_replay_agrees(result, tmp_path / "resumed.mcap")
 
 
 def test_an_own_vehicle_that_answers_with_another_uid_is_refused():
@@ -514,7 +518,8 @@ def test_protocol_timeouts_are_the_specs_wall_time_for_others_and_scaled_only_fo
 
     for speedup, config_timeout in ((160.0, None), (1.0, None), (160.0, 0.6)):
         cfg = PlannerConfig(n_uavs=2, speedup=speedup, upload_item_timeout_s=config_timeout)
-        daemon = Daemon(CIRCLE, cfg, log_path=tmp_path / "t.mcap")
+        log = tmp_path / f"t-{speedup:g}-{config_timeout}.mcap"  # one log per run: a log is never reused
+        daemon = Daemon(CIRCLE, cfg, log_path=log)
         try:
             links = [Link("udpout:127.0.0.1:9"), Link("udpout:127.0.0.1:9")]
             own, other = (
