@@ -140,6 +140,16 @@ def expected_vehicles(vehicle_urls: Sequence[str], n_uavs: int) -> int:
     return max(n_uavs, n_direct) if n_listening else (n_direct or n_uavs)
 
 
+def _source_system(msg: Message) -> int:
+    """The sender's sysid; for a message id outside our dialect (ArduPilot's AHRS, EKF_STATUS_REPORT
+    ... decode as UNKNOWN_<id>, without a header) read from the frame itself."""
+    if isinstance(msg, mavlink2.MAVLink_unknown):
+        raw = msg.get_msgbuf()
+        index = 5 if raw[:1] == bytes([mavlink2.PROTOCOL_MARKER_V2]) else 3
+        return raw[index] if len(raw) > index else 0
+    return msg.get_srcSystem()
+
+
 def _is_autopilot_heartbeat(msg: Message) -> bool:
     return msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.type != mavlink2.MAV_TYPE_GCS
 
@@ -201,7 +211,7 @@ class Fleet:
                 yield self._demux(link, msg), link, msg
 
     def _demux(self, link: Link, msg: Message) -> FleetVehicle | None:
-        src = msg.get_srcSystem()
+        src = _source_system(msg)
         for v in self.vehicles:
             if v.link is not link:
                 continue

@@ -223,3 +223,18 @@ def test_a_climb_that_ends_far_from_the_prediction_replans_the_first_stage_witho
     assert again.stage == 1 and not s.stages  # stage 1 planned again, not ended
     assert all(i.command != mavlink2.MAV_CMD_NAV_TAKEOFF for i in again.items)
     assert isinstance(again.items[0], MissionItem) and again.items[0].seq == 0
+
+
+def test_frames_outside_our_dialect_are_told_apart_by_the_sysid_in_the_frame():
+    # ArduPilot's own messages (AHRS 163, EKF_STATUS_REPORT 193) decode as UNKNOWN_<id> without a
+    # header: read from the frame, they are logged under their vehicle, not as "unknown".
+    from pymavlink.dialects.v20 import ardupilotmega
+
+    from mission_io.link import new_codec
+    from planner.fleet import _source_system
+
+    sender = ardupilotmega.MAVLink(None, 7, 1)
+    raw = ardupilotmega.MAVLink_ahrs_message(0, 0, 0, 0, 0, 0, 0).pack(sender)
+    raw += ardupilotmega.MAVLink_heartbeat_message(1, 3, 0, 0, 0, 3).pack(sender)
+    ahrs, hb = new_codec(255, 190).parse_buffer(raw)
+    assert ahrs.get_type() == "UNKNOWN_163" and _source_system(ahrs) == 7 and _source_system(hb) == 7
