@@ -77,9 +77,10 @@ def find_arduplane() -> Path | None:
     which = shutil.which("arduplane")
     if which:
         return Path(which).resolve()
-    cand = REPO_ROOT.parent / "shared" / "sitl" / "arduplane"
-    if cand.is_file() and os.access(cand, os.X_OK):
-        return cand.resolve()
+    for folder in REPO_ROOT.parents:  # a shared/sitl/ folder beside the checkout or above it
+        cand = folder / "shared" / "sitl" / "arduplane"
+        if cand.is_file() and os.access(cand, os.X_OK):
+            return cand.resolve()
     return None
 
 
