@@ -65,7 +65,8 @@ PARAM_TRIES = 6
 COMMAND_INTERVAL_S = 1.0  # arm / mode / fence commands are repeated until the vehicle shows the result
 AIRBORNE_M = 20.0  # relative altitude above which an armed vehicle is flying (never above half the mission's)
 HOME_REACHED_CELLS = 2.0
-SYS_STATUS_WAIT_S = 3.0  # a vehicle that sends no SYS_STATUS is taken as ready to arm after this
+SYS_STATUS_WAIT_S = 3.0
+FENCE_TRIES = 3  # a failed fence upload is tried again this many times before serve gives up  # a vehicle that sends no SYS_STATUS is taken as ready to arm after this
 # Climb-out of a fixed-wing takeoff: a ground roll, then a straight climb. Measured on ArduPlane
 # SITL's plane model (docs/ardupilot.md): a 37 m roll, the takeoff item reached at 299 m from home
 # at 99.5 m, i.e. about 21 degrees of flight path.
@@ -220,6 +221,7 @@ class VehicleLife:
         self.statustexts: list[str] = []  # every distinct warning it sent, in order
         self._said_waiting = False
         self._fence_transfer: Any = None
+        self._fence_failures = 0
         self._fence_enable: _Repeat | None = None
         self.fence_uploaded = False
         self.fence_breaches = 0
@@ -409,7 +411,14 @@ class VehicleLife:
         if t is not None and t.done:
             self._fence_transfer = None
             if t.error is not None:
-                raise PlannerError(f"{self.name} (sysid {self.sysid}): fence upload failed: {t.error}")
+                self._fence_failures += 1
+                if self._fence_failures > FENCE_TRIES:
+                    raise PlannerError(f"{self.name} (sysid {self.sysid}): fence upload failed: {t.error}")
+                # A lossy link, or an autopilot whose own timers ran out (they run at its speed-up):
+                # again, after the vehicle's own timeout if it said it was busy.
+                self._fence_transfer = self.client.begin_upload(self.fence_items)
+                return [Say(f"{self.name}: fence upload failed ({t.error}); again", detail=True),
+                        Send(self.index, self._fence_transfer.start(now_s))]  # fmt: skip
             self.fence_uploaded = True
             self._fence_enable = _Repeat(
                 lambda c: _command(self.sysid, mavlink2.MAV_CMD_DO_FENCE_ENABLE, 1.0, confirmation=c),

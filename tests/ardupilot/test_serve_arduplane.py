@@ -30,9 +30,11 @@ REPO = Path(__file__).resolve().parents[2]
 CIRCLE = REPO / "maps" / "circle.yaml"
 STARTS = [((30, 30), 90.0), ((70, 30), 180.0), ((70, 70), 270.0)]  # maps/circle.yaml's first three
 ARDUPLANE_AUTO, ARDUPLANE_RTL = 10, 11
-# Three SITLs and serve held speed-up 30 on 2 cores (BENCHMARKS.md Sec. 20); the tests fly at 20,
-# the issue's own check (and the benchmark) at 10.
-SPEEDUP = 20
+# ArduPlane runs its own protocol timers on its simulated clock: at speed-up 20 on a machine
+# loaded with two test suites and a serve, it cancelled uploads whose items came 0.4 s of wall
+# time late (8 s of its time). At 10 (the check; three SITLs hold 30 on a quiet machine,
+# BENCHMARKS.md Sec. 20) it has twice the margin.
+SPEEDUP = 10
 
 
 def _homes(n: int) -> list[tuple[float, float, float, float]]:

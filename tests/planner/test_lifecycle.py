@@ -238,3 +238,49 @@ def test_frames_outside_our_dialect_are_told_apart_by_the_sysid_in_the_frame():
     raw += ardupilotmega.MAVLink_heartbeat_message(1, 3, 0, 0, 0, 3).pack(sender)
     ahrs, hb = new_codec(255, 190).parse_buffer(raw)
     assert ahrs.get_type() == "UNKNOWN_163" and _source_system(ahrs) == 7 and _source_system(hb) == 7
+
+
+class _FakeTransfer:
+    def __init__(self, error):
+        self.error, self.done = error, False
+
+    def start(self, now_s):
+        return []
+
+    def poll(self, now_s):
+        self.done = True
+        return []
+
+    def handle(self, msg, now_s):
+        return []
+
+
+class _FakeClient:
+    """Fence uploads that fail `failures` times, then succeed."""
+
+    def __init__(self, failures):
+        self.failures, self.uploads = failures, 0
+
+    def begin_upload(self, items):
+        self.uploads += 1
+        return _FakeTransfer("upload refused: MAV_MISSION_OPERATION_CANCELLED" if self.uploads <= self.failures else None)
+
+
+def test_a_failed_fence_upload_is_tried_again_then_is_an_error():
+    from planner.errors import PlannerError
+
+    def life_with(client):
+        life = VehicleLife(0, "sysid1", 1, heartbeat(mavlink2.MAV_AUTOPILOT_GENERIC), CFG, GEOREF, takeoff=False,
+                           read_params=False, fence_items=["item"], client=client)  # fmt: skip
+        life.on_message(position(47.0, 8.0), 0.0)
+        return life
+
+    client = _FakeClient(failures=2)
+    life = life_with(client)
+    for t in range(4):
+        life.poll(float(t))
+    assert client.uploads == 3 and life.fence_uploaded
+    life = life_with(_FakeClient(failures=10))
+    with pytest.raises(PlannerError, match="fence upload failed"):
+        for t in range(10):
+            life.poll(float(t))
