@@ -42,6 +42,14 @@ def _homes(n: int) -> list[tuple[float, float, float, float]]:
     return [(*georef.cell_to_latlon(*cell), 400.0, heading) for cell, heading in STARTS[:n]]
 
 
+def _free_port() -> int:
+    """A UDP port of the OS's choice, free again: serve listens there, the autopilots send there."""
+    sock = free_udp_port()
+    port = sock.getsockname()[1]
+    sock.close()
+    return port
+
+
 def _serve(tmp_path: Path, args: list[str], timeout_s: float = 600.0) -> tuple[subprocess.CompletedProcess, dict]:
     out = tmp_path / f"serve-{time.monotonic_ns()}.json"
     proc = subprocess.run(
@@ -79,9 +87,7 @@ def _listen(port: int, sysids: list[int], seconds: float) -> dict[int, dict]:
 
 def test_three_arduplanes_take_off_search_and_stay_up_in_auto(arduplanes, tmp_path):
     stages = 8
-    sock = free_udp_port()
-    port = sock.getsockname()[1]
-    sock.close()  # serve listens there; the autopilots send there
+    port = _free_port()
     arduplanes(_homes(3), gcs_port=port, speedup=SPEEDUP)
     _, flown = _serve(
         tmp_path,
@@ -118,9 +124,7 @@ def test_three_arduplanes_take_off_search_and_stay_up_in_auto(arduplanes, tmp_pa
 
 
 def test_on_finish_rtl_brings_an_arduplane_home(arduplanes, tmp_path):
-    sock = free_udp_port()
-    port = sock.getsockname()[1]
-    sock.close()
+    port = _free_port()
     home = _homes(1)[0]
     arduplanes([home], gcs_port=port, speedup=SPEEDUP)
     _serve(
@@ -142,9 +146,7 @@ def _command(link: Link, sysid: int, command: int, *params: float) -> None:
 
 
 def test_without_takeoff_serve_arms_nothing_it_waits_and_says_why(arduplanes, tmp_path):
-    sock = free_udp_port()
-    port = sock.getsockname()[1]
-    sock.close()
+    port = _free_port()
     arduplanes(_homes(1), gcs_port=port, speedup=SPEEDUP)
     config = tmp_path / "impatient.yaml"
     config.write_text("ready_timeout_s: 6\n")
@@ -165,9 +167,7 @@ def test_an_arduplane_flown_up_by_its_operator_is_taken_over_in_the_air(arduplan
     from mission_io.missions import MissionItem, home_item
     from planner.conventions import takeoff_item
 
-    sock = free_udp_port()
-    port = sock.getsockname()[1]
-    sock.close()
+    port = _free_port()
     home = _homes(1)[0]
     arduplanes([home], gcs_port=port, speedup=SPEEDUP)
     # The operator: a takeoff and a loiter ahead, armed when ready, AUTO.
@@ -220,9 +220,7 @@ def test_two_arduplanes_through_a_lossy_radio_take_off_and_fly_every_stage(ardup
     send to it, it forwards to serve's port); ArduPlane's protocol timers run at its own speed-up."""
     from mission_io.proxy import Impairment, LossyProxy
 
-    sock = free_udp_port()
-    port = sock.getsockname()[1]
-    sock.close()
+    port = _free_port()
     with LossyProxy(("127.0.0.1", port), impairment=Impairment(drop=0.1), seed=3) as proxy:
         arduplanes(_homes(2), gcs_port=proxy.port, speedup=SPEEDUP)
         _, flown = _serve(
