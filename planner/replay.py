@@ -466,7 +466,7 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False, _de
         without VEHICLES_TOPIC) those of each link's vehicle."""
         nonlocal early_chosen
         for _link, _sysid, lat, lon, _boot, old_rule, counting in early:
-            if early_chosen or old_rule:
+            if (early_chosen or old_rule) and (lat or lon):  # (0, 0): no fix, not applied by serve
                 mark(lat, lon, counting)
         early.clear()
         early_chosen = False
@@ -585,6 +585,8 @@ def replay(path: str | Path, cut: Cut = Cut(), *, keep_tracks: bool = False, _de
                 # compid), those heard before planning started too: VEHICLES_TOPIC says which they
                 # are (a log without it: the link's vehicle as its first autopilot heartbeat says).
                 old_rule = sysid == link_sysid[link]
+                if data["lat"] == 0 and data["lon"] == 0:
+                    continue  # (0, 0): a vehicle without a fix, which serve does not apply (planner/scheduler.py)
                 if identified is None and not planning:
                     early.append((link, sysid, lat, lon, int(data.get("time_boot_ms", 0)), old_rule, counting))
                 elif (link, sysid) in identified if identified is not None else old_rule:
