@@ -136,7 +136,12 @@ def silent_vehicle():
 
 
 def test_a_failed_start_removes_its_own_log_and_nothing_else(crashed_log, tmp_path, silent_vehicle, monkeypatch):
-    monkeypatch.setattr(planner.fleet, "START_TIMEOUT_S", 0.5)
+    def nobody_answers(
+        fleet, *args, **kwargs
+    ):  # what the start's wait ends in (after 15 s or more) when nobody answers
+        raise PlannerError("no heartbeat and position within 15 s from link1")
+
+    monkeypatch.setattr(planner.fleet.Fleet, "wait_until_complete", nobody_answers)
     before = crashed_log.read_bytes()
     log = tmp_path / "new.mcap"
     daemon = Daemon(
