@@ -79,7 +79,9 @@ def _listen(port: int, sysids: list[int], seconds: float) -> dict[int, dict]:
                     s["pos"] = msg
             time.sleep(0.02)
         for sysid in sysids:
-            state[sysid]["fence"] = MissionClient(link, sysid).download(mission_type=1)
+            # the spec's 1.5 s a step, and patience: the lossy test reads it through its lossy radio
+            client = MissionClient(link, sysid, item_timeout_s=1.5, retries=20)
+            state[sysid]["fence"] = client.download(mission_type=1)
     finally:
         link.close()
     return state
