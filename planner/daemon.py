@@ -171,7 +171,10 @@ class Daemon:
         self._stop_signalled = False  # set by SIGINT or SIGTERM (_signals_stop)
         self.uplinks: Uplinks | None = None
         self.reporter: StageReporter | None = None
-        self.lives: list[VehicleLife | None] = []  # planner.lifecycle, per vehicle (None: own, airborne)
+        self.lives: list[VehicleLife | None] = []
+        self._clients: dict[
+            int, MissionClient
+        ] = {}  # per vehicle index (_client)  # planner.lifecycle, per vehicle (None: own, airborne)
         # The vehicle URLs first, then the live view: a bad URL or a port in use fails here, before
         # a vehicle starts or a log is made.
         expected = expected_vehicles(self.vehicle_urls, cfg.n_uavs)
@@ -253,13 +256,10 @@ class Daemon:
             if v.own and not cfg.takeoff and fence is None:
                 self.lives.append(None)
                 continue
-            timeout = self.own_item_timeout_s if v.own else self.other_item_timeout_s
-            client = MissionClient(v.link, v.sysid, item_timeout_s=timeout, retries=cfg.upload_retries)
             life = VehicleLife(
                 v.index, v.name, v.sysid, v.heartbeat, cfg, self.georef,
-                takeoff=cfg.takeoff, read_params=not v.own, fence_items=fence, client=client,
+                takeoff=cfg.takeoff, read_params=not v.own, fence_items=fence, client=self._client(v), fix=v.fix,
             )  # fmt: skip
-            life.fix = v.fix
             life.position = v.early_positions[-1]
             self.lives.append(life)
         lives = [life for life in self.lives if life is not None]
@@ -308,7 +308,6 @@ class Daemon:
                 keeps_current=life.autopilot.keeps_current_on_upload,
                 home=life.home,
             )
-            life.client = self.uplinks[life.index].client  # one client a vehicle: one transfer at a time
             if self.cfg.takeoff:
                 col, row, heading = self._climb_out(life)
                 scheduler.set_launch(life.index, col, row, heading)
@@ -384,6 +383,16 @@ class Daemon:
             self._pump_gcs()
         return []
 
+    def _client(self, v: FleetVehicle) -> MissionClient:
+        """Vehicle v's one mission client (lifecycle and stage loop alike): one transfer at a time,
+        and the wait after a cancelled one is remembered across both."""
+        if v.index not in self._clients:
+            timeout = self.own_item_timeout_s if v.own else self.other_item_timeout_s
+            self._clients[v.index] = MissionClient(
+                v.link, v.sysid, item_timeout_s=timeout, retries=self.cfg.upload_retries
+            )
+        return self._clients[v.index]
+
     def _make_scheduler(self, now: float) -> None:
         vehicles = self.fleet.vehicles
         own = all(v.own for v in vehicles)
@@ -398,12 +407,14 @@ class Daemon:
             backoff_scale=1.0 if not own else max(0.05, self.own_item_timeout_s / DEFAULT_ITEM_TIMEOUT_S),
             keep_tracks=self.keep_tracks,
         )
-        clients = []
         for v in vehicles:
             scheduler.identify(v.index, v.sysid, now)
-            timeout = self.own_item_timeout_s if v.own else self.other_item_timeout_s
-            clients.append(MissionClient(v.link, v.sysid, item_timeout_s=timeout, retries=self.cfg.upload_retries))
-        self.uplinks = Uplinks(scheduler, clients, verify=self.cfg.upload_verify, horizon_steps=self.cfg.horizon_steps)
+        self.uplinks = Uplinks(
+            scheduler,
+            [self._client(v) for v in vehicles],
+            verify=self.cfg.upload_verify,
+            horizon_steps=self.cfg.horizon_steps,
+        )
         self._configure_scheduler(scheduler)
         self.reporter = StageReporter(
             scheduler,

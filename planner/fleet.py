@@ -33,6 +33,7 @@ from mission_io.headings import heading_to_compass_deg
 from mission_io.link import Link, mavlink2, parse_endpoint
 from mission_io.text import plural
 from planner.config import PlannerConfig
+from planner.conventions import Autopilot
 from planner.decsmu import Grid
 from planner.errors import PlannerError
 from planner.fix import FixState
@@ -238,7 +239,7 @@ class Fleet:
         """What a vehicle's own frame says of its state: its last heartbeat, its fix."""
         if _is_autopilot_heartbeat(msg):
             v.heartbeat = msg
-            v.fix.needs_home = msg.autopilot == mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA  # home before a position
+            v.fix.needs_home = Autopilot.from_heartbeat(msg).home_is_item0  # its home before a position
         v.fix.update(msg)
 
     def _warn_once(self, v: FleetVehicle, key: str, text: str) -> None:
@@ -367,8 +368,8 @@ class Fleet:
                     continue
                 if msg.get_srcSystem() == v.sysid:
                     self.observe(v, msg)
-                if msg.get_srcSystem() == v.sysid and v.fix.is_position(msg):
-                    v.early_positions.append(msg)
+                    if v.fix.is_position(msg):
+                        v.early_positions.append(msg)
                 self.confirm_identity(v, msg)
         for link, msg in unclaimed:  # they are in the log: they count for coverage too
             for v in self.vehicles:

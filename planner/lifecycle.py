@@ -36,7 +36,7 @@ vehicle) and the scheduler's `Record` and `Say`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from mission_io.georef import Georef
@@ -186,8 +186,8 @@ class VehicleLife:
     """One vehicle from its first HEARTBEAT to the stage loop and its end (see the module docstring).
 
     Phases: "params" -> "fix" -> "fence" -> "ready" (takeoff) or "airborne" (no takeoff) ->
-    "prepared" (the daemon may start the stage loop) -> with takeoff "mission" (its first
-    upload runs) -> "arm" -> "auto" -> "climb" -> "flying"; at the end "finishing" -> "done".
+    "prepared" (the daemon may start the stage loop; with takeoff, until its first mission is
+    on board) -> "arm" -> "auto" -> "climb" -> "flying"; at the end "finishing" -> "done".
     """
 
     def __init__(
@@ -203,12 +203,14 @@ class VehicleLife:
         read_params: bool,
         fence_items: list[MissionItem] | None,
         client: Any,
+        fix: FixState | None = None,
     ) -> None:
         self.index, self.name, self.sysid = index, name, sysid
         self.cfg, self.georef = cfg, georef
         self.autopilot = Autopilot.from_heartbeat(heartbeat)
         self.takeoff = takeoff
-        self.fix = FixState(needs_home=self.autopilot.name.startswith("ArduPilot"))
+        # what the fleet already learnt while it waited for the vehicle (its home, its GPS fix), if given
+        self.fix = fix or FixState(needs_home=self.autopilot.home_is_item0)
         self.client = client
         self.fence_items = fence_items
         self.params: dict[str, float] = {}
@@ -501,16 +503,14 @@ class VehicleLife:
         alt = self.georef.altitude_m
         approach_m = alt / math.tan(math.radians(4.0))  # a 4-degree glide from the approach point
         p = self.position
-        north = (p.lat / 1e7 - lat0) * math.radians(1) * 6_371_008.8
-        east = (p.lon / 1e7 - lon0) * math.radians(1) * 6_371_008.8 * math.cos(math.radians(lat0))
-        norm = math.hypot(north, east) or 1.0
-        d_lat = math.degrees(north / norm * approach_m / 6_371_008.8)
-        d_lon = math.degrees(east / norm * approach_m / (6_371_008.8 * math.cos(math.radians(lat0))))
-        approach = MissionItem.waypoint(0, lat0 + d_lat, lon0 + d_lon, alt)
-        land = MissionItem(
-            1, mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink2.MAV_CMD_NAV_LAND, 0, 1,
-            0.0, 0.0, 0.0, 0.0, round(lat0 * 1e7), round(lon0 * 1e7), 0.0,
-        )  # fmt: skip
+        home_xy = self.georef.latlon_to_xy_m(lat0, lon0)  # metres east and south of the map's corner
+        east, south = (a - b for a, b in zip(self.georef.latlon_to_xy_m(p.lat / 1e7, p.lon / 1e7), home_xy))
+        norm = math.hypot(east, south) or 1.0
+        lat, lon = self.georef.xy_m_to_latlon(
+            home_xy[0] + east / norm * approach_m, home_xy[1] + south / norm * approach_m
+        )
+        approach = MissionItem.waypoint(0, lat, lon, alt)
+        land = replace(MissionItem.waypoint(1, lat0, lon0, 0.0), command=mavlink2.MAV_CMD_NAV_LAND)
         return vehicle_items([approach, land], home=home, home_is_item0=self.autopilot.home_is_item0, takeoff=False)
 
     def _finish_step(self, now_s: float) -> list[Any]:

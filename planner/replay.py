@@ -50,7 +50,7 @@ from planner.decsmu import covered_fraction
 from planner.errors import PlannerError
 from planner.maps import load_map
 from planner.motion import window_offsets
-from planner.serve_log import MASK_ATTACHMENT, VEHICLES_TOPIC, unpack_mask
+from planner.serve_log import COUNTERS, MASK_ATTACHMENT, VEHICLES_TOPIC, unpack_mask
 
 __all__ = ["Cut", "ReplaySummary", "StreamLoss", "VehicleStats", "replay"]
 
@@ -176,20 +176,7 @@ class ReplaySummary:
 
     def counters(self) -> dict[str, Any]:
         """The counters serve's --json and the log's /planner/summary have, by the same names."""
-        return {
-            "uploads": self.uploads,
-            "upload_retries": self.upload_retries,
-            "upload_failures": self.upload_failures,
-            "uploads_verified": self.uploads_verified,
-            "missions_mismatched": self.missions_mismatched,
-            "verifies_skipped": self.verifies_skipped,
-            "uploads_superseded": self.uploads_superseded,
-            "vehicles_lost": self.vehicles_lost,
-            "vehicles_lost_sysids": self.vehicles_lost_sysids,
-            "vehicles_rejoined": self.vehicles_rejoined,
-            "positions_refused": self.positions_refused,
-            "progress_refused": self.progress_refused,
-        }
+        return {name: getattr(self, name) for name in COUNTERS}
 
     @property
     def counters_disagree(self) -> dict[str, tuple[Any, Any]]:

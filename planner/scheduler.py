@@ -219,7 +219,7 @@ class Scheduler:
         ]
         # No waypoint reached for this long (wall time) means the vehicle cannot follow its plan
         # (at the config's airspeed; `set_airspeed` gives a vehicle its own).
-        self.stall_s = STALL_CELLS * math.sqrt(2.0) * georef.cell_size_m / cfg.airspeed_m_s / speedup
+        self.stall_s = self._stall_s(cfg.airspeed_m_s)
         for v in self.vehicles:
             self.set_airspeed(v.index, cfg.airspeed_m_s)
         self.stages: list[StageRecord] = []
@@ -248,8 +248,11 @@ class Scheduler:
         """What vehicle `index` flies (its own parameter): its stall time follows."""
         v = self.vehicles[index]
         v.airspeed_m_s = airspeed_m_s
-        # No waypoint reached for this long (wall time) means the vehicle cannot follow its plan.
-        v.stall_s = STALL_CELLS * math.sqrt(2.0) * self.georef.cell_size_m / airspeed_m_s / self.speedup
+        v.stall_s = self._stall_s(airspeed_m_s)
+
+    def _stall_s(self, airspeed_m_s: float) -> float:
+        """No waypoint reached for this long (wall time): the vehicle cannot follow its plan."""
+        return STALL_CELLS * math.sqrt(2.0) * self.georef.cell_size_m / airspeed_m_s / self.speedup
 
     def set_conventions(
         self, index: int, *, home_is_item0: bool, keeps_current: bool, home: tuple[float, float, float] | None
@@ -281,10 +284,6 @@ class Scheduler:
 
     def index_of(self, sysid: int) -> int:
         return next(v.index for v in self.vehicles if v.sysid == sysid)
-
-    def airspeed_m_s(self, v: VehicleState) -> float:
-        """The airspeed vehicle `v` flies at (the plausibility gate's measure)."""
-        return v.airspeed_m_s
 
     def alive(self) -> list[VehicleState]:
         return [v for v in self.vehicles if v.alive and v.sysid is not None]
@@ -383,7 +382,7 @@ class Scheduler:
             msg.lon / 1e7,
             int(msg.time_boot_ms),
             now_s if self._planning_started else None,
-            airspeed_m_s=self.airspeed_m_s(v),
+            airspeed_m_s=v.airspeed_m_s,
             speedup=self.speedup,
         )
         if why is None:
@@ -412,7 +411,7 @@ class Scheduler:
         return progress_refusal(
             mission_distance_m(v.cells, seq, size),
             elapsed_s,
-            airspeed_m_s=self.airspeed_m_s(v),
+            airspeed_m_s=v.airspeed_m_s,
             start_slack_m=slack_m,
         )
 

@@ -24,6 +24,7 @@ from planner.maps import MissionMap
 from planner.scheduler import Scheduler
 
 __all__ = [
+    "COUNTERS",
     "FrameRecorder",
     "MASK_ATTACHMENT",
     "SEARCHED_TOPIC",
@@ -38,6 +39,23 @@ __all__ = [
     "unpack_mask",
     "write_header",
 ]
+
+# The counters serve's --json, the log's /planner/summary and replay's --json share, by name and
+# meaning (each is an attribute of ServeResult and of ReplaySummary).
+COUNTERS = (
+    "uploads",
+    "upload_retries",
+    "upload_failures",
+    "uploads_verified",
+    "missions_mismatched",
+    "verifies_skipped",
+    "uploads_superseded",
+    "vehicles_lost",
+    "vehicles_lost_sysids",
+    "vehicles_rejoined",
+    "positions_refused",
+    "progress_refused",
+)
 
 MASK_ATTACHMENT = "mission_mask.png"
 SEARCHED_TOPIC = "/map/searched"  # foxglove.GeoJSON, once per stage: the searched part of the mission area

@@ -18,7 +18,7 @@ from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.offline import run_figures
 from planner.scheduler import Scheduler
-from planner.serve_log import SEARCHED_TOPIC, STATUS_TOPIC, pack_mask, searched_geojson
+from planner.serve_log import COUNTERS, SEARCHED_TOPIC, STATUS_TOPIC, pack_mask, searched_geojson
 from planner.uplinks import Uplinks
 
 __all__ = ["ServeResult", "StageReporter"]
@@ -80,24 +80,13 @@ class ServeResult:
     def to_json(self) -> dict[str, Any]:
         return {
             **run_figures(self),
-            "uploads": self.uploads,
-            "upload_retries": self.upload_retries,
-            "upload_failures": self.upload_failures,
-            "uploads_verified": self.uploads_verified,
-            "missions_mismatched": self.missions_mismatched,
-            "verifies_skipped": self.verifies_skipped,
-            "uploads_superseded": self.uploads_superseded,
+            **{name: getattr(self, name) for name in COUNTERS},
             "gaps_s": self.gaps_s,
             "gap_median_s": float(np.median(self.gaps_s)) if self.gaps_s else None,
             "gap_max_s": float(np.max(self.gaps_s)) if self.gaps_s else None,
             "upload_latency_median_s": float(np.median(self.upload_latency_s)) if self.upload_latency_s else None,
-            "vehicles_lost": self.vehicles_lost,
-            "vehicles_lost_sysids": self.vehicles_lost_sysids,
-            "vehicles_rejoined": self.vehicles_rejoined,
             "vehicles": self.vehicles,
             "fence_breaches": self.fence_breaches,
-            "positions_refused": self.positions_refused,
-            "progress_refused": self.progress_refused,
             "signing": self.signing,
             "frames_rejected": dict(sorted(self.frames_rejected.items())),
             "interrupted": self.interrupted,

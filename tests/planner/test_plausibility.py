@@ -65,7 +65,7 @@ def test_progress_ahead_of_what_it_could_fly_is_refused():
 
 def test_the_scheduler_refuses_a_forged_position_counts_it_logs_it_and_never_searches_it():
     s = scheduler(PlannerConfig(n_uavs=2, stages=3))
-    assert s.airspeed_m_s(s.vehicles[0]) == s.cfg.airspeed_m_s
+    assert s.vehicles[0].airspeed_m_s == s.cfg.airspeed_m_s
     s.tick(0.0)
     before = s.covered.copy()
     v = s.vehicles[0]
