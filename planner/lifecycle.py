@@ -330,7 +330,8 @@ class VehicleLife:
                 if repeat is not None and repeat.command == msg.command:
                     repeat.last_result = msg.result
         elif kind == "MISSION_CURRENT" and self.finish_how == "land" and self.landing_transfer is None:
-            if self._repeat is not None and msg.seq >= (1 if self.autopilot.home_is_item0 else 0):
+            # Exactly the item set: a vehicle that keeps its index over an upload still reports its old one.
+            if self._repeat is not None and msg.seq == (1 if self.autopilot.home_is_item0 else 0):
                 self._repeat.next_s = math.inf  # the landing mission is current: stop sending, wait for the touchdown
         for transfer in (self._fence_transfer, self.landing_transfer):
             if transfer is not None:

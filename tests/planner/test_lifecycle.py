@@ -45,7 +45,9 @@ def test_the_autopilot_is_known_by_its_heartbeat():
     assert ardupilot.home_is_item0 and ardupilot.keeps_current_on_upload and ardupilot.fixed_wing
     assert ardupilot.params == ["AIRSPEED_CRUISE", "ROLL_LIMIT_DEG", "WP_RADIUS"]
     px4 = Autopilot.from_heartbeat(heartbeat(mavlink2.MAV_AUTOPILOT_PX4))
-    assert not px4.home_is_item0 and px4.in_mode(heartbeat(mavlink2.MAV_AUTOPILOT_PX4, custom_mode=(4 << 16) | (4 << 24)), px4.auto_mode)
+    assert not px4.home_is_item0 and px4.in_mode(
+        heartbeat(mavlink2.MAV_AUTOPILOT_PX4, custom_mode=(4 << 16) | (4 << 24)), px4.auto_mode
+    )
     generic = Autopilot.from_heartbeat(heartbeat(mavlink2.MAV_AUTOPILOT_GENERIC))
     assert generic.auto_mode is None and generic.params == ["AIRSPEED_M_S", "TURN_RATE_DEG_S", "ACCEPT_RADIUS_M"]
     assert generic.in_mode(heartbeat(base_mode=mavlink2.MAV_MODE_FLAG_AUTO_ENABLED), None)
@@ -58,7 +60,11 @@ def test_the_airframe_comes_from_the_parameters_and_says_which():
     # a coordinated turn at the roll limit: omega = g tan(phi) / v
     assert frame.turn_rate_deg_s == pytest.approx(math.degrees(9.80665 * math.tan(math.radians(65)) / 22.0))
     assert frame.acceptance_radius_m == CFG.acceptance_radius_cells * 200.0  # WP_RADIUS not answered
-    assert frame.sources == {"airspeed": "AIRSPEED_CRUISE 22", "turn_rate": "ROLL_LIMIT_DEG 65", "acceptance_radius": "config"}
+    assert frame.sources == {
+        "airspeed": "AIRSPEED_CRUISE 22",
+        "turn_rate": "ROLL_LIMIT_DEG 65",
+        "acceptance_radius": "config",
+    }
     silly = Airframe.from_params(ap, {"AIRSPEED_CRUISE": 0.0, "WP_RADIUS": -3.0}, CFG, 200.0)
     assert silly.sources["airspeed"] == "config" and silly.sources["acceptance_radius"] == "config"
 
@@ -71,7 +77,9 @@ def test_a_position_before_a_fix_is_not_a_position():
     fix.update(_from(mavlink2.MAVLink_gps_raw_int_message(0, 1, 0, 0, 0, 65535, 65535, 0, 0, 0)))
     assert "GPS fix type 1" in fix.why_not()
     fix.update(_from(mavlink2.MAVLink_gps_raw_int_message(0, 3, 470000000, 80000000, 0, 100, 100, 0, 0, 9)))
-    fix.update(_from(mavlink2.MAVLink_home_position_message(470000000, 80000000, 400000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)))
+    fix.update(
+        _from(mavlink2.MAVLink_home_position_message(470000000, 80000000, 400000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0))
+    )
     assert fix.is_position(here) and fix.home == (47.0, 8.0, 400.0)
     assert FixState(needs_home=False).is_position(here)  # a vehicle that sends none of it: its word
 
@@ -120,7 +128,9 @@ def _ready(life, now=0.0):
     assert ids == {"AIRSPEED_CRUISE", "ROLL_LIMIT_DEG", "WP_RADIUS"}
     for pid, value in [("AIRSPEED_CRUISE", 22.0), ("ROLL_LIMIT_DEG", 65.0), ("WP_RADIUS", 50.0)]:
         life.on_message(_from(mavlink2.MAVLink_param_value_message(pid.encode(), value, 9, 1392, 0)), now)
-    life.on_message(_from(mavlink2.MAVLink_home_position_message(470000000, 80000000, 400000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)), now)
+    life.on_message(
+        _from(mavlink2.MAVLink_home_position_message(470000000, 80000000, 400000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)), now
+    )
     return life.on_message(position(47.0, 8.0), now)
 
 
@@ -163,7 +173,9 @@ def test_it_arms_and_switches_to_auto_only_after_its_first_mission_and_repeats_u
 def test_without_takeoff_it_arms_nothing_and_waits_for_a_flying_vehicle():
     life = _life(takeoff=False)
     out = _ready(life)
-    assert life.phase == "airborne" and any("serve arms nothing without --takeoff" in a.text for a in out if isinstance(a, Say))
+    assert life.phase == "airborne" and any(
+        "serve arms nothing without --takeoff" in a.text for a in out if isinstance(a, Say)
+    )
     assert life.mission_uploaded(1.0) == []
     assert not any(m.get_type() == "COMMAND_LONG" for m in _sent(life.poll(5.0)))
     life.on_message(heartbeat(base_mode=mavlink2.MAV_MODE_FLAG_SAFETY_ARMED), 6.0)
@@ -263,7 +275,9 @@ class _FakeClient:
 
     def begin_upload(self, items):
         self.uploads += 1
-        return _FakeTransfer("upload refused: MAV_MISSION_OPERATION_CANCELLED" if self.uploads <= self.failures else None)
+        return _FakeTransfer(
+            "upload refused: MAV_MISSION_OPERATION_CANCELLED" if self.uploads <= self.failures else None
+        )
 
 
 def test_a_failed_fence_upload_is_tried_again_then_is_an_error():
@@ -284,3 +298,30 @@ def test_a_failed_fence_upload_is_tried_again_then_is_an_error():
     with pytest.raises(PlannerError, match="fence upload failed"):
         for t in range(10):
             life.poll(float(t))
+
+
+def test_landing_sets_the_current_item_until_the_vehicle_reports_exactly_that_item():
+    # ArduPlane keeps its index over an upload: after the 3-item landing mission it still reports
+    # MISSION_CURRENT 10 (its old loiter); that is no confirmation of the set-current to item 1.
+    class _Done(_FakeTransfer):
+        def __init__(self):
+            super().__init__(None)
+            self.done = True
+
+    class _Client:
+        def begin_upload(self, items):
+            return _Done()
+
+    life = _life(takeoff=False)
+    _ready(life)
+    life.client = _Client()
+    life.on_message(heartbeat(base_mode=mavlink2.MAV_MODE_FLAG_SAFETY_ARMED), 1.0)
+    life.on_message(position(47.0, 8.05, relative_alt_m=120.0), 1.0)
+    assert life.prepared
+    life.finish("land", 2.0)
+    life.poll(2.0)  # the landing upload is done: set the current item
+    life.on_message(_from(mavlink2.MAVLink_mission_current_message(10)), 2.1)
+    [again] = [m for m in _sent(life.poll(3.2)) if m.get_type() == "MISSION_SET_CURRENT"]
+    assert again.seq == 1
+    life.on_message(_from(mavlink2.MAVLink_mission_current_message(1)), 3.3)
+    assert not any(m.get_type() == "MISSION_SET_CURRENT" for m in _sent(life.poll(10.0)))
