@@ -69,8 +69,8 @@ from typing import Any
 
 import numpy as np
 
-from mission_io.georef import Georef, load_georef
-from mission_io.headings import heading_to_compass_deg
+from decsmu_base.georef import Georef, load_georef
+from decsmu_base.headings import heading_to_compass_deg
 from mission_io.logs import iter_log
 from mission_io.missions import MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_WAYPOINT
 from planner.maps import load_map

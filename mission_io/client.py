@@ -68,6 +68,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
+from decsmu_base.text import plural
 from mission_io.errors import MissionIoError
 from mission_io.link import Link, mavlink2
 from mission_io.missions import MissionItem, renumbered, same_mission
@@ -84,7 +85,6 @@ from mission_io.protocol import (
     _addressed_to,
     _item_message,
 )
-from mission_io.text import plural
 
 __all__ = [
     "ClearTransfer",

@@ -62,9 +62,9 @@ from mcap.records import (
 )
 from mcap.writer import CompressionType, Writer
 
+from decsmu_base.text import plural
 from mission_io.errors import MissionIoError
 from mission_io.recorder import BAD_DATA_TOPIC
-from mission_io.text import plural
 
 __all__ = [
     "LogAttachment",

@@ -24,8 +24,8 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from decsmu_base.georef import Georef
 from mission_io.errors import MissionIoError
-from mission_io.georef import Georef
 
 __all__ = [
     "FRAME_GLOBAL",

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from mission_io.text import plural
+from decsmu_base.text import plural
 from planner.config import PlannerConfig, load_config
 from planner.errors import PlannerError
 from planner.maps import load_map

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mission_io.text import plural
+from decsmu_base.text import plural
 from planner import config
 from planner.baselines import BASELINES, lower_bound_stages
 from planner.bench import _machine, resolve_map

@@ -20,8 +20,8 @@ import threading
 import time
 from pathlib import Path
 
+from decsmu_base.text import plural
 from mission_io.link import mavlink2
-from mission_io.text import plural
 from planner.bench import _machine, resolve_map, serve_bench_parser, serve_figures
 from planner.config import load_config
 from planner.maps import load_map

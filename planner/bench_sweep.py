@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from mission_io.text import plural
+from decsmu_base.text import plural
 from planner.bench import _machine
 from planner.config import load_config
 from planner.engine import run_tasks

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import os
 
-from mission_io.text import plural
+from decsmu_base.text import plural
 from planner.config import PlannerConfig
 from planner.errors import ResourceError
 

@@ -10,8 +10,9 @@ from typing import Any
 
 import numpy as np
 
+from decsmu_base.errors import GeorefError
+from decsmu_base.text import plural
 from mission_io.errors import MissionIoError
-from mission_io.text import plural
 from planner.bench import DEFAULT_MAPS
 from planner.config import FITNESSES, OPTIMIZERS, PlannerConfig, load_config
 from planner.errors import ConfigError, PlannerError
@@ -639,7 +640,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (PlannerError, MissionIoError) as exc:
+    except (PlannerError, MissionIoError, GeorefError) as exc:
         print(f"planner: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -17,8 +17,8 @@ from typing import Any
 
 import yaml
 
+from decsmu_base.flight import ACCEPTANCE_RADIUS_CELLS, AIRSPEED_M_S, MAX_TURN_RATE_DEG_S
 from planner.errors import ConfigError
-from sim_vehicle.defaults import ACCEPTANCE_RADIUS_CELLS, AIRSPEED_M_S, MAX_TURN_RATE_DEG_S
 
 __all__ = ["EXACT_MAX_HORIZON_STEPS", "FITNESSES", "OPTIMIZERS", "PlannerConfig", "load_config"]
 
@@ -59,7 +59,7 @@ class PlannerConfig:
     seed: int = 0
     # planner serve: the simulated vehicles and the link (wall-clock seconds unless said otherwise)
     speedup: float | None = None  # simulated / wall time; None: one cell of flight takes 50 ms of wall time
-    # flight: the defaults a hand-started sim_vehicle has too (sim_vehicle.defaults)
+    # flight: the defaults a hand-started sim_vehicle has too (decsmu_base.flight)
     airspeed_m_s: float = AIRSPEED_M_S
     max_turn_rate_deg_s: float = MAX_TURN_RATE_DEG_S
     acceptance_radius_cells: float = ACCEPTANCE_RADIUS_CELLS  # a waypoint is reached within this fraction of a cell

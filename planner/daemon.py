@@ -35,8 +35,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from decsmu_base.headings import compass_deg_to_heading
+from decsmu_base.text import plural
 from mission_io.client import MissionClient
-from mission_io.headings import compass_deg_to_heading
 from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, mavlink2, target_of
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from mission_io.recorder import (
@@ -49,7 +50,6 @@ from mission_io.recorder import (
     location_topic,
 )
 from mission_io.signing import Signing
-from mission_io.text import plural
 from planner.config import MAX_SPEEDUP, PlannerConfig
 from planner.decsmu import Grid
 from planner.errors import PlannerError

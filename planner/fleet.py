@@ -28,17 +28,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mission_io.georef import Georef
-from mission_io.headings import heading_to_compass_deg
+from decsmu_base.flight import MAX_TELEMETRY_WALL_HZ
+from decsmu_base.georef import Georef
+from decsmu_base.headings import heading_to_compass_deg
+from decsmu_base.text import plural
 from mission_io.link import Link, mavlink2, parse_endpoint
-from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.conventions import Autopilot
 from planner.decsmu import Grid
 from planner.errors import PlannerError
 from planner.fix import FixState
 from planner.maps import MissionMap
-from sim_vehicle.defaults import MAX_TELEMETRY_WALL_HZ
 
 __all__ = ["Fleet", "FleetVehicle", "expected_vehicles", "own_vehicle_specs", "sim_vehicle_args"]
 

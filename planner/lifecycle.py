@@ -39,7 +39,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, fence_polygon_items
 from planner.config import PlannerConfig

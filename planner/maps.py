@@ -75,9 +75,9 @@ import yaml
 from PIL import Image
 from scipy import sparse
 
-from mission_io.georef import GEOREF_KEYS, Georef, GeorefError, georef_from_mapping
-from mission_io.headings import HEADING_NAMES, heading_of_step, parse_heading
-from mission_io.text import plural
+from decsmu_base.georef import GEOREF_KEYS, Georef, GeorefError, georef_from_mapping
+from decsmu_base.headings import HEADING_NAMES, heading_of_step, parse_heading
+from decsmu_base.text import plural
 from planner.errors import MapError
 
 __all__ = ["DEFAULT_THRESHOLD", "MissionMap", "Start", "load_map"]

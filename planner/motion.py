@@ -1,7 +1,7 @@
 """Grid motion of a non-hoverable UAV (Fig. 2) and its view window (Fig. 3). Pure numpy.
 
 Positions are (col, row) cells, row 0 at the top; headings are indices 0..7 counter-clockwise from
-east (mission_io.headings' convention). One step: turn du in {+1 left, 0 straight, -1 right} x 45 deg,
+east (decsmu_base.headings' convention). One step: turn du in {+1 left, 0 straight, -1 right} x 45 deg,
 then advance one cell along the new heading; a diagonal heading moves to the diagonal neighbour.
 """
 
@@ -11,7 +11,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from mission_io.headings import HEADING_STEPS
+from decsmu_base.headings import HEADING_STEPS
 
 __all__ = ["HEADING_VECTORS", "fly", "mark_windows", "straight_positions", "window_cells", "window_offsets"]
 

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from mission_io.georef import GEOREF_KEYS, Georef, GeorefError, georef_from_mapping
+from decsmu_base.georef import GEOREF_KEYS, Georef, GeorefError, georef_from_mapping
 from mission_io.logs import LogReader, LostRange, damage_text, iter_log
 from mission_io.recorder import BAD_DATA_TOPIC
 from planner.decsmu import covered_fraction

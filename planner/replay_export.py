@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from decsmu_base.text import plural
 from mission_io.logs import iter_log, salvage, write_tlog
-from mission_io.text import plural
 from planner.errors import PlannerError
 from planner.replay import Cut, ReplaySummary
 

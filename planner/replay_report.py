@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mission_io.text import plural
+from decsmu_base.text import plural
 from planner.errors import PlannerError
 from planner.outputs import check_not_input, check_output_path, write_json
 from planner.plot import plot_compare, plot_replay

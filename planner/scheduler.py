@@ -47,11 +47,11 @@ from typing import Any
 
 import numpy as np
 
-from mission_io.georef import Georef
-from mission_io.headings import compass_deg_to_heading
+from decsmu_base.georef import Georef
+from decsmu_base.headings import compass_deg_to_heading
+from decsmu_base.text import plural
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_mission
-from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.conventions import vehicle_items
 from planner.decsmu import Grid, UavPlan, covered_fraction, plan_one

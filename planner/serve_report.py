@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from decsmu_base.text import plural
 from mission_io.recorder import Recorder
-from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.offline import run_figures
 from planner.scheduler import Scheduler

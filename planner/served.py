@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mission_io.georef import Georef
-from mission_io.headings import heading_to_compass_deg
+from decsmu_base.georef import Georef
+from decsmu_base.headings import heading_to_compass_deg
 from mission_io.link import mavlink2, new_codec
 from mission_io.missions import MissionItem
 from planner.config import PlannerConfig

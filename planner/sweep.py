@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mission_io.text import plural
+from decsmu_base.text import plural
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
 from planner.engine import check_jobs, check_scheduler, run_tasks
 from planner.errors import PlannerError

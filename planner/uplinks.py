@@ -18,11 +18,11 @@ from array import array
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 
+from decsmu_base.text import plural
 from mission_io.client import DownloadTransfer, MissionClient, MissionTransfer
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, same_mission
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
-from mission_io.text import plural
 from planner.config import PlannerConfig
 from planner.scheduler import Action, Record, Scheduler, SetCurrent, Upload
 

@@ -34,7 +34,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from mission_io.link import Link, mavlink2
 from mission_io.missions import path_to_items
 from mission_io.protocol import MissionClient

@@ -24,9 +24,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
+from decsmu_base.errors import GeorefError
+from decsmu_base.flight import ACCEPTANCE_RADIUS_CELLS
+from decsmu_base.georef import read_georef_yaml
 from mission_io.errors import MissionIoError
-from mission_io.georef import read_georef_yaml
-from sim_vehicle.defaults import ACCEPTANCE_RADIUS_CELLS
 from sim_vehicle.errors import SimVehicleError
 from sim_vehicle.vehicle import (
     CONVENTIONS,
@@ -314,7 +315,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         vehicle = SimVehicle(config_from_args(args))
-    except (SimVehicleError, MissionIoError) as exc:
+    except (SimVehicleError, MissionIoError, GeorefError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     if args.exit_with_parent:

@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from mission_io.missions import MAV_CMD_NAV_LOITER_UNLIM, MissionItem
 from sim_vehicle.dynamics import State, step
 from sim_vehicle.guidance import (

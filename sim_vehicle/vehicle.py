@@ -169,7 +169,8 @@ import sys
 import time
 from dataclasses import dataclass, replace
 
-from mission_io.georef import Georef
+from decsmu_base.flight import AIRSPEED_M_S, MAX_TELEMETRY_WALL_HZ, MAX_TURN_RATE_DEG_S
+from decsmu_base.georef import Georef
 from mission_io.link import LinkError, mavlink2, new_codec, parse_datagram, parse_endpoint
 from mission_io.missions import (
     MAV_CMD_NAV_LAND,
@@ -181,7 +182,6 @@ from mission_io.missions import (
 )
 from mission_io.protocol import MissionServer, _addressed_to
 from mission_io.signing import Signing
-from sim_vehicle.defaults import AIRSPEED_M_S, MAX_TELEMETRY_WALL_HZ, MAX_TURN_RATE_DEG_S
 from sim_vehicle.dynamics import State, compass_deg_to_theta, theta_to_compass_deg
 from sim_vehicle.errors import VehicleConfigError
 from sim_vehicle.flight import Flight, Orbit, mission_targets

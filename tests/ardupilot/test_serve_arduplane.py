@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from decsmu_base.georef import load_georef
 from mission_io.client import MissionClient
-from mission_io.georef import load_georef
 from mission_io.link import Link, mavlink2
 
 from .sitl import free_udp_port

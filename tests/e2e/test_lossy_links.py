@@ -28,7 +28,7 @@ import pytest
 
 pytest.importorskip("mavsdk")
 
-from mission_io.headings import heading_to_compass_deg  # noqa: E402
+from decsmu_base.headings import heading_to_compass_deg  # noqa: E402
 from mission_io.link import Link, mavlink2  # noqa: E402
 from mission_io.logs import iter_log  # noqa: E402
 from mission_io.missions import path_to_mission, same_mission  # noqa: E402

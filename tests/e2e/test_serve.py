@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from mission_io.headings import heading_to_compass_deg
+from decsmu_base.headings import heading_to_compass_deg
 from mission_io.logs import iter_log
 from planner.config import PlannerConfig
 from planner.daemon import resolve_speedup, serve

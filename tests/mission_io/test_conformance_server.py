@@ -6,7 +6,7 @@ passed in, never by sleeping.
 
 import pytest
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_items, same_mission
 from mission_io.server import MissionServer

@@ -3,9 +3,9 @@ and ArduPilot's item-0-is-home conventions, sans-IO through real MAVLink 2 bytes
 
 import pytest
 
+from decsmu_base.georef import Georef
 from mission_io.client import ClearTransfer, DownloadTransfer, TransferSettings, UploadTransfer
 from mission_io.errors import MissionIoError
-from mission_io.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import (
     MissionItem,

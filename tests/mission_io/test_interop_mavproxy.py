@@ -14,7 +14,7 @@ import pytest
 pytestmark = pytest.mark.mavproxy
 pexpect = pytest.importorskip("pexpect")
 
-from mission_io.georef import Georef  # noqa: E402
+from decsmu_base.georef import Georef  # noqa: E402
 from mission_io.link import Link  # noqa: E402
 from mission_io.missions import items_to_cells, path_to_items, read_wpl, write_wpl  # noqa: E402
 from mission_io.protocol import MissionClient  # noqa: E402

@@ -9,7 +9,7 @@ mavsdk = pytest.importorskip("mavsdk")
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.plugins.mission_raw_server.mission_raw_server import MissionRawServer  # noqa: E402
 
-from mission_io.georef import Georef  # noqa: E402
+from decsmu_base.georef import Georef  # noqa: E402
 from mission_io.link import Link  # noqa: E402
 from mission_io.missions import path_to_items  # noqa: E402
 from mission_io.protocol import MissionClient  # noqa: E402

@@ -1,7 +1,7 @@
 import pytest
 
+from decsmu_base.georef import Georef
 from mission_io.errors import MissionIoError
-from mission_io.georef import Georef
 from mission_io.missions import (
     MissionFileError,
     MissionItem,

@@ -4,8 +4,8 @@ import random
 
 import pytest
 
+from decsmu_base.georef import Georef
 from mission_io.errors import MissionIoError
-from mission_io.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_items
 from mission_io.protocol import (

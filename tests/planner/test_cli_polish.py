@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from mission_io.text import plural
+from decsmu_base.text import plural
 from planner.cli import build_parser, main
 from planner.config import PlannerConfig
 from planner.progress import PlainProgress, progress

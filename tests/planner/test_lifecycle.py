@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Point, Polygon
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, fence_polygons, path_to_mission
 from planner.config import PlannerConfig

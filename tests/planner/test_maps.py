@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from planner.errors import MapError, PlannerError
 from planner.maps import MissionMap, Start, load_map
 

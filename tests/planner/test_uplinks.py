@@ -3,8 +3,8 @@ in-memory MAVLink wire, time driven by the now_s values passed in."""
 
 from types import SimpleNamespace
 
+from decsmu_base.georef import Georef
 from mission_io.client import MissionClient
-from mission_io.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import path_to_items, same_mission
 from mission_io.server import MissionServer

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from planner.config import PlannerConfig
 from sim_vehicle.cli import build_parser, config_from_args
 
@@ -37,7 +37,7 @@ def test_defaults():
 
 def test_defaults_are_serves():
     """A hand-started vehicle flies as serve's own: the same turn rate, and with a georef the same
-    acceptance radius (a share of the cell); the numbers live in sim_vehicle.defaults."""
+    acceptance radius (a share of the cell); the numbers live in decsmu_base.flight."""
     cfg = PlannerConfig()
     c = config("--cell", "3", "4", "--map-georef", "maps/circle.yaml")
     assert (c.airspeed_m_s, c.max_turn_rate_deg_s) == (cfg.airspeed_m_s, cfg.max_turn_rate_deg_s)

@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from mission_io.missions import path_to_items
 from sim_vehicle.dynamics import State, step
 from sim_vehicle.guidance import (

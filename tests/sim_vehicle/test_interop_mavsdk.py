@@ -11,7 +11,7 @@ from mavsdk.plugins.mission_raw.mission_raw import MissionItem as RawItem  # noq
 from mavsdk.plugins.mission_raw.mission_raw import MissionRaw  # noqa: E402
 from mavsdk.plugins.telemetry.telemetry import Telemetry  # noqa: E402
 
-from mission_io.georef import Georef  # noqa: E402
+from decsmu_base.georef import Georef  # noqa: E402
 from mission_io.missions import path_to_items  # noqa: E402
 from sim_vehicle.launch import spawn_vehicle  # noqa: E402
 

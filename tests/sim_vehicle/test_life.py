@@ -8,7 +8,7 @@ import time
 import pytest
 from conftest import START_LAT, START_LON
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from mission_io.link import Link
 from mission_io.link import mavlink2 as M
 from mission_io.missions import (

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from conftest import START_LAT, START_LON
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from mission_io.link import Link
 from mission_io.link import mavlink2 as M
 from sim_vehicle.launch import spawn_vehicle

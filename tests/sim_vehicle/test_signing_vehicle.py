@@ -7,9 +7,9 @@ import time
 import pytest
 from pymavlink import mavutil
 
+from decsmu_base.georef import Georef
 from mission_io.client import MissionClient
 from mission_io.errors import MissionIoError
-from mission_io.georef import Georef
 from mission_io.link import Link
 from mission_io.link import mavlink2 as M
 from mission_io.missions import path_to_items

@@ -12,7 +12,7 @@ import time
 import pytest
 from conftest import START_LAT, START_LON
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from mission_io.link import Link, new_codec, parse_datagram
 from mission_io.link import mavlink2 as M
 from mission_io.missions import path_to_items

@@ -34,7 +34,7 @@ from typing import NoReturn
 
 import numpy as np
 
-from mission_io.headings import heading_to_compass_deg
+from decsmu_base.headings import heading_to_compass_deg
 from mission_io.proxy import Impairment, LossyProxy
 from planner.config import PlannerConfig
 from planner.daemon import resolve_speedup, serve

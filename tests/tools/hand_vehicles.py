@@ -1,6 +1,6 @@
 """Vehicles started "elsewhere" (not by serve), as a user would start them by hand."""
 
-from mission_io.headings import heading_to_compass_deg
+from decsmu_base.headings import heading_to_compass_deg
 from planner.daemon import resolve_speedup
 from sim_vehicle.launch import spawn_vehicle
 

@@ -25,8 +25,8 @@ import argparse
 import random
 from collections import Counter
 
+from decsmu_base.georef import Georef
 from mission_io.client import TransferSettings, UploadTransfer
-from mission_io.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_items
 from mission_io.protocol import MissionTimeoutError, MissionVerifyError, _item_message

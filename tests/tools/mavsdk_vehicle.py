@@ -88,7 +88,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
-from mission_io.georef import Georef
+from decsmu_base.georef import Georef
 from sim_vehicle.dynamics import State, compass_deg_to_theta, step, theta_to_compass_deg
 from sim_vehicle.guidance import default_acceptance_radius_m, distance_m, turn_rate_command
 

@@ -8,7 +8,7 @@ corner: exact enough for maps of a few hundred cells (Oahu's 80 km raster: < 0.1
 Georeference files: `load_georef` reads a map's YAML (a PNG's sidecar or a shape map), and
 `georef_from_mapping` takes the georeference out of an already read mapping (the map reader's
 way): the one reader of the keys north_west_corner_lat_deg, north_west_corner_lon_deg,
-cell_size_m and altitude_m. Grid headings live in mission_io/headings.py.
+cell_size_m and altitude_m. Grid headings live in decsmu_base/headings.py.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import Any
 
 import yaml
 
-from mission_io.errors import GeorefError
+from decsmu_base.errors import GeorefError
 
 __all__ = [
     "EARTH_RADIUS_M",

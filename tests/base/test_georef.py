@@ -2,9 +2,8 @@ import math
 
 import pytest
 
-from mission_io.errors import MissionIoError
-from mission_io.georef import Georef, GeorefError, georef_from_mapping, load_georef
-from mission_io.headings import (
+from decsmu_base.georef import Georef, GeorefError, georef_from_mapping, load_georef
+from decsmu_base.headings import (
     HEADING_NAMES,
     HEADING_STEPS,
     compass_deg_to_heading,
@@ -64,7 +63,7 @@ def test_parse_heading_accepts_names_and_indices_only():
     for bad in ("NNE", 8, -1, True, 2.0):
         with pytest.raises(GeorefError, match="heading") as caught:
             parse_heading(bad)
-        assert isinstance(caught.value, MissionIoError) and isinstance(caught.value, ValueError)
+        assert isinstance(caught.value, GeorefError) and isinstance(caught.value, ValueError)
 
 
 @pytest.mark.parametrize(
@@ -88,7 +87,7 @@ def test_georef_rejects_out_of_range_values_with_an_error_naming_the_field(kwarg
     (name,) = kwargs
     with pytest.raises(GeorefError, match=name) as caught:
         Georef(**base)
-    assert isinstance(caught.value, MissionIoError) and isinstance(caught.value, ValueError)
+    assert isinstance(caught.value, GeorefError) and isinstance(caught.value, ValueError)
 
 
 def test_load_georef_reads_the_island_map():
@@ -113,7 +112,7 @@ def test_load_georef_errors(tmp_path, content, fragment):
     with pytest.raises(GeorefError, match=fragment) as caught:
         load_georef(path)
     assert str(caught.value).startswith(str(path)) and "\n" not in str(caught.value)
-    assert isinstance(caught.value, MissionIoError)
+    assert isinstance(caught.value, GeorefError)
 
 
 def test_georef_from_mapping_scales_cells_and_names_what_is_wrong():

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from mission_io.errors import GeorefError
+from decsmu_base.errors import GeorefError
 
 __all__ = [
     "HEADING_NAMES",
