@@ -73,7 +73,7 @@ from decsmu_base.georef import Georef, load_georef
 from decsmu_base.headings import heading_to_compass_deg
 from mission_io.logs import iter_log
 from mission_io.missions import MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_WAYPOINT
-from planner.maps import load_map
+from planner.core.maps import load_map
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MAP = REPO / "maps" / "circle.yaml"

@@ -1,4 +1,4 @@
-"""Fuzz the map loader (planner/maps.py load_map): only MapError / PlannerError with a one-line
+"""Fuzz the map loader (planner/core/maps.py load_map): only MapError / PlannerError with a one-line
 message may come out. The first byte says what the rest is: b"P" a PNG, b"Y" a shape-map YAML,
 anything else a PNG and its georeference sidecar YAML, split at the first b"\\0YAML\\0".
 
@@ -17,8 +17,8 @@ from fuzz._common import main, one_line  # noqa: E402
 
 
 def load():
+    from planner.core.maps import load_map
     from planner.errors import PlannerError
-    from planner.maps import load_map
 
     tmp = Path(tempfile.mkdtemp(prefix="fuzz-map-"))
     png, shape = tmp / "map.png", tmp / "shape.yaml"

@@ -4,7 +4,7 @@
 
 frames: real frames (a mission upload and download between MissionClient transfers and
 MissionServer, sim_vehicle telemetry, planner commands) and hostile datagrams made of them
-(tests/tools/hostile.py, seed 0); mission: the same frames, one conversation per file;
+(testing/hostile.py, seed 0); mission: the same frames, one conversation per file;
 map: the repository's maps (PNG and YAML) and small PNGs of every mode; config: YAML configs.
 """
 
@@ -31,7 +31,7 @@ def _write(directory: Path, blobs) -> int:
 
 
 def frame_seeds() -> list[bytes]:
-    from tests.tools.hostile import conversation_frames, hostile_datagrams
+    from testing.hostile import conversation_frames, hostile_datagrams
 
     frames = conversation_frames()
     return frames + [d.data for d in hostile_datagrams(400, seed=0, frames=frames)]
@@ -39,7 +39,7 @@ def frame_seeds() -> list[bytes]:
 
 def mission_seeds() -> list[bytes]:
     """Conversations as the mission target reads them: a mode byte 0 (raw frames) + frames."""
-    from tests.tools.hostile import conversation_frames, hostile_datagrams
+    from testing.hostile import conversation_frames, hostile_datagrams
 
     frames = conversation_frames()
     valid = [d.data for d in hostile_datagrams(200, seed=5, frames=frames, kinds=("absurd_valid",))]

@@ -1,4 +1,4 @@
-"""The `planner` command: run, serve, bench, sweep, keygen, replay. A user error: one line on stderr, exit 2."""
+"""The `planner` command: run, serve, sweep, keygen, replay. A user error: one line on stderr, exit 2."""
 
 from __future__ import annotations
 
@@ -13,11 +13,11 @@ import numpy as np
 from decsmu_base.errors import GeorefError
 from decsmu_base.text import plural
 from mission_io.errors import MissionIoError
-from planner.bench import DEFAULT_MAPS
 from planner.config import FITNESSES, OPTIMIZERS, PlannerConfig, load_config
+from planner.core.maps import DEFAULT_THRESHOLD, MissionMap, load_map
 from planner.errors import ConfigError, PlannerError
-from planner.maps import DEFAULT_THRESHOLD, MissionMap, load_map
 from planner.outputs import check_not_input, check_output_path, write_json
+from planner.study.engine import add_engine_options
 
 __all__ = ["main"]
 
@@ -97,7 +97,7 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
         "--fitness",
         choices=FITNESSES,
         help=f"paper: the paper's Eq. 19 exactly; guided: Eq. 19 plus attraction to the unsearched frontier; "
-        f"territory: holes and lanes first, own territory first (planner/territory.py) (default {d.fitness})",
+        f"territory: holes and lanes first, own territory first (planner/core/territory.py) (default {d.fitness})",
     )
     p.add_argument("--uavs", type=int, dest="n_uavs", metavar="N", help=f"number of UAVs, NU (default {d.n_uavs})")
     p.add_argument(
@@ -147,7 +147,7 @@ def _write_outputs(
         write_json(args.json, data)
         print(f"wrote JSON {args.json}")
     if args.plot:
-        from planner.plot import plot_mission
+        from planner.replay.plot import plot_mission
 
         plot_mission(
             args.plot,
@@ -167,8 +167,8 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from planner.offline import run_offline
     from planner.progress import progress
+    from planner.study.offline import run_offline
 
     _check_outputs(args)
     cfg = _config(args)
@@ -207,8 +207,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     import time
 
-    from planner.daemon import Daemon, check_not_resumed_log
     from planner.progress import progress
+    from planner.serve.daemon import Daemon, check_not_resumed_log
 
     _check_outputs(args)
     check_output_path(args.log, option="--log", suffix=".mcap")
@@ -331,41 +331,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 130 if result.interrupted else 0
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from planner import bench
-
-    if args.baselines and args.efficiency:
-        raise PlannerError("--baselines and --efficiency are two benches: give one")
-    if args.baselines or args.efficiency:
-        from planner import bench_efficiency
-
-        args.out = args.out or ("bench-baselines.md" if args.baselines else "bench-efficiency.md")
-        return bench_efficiency.baselines_main(args) if args.baselines else bench_efficiency.efficiency_main(args)
-    args.out = args.out or "bench-table1.md"
-    if args.speed:
-        return bench.speed_main(args)
-    if args.serve_soak:
-        return bench.soak_main(args)
-    if args.serve:
-        return bench.serve_main(args)
-    return bench.table1_main(args)
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from planner.sweep import sweep_main
+    from planner.study.sweep import sweep_main
 
     return sweep_main(args)
 
-
-def _add_engine_options(p: argparse.ArgumentParser) -> None:
-    """Where the runs run (planner.engine): a local process pool, or a Dask cluster."""
-    p.add_argument("--jobs", type=int, default=0, help="worker processes (default 0: every core; 1: in this process)")
-    p.add_argument(
-        "--scheduler",
-        metavar="tcp://HOST:PORT",
-        help="run on this Dask distributed scheduler's workers instead (needs `pip install '.[cluster]'` here, on the "
-        "scheduler and on every worker; README: Sweeps (Fig. 6) and clusters) (default: the local process pool)",
-    )
 
 
 def _cmd_keygen(args: argparse.Namespace) -> int:
@@ -383,7 +355,7 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from planner.replay_report import run_cli
+    from planner.replay.report import run_cli
 
     return run_cli(args)
 
@@ -502,72 +474,6 @@ def build_parser() -> argparse.ArgumentParser:
     keygen.add_argument("--force", action="store_true", help="overwrite FILE if it exists (default: refuse)")
     keygen.set_defaults(func=_cmd_keygen)
 
-    bench = sub.add_parser(
-        "bench", help="the paper's Table 1 protocol (or --speed: timing and scaling; --baselines, --efficiency)"
-    )
-    bench.add_argument("--config", help="YAML config the variants start from (default: the defaults)")
-    bench.add_argument("--runs", type=int, default=30, help="seeds 0..runs-1 per map and variant (default 30)")
-    bench.add_argument(
-        "--maps",
-        nargs="+",
-        default=list(DEFAULT_MAPS),
-        help="map names in maps/ or paths (default: the three canonical maps and both islands)",
-    )
-    _add_engine_options(bench)
-    bench.add_argument(
-        "--out",
-        help="write the table here too (default bench-table1.md; --baselines: bench-baselines.md; "
-        "--efficiency: bench-efficiency.md)",
-    )
-    bench.add_argument(
-        "--speed",
-        action="store_true",
-        help="timing: stage time, run time, memory, growth with H and NU (default: Table 1)",
-    )
-    bench.add_argument(
-        "--serve",
-        action="store_true",
-        help="closed loop: serve vs run coverage, wall time, gaps, the log read back (islands: Oahu only) "
-        "(default: Table 1)",
-    )
-    bench.add_argument(
-        "--serve-soak",
-        action="store_true",
-        help="memory soak: one long in-process serve (first of --maps), RSS every --every stages (default: Table 1)",
-    )
-    bench.add_argument(
-        "--stages",
-        type=int,
-        help="stages of each run: Table 1 and --serve (default: the config's, 100); --speed: of each measurement "
-        "(default 100, growth tables 30: a smaller number is a quick check); --serve-soak (default 1000)",
-    )
-    bench.add_argument(
-        "--baselines",
-        action="store_true",
-        help="DECSMU's modes beside the boustrophedon and greedy baselines and the lower bound: coverage after "
-        "--budget stages, stages to 95 and 99 %% (default: Table 1)",
-    )
-    bench.add_argument(
-        "--efficiency",
-        action="store_true",
-        help="coverage efficiency of every mode and baseline: stages to 95 / 99 / 99.9 %%, coverage at half the "
-        "budget and at it, turns per UAV, planning time, sd conflicts (default: Table 1)",
-    )
-    bench.add_argument(
-        "--budget", type=int, default=100, help="--baselines, --efficiency: the stage budget (default 100)"
-    )
-    bench.add_argument(
-        "--extend",
-        type=int,
-        default=200,
-        help="--baselines, --efficiency: stages flown to find the stages to 95 / 99 / 99.9 %% (default 200)",
-    )
-    bench.add_argument("--every", type=int, default=50, help="--serve-soak: sample every N stages (default 50)")
-    bench.add_argument("--warmup", type=int, default=100, help="--serve-soak: growth from this stage (default 100)")
-    bench.add_argument(
-        "--tracemalloc", action="store_true", help="--serve-soak: top 10 growth sites (slower) (default: off)"
-    )
-    bench.set_defaults(func=_cmd_bench)
 
     sw = sub.add_parser(
         "sweep", help="the paper's Fig. 6: coverage and turns over NU x H x seeds, to a CSV (resumable), table, plots"
@@ -602,7 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PREFIX|DIR",
         help="write Fig. 6a/6b-style PNGs per map: PREFIX-<map>-coverage.png and -turns.png, or into DIR (default: none)",
     )
-    _add_engine_options(sw)
+    add_engine_options(sw)
     sw.set_defaults(func=_cmd_sweep)
 
     rep = sub.add_parser("replay", help="summarise, plot, export, compare or recover MCAP logs recorded by serve")

@@ -55,7 +55,7 @@ class PlannerConfig:
     margin_cells: int | None = None  # flyable band around the raster; None means H cells
     multi_hop_fusion: bool = False  # relay maps through chains of neighbours (the paper: single hop)
     optimizer: str = "exact"  # "exact" (all 3^H paths) or "de" (the paper's DE/rand/1)
-    fitness: str = "territory"  # "territory" (planner/territory.py), "guided" (paper + frontier attraction), "paper" (Eq. 19 exactly)
+    fitness: str = "territory"  # "territory" (planner/core/territory.py), "guided" (paper + frontier attraction), "paper" (Eq. 19 exactly)
     seed: int = 0
     # planner serve: the simulated vehicles and the link (wall-clock seconds unless said otherwise)
     speedup: float | None = None  # simulated / wall time; None: one cell of flight takes 50 ms of wall time
@@ -73,7 +73,7 @@ class PlannerConfig:
     upload_verify: bool = True  # read each mission back after its upload; a mismatch (spliced) is re-planned
     vehicle_timeout_s: float = 5.0  # a vehicle silent this long is dead
     link_loss_rate: float = 0.0  # simulated loss of each planner link's datagrams, both ways (tests a lossy radio)
-    # the vehicle lifecycle (planner.lifecycle): take off from the ground (arms!), or take over in the air
+    # the vehicle lifecycle (planner.serve.lifecycle): take off from the ground (arms!), or take over in the air
     takeoff: bool = False  # upload home + NAV_TAKEOFF + the first stage, arm, switch to the mission mode
     on_finish: str = "loiter"  # after the last stage: loiter (the mission's last item), rtl or land
     fence: bool | None = None  # upload the flyable area as an inclusion fence and enable it; None: with takeoff

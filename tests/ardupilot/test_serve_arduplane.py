@@ -167,7 +167,7 @@ def test_without_takeoff_serve_arms_nothing_it_waits_and_says_why(arduplanes, tm
 
 def test_an_arduplane_flown_up_by_its_operator_is_taken_over_in_the_air(arduplanes, tmp_path):
     from mission_io.missions import MissionItem, home_item
-    from planner.conventions import takeoff_item
+    from planner.serve.conventions import takeoff_item
 
     port = _free_port()
     home = _homes(1)[0]

@@ -11,10 +11,10 @@ import numpy as np
 
 from mission_io.link import mavlink2, new_codec, parse_datagram
 from planner.config import PlannerConfig
-from planner.daemon import UNSIGNED_WARNING, Daemon
-from planner.maps import load_map
+from planner.core.maps import load_map
+from planner.serve.daemon import UNSIGNED_WARNING, Daemon
+from testing.hand_vehicles import start_vehicles
 from tests.e2e.test_replay_agrees import assert_replay_agrees
-from tests.tools.hand_vehicles import start_vehicles
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")

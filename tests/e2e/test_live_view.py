@@ -14,10 +14,10 @@ import pytest
 
 from mission_io.logs import iter_log
 from planner.config import PlannerConfig
-from planner.daemon import Daemon
-from planner.decsmu import Grid
+from planner.core.decsmu import Grid
+from planner.core.maps import load_map
 from planner.errors import PlannerError
-from planner.maps import load_map
+from planner.serve.daemon import Daemon
 
 pytest.importorskip("foxglove")
 ws_client = pytest.importorskip("websockets.sync.client")
@@ -202,7 +202,7 @@ def test_a_port_in_use_is_one_line_and_exit_2_before_any_vehicle_starts(tmp_path
 
 
 def test_the_shipped_layout_is_the_generated_one_and_shows_the_live_topics():
-    from planner.live import layout_json
+    from planner.serve.live import layout_json
 
     shipped = json.loads((MAPS.parent / "foxglove" / "decsmu-layout.json").read_text())
     assert shipped == json.loads(layout_json())

@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pytest
 
-import planner.fleet
+import planner.serve.fleet
 from mission_io.recorder import Recorder, RecorderError
 from planner.cli import main
 from planner.config import PlannerConfig
-from planner.daemon import Daemon, serve
+from planner.core.maps import load_map
 from planner.errors import PlannerError
-from planner.maps import load_map
-from planner.replay import replay
+from planner.replay.analysis import replay
+from planner.serve.daemon import Daemon, serve
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")
@@ -141,7 +141,7 @@ def test_a_failed_start_removes_its_own_log_and_nothing_else(crashed_log, tmp_pa
     ):  # what the start's wait ends in (after 15 s or more) when nobody answers
         raise PlannerError("no heartbeat and position within 15 s from link1")
 
-    monkeypatch.setattr(planner.fleet.Fleet, "wait_until_complete", nobody_answers)
+    monkeypatch.setattr(planner.serve.fleet.Fleet, "wait_until_complete", nobody_answers)
     before = crashed_log.read_bytes()
     log = tmp_path / "new.mcap"
     daemon = Daemon(

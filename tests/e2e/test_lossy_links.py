@@ -1,6 +1,6 @@
 """Lossy links end to end: `mission_io.proxy.LossyProxy` between our ground side and two vehicle kinds.
 
-Part 1: our `MissionClient` against the MAVSDK 4.1 test vehicle (tests/tools/mavsdk_vehicle.py)
+Part 1: our `MissionClient` against the MAVSDK 4.1 test vehicle (testing/mavsdk_vehicle.py)
 and sim_vehicle, directly and through the proxy at 10 % and 30 % loss each way; after every
 upload the mission is downloaded (directly, no loss) and classified. Part 2: `planner serve`
 through one proxy per vehicle at 30 % loss, both vehicle kinds; after the run each vehicle must
@@ -35,11 +35,11 @@ from mission_io.missions import path_to_mission, same_mission  # noqa: E402
 from mission_io.protocol import MissionClient, MissionProtocolError  # noqa: E402
 from mission_io.proxy import Impairment, LossyProxy  # noqa: E402
 from planner.config import PlannerConfig  # noqa: E402
-from planner.daemon import resolve_speedup, serve  # noqa: E402
+from planner.core.maps import load_map  # noqa: E402
 from planner.errors import PlannerError  # noqa: E402
-from planner.maps import load_map  # noqa: E402
+from planner.serve.daemon import resolve_speedup, serve  # noqa: E402
 from sim_vehicle.launch import spawn_vehicle  # noqa: E402
-from tests.tools.mavsdk_vehicle import spawn_mavsdk_vehicle  # noqa: E402
+from testing.mavsdk_vehicle import spawn_mavsdk_vehicle  # noqa: E402
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")
@@ -258,7 +258,7 @@ def test_uploads_through_a_lossy_link_never_splice(lossy_runs):
         assert held["spliced"] == 0 and held["unreadable"] == 0, where + str((dict(held), errors))
         if kind == "sim_vehicle":  # sim_vehicle keeps the old mission whole on a failed upload
             assert held["partial of new"] == 0, where + str(dict(held))
-        # How often uploads fail is printed (pytest -s) and measured at scale by tests/tools/bench_links.py.
+        # How often uploads fail is printed (pytest -s) and measured at scale by benchmarks/links.py.
         # sim_vehicle at 30 %: both sides re-request every 0.15 s, so an upload should not fail.
         # MAVSDK at 10 %: at most one failure. MAVSDK at 30 %: its receiver (5 requests 0.5 s apart per
         # item, then it gives up silently and keeps the partial; a re-sent earlier item only restarts

@@ -23,9 +23,9 @@ from mission_io.link import mavlink2 as M
 from mission_io.logs import iter_log
 from mission_io.signing import write_key
 from planner.config import PlannerConfig
-from planner.daemon import Daemon
-from planner.maps import load_map
-from tests.tools.hand_vehicles import start_vehicles
+from planner.core.maps import load_map
+from planner.serve.daemon import Daemon
+from testing.hand_vehicles import start_vehicles
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")

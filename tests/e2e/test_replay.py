@@ -16,10 +16,10 @@ from PIL import Image
 from mission_io.logs import iter_log
 from planner.cli import main
 from planner.config import PlannerConfig
-from planner.daemon import serve
-from planner.maps import load_map
-from planner.plot import DPI, plot_compare, plot_replay
-from planner.replay import Cut, replay
+from planner.core.maps import load_map
+from planner.replay.analysis import Cut, replay
+from planner.replay.plot import DPI, plot_compare, plot_replay
+from planner.serve.daemon import serve
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 MAVLOGDUMP = Path(sys.executable).parent / "mavlogdump.py"

@@ -13,11 +13,11 @@ import pytest
 
 from mission_io.logs import iter_log
 from planner.config import PlannerConfig
-from planner.daemon import Daemon, serve
-from planner.maps import load_map
-from planner.replay import replay
+from planner.core.maps import load_map
+from planner.replay.analysis import replay
+from planner.serve.daemon import Daemon, serve
 from sim_vehicle.launch import spawn_vehicle
-from tests.tools.hand_vehicles import HAND_STARTED_ARGS, start_vehicles
+from testing.hand_vehicles import HAND_STARTED_ARGS, start_vehicles
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")

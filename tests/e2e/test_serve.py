@@ -14,9 +14,9 @@ from mcap.reader import make_reader
 from decsmu_base.headings import heading_to_compass_deg
 from mission_io.logs import iter_log
 from planner.config import PlannerConfig
-from planner.daemon import resolve_speedup, serve
-from planner.maps import load_map
-from planner.replay import replay
+from planner.core.maps import load_map
+from planner.replay.analysis import replay
+from planner.serve.daemon import resolve_speedup, serve
 from sim_vehicle.launch import spawn_vehicle
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
@@ -168,7 +168,7 @@ def test_a_ctrl_c_that_lands_in_a_finalizer_still_stops_serve(tmp_path):
     callback), a KeyboardInterrupt from Ctrl-C's handler too. That once left serve running 30 s
     after SIGINT (test_sigint_mid_run_leaves_a_complete_log, 2026-12-23: the stacks showed its loop
     running on). The handler also sets a flag the loop checks, so the stop is not lost."""
-    from planner.daemon import Daemon
+    from planner.serve.daemon import Daemon
 
     class InterruptedFinalizer:
         def __del__(self):
@@ -195,7 +195,7 @@ def test_a_dead_vehicle_and_garbage_packets_do_not_stop_the_daemon(tmp_path):
     import os as _os
     import socket
 
-    from planner.daemon import Daemon
+    from planner.serve.daemon import Daemon
 
     mission_map = load_map(MAPS / "circle.yaml")
     cfg = PlannerConfig(stages=5, n_uavs=2)
@@ -227,14 +227,14 @@ def test_a_dead_vehicle_and_garbage_packets_do_not_stop_the_daemon(tmp_path):
 
 
 def test_a_vehicle_whose_mission_is_cleared_elsewhere_is_replanned_from_where_it_is(tmp_path, monkeypatch):
-    import planner.fleet
+    import planner.serve.fleet
     from mission_io.link import Link, mavlink2
-    from planner.daemon import Daemon
+    from planner.serve.daemon import Daemon
 
     # sim_vehicle takes mission writes from its owner only (here serve); a stock autopilot takes
     # them from any ground station, which is what this test needs.
-    flight_args = planner.fleet.sim_vehicle_args
-    monkeypatch.setattr(planner.fleet, "sim_vehicle_args", lambda *a: flight_args(*a) + ["--gcs-writes", "any"])
+    flight_args = planner.serve.fleet.sim_vehicle_args
+    monkeypatch.setattr(planner.serve.fleet, "sim_vehicle_args", lambda *a: flight_args(*a) + ["--gcs-writes", "any"])
 
     mission_map = load_map(MAPS / "circle.yaml")
     cfg = PlannerConfig(stages=6, n_uavs=2)

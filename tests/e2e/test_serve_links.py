@@ -14,11 +14,11 @@ from pathlib import Path
 from mission_io.link import Link, mavlink2
 from mission_io.logs import iter_log
 from planner.config import PlannerConfig
-from planner.daemon import Daemon, serve
-from planner.decsmu import Grid
-from planner.maps import load_map
+from planner.core.decsmu import Grid
+from planner.core.maps import load_map
+from planner.serve.daemon import Daemon, serve
 from sim_vehicle.launch import spawn_vehicle
-from tests.tools.hand_vehicles import HAND_STARTED_ARGS, start_vehicles
+from testing.hand_vehicles import HAND_STARTED_ARGS, start_vehicles
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")
@@ -354,7 +354,7 @@ def test_a_restarted_vehicle_is_lost_once_then_rejoins_where_it_is(tmp_path):
     )
     try:
         # the swarm's stages wait for nobody while vehicle 2 is away: watch for its loss from the loop
-        import planner.daemon as d
+        import planner.serve.daemon as d
 
         real = d.Daemon._check_liveness
 
@@ -481,7 +481,7 @@ def test_an_own_vehicle_that_answers_with_another_uid_is_refused():
     import pytest
 
     from planner.errors import PlannerError
-    from planner.fleet import Fleet, FleetVehicle
+    from planner.serve.fleet import Fleet, FleetVehicle
 
     vehicle = spawn_vehicle(sysid=1, uid=4242, extra_args=["--wait-for-gcs"])
     try:
@@ -514,7 +514,7 @@ def test_an_own_vehicle_that_answers_with_another_uid_is_refused():
 def test_protocol_timeouts_are_the_specs_wall_time_for_others_and_scaled_only_for_own_vehicles(tmp_path):
     """Vehicles serve did not start run their protocol timers on their own (wall) clock: the spec's
     1500 ms, whatever the speed-up; its own sim_vehicles run them at the speed-up."""
-    from planner.fleet import FleetVehicle
+    from planner.serve.fleet import FleetVehicle
 
     for speedup, config_timeout in ((160.0, None), (1.0, None), (160.0, 0.6)):
         cfg = PlannerConfig(n_uavs=2, speedup=speedup, upload_item_timeout_s=config_timeout)

@@ -10,7 +10,7 @@ import time
 import pytest
 
 from mission_io.link import Link, _StreamParser, mavlink2, new_codec
-from tests.tools.hostile import KINDS, OWN_SYSID_KIND, hostile_datagrams, reference_parse
+from testing.hostile import KINDS, OWN_SYSID_KIND, hostile_datagrams, reference_parse
 
 DATAGRAMS = hostile_datagrams(10_000, seed=2, kinds=(*KINDS, OWN_SYSID_KIND), vehicle_sysid=5)
 VALID, REJECTED, _ = reference_parse(DATAGRAMS)

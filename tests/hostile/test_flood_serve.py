@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 
 from planner.config import PlannerConfig
-from planner.daemon import Daemon, serve
-from planner.maps import load_map
-from tests.tools.hand_vehicles import start_vehicles
-from tests.tools.hostile import OWN_SYSID_KIND, hostile_datagrams, reference_parse
+from planner.core.maps import load_map
+from planner.serve.daemon import Daemon, serve
+from testing.hand_vehicles import start_vehicles
+from testing.hostile import OWN_SYSID_KIND, hostile_datagrams, reference_parse
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")

@@ -15,7 +15,7 @@ import time
 from mission_io.client import MissionClient
 from mission_io.link import Link, mavlink2
 from sim_vehicle.launch import spawn_vehicle
-from tests.tools.hostile import conversation_frames, hostile_datagrams, reference_parse, sample_mission
+from testing.hostile import conversation_frames, hostile_datagrams, reference_parse, sample_mission
 
 SYSID = 1
 SPEEDUP = 20.0  # 5 Hz simulated positions -> 100 per wall second

@@ -24,9 +24,9 @@ from mission_io.logs import iter_log, raw_frames, scan_log
 from mission_io.missions import MissionItem
 from mission_io.recorder import Recorder
 from planner.config import load_config
+from planner.core.maps import load_map
 from planner.errors import PlannerError
-from planner.maps import load_map
-from tests.tools.hostile import conversation_frames, hostile_datagrams
+from testing.hostile import conversation_frames, hostile_datagrams
 
 FUZZ = settings(max_examples=200, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 FRAMES = conversation_frames()

@@ -23,7 +23,7 @@ from mission_io.protocol import (
     MissionVerifyError,
 )
 from mission_io.server import MissionServer
-from tests.tools.wire import Wire
+from testing.wire import Wire
 
 M = mavlink2
 GEO = Georef(21.829324, -158.366117, 800.0, 120.0)
@@ -787,12 +787,12 @@ def test_randomized_lossy_wire_never_mixes_missions_and_success_means_the_vehicl
 
 
 def test_against_a_model_of_mavsdks_receiver_success_means_it_holds_the_mission():
-    """tests.tools.mavsdk_model (MAVSDK 4.1's MissionRawServer as measured): at 10 % loss each way
+    """testing.mavsdk_model (MAVSDK 4.1's MissionRawServer as measured): at 10 % loss each way
     every upload completes; at 30 % an OK always means the vehicle holds the mission, and no
     read-back runs out while it does (read_attempts); what fails is the vehicle giving up."""
     from collections import Counter
 
-    from tests.tools.mavsdk_model import upload_once
+    from testing.mavsdk_model import upload_once
 
     items = path_to_items([(10 + i, 10 + i % 3) for i in range(10)], GEO)
     settings = TransferSettings(255, 190, 1, 1, item_timeout_s=0.6)

@@ -10,7 +10,7 @@ from decsmu_base.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_items, same_mission
 from mission_io.server import MissionServer
-from tests.tools.wire import Wire
+from testing.wire import Wire
 
 M = mavlink2
 GEO = Georef(21.829324, -158.366117, 800.0, 120.0)

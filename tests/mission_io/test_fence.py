@@ -20,7 +20,7 @@ from mission_io.missions import (
     same_mission,
 )
 from mission_io.server import MissionServer
-from tests.tools.wire import Wire
+from testing.wire import Wire
 
 M = mavlink2
 GEO = Georef(21.829324, -158.366117, 800.0, 120.0)

@@ -13,7 +13,7 @@ from decsmu_base.georef import Georef  # noqa: E402
 from mission_io.link import Link  # noqa: E402
 from mission_io.missions import path_to_items  # noqa: E402
 from mission_io.protocol import MissionClient  # noqa: E402
-from tests.tools.mavsdk_vehicle import listen_udpin  # noqa: E402
+from testing.mavsdk_vehicle import listen_udpin  # noqa: E402
 
 OAHU = Georef(21.829324, -158.366117, 800.0, 120.0)
 PATH = [(10, 10), (11, 11), (12, 12), (13, 12), (14, 12), (15, 11), (16, 10)]

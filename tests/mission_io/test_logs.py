@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mission_io.bench_recorder import message_pool
+from benchmarks.recorder import message_pool
 from mission_io.errors import MissionIoError
 from mission_io.logs import LogError, LogReader, iter_log, raw_frames, salvage, scan_log, write_tlog
 from mission_io.recorder import Recorder

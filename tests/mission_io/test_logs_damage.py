@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from mission_io.bench_recorder import message_pool
+from benchmarks.recorder import message_pool
 from mission_io.logs import LogReader, LostRange, iter_log, salvage, scan_log
 from mission_io.recorder import Recorder
 

@@ -17,7 +17,7 @@ from mission_io.protocol import (
     TransferSettings,
     UploadTransfer,
 )
-from tests.tools.wire import Wire
+from testing.wire import Wire
 
 M = mavlink2
 OAHU = Georef(21.829324, -158.366117, 800.0, 120.0)

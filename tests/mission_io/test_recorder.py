@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mission_io.bench_recorder import message_pool
+from benchmarks.recorder import message_pool
 from mission_io.errors import MissionIoError
 from mission_io.logs import iter_log
 from mission_io.recorder import Recorder, RecorderError

@@ -1,4 +1,4 @@
-"""Baselines (planner.baselines): legal flight, the flyable area, coverage, lanes 3 apart, greedy's
+"""Baselines (planner.core.baselines): legal flight, the flyable area, coverage, lanes 3 apart, greedy's
 choices, sd, determinism, and the lower bound of DECSMU.md Sec. 7."""
 
 import math
@@ -6,7 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from planner.baselines import (
+from planner.catalogue import resolve_map
+from planner.config import PlannerConfig
+from planner.core.baselines import (
     BASELINES,
     Boustrophedon,
     greedy_stage,
@@ -14,12 +16,10 @@ from planner.baselines import (
     safe_poses,
     transit_turns,
 )
-from planner.bench import resolve_map
-from planner.config import PlannerConfig
-from planner.decsmu import Grid, SwarmState, initial_state
-from planner.maps import load_map
-from planner.motion import HEADING_VECTORS, fly
-from planner.offline import run_offline
+from planner.core.decsmu import Grid, SwarmState, initial_state
+from planner.core.maps import load_map
+from planner.core.motion import HEADING_VECTORS, fly
+from planner.study.offline import run_offline
 
 
 def small_map():

@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 from PIL import Image, ImageDraw
 
-from planner import budget, maps
+from planner import budget
 from planner.cli import main
 from planner.config import PlannerConfig
+from planner.core import maps
+from planner.core.maps import load_map
 from planner.errors import MapError
-from planner.maps import load_map
 
 REPO = Path(__file__).resolve().parents[2]
 BOMB_SIZE = (12000, 8000)  # 96 Mpx: over Pillow's 89.5 Mpx limit, under its 179 Mpx error
@@ -70,7 +71,7 @@ def test_the_streamed_decode_never_holds_the_image(bomb):
     byte a pixel (the whole-image path holds it as 8-byte floats: 768 MB)."""
     probe = (
         "import resource, sys, time, tracemalloc\n"
-        "from planner.maps import load_map\n"
+        "from planner.core.maps import load_map\n"
         "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
         "tracemalloc.start(); t0 = time.perf_counter()\n"
         "m = load_map(sys.argv[1], grid_size=(1200, 800))\n"
@@ -269,8 +270,8 @@ def test_memory_formula_bounds_what_the_planner_holds(fitness):
     112 MB here)."""
     import tracemalloc
 
-    from planner.maps import MissionMap
-    from planner.offline import run_offline
+    from planner.core.maps import MissionMap
+    from planner.study.offline import run_offline
 
     side = 1400
     yy, xx = np.mgrid[0:side, 0:side]
@@ -292,12 +293,12 @@ def test_memory_formula_bounds_what_the_planner_holds(fitness):
 
 
 def test_a_long_run_tells_its_estimate_when_it_starts(bomb, capsys, monkeypatch):
-    import planner.offline
+    import planner.study.offline
 
     def stop(*args, **kwargs):
         raise KeyboardInterrupt  # the run would start here: the estimate is already out
 
-    monkeypatch.setattr(planner.offline, "run_offline", stop)
+    monkeypatch.setattr(planner.study.offline, "run_offline", stop)
     argv = ["run", "--map", str(bomb), "--grid-size", "3000x2000", "--optimizer", "de", "--stages", "1000", "-q"]
     assert main(argv) == 130
     err = capsys.readouterr().err.splitlines()
@@ -316,7 +317,7 @@ def test_the_estimate_is_near_a_measured_stage(tmp_path):
     """A real 900 x 900 run: the estimate within a factor of 3 of the measured median stage. The
     UAVs start on the disc (from the corners, 167 cells off it, a guided UAV's first stages also
     search the box out to the disc: the estimate leaves that out, budget's docstring says so)."""
-    from planner.offline import run_offline
+    from planner.study.offline import run_offline
 
     side = 900
     yy, xx = np.mgrid[0:side, 0:side]

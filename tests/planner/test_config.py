@@ -89,8 +89,8 @@ def test_config_errors_are_value_errors_too():
 def test_serve_lifts_the_vehicles_wall_rate_cap_only_when_its_positions_need_it():
     from decsmu_base.flight import MAX_TELEMETRY_WALL_HZ
     from decsmu_base.georef import Georef
-    from planner.daemon import resolve_speedup
-    from planner.fleet import sim_vehicle_args
+    from planner.serve.daemon import resolve_speedup
+    from planner.serve.fleet import sim_vehicle_args
 
     georef = Georef(21.5, -158.0, 200.0, 120.0)
     cfg = PlannerConfig()

@@ -11,15 +11,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner import decsmu
-from planner.bench_de import legacy_path_geometry  # main's geometry at e3ffb43, kept for the benchmark
+from benchmarks.de import legacy_path_geometry  # main's geometry at e3ffb43, kept for the benchmark
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
-from planner.de import X_MAX, X_MIN, DeResult, distinct_donors, run_de
-from planner.decsmu import Grid, _context
-from planner.fitness import score_paths
-from planner.maps import load_map
-from planner.offline import run_offline
-from planner.paths import (
+from planner.core import decsmu
+from planner.core.de import X_MAX, X_MIN, DeResult, distinct_donors, run_de
+from planner.core.decsmu import Grid, _context
+from planner.core.fitness import score_paths
+from planner.core.maps import load_map
+from planner.core.paths import (
     INDEX_MAX_HORIZON_STEPS,
     PAD_OFFSET,
     all_sequences,
@@ -29,6 +28,7 @@ from planner.paths import (
     path_table,
     sequence_index,
 )
+from planner.study.offline import run_offline
 
 CIRCLE = load_map(Path(__file__).resolve().parents[2] / "maps" / "circle.yaml")
 FIELDS = ("steps", "end_heading", "n_turns", "window_flat", "end_flat")
@@ -251,7 +251,7 @@ def test_beyond_the_index_range_de_scores_every_trial_and_still_flies_the_refere
 
 
 def test_bench_de_prints_the_growth_table(capsys):
-    from planner import bench_de
+    from benchmarks import de as bench_de
 
     assert bench_de.main(["--horizons", "3", "10", "--stages", "1"]) == 0
     out = capsys.readouterr().out
@@ -264,7 +264,7 @@ def test_bench_de_prints_the_growth_table(capsys):
 
 
 def test_bench_de_bad_map_is_one_line_and_exit_2(capsys):
-    from planner import bench_de
+    from benchmarks import de as bench_de
 
     assert bench_de.main(["--map", "no-such-map", "--stages", "1"]) == 2
     err = capsys.readouterr().err

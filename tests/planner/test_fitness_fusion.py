@@ -7,10 +7,10 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from planner.config import PlannerConfig
-from planner.decsmu import Grid, _context
-from planner.fitness import INFEASIBLE_PENALTY, paper_fitness, r1_normaliser, score_paths
-from planner.fusion import comm_matrix, fuse_maps
-from planner.paths import path_geometry, path_table, sequence_index
+from planner.core.decsmu import Grid, _context
+from planner.core.fitness import INFEASIBLE_PENALTY, paper_fitness, r1_normaliser, score_paths
+from planner.core.fusion import comm_matrix, fuse_maps
+from planner.core.paths import path_geometry, path_table, sequence_index
 
 PAPER = PlannerConfig(fitness="paper")
 

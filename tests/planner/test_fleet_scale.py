@@ -3,7 +3,7 @@ as the whole-map core did, and a vehicle pushed beyond the grids is planned for,
 
 These are guided's (and paper's) cores: every config names its fitness, whatever the default.
 The reference is the previous core (main before this change), kept verbatim as
-planner.bench_fleet.WholeMapCore (the benchmark runs it beside the new one): dense
+benchmarks.fleet.WholeMapCore (the benchmark runs it beside the new one): dense
 (N, rows, cols) maps, a whole-map distance transform per UAV, all-pairs fusion. Same seed -> the
 same turns, positions, planned new cells, violations, maps and coverage, stage by stage.
 """
@@ -20,13 +20,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.ndimage import distance_transform_cdt
 
-from planner import fusion
-from planner.bench_fleet import WholeMapCore, random_small_case
+from benchmarks.fleet import WholeMapCore, random_small_case
 from planner.config import PlannerConfig
-from planner.decsmu import Grid, SwarmState, _context, coverage, fly_stage, initial_state, plan_stage
-from planner.fusion import PackedMaps, fuse_maps
-from planner.maps import load_map
-from planner.offline import run_offline
+from planner.core import fusion
+from planner.core.decsmu import Grid, SwarmState, _context, coverage, fly_stage, initial_state, plan_stage
+from planner.core.fusion import PackedMaps, fuse_maps
+from planner.core.maps import load_map
+from planner.study.offline import run_offline
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -53,7 +53,7 @@ def _two_islands():
 
 
 def _corner_starts(mission, n):
-    from planner.maps import MissionMap
+    from planner.core.maps import MissionMap
 
     return MissionMap("t", mission, None, (), "t").start_array(n)
 
@@ -271,7 +271,7 @@ def test_the_patches_equal_the_whole_map_grids_around_the_uav(seed):
 
 
 def test_local_searched_reads_one_uav_at_a_time_like_the_dense_maps():
-    """state.local_searched[i] (what planner.baselines reads) is UAV i's dense map; np.asarray all."""
+    """state.local_searched[i] (what planner.core.baselines reads) is UAV i's dense map; np.asarray all."""
     mission = _disc()
     cfg = PlannerConfig(fitness="guided")
     grid = Grid.for_config(mission, cfg)
@@ -284,7 +284,7 @@ def test_local_searched_reads_one_uav_at_a_time_like_the_dense_maps():
 
 
 def test_a_state_built_from_dense_maps_plans_and_fuses_like_the_old_core():
-    """SwarmState(positions, headings, dense maps, covered) (planner.baselines' tests build them so)."""
+    """SwarmState(positions, headings, dense maps, covered) (planner.core.baselines' tests build them so)."""
     mission = _blobs(6)
     cfg = PlannerConfig(comm_distance_cells=30.0, fitness="guided")
     grid = Grid.for_config(mission, cfg)

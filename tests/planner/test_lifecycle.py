@@ -1,4 +1,4 @@
-"""The vehicle lifecycle without sockets: what a vehicle is, what it flies, when it may fly (planner.lifecycle)."""
+"""The vehicle lifecycle without sockets: what a vehicle is, what it flies, when it may fly (planner.serve.lifecycle)."""
 
 from __future__ import annotations
 
@@ -12,12 +12,12 @@ from decsmu_base.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, fence_polygons, path_to_mission
 from planner.config import PlannerConfig
-from planner.conventions import Autopilot, vehicle_items
-from planner.decsmu import Grid
-from planner.fix import FixState
-from planner.lifecycle import Airframe, VehicleLife, climb_out_m, fence_items
-from planner.scheduler import Record, Say, Scheduler, SetCurrent, Upload
-from planner.uplinks import Send
+from planner.core.decsmu import Grid
+from planner.serve.conventions import Autopilot, vehicle_items
+from planner.serve.fix import FixState
+from planner.serve.lifecycle import Airframe, VehicleLife, climb_out_m, fence_items
+from planner.serve.scheduler import Record, Say, Scheduler, SetCurrent, Upload
+from planner.serve.uplinks import Send
 
 GEOREF = Georef(47.0, 8.0, 200.0, 120.0)
 CFG = PlannerConfig(n_uavs=1, stages=3)
@@ -243,7 +243,7 @@ def test_frames_outside_our_dialect_are_told_apart_by_the_sysid_in_the_frame():
     from pymavlink.dialects.v20 import ardupilotmega
 
     from mission_io.link import new_codec
-    from planner.fleet import _source_system
+    from planner.serve.fleet import _source_system
 
     sender = ardupilotmega.MAVLink(None, 7, 1)
     raw = ardupilotmega.MAVLink_ahrs_message(0, 0, 0, 0, 0, 0, 0).pack(sender)

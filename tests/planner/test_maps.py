@@ -1,4 +1,4 @@
-"""planner.maps: PNG and shape maps, georeference sidecars, starts, and every way a map file can be wrong."""
+"""planner.core.maps: PNG and shape maps, georeference sidecars, starts, and every way a map file can be wrong."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 from PIL import Image
 
 from decsmu_base.georef import Georef
+from planner.core.maps import MissionMap, Start, load_map
 from planner.errors import MapError, PlannerError
-from planner.maps import MissionMap, Start, load_map
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 PAPER_STARTS = (Start(30, 30, 0), Start(70, 30, 6), Start(70, 70, 4), Start(3, 96, 1))

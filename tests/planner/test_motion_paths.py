@@ -7,8 +7,16 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from planner.motion import HEADING_VECTORS, fly, mark_windows, straight_positions, window_offsets
-from planner.paths import PAD_OFFSET, all_sequences, decode_genes, gene_index, path_geometry, path_table, sequence_index
+from planner.core.motion import HEADING_VECTORS, fly, mark_windows, straight_positions, window_offsets
+from planner.core.paths import (
+    PAD_OFFSET,
+    all_sequences,
+    decode_genes,
+    gene_index,
+    path_geometry,
+    path_table,
+    sequence_index,
+)
 
 
 @pytest.mark.parametrize(

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from planner.config import PlannerConfig
-from planner.de import X_MAX, X_MIN, distinct_donors, run_de
-from planner.decsmu import Grid, _context, coverage, fly_stage, initial_state, plan_stage, plan_uav
-from planner.motion import HEADING_VECTORS
-from planner.offline import run_offline
+from planner.core.de import X_MAX, X_MIN, distinct_donors, run_de
+from planner.core.decsmu import Grid, _context, coverage, fly_stage, initial_state, plan_stage, plan_uav
+from planner.core.motion import HEADING_VECTORS
+from planner.study.offline import run_offline
 
 
 def disc(size=40, radius=15):

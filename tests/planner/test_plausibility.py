@@ -1,4 +1,4 @@
-"""The plausibility gate (planner/plausibility.py) alone and in the scheduler: a position or a
+"""The plausibility gate (planner/serve/plausibility.py) alone and in the scheduler: a position or a
 mission progress the vehicle cannot have flown is refused, counted, logged, and never searched."""
 
 from pathlib import Path
@@ -7,8 +7,8 @@ import numpy as np
 
 from mission_io.link import mavlink2
 from planner.config import PlannerConfig
-from planner.plausibility import PositionGate, distance_m, mission_distance_m, progress_refusal
-from planner.scheduler import Record, Say
+from planner.serve.plausibility import PositionGate, distance_m, mission_distance_m, progress_refusal
+from planner.serve.scheduler import Record, Say
 from tests.planner.test_scheduler import SPEEDUP, frame, position, reached, scheduler, uploads
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"

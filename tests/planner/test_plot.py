@@ -1,4 +1,4 @@
-"""planner.plot: real PNGs written and read back, and the Figures' legends, ticks and colours."""
+"""planner.replay.plot: real PNGs written and read back, and the Figures' legends, ticks and colours."""
 
 import numpy as np
 import pytest
@@ -7,7 +7,7 @@ from matplotlib.legend import Legend
 from PIL import Image
 
 from planner.errors import PlannerError
-from planner.plot import CELL_COLOURS, COVERAGE_LINES, DPI, plot_mission, uav_colours
+from planner.replay.plot import CELL_COLOURS, COVERAGE_LINES, DPI, plot_mission, uav_colours
 
 KEY = ["searched", "unsearched", "outside the mission", "start", "end"]
 

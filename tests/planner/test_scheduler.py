@@ -8,9 +8,9 @@ import numpy as np
 from mission_io.link import mavlink2, new_codec, parse_datagram
 from mission_io.missions import MAV_CMD_NAV_LOITER_UNLIM, MAV_CMD_NAV_WAYPOINT
 from planner.config import PlannerConfig
-from planner.decsmu import Grid
-from planner.maps import load_map
-from planner.scheduler import Record, Scheduler, SetCurrent, Upload
+from planner.core.decsmu import Grid
+from planner.core.maps import load_map
+from planner.serve.scheduler import Record, Scheduler, SetCurrent, Upload
 
 MAPS = Path(__file__).resolve().parents[2] / "maps"
 CIRCLE = load_map(MAPS / "circle.yaml")
@@ -187,7 +187,7 @@ def test_neighbour_tracks_are_compared_at_the_same_times():
 def test_a_plan_on_its_mission_keeps_sd_from_the_neighbours_after_its_own_remaining_waypoints(monkeypatch):
     """_maybe_plan hands plan_one the neighbours' positions at the times of the new stage's steps:
     after the planning vehicle's remaining waypoints (not from the neighbour's next waypoint)."""
-    import planner.scheduler as scheduler_module
+    import planner.serve.scheduler as scheduler_module
 
     s = scheduler(starts=((30, 30), (34, 30)))  # in range of each other
     for up in uploads(s.tick(0.0)):

@@ -1,4 +1,4 @@
-"""planner.served: planner serve's scheduler flying sim_vehicle's Flight in-process."""
+"""planner.serve.served: planner serve's scheduler flying sim_vehicle's Flight in-process."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from planner.bench import resolve_map
+from planner.catalogue import resolve_map
 from planner.config import PlannerConfig
-from planner.maps import load_map
-from planner.served import served_run
+from planner.core.maps import load_map
+from planner.serve.served import served_run
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def test_territory_covers_faster_than_guided_in_serves_loop(circle):
 
 
 def test_bench_territory_runs_the_served_loop(capsys):
-    from planner.bench_territory import main
+    from benchmarks.territory import main
 
     assert main(["--maps", "malta", "--fitness", "territory", "--stages", "4", "--jobs", "1", "--loop", "served"]) == 0
     out = capsys.readouterr().out

@@ -1,4 +1,4 @@
-"""planner.engine (in process, process pool, Dask cluster) and `planner sweep` (Fig. 6): rows,
+"""planner.study.engine (in process, process pool, Dask cluster) and `planner sweep` (Fig. 6): rows,
 resume, refusals, summary, plots; the same rows on a Dask LocalCluster as on the process pool."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ import os
 import pytest
 
 from planner.cli import main
-from planner.engine import TaskError, run_tasks
 from planner.errors import PlannerError
-from planner.plot import sweep_figure
-from planner.sweep import CSV_COLUMNS, read_rows, summarise
+from planner.replay.plot import sweep_figure
+from planner.study.engine import TaskError, run_tasks
+from planner.study.sweep import CSV_COLUMNS, read_rows, summarise
 
 # A tiny sweep: DE with a small population, a few stages, small H.
 TINY_CONFIG = "population_size: 10\ngenerations: 5\n"
@@ -191,7 +191,7 @@ def test_sweep_with_an_unreachable_scheduler_is_one_line_and_writes_nothing(tmp_
     import socket
 
     pytest.importorskip("distributed")
-    monkeypatch.setattr("planner.engine.CONNECT_TIMEOUT_S", 1.0)
+    monkeypatch.setattr("planner.study.engine.CONNECT_TIMEOUT_S", 1.0)
     with socket.socket() as s:  # a port the OS gave and nobody listens on any more
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

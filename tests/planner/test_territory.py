@@ -1,4 +1,4 @@
-"""The territory fitness (planner.territory): what a UAV's plan may depend on, sd, determinism,
+"""The territory fitness (planner.core.territory): what a UAV's plan may depend on, sd, determinism,
 its weights, and `paper` / `guided` unchanged by its hook in fitness.score_paths and decsmu._context."""
 
 from dataclasses import replace
@@ -6,14 +6,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from planner import decsmu, territory
-from planner.bench import resolve_map
+from planner.catalogue import resolve_map
 from planner.config import FITNESSES, PlannerConfig
-from planner.decsmu import Grid, _context, initial_state, plan_one, plan_stage
-from planner.fitness import INFEASIBLE_PENALTY, PlanContext, paper_fitness
-from planner.maps import load_map
-from planner.offline import run_offline
-from planner.territory import territory_context
+from planner.core import decsmu, territory
+from planner.core.decsmu import Grid, _context, initial_state, plan_one, plan_stage
+from planner.core.fitness import INFEASIBLE_PENALTY, PlanContext, paper_fitness
+from planner.core.maps import load_map
+from planner.core.territory import territory_context
+from planner.study.offline import run_offline
 
 TERR = PlannerConfig(fitness="territory")
 NOBODY = np.zeros((0, 7, 2), dtype=np.int64)
@@ -319,7 +319,7 @@ def test_weights_can_be_given_explicitly():
     mission = np.ones((30, 30), dtype=bool)
     grid = Grid.for_config(mission, TERR)
     u = grid.padded(mission)
-    from planner.territory import TERRITORY
+    from planner.core.territory import TERRITORY
 
     flat = territory_context(
         around_padded(grid, u, 15, 15), 15, 15, NOBODY, TERR, grid, replace(TERRITORY, enclosure=0.0)
@@ -328,8 +328,8 @@ def test_weights_can_be_given_explicitly():
 
 
 def test_stages_to_and_the_lane_yardstick():
-    from planner.baselines import lower_bound_stages
-    from planner.bench_efficiency import stages_to
+    from benchmarks.efficiency import stages_to
+    from planner.core.baselines import lower_bound_stages
 
     assert stages_to([0.5, 0.95, 0.99], 0.95) == 2 and stages_to([0.5, 0.9], 0.95) is None
     # DECSMU.md Sec. 7's straight-lane figures for issue 11's maps (4 UAVs, H = 7, r = 1, 99 %)
@@ -337,7 +337,7 @@ def test_stages_to_and_the_lane_yardstick():
 
 
 def test_the_lane_yardstick_with_travel_counts_the_flight_to_the_mission():
-    from planner.baselines import lower_bound_stages, travel_bound_stages
+    from planner.core.baselines import lower_bound_stages, travel_bound_stages
 
     disc = load_map(resolve_map("circle"))
     over = np.array([[30, 30, 0], [70, 30, 6], [70, 70, 4], [30, 70, 2]])  # every start over the disc
@@ -358,7 +358,7 @@ def test_the_lane_yardstick_with_travel_counts_the_flight_to_the_mission():
 
 
 def test_bench_territory_prints_a_row_per_map_and_fitness(capsys):
-    from planner.bench_territory import main
+    from benchmarks.territory import main
 
     assert main(["--maps", "malta", "--stages", "3", "--jobs", "1"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| malta |")]
@@ -366,7 +366,7 @@ def test_bench_territory_prints_a_row_per_map_and_fitness(capsys):
 
 
 def test_bench_territory_takes_planner_config_overrides_and_refuses_bad_ones(capsys):
-    from planner.bench_territory import main
+    from benchmarks.territory import main
 
     args = ["--maps", "island", "--fitness", "territory", "--stages", "20", "--jobs", "1"]
     assert main(args) == 0
@@ -390,7 +390,7 @@ def test_bench_territory_orderings_reorder_the_starts_and_refuse_what_is_not_an_
     """--orderings K: one row per map and fitness, K runs from the same start cells in K UAV
     orders (order 0 is the ordinary run), and their mean; the orders are the list's rolls, then
     every other permutation once; K outside 1..n! is a usage error."""
-    from planner.bench_territory import _one, main, ordering
+    from benchmarks.territory import _one, main, ordering
 
     orders = [ordering(4, k) for k in range(24)]
     assert orders[:4] == [(0, 1, 2, 3), (1, 2, 3, 0), (2, 3, 0, 1), (3, 0, 1, 2)] and len(set(orders)) == 24
@@ -414,7 +414,7 @@ def test_bench_territory_orderings_reorder_the_starts_and_refuse_what_is_not_an_
 def test_bench_territory_summarises_run_json(tmp_path, capsys):
     import json
 
-    from planner.bench_territory import main
+    from benchmarks.territory import main
 
     out = tmp_path / "r.json"
     out.write_text(json.dumps({"coverage_per_stage": [0.5, 0.96, 0.991], "config": {"fitness": "territory"}}))
@@ -451,8 +451,8 @@ def test_the_end_game_assignment_sends_a_uav_where_its_neighbour_is_not_needed()
 
 
 def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flyable_area():
-    from planner.motion import HEADING_VECTORS
-    from planner.paths import path_table
+    from planner.core.motion import HEADING_VECTORS
+    from planner.core.paths import path_table
 
     mission = np.ones((30, 30), dtype=bool)
     grid = Grid.for_config(mission, TERR)
@@ -474,7 +474,7 @@ def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flya
 
 
 def test_bench_params_start_from_the_defaults_in_every_task(monkeypatch):
-    from planner.bench_territory import _one
+    from benchmarks.territory import _one
 
     monkeypatch.setattr(territory, "TERRITORY", territory.TERRITORY)  # restored after the test
 
@@ -487,7 +487,7 @@ def test_bench_params_start_from_the_defaults_in_every_task(monkeypatch):
 
 
 def test_balanced_territories_split_the_unsearched_cells_evenly():
-    from planner.territory import _balanced, _own
+    from planner.core.territory import _balanced, _own
 
     u = np.zeros((60, 60), dtype=bool)
     u[10:50, 10:50] = True
@@ -500,7 +500,7 @@ def test_balanced_territories_split_the_unsearched_cells_evenly():
 
 
 def test_off_area_stages_counts_the_uav_stages_that_leave_the_flyable_area():
-    from planner.bench_territory import off_area_stages
+    from benchmarks.territory import off_area_stages
 
     cfg = PlannerConfig(horizon_steps=2, margin_cells=1)  # flyable cols -1..10, rows -1..5 of a 5 x 10 raster
     paths = np.zeros((2, 5, 2), dtype=np.int64)  # start + 2 stages of 2 moves
@@ -510,7 +510,7 @@ def test_off_area_stages_counts_the_uav_stages_that_leave_the_flyable_area():
 
 
 def test_stage_log_prints_a_row_per_stage_with_a_figure_per_uav(capsys):
-    from planner.bench_territory import main
+    from benchmarks.territory import main
 
     assert main(["--stage-log", "malta", "--stages", "3"]) == 0
     rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line[:3] in ("| 1", "| 2", "| 3")]
@@ -532,7 +532,7 @@ def test_a_paths_score_does_not_depend_on_the_order_of_its_window_cells(enclosur
     lists them otherwise than the tables do. H = 13 and r = 2 make windows large enough that
     float32 sums round differently in another order for the default enclosure (4.5625: weights in
     steps of 2^-10) and a non-dyadic one (4.56); with 4 (steps of 1/16) they did not."""
-    from planner.paths import path_geometry
+    from planner.core.paths import path_geometry
 
     cfg = PlannerConfig(fitness="territory", optimizer="de", horizon_steps=13, view_radius_cells=2)
     rng = np.random.default_rng(11)

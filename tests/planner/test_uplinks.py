@@ -8,9 +8,9 @@ from mission_io.client import MissionClient
 from mission_io.link import mavlink2
 from mission_io.missions import path_to_items, same_mission
 from mission_io.server import MissionServer
-from planner.scheduler import Record, Say, Upload
-from planner.uplinks import Send, Uplinks
-from tests.tools.wire import Wire
+from planner.serve.scheduler import Record, Say, Upload
+from planner.serve.uplinks import Send, Uplinks
+from testing.wire import Wire
 
 GEO = Georef(21.829324, -158.366117, 800.0, 120.0)
 CELLS_A = [(10, 10), (11, 11), (12, 12)]

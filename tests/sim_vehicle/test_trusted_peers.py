@@ -12,12 +12,12 @@ import time
 import pytest
 from conftest import START_LAT, START_LON
 
+from benchmarks.vehicle import _FLOODER
 from decsmu_base.georef import Georef
 from mission_io.link import Link, new_codec, parse_datagram
 from mission_io.link import mavlink2 as M
 from mission_io.missions import path_to_items
 from mission_io.protocol import MissionClient
-from sim_vehicle.bench import _FLOODER
 from sim_vehicle.vehicle import (
     MAX_PEERS,
     OWNER_TIMEOUT_S,
@@ -311,7 +311,7 @@ def test_a_fuzzed_count_from_the_owners_own_address_is_restarted_by_its_next_upl
 # -- 6. a flood cannot stall the clock, nor the owner's stream and uploads ----------------------------
 
 
-# the benchmark's flooder (sim_vehicle.bench --flood): half valid frames, half junk, at a given rate
+# the benchmark's flooder (benchmarks.vehicle --flood): half valid frames, half junk, at a given rate
 FLOODER = _FLOODER
 
 

@@ -1,0 +1,689 @@
+"""`planner serve`: DECSMU in closed loop over MAVLink, every frame recorded to MCAP.
+
+The thin I/O shell around the parts that tests drive on their own:
+
+- `planner.serve.fleet`: the vehicles (started here on OS-assigned ports, or connected to by
+  udpout / udpin / tcp URLs), told apart by sysid, their processes watched;
+- `planner.serve.scheduler`: the sans-IO DMPC loop (fed a vehicle, a message and the time; returns
+  uploads, set-currents, log events and lines for the user);
+- `planner.serve.uplinks`: the mission transfers (`mission_io.client`), one at a time per vehicle,
+  with the vehicle's own timeout waited out after a cancelled one, and the read-back;
+- `planner.serve.log` and `planner.serve.report`: the frames and events recorded, the
+  ServeResult, the per-stage status.
+
+One thread, one select loop. Timeouts: for vehicles serve started, the mission protocol's item
+timeout is scaled to the speed-up (they run their timers at it too); for every other vehicle it
+is the spec's 1500 ms of wall time (`upload_item_timeout_s` to change it), whatever speed-up the
+simulation runs at. Every mission ends with NAV_LOITER_UNLIM at its last cell, so a vehicle
+whose planner falls behind or dies circles inside the flyable area; at the end (or Ctrl-C)
+vehicles serve connected to are left loitering there, its own are stopped.
+
+The live view (`foxglove_port`, `planner.serve.live`) subscribes to the recorder: it gets every
+location, GeoJSON and event message the log gets, as the same bytes, and its server runs on
+threads of its own, so the loop never waits for a viewer.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from decsmu_base.headings import compass_deg_to_heading
+from decsmu_base.text import plural
+from mission_io.client import MissionClient
+from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, mavlink2, target_of
+from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
+from mission_io.recorder import (
+    GEOJSON_SCHEMA,
+    LOCATION_FIX_SCHEMA,
+    MAP_AREA_TOPIC,
+    PLAN_PATHS_TOPIC,
+    Recorder,
+    RecorderError,
+    location_topic,
+)
+from mission_io.signing import Signing
+from planner.config import MAX_SPEEDUP, PlannerConfig
+from planner.core.decsmu import Grid
+from planner.core.maps import MissionMap
+from planner.errors import PlannerError
+from planner.serve.fleet import Fleet, FleetVehicle, expected_vehicles, own_vehicle_specs
+from planner.serve.lifecycle import VehicleLife, climb_out_m, fence_items
+from planner.serve.log import (
+    SEARCHED_TOPIC,
+    STATUS_TOPIC,
+    VEHICLES_TOPIC,
+    FrameRecorder,
+    read_resume_state,
+    write_header,
+)
+from planner.serve.report import ServeResult, StageReporter
+from planner.serve.scheduler import Record, Say, Scheduler, SetCurrent, Upload
+from planner.serve.uplinks import Send, Uplinks, item_timeouts_s
+
+__all__ = ["Daemon", "ServeResult", "check_not_resumed_log", "resolve_speedup", "serve"]
+
+HEARTBEAT_PERIOD_S = 1.0
+UNSIGNED_WARNING = (
+    "warning: telemetry is unauthenticated (no --signing-key): anyone who can reach these links can forge "
+    "what the vehicles report; implausible positions and progress are refused, forgery is stopped by "
+    "signing (README.md, Security: MAVLink 2 signing)"
+)
+
+
+class _Stop(BaseException):
+    """SIGTERM, turned into a clean stop like Ctrl-C (a BaseException, as KeyboardInterrupt is:
+    no `except Exception` on its way swallows it); also raised by the loop for a stop signal whose
+    own exception was dropped (_signals_stop)."""
+
+
+def resolve_speedup(cfg: PlannerConfig, cell_size_m: float) -> float:
+    """The configured speed-up, or (None) the one that makes a cell of flight take 50 ms of wall time
+    (at most what sim_vehicle runs)."""
+    if cfg.speedup is not None:
+        return cfg.speedup
+    return min(MAX_SPEEDUP, cell_size_m / cfg.airspeed_m_s / 0.05)
+
+
+def _live_view(mission_map: MissionMap, own_sysids: range | list[int], host: str | None, port: int) -> Any:
+    """The Foxglove live view's server (planner.serve.live), its topics announced; a port in use fails here."""
+    from planner.serve.live import DEFAULT_HOST, LiveView
+
+    return LiveView(
+        host or DEFAULT_HOST,
+        port,
+        name=f"planner serve {mission_map.name}",
+        topics={
+            MAP_AREA_TOPIC: GEOJSON_SCHEMA,
+            SEARCHED_TOPIC: GEOJSON_SCHEMA,
+            PLAN_PATHS_TOPIC: GEOJSON_SCHEMA,
+            "/planner/stage": "decsmu.Stage",
+            STATUS_TOPIC: "decsmu.Status",
+            **{location_topic(sysid): LOCATION_FIX_SCHEMA for sysid in own_sysids},
+        },
+    )
+
+
+class Daemon:
+    """The closed loop. `run()` returns a ServeResult; vehicles we started are stopped at the end."""
+
+    def __init__(
+        self,
+        mission_map: MissionMap,
+        cfg: PlannerConfig,
+        *,
+        log_path: Path,
+        vehicle_urls: list[str] | None = None,
+        out_urls: list[str] | None = None,
+        resume_log: str | Path | None = None,
+        log_errors: str = "warn",
+        keep_tracks: bool = True,
+        on_status: Callable[[str, int], None] | None = None,
+        verbose: bool = False,
+        on_message: Callable[[str], None] | None = None,
+        signing_key: str | Path | None = None,
+        foxglove_port: int | None = None,
+        foxglove_host: str | None = None,
+        log_exists: str = "fail",
+    ) -> None:
+        check_not_resumed_log(resume_log, log_path)
+        if mission_map.georef is None:
+            raise PlannerError(
+                f"map {mission_map.source}: serve needs a georeference (a YAML beside the map, see README)"
+            )
+        if log_errors not in ("warn", "stop"):
+            raise PlannerError(f"--log-errors {log_errors!r}: expected warn or stop")
+        self.map = mission_map
+        self.georef = mission_map.georef
+        self.cfg = cfg
+        self.grid = Grid.for_config(mission_map.mission, cfg)
+        self.speedup = resolve_speedup(cfg, self.georef.cell_size_m)
+        cell_wall_s = self.georef.cell_size_m / cfg.airspeed_m_s / self.speedup
+        self.own_item_timeout_s, self.other_item_timeout_s = item_timeouts_s(cfg, cell_wall_s)
+        self.on_status = on_status
+        self.verbose = verbose
+        self.on_message = on_message
+        self.vehicle_urls = vehicle_urls or []
+        self.out_urls = out_urls or []
+        self.resume_log = resume_log
+        self.keep_tracks = keep_tracks
+        if resume_log is not None and not self.vehicle_urls:
+            raise PlannerError("--resume continues with the vehicles of the crashed run: give them with --vehicle URL")
+        self.resume_state = read_resume_state(resume_log) if resume_log is not None else None
+        # One signing state for every link: the ground station's one timestamp clock and stream set.
+        self.signing_key = Path(signing_key).resolve() if signing_key is not None else None
+        self.signing = (
+            Signing.from_key_file(signing_key, sysid=GCS_SYSTEM_ID, component=GCS_COMPONENT_ID)
+            if signing_key is not None
+            else None
+        )
+        self.result = ServeResult(cfg, mission_map.n_mission_cells, str(log_path))
+        self._heard_any = False
+        self.gcs: list[Link] = []
+        self.scheduler: Scheduler | None = None
+        self._stop_signalled = False  # set by SIGINT or SIGTERM (_signals_stop)
+        self.uplinks: Uplinks | None = None
+        self.reporter: StageReporter | None = None
+        self.lives: list[VehicleLife | None] = []
+        self._clients: dict[
+            int, MissionClient
+        ] = {}  # per vehicle index (_client)  # planner.serve.lifecycle, per vehicle (None: own, airborne)
+        # The vehicle URLs first, then the live view: a bad URL or a port in use fails here, before
+        # a vehicle starts or a log is made.
+        expected = expected_vehicles(self.vehicle_urls, cfg.n_uavs)
+        self.live = None
+        if foxglove_port is not None:
+            own = [] if self.vehicle_urls else range(1, cfg.n_uavs + 1)  # others' sysids: known when heard
+            self.live = _live_view(mission_map, own, foxglove_host, foxglove_port)
+        try:
+            self.recorder = Recorder(
+                log_path,
+                profile="decsmu",
+                on_error=self._log_failed if log_errors == "warn" else None,
+                on_record=self.live.publish if self.live is not None else None,
+                exists=log_exists,
+            )
+            self.result.log_path = str(self.recorder.path)  # the file written (a suffixed name: see Recorder)
+            self._log_created = _file_identity(self.recorder.path)
+        except BaseException:
+            if self.live is not None:
+                self.live.close()
+            raise
+        self.frame_recorder = FrameRecorder(self.recorder, self.result.frames, cfg, self.signing, self._say)
+        self.fleet = Fleet(self.frame_recorder.open_link, expected=expected, warn=self._say)
+
+    # --- recording ----------------------------------------------------------------------------
+
+    def _log_failed(self, error: RecorderError) -> None:
+        self.result.log_error = str(error)
+        self._say(f"warning: recording stopped, the mission goes on: {error}")
+
+    def _links(self) -> list[Link]:
+        return [*self.fleet.links, *self.gcs]
+
+    def _frames_rejected(self) -> int:
+        return sum(sum(link.rejected.values()) for link in self._links())
+
+    def _say(self, text: str, detail: bool = False) -> None:
+        """A line for the user: warnings always, details with -v."""
+        if detail and not self.verbose:
+            return
+        if self.on_message is not None:
+            self.on_message(text)
+        else:
+            print(text, file=sys.stderr)
+
+    # --- start-up -----------------------------------------------------------------------------
+
+    def _start_vehicles(self) -> None:
+        if self.vehicle_urls:
+            self.fleet.connect(self.vehicle_urls)
+        else:
+            self.fleet.start_own(
+                own_vehicle_specs(
+                    self.map,
+                    self.cfg,
+                    self.speedup,
+                    item_timeout_s=self.own_item_timeout_s,
+                    signing_key=self.signing_key,
+                )
+            )
+        position_interval_s = (
+            self.georef.cell_size_m / self.cfg.airspeed_m_s / self.cfg.positions_per_cell / self.speedup
+        )
+        self.fleet.wait_until_complete(
+            self._received,
+            position_interval_s=position_interval_s,
+            fix_timeout_s=self.cfg.ready_timeout_s if self.vehicle_urls else 0.0,
+        )
+        self.fleet.check_starts(self.grid, self.georef)
+
+    # --- the vehicle lifecycle (planner.serve.lifecycle) ----------------------------------------------
+
+    def _prepare(self) -> None:
+        """Each vehicle's parameters, fix, fence and readiness (takeoff) or flight (no takeoff),
+        before the first stage is planned. Serve's own airborne vehicles need none of it."""
+        cfg = self.cfg
+        fence = fence_items(self.grid, self.georef) if cfg.fence_on else None
+        for v in self.fleet.vehicles:
+            if v.own and not cfg.takeoff and fence is None:
+                self.lives.append(None)
+                continue
+            life = VehicleLife(
+                v.index, v.name, v.sysid, v.heartbeat, cfg, self.georef,
+                takeoff=cfg.takeoff, read_params=not v.own, fence_items=fence, client=self._client(v), fix=v.fix,
+            )  # fmt: skip
+            life.position = v.early_positions[-1]
+            self.lives.append(life)
+        lives = [life for life in self.lives if life is not None]
+
+        def waiting() -> list[VehicleLife]:
+            for v, code in self.fleet.exited():
+                raise PlannerError(f"{v.name} exited with code {code} before its mission")
+            return [life for life in lives if not life.prepared]
+
+        late = self._run_lives(lives, waiting)
+        if late:
+            raise PlannerError(
+                f"{late[0].name} (sysid {late[0].sysid}): not ready within {cfg.ready_timeout_s:g} s: "
+                f"waiting for {late[0].waiting_for()}"
+            )
+        for life in lives:
+            v = self.fleet.vehicles[life.index]
+            # Where it stands or what it flew before serve took it over is not the search.
+            v.early_positions = [] if cfg.takeoff else [life.position]
+            self.result.vehicles.append(self._describe(life))
+
+    def _describe(self, life: VehicleLife) -> dict[str, Any]:
+        """The start line of one vehicle (what it is, what it flies and where each figure came from), logged."""
+        frame = "fixed wing" if life.autopilot.fixed_wing else f"MAV_TYPE {life.heartbeat.type}"
+        self._say(f"{life.name} (sysid {life.sysid}): {life.autopilot.name}, {frame}; {life.airframe.describe()}")
+        turn_radius_m, cell_m = life.airframe.turn_radius_m, self.georef.cell_size_m
+        if turn_radius_m * math.tan(math.radians(22.5)) > 0.5 * cell_m:
+            self._say(
+                f"warning: {life.name} turns on a radius of {turn_radius_m:.0f} m: a 45-degree grid turn needs more "
+                f"than half a {cell_m:g} m cell"
+            )
+        data = {"sysid": life.sysid, "autopilot": life.autopilot.name, "fixed_wing": life.autopilot.fixed_wing}
+        data.update(life.airframe.to_json())
+        self.recorder.record_event("/planner/vehicle", data, time.time_ns())
+        return data
+
+    def _configure_scheduler(self, scheduler: Scheduler) -> None:
+        """The lifecycle's figures and conventions into the scheduler, and the takeoffs' first stages."""
+        for life in self.lives:
+            if life is None:
+                continue
+            scheduler.set_airspeed(life.index, life.airframe.airspeed_m_s)
+            scheduler.set_conventions(
+                life.index,
+                home_is_item0=life.autopilot.home_is_item0,
+                keeps_current=life.autopilot.keeps_current_on_upload,
+                home=life.home,
+            )
+            if self.cfg.takeoff:
+                col, row, heading = self._climb_out(life)
+                scheduler.set_launch(life.index, col, row, heading)
+
+    def _climb_out(self, life: VehicleLife) -> tuple[int, int, int]:
+        """Where a takeoff along the vehicle's heading levels off at the mission's altitude (the cell
+        and the grid heading its first stage starts with)."""
+        p = life.position
+        compass_deg = p.hdg / 100.0 if p.hdg != 65535 else 0.0
+        col_f, row_f = self.georef.latlon_to_cell_frac(p.lat / 1e7, p.lon / 1e7)
+        d_cells = climb_out_m(self.georef.altitude_m) / self.georef.cell_size_m
+        col_f += d_cells * math.sin(math.radians(compass_deg))
+        row_f -= d_cells * math.cos(math.radians(compass_deg))
+        col, row = self.grid.clamp_flyable(math.floor(col_f), math.floor(row_f))
+        return col, row, compass_deg_to_heading(compass_deg)
+
+    def _apply_life(self, life: VehicleLife, actions: list) -> None:
+        now_ns = time.time_ns()
+        for action in actions:
+            if isinstance(action, Send):
+                life.client.send_all(action.messages)
+            elif isinstance(action, Record):
+                self.recorder.record_event(action.topic, action.data, now_ns, schema_name=action.schema)
+                if action.topic == "/planner/vehicle_auto" and self.scheduler is not None:
+                    self.scheduler.progress(life.index, time.monotonic())  # it starts flying its mission now
+                if action.topic == "/planner/fence_breach":
+                    self.result.fence_breaches += 1
+            elif isinstance(action, Say):
+                self._say(action.text, action.detail)
+
+    def _finish(self) -> None:
+        """After the last stage: each vehicle with a lifecycle does what --on-finish says, until done."""
+        lives = [life for life in self.lives if life is not None]
+        how = self.cfg.on_finish
+        if how == "loiter" or not lives:
+            return
+        now = time.monotonic()
+        for send in self.uplinks.cancel(now):  # a read-back still running: the vehicle holds its mission
+            self.uplinks[send.index].client.send_all(send.messages)
+        for life in lives:
+            self._apply_life(life, life.finish(how, now))
+
+        late = self._run_lives(lives, lambda: [life for life in lives if life.phase != "done"])
+        if late:
+            names = ", ".join(life.name for life in late)
+            self._say(f"warning: --on-finish {how}: {names} not done within {self.cfg.ready_timeout_s:g} s")
+            return
+        self._say(f"--on-finish {how}: every vehicle done", detail=True)
+
+    def _run_lives(self, lives: list[VehicleLife], waiting: Callable[[], list[VehicleLife]]) -> list[VehicleLife]:
+        """Feed the lifecycles the vehicles' frames (recorded, forwarded) and the time until
+        `waiting()` is empty, or ready_timeout_s of wall time passed: those still waiting then."""
+        deadline = time.monotonic() + self.cfg.ready_timeout_s
+        next_beat = 0.0
+        while late := waiting():
+            if self._stop_signalled:
+                raise _Stop()
+            now = time.monotonic()
+            if now > deadline:
+                return late
+            if now >= next_beat:
+                self.fleet.heartbeat()
+                next_beat = now + HEARTBEAT_PERIOD_S
+            for life in lives:
+                self._apply_life(life, life.poll(now))
+            self.fleet.select(0.01, also=self.gcs)
+            now = time.monotonic()
+            for v, _link, msg in self.fleet.poll():
+                self._received(v, msg)
+                life = self.lives[v.index] if v is not None else None
+                if life is not None:
+                    self._apply_life(life, life.on_message(msg, now))
+            self._pump_gcs()
+        return []
+
+    def _client(self, v: FleetVehicle) -> MissionClient:
+        """Vehicle v's one mission client (lifecycle and stage loop alike): one transfer at a time,
+        and the wait after a cancelled one is remembered across both."""
+        if v.index not in self._clients:
+            timeout = self.own_item_timeout_s if v.own else self.other_item_timeout_s
+            self._clients[v.index] = MissionClient(
+                v.link, v.sysid, item_timeout_s=timeout, retries=self.cfg.upload_retries
+            )
+        return self._clients[v.index]
+
+    def _make_scheduler(self, now: float) -> None:
+        vehicles = self.fleet.vehicles
+        own = all(v.own for v in vehicles)
+        scheduler = Scheduler(
+            self.grid,
+            self.georef,
+            self.cfg,
+            len(vehicles),
+            speedup=self.speedup,
+            names=[v.name for v in vehicles],
+            # a back-off long enough for a vehicle's own transfer timeout
+            backoff_scale=1.0 if not own else max(0.05, self.own_item_timeout_s / DEFAULT_ITEM_TIMEOUT_S),
+            keep_tracks=self.keep_tracks,
+        )
+        for v in vehicles:
+            scheduler.identify(v.index, v.sysid, now)
+        self.uplinks = Uplinks(
+            scheduler,
+            [self._client(v) for v in vehicles],
+            verify=self.cfg.upload_verify,
+            horizon_steps=self.cfg.horizon_steps,
+        )
+        self._configure_scheduler(scheduler)
+        self.reporter = StageReporter(
+            scheduler,
+            self.recorder,
+            self.result,
+            frames_rejected=self._frames_rejected,
+            on_status=self.on_status,
+        )
+        self.scheduler = scheduler
+        self._record_vehicles()
+        if self.resume_state is not None:
+            self._resume(now)
+        for v in vehicles:
+            for msg in v.early_positions:
+                self._apply(scheduler.on_message(v.index, msg, now))
+            v.early_positions = []
+
+    def _record_vehicles(self) -> None:
+        """`VEHICLES_TOPIC`: which frames are whose (replay marks the same positions serve applies)."""
+        vehicles = [
+            {
+                "sysid": v.sysid,
+                "link": v.name,
+                "own": v.own,
+                # the positions heard before planning that serve applies now: [lat e7, lon e7, time_boot_ms]
+                "early": [[m.lat, m.lon, m.time_boot_ms] for m in v.early_positions],
+            }
+            for v in self.fleet.vehicles
+        ]
+        self.recorder.record_event(VEHICLES_TOPIC, {"vehicles": vehicles}, time.time_ns(), schema_name="decsmu.Event")
+
+    def _resume(self, now: float) -> None:
+        state, scheduler = self.resume_state, self.scheduler
+        by_sysid = {v.sysid: v.index for v in self.fleet.vehicles}
+        unknown = sorted(set(by_sysid) - set(state.positions))
+        if unknown:
+            self._say(f"--resume: sysid {unknown} flew nothing in {self.resume_log}; it starts with an empty map")
+        state.apply(scheduler, self.georef, by_sysid, now)
+        self.reporter.resumed(self.resume_log, state.stages, time.time_ns())
+        self._say(
+            f"resumed {self.resume_log}: {plural(len(state.stages), 'stage')} flown, coverage {100 * scheduler.coverage():.2f} %"
+        )
+
+    # --- the loop -----------------------------------------------------------------------------
+
+    def _apply(self, actions: list) -> None:
+        now_ns = time.time_ns()
+        for action in actions:
+            if isinstance(action, Send):
+                self.uplinks[action.index].client.send_all(action.messages)
+            elif isinstance(action, Upload):
+                self.uplinks.queue(action)
+            elif isinstance(action, SetCurrent):
+                v = self.fleet.vehicles[action.index]
+                v.link.send(mavlink2.MAVLink_mission_set_current_message(v.sysid, 1, action.seq))
+            elif isinstance(action, Record):
+                self.recorder.record_event(action.topic, action.data, now_ns, schema_name=action.schema)
+                if action.topic == "/planner/upload" and action.data.get("ok"):
+                    self.recorder.record_geojson("/plan/paths", self.scheduler.paths_geojson(), now_ns)
+                    index = self.scheduler.index_of(action.data["sysid"])
+                    life = self.lives[index] if self.lives else None
+                    if life is not None:  # its first mission (the takeoff) is on board: arm it
+                        self._apply_life(life, life.mission_uploaded(time.monotonic()))
+            elif isinstance(action, Say):
+                self._say(action.text, action.detail)
+        self.reporter.report()
+
+    def _pump(self, timeout_s: float) -> None:
+        self.fleet.select(timeout_s, also=self.gcs)
+        now = time.monotonic()
+        for v, link, msg in self.fleet.poll():
+            self._received(v, msg)
+            if v is None:
+                continue
+            self._apply(self.uplinks.handle(v.index, msg, now))
+            self._apply(self.scheduler.on_message(v.index, msg, now))
+            life = self.lives[v.index] if self.lives else None
+            if life is not None:
+                self._apply_life(life, life.on_message(msg, now))
+        self._pump_gcs()
+
+    def _received(self, v: FleetVehicle | None, msg: mavlink2.MAVLink_message) -> None:
+        """Every frame received from a vehicle link: logged, forwarded to the ground stations (--out)."""
+        raw = bytes(msg.get_msgbuf())
+        self.frame_recorder.record(msg, "rx", v.name if v else "unknown", raw)
+        for gcs in self.gcs:
+            gcs.send_raw(raw, target_system=0)  # a watching ground station sees everything
+        if v is not None and msg.get_srcSystem() == v.sysid:
+            self._heard_any = True
+            if msg.get_type() == "GLOBAL_POSITION_INT":
+                self.recorder.record_location(v.sysid, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0, time.time_ns())
+
+    def _pump_gcs(self) -> None:
+        """Frames from a watching ground station (--out) go to the vehicle they are for."""
+        for gcs in self.gcs:
+            for msg in gcs.poll():
+                raw = bytes(msg.get_msgbuf())
+                self.frame_recorder.record(msg, "rx", "gcs", raw)
+                target = target_of(msg)
+                for link in {id(v.link): v.link for v in self.fleet.vehicles if target in (0, v.sysid)}.values():
+                    link.send_raw(raw, target_system=target)
+
+    def _check_liveness(self, now: float) -> None:
+        scheduler = self.scheduler
+        for v, code in self.fleet.exited():
+            self._apply(scheduler.vehicle_lost(v.index, f"its process exited with code {code}", now))
+        self._apply(scheduler.check_silence(now))
+        if not scheduler.alive():
+            raise PlannerError("every vehicle is lost")
+
+    def _loop(self) -> None:
+        next_beat = 0.0
+        while True:
+            if self._stop_signalled:
+                raise _Stop()
+            now = time.monotonic()
+            if now >= next_beat:
+                self.fleet.heartbeat()
+                for gcs in self.gcs:
+                    gcs.send_heartbeat()
+                self._check_liveness(now)
+                self.reporter.record_status(time.time_ns())
+                next_beat = now + HEARTBEAT_PERIOD_S
+            self._apply(self.uplinks.poll(now))
+            self._apply(self.scheduler.tick(now))
+            self._apply(self.uplinks.poll(now))
+            for life in self.lives:
+                if life is not None:
+                    self._apply_life(life, life.poll(now))
+            if self.scheduler.finished:
+                return
+            self._pump(0.005)
+
+    def run(self) -> ServeResult:
+        with _signals_stop(self):
+            self._run()
+        return self.result
+
+    def _run(self) -> None:
+        try:
+            if self.live is not None:
+                self._say(f"live view: {self.live.url} (Foxglove: Open connection, Foxglove WebSocket)")
+            if self.signing is None:
+                self._say(UNSIGNED_WARNING)
+            write_header(self.recorder, self.map, self.cfg, self.speedup, time.time_ns())
+            # the key's public fingerprint only: the key itself never reaches the log
+            self.recorder.add_metadata(
+                "signing",
+                {
+                    "enabled": str(self.signing is not None),
+                    "key_fingerprint": self.signing.fingerprint if self.signing is not None else "",
+                },
+            )
+            for url in self.out_urls:
+                self.gcs.append(self.frame_recorder.open_link(url, "gcs"))
+            self._start_vehicles()
+            self._prepare()
+            self._make_scheduler(time.monotonic())
+            self._loop()
+            self._finish()
+        except (KeyboardInterrupt, _Stop):
+            self.result.interrupted = True
+        finally:
+            try:
+                self._shutdown()
+            finally:
+                if self.live is not None:  # after the summary: a viewer sees it
+                    self.live.close()
+
+    def _shutdown(self) -> None:
+        self.frame_recorder.closing = True  # a failed recording (--log-errors stop) no longer raises
+        if _main_thread():  # a second Ctrl-C must not leave vehicles running or the log unfinished
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        r = self.result
+        if self.scheduler is not None:
+            r.take(self.scheduler, self.uplinks)
+            # Cancel a transfer still running: the vehicle keeps the mission it holds (ending in a loiter).
+            for send in self.uplinks.cancel(time.monotonic()):
+                self.uplinks[send.index].client.send_all(send.messages)
+        for link in self._links():
+            r.frames_rejected.update(link.rejected)
+        r.signing = self.signing is not None
+        if self.signing is not None:
+            self.signing.save()
+            for text in self.signing.warnings:
+                self._say(f"warning: {text}")
+        self.fleet.close()
+        for gcs in self.gcs:
+            gcs.close()
+        try:
+            if self.reporter is not None:
+                self.reporter.close(time.time_ns())
+            self.recorder.record_event(
+                "/planner/summary",
+                {k: val for k, val in r.to_json().items() if k not in ("config", "paths")},
+                time.time_ns(),
+                schema_name="decsmu.Summary",
+            )
+            self.recorder.close()
+        except RecorderError as exc:  # --log-errors stop: the mission stopped with the log
+            r.log_error = str(exc)
+        if not self._heard_any:  # nobody ever answered: a log of our own heartbeats helps no one
+            self._remove_own_log()
+
+    def _remove_own_log(self) -> None:
+        """Unlink the log, only if it is still the file this run created (never one it read, or
+        one that replaced it meanwhile)."""
+        path = Path(self.result.log_path)
+        if self._log_created is not None and _file_identity(path) == self._log_created:
+            path.unlink(missing_ok=True)
+
+
+def _file_identity(path: str | Path) -> tuple[int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def check_not_resumed_log(resume_log: str | Path | None, log_path: str | Path) -> None:
+    """`--resume X --log X` (or X through a symlink, another spelling): the log a run continues is
+    read, never written; refused before anything is opened."""
+    if resume_log is None:
+        return
+    same = Path(resume_log).resolve() == Path(log_path).resolve()
+    if not same and os.path.exists(resume_log) and os.path.lexists(log_path):
+        try:
+            same = os.path.samefile(resume_log, log_path)
+        except OSError:
+            same = False
+    if same:
+        raise PlannerError(
+            f"--log {log_path} is the log --resume {resume_log} continues: it is read, never written; "
+            "give another --log (or none: a new name is chosen)"
+        )
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+@contextmanager
+def _signals_stop(daemon: Daemon) -> Iterator[None]:
+    """Inside (on the main thread), SIGINT raises KeyboardInterrupt (where Python's own handler had
+    it) and SIGTERM `_Stop`, and both set daemon._stop_signalled, which its loop checks each turn:
+    Python prints and drops an exception raised while it runs a finalizer (__del__, a weakref
+    callback), and a signal's handler can run there. Both handlers are restored after."""
+    if not _main_thread():
+        yield
+        return
+
+    def stop(signum: int, _frame: object) -> None:
+        daemon._stop_signalled = True
+        raise KeyboardInterrupt() if signum == signal.SIGINT else _Stop()
+
+    handlers = signal.getsignal(signal.SIGINT), signal.signal(signal.SIGTERM, stop)
+    if handlers[0] is signal.default_int_handler:  # not where SIGINT is ignored (a background job) or taken
+        signal.signal(signal.SIGINT, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+
+
+def serve(mission_map: MissionMap, cfg: PlannerConfig, **options: Any) -> ServeResult:
+    """Run the closed loop (see the module docstring) and return what happened; `options` are Daemon's."""
+    return Daemon(mission_map, cfg, **options).run()
