@@ -4,9 +4,9 @@ with few stages, the measures they print, and bad input."""
 import numpy as np
 import pytest
 
+from benchmarks import baselines, efficiency
 from benchmarks.efficiency import planners, sd_conflicts, stages_to, turns_in
 from planner import config
-from benchmarks import baselines, efficiency
 from planner.config import PlannerConfig
 from planner.core.baselines import BASELINES, lower_bound_stages
 

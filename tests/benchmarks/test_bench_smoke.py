@@ -1,5 +1,5 @@
 """Smoke tests of the Table 1, speed and serve benchmarks with few stages, its tables as
-BENCHMARKS.md Sec. 2 shows them, and its maps found in an installed wheel (issue 10, item 7)."""
+BENCHMARKS.md ("Planning speed and memory") shows them, and its maps found in an installed wheel (issue 10, item 7)."""
 
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks import serve, speed, table1
 from benchmarks.table1 import VARIANTS
 from planner.catalogue import maps_dir
-from benchmarks import serve, speed, table1
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -33,8 +33,8 @@ def _markdown_tables(text: str) -> list[list[list[str]]]:
     return tables
 
 
-def _section(text: str, number: int) -> str:
-    return text.split(f"\n## {number}. ", 1)[1].split("\n## ", 1)[0]
+def _section(text: str, heading: str) -> str:
+    return text.split(f"\n## {heading}\n", 1)[1].split("\n## ", 1)[0]
 
 
 def test_bench_runs_1_with_few_stages(tmp_path, capsys):
@@ -49,10 +49,10 @@ def test_bench_runs_1_with_few_stages(tmp_path, capsys):
 
 
 def test_bench_speed_prints_the_tables_of_benchmarks_md(capsys):
-    """--stages 1: every measurement once; the three tables have the columns and rows of Sec. 2."""
+    """--stages 1: every measurement once; the three tables have the columns and rows of BENCHMARKS.md."""
     assert speed.main(["--stages", "1"]) == 0
     got = _markdown_tables(capsys.readouterr().out)
-    doc = _markdown_tables(_section((ROOT / "BENCHMARKS.md").read_text(encoding="utf-8"), 2))
+    doc = _markdown_tables(_section((ROOT / "BENCHMARKS.md").read_text(encoding="utf-8"), "Planning speed and memory"))
     assert len(got) == len(doc) == 3
     figures, by_h, by_nu = got
     # the figure table: the same header, the same figures (the doc's are of 100-stage runs), a number in each
@@ -124,7 +124,8 @@ def test_an_installed_wheel_finds_its_maps(tmp_path):
     ).stdout.split()
     assert where == [str(site / "planner" / "catalogue.py"), str(site / "planner" / "canonical_maps")]
     run = subprocess.run(
-        [sys.executable, "-m", "planner", "run", "--map", "circle", "--stages", "1", "-q", "--json", "r.json"],
+        [sys.executable, "-m", "planner", "run", "--map", str(site / "planner" / "canonical_maps" / "circle.yaml")]
+        + ["--stages", "1", "-q", "--json", "r.json"],
         capture_output=True,
         text=True,
         cwd=elsewhere,

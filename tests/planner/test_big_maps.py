@@ -7,8 +7,10 @@ import json
 import struct
 import subprocess
 import sys
+import time
 import zlib
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -313,11 +315,15 @@ def test_a_short_run_tells_no_estimate(tmp_path, capsys):
     assert json.loads(out.read_text())["coverage"] > 0
 
 
-def test_the_estimate_is_near_a_measured_stage(tmp_path):
+def test_the_estimate_is_near_a_measured_stage(tmp_path, monkeypatch):
     """A real 900 x 900 run: the estimate within a factor of 3 of the measured median stage. The
     UAVs start on the disc (from the corners, 167 cells off it, a guided UAV's first stages also
-    search the box out to the disc: the estimate leaves that out, budget's docstring says so)."""
+    search the box out to the disc: the estimate leaves that out, budget's docstring says so).
+    Stages are timed in this thread's CPU time, so other jobs on the machine do not move the figure."""
+    from planner.study import offline
     from planner.study.offline import run_offline
+
+    monkeypatch.setattr(offline, "time", SimpleNamespace(perf_counter=time.thread_time))
 
     side = 900
     yy, xx = np.mgrid[0:side, 0:side]

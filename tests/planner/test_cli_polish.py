@@ -46,7 +46,7 @@ def _subparsers():
 
 def test_every_option_of_every_subcommand_says_what_it_does_and_its_default():
     commands = _subparsers()
-    assert set(commands) == {"run", "serve", "bench", "sweep", "keygen", "replay"}
+    assert set(commands) == {"run", "serve", "sweep", "keygen", "replay"}
     for name, sub in commands.items():
         for action in sub._actions:
             if isinstance(action, argparse._HelpAction) or not action.option_strings:
@@ -230,7 +230,13 @@ def test_bench_progress_without_a_terminal(tmp_path):
     cfg = tmp_path / "c.yaml"
     cfg.write_text("stages: 2\nn_uavs: 2\npopulation_size: 8\ngenerations: 4\n")
     out = tmp_path / "t.md"
-    proc = _planner("bench", "--runs", "1", "--maps", "circle", "--jobs", "1", "--config", str(cfg), "--out", str(out))
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks.table1", "--runs", "1", "--maps", "circle", "--jobs", "1"]
+        + ["--config", str(cfg), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "\r" not in proc.stderr and re.search(r"^bench: run 4/4 \(\d+ s\)$", proc.stderr, re.M), proc.stderr
     assert "Table 1 protocol: 1 run (seeds 0-0) x 2 stages, 2 UAVs" in proc.stdout

@@ -94,7 +94,7 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, capsys):
         (["run", "--map", str(MAPS / "circle.yaml"), "--config", str(bad_cfg)], "crossover_rate"),
         (["run", "--map", str(MAPS / "circle.yaml"), "--seed", "x"], "--seed"),
         (["run", "--map", str(MAPS / "circle.yaml"), "--grid-size", "big"], "grid size"),
-        (["bench", "--maps", "atlantis"], "atlantis"),
+        (["sweep", "--maps", "atlantis", "--out", str(tmp_path / "x.csv")], "atlantis"),
     ]
     for argv, needle in cases:
         with pytest.raises(SystemExit) as exc_info:

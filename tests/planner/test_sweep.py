@@ -8,6 +8,7 @@ import os
 
 import pytest
 
+from benchmarks import table1
 from planner.cli import main
 from planner.errors import PlannerError
 from planner.replay.plot import sweep_figure
@@ -254,9 +255,8 @@ def test_bench_on_a_local_cluster_gives_the_process_pool_table(tmp_path, tiny_cf
     def table(*extra):
         out = tmp_path / "t.md"
         assert (
-            main(
+            table1.main(
                 [
-                    "bench",
                     "--runs",
                     "2",
                     "--stages",
