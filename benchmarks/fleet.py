@@ -29,7 +29,8 @@ from scipy.ndimage import distance_transform_cdt
 
 from planner.config import EXACT_MAX_HORIZON_STEPS, FITNESSES, PlannerConfig
 from planner.core.de import run_de
-from planner.core.fitness import _FLAT_PAPER_WEIGHT, _TIE_BREAK, INFEASIBLE_PENALTY, paper_fitness
+from planner.core.fitness import INFEASIBLE_PENALTY, paper_fitness
+from planner.core.fitness.guided import FLAT_PAPER_WEIGHT, TIE_BREAK
 from planner.core.fusion import comm_matrix, fuse_maps
 from planner.core.motion import fly, mark_windows, straight_positions
 from planner.core.paths import all_sequences, decode_genes, gene_index, path_geometry, path_table, sequence_index
@@ -65,9 +66,9 @@ class WholeMapCore:
         if ctx["distance_flat"] is not None:
             d_end = ctx["distance_flat"][ctx["base_flat"] + geom.end_flat] / ctx["distance_max"]
             if ctx["distance_flat"][ctx["base_flat"]] <= horizon + cfg.view_radius_cells:
-                fit = fit - _TIE_BREAK * d_end
+                fit = fit - TIE_BREAK * d_end
             else:
-                fit = _FLAT_PAPER_WEIGHT * fit - d_end
+                fit = FLAT_PAPER_WEIGHT * fit - d_end
         return fit - INFEASIBLE_PENALTY * violations, dcov, violations
 
     @staticmethod

@@ -13,7 +13,7 @@ stages up to 99 % and over all stages (once all is searched a stage is mostly th
 checks of UAVs with nothing to do; with
 --repeat N the least of N runs' medians, and --jobs 1 runs every map's fitnesses one after the
 other in one process, so their times compare). --params '{"enclosure": 0}' overrides
-planner.core.territory.TerritoryWeights (the ablations of BENCHMARKS.md Sec. 19), --planner
+planner.config.TerritoryWeights (the ablations of BENCHMARKS.md Sec. 19), --planner
 '{"comm_distance_cells": 1000}' the PlannerConfig.
 """
 
@@ -32,7 +32,7 @@ import numpy as np
 
 from benchmarks.efficiency import sd_conflicts, stages_to
 from planner.catalogue import resolve_map
-from planner.config import ConfigError, PlannerConfig
+from planner.config import ConfigError, PlannerConfig, TerritoryWeights
 from planner.core.baselines import lower_bound_stages, travel_bound_stages
 from planner.core.maps import load_map
 from planner.serve.served import served_run
@@ -86,14 +86,9 @@ def _one(task: tuple[str, str, int, int, dict, int, str, dict, int, str]) -> dic
     differ in the vehicles' phases too; the infeasible, off-area and sd columns are the offline
     loop's only)."""
     map_name, fitness, stages, seed, params, repeat, starts, planner_keys, order, loop = task
-    from dataclasses import replace
-
-    from planner.core import territory
-
-    # from the defaults every time: a worker process runs many tasks, and the last one's overrides must not leak
-    territory.TERRITORY = replace(territory.TerritoryWeights(), **params)
     mission_map = load_map(resolve_map(map_name))
-    cfg = PlannerConfig(**{**planner_keys, "stages": stages, "fitness": fitness, "seed": seed})
+    weights = TerritoryWeights(**params)  # from the defaults every time: the config carries them, no global
+    cfg = PlannerConfig(**{**planner_keys, "stages": stages, "fitness": fitness, "seed": seed, "territory": weights})
     medians, medians_work = [], []
     for _ in range(repeat):  # the same run (a seed fixes it) timed `repeat` times: the least median
         if starts == "corners":
@@ -161,14 +156,10 @@ def stage_log(name: str, fitness: str, stages: int, params: dict) -> None:
     its own map and of the truth (equal: it is not misled by what it cannot know), the pairs in
     range (cd) after the stage, and the cells left; then every (step, pair) flown within sd, with
     the two UAVs' cells and headings at the start of that stage."""
-    from dataclasses import replace
-
-    from planner.core import territory
     from planner.core.decsmu import Grid, comm_matrix, fly_stage, initial_state, plan_stage
 
-    territory.TERRITORY = replace(territory.TerritoryWeights(), **params)
     mission_map = load_map(resolve_map(name))
-    cfg = PlannerConfig(stages=stages, fitness=fitness)
+    cfg = PlannerConfig(stages=stages, fitness=fitness, territory=TerritoryWeights(**params))
     grid = Grid.for_config(mission_map.mission, cfg)
     state = initial_state(grid, mission_map.start_array(cfg.n_uavs), cfg)
     rng = np.random.default_rng(cfg.seed)
@@ -325,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
         "upload latencies seeded by the order) (default offline)",
     )
     p.add_argument("--repeat", type=int, default=1, help="time each run this many times (least median kept)")
-    p.add_argument("--params", default="", help="JSON overrides of planner.core.territory.TerritoryWeights (tuning)")
+    p.add_argument("--params", default="", help="JSON overrides of planner.config.TerritoryWeights (tuning)")
     p.add_argument(
         "--planner",
         default="",

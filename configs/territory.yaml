@@ -1,2 +1,2 @@
-# planner serve / run with the territory fitness (planner/core/territory.py); every other key the default.
+# planner serve / run with the territory fitness (planner/core/fitness/territory.py); every other key the default.
 fitness: territory

@@ -97,7 +97,7 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
         "--fitness",
         choices=FITNESSES,
         help=f"paper: the paper's Eq. 19 exactly; guided: Eq. 19 plus attraction to the unsearched frontier; "
-        f"territory: holes and lanes first, own territory first (planner/core/territory.py) (default {d.fitness})",
+        f"territory: holes and lanes first, own territory first (planner/core/fitness/territory.py) (default {d.fitness})",
     )
     p.add_argument("--uavs", type=int, dest="n_uavs", metavar="N", help=f"number of UAVs, NU (default {d.n_uavs})")
     p.add_argument(

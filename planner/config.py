@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import reprlib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -20,15 +20,67 @@ import yaml
 from decsmu_base.flight import ACCEPTANCE_RADIUS_CELLS, AIRSPEED_M_S, MAX_TURN_RATE_DEG_S
 from planner.errors import ConfigError
 
-__all__ = ["EXACT_MAX_HORIZON_STEPS", "FITNESSES", "OPTIMIZERS", "PlannerConfig", "load_config"]
+__all__ = ["EXACT_MAX_HORIZON_STEPS", "FITNESSES", "OPTIMIZERS", "PlannerConfig", "TerritoryWeights", "load_config"]
 
 OPTIMIZERS = ("exact", "de")
 FITNESSES = ("guided", "paper", "territory")
+END_GAMES = ("nearest", "assign")  # the territory fitness's flat landscape
 MAX_SPEEDUP = 1000.0  # sim_vehicle's own limit
 MIN_SPEEDUP = 0.1
 # 3^9 = 19,683 paths; beyond that the precomputed tables outgrow the memory budget, so use DE.
 EXACT_MAX_HORIZON_STEPS = 9
 ON_FINISH = ("loiter", "rtl", "land")
+
+
+@dataclass(frozen=True)
+class TerritoryWeights:
+    """The constants of the territory fitness's score (planner.core.fitness.territory; the rules and
+    their tuning: docs/design/territory.md), tuned by tools/tune_territory.py. Config key `territory`:
+    a mapping of some of these names to values; the others keep their defaults."""
+
+    enclosure: float = 4.5625
+    turn_cost: float = 0.0335
+    look_ahead: float = 0.0
+    look_ahead_cells: int = 2
+    look_box_cells: int = 11
+    attraction: float = 2.1241
+    own_territory: bool = True  # False: head for the nearest unsearched cell of anyone's (ablation)
+    neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
+    end_game: str = "nearest"  # flat landscape: "nearest" cell of its territory, or "assign" fragments
+    fragment_cells: int = 100  # "assign": a fragment takes one UAV per this many cells (at most all)
+    speck_cells: int = 3  # end game: a fragment of at most this many cells waits while a larger one is near
+    speck_radius_cells: int = 40  # "near": within this many cells (a box around the UAV; 0: the speck rule off)
+    balance_iterations: int = 0  # > 0: territories balanced like DARP (whole map, this many offset steps)
+    edge_ahead_cells: int = 4  # a path whose end, this many cells further along its end heading, ...
+    edge_cost: float = 1.0  # ... leaves the flyable area costs this much (0: off)
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            expected = type(getattr(TerritoryWeights, f.name))
+            if expected is float and isinstance(value, int) and not isinstance(value, bool):
+                object.__setattr__(self, f.name, value := float(value))
+            if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
+                raise ConfigError(
+                    f"config key 'territory': {f.name} expected {expected.__name__}, got {_short(value)}", key="territory"
+                )
+            if expected in (int, float) and not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"config key 'territory': {f.name} must be a finite number >= 0 (got {_short(value)})", key="territory")
+        if self.end_game not in END_GAMES:
+            raise ConfigError(
+                f"config key 'territory': end_game must be one of {', '.join(END_GAMES)} (got {_short(self.end_game)})",
+                key="territory",
+            )
+
+    @classmethod
+    def from_mapping(cls, data: Any) -> "TerritoryWeights":
+        if not isinstance(data, dict):
+            raise ConfigError(f"config key 'territory': expected a mapping of weights, got {_short(data)}", key="territory")
+        names = {f.name for f in fields(cls)}
+        unknown = sorted((k for k in data if k not in names), key=str)
+        if unknown:
+            raise ConfigError(f"config key 'territory': unknown weight {unknown[0]!r}", key="territory")
+        return cls(**data)
 
 
 @dataclass(frozen=True)
@@ -55,7 +107,7 @@ class PlannerConfig:
     margin_cells: int | None = None  # flyable band around the raster; None means H cells
     multi_hop_fusion: bool = False  # relay maps through chains of neighbours (the paper: single hop)
     optimizer: str = "exact"  # "exact" (all 3^H paths) or "de" (the paper's DE/rand/1)
-    fitness: str = "territory"  # "territory" (planner/core/territory.py), "guided" (paper + frontier attraction), "paper" (Eq. 19 exactly)
+    fitness: str = "territory"  # "territory" (planner/core/fitness/territory.py), "guided" (paper + frontier attraction), "paper" (Eq. 19 exactly)
     seed: int = 0
     # planner serve: the simulated vehicles and the link (wall-clock seconds unless said otherwise)
     speedup: float | None = None  # simulated / wall time; None: one cell of flight takes 50 ms of wall time
@@ -78,12 +130,15 @@ class PlannerConfig:
     on_finish: str = "loiter"  # after the last stage: loiter (the mission's last item), rtl or land
     fence: bool | None = None  # upload the flyable area as an inclusion fence and enable it; None: with takeoff
     ready_timeout_s: float = 300.0  # wall time a vehicle may take to have a fix, be ready, be flying, come home
+    territory: TerritoryWeights = field(default_factory=lambda: TerritoryWeights())  # the territory fitness's weights
 
     def __post_init__(self) -> None:
         def need(key: str, ok: bool, what: str) -> None:
             if not ok:
                 raise ConfigError(f"config key {key!r}: {what} (got {_short(getattr(self, key))})", key=key)
 
+        if not isinstance(self.territory, TerritoryWeights):  # from a YAML file or a log's config: some weights by name
+            object.__setattr__(self, "territory", TerritoryWeights.from_mapping(self.territory))
         for f in fields(self):
             value = getattr(self, f.name)
             expected = _FIELD_TYPES[f.name]
@@ -217,6 +272,7 @@ _FIELD_TYPES: dict[str, type] = {
     "on_finish": str,
     "fence": bool,
     "ready_timeout_s": float,
+    "territory": TerritoryWeights,
 }
 assert set(_FIELD_TYPES) == {f.name for f in fields(PlannerConfig)}
 

@@ -1,4 +1,4 @@
-"""How planner.core.territory.TerritoryWeights was tuned: `python -m tools.tune_territory [--random N] [--local N]`.
+"""How planner.config.TerritoryWeights was tuned: `python -m tools.tune_territory [--random N] [--local N]`.
 
 Objective: the mean over the tuning maps (issue 11's five and maps/generated's TUNING three) of
 stages to 99 % / the goal, the goal being issue 11's figure for its maps and three quarters of
@@ -34,7 +34,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 
 from benchmarks.territory import _one
-from planner.core.territory import TERRITORY
+from planner.config import TerritoryWeights
 from tools.gen_islands import OUT_DIR, TUNING
 
 ISSUE_GOALS = {"circle": 63, "rectangle": 62, "nonconvex": 67, "island": 41, "malta": 29}
@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     maps = list(ISSUE_GOALS) + [str(OUT_DIR / f"{n}.png") for n in TUNING]
     rnd = random.Random(args.seed)
-    defaults = {k: v for k, v in asdict(TERRITORY).items() if k in SPACE}
+    defaults = {k: v for k, v in asdict(TerritoryWeights()).items() if k in SPACE}
     with ProcessPoolExecutor(args.jobs) as pool:
         guided = _to99(pool, maps, "guided", {}, 1)[1]
         goals = {m: ISSUE_GOALS.get(m, int(0.75 * guided[m])) for m in maps}

@@ -29,14 +29,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from functools import cached_property
 
 import numpy as np
 
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
 from planner.core.de import run_de
 from planner.core.fitness import PlanContext, score_paths
+from planner.core.fitness.territory import TerritoryContext, territory_context
 from planner.core.fusion import PackedMaps, comm_matrix, unique_cells
+from planner.core.grid import Grid, cut, cut_patch
 from planner.core.motion import fly, straight_positions, window_cells, window_offsets
 from planner.core.paths import (
     INDEX_MAX_HORIZON_STEPS,
@@ -47,7 +48,6 @@ from planner.core.paths import (
     path_table,
     sequence_index,
 )
-from planner.core.territory import TerritoryContext, territory_context
 
 __all__ = [
     "Grid",
@@ -64,76 +64,6 @@ __all__ = [
     "plan_stage",
     "plan_uav",
 ]
-
-
-@dataclass(frozen=True)
-class Grid:
-    """The mission raster and the geometry of the padded grids the fitness gathers from.
-
-    mission: (rows, cols) bool. The flyable area is the raster plus `margin_cells` on every side;
-    the padded grids add enough beyond that for any window of any H-step path from a flyable cell.
-    """
-
-    mission: np.ndarray
-    margin_cells: int
-    pad_cells: int
-
-    @classmethod
-    def for_config(cls, mission: np.ndarray, cfg: PlannerConfig) -> "Grid":
-        margin = cfg.flyable_margin_cells
-        return cls(np.asarray(mission, dtype=bool), margin, margin + cfg.horizon_steps + cfg.view_radius_cells + 1)
-
-    @property
-    def width(self) -> int:
-        return self.mission.shape[1] + 2 * self.pad_cells
-
-    @property
-    def flyable_min(self) -> tuple[int, int]:
-        return (-self.margin_cells, -self.margin_cells)
-
-    @property
-    def flyable_max(self) -> tuple[int, int]:
-        rows, cols = self.mission.shape
-        return (cols - 1 + self.margin_cells, rows - 1 + self.margin_cells)
-
-    def is_flyable(self, col: int, row: int) -> bool:
-        (c0, r0), (c1, r1) = self.flyable_min, self.flyable_max
-        return c0 <= col <= c1 and r0 <= row <= r1
-
-    def clamp_flyable(self, col: int, row: int) -> tuple[int, int]:
-        """The nearest flyable cell (a real vehicle may report a position beyond the margin)."""
-        (c0, r0), (c1, r1) = self.flyable_min, self.flyable_max
-        return min(max(col, c0), c1), min(max(row, r0), r1)
-
-    def flat_index(self, col: int, row: int) -> int:
-        return (row + self.pad_cells) * self.width + (col + self.pad_cells)
-
-    def padded(self, raster: np.ndarray) -> np.ndarray:
-        return np.pad(raster, self.pad_cells)
-
-    @cached_property
-    def n_mission_cells(self) -> int:
-        return int(np.count_nonzero(self.mission))
-
-    @property
-    def distance_max(self) -> float:
-        """The guided fitness's d_max: the padded grid's rows + cols (kept from the whole-map transform)."""
-        rows, cols = self.mission.shape
-        return float(rows + cols + 4 * self.pad_cells)
-
-
-def cut_patch(raster: np.ndarray, row0: int, col0: int, size: int, fill: bool = False) -> np.ndarray:
-    """raster[row0 : row0 + size, col0 : col0 + size], `fill` beyond the raster (any dtype)."""
-    return _cut(raster, row0, row0 + size, col0, col0 + size, fill)
-
-
-def _cut(raster: np.ndarray, row0: int, row1: int, col0: int, col1: int, fill: bool = False) -> np.ndarray:
-    out = np.full((row1 - row0, col1 - col0), fill, dtype=raster.dtype)
-    rows, cols = raster.shape
-    r0, r1, c0, c1 = max(row0, 0), min(row1, rows), max(col0, 0), min(col1, cols)
-    if r0 < r1 and c0 < c1:
-        out[r0 - row0 : r1 - row0, c0 - col0 : c1 - col0] = raster[r0:r1, c0:c1]
-    return out
 
 
 @dataclass(frozen=True)
@@ -160,7 +90,7 @@ class _DenseMap:
     searched: np.ndarray
 
     def box(self, row0: int, row1: int, col0: int, col1: int) -> np.ndarray:
-        return _cut(self.searched, row0, row1, col0, col1)
+        return cut(self.searched, row0, row1, col0, col1)
 
     def get(self, flat: np.ndarray) -> np.ndarray:
         return self.searched.ravel()[flat]
@@ -307,7 +237,7 @@ def _unsearched_box(grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, r
         er, ec = divmod(extra, grid.mission.shape[1])
         inside = (er >= row0) & (er < row1) & (ec >= col0) & (ec < col1)
         searched[er[inside] - row0, ec[inside] - col0] = True
-    return _cut(grid.mission, row0, row1, col0, col1) & ~searched
+    return cut(grid.mission, row0, row1, col0, col1) & ~searched
 
 
 def _box_around(grid: Grid, row: int, col: int, radius: int, reach: int) -> tuple[int, int, int, int]:
@@ -451,7 +381,7 @@ def _territory_context(
     others: np.ndarray,
     cfg: PlannerConfig,
 ) -> PlanContext:
-    """The territory fitness's context (planner.core.territory): its grids on a patch around the UAV,
+    """The territory fitness's context (planner.core.fitness.territory): its grids on a patch around the UAV,
     cut from the UAV's predicted map (its map and the published windows `extra`) square by square;
     in its flat landscape the distances come from the outward search guided uses."""
     read = _reader(grid, known, extra)

@@ -1,4 +1,4 @@
-"""The territory fitness (planner.core.territory): what a UAV's plan may depend on, sd, determinism,
+"""The territory fitness (planner.core.fitness.territory): what a UAV's plan may depend on, sd, determinism,
 its weights, and `paper` / `guided` unchanged by its hook in fitness.score_paths and decsmu._context."""
 
 from dataclasses import replace
@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 
 from planner.catalogue import resolve_map
-from planner.config import FITNESSES, PlannerConfig
-from planner.core import decsmu, territory
+from planner.config import FITNESSES, PlannerConfig, TerritoryWeights
+from planner.core import decsmu
 from planner.core.decsmu import Grid, _context, initial_state, plan_one, plan_stage
-from planner.core.fitness import INFEASIBLE_PENALTY, PlanContext, paper_fitness
+from planner.core.fitness import INFEASIBLE_PENALTY, PlanContext, paper_fitness, territory
+from planner.core.fitness.territory import territory_context
 from planner.core.maps import load_map
-from planner.core.territory import territory_context
 from planner.study.offline import run_offline
 
 TERR = PlannerConfig(fitness="territory")
@@ -158,26 +158,26 @@ def test_a_speck_near_waits_while_a_larger_fragment_is_in_the_box():
         ctx = territory_context(around_padded(grid, mission_u, 30, 20), 30, 20, others, TERR, grid, weights)
         return ctx, lambda c, r: ctx.distance_flat[patch_at(ctx, 30, 20, c, r)]
 
-    _, d = distances(territory.TERRITORY)
+    _, d = distances(TerritoryWeights())
     assert d(30, 20) == 22 and d(37, 20) == 15  # toward the block: the speck is not the target
-    _, d = distances(replace(territory.TERRITORY, speck_radius_cells=0))  # the rule off
+    _, d = distances(replace(TerritoryWeights(), speck_radius_cells=0))  # the rule off
     assert d(30, 20) == 3 and d(33, 20) == 0
-    _, d = distances(replace(territory.TERRITORY, speck_radius_cells=20))  # the block beyond the box
+    _, d = distances(replace(TerritoryWeights(), speck_radius_cells=20))  # the block beyond the box
     assert d(30, 20) == 3
     by_the_block = np.array([[50 + k, 20] for k in range(7)], dtype=np.int64)[None]  # a UAV in range there
-    _, d = distances(territory.TERRITORY, others=by_the_block)
+    _, d = distances(TerritoryWeights(), others=by_the_block)
     assert d(30, 20) == 3  # the block is on the neighbour's side: the speck is this UAV's
     only_speck = mission.copy()
     only_speck[14:26, 52:60] = False
-    _, d = distances(territory.TERRITORY, grid.padded(only_speck))
+    _, d = distances(TerritoryWeights(), grid.padded(only_speck))
     assert d(30, 20) == 3  # nothing larger anywhere: the speck
     busy = mission.copy()
     busy[8:14, 38:44] = True  # 36 cells of work in the patch as well: over a stage's (5 H = 35)
-    _, d = distances(territory.TERRITORY, grid.padded(busy))
+    _, d = distances(TerritoryWeights(), grid.padded(busy))
     assert d(30, 20) == 3  # the rule waits for the end game: the nearest cell, as without it
     tip = mission.copy()
     tip[20, 34:52] = True  # the speck now leads to the block along a line out of the patch
-    _, d = distances(territory.TERRITORY, grid.padded(tip))
+    _, d = distances(TerritoryWeights(), grid.padded(tip))
     assert d(30, 20) == 3  # part of a larger fragment: the nearest cell again
 
 
@@ -190,7 +190,7 @@ def test_a_hole_in_the_searched_ground_is_worth_more_than_open_ground():
     ctx = _context(grid, searched, 20, 22, NOBODY, TERR)
     gain = weights(ctx.territory)
     hole, edge, open_ground = (gain[at(ctx, c, r)] for c, r in [(20, 20), (26, 20), (28, 22)])
-    hole_worth = 1.0 + territory.TERRITORY.enclosure  # all 8 neighbours searched
+    hole_worth = 1.0 + TerritoryWeights().enclosure  # all 8 neighbours searched
     assert hole == pytest.approx(hole_worth) and open_ground == pytest.approx(1.0) and open_ground < edge < hole
     assert gain[at(ctx, 21, 21)] == 0  # searched: worth nothing
     assert gain[at(ctx, 32, 34)] == 0  # beyond every path's reach (12 cells out) nothing is computed
@@ -211,7 +211,7 @@ def test_the_patch_gives_what_the_whole_map_would():
         for dc in (-1, 0, 1):
             if dr or dc:
                 blocked += ~p[1 + dr : 1 + dr + u.shape[0], 1 + dc : 1 + dc + u.shape[1]]
-    w = u * (1.0 + territory.TERRITORY.enclosure * (blocked / 8.0) ** 2)
+    w = u * (1.0 + TerritoryWeights().enclosure * (blocked / 8.0) ** 2)
     pr, pc = 31 + grid.pad_cells, 30 + grid.pad_cells
     near = slice(pr - 8, pr + 9), slice(pc - 8, pc + 9)
     side = ctx.unsearched_patch.shape[0]
@@ -319,10 +319,9 @@ def test_weights_can_be_given_explicitly():
     mission = np.ones((30, 30), dtype=bool)
     grid = Grid.for_config(mission, TERR)
     u = grid.padded(mission)
-    from planner.core.territory import TERRITORY
-
+    
     flat = territory_context(
-        around_padded(grid, u, 15, 15), 15, 15, NOBODY, TERR, grid, replace(TERRITORY, enclosure=0.0)
+        around_padded(grid, u, 15, 15), 15, 15, NOBODY, TERR, grid, replace(TerritoryWeights(), enclosure=0.0)
     )
     assert weights(flat).max() == pytest.approx(1.0)  # no hole bonus: every unsearched cell worth 1
 
@@ -439,7 +438,7 @@ def test_the_end_game_assignment_sends_a_uav_where_its_neighbour_is_not_needed()
         east,
         assign,
         grid,
-        replace(territory.TERRITORY, end_game="assign"),
+        replace(TerritoryWeights(), end_game="assign"),
     )
     # The grids hold distances on the patch around the UAV: toward A (north) or toward B (west).
     d = nearest.territory.distance_flat
@@ -461,8 +460,8 @@ def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flya
     width = 2 * radius + 1
     table = path_table(TERR.horizon_steps, TERR.view_radius_cells, width, heading)
     base = radius * width + radius
-    off = replace(territory.TERRITORY, edge_cost=0.0)
-    on = replace(territory.TERRITORY, edge_ahead_cells=3, edge_cost=1.0)
+    off = replace(TerritoryWeights(), edge_cost=0.0)
+    on = replace(TerritoryWeights(), edge_ahead_cells=3, edge_cost=1.0)
     around = around_padded(grid, u, col, row)
     plain, _ = territory_context(around, col, row, NOBODY, TERR, grid, off).fitness(table, base, width)
     guarded, _ = territory_context(around, col, row, NOBODY, TERR, grid, on).fitness(table, base, width)
@@ -473,21 +472,35 @@ def test_the_edge_guard_costs_exactly_the_paths_that_end_heading_out_of_the_flya
     assert np.allclose(plain - guarded, out.astype(float))
 
 
-def test_bench_params_start_from_the_defaults_in_every_task(monkeypatch):
-    from benchmarks.territory import _one
+def test_the_weights_are_a_config_key(tmp_path):
+    """`territory:` in a YAML config sets some weights (the rest keep their defaults), they change
+    the plan, and a bad weight is a ConfigError naming it."""
+    from planner.config import load_config
+    from planner.errors import ConfigError
 
-    monkeypatch.setattr(territory, "TERRITORY", territory.TERRITORY)  # restored after the test
-
-    _one(("malta", "territory", 1, 0, {"enclosure": 0.0}, 1, "map", {}, 0, "offline"))
-    assert territory.TERRITORY.enclosure == 0.0
-    _one(("malta", "territory", 1, 0, {"turn_cost": 0.2}, 1, "map", {}, 0, "offline"))
-    assert territory.TERRITORY == replace(territory.TerritoryWeights(), turn_cost=0.2)  # enclosure back
-    _one(("malta", "territory", 1, 0, {}, 1, "map", {}, 0, "offline"))
-    assert territory.TERRITORY == territory.TerritoryWeights()
+    path = tmp_path / "c.yaml"
+    path.write_text("territory:\n  enclosure: 0\n  end_game: assign\n")
+    cfg = load_config(path, stages=3)
+    assert cfg.territory == replace(TerritoryWeights(), enclosure=0.0, end_game="assign")
+    assert PlannerConfig(**cfg.to_dict()) == cfg  # a log's config reads back
+    mission_map = load_map(resolve_map("malta"))
+    starts = mission_map.start_array(4)
+    tuned = run_offline(mission_map.mission, starts, cfg)
+    default = run_offline(mission_map.mission, starts, cfg.replace(territory=TerritoryWeights()))
+    assert not np.array_equal(tuned.paths, default.paths)
+    for text, needle in [
+        ("territory: {enclosur: 1}", "unknown weight 'enclosur'"),
+        ("territory: {turn_cost: -1}", "turn_cost must be a finite number >= 0"),
+        ("territory: {end_game: far}", "end_game must be one of nearest, assign"),
+        ("territory: 3", "expected a mapping of weights"),
+    ]:
+        path.write_text(text + "\n")
+        with pytest.raises(ConfigError, match=needle):
+            load_config(path)
 
 
 def test_balanced_territories_split_the_unsearched_cells_evenly():
-    from planner.core.territory import _balanced, _own
+    from planner.core.fitness.territory import _balanced, _own
 
     u = np.zeros((60, 60), dtype=bool)
     u[10:50, 10:50] = True
@@ -539,7 +552,7 @@ def test_a_paths_score_does_not_depend_on_the_order_of_its_window_cells(enclosur
     mission = disc(90, 42)
     grid = Grid.for_config(mission, cfg)
     unsearched = grid.padded(mission & (rng.random(mission.shape) < 0.6))
-    weights_ = replace(territory.TERRITORY, enclosure=enclosure)
+    weights_ = replace(TerritoryWeights(), enclosure=enclosure)
     ctx = territory_context(
         around_padded(grid, unsearched, 45, 45), 45, 45, np.zeros((0, 13, 2), np.int64), cfg, grid, weights_
     )

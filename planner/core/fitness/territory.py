@@ -103,46 +103,20 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.ndimage import distance_transform_cdt, label
 from scipy.ndimage import minimum as label_minimum
 from scipy.optimize import linear_sum_assignment
 
-from planner.config import PlannerConfig
+from planner.config import PlannerConfig, TerritoryWeights
+from planner.core.grid import Grid
 from planner.core.motion import HEADING_VECTORS
 from planner.core.paths import PathGeometry
 
-if TYPE_CHECKING:
-    from planner.core.decsmu import Grid
-
-__all__ = ["TERRITORY", "TerritoryContext", "TerritoryWeights", "territory_context", "territory_radius_cells"]
+__all__ = ["TerritoryContext", "territory_context", "territory_radius_cells"]
 
 
-@dataclass(frozen=True)
-class TerritoryWeights:
-    """The constants of the score (module docstring), tuned on BENCHMARKS.md Sec. 19's tuning maps
-    by tools/tune_territory.py."""
-
-    enclosure: float = 4.5625
-    turn_cost: float = 0.0335
-    look_ahead: float = 0.0
-    look_ahead_cells: int = 2
-    look_box_cells: int = 11
-    attraction: float = 2.1241
-    own_territory: bool = True  # False: head for the nearest unsearched cell of anyone's (ablation)
-    neighbour_weight: float = 1.0  # w on a neighbour's side of the partition; < 1 measured worse (ablation)
-    end_game: str = "nearest"  # flat landscape: "nearest" cell of its territory, or "assign" fragments
-    fragment_cells: int = 100  # "assign": a fragment takes one UAV per this many cells (at most all)
-    speck_cells: int = 3  # end game: a fragment of at most this many cells waits while a larger one is near
-    speck_radius_cells: int = 40  # "near": within this many cells (a box around the UAV; 0: the speck rule off)
-    balance_iterations: int = 0  # > 0: territories balanced like DARP (whole map, this many offset steps)
-    edge_ahead_cells: int = 4  # a path whose end, this many cells further along its end heading, ...
-    edge_cost: float = 1.0  # ... leaves the flyable area costs this much (0: off)
-
-
-TERRITORY = TerritoryWeights()
 # nearest(reach, select): exact chessboard distances ((2 reach + 1)^2, the UAV at the centre) to the
 # nearest cell of select(unsearched box, its rect (row0, row1, col0, col1)) (None: every unsearched
 # cell), by an outward search (decsmu._outward_distances); None when no cell is one
@@ -254,7 +228,7 @@ def _own(rows: np.ndarray, cols: np.ndarray, neighbours: list[tuple[int, int]]) 
 
 def territory_radius_cells(cfg: PlannerConfig, weights: TerritoryWeights | None = None) -> int:
     """The radius of the patch around the UAV that the weights, box values and distances need."""
-    k = TERRITORY if weights is None else weights
+    k = cfg.territory if weights is None else weights
     r_gain = cfg.horizon_steps + cfg.view_radius_cells
     r_value = cfg.horizon_steps + k.look_ahead_cells
     return max(r_gain, r_value + k.look_box_cells // 2) + 1
@@ -280,7 +254,7 @@ def territory_context(
     patch of territory_radius_cells around the UAV; `nearest` (decsmu's outward search) gives the
     flat landscape's distances; without it, and for the options that partition the whole map, a
     square over the whole raster is read."""
-    k = TERRITORY if weights is None else weights
+    k = cfg.territory if weights is None else weights
     horizon = cfg.horizon_steps
     r_gain = horizon + cfg.view_radius_cells
     r_value = horizon + k.look_ahead_cells

@@ -1,0 +1,83 @@
+"""The mission grid at the bottom of the core: the raster, its flyable margin, the padded layout the
+fitness gathers from, and cutting square patches out of a raster."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from planner.config import PlannerConfig
+
+__all__ = ["Grid", "cut", "cut_patch"]
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The mission raster and the geometry of the padded grids the fitness gathers from.
+
+    mission: (rows, cols) bool. The flyable area is the raster plus `margin_cells` on every side;
+    the padded grids add enough beyond that for any window of any H-step path from a flyable cell.
+    """
+
+    mission: np.ndarray
+    margin_cells: int
+    pad_cells: int
+
+    @classmethod
+    def for_config(cls, mission: np.ndarray, cfg: PlannerConfig) -> "Grid":
+        margin = cfg.flyable_margin_cells
+        return cls(np.asarray(mission, dtype=bool), margin, margin + cfg.horizon_steps + cfg.view_radius_cells + 1)
+
+    @property
+    def width(self) -> int:
+        return self.mission.shape[1] + 2 * self.pad_cells
+
+    @property
+    def flyable_min(self) -> tuple[int, int]:
+        return (-self.margin_cells, -self.margin_cells)
+
+    @property
+    def flyable_max(self) -> tuple[int, int]:
+        rows, cols = self.mission.shape
+        return (cols - 1 + self.margin_cells, rows - 1 + self.margin_cells)
+
+    def is_flyable(self, col: int, row: int) -> bool:
+        (c0, r0), (c1, r1) = self.flyable_min, self.flyable_max
+        return c0 <= col <= c1 and r0 <= row <= r1
+
+    def clamp_flyable(self, col: int, row: int) -> tuple[int, int]:
+        """The nearest flyable cell (a real vehicle may report a position beyond the margin)."""
+        (c0, r0), (c1, r1) = self.flyable_min, self.flyable_max
+        return min(max(col, c0), c1), min(max(row, r0), r1)
+
+    def flat_index(self, col: int, row: int) -> int:
+        return (row + self.pad_cells) * self.width + (col + self.pad_cells)
+
+    def padded(self, raster: np.ndarray) -> np.ndarray:
+        return np.pad(raster, self.pad_cells)
+
+    @cached_property
+    def n_mission_cells(self) -> int:
+        return int(np.count_nonzero(self.mission))
+
+    @property
+    def distance_max(self) -> float:
+        """The guided fitness's d_max: the padded grid's rows + cols (kept from the whole-map transform)."""
+        rows, cols = self.mission.shape
+        return float(rows + cols + 4 * self.pad_cells)
+
+
+def cut_patch(raster: np.ndarray, row0: int, col0: int, size: int, fill: bool = False) -> np.ndarray:
+    """raster[row0 : row0 + size, col0 : col0 + size], `fill` beyond the raster (any dtype)."""
+    return cut(raster, row0, row0 + size, col0, col0 + size, fill)
+
+
+def cut(raster: np.ndarray, row0: int, row1: int, col0: int, col1: int, fill: bool = False) -> np.ndarray:
+    out = np.full((row1 - row0, col1 - col0), fill, dtype=raster.dtype)
+    rows, cols = raster.shape
+    r0, r1, c0, c1 = max(row0, 0), min(row1, rows), max(col0, 0), min(col1, cols)
+    if r0 < r1 and c0 < c1:
+        out[r0 - row0 : r1 - row0, c0 - col0 : c1 - col0] = raster[r0:r1, c0:c1]
+    return out
