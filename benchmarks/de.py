@@ -11,7 +11,7 @@ today's DE loop) so that both run in one process under the same load, H by H, ol
 ratio is the figure to read. Each stage is timed twice: the process's CPU time in plan_stage (what
 a shared, loaded machine disturbs least: waiting for a core is not counted) and run_offline's wall
 time. For H <= 9 both rows run the same table code (a gauge of the noise).
-Both must fly the same paths (same seed): the table says so per H. BENCHMARKS.md section 16.
+Both must fly the same paths (same seed): the table says so per H. BENCHMARKS.md, "DE beyond the path tables".
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """`python -m benchmarks.replay LOG --times 3`: how long `planner replay` takes to summarise a
-log (seconds per summary) and the process's peak resident memory (BENCHMARKS.md section 6)."""
+log (seconds per summary) and the process's peak resident memory (BENCHMARKS.md, "Replay")."""
 
 from __future__ import annotations
 

@@ -28,7 +28,7 @@ SPEED_FLEETS = (2, 4, 8, 16, 32)
 
 
 def speed_main(args: argparse.Namespace) -> int:
-    """The tables of BENCHMARKS.md Sec. 2, printed as they stand there (markdown). ``--stages N``
+    """The tables of BENCHMARKS.md "Planning speed and memory", printed as they stand there (markdown). ``--stages N``
     sets the stages of every measurement (default 100, the growth tables 30): a small N is a
     quick check of the command, not a measurement."""
     from planner.config import EXACT_MAX_HORIZON_STEPS

@@ -1,4 +1,4 @@
-"""`python -m benchmarks.sweep`: the sweep engine's wall time (BENCHMARKS.md Sec. 15).
+"""`python -m benchmarks.sweep`: the sweep engine's wall time (BENCHMARKS.md, "Sweep engine and the Fig. 6 sweep").
 
 One small sweep (planner.study.sweep's tasks) run three ways in one process, in turn for ``--repeat``
 rounds: in process (``jobs=1``), on the process pool (``--jobs``, default 2) and on a Dask

@@ -13,7 +13,7 @@ stages up to 99 % and over all stages (once all is searched a stage is mostly th
 checks of UAVs with nothing to do; with
 --repeat N the least of N runs' medians, and --jobs 1 runs every map's fitnesses one after the
 other in one process, so their times compare). --params '{"enclosure": 0}' overrides
-planner.config.TerritoryWeights (the ablations of BENCHMARKS.md Sec. 19), --planner
+planner.config.TerritoryWeights (the ablations of docs/archive/tuning.md), --planner
 '{"comm_distance_cells": 1000}' the PlannerConfig.
 """
 

@@ -1,6 +1,6 @@
 """Grid cell <-> WGS84 latitude/longitude, the one conversion the planner, the vehicles and replay share.
 
-Grid convention (DECSMU.md Sec. 6): cell (col, row), row 0 at the top (north), columns run east,
+Grid convention (docs/design/algorithm.md, "The grid"): cell (col, row), row 0 at the top (north), columns run east,
 rows run south. A cell's position is its centre (col + 0.5, row + 0.5) in cell units from the
 raster's north-west corner. The projection is a local equirectangular one around the north-west
 corner: exact enough for maps of a few hundred cells (Oahu's 80 km raster: < 0.1 % scale error).

@@ -3,7 +3,7 @@ and planning time (told when long). The formulas are pure arithmetic on the grid
 ``available_memory_bytes`` is the one place that asks the machine.
 
 Memory, measured with tracemalloc (peak of ``run_offline`` over 2 stages on disc maps of 1,400^2
-to 3,000^2 cells, 1 to 128 UAVs; 2026-12-16, 2 cores), per padded cell of the grid (the raster
+to 3,000^2 cells, 1 to 128 UAVs, 2 cores), per padded cell of the grid (the raster
 plus ``decsmu.Grid.pad_cells`` on every side), for ``planner run``:
 
     bytes a cell, planner run = n / 8 + 2.5          n = UAVs
@@ -14,7 +14,7 @@ plus ``decsmu.Grid.pad_cells`` on every side), for ``planner run``:
   the path tables' temporaries, ~5 MB), 3.4-7.2 at n = 6, 17.1-18.5 at n = 128 (3,000^2).
 
 ``planner serve`` (``scheduler``) keeps every vehicle's map as a bool array and fuses whole maps,
-so it needs what the whole-map core needed (measured 2026-12-14 the same way, 500^2 to 3,000^2):
+so it needs what the whole-map core needed (measured the same way, 500^2 to 3,000^2):
 
     bytes a cell, planner serve = max(n + 17, 4.5 n + 2)
 
@@ -53,7 +53,7 @@ __all__ = [
     "stage_time_s",
 ]
 
-PROCESS_BYTES = 200_000_000  # a `planner run` on a 100 x 100 map peaks at 77 MB RSS (BENCHMARKS.md Sec. 2)
+PROCESS_BYTES = 200_000_000  # a `planner run` on a 100 x 100 map peaks at 77 MB RSS (BENCHMARKS.md, "Planning speed and memory")
 LONG_RUN_S = 10.0  # a run whose planning is estimated longer than this says so when it starts
 _EXACT_S_PER_UAV_AT_H7 = 0.5e-3
 _DE_S_PER_UAV_PER_DRAW = 11e-3 / 10_000  # per T x NP

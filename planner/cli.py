@@ -83,7 +83,7 @@ def _add_config_options(p: argparse.ArgumentParser) -> None:
     d = _DEFAULTS
     p.add_argument(
         "--config",
-        help="YAML file of PlannerConfig keys (README: Configuration); the options below override it "
+        help="YAML file of PlannerConfig keys (docs/configuration.md); the options below override it "
         "(default: none, the built-in defaults)",
     )
     # A default below is the one of a run without --config; with one, the file's value is.
@@ -401,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         default=None,
         help="vehicles on the ground: upload home, a NAV_TAKEOFF and the first stage, ARM them and switch them to "
-        "their mission mode (README: Flying ArduPilot SITL; default: arm nothing, wait until each is armed and "
+        "their mission mode (docs/ardupilot.md; default: arm nothing, wait until each is armed and "
         "flying and take it over in the air)",
     )
     srv.add_argument(
@@ -445,7 +445,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--signing-key",
         metavar="FILE",
         help="sign every MAVLink frame with this key and refuse unsigned or wrongly signed ones "
-        "(README: Security; `planner keygen FILE` makes one; default: no signing)",
+        "(docs/security.md; `planner keygen FILE` makes one; default: no signing)",
     )
     srv.add_argument(
         "--foxglove",
@@ -454,7 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="PORT",
         help="live view: a Foxglove WebSocket server on PORT (default 8765, 0: the OS chooses) with the log's "
-        "positions, areas, paths, coverage and status (needs `pip install -e '.[live]'`; README: Live view)",
+        "positions, areas, paths, coverage and status (needs `pip install -e '.[live]'`; docs/serve.md, live view)",
     )
     srv.add_argument(
         "--foxglove-host",

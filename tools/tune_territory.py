@@ -18,7 +18,7 @@ The defaults came out of `--random 20` and the coordinate search (2026-12-16; th
 weight and own-territory switches were added after it, at their neutral values, and the edge
 guard, the end-game assignment and the balanced territories later still: the search runs with
 the guard on and the other two off, as the defaults have them). The weights called C in
-BENCHMARKS.md Sec. 19 came out of `--orderings 4 --random 0 --local 60` started from the
+docs/archive/tuning.md came out of `--orderings 4 --random 0 --local 60` started from the
 defaults and the two best points of a Malta-first random screen (2026-12-21). They meet issue
 11's goals offline but are not the defaults: they reach 99 % later in `planner serve` on every
 goal map. Every task sets every key of SPACE.

@@ -1,4 +1,4 @@
-"""Baseline planners to compare DECSMU with, and the lower bound of DECSMU.md Sec. 7. Pure numpy.
+"""Baseline planners to compare DECSMU with, and the lower bound of straight lanes (docs/design/algorithm.md, "Measures and bounds"). Pure numpy.
 
 Both baselines fly the same world as DECSMU: the three non-hoverable moves (planner.core.motion), the
 (2r+1)^2 view window, the flyable area of `decsmu.Grid`, H-step stages, the same start state
@@ -81,7 +81,7 @@ _UNREACHABLE = 10**9  # the transit cost of a state no flyable sequence reaches
 def lower_bound_stages(
     mission_cells: int, fraction: float, n_uavs: int, horizon_steps: int, radius_cells: int = 1, diagonal: bool = False
 ) -> int:
-    """DECSMU.md Sec. 7: the fewest stages in which `n_uavs` UAVs could reveal `fraction` of the map.
+    """The fewest stages in which `n_uavs` UAVs could reveal `fraction` of the map.
 
     Each UAV sees its first window, (2r+1)^2 cells, and then at most 2r+1 new cells a move on a
     straight lane (3 for r = 1: K(9 + 3S) cells in S moves), or 4r+1 on a diagonal one (K(9 + 5S),

@@ -2,7 +2,7 @@
 
 This is the one planner module (besides the daemon) that reads files. The pure core consumes
 ``MissionMap.mission`` only: a boolean array of shape (rows, cols), row 0 at the top (north),
-``True`` for a mission cell (DECSMU.md Sec. 1 and 6).
+``True`` for a mission cell (docs/maps.md; the grid: docs/design/algorithm.md).
 
 Two kinds of map file are accepted, chosen by suffix.
 
@@ -36,7 +36,7 @@ raster's north-west corner); the same georeference and ``starts`` keys live in t
 
 A cell is mission when its centre (col + 0.5, row + 0.5) lies strictly inside the region (a
 centre exactly on the boundary is not mission). These semantics give the canonical counts of
-DECSMU.md Sec. 6: circle 5,024, rectangle 4,200, nonconvex 4,983 (six of the nonconvex
+The canonical maps: circle 5,024, rectangle 4,200, nonconvex 4,983 (six of the nonconvex
 polygon's cell centres lie exactly on its edges; counting them would give 4,989). The circle
 is an exact distance test, not a buffered polygon. ``invert=True`` makes the cells outside the
 region the mission; ``threshold`` applies to PNG maps only (it is still validated).

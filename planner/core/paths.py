@@ -4,7 +4,7 @@ A path is a sequence in {-1, 0, +1}^H. Its geometry relative to its start is wha
 the step positions, and the de-duplicated cells its H view windows cover (dCov counts each cell
 once, Eq. 14-15). `path_geometry` computes it for any batch of sequences; `path_table` computes
 it once for all 3^H sequences per heading, so a stage only gathers the map at precomputed offsets
-(DECSMU.md Sec. 5). Beyond the tables (H > 9) DE calls `path_geometry(..., packed=False)` every
+(docs/design/algorithm.md, "H-step paths"). Beyond the tables (H > 9) DE calls `path_geometry(..., packed=False)` every
 generation on the trials with a new turn sequence: the cells are the first window plus what each
 later step adds (at most 4r + 1 cells, not (2r + 1)^2), and repeats are blanked, not packed away.
 """

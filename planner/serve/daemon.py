@@ -74,7 +74,7 @@ HEARTBEAT_PERIOD_S = 1.0
 UNSIGNED_WARNING = (
     "warning: telemetry is unauthenticated (no --signing-key): anyone who can reach these links can forge "
     "what the vehicles report; implausible positions and progress are refused, forgery is stopped by "
-    "signing (README.md, Security: MAVLink 2 signing)"
+    "signing (docs/security.md)"
 )
 
 

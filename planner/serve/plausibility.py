@@ -13,7 +13,7 @@ Pure, no I/O, no clock: the scheduler (planner/serve/scheduler.py) hands each ch
   `reset`, a vehicle lost and back) is taken as it is: where a vehicle starts is checked against
   the map (planner/serve/fleet.py). Limit: a forger that also forges ``time_boot_ms`` far ahead buys
   distance with it (once: the vehicle's own reports then run back, and are judged by wall time);
-  signing (README, Security) is what stops forgery, the gate bounds what a forgery can do.
+  signing (docs/security.md) is what stops forgery, the gate bounds what a forgery can do.
 - `progress_refusal`: a MISSION_ITEM_REACHED / MISSION_CURRENT whose waypoint lies farther along
   the mission than the vehicle could have flown since the mission was planned (near its first
   waypoint, within `start_slack_m`) is refused. The time since the plan is the planner's wall

@@ -5,7 +5,7 @@ its mission nears its end, from the end it is predicted to reach, over the map i
 positions built), and its vehicles fly Eq. 4 with waypoint guidance (sim_vehicle.flight), so they
 cut the corners of the grid path they are sent. The offline loop (planner.study.offline) does neither:
 every UAV plans at each stage boundary, in a fixed order, and flies its grid path exactly. A
-weight set tuned offline can therefore be worse in serve (BENCHMARKS.md Sec. 19). This loop is
+weight set tuned offline can therefore be worse in serve (BENCHMARKS.md, "Coverage mode territory"). This loop is
 serve's: the same Scheduler, fed real MAVLink messages (GLOBAL_POSITION_INT, MISSION_ITEM_REACHED,
 MISSION_CURRENT, encoded with each vehicle's sysid) from the same Flight sim_vehicle steps, at
 the same simulation rate, position rate, acceptance radius, speed-up and upload lead.
@@ -45,7 +45,7 @@ __all__ = ["ServedRun", "served_run"]
 
 # An upload is done this long after it is asked for, in cells of flight (drawn uniformly): in serve,
 # planning plus an upload and its read-back took a median 7 ms (idle) to 33-47 ms (loaded) of wall
-# time, at most 45-360 ms (BENCHMARKS.md Sec. 8), against 50 ms a cell at serve's default speed-up.
+# time, at most 45-360 ms (BENCHMARKS.md, "Long runs"), against 50 ms a cell at serve's default speed-up.
 # The vehicles circle until their first mission comes, so its latency sets their phases.
 UPLOAD_LATENCY_CELLS = (0.05, 1.0)
 # A run that has not ended its stages after this many simulated seconds per planned cell has stalled.

@@ -194,5 +194,5 @@ def add_engine_options(p: argparse.ArgumentParser) -> None:
         "--scheduler",
         metavar="tcp://HOST:PORT",
         help="run on this Dask distributed scheduler's workers instead (needs `pip install '.[cluster]'` here, on the "
-        "scheduler and on every worker; README: Sweeps (Fig. 6) and clusters) (default: the local process pool)",
+        "scheduler and on every worker; docs/clusters.md) (default: the local process pool)",
     )

@@ -33,7 +33,7 @@ ARDUPLANE_AUTO, ARDUPLANE_RTL = 10, 11
 # ArduPlane runs its own protocol timers on its simulated clock: at speed-up 20 on a machine
 # loaded with two test suites and a serve, it cancelled uploads whose items came 0.4 s of wall
 # time late (8 s of its time). At 10 (the check; three SITLs hold 30 on a quiet machine,
-# BENCHMARKS.md Sec. 20) it has twice the margin.
+# BENCHMARKS.md "ArduPlane SITL against sim_vehicle") it has twice the margin.
 SPEEDUP = 10
 
 

@@ -12,7 +12,7 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-PACKAGES = ("planner", "sim_vehicle", "mission_io")
+PACKAGES = ("planner", "sim_vehicle", "mission_io", "decsmu_base")
 MAX_MODULE_LINES = 800
 MAX_CLASS_LINES = 400
 MAX_README_LINES = 300

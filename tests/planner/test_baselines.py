@@ -1,5 +1,5 @@
 """Baselines (planner.core.baselines): legal flight, the flyable area, coverage, lanes 3 apart, greedy's
-choices, sd, determinism, and the lower bound of DECSMU.md Sec. 7."""
+choices, sd, determinism, and the lower bound of straight lanes."""
 
 import math
 

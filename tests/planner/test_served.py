@@ -65,7 +65,7 @@ def test_the_latency_seed_sets_the_vehicles_phases(circle):
 def test_territory_covers_faster_than_guided_in_serves_loop(circle):
     """Issue 11's rule for the default, in serve's loop: territory ahead of guided (stage 45 of
     the circle, 2 latency seeds; over 8 orders territory's worst reaches 99 % 16 stages before
-    guided's best, BENCHMARKS.md Sec. 19)."""
+    guided's best, BENCHMARKS.md "Coverage mode territory")."""
     for seed in (0, 1):
         got = {
             f: served_run(circle, PlannerConfig(fitness=f, stages=45), latency_seed=seed).coverage_per_stage[-1]

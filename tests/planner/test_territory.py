@@ -331,7 +331,7 @@ def test_stages_to_and_the_lane_yardstick():
     from planner.core.baselines import lower_bound_stages
 
     assert stages_to([0.5, 0.95, 0.99], 0.95) == 2 and stages_to([0.5, 0.9], 0.95) is None
-    # DECSMU.md Sec. 7's straight-lane figures for issue 11's maps (4 UAVs, H = 7, r = 1, 99 %)
+    # the straight-lane bound's figures for issue 11's maps (4 UAVs, H = 7, r = 1, 99 %)
     assert [lower_bound_stages(n, 0.99, 4, 7) for n in (5024, 4200, 4983, 2562, 2024)] == [59, 50, 59, 30, 24]
 
 

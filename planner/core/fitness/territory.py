@@ -1,102 +1,23 @@
 """The `territory` fitness: own ground first, holes before open ground, lanes along the searched edge.
 
-`guided` (the default until 2026-12-18) inherits the paper's Eq. 19, 0.6 R1 + 0.4 R2, where one turn costs as
-much as 3.7 new cells, and a frontier attraction that only breaks ties while cells are in reach.
-Its UAVs sweep greedily, cut diagonals across open ground, leave single cells and slivers behind
-every sweep and, when their ground is done, all chase the nearest fragment: the last 5 % costs a
-third of the run (circle: 95 % at 60 stages, 99 % at 85). `territory` scores a path by what it
-leaves behind and by where it ends as well as by what it finds:
+An unsearched mission cell c is worth w(c) = 1 + enclosure (b(c) / 8)^2, b(c) its 8 neighbours that
+are not unsearched, so a path alongside the searched edge closes on the last strip and a hole is
+taken in passing. A path scores
 
-- Hole-first weights (the lane reward). An unsearched mission cell c is worth
-  w(c) = 1 + ENCLOSURE (b(c) / 8)^2, b(c) = its 8 neighbours that are not unsearched (searched,
-  outside the mission, beyond the raster): an isolated hole 1 + ENCLOSURE = 5.5625, a cell of
-  open ground 1 (ENCLOSURE 4.5625 = 73 / 16: every w is a multiple of 2^-10, exact in float32).
-  A path alongside the searched edge collects the edge cells' bonus, so sweeps close on the
-  previous strip instead of leaving a sliver, and a hole is taken in passing, not in the end game.
-- score = sum of w over the path's distinct window cells / (5 H)
-          - TURN_COST turns / H
-          + LOOK_AHEAD V(the cell LOOK_AHEAD_CELLS beyond the path's end, along its end heading)
-          - ATTRACTION d_end / d_max - EDGE_COST [its end headed out of the flyable area]
-  V: the mean of w over a LOOK_BOX x LOOK_BOX box (the work where the path points next);
-  d_end: the chessboard distance from the path's end to the nearest unsearched cell of the UAV's
-  own territory (distance_transform_cdt); d_max: the padded grid's rows + cols (264 on 100 x 100,
-  where a cell of d_end weighs 0.28 of an open cell, 5 H ATTRACTION / d_max). Turns are nearly
-  free (5 TURN_COST = a sixth of an open cell each): the goal is stages to coverage, and turning
-  is what closes lanes. The look-ahead is off (LOOK_AHEAD 0). The constants (since 2026-12-23)
-  are weight set C of BENCHMARKS.md Sec. 19 (tools/tune_territory.py, judged by four
-  planning orders, 2026-12-21), its ENCLOSURE 4.56 taken to the nearest multiple of 1/16. Alone,
-  C reached 99 % later than the weights before it in `planner serve`'s loop; with the speck rule
-  below it is level with them over all eleven maps and sooner on Malta (Sec. 19, "Weight set C
-  with specks waiting").
-- Territory. The UAV's territory is the set of cells no nearer (chessboard) to any UAV in its
-  range than to itself: a Voronoi partition among itself and its neighbours. It decides where the
-  UAV heads (d_end above, and in the flat landscape the nearest unsearched cell of its territory,
-  of any cell when its territory has none), so two UAVs in range stop chasing the same fragment.
-  Weighting the cells of a neighbour's side lower as well was measured and left out
-  (neighbour_weight 0.3: 99 % later on 6 of the 8 tuning maps, BENCHMARKS.md Sec. 19).
-- Specks (2026-12-23). In the end game, when the patch holds under a stage's work of its own
-  (5 H unsearched cells of its territory, or none), the nearest such cell steers the UAV (d_end)
-  only if it lies in no speck: an 8-connected fragment of at most SPECK_CELLS (3) cells. Else
-  d_end is the distance to the fragments of its territory larger than that within
-  SPECK_RADIUS_CELLS (40) of it, and the specks wait until they are the nearest work left (a path
-  that passes one still takes it: its hole weight). Before, a UAV alone on an island flew a stage
-  or two to each speck its lanes had left before moving on (Malta's Gozo UAV: 0-7 new cells a
-  stage for 8 stages). Measured by the mean over planning orders (BENCHMARKS.md Sec. 19, "Specks
-  wait"). A rate rule, the fragment that pays best for the trip (s / (d + 7 + s / 3)), was
-  measured worse: it leaves the strips along a sweep for the open ground beyond.
-- Edge guard. A path whose end, EDGE_AHEAD_CELLS (4) further along its end heading, lies beyond
-  the flyable area costs EDGE_COST (1, more than any path's coverage terms). Without it, the UAVs
-  that travel through the margin (flat landscape, look-ahead) ended stages at the flyable edge
-  headed out of it, where no H-step path of the three 45-degree moves stays inside: the core's
-  least-violating fallback then flew a path out of bounds. The guard takes territory's fallbacks
-  on the eight tuning maps from 29 UAV-stages to 11 and leaves every map's stages to 99 % as they
-  were (BENCHMARKS.md Sec. 19). The rest are meetings of two UAVs at close range, mostly
-  head-on (two from opposite corners crossing the raster's centre), where the one planning
-  second finds no path keeping sd from the first one's. A soft margin on the neighbours'
-  predicted tracks and a cost on ending near a neighbour's predicted end were tried and left
-  out (fewer conflicts on some maps, 99 % later on others).
-- End game, option `end_game="assign"` (default "nearest", measured worse in Sec. 19): in the flat
-  landscape the 8-connected fragments of its map are assigned among itself and its in-range
-  neighbours by least total chessboard distance (scipy.optimize.linear_sum_assignment), a fragment
-  of s cells taking up to ceil(s / FRAGMENT_CELLS) UAVs, and the UAV heads for its own fragment.
-- Balanced territories, option `balance_iterations` (default 0, off; measured worse in Sec. 19):
-  DARP-like, the partition of the unsearched cells of its whole map among itself and its in-range
-  neighbours by chessboard distance minus a per-UAV offset, the offsets stepped toward equal
-  counts; it replaces the Voronoi territory.
-- Once its map is all searched, d_end is the distance to the raster: the UAV comes back over the
-  mission's raster and circles there. Before 2026-12-18 it had nothing to head for, flew on to the
-  flyable area's edge and followed it; every path then paid the edge checks (Malta after
-  coverage: 5.0 ms a stage, now 2.2). The stages up to 99.9 % are unchanged on all eleven maps.
-- Feasibility is fitness.score_paths's, as in every mode: the flyable area, sd, the same penalty.
+    sum of w over its distinct window cells / (5 H) - turn_cost turns / H
+    + look_ahead V(the cell look_ahead_cells beyond its end) - attraction d_end / d_max
+    - edge_cost [its end headed out of the flyable area]
 
-What a UAV knows, exactly. Its own predicted map (PlanContext's unsearched grid: its fused map
-plus the windows of the paths published this stage by the UAVs in range, decsmu.plan_one), its
-own cell, and the first cell of each in-range UAV's predicted track (its published path, or
-straight ahead for a UAV that has not planned yet; in `planner serve`, the not-yet-flown
-waypoints of the vehicles within cd). Nothing else: no other UAV's map, no global coverage, no
-position of a UAV out of range, no memory between stages. The edge guard reads the flyable
-area's bounds (the config's margin around the raster, known to every UAV before take-off), and
-the UAV with nothing left the raster's.
+with d_end the chessboard distance from its end to the nearest unsearched cell of the UAV's own
+territory (a Voronoi partition among itself and the UAVs in its range). In the end game a speck
+(an 8-connected fragment of at most speck_cells) waits while a larger fragment of its territory
+lies within speck_radius_cells. The weights are PlannerConfig.territory (planner.config.TerritoryWeights).
 
-Cost. Weights, box values and distances are computed on a patch of radius H + LOOK_AHEAD_CELLS +
-LOOK_BOX // 2 + 1 cells around the UAV (15 for H = 7; exact, since no path reads beyond it; with
-the look-ahead off the patch keeps that size: it is also the end game's "near", the speck rule's
-gate, and C was tuned with it), cut from the UAV's bit-packed map by decsmu._territory_context,
-and the path tables gather from them as from the unsearched patch; with no unsearched cell in
-the patch (transit, or all searched) the gathers are skipped, every path's gain and look-ahead
-being 0. In the flat landscape the distances come from guided's outward search
-(decsmu._outward_distances: boxes doubling around the UAV until one holds a cell of its
-territory, then one box of that distance + 2 x the patch radius), so the memory grows with the
-distance to the work, not with the map; only the options that partition the whole map read a
-square over the whole raster. (Before 2026-12-18 the flat landscape read that square too: 112 MB
-at the peak of a 2-stage run on 1,400 x 1,400 cells, against the 5.4 MB of planner.budget's
-formula; 5.8 MB now, tests/planner/test_big_maps.py.) The speck rule costs nothing while the
-patch holds a stage's work; in the end game it labels the patch's cells of its territory
-(scipy.ndimage.label) and, when they hold a piece of at most SPECK_CELLS or nothing, reads the
-81 x 81 box of SPECK_RADIUS_CELLS: a fixed size, whatever the map's (planner bench --speed:
-2.1-2.4 ms a stage of 4 UAVs; 3.4 ms with the rule at every stage, over the 3 ms budget). The
-hook in the core is one branch in fitness.score_paths and one in decsmu._context
-(PlanContext.territory).
+What a UAV knows is its own predicted map, its cell and the first cell of each in-range UAV's
+predicted track; nothing else. The grids are computed on a patch of territory_radius_cells around
+the UAV, cut from its bit-packed map by the core (decsmu), which also hands over the outward search
+for the flat landscape's distances. Feasibility is the shared one (planner.core.fitness.base).
+The rules, the options measured and left out, and the tuning: docs/design/territory.md.
 """
 
 from __future__ import annotations
