@@ -467,7 +467,7 @@ class MavsdkVehicle:
 # --------------------------------------------------------------------------------------------
 # Starting it from Python (tests, benchmarks)
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclass
