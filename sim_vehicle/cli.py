@@ -28,18 +28,9 @@ from decsmu_base.errors import GeorefError
 from decsmu_base.flight import ACCEPTANCE_RADIUS_CELLS
 from decsmu_base.georef import read_georef_yaml
 from mission_io.errors import MissionIoError
+from sim_vehicle.config import CONVENTIONS, DEFAULT_PORT_BASE, GCS_WRITES, PORT_STRIDE, PREARM_S, STARTS, VehicleConfig
 from sim_vehicle.errors import SimVehicleError
-from sim_vehicle.vehicle import (
-    CONVENTIONS,
-    DEFAULT_PORT_BASE,
-    GCS_WRITES,
-    PORT_STRIDE,
-    PREARM_S,
-    STARTS,
-    SimVehicle,
-    VehicleConfig,
-    main_loop,
-)
+from sim_vehicle.vehicle import SimVehicle, main_loop
 
 __all__ = ["build_parser", "config_from_args", "main"]
 

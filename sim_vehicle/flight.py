@@ -1,6 +1,6 @@
 """What a simulated vehicle flies, pure: Eq. 4 state, the mission's targets, the orbit. No clock, no sockets.
 
-`Flight` is the flying half of sim_vehicle.vehicle.SimVehicle (its module docstring, "Flight",
+`Flight` is the flying half of the vehicle (sim_vehicle.core: its module docstring, "Flight",
 has the rules: waypoints reached inside the acceptance radius, NAV_LOITER_UNLIM orbits, the
 loiter after the last item or without a mission). The vehicle feeds it the mission's targets and
 its current item, steps it, and turns what a step returns into MAVLink; planner.served flies

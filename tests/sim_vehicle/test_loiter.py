@@ -23,7 +23,6 @@ class Flight:
         config = {"max_turn_rate_deg_s": math.degrees(W), **config}  # the geometry below is worked out for W
         self.vehicle = SimVehicle(VehicleConfig(port=0, lat_deg=START_LAT, lon_deg=START_LON, **config))
         self.sent = []
-        self.vehicle.send = lambda msg, to=None: self.sent.append(msg)
         self.track = []
         self.gcs = M.MAVLink(None, 255, 190)
 
@@ -41,7 +40,7 @@ class Flight:
 
     def receive(self, msg):
         msg.pack(self.gcs)  # gives it a header: source system 255
-        self.vehicle._dispatch(msg, time.monotonic())
+        self.sent += [out.msg for out in self.vehicle.core.handle(msg, time.monotonic())]
 
     def command(self, command, p1=0.0, p2=0.0):
         mark = len(self.sent)
@@ -51,7 +50,7 @@ class Flight:
     def fly(self, seconds):
         v = self.vehicle
         for _ in range(round(seconds / v.dt_s)):
-            v._step()
+            self.sent += [out.msg for out in v.core.step()]
             self.track.append((v.flight.state.x_m, v.flight.state.y_m, v.flight.turn_rate_rad_s))
 
     def sent_of(self, kind):

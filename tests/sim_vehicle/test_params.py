@@ -170,15 +170,14 @@ def test_a_lossy_link_gets_the_missing_ones_by_index(vehicles):
 def test_a_slower_turn_rate_keeps_the_orbit_flyable():
     vehicle = SimVehicle(VehicleConfig(port=0, lat_deg=START_LAT, lon_deg=START_LON, max_turn_rate_deg_s=45.0))
     sent = []
-    vehicle.send = lambda msg, to=None: sent.append(msg)
     gcs = M.MAVLink(None, 255, 190)
     try:
         for _ in range(50):
-            vehicle._step()
+            sent += [out.msg for out in vehicle.core.step()]
         assert vehicle.flight.orbit.radius_m == pytest.approx(1.5 * 25.0 / math.radians(45.0))
         msg = M.MAVLink_param_set_message(1, 1, b"TURN_RATE_DEG_S", 5.0, REAL32)
         msg.pack(gcs)
-        vehicle._dispatch(msg, time.monotonic())
+        sent += [out.msg for out in vehicle.core.handle(msg, time.monotonic())]
         assert vehicle.flight.max_turn_rate_rad_s == pytest.approx(math.radians(5.0))
         # the acceptance radius keeps its value (48 m), the loiter radius is 1.5 new turn radii
         assert vehicle.flight.acceptance_radius_m == pytest.approx(1.5 * 25.0 / math.radians(45.0))

@@ -351,7 +351,6 @@ def test_a_flood_of_20000_datagrams_a_second_leaves_the_owner_its_stream_and_upl
 @pytest.fixture
 def sim():
     vehicle = SimVehicle(VehicleConfig(port=0, lat_deg=START_LAT, lon_deg=START_LON))
-    vehicle.send = lambda msg, to=None: None
     yield vehicle
     vehicle.sock.close()
 
@@ -364,37 +363,37 @@ def heartbeat_from(sysid=255, compid=190):
 
 def test_the_first_sender_owns_and_keeps_it_while_alive_then_a_silent_owner_is_replaced(sim):
     owner, other = ("127.0.0.1", 1000), ("127.0.0.1", 2000)
-    assert sim._admit(owner, heartbeat_from(), 0.0) is True
-    assert sim._admit(other, heartbeat_from(), 0.5) is False  # same sysid/compid, other address: a watcher
-    assert sim._admit(owner, heartbeat_from(250), 1.0) is False  # another system behind its address
-    assert sim._admit(owner, heartbeat_from(), 4.0) is True
-    assert sim._admit(other, heartbeat_from(), 4.0 + OWNER_TIMEOUT_S) is False  # silent exactly the timeout
-    assert sim._admit(other, heartbeat_from(), 4.1 + OWNER_TIMEOUT_S) is True  # silent longer: replaced
+    assert sim.core.admit(owner, heartbeat_from(), 0.0) is True
+    assert sim.core.admit(other, heartbeat_from(), 0.5) is False  # same sysid/compid, other address: a watcher
+    assert sim.core.admit(owner, heartbeat_from(250), 1.0) is False  # another system behind its address
+    assert sim.core.admit(owner, heartbeat_from(), 4.0) is True
+    assert sim.core.admit(other, heartbeat_from(), 4.0 + OWNER_TIMEOUT_S) is False  # silent exactly the timeout
+    assert sim.core.admit(other, heartbeat_from(), 4.1 + OWNER_TIMEOUT_S) is True  # silent longer: replaced
     assert sim.owner == (other, (255, 190)) and owner in sim.watchers and sim.owner_changes == 1
-    assert sim._admit(owner, heartbeat_from(), 5.0 + OWNER_TIMEOUT_S) is False  # back: it watches now
+    assert sim.core.admit(owner, heartbeat_from(), 5.0 + OWNER_TIMEOUT_S) is False  # back: it watches now
 
 
 def test_watchers_give_way_only_when_silent(sim):
-    sim._admit(("127.0.0.1", 1000), heartbeat_from(), 0.0)
+    sim.core.admit(("127.0.0.1", 1000), heartbeat_from(), 0.0)
     for port in range(2001, 2001 + MAX_PEERS - 1):
-        assert sim._admit(("127.0.0.1", port), heartbeat_from(), 1.0) is False
-    assert sim._admit(("127.0.0.1", 3000), heartbeat_from(), 2.0) is None  # full: refused
+        assert sim.core.admit(("127.0.0.1", port), heartbeat_from(), 1.0) is False
+    assert sim.core.admit(("127.0.0.1", 3000), heartbeat_from(), 2.0) is None  # full: refused
     for port in range(2002, 2001 + MAX_PEERS - 1):
-        sim._admit(("127.0.0.1", port), heartbeat_from(), 1.0 + PEER_TIMEOUT_S)  # all but 2001 speak
-    sim._admit(("127.0.0.1", 1000), heartbeat_from(), 1.0 + PEER_TIMEOUT_S)
-    assert sim._admit(("127.0.0.1", 3000), heartbeat_from(), 1.1 + PEER_TIMEOUT_S) is False  # 2001's place
+        sim.core.admit(("127.0.0.1", port), heartbeat_from(), 1.0 + PEER_TIMEOUT_S)  # all but 2001 speak
+    sim.core.admit(("127.0.0.1", 1000), heartbeat_from(), 1.0 + PEER_TIMEOUT_S)
+    assert sim.core.admit(("127.0.0.1", 3000), heartbeat_from(), 1.1 + PEER_TIMEOUT_S) is False  # 2001's place
     assert ("127.0.0.1", 2001) not in sim.watchers and len(sim.watchers) == MAX_PEERS - 1
     assert sim.refused_frames == 1
 
 
 def test_a_new_owner_cancels_the_silent_owners_open_upload(sim):
     old, new = ("127.0.0.1", 1000), ("127.0.0.1", 2000)
-    sim._admit(old, heartbeat_from(), 0.0)
+    sim.core.admit(old, heartbeat_from(), 0.0)
     count = M.MAVLink_mission_count_message(1, 1, 3, 0)
     count.pack(M.MAVLink(None, 255, 190))
-    sim._dispatch(count, 0.0, old, True)
+    sim.core.handle(count, 0.0, old)
     assert sim.server.receiving and sim.server.transfer_source == old
-    assert sim._admit(new, heartbeat_from(), 0.1 + OWNER_TIMEOUT_S) is True
+    assert sim.core.admit(new, heartbeat_from(), 0.1 + OWNER_TIMEOUT_S) is True
     assert not sim.server.receiving  # the new owner's upload is not held off by the old one's
 
 
