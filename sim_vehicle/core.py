@@ -114,10 +114,8 @@ class VehicleCore:
 
     def _emit(self, replies: list[Reply], peers: list[Address] | None = None) -> None:
         """Queue replies; `to` None resolves to every peer now (or to `peers`, the list as it was)."""
-        for msg, to in replies:
-            self._out.append(
-                Outgoing(msg, tuple(self.peers.send_to if peers is None else peers) if to is None else (to,))
-            )
+        everyone = tuple(self.peers.send_to if peers is None else peers)
+        self._out.extend(Outgoing(msg, everyone if to is None else (to,)) for msg, to in replies)
 
     def _flush(self) -> list[Outgoing]:
         out, self._out = self._out, []
