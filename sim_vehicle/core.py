@@ -9,7 +9,7 @@ clock go in, the messages to send come out, each with the addresses it goes to.
 steps of 1 / sim_rate_hz), sends the telemetry due, and runs the mission and parameter protocols'
 timers. Nothing here reads a clock or touches a socket (sim_vehicle.vehicle does).
 
-Flight (sim_vehicle.flight.Flight, pure, which planner.served flies too): constant airspeed, turn
+Flight (sim_vehicle.flight.Flight, pure, which planner.serve.served flies too): constant airspeed, turn
 rate limited (Eq. 4); toward the current mission item.
 - NAV_WAYPOINT (16): reached inside acceptance_radius_m (MISSION_ITEM_REACHED, then the next).
 - NAV_LOITER_UNLIM (17): orbit the item's lat/lon at radius |param3|, clockwise for param3 >= 0

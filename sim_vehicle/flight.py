@@ -3,7 +3,7 @@
 `Flight` is the flying half of the vehicle (sim_vehicle.core: its module docstring, "Flight",
 has the rules: waypoints reached inside the acceptance radius, NAV_LOITER_UNLIM orbits, the
 loiter after the last item or without a mission). The vehicle feeds it the mission's targets and
-its current item, steps it, and turns what a step returns into MAVLink; planner.served flies
+its current item, steps it, and turns what a step returns into MAVLink; planner.serve.served flies
 the same Flight in-process, so a served run without sockets flies exactly what sim_vehicle flies.
 Positions are the vehicle's local metres (x east, y north) about its home.
 

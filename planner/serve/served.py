@@ -37,9 +37,10 @@ from planner.core.maps import MissionMap
 from planner.errors import PlannerError
 from planner.serve.daemon import resolve_speedup
 from planner.serve.scheduler import Scheduler, SetCurrent, Upload
+from sim_vehicle.config import COMPONENT_ID, VehicleConfig
 from sim_vehicle.dynamics import State, compass_deg_to_theta
 from sim_vehicle.flight import Flight, mission_targets
-from sim_vehicle.vehicle import COMPONENT_ID, VehicleConfig, position_message
+from sim_vehicle.telemetry import position_message
 
 __all__ = ["ServedRun", "served_run"]
 
@@ -84,7 +85,7 @@ class _Vehicle:
         return msg
 
     def step(self) -> list[mavlink2.MAVLink_message]:
-        """One simulation step -> the mission messages it sends (SimVehicle._step's)."""
+        """One simulation step -> the mission messages it sends (sim_vehicle.core.VehicleCore.step's)."""
         self.flight.update_plan(self.version, self.seq)
         reached = self.flight.step(self.seq)
         if reached is None:
