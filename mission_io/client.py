@@ -20,7 +20,7 @@ returns an `UploadTransfer`; send what `transfer.start(now)`, `transfer.handle(m
 the re-sends; `transfer.verified_by_download` says the final ACK was lost and the mission was
 read back instead; `transfer.ready_at_s` / `client.ready_at_s` say when the next upload may start.
 
-Rules (mavlink.io "Mission Protocol"; SYSTEM.md "Checked on 2026-12-14"):
+Rules (mavlink.io "Mission Protocol"; docs/design/mission-protocol.md):
 - Timeouts and retries: each step waits `item_timeout_s` (default 1500 ms) for its answer, then
   re-sends its last message, up to `retries` times (default 5), counted in `transfer.retries`.
   Duplicates are idempotent on both sides.
@@ -84,6 +84,7 @@ from mission_io.protocol import (
     _ack,
     _addressed_to,
     _item_message,
+    check_item_timeout_s,
 )
 
 __all__ = [
@@ -131,6 +132,9 @@ class TransferSettings:
     read_attempts: int = 3
 
     def __post_init__(self) -> None:
+        check_item_timeout_s(self.item_timeout_s)
+        if self.read_timeout_s is not None:
+            check_item_timeout_s(self.read_timeout_s, "read_timeout_s")
         if self.vehicle_timeout_s is None:
             object.__setattr__(self, "vehicle_timeout_s", self.item_timeout_s * (self.retries + 1))
         if self.read_timeout_s is None:
@@ -554,7 +558,7 @@ class MissionClient:
         self.link = link
         self.target_system = target_system
         self.target_component = target_component
-        self.item_timeout_s = item_timeout_s
+        self.item_timeout_s = check_item_timeout_s(item_timeout_s)
         self.retries = retries
         self.vehicle_timeout_s = vehicle_timeout_s
         self.settle_s = settle_s

@@ -9,15 +9,16 @@ message and the time, and return the messages to send; they never touch a socket
   blocking helpers) and `upload_missions` (many vehicles at once), for the planner daemon.
 
 This module holds what they share: the errors, the message builders, `mission_result_name`, the
-spec's default timeout (1500 ms) and retries (5), and the items a vehicle accepts. It re-exports
-the public names of both ends, so ``from mission_io.protocol import MissionClient, MissionServer``
-keeps working; the rules each end follows are listed in the docstrings of `mission_io.server` and
-`mission_io.client`.
+spec's default timeout (1500 ms) and retries (5), `check_item_timeout_s` (the one range of a
+step timeout) and the items a vehicle accepts. It is the bottom of the three: client and server
+import it, never the reverse (import `MissionClient` from `mission_io.client`, `MissionServer`
+from `mission_io.server`). The rules each end follows are listed in the docstrings of
+`mission_io.server` and `mission_io.client`.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+import math
 
 from mission_io.errors import MissionIoError
 from mission_io.link import mavlink2
@@ -29,40 +30,20 @@ from mission_io.missions import (
     MissionItem,
 )
 
-if TYPE_CHECKING:
-    from mission_io.client import (
-        ClearTransfer,
-        DownloadTransfer,
-        MissionClient,
-        MissionTransfer,
-        SetCurrentTransfer,
-        TransferSettings,
-        UploadTransfer,
-        upload_missions,
-    )
-    from mission_io.server import MissionServer
-
 __all__ = [
     "ACCEPTED_COMMANDS",
     "ACCEPTED_FRAMES",
-    "ClearTransfer",
     "DEFAULT_ITEM_TIMEOUT_S",
     "DEFAULT_RETRIES",
-    "DownloadTransfer",
+    "ITEM_TIMEOUT_RANGE_S",
     "MAV_CMD_NAV_LOITER_UNLIM",
     "Message",
-    "MissionClient",
     "MissionProtocolError",
-    "MissionServer",
     "MissionTimeoutError",
-    "MissionTransfer",
     "MissionUploadError",
     "MissionVerifyError",
-    "SetCurrentTransfer",
-    "TransferSettings",
-    "UploadTransfer",
+    "check_item_timeout_s",
     "mission_result_name",
-    "upload_missions",
 ]
 
 DEFAULT_ITEM_TIMEOUT_S = 1.5
@@ -73,33 +54,21 @@ ACCEPTED_COMMANDS = (MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_UNLIM)
 MISSION_TYPE_MISSION = mavlink2.MAV_MISSION_TYPE_MISSION
 STATUSTEXT_MAX_CHARS = 50
 
+# Every step timeout of the mission protocol, either side (seconds of wall time): what a vehicle
+# accepts on its command line and what the ground side accepts, so both ends agree.
+ITEM_TIMEOUT_RANGE_S = (0.01, 60.0)
+
 Message = mavlink2.MAVLink_message
 
-_CLIENT_NAMES = (
-    "ClearTransfer",
-    "DownloadTransfer",
-    "MissionClient",
-    "MissionTransfer",
-    "SetCurrentTransfer",
-    "TransferSettings",
-    "UploadTransfer",
-    "upload_missions",
-)
 
-
-def __getattr__(name: str) -> Any:
-    # The ends import this module, so they are re-exported lazily (either may be imported first).
-    if name in _CLIENT_NAMES:
-        from mission_io import client
-
-        value = getattr(client, name)
-    elif name == "MissionServer":
-        from mission_io.server import MissionServer
-
-        value = MissionServer
-    else:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    globals()[name] = value
+def check_item_timeout_s(value: float, name: str = "item_timeout_s") -> float:
+    """`value` if it is a finite number of seconds in `ITEM_TIMEOUT_RANGE_S`, else MissionIoError
+    naming `name`; the one check of a mission step timeout."""
+    low, high = ITEM_TIMEOUT_RANGE_S
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise MissionIoError(f"{name} {value!r} is not a number of seconds")
+    if not low <= value <= high:
+        raise MissionIoError(f"{name} {value!r} s is outside [{low:g}, {high:g}] s")
     return value
 
 

@@ -90,6 +90,7 @@ from mission_io.protocol import (
     _item_message,
     _legacy_item_message,
     _statustext,
+    check_item_timeout_s,
 )
 
 __all__ = ["MissionServer"]
@@ -125,7 +126,7 @@ class MissionServer:
     ) -> None:
         self.sysid = sysid
         self.compid = compid
-        self.item_timeout_s = item_timeout_s
+        self.item_timeout_s = check_item_timeout_s(item_timeout_s)
         self.retries = retries
         self.max_items = max_items
         self.commands = tuple(commands)

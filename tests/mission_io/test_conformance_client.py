@@ -12,11 +12,10 @@ import time
 import pytest
 
 from decsmu_base.georef import Georef
-from mission_io.client import DownloadTransfer, MissionClient, TransferSettings, UploadTransfer
+from mission_io.client import ClearTransfer, DownloadTransfer, MissionClient, TransferSettings, UploadTransfer
 from mission_io.link import mavlink2, new_codec
 from mission_io.missions import path_to_items, same_mission
 from mission_io.protocol import (
-    ClearTransfer,
     MissionProtocolError,
     MissionTimeoutError,
     MissionUploadError,

@@ -15,9 +15,9 @@ pytestmark = pytest.mark.mavproxy
 pexpect = pytest.importorskip("pexpect")
 
 from decsmu_base.georef import Georef  # noqa: E402
+from mission_io.client import MissionClient  # noqa: E402
 from mission_io.link import Link  # noqa: E402
 from mission_io.missions import items_to_cells, path_to_items, read_wpl, write_wpl  # noqa: E402
-from mission_io.protocol import MissionClient  # noqa: E402
 from sim_vehicle.launch import spawn_vehicle  # noqa: E402
 
 OAHU = Georef(21.829324, -158.366117, 800.0, 120.0)

@@ -10,9 +10,9 @@ from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.plugins.mission_raw_server.mission_raw_server import MissionRawServer  # noqa: E402
 
 from decsmu_base.georef import Georef  # noqa: E402
+from mission_io.client import MissionClient  # noqa: E402
 from mission_io.link import Link  # noqa: E402
 from mission_io.missions import path_to_items  # noqa: E402
-from mission_io.protocol import MissionClient  # noqa: E402
 from tests.tools.mavsdk_vehicle import listen_udpin  # noqa: E402
 
 OAHU = Georef(21.829324, -158.366117, 800.0, 120.0)

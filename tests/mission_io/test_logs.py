@@ -122,7 +122,7 @@ def cut_points(path: Path) -> dict[str, int]:
 def test_cut_log_reads_up_to_the_last_complete_chunk(recording, tmp_path, where):
     cut = cut_points(recording)[where]
     path = cut_copy(recording, tmp_path, cut)
-    with pytest.raises(Exception):  # what SYSTEM.md says: the seeking reader gives up
+    with pytest.raises(Exception):  # what docs/design/mission-protocol.md says: the seeking reader gives up
         with open(path, "rb") as f:
             make_reader(f).get_summary()
     whole = list(iter_log(recording))

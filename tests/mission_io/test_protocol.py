@@ -5,18 +5,12 @@ import random
 import pytest
 
 from decsmu_base.georef import Georef
+from mission_io.client import ClearTransfer, DownloadTransfer, TransferSettings, UploadTransfer
 from mission_io.errors import MissionIoError
 from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, path_to_items
-from mission_io.protocol import (
-    ClearTransfer,
-    DownloadTransfer,
-    MissionServer,
-    MissionTimeoutError,
-    MissionUploadError,
-    TransferSettings,
-    UploadTransfer,
-)
+from mission_io.protocol import MissionTimeoutError, MissionUploadError
+from mission_io.server import MissionServer
 from tests.tools.wire import Wire
 
 M = mavlink2
