@@ -123,7 +123,6 @@ from __future__ import annotations
 
 import errno
 import math
-import random
 import re
 import select
 import selectors
@@ -137,6 +136,7 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import common as mavlink2
 
 from mission_io.errors import MissionIoError
+from mission_io.impairment import LossSimulator
 from mission_io.signing import Signing
 
 __all__ = [
@@ -415,9 +415,8 @@ class Link:
             raise LinkError(f"reconnect back-off {reconnect_min_s!r}..{reconnect_max_s!r} s is not 0 < min <= max")
         self.endpoint = parse_endpoint(url)
         # A lossy radio, simulated: each datagram in either direction is lost with this probability.
-        self._loss = random.Random(loss_seed) if loss_rate > 0 else None
+        self._loss = LossSimulator.drop_only(loss_rate, loss_seed) if loss_rate > 0 else None
         self.loss_rate = loss_rate
-        self.frames_lost = 0
         self.frames_dropped = 0  # frames with nowhere to go: unknown target, no peer, tcp down or full
         self.connections_made = 0
         self.codec = new_codec(source_system, source_component)
@@ -654,7 +653,7 @@ class Link:
             self.frames_dropped += 1
             return
         for destination in destinations:
-            if self._lost():
+            if self._lost(raw):
                 continue
             if isinstance(destination, _Connection):
                 self._queue(destination, raw)
@@ -667,11 +666,13 @@ class Link:
                 except OSError:
                     pass  # UDP: a send that fails is a lost frame, which the protocol already retries
 
-    def _lost(self) -> bool:
-        if self._loss is None or self._loss.random() >= self.loss_rate:
-            return False
-        self.frames_lost += 1
-        return True
+    @property
+    def frames_lost(self) -> int:
+        """Frames the simulated loss took (see ``loss_rate``), both ways."""
+        return 0 if self._loss is None else self._loss.stats.dropped
+
+    def _lost(self, raw: bytes) -> bool:
+        return self._loss is not None and not self._loss.passes(raw)
 
     def send_heartbeat(self) -> None:
         self.send(
@@ -701,7 +702,7 @@ class Link:
                 return out
             except OSError:
                 return out  # e.g. ECONNREFUSED from an earlier send: nothing to read
-            if self._lost():
+            if self._lost(data):
                 continue
             msgs, bad = parse_datagram(self._rx_codec, data)
             self.bad_frames += bad
@@ -780,7 +781,7 @@ class Link:
             msgs, bad = conn.parser.feed(data)
             self.bad_frames += bad
             for msg in msgs:
-                if self._lost() or not self._admit(msg, conn):
+                if self._lost(msg.get_msgbuf()) or not self._admit(msg, conn):
                     continue
                 if _verified(msg) and self.endpoint.mode == "tcp":
                     self._backoff_s = self.reconnect_min_s  # a peer that speaks: reset the back-off

@@ -8,20 +8,12 @@ address it heard (one ground station at a time, as a radio modem would)::
     ground station --udpout--> 127.0.0.1:PROXYPORT [proxy] --> vehicle HOST:PORT
                    <--------------------------------------------- replies
 
-Per direction (``up`` = ground -> vehicle, ``down`` = vehicle -> ground) an `Impairment` says,
-for each datagram, in this order:
-
-- ``drop``: probability that it is lost;
-- ``duplicate``: probability that it is sent twice (the copy right after the original);
-- ``reorder``: probability that it is held back and released right after the next datagram that
-  gets through in the same direction (it is released after ``reorder_hold_ms`` anyway, so a
-  held final ACK is late, never lost);
-- ``delay_ms`` + uniform ``[0, jitter_ms]``: how long it waits before it is sent. Jitter larger
-  than the spacing of the datagrams reorders them too, as on a real network.
-
-Deterministic: each direction draws from its own `random.Random` seeded by ``seed``, the same
-number of draws for every datagram, so the same seed and the same datagrams (in the order each
-direction received them) give the same drops, copies and holds, whatever the timing.
+Per direction (``up`` = ground -> vehicle, ``down`` = vehicle -> ground) an `Impairment` says
+what happens to each datagram (drop, duplicate, reorder, delay: see `mission_io.impairment`,
+which a lossy `mission_io.link.Link` uses too). Deterministic: each direction has its own
+`mission_io.impairment.LossSimulator` seeded by ``seed`` and the direction's name, so the same
+seed and the same datagrams (in the order each direction received them) give the same drops,
+copies and holds, whatever the timing.
 
 In Python (a background thread; a context manager)::
 
@@ -48,7 +40,6 @@ from __future__ import annotations
 import argparse
 import heapq
 import math
-import random
 import select
 import signal
 import socket
@@ -56,10 +47,18 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import NoReturn
 
-from mission_io.errors import MissionIoError
+from mission_io.impairment import (
+    DirectionStats,
+    Impairment,
+    LossSimulator,
+    ProxyError,
+    Send,
+    bounds_text,
+    within_bounds,
+)
 
 __all__ = [
     "DirectionStats",
@@ -74,62 +73,8 @@ __all__ = [
 
 PROG = "mission_io.proxy"
 MAX_DATAGRAMS_PER_WAKE = 256
-DEFAULT_REORDER_HOLD_MS = 200.0
 _MAX_DATAGRAM = 65535
 _UP, _DOWN = "up", "down"
-
-
-class ProxyError(MissionIoError, ValueError):
-    """A bad proxy setting (probability, delay, address) or an address that cannot be bound."""
-
-
-@dataclass(frozen=True)
-class Impairment:
-    """What one direction of the link does to each datagram (see the module docstring)."""
-
-    drop: float = 0.0
-    duplicate: float = 0.0
-    reorder: float = 0.0
-    delay_ms: float = 0.0
-    jitter_ms: float = 0.0
-    reorder_hold_ms: float = DEFAULT_REORDER_HOLD_MS
-
-    def __post_init__(self) -> None:
-        for name in ("drop", "duplicate", "reorder"):
-            value = getattr(self, name)
-            if not _is_number(value) or not 0.0 <= value <= 1.0:
-                raise ProxyError(f"{name} probability {value!r} is not a number in [0, 1]")
-        for name in ("delay_ms", "jitter_ms", "reorder_hold_ms"):
-            value = getattr(self, name)
-            if not _is_number(value) or not 0.0 <= value <= 60_000.0:
-                raise ProxyError(f"{name} {value!r} is not a number of milliseconds in [0, 60000]")
-
-    @property
-    def is_clean(self) -> bool:
-        return not (self.drop or self.duplicate or self.reorder or self.delay_ms or self.jitter_ms)
-
-
-def _is_number(value: object) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-@dataclass
-class DirectionStats:
-    """Counters of one direction. ``received``: datagrams that came in; ``forwarded``: datagrams
-    sent on (copies included); ``dropped``, ``duplicated`` (extra copies), ``reordered`` (held
-    back and released after a later datagram), ``delayed`` (copies sent with delay_ms + jitter > 0,
-    and held datagrams that nothing overtook within reorder_hold_ms); ``unroutable``: vehicle datagrams that came before any ground station."""
-
-    received: int = 0
-    forwarded: int = 0
-    dropped: int = 0
-    duplicated: int = 0
-    reordered: int = 0
-    delayed: int = 0
-    unroutable: int = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 @dataclass
@@ -167,51 +112,6 @@ def parse_host_port(text: str, *, what: str = "address", allow_port_zero: bool =
     return address, port
 
 
-class _Direction:
-    """One direction's random draws, its held-back datagram and its counters."""
-
-    def __init__(self, name: str, impairment: Impairment, seed: int, stats: DirectionStats) -> None:
-        self.name = name
-        self.impairment = impairment
-        self.rng = random.Random(f"{PROG}:{seed}:{name}")
-        self.stats = stats
-        self.held: tuple[bytes, int, float] | None = None  # (data, copies, release-anyway time)
-
-    def decide(self, data: bytes, now: float) -> list[tuple[float, bytes]]:
-        """One datagram in -> the (send time, data) to schedule, a released held one included."""
-        imp = self.impairment
-        # Always four draws, so one datagram's fate never shifts the next one's.
-        lost, copied, hold, jitter = (self.rng.random() for _ in range(4))
-        self.stats.received += 1
-        if lost < imp.drop:
-            self.stats.dropped += 1
-            return []
-        copies = 2 if copied < imp.duplicate else 1
-        self.stats.duplicated += copies - 1
-        delay_s = (imp.delay_ms + jitter * imp.jitter_ms) / 1000.0
-        if delay_s > 0:
-            self.stats.delayed += copies
-        out = [(now + delay_s, data)] * copies
-        if self.held is not None:
-            held_data, held_copies, _ = self.held
-            self.held = None
-            self.stats.reordered += 1
-            out += [(now + delay_s, held_data)] * held_copies  # right behind the one that overtook it
-        elif hold < imp.reorder:
-            self.held = (data, copies, now + imp.reorder_hold_ms / 1000.0)
-            return []
-        return out
-
-    def expire(self, now: float) -> list[tuple[float, bytes]]:
-        """Release a held datagram that no later one came to overtake in time (counted as delayed)."""
-        if self.held is None or now < self.held[2]:
-            return []
-        data, copies, _ = self.held
-        self.held = None
-        self.stats.delayed += copies
-        return [(now, data)] * copies
-
-
 class LossyProxy:
     """The proxy as a background thread: `start()`, `stop()`, or ``with LossyProxy(...) as p``.
 
@@ -243,8 +143,8 @@ class LossyProxy:
         self.stats = ProxyStats()
         self._lock = threading.Lock()
         self._directions = {
-            _UP: _Direction(_UP, self.up, seed, self.stats.up),
-            _DOWN: _Direction(_DOWN, self.down, seed, self.stats.down),
+            _UP: LossSimulator(self.up, f"{PROG}:{seed}:{_UP}", self.stats.up),
+            _DOWN: LossSimulator(self.down, f"{PROG}:{seed}:{_DOWN}", self.stats.down),
         }
         self._queue: list[tuple[float, int, str, bytes]] = []  # (send time, order, direction, data)
         self._order = 0
@@ -339,8 +239,8 @@ class LossyProxy:
                         self._read(self._ground, _UP, now)
                     if self._vehicle in ready:
                         self._read(self._vehicle, _DOWN, now)
-                    for direction in self._directions.values():
-                        self._schedule(direction.name, direction.expire(now))
+                    for name, direction in self._directions.items():
+                        self._schedule(name, direction.expire(now))
                     self._send_due(time.monotonic())
                 if self._wake_r in ready:
                     try:
@@ -353,7 +253,7 @@ class LossyProxy:
 
     def _next_timeout(self) -> float:
         due = [self._queue[0][0]] if self._queue else []
-        due += [d.held[2] for d in self._directions.values() if d.held is not None]
+        due += [d.due_s for d in self._directions.values() if d.due_s is not None]
         if not due:
             return 0.5
         return max(0.0, min(due) - time.monotonic())
@@ -373,7 +273,7 @@ class LossyProxy:
                 continue  # not the vehicle: whoever it is, it is not on this link
             self._schedule(direction, state.decide(data, now))
 
-    def _schedule(self, direction: str, sends: list[tuple[float, bytes]]) -> None:
+    def _schedule(self, direction: str, sends: list[Send]) -> None:
         for when, data in sends:
             heapq.heappush(self._queue, (when, self._order, direction, data))
             self._order += 1
@@ -472,10 +372,8 @@ def _impairments(args: argparse.Namespace) -> tuple[Impairment, Impairment]:
     }
     for name, (a, b) in values.items():
         for v in (a, b):
-            limit_ok = 0.0 <= v <= 1.0 if name in ("drop", "duplicate", "reorder") else 0.0 <= v <= 60_000.0
-            if not math.isfinite(v) or not limit_ok:
-                bounds = "[0, 1]" if name in ("drop", "duplicate", "reorder") else "[0, 60000] ms"
-                raise ProxyError(f"{option[name]} {v:g} is outside {bounds}")
+            if not within_bounds(name, v):
+                raise ProxyError(f"{option[name]} {v:g} is outside {bounds_text(name)}")
     up = Impairment(**{k: v[0] for k, v in values.items()})
     down = Impairment(**{k: v[1] for k, v in values.items()})
     return up, down
