@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-import mission_io.link as link_module
+import mission_io.link.tcp as link_tcp_module
 from mission_io.link import Link
 from mission_io.link import mavlink2 as M
 
@@ -203,7 +203,7 @@ def test_frames_sent_while_connecting_go_out_once_connected(server):
 
 
 def test_a_peer_that_does_not_read_never_blocks_the_sender(server, monkeypatch):
-    monkeypatch.setattr(link_module, "MAX_TCP_QUEUE", 4096)
+    monkeypatch.setattr(link_tcp_module, "MAX_TCP_QUEUE", 4096)
     server.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
     with Link(server.url, **FAST) as link:
         assert link.wait_connected(1.0)

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-import mission_io.link as link_module
+import mission_io.link.base as link_base_module
 from mission_io.link import Link
 from mission_io.link import mavlink2 as M
 
@@ -116,7 +116,7 @@ def test_one_port_many_vehicles_routed_by_sysid(fleet):
 
 
 def test_a_vehicle_heard_from_a_new_port_moves_there_once_the_old_one_is_silent(fleet, monkeypatch):
-    monkeypatch.setattr(link_module, "ROUTE_HOLD_S", 0.3)
+    monkeypatch.setattr(link_base_module, "ROUTE_HOLD_S", 0.3)
     warnings = []
     with Link("udpin:127.0.0.1:0", on_warning=warnings.append) as link:
         old, new = fleet(5, 5)
