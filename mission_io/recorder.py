@@ -50,29 +50,49 @@ thread).
 from __future__ import annotations
 
 import base64
-import functools
-import json
-import math
-import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager, suppress
-from importlib import resources
+from collections.abc import Callable
 from pathlib import Path
-from types import TracebackType
-from typing import Any, BinaryIO, Literal, Mapping, TypeVar
+from typing import Any, Mapping
 
-from mcap.data_stream import RecordBuilder
-from mcap.writer import CompressionType, Writer
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mission_io.errors import MissionIoError
+from mission_io.log_schema import (
+    _BAD_DATA_JSON_SCHEMA,
+    _DIRECTIONS,
+    _SETUP_SIGNING_KEY_AT,
+    _UNKNOWN_JSON_SCHEMA,
+    BAD_DATA_SCHEMA,
+    BAD_DATA_TOPIC,
+    GENERIC_EVENT_SCHEMA,
+    GEOJSON_SCHEMA,
+    INTEGER_RANGES,
+    LOCATION_FIX_SCHEMA,
+    MAP_AREA_TOPIC,
+    PLAN_PATHS_TOPIC,
+    UNKNOWN_SCHEMA,
+    _dumps,
+    _source_ids,
+    _unknown_msgid,
+    location_topic,
+    mavlink_message_schema,
+    mavlink_topic,
+    schema_data,
+)
+from mission_io.mcap_file import (
+    DEFAULT_CHUNK_SIZE_BYTES,
+    Compression,
+    RecorderError,
+    _RecordingFile,
+    _stoppable,
+)
 
 __all__ = [
     "BAD_DATA_TOPIC",
     "Compression",
     "DEFAULT_CHUNK_SIZE_BYTES",
     "GEOJSON_SCHEMA",
+    "INTEGER_RANGES",
     "LOCATION_FIX_SCHEMA",
     "MAP_AREA_TOPIC",
     "PLAN_PATHS_TOPIC",
@@ -83,252 +103,6 @@ __all__ = [
     "mavlink_topic",
     "schema_data",
 ]
-
-DEFAULT_CHUNK_SIZE_BYTES = 128 * 1024
-LOCATION_FIX_SCHEMA = "foxglove.LocationFix"
-GEOJSON_SCHEMA = "foxglove.GeoJSON"
-MAP_AREA_TOPIC = "/map/area"
-PLAN_PATHS_TOPIC = "/plan/paths"
-BAD_DATA_TOPIC = "/mavlink/unknown/BAD_DATA"
-BAD_DATA_SCHEMA = "mavlink.BAD_DATA"
-UNKNOWN_SCHEMA = "mavlink.UNKNOWN"
-GENERIC_EVENT_SCHEMA = "decsmu.Event"
-
-Compression = Literal["zstd", "lz4", "none"]
-_DIRECTIONS = frozenset(("rx", "tx"))
-# SETUP_SIGNING (MAVLink 2 only): 10 header bytes, then initial_timestamp (8), target system and
-# component (1 + 1), then the 32-byte key.
-_SETUP_SIGNING_KEY_AT = 20
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-_SEPARATORS = (",", ":")
-_MAGIC_V1 = 0xFE
-_MAGIC_V2 = 0xFD
-
-INTEGER_RANGES = {
-    "int8_t": (-(2**7), 2**7 - 1),
-    "uint8_t": (0, 2**8 - 1),
-    "int16_t": (-(2**15), 2**15 - 1),
-    "uint16_t": (0, 2**16 - 1),
-    "int32_t": (-(2**31), 2**31 - 1),
-    "uint32_t": (0, 2**32 - 1),
-    "int64_t": (-(2**63), 2**63 - 1),
-    "uint64_t": (0, 2**64 - 1),
-}
-_ENVELOPE_PROPERTIES: dict[str, Any] = {
-    "_direction": {"enum": ["rx", "tx"], "description": "rx: received by this process, tx: sent"},
-    "_link": {"type": "string", "description": "name of the link the frame went over"},
-    "_raw_base64": {
-        "type": "string",
-        "contentEncoding": "base64",
-        "description": "the exact MAVLink frame bytes",
-    },
-}
-_ENVELOPE_KEYS = list(_ENVELOPE_PROPERTIES)
-
-
-class RecorderError(MissionIoError, ValueError):
-    """The recording cannot be created, or the recorder was used wrongly (closed, bad argument)."""
-
-
-class _Stopped(Exception):
-    """Internal: the recording stopped (callback mode); unwinds a write to its public method."""
-
-
-_Method = TypeVar("_Method", bound=Callable[..., None])
-# what a subscriber (on_record) is handed: still encoded once the recording stopped
-_SUBSCRIBED_METHODS = frozenset(("record_location", "record_geojson", "record_event"))
-
-
-def _stoppable(method: _Method) -> _Method:
-    """A public write: a no-op once the recorder stopped; tells ``on_error`` when it stops here."""
-
-    subscribed = method.__name__ in _SUBSCRIBED_METHODS
-
-    @functools.wraps(method)
-    def wrapper(self: Recorder, *args: Any, **kwargs: Any) -> None:
-        if self._stopped and not (subscribed and self._on_record is not None):
-            self._count_dropped()
-            return
-        try:
-            method(self, *args, **kwargs)
-        except _Stopped:
-            self._notify()
-
-    return wrapper  # type: ignore[return-value]
-
-
-MAX_SUFFIX = 10_000
-
-
-def _create(path: Path, exists: str) -> BinaryIO:
-    """The recording's file, opened for writing as `Recorder`'s ``exists`` says; its ``name`` is
-    the path created (a suffixed one for "suffix")."""
-    if exists == "replace":
-        return open(path, "wb")
-    if exists == "fail":
-        return open(path, "xb")
-    for n in range(1, MAX_SUFFIX + 1):
-        candidate = path if n == 1 else path.with_name(f"{path.stem}-{n}{path.suffix}")
-        try:
-            return open(candidate, "xb")
-        except FileExistsError:
-            continue
-    raise FileExistsError(f"{path} and its {MAX_SUFFIX - 1} suffixed names exist")
-
-
-def _write_failure(path: Path, error: OSError) -> str:
-    return f"cannot write recording {path}: {error.strerror or error}"
-
-
-def mavlink_topic(sysid: int, compid: int, msgname: str) -> str:
-    """Topic of a MAVLink frame from source ``sysid``/``compid``, e.g. ``/mavlink/1/1/HEARTBEAT``."""
-    return f"/mavlink/{sysid}/{compid}/{msgname}"
-
-
-def location_topic(sysid: int) -> str:
-    """Topic of a vehicle's ``foxglove.LocationFix`` channel, e.g. ``/vehicle/1/location``."""
-    return f"/vehicle/{sysid}/location"
-
-
-def _field_schema(fieldtype: str, array_length: int, units: str, enum: str) -> dict[str, Any]:
-    notes = [f"{fieldtype}[{array_length}]" if array_length else fieldtype]
-    if units:
-        notes.append(f"units {units}")
-    if enum:
-        notes.append(f"enum {enum}")
-    description = "; ".join(notes)
-    if fieldtype == "char":
-        return {"type": "string", "description": description}
-    if fieldtype in INTEGER_RANGES:
-        low, high = INTEGER_RANGES[fieldtype]
-        item: dict[str, Any] = {"type": "integer", "minimum": low, "maximum": high}
-    else:
-        item = {"type": ["number", "null"]}
-    if not array_length:
-        return {**item, "description": description}
-    return {
-        "type": "array",
-        "items": item,
-        "minItems": array_length,
-        "maxItems": array_length,
-        "description": description,
-    }
-
-
-def mavlink_message_schema(message_class: type[mavlink2.MAVLink_message]) -> dict[str, Any]:
-    """The jsonschema of the recorded JSON body of one pymavlink message class."""
-    units = getattr(message_class, "fieldunits_by_name", {})
-    enums = getattr(message_class, "fieldenums_by_name", {})
-    # pymavlink lists array_lengths in wire order (ordered_fieldnames), fieldtypes in fieldnames order.
-    array_lengths = dict(zip(message_class.ordered_fieldnames, message_class.array_lengths))
-    properties: dict[str, Any] = {}
-    for name, fieldtype in zip(message_class.fieldnames, message_class.fieldtypes):
-        properties[name] = _field_schema(fieldtype, array_lengths[name], units.get(name, ""), enums.get(name, ""))
-    properties.update(_ENVELOPE_PROPERTIES)
-    doc = " ".join((message_class.__doc__ or "").split())
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": f"mavlink.{message_class.msgname}",
-        "description": f"MAVLink {message_class.msgname} (id {message_class.id}). {doc}".strip(),
-        "type": "object",
-        "properties": properties,
-        "required": [*message_class.fieldnames, *_ENVELOPE_KEYS],
-        "additionalProperties": False,
-    }
-
-
-def _raw_frame_schema(name: str, extra: dict[str, Any]) -> dict[str, Any]:
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": name,
-        "type": "object",
-        "properties": {**extra, **_ENVELOPE_PROPERTIES},
-        "required": [*extra, *_ENVELOPE_KEYS],
-        "additionalProperties": False,
-    }
-
-
-_BAD_DATA_JSON_SCHEMA = _raw_frame_schema(
-    BAD_DATA_SCHEMA, {"reason": {"type": "string", "description": "why pymavlink rejected the bytes"}}
-)
-_UNKNOWN_JSON_SCHEMA = _raw_frame_schema(
-    UNKNOWN_SCHEMA, {"msgid": {"type": "integer", "minimum": 0, "description": "MAVLink message id"}}
-)
-
-
-def _event_schema(name: str) -> dict[str, Any]:
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": name, "type": "object"}
-
-
-def _vendored_schema(filename: str) -> bytes:
-    return resources.files("mission_io").joinpath("schemas", filename).read_bytes()
-
-
-@functools.lru_cache(maxsize=256)
-def _schema_data_cached(name: str) -> bytes:
-    if name == LOCATION_FIX_SCHEMA:
-        return _vendored_schema("LocationFix.json")
-    if name == GEOJSON_SCHEMA:
-        return _vendored_schema("GeoJSON.json")
-    return json.dumps(_event_schema(name), indent=1).encode()
-
-
-def schema_data(name: str, schema: Mapping[str, Any] | None = None) -> bytes:
-    """The jsonschema a channel of schema ``name`` carries in the log (Foxglove's own for
-    ``foxglove.LocationFix`` and ``foxglove.GeoJSON``, a permissive object schema for events)."""
-    if schema is not None and name not in (LOCATION_FIX_SCHEMA, GEOJSON_SCHEMA):
-        return json.dumps(schema, indent=1).encode()
-    return _schema_data_cached(name)
-
-
-def _finite(value: Any) -> Any:
-    """``value`` with every NaN/inf float replaced by None (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {key: _finite(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(item) for item in value]
-    return value
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, (bytes, bytearray, memoryview)):
-        return base64.b64encode(bytes(value)).decode("ascii")
-    if hasattr(value, "tolist"):  # numpy arrays and scalars from the planner
-        return value.tolist()
-    raise TypeError(f"{type(value).__name__} is not JSON serializable")
-
-
-_STRICT_ENCODER = json.JSONEncoder(separators=_SEPARATORS, allow_nan=False, default=_json_default)
-_LENIENT_ENCODER = json.JSONEncoder(separators=_SEPARATORS, default=_json_default)
-
-
-def _dumps(body: Any) -> bytes:
-    try:
-        text = _STRICT_ENCODER.encode(body)
-    except ValueError:  # a NaN or inf somewhere: rare, so the fast path stays strict
-        text = _STRICT_ENCODER.encode(_finite(json.loads(_LENIENT_ENCODER.encode(body))))
-    return text.encode("utf-8")
-
-
-def _source_ids(msg: mavlink2.MAVLink_message, raw: bytes) -> tuple[int, int]:
-    header = msg.get_header()
-    if header.msgId >= 0:
-        return header.srcSystem, header.srcComponent
-    if len(raw) >= 7 and raw[0] == _MAGIC_V2:
-        return raw[5], raw[6]
-    if len(raw) >= 5 and raw[0] == _MAGIC_V1:
-        return raw[3], raw[4]
-    return 0, 0
-
-
-def _unknown_msgid(raw: bytes) -> int:
-    if len(raw) >= 10 and raw[0] == _MAGIC_V2:
-        return int.from_bytes(raw[7:10], "little")
-    if len(raw) >= 6 and raw[0] == _MAGIC_V1:
-        return raw[5]
-    return 0
 
 
 class _MessageType:
@@ -345,21 +119,7 @@ class _MessageType:
         self.schema_id = schema_id
 
 
-class _PackedRecord:
-    """An MCAP summary record kept as its encoded bytes (see Recorder: chunk indexes)."""
-
-    __slots__ = ("data",)
-
-    def __init__(self, record: Any) -> None:
-        builder = RecordBuilder()
-        record.write(builder)
-        self.data = builder.end()
-
-    def write(self, builder: RecordBuilder) -> None:
-        builder.write(self.data)
-
-
-class Recorder:
+class Recorder(_RecordingFile):
     """Writes one MCAP recording; every ``record_*`` method may be called from any thread.
 
     Parameters
@@ -405,48 +165,6 @@ class Recorder:
         on_record: Callable[[str, str, bytes, int], None] | None = None,
         exists: str = "replace",
     ) -> None:
-        if exists not in ("replace", "fail", "suffix"):
-            raise RecorderError(f"exists must be replace, fail or suffix, not {exists!r}")
-        if compression not in _COMPRESSION:
-            raise RecorderError(f"compression must be one of {sorted(_COMPRESSION)}, not {compression!r}")
-        if chunk_size_bytes <= 0:
-            raise RecorderError(f"chunk_size_bytes must be positive, not {chunk_size_bytes}")
-        if flush_interval_s is not None and flush_interval_s <= 0:
-            raise RecorderError(f"flush_interval_s must be positive or None, not {flush_interval_s}")
-        self.path = Path(path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise RecorderError(f"cannot create recording {self.path}: {error.strerror or error}") from error
-        try:
-            self._stream: BinaryIO = _create(self.path, exists)
-        except FileExistsError:
-            raise RecorderError(
-                f"recording {self.path} exists: it is not overwritten (give another path, or remove it)"
-            ) from None
-        except OSError as error:
-            raise RecorderError(f"cannot create recording {self.path}: {error.strerror or error}") from error
-        self.path = Path(self._stream.name)
-        self._writer = Writer(self._stream, chunk_size=chunk_size_bytes, compression=_COMPRESSION[compression])
-        # The Writer keeps one ChunkIndex object per chunk (a dict of per-channel offsets, ~2.9 KB)
-        # until finish() writes them into the summary; kept as their encoded bytes (~0.55 KB) memory
-        # stays near flat over long runs. Only finish() reads them, through .write(builder).
-        self._chunk_indexes: list = getattr(self._writer, "_Writer__chunk_indices", [])
-        self._packed_chunks = 0
-        self._lock = threading.Lock()
-        self._closed = False
-        self._on_error = on_error
-        self._on_record = on_record
-        # The first write failure, and whether a caller has been told of it yet.
-        self._failure: str | None = None
-        self._failure_reported = False
-        self._error: RecorderError | None = None
-        self._stopped = False  # on_error mode, after a failure: every write is a no-op
-        self._notified = False
-        self._dropped = 0
-        self._dirty = False
-        self._flush_interval_s = flush_interval_s
-        self._last_flush = time.monotonic()
         self._schema_ids: dict[str, int] = {}
         self._topic_channels: dict[str, tuple[int, int]] = {}
         self._message_types: dict[type, _MessageType] = {}
@@ -454,178 +172,16 @@ class Recorder:
         self._counts: dict[str, int] = {}
         self._message_count = 0
         self._message_bytes = 0
-        self._stop_timer = threading.Event()
-        self._timer: threading.Thread | None = None
-        try:
-            self._writer.start(profile=profile, library="decsmu mission_io.recorder")
-            self._stream.flush()
-        except OSError as error:
-            if on_error is None:
-                with suppress(OSError):
-                    self._stream.close()
-                raise RecorderError(_write_failure(self.path, error)) from error
-            self._stop_locked(error)  # told by the first call: the owner may not be ready for it yet
-            return
-        if flush_interval_s is not None:
-            self._timer = threading.Thread(target=self._flush_periodically, name="mcap-flush", daemon=True)
-            self._timer.start()
-
-    # --- lifecycle -------------------------------------------------------------------------
-
-    def __enter__(self) -> Recorder:
-        return self
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
-    ) -> None:
-        self.close()
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
-    @property
-    def stopped(self) -> bool:
-        """True once a write failure ended the recording (``error`` says which)."""
-        return self._error is not None
-
-    @property
-    def error(self) -> RecorderError | None:
-        """The write failure that ended the recording, or None."""
-        return self._error
-
-    @property
-    def dropped(self) -> int:
-        """``record_*``/``add_*`` calls ignored because the recording had stopped (``on_error`` mode)."""
-        return self._dropped
-
-    def flush(self) -> None:
-        """Close the open chunk and hand everything written so far to the operating system."""
-        try:
-            with self._lock:
-                if not self._closed and not self._stopped:
-                    self._raise_failure_locked()
-                    self._flush_locked()
-        except _Stopped:
-            pass
-        if self._stopped:
-            self._notify()
-
-    def close(self) -> None:
-        """Finish the file (summary, indexes, footer) and close it; calling it again does nothing.
-
-        After a write failure the file is closed as far as it was written (no summary). Without
-        ``on_error`` the failure is raised here only if no earlier call has raised it; with it,
-        close is quiet (a failure while finishing the file calls ``on_error``, once).
-        """
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-            error: RecorderError | None = None
-            try:
-                if self._failure is None:
-                    with self._writing():
-                        self._writer.finish()
-                        self._stream.flush()
-                elif not self._failure_reported and not self._stopped:
-                    error = RecorderError(self._failure)
-            except RecorderError as failure:
-                error = failure
-            except _Stopped:
-                pass
-            finally:
-                with suppress(OSError):  # its buffer cannot be written either; the descriptor is freed
-                    self._stream.close()
-            self._failure_reported = True
-        self._stop_timer.set()
-        if self._timer is not None and self._timer is not threading.current_thread():
-            self._timer.join()
-        if self._stopped:
-            self._notify()
-        if error is not None:
-            raise error
-
-    @contextmanager
-    def _writing(self) -> Iterator[None]:
-        """Turn an OSError of the file into the recording's one failure; call with the lock held.
-
-        Raises the `RecorderError`, or with ``on_error`` stops the recorder and raises `_Stopped`
-        (the public method that catches it calls ``on_error`` once the lock is released).
-        """
-        try:
-            yield
-        except OSError as error:
-            if self._on_error is not None:
-                self._stop_locked(error)
-                raise _Stopped from error
-            if self._failure is None:
-                self._failure = _write_failure(self.path, error)
-                self._error = RecorderError(self._failure)
-                self._error.__cause__ = error
-            self._failure_reported = True
-            raise RecorderError(self._failure) from error
-
-    def _stop_locked(self, error: OSError) -> None:
-        """Record the failure and stop recording (``on_error`` mode); with the lock held."""
-        if self._failure is None:
-            self._failure = _write_failure(self.path, error)
-            self._error = RecorderError(self._failure)
-            self._error.__cause__ = error
-        self._stopped = True
-
-    def _notify(self) -> None:
-        """Call ``on_error`` with the failure, the first time only; without the lock held."""
-        with self._lock:
-            if self._notified or self._on_error is None or self._error is None:
-                return
-            self._notified = True
-        self._on_error(self._error)
-
-    def _count_dropped(self) -> None:
-        with self._lock:
-            self._dropped += 1
-            if self._notified:
-                return
-        self._notify()
-
-    def _raise_failure_locked(self) -> None:
-        if self._failure is not None:
-            self._failure_reported = True
-            raise RecorderError(self._failure)
-
-    def _flush_locked(self) -> None:
-        if self._dirty:
-            with self._writing():
-                self._writer.flush()
-            self._dirty = False
-            self._pack_chunk_indexes_locked()
-        self._last_flush = time.monotonic()
-
-    def _pack_chunk_indexes_locked(self) -> None:
-        indexes = self._chunk_indexes
-        for i in range(self._packed_chunks, len(indexes)):
-            indexes[i] = _PackedRecord(indexes[i])
-        self._packed_chunks = len(indexes)
-
-    def _flush_periodically(self) -> None:
-        assert self._flush_interval_s is not None
-        while not self._stop_timer.wait(self._flush_interval_s / 2):
-            with self._lock:
-                if self._closed or self._failure is not None:
-                    return
-                if time.monotonic() - self._last_flush < self._flush_interval_s:
-                    continue
-                try:
-                    self._flush_locked()
-                    continue
-                except RecorderError:
-                    self._failure_reported = False  # nobody has seen it: the next call raises it
-                    return
-                except _Stopped:
-                    pass
-            self._notify()  # on_error mode: this thread hit the failure, so it tells the caller
-            return
+        super().__init__(
+            path,
+            chunk_size_bytes=chunk_size_bytes,
+            flush_interval_s=flush_interval_s,
+            compression=compression,
+            profile=profile,
+            on_error=on_error,
+            on_record=on_record,
+            exists=exists,
+        )
 
     # --- counters --------------------------------------------------------------------------
 
@@ -798,14 +354,6 @@ class Recorder:
             self._dirty = True
 
     # --- internals -------------------------------------------------------------------------
-
-    def _check_open(self) -> None:
-        if self._stopped:  # stopped since the caller's first check, by another thread
-            self._dropped += 1
-            raise _Stopped
-        if self._closed:
-            raise RecorderError(f"recording {self.path} is closed")
-        self._raise_failure_locked()
 
     def _register_message_type(self, message_class: type[mavlink2.MAVLink_message]) -> _MessageType:
         schema = mavlink_message_schema(message_class)

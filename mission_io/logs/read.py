@@ -13,9 +13,9 @@ from typing import Any, NamedTuple
 
 from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 
+from mission_io.log_schema import BAD_DATA_TOPIC
 from mission_io.logs.records import _check_mcap
 from mission_io.logs.scan import LostRange, _RecordScan
-from mission_io.recorder import BAD_DATA_TOPIC
 
 __all__ = ["LogAttachment", "LogMessage", "LogReader", "LogScan", "RawFrame", "iter_log", "raw_frames", "scan_log"]
 

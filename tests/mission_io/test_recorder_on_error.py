@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-import mission_io.recorder as recorder_module
+import mission_io.mcap_file as recorder_module
 from mission_io.bench_recorder import message_pool
 from mission_io.logs import iter_log
 from mission_io.recorder import Recorder, RecorderError
