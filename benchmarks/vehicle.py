@@ -35,9 +35,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from decsmu_base.georef import Georef
+from mission_io.client import MissionClient
 from mission_io.link import Link, mavlink2
 from mission_io.missions import path_to_items
-from mission_io.protocol import MissionClient
 from sim_vehicle.dynamics import compass_deg_to_theta
 from sim_vehicle.guidance import default_acceptance_radius_m, distance_m, turn_rate_command
 from sim_vehicle.launch import VehicleProcess, spawn_vehicle

@@ -17,7 +17,7 @@ import math
 from decsmu_base.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import fence_circles, fence_polygons, fence_problem
-from mission_io.protocol import MissionServer
+from mission_io.server import MissionServer
 
 __all__ = ["Geofence"]
 

@@ -44,7 +44,7 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 from mission_io.link import mavlink2
-from mission_io.protocol import MissionServer
+from mission_io.server import MissionServer
 from mission_io.signing import Signing
 from sim_vehicle.state import Address
 

@@ -16,7 +16,7 @@ from typing import NamedTuple
 from decsmu_base.georef import Georef
 from mission_io.link import mavlink2
 from mission_io.missions import MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF, home_item
-from mission_io.protocol import MissionServer
+from mission_io.server import MissionServer
 from sim_vehicle.config import COMPONENT_ID, PREARM_S, VehicleConfig
 from sim_vehicle.dynamics import State, compass_deg_to_theta
 from sim_vehicle.fence import Geofence

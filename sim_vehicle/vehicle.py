@@ -34,7 +34,7 @@ import time
 
 from decsmu_base.georef import Georef
 from mission_io.link import mavlink2, new_codec, parse_endpoint
-from mission_io.protocol import MissionServer
+from mission_io.server import MissionServer
 from mission_io.signing import Signing
 from sim_vehicle.config import (
     COMPONENT_ID,

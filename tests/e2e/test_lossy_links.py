@@ -29,10 +29,11 @@ import pytest
 pytest.importorskip("mavsdk")
 
 from decsmu_base.headings import heading_to_compass_deg  # noqa: E402
+from mission_io.client import MissionClient  # noqa: E402
 from mission_io.link import Link, mavlink2  # noqa: E402
 from mission_io.logs import iter_log  # noqa: E402
 from mission_io.missions import path_to_mission, same_mission  # noqa: E402
-from mission_io.protocol import MissionClient, MissionProtocolError  # noqa: E402
+from mission_io.protocol import MissionProtocolError  # noqa: E402
 from mission_io.proxy import Impairment, LossyProxy  # noqa: E402
 from planner.config import PlannerConfig  # noqa: E402
 from planner.core.maps import load_map  # noqa: E402

@@ -9,6 +9,7 @@ import pytest
 from conftest import START_LAT, START_LON
 
 from decsmu_base.georef import Georef
+from mission_io.client import MissionClient
 from mission_io.link import Link
 from mission_io.link import mavlink2 as M
 from mission_io.missions import (
@@ -20,7 +21,7 @@ from mission_io.missions import (
     path_to_items,
     same_mission,
 )
-from mission_io.protocol import MissionClient, MissionUploadError
+from mission_io.protocol import MissionUploadError
 from sim_vehicle.launch import spawn_vehicle
 
 HOME = Georef(START_LAT, START_LON, 1.0)

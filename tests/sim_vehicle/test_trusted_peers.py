@@ -14,10 +14,10 @@ from conftest import START_LAT, START_LON
 
 from benchmarks.vehicle import _FLOODER
 from decsmu_base.georef import Georef
+from mission_io.client import MissionClient
 from mission_io.link import Link, new_codec, parse_datagram
 from mission_io.link import mavlink2 as M
 from mission_io.missions import path_to_items
-from mission_io.protocol import MissionClient
 from sim_vehicle.vehicle import (
     MAX_PEERS,
     OWNER_TIMEOUT_S,

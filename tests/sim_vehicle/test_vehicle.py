@@ -12,10 +12,11 @@ import pytest
 from conftest import START_LAT, START_LON
 
 from decsmu_base.georef import Georef
+from mission_io.client import MissionClient, upload_missions
 from mission_io.link import Link
 from mission_io.link import mavlink2 as M
 from mission_io.missions import MissionItem, path_to_items
-from mission_io.protocol import MissionClient, MissionUploadError, upload_missions
+from mission_io.protocol import MissionUploadError
 from sim_vehicle.launch import VehicleProcess, VehicleStartError, spawn_vehicle, udp_port_is_free
 
 HOME = Georef(START_LAT, START_LON, 1.0)
