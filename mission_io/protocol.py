@@ -18,8 +18,7 @@ from `mission_io.server`). The rules each end follows are listed in the docstrin
 
 from __future__ import annotations
 
-import math
-
+from decsmu_base.limits import ITEM_TIMEOUT_RANGE_S, item_timeout_problem
 from mission_io.errors import MissionIoError
 from mission_io.link import mavlink2
 from mission_io.missions import (
@@ -56,19 +55,16 @@ STATUSTEXT_MAX_CHARS = 50
 
 # Every step timeout of the mission protocol, either side (seconds of wall time): what a vehicle
 # accepts on its command line and what the ground side accepts, so both ends agree.
-ITEM_TIMEOUT_RANGE_S = (0.01, 60.0)
 
 Message = mavlink2.MAVLink_message
 
 
 def check_item_timeout_s(value: float, name: str = "item_timeout_s") -> float:
-    """`value` if it is a finite number of seconds in `ITEM_TIMEOUT_RANGE_S`, else MissionIoError
-    naming `name`; the one check of a mission step timeout."""
-    low, high = ITEM_TIMEOUT_RANGE_S
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise MissionIoError(f"{name} {value!r} is not a number of seconds")
-    if not low <= value <= high:
-        raise MissionIoError(f"{name} {value!r} s is outside [{low:g}, {high:g}] s")
+    """`value` if it is a step timeout in `ITEM_TIMEOUT_RANGE_S` (decsmu_base.limits), else
+    MissionIoError naming `name`."""
+    problem = item_timeout_problem(value)
+    if problem is not None:
+        raise MissionIoError(f"{name} {value!r} {problem}")
     return value
 
 

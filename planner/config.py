@@ -18,6 +18,7 @@ from typing import Any
 import yaml
 
 from decsmu_base.flight import ACCEPTANCE_RADIUS_CELLS, AIRSPEED_M_S, MAX_TURN_RATE_DEG_S
+from decsmu_base.limits import item_timeout_problem
 from planner.errors import ConfigError
 
 __all__ = ["EXACT_MAX_HORIZON_STEPS", "FITNESSES", "OPTIMIZERS", "PlannerConfig", "TerritoryWeights", "load_config"]
@@ -204,7 +205,8 @@ class PlannerConfig:
         ):
             need(key, getattr(self, key) > 0, "must be > 0")
         if self.upload_item_timeout_s is not None:
-            need("upload_item_timeout_s", self.upload_item_timeout_s > 0, "must be > 0")
+            problem = item_timeout_problem(self.upload_item_timeout_s)
+            need("upload_item_timeout_s", problem is None, problem or "")
         need("upload_lead_waypoints", self.upload_lead_waypoints >= 1, "must be >= 1")
         need("upload_retries", self.upload_retries >= 0, "must be >= 0")
         need("link_loss_rate", 0.0 <= self.link_loss_rate <= 0.5, "must be in [0, 0.5]")

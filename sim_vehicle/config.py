@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 from decsmu_base.flight import AIRSPEED_M_S, MAX_TELEMETRY_WALL_HZ, MAX_TURN_RATE_DEG_S
+from decsmu_base.limits import item_timeout_problem
 from mission_io.link import LinkError, parse_endpoint
 from sim_vehicle.errors import VehicleConfigError
 from sim_vehicle.guidance import default_acceptance_radius_m
@@ -133,11 +134,8 @@ class VehicleConfig:
             "--max-wall-rate-hz",
             f"{self.max_wall_rate_hz} must be in (0, 1e6]",
         )
-        need(
-            math.isfinite(self.mission_item_timeout_s) and 0.01 <= self.mission_item_timeout_s <= 60.0,
-            "--mission-item-timeout-s",
-            f"{self.mission_item_timeout_s} must be in [0.01, 60]",
-        )
+        problem = item_timeout_problem(self.mission_item_timeout_s)
+        need(problem is None, "--mission-item-timeout-s", f"{self.mission_item_timeout_s} {problem}")
         need(
             self.gcs_writes in GCS_WRITES, "--gcs-writes", f"{self.gcs_writes!r} is not one of {', '.join(GCS_WRITES)}"
         )

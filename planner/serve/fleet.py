@@ -31,6 +31,7 @@ from typing import Any
 from decsmu_base.flight import MAX_TELEMETRY_WALL_HZ
 from decsmu_base.georef import Georef
 from decsmu_base.headings import heading_to_compass_deg
+from decsmu_base.limits import ITEM_TIMEOUT_RANGE_S
 from decsmu_base.text import plural
 from mission_io.link import Link, mavlink2, parse_endpoint
 from planner.config import PlannerConfig
@@ -113,7 +114,7 @@ def own_vehicle_specs(
     mission protocol timers at `item_timeout_s`, signing with `signing_key` if given."""
     georef = mission_map.georef
     flight = sim_vehicle_args(cfg, georef, speedup)
-    protocol = ["--attitude-rate-hz", "0", "--mission-item-timeout-s", repr(max(0.01, item_timeout_s))]
+    protocol = ["--attitude-rate-hz", "0", "--mission-item-timeout-s", repr(max(ITEM_TIMEOUT_RANGE_S[0], item_timeout_s))]
     if cfg.takeoff:  # on the ground, disarmed: serve's lifecycle takes it up (planner.serve.lifecycle)
         protocol += ["--start", "ground"]
     signing = ["--signing-key", str(signing_key)] if signing_key is not None else []
