@@ -104,7 +104,7 @@ def test_positions_13_km_away_are_refused_counted_and_never_searched(tmp_path):
     assert relay.sent == FORGED and len(result.coverage_per_stage) == 4
     assert result.positions_refused == FORGED  # every forged one, and nothing the vehicle really flew
     assert not result.covered[cell[1], cell[0]]  # never searched
-    assert said.count(UNSIGNED_WARNING) == 1 and "Security" in UNSIGNED_WARNING
+    assert said.count(UNSIGNED_WARNING) == 1 and "docs/security.md" in UNSIGNED_WARNING
     refusals = [line for line in said if "position refused" in line]
     assert len(refusals) == 1 and "m/s it can fly" in refusals[0]
     s = assert_replay_agrees(result, log)  # replay leaves them out too, and counts them
