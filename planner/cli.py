@@ -168,11 +168,22 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from planner.progress import progress
+    from planner.study.export import check_export_dir, export_names, run_exports, write_export_dir
     from planner.study.offline import run_offline
 
     _check_outputs(args)
+    if args.export:
+        check_not_input(args.export, [p for p in (args.map, args.config) if p], option="--export")
+        check_export_dir(args.export)
     cfg = _config(args)
     mission_map = _map(args, cfg)
+    if args.export:  # before the run, not after it: the georeference and the names the export takes
+        if mission_map.georef is None:
+            raise PlannerError(
+                f"--export {args.export}: map {mission_map.source} has no georeference "
+                "(north_west_corner_lat_deg, north_west_corner_lon_deg, cell_size_m: docs/maps.md)"
+            )
+        check_export_dir(args.export, export_names(range(1, cfg.n_uavs + 1)))
     starts = mission_map.start_array(cfg.n_uavs)
     with progress(cfg.stages, desc=mission_map.name, unit="stage", disable=args.quiet, leave=False) as bar:
 
@@ -201,6 +212,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
         list(result.paths),
         f"{mission_map.name}: {cfg.fitness} + {cfg.optimizer}, seed {cfg.seed}",
     )
+    if args.export:
+        files, warnings = run_exports(
+            mission_map, result.paths, margin_cells=cfg.flyable_margin_cells, cruise_speed_m_s=cfg.airspeed_m_s
+        )
+        write_export_dir(args.export, files)
+        print(f"wrote exports {args.export}: {', '.join(files)}")
+        for line in warnings:
+            print(f"planner: warning: --export: {line}", file=sys.stderr)
     return 0
 
 
@@ -373,6 +392,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", help="write coverage, per-stage figures, turns, paths and config to this JSON file (default: none)"
     )
     run.add_argument("--plot", help="write a Fig. 8-style PNG (paths, searched area, coverage curve) (default: none)")
+    run.add_argument(
+        "--export",
+        metavar="DIR",
+        help="write uav{sysid}.plan (QGroundControl), uav{sysid}.waypoints (WPL 110: MAVProxy, Mission Planner) "
+        "and mission.kml (Google Earth) into DIR, made if missing; no file is overwritten (default: none)",
+    )
     run.add_argument("-q", "--quiet", action="store_true", help="no progress line (default: progress on stderr)")
     run.set_defaults(func=_cmd_run)
 
@@ -523,6 +548,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument(
         "--tlog", help="write the recorded MAVLink frames as a tlog (mavlogdump, MAVExplorer) (default: none)"
+    )
+    rep.add_argument(
+        "--export",
+        metavar="DIR",
+        help="write the missions sent to each vehicle, joined stage after stage, as uav{sysid}.plan, "
+        "uav{sysid}.waypoints and one mission.kml into DIR, made if missing; no file is overwritten (default: none)",
     )
     rep.add_argument(
         "--at", type=int, metavar="STAGE", help="analyse the log up to the end of this stage (default: every stage)"

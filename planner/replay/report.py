@@ -4,6 +4,7 @@ command that prints them and writes the plot, the JSON and the exports (planner/
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from decsmu_base.text import plural
 from planner.errors import PlannerError
 from planner.outputs import check_not_input, check_output_path, write_json
 from planner.replay.analysis import Cut, ReplaySummary, replay
-from planner.replay.export import export_csv, export_geojson, export_tlog, recover
+from planner.replay.export import export_csv, export_geojson, export_missions, export_tlog, recover
 from planner.replay.plot import plot_compare, plot_replay
 
 __all__ = ["compare_text", "run_cli", "summary_text"]
@@ -186,8 +187,12 @@ def run_cli(args: argparse.Namespace) -> int:
         check_not_input(getattr(args, option), logs, option=f"--{option}")
     if args.csv and Path(args.csv).exists() and not Path(args.csv).is_dir():
         raise PlannerError(f"--csv {args.csv}: exists and is not a folder")
+    if args.export:
+        from planner.study.export import check_export_dir
+
+        check_export_dir(args.export)  # the file names are known once the log is read
     cut = Cut(args.at, args.from_s, args.to_s)
-    exports = [flag for flag in ("csv", "geojson", "tlog") if getattr(args, flag)]
+    exports = [flag for flag in ("csv", "geojson", "tlog", "export") if getattr(args, flag)]
     if len(logs) == 2:
         if exports:
             raise PlannerError(f"--{exports[0]} exports one log; compare two logs without it")
@@ -203,7 +208,7 @@ def run_cli(args: argparse.Namespace) -> int:
         if args.json:
             write_json(args.json, {"a": a.to_json(), "b": b.to_json()})
         return 0
-    s = replay(logs[0], cut, keep_tracks=bool(args.plot or args.json or args.geojson))
+    s = replay(logs[0], cut, keep_tracks=bool(args.plot or args.json or args.geojson or args.export))
     print(summary_text(s))
     if args.plot:
         plot_replay(s, args.plot)
@@ -219,4 +224,9 @@ def run_cli(args: argparse.Namespace) -> int:
         print(f"geojson        {args.geojson}: {plural(len(collection['features']), 'feature')}")
     if args.tlog:
         print(f"tlog           {args.tlog}: {plural(export_tlog(s, args.tlog, cut), 'frame')}")
+    if args.export:
+        names, warnings = export_missions(s, args.export)
+        print(f"export         {args.export}: {', '.join(names)} (the missions sent)")
+        for line in warnings:
+            print(f"planner: warning: --export: {line}", file=sys.stderr)
     return 0
