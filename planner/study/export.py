@@ -370,9 +370,8 @@ def kml_text(name: str, area: Any, fence: Geofence, routes: Sequence[VehicleRout
         ET.SubElement(ET.SubElement(element, "PolyStyle"), "color").text = fill
     area_polygons = _polygons(area)
     _kml_area(document, "mission area", "area", area_polygons)
-    area_shape = shapely.union_all(area_polygons) if area_polygons else None
-    flyable = shapely.union_all(fence.inclusion)
-    if area_shape is None or not flyable.equals(area_shape):
+    outline = shapely.union_all([Polygon(p.exterior) for p in area_polygons]) if area_polygons else None
+    if outline is None or not shapely.union_all(fence.inclusion).equals(outline):
         _kml_area(document, "flyable area (geofence)", "flyable", list(fence.inclusion))
     zones = [*fence.exclusion, *(Polygon(_circle_ring(c)) for c in fence.circles)]
     for index, zone in enumerate(zones):
