@@ -353,7 +353,6 @@ def _kml_area(document: ET.Element, name: str, style: str, polygons: Sequence[Po
 def kml_text(name: str, area: Any, fence: Geofence, routes: Sequence[VehicleRoute]) -> str:
     """One KML document: the mission area, the flyable area (the fence's inclusion polygons, when
     not the area itself), the no-fly zones and one LineString per route (lon,lat,alt)."""
-    ET.register_namespace("", KML_NS)
     kml = ET.Element("kml", xmlns=KML_NS)
     document = ET.SubElement(kml, "Document")
     ET.SubElement(document, "name").text = name
