@@ -9,7 +9,7 @@ log's window. A transfer the vehicle refused or never acknowledged, a superseded
 upload are not missions sent. `sent_routes` joins each vehicle's missions stage after stage: a
 mission that begins with the last waypoints of the route so far (serve re-sends the cells still
 ahead of the vehicle) adds only what follows them; the home item of an ArduPilot-style vehicle
-(item 0, frame 0) gives the route's home, and the NAV_LOITER_UNLIM that ends each mission is
+(item 0, frame 0) gives the route's home (else the vehicle's HOME_POSITION, else its first fix), and the NAV_LOITER_UNLIM that ends each mission is
 left out (the files hold the route; loading one, the vehicle flies it to its end)."""
 
 from __future__ import annotations
@@ -151,20 +151,35 @@ def _item(kind: str, data: dict[str, Any]) -> MissionItem:
     )  # fmt: skip
 
 
-def sent_missions(s: ReplaySummary) -> dict[int, list[list[MissionItem]]]:
-    """sysid -> the missions sent to it and accepted, in order (see the module docstring)."""
+def sent_missions(s: ReplaySummary) -> tuple[dict[int, list[list[MissionItem]]], dict[int, tuple[float, float]]]:
+    """sysid -> the missions sent to it and accepted, in order (see the module docstring); and
+    sysid -> where the vehicle said its home is (its last HOME_POSITION in the window, else its first
+    position with a fix: GLOBAL_POSITION_INT (0, 0) is none)."""
     open_transfers: dict[tuple[str, int], tuple[int, dict[int, MissionItem]]] = {}
     missions: dict[int, list[list[MissionItem]]] = {}
+    reported: dict[int, tuple[float, float]] = {}
+    first_fix: dict[int, tuple[float, float]] = {}
     with iter_log(s.path) as log:
         for topic, _schema, ns, data in log:
-            if not topic.startswith("/mavlink/") or not isinstance(data, dict):
+            if not topic.startswith("/mavlink/") or not isinstance(data, dict) or ns > s.window_end_ns:
                 continue
             kind = topic.rsplit("/", 1)[-1]
+            direction, link = data.get("_direction"), str(data.get("_link", ""))
+            if kind in ("HOME_POSITION", "GLOBAL_POSITION_INT") and direction == "rx":
+                sysid = int(topic.split("/")[2])
+                lat, lon = (
+                    (data["latitude"], data["longitude"]) if kind == "HOME_POSITION" else (data["lat"], data["lon"])
+                )
+                if (lat, lon) != (0, 0):
+                    if kind == "HOME_POSITION":
+                        reported[sysid] = (lat / 1e7, lon / 1e7)
+                    else:
+                        first_fix.setdefault(sysid, (lat / 1e7, lon / 1e7))
+                continue
             if kind not in ("MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK"):
                 continue
             if int(data.get("mission_type", 0)) != MISSION_TYPE_MISSION:
                 continue
-            direction, link = data.get("_direction"), str(data.get("_link", ""))
             if direction == "tx" and kind == "MISSION_COUNT":
                 open_transfers[(link, int(data["target_system"]))] = (int(data["count"]), {})
             elif direction == "tx" and kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
@@ -177,9 +192,9 @@ def sent_missions(s: ReplaySummary) -> dict[int, list[list[MissionItem]]]:
                 if transfer is None or int(data.get("type", -1)) != MAV_MISSION_ACCEPTED:
                     continue
                 count, items = transfer
-                if count and len(items) == count and s.window_start_ns <= ns <= s.window_end_ns:
+                if count and len(items) == count and s.window_start_ns <= ns:
                     missions.setdefault(sysid, []).append([items[i] for i in range(count)])
-    return missions
+    return missions, {**first_fix, **reported}
 
 
 def _join(route: list[MissionItem], mission: list[MissionItem]) -> None:
@@ -191,7 +206,7 @@ def _join(route: list[MissionItem], mission: list[MissionItem]) -> None:
 
 
 def sent_routes(
-    s: ReplaySummary, missions: dict[int, list[list[MissionItem]]]
+    missions: dict[int, list[list[MissionItem]]],
 ) -> list[tuple[int, list[MissionItem], tuple[float, float] | None]]:
     """Per vehicle (sysid order): (sysid, the route's items, the home it was sent, if any)."""
     routes = []
@@ -240,8 +255,8 @@ def export_missions(s: ReplaySummary, out_dir: str | Path) -> tuple[list[str], l
     uav{sysid}.plan and uav{sysid}.waypoints, and one mission.kml (planner/study/export.py's
     layouts). The area is the outline of the mask planned on (the map's `area_lonlat` when the log's
     map file loads alone and has one), the geofence the flyable area (the raster and the margin of
-    the log's config), the zones the map's; home the one sent, else where the vehicle was first
-    heard. Returns (the names written, warnings)."""
+    the log's config), the zones the map's; home the one sent, else the one the vehicle reported
+    (HOME_POSITION), else its first position with a fix. Returns (the names written, warnings)."""
     from planner.study.export import (
         VehicleRoute,
         Waypoint,
@@ -256,10 +271,9 @@ def export_missions(s: ReplaySummary, out_dir: str | Path) -> tuple[list[str], l
     if s.georef is None or s.mission is None:
         raise PlannerError(f"--export {out_dir}: {s.path} holds no georeferenced map")
     routes = []
-    for sysid, items, home in sent_routes(s, sent_missions(s)):
-        vehicle = s.vehicles.get(sysid)
-        if home is None:
-            home = vehicle.first_position if vehicle is not None and vehicle.first_position else None
+    missions, reported_homes = sent_missions(s)
+    for sysid, items, home in sent_routes(missions):
+        home = home if home is not None else reported_homes.get(sysid)
         waypoints = tuple(
             Waypoint(i.lat_deg, i.lon_deg, i.z, i.command, i.param1 if i.command == MAV_CMD_NAV_TAKEOFF else 0.0)
             for i in items

@@ -16,10 +16,12 @@ from PIL import Image
 from pymavlink import mavwp
 from shapely.geometry import LinearRing, Point, Polygon
 
+from mission_io.missions import MissionItem
 from planner.cli import main
 from planner.config import PlannerConfig
 from planner.core.maps import load_map
 from planner.errors import PlannerError
+from planner.replay.export import sent_routes
 from planner.serve.daemon import serve
 from planner.study import export
 
@@ -319,6 +321,11 @@ def test_replay_exports_the_missions_sent_joined_stage_after_stage(served, circl
     georef = circle.georef
     for sysid, missions in accepted.items():
         count, wps = waypoints(out / f"uav{sysid}.waypoints")
+        home = wps[0]
+        assert (home.frame, home.command) == (0, 16)
+        c0, r0, c1, r1 = flyable_bounds(circle)
+        col, row = georef.latlon_to_cell(home.x, home.y)
+        assert c0 <= col <= c1 and r0 <= row <= r1  # on the map: a vehicle with no fix yet reports 0, 0
         route = [(round(wp.x * 1e7), round(wp.y * 1e7)) for wp in wps[1:]]
         assert set(route) <= sent[sysid]  # every waypoint is one the planner sent this vehicle
         # each accepted mission lies in the route whole and in order, the next one starting no later
@@ -335,6 +342,20 @@ def test_replay_exports_the_missions_sent_joined_stage_after_stage(served, circl
         assert [(round(i["params"][4] * 1e7), round(i["params"][5] * 1e7)) for i in plan["mission"]["items"]] == route
     lines = {n: g for n, g in kml_placemarks(out / "mission.kml").items() if g.geom_type == "LineString"}
     assert sorted(lines) == ["uav1", "uav2"]
+
+
+def test_sent_missions_are_joined_where_they_overlap_and_a_home_item_is_home():
+    def wp(seq, cell, command=16, frame=6):
+        return MissionItem(seq, frame, command, 0, 1, 0.0, 0.0, 0.0, 0.0, cell[0], cell[1], 120.0)
+
+    home = wp(0, (470000000, 80000000), frame=0)  # ArduPilot's item 0
+    first = [home, wp(1, (1, 1), command=22), wp(2, (2, 2)), wp(3, (3, 3)), wp(4, (3, 3), command=17)]
+    second = [home, wp(1, (2, 2)), wp(2, (3, 3)), wp(3, (4, 4)), wp(4, (4, 4), command=17)]
+    apart = [wp(0, (9, 9)), wp(1, (10, 10))]  # no overlap (a vehicle lost and back): appended whole
+    [(sysid, route, got_home)] = sent_routes({5: [first, second, apart]})
+    assert sysid == 5 and got_home == (47.0, 8.0)
+    assert [(i.x, i.y) for i in route] == [(1, 1), (2, 2), (3, 3), (4, 4), (9, 9), (10, 10)]
+    assert [i.command for i in route] == [22, 16, 16, 16, 16, 16]  # the takeoff kept, the loiters left out
 
 
 def test_replay_export_refuses_an_existing_file_and_two_logs(served, tmp_path, capsys):
