@@ -45,9 +45,9 @@ from mission_io.missions import MissionItem, fence_polygon_items
 from planner.config import PlannerConfig
 from planner.core.decsmu import Grid
 from planner.errors import PlannerError
+from planner.serve.actions import Record, Say
 from planner.serve.conventions import Autopilot, vehicle_items
 from planner.serve.fix import FixState
-from planner.serve.scheduler import Record, Say
 from planner.serve.uplinks import Send
 
 __all__ = [

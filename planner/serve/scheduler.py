@@ -1,9 +1,9 @@
 """The brain of `planner serve`, without I/O: fed a vehicle, a message and the time, it returns actions.
 
-`Scheduler` holds what the planner knows of each vehicle (position, the mission it holds, its
-progress, its map) and decides, per vehicle and asynchronously (DMPC in its distributed form:
-vehicles drift apart in time since a diagonal cell is 1.41 times longer than a straight one, and
-a non-hoverable vehicle cannot wait for the others):
+`Scheduler` is what the planner knows of each vehicle (position, the mission it holds, its
+progress, its map: planner.serve.tracking's `VehicleTracker`), and decides, per vehicle and
+asynchronously (DMPC in its distributed form: vehicles drift apart in time since a diagonal cell
+is 1.41 times longer than a straight one, and a non-hoverable vehicle cannot wait for the others):
 
 1. When a vehicle has `lead_waypoints` or fewer waypoints left (`upload_lead_waypoints`, raised
    to cover `min_lead_wall_s` of flight at the speed-up, so an upload on a loaded machine still
@@ -25,15 +25,8 @@ a non-hoverable vehicle cannot wait for the others):
 4. A failed upload is retried with a fresh plan after a back-off (0.25 s, doubling, at most 8 s
    of wall time, scaled by `backoff_scale`), never in a tight loop.
 
-A vehicle's stage k ends when it reaches the last waypoint of its k-th plan; the swarm's stage k
-ends when every live vehicle has ended its stage k. Stage k's coverage is the coverage at the
-moment the last live vehicle ended it (`ended_s`), even when that is only known later (a stalled
-vehicle declared lost): such a stage is logged with `late: true`.
-
-A vehicle is lost once, with a cause (`vehicle_lost`), and rejoins when it is heard again: it is
-re-planned from the position it reports, and does not hold back the stages of the others.
-
-Time is wall time in seconds (monotonic); gaps are reported in simulated seconds (x speedup).
+Stages, losses and rejoins are the tracker's (planner.serve.tracking). Time is wall time in seconds
+(monotonic); gaps are reported in simulated seconds (x speedup).
 """
 
 from __future__ import annotations
@@ -41,8 +34,6 @@ from __future__ import annotations
 import math
 import time
 from array import array
-from collections.abc import Iterable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -50,142 +41,24 @@ import numpy as np
 from decsmu_base.georef import Georef
 from decsmu_base.headings import compass_deg_to_heading
 from decsmu_base.text import plural
-from mission_io.link import mavlink2
-from mission_io.missions import MissionItem, path_to_mission
+from mission_io.missions import path_to_mission
 from planner.config import PlannerConfig
-from planner.core.decsmu import Grid, UavPlan, covered_fraction, plan_one
+from planner.core.decsmu import Grid, plan_one
 from planner.core.fusion import comm_matrix, fuse_maps
-from planner.core.motion import HEADING_VECTORS, mark_windows, straight_positions
+from planner.core.motion import HEADING_VECTORS, straight_positions
+from planner.serve.actions import Action, Record, Say, SetCurrent, Upload
 from planner.serve.conventions import vehicle_items
-from planner.serve.plausibility import PositionGate, mission_distance_m, progress_refusal
+from planner.serve.tracking import OFF_PLAN_CELLS, PendingMission, StageRecord, VehicleState, VehicleTracker
 
-__all__ = ["Record", "Say", "Scheduler", "SetCurrent", "Upload", "VehicleState"]
+__all__ = ["Action", "Record", "Say", "Scheduler", "SetCurrent", "StageRecord", "Upload", "VehicleState"]
 
-OFF_PLAN_CELLS = 3
-STALL_CELLS = 8  # a vehicle that reaches no waypoint within 8 diagonal cells of flight is re-planned
 BACKOFF_FIRST_S, BACKOFF_MAX_S = 0.25, 8.0
 
-Message = mavlink2.MAVLink_message
 
-
-# --- actions ------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Upload:
-    """Upload `items` to vehicle `index` (its stage `stage`); report the end with `upload_finished`."""
-
-    index: int
-    stage: int
-    items: list[MissionItem]
-
-
-@dataclass(frozen=True)
-class SetCurrent:
-    """Make item `seq` the vehicle's current one (it passed the ones before during the upload)."""
-
-    index: int
-    seq: int
-
-
-@dataclass(frozen=True)
-class Record:
-    """An event for the log."""
-
-    topic: str
-    data: dict[str, Any]
-    schema: str
-
-
-@dataclass(frozen=True)
-class Say:
-    """A line for the user: warnings always, details with -v."""
-
-    text: str
-    detail: bool = False
-
-
-Action = Upload | SetCurrent | Record | Say
-
-
-# --- state --------------------------------------------------------------------------------------
-
-
-@dataclass
-class _Pending:
-    cells: list[tuple[int, int]]
-    item_stage: list[int]
-    item_ends_stage: list[bool]
-    plan: UavPlan
-    stage: int
-    target_at_start: int | None  # where the vehicle was in its mission, when the prefix is its remaining waypoints
-    started_s: float
-    takeoff: bool = False  # its first item is the NAV_TAKEOFF (the first mission of a vehicle on the ground)
-    started_boot_ms: int | None = None  # the vehicle's clock then (its last accepted position's time_boot_ms)
-
-
-@dataclass
-class VehicleState:
-    index: int
-    name: str
-    sysid: int | None = None
-    alive: bool = True
-    lost_cause: str | None = None
-    last_heard_s: float = 0.0
-    lat_deg: float | None = None
-    lon_deg: float | None = None
-    heading_deg: float = 0.0
-    cell: tuple[int, int] | None = None
-    track: array = field(default_factory=lambda: array("d"))  # col, row, col, row, ... fractional cells
-    cells: list[tuple[int, int]] = field(default_factory=list)  # the waypoints of the mission it holds
-    item_stage: list[int] = field(default_factory=list)
-    item_ends_stage: list[bool] = field(default_factory=list)
-    end_heading: int = 0
-    target: int = 0  # index of the waypoint it flies to
-    final_reached_s: float | None = None
-    progress_s: float = 0.0  # when it last reached a waypoint or got a mission
-    mission_planned_s: float = 0.0  # when the mission it holds was planned (it was near its first waypoint)
-    mission_planned_boot_ms: int | None = None  # and its clock then
-    boot_ms: int | None = None  # time_boot_ms of its last accepted position
-    pending: _Pending | None = None
-    next_attempt_s: float = 0.0  # no new upload before this (back-off after a failure)
-    failures_in_row: int = 0
-    replan_from_position: bool = False  # rejoined or resumed: its mission is unknown
-    relaunch: bool = False  # its first stage is planned again after the climb (it replaces, not ends, stage 1)
-    stages_planned: int = 0
-    stages_done: int = 0
-    # stage -> (time, positions applied then, coverage then): see Scheduler.positions_applied
-    stage_ends: dict[int, tuple[float, int, float]] = field(default_factory=dict)
-    turns: int = 0
-    airspeed_m_s: float = 0.0  # what it flies (its own parameter, or the config's)
-    stall_s: float = math.inf  # no waypoint reached for this long (wall time): it cannot follow its plan
-    # Vehicle conventions (planner.serve.lifecycle): its mission seq = our item index + seq_offset (1 where
-    # item 0 is its home); keeps_current: a new mission keeps its current index, so every upload is
-    # followed by a set-current, and its progress reports count only once that is confirmed.
-    seq_offset: int = 0
-    keeps_current: bool = False
-    home: tuple[float, float, float] | None = None  # lat, lon (deg), altitude AMSL (m): item 0 where seq_offset is 1
-    awaiting_current: int | None = None  # the item index a set-current must confirm
-    launch: tuple[int, int, int] | None = None  # takeoff: the first stage starts at this cell and heading
-    launched_at: tuple[int, int] | None = None  # takeoff: the predicted climb-out cell, until it is reached
-
-    def tracks_array(self) -> np.ndarray:
-        return np.frombuffer(self.track, dtype=np.float64).reshape(-1, 2).copy()
-
-
-@dataclass(slots=True)
-class StageRecord:
-    stage: int
-    coverage: float
-    ended_s: float
-    planning_time_s: float
-    late: bool
-    positions: int | None = None  # Scheduler.positions_applied when it ended; None: a resumed stage
-
-
-class Scheduler:
-    """Per-vehicle DMPC over reported positions (see the module docstring). No sockets, no clock:
-    every method takes `now_s`; the caller performs the returned actions."""
+class Scheduler(VehicleTracker):
+    """Per-vehicle DMPC over reported positions (see the module docstring): the tracker's knowledge,
+    and when each vehicle plans its next stage, what it uploads, and what the end of an upload means.
+    No sockets, no clock: every method takes `now_s`; the caller performs the returned actions."""
 
     def __init__(
         self,
@@ -200,323 +73,18 @@ class Scheduler:
         keep_tracks: bool = True,
         min_lead_wall_s: float = 0.25,
     ) -> None:
-        self.grid = grid
-        self.georef = georef
-        self.cfg = cfg
-        self.speedup = speedup
+        super().__init__(grid, georef, cfg, n_vehicles, speedup=speedup, names=names, keep_tracks=keep_tracks)
         self.backoff_scale = backoff_scale
-        self.keep_tracks = keep_tracks  # every reported position, for plots (16 bytes each)
         cell_wall_s = georef.cell_size_m / cfg.airspeed_m_s / speedup
         self.lead_waypoints = min(
             cfg.horizon_steps, max(cfg.upload_lead_waypoints, math.ceil(min_lead_wall_s / cell_wall_s))
         )
         self.rng = np.random.default_rng(cfg.seed)
-        shape = grid.mission.shape
-        self.local = np.zeros((n_vehicles,) + shape, dtype=bool)
-        self.covered = np.zeros(shape, dtype=bool)
-        self.vehicles = [
-            VehicleState(i, (names or [f"vehicle{k + 1}" for k in range(n_vehicles)])[i]) for i in range(n_vehicles)
-        ]
-        # No waypoint reached for this long (wall time) means the vehicle cannot follow its plan
-        # (at the config's airspeed; `set_airspeed` gives a vehicle its own).
-        self.stall_s = self._stall_s(cfg.airspeed_m_s)
-        for v in self.vehicles:
-            self.set_airspeed(v.index, cfg.airspeed_m_s)
-        self.stages: list[StageRecord] = []
-        self._stage_plan_time: dict[int, float] = {}
         self.uploads = 0
         self.upload_retries = 0
         self.upload_failures = 0
         self.upload_latency_s = array("d")
         self.gaps_s = array("d")  # simulated seconds, one per vehicle-stage after its first
-        self.vehicles_lost: set[int] = set()
-        self.rejoins = 0
-        self.t0_s: float | None = None
-        # Reported positions applied to the maps so far (not those of --resume): a stage's coverage
-        # is the searched map after its first `positions` positions, which replay rebuilds exactly.
-        self.positions_applied = 0
-        # planner.serve.plausibility: reports a vehicle cannot have flown are refused, counted, logged
-        self.positions_refused = 0
-        self.progress_refused = 0
-        self._gates = [PositionGate() for _ in range(n_vehicles)]
-        self._warned_refused: set[tuple[int, str]] = set()
-        self._planning_started = False  # the first tick: positions before it were heard at start-up
-
-    # --- identity, liveness -------------------------------------------------------------------
-
-    def set_airspeed(self, index: int, airspeed_m_s: float) -> None:
-        """What vehicle `index` flies (its own parameter): its stall time follows."""
-        v = self.vehicles[index]
-        v.airspeed_m_s = airspeed_m_s
-        v.stall_s = self._stall_s(airspeed_m_s)
-
-    def _stall_s(self, airspeed_m_s: float) -> float:
-        """No waypoint reached for this long (wall time): the vehicle cannot follow its plan."""
-        return STALL_CELLS * math.sqrt(2.0) * self.georef.cell_size_m / airspeed_m_s / self.speedup
-
-    def set_conventions(
-        self, index: int, *, home_is_item0: bool, keeps_current: bool, home: tuple[float, float, float] | None
-    ) -> None:
-        """How vehicle `index` numbers its mission (planner.serve.conventions)."""
-        v = self.vehicles[index]
-        v.seq_offset, v.keeps_current, v.home = int(home_is_item0), keeps_current, home
-
-    def set_launch(self, index: int, col: int, row: int, heading: int) -> None:
-        """Takeoff: vehicle `index` levels off at cell (col, row) flying `heading`; its first stage
-        starts there (the mission's first item, a NAV_TAKEOFF, is that cell)."""
-        v = self.vehicles[index]
-        v.launch = (col, row, heading)
-        v.cell = v.cell or (col, row)
-
-    def progress(self, index: int, now_s: float) -> None:
-        """The vehicle starts flying its mission now (armed, in its mission mode): stall time counts from here."""
-        self.vehicles[index].progress_s = now_s
-
-    def current_confirmed(self, index: int) -> None:
-        """The set-current after its upload arrived: its progress reports count again."""
-        self.vehicles[index].awaiting_current = None
-
-    def identify(self, index: int, sysid: int, now_s: float) -> None:
-        v = self.vehicles[index]
-        v.sysid, v.last_heard_s = sysid, now_s
-        if self.t0_s is None:
-            self.t0_s = now_s
-
-    def index_of(self, sysid: int) -> int:
-        return next(v.index for v in self.vehicles if v.sysid == sysid)
-
-    def alive(self) -> list[VehicleState]:
-        return [v for v in self.vehicles if v.alive and v.sysid is not None]
-
-    def vehicle_lost(self, index: int, cause: str, now_s: float) -> list[Action]:
-        """The vehicle is gone (its process exited, or it was silent too long): once per loss."""
-        v = self.vehicles[index]
-        if not v.alive:
-            return []
-        v.alive, v.pending, v.lost_cause = False, None, cause
-        self.vehicles_lost.add(index)
-        actions: list[Action] = [
-            Say(f"{v.name} (sysid {v.sysid}) lost: {cause}"),
-            Record("/planner/vehicle_lost", {"sysid": v.sysid, "cause": cause}, "decsmu.Event"),
-        ]
-        return actions + self._stage_progress(now_s)
-
-    def check_silence(self, now_s: float) -> list[Action]:
-        actions: list[Action] = []
-        for v in self.vehicles:
-            silent = now_s - v.last_heard_s
-            if v.alive and v.sysid is not None and silent > self.cfg.vehicle_timeout_s:
-                actions += self.vehicle_lost(v.index, f"no heartbeat for {silent:.1f} s", now_s)
-        return actions
-
-    def _rejoin(self, v: VehicleState, now_s: float) -> list[Action]:
-        v.alive, cause, v.lost_cause = True, v.lost_cause, None
-        v.replan_from_position, v.progress_s, v.next_attempt_s, v.failures_in_row = True, now_s, now_s, 0
-        v.cells, v.item_stage, v.item_ends_stage, v.target, v.final_reached_s = [], [], [], 0, None
-        v.cell = None  # where it was before it went is no start: wait for the position it reports now
-        self._gates[v.index].reset()  # nor for the plausibility gate: its first position now is
-        # It does not hold back the others: it joins at the swarm's stage.
-        swarm = len(self.stages)
-        v.stages_done = max(v.stages_done, swarm)
-        v.stages_planned = max(v.stages_planned, v.stages_done)
-        self.rejoins += 1
-        return [
-            Say(f"{v.name} (sysid {v.sysid}) rejoined (was lost: {cause}); re-planned from where it is"),
-            Record("/planner/vehicle_rejoined", {"sysid": v.sysid, "was": cause}, "decsmu.Event"),
-        ]
-
-    # --- messages -----------------------------------------------------------------------------
-
-    def on_message(self, index: int, msg: Message, now_s: float) -> list[Action]:
-        """One message from vehicle `index` (already identified by sysid)."""
-        v = self.vehicles[index]
-        if v.sysid is None or msg.get_srcSystem() != v.sysid:
-            return []
-        actions: list[Action] = []
-        kind = msg.get_type()
-        v.last_heard_s = now_s
-        if not v.alive:  # heard again: it is back
-            actions += self._rejoin(v, now_s)
-        if kind == "GLOBAL_POSITION_INT":
-            if msg.lat or msg.lon:  # (0, 0): a vehicle without a fix
-                refused = self._refused_position(v, msg, now_s)
-                if refused:
-                    actions += refused
-                else:
-                    v.boot_ms = int(msg.time_boot_ms)
-                    self._position(v, msg)
-        elif v.awaiting_current is not None and kind in ("MISSION_ITEM_REACHED", "MISSION_CURRENT"):
-            pass  # about the numbering before the set-current that follows its upload
-        elif kind == "MISSION_ITEM_REACHED":
-            actions += self._reached(v, msg.seq - v.seq_offset, now_s)
-        elif kind == "MISSION_CURRENT" and v.pending is None and msg.seq - v.seq_offset > v.target:
-            # it flies to seq: a lost MISSION_ITEM_REACHED
-            actions += self._reached(v, msg.seq - v.seq_offset - 1, now_s)
-        return actions
-
-    def see(self, index: int | None, col_f: float, row_f: float) -> None:
-        """Vehicle `index` was at this (fractional) cell: mark its view window. index None (--resume:
-        a vehicle of the crashed run that is not here): what it searched counts for coverage only."""
-        cell = np.array([[int(np.floor(col_f)), int(np.floor(row_f))]])
-        mark_windows(self.covered, self.grid.mission, cell, self.cfg.view_radius_cells)
-        if index is None:
-            return
-        v = self.vehicles[index]
-        v.cell = (int(cell[0, 0]), int(cell[0, 1]))
-        if self.keep_tracks:
-            v.track.extend((col_f, row_f))
-        mark_windows(self.local[v.index], self.grid.mission, cell, self.cfg.view_radius_cells)
-
-    def _position(self, v: VehicleState, msg: Message) -> None:
-        v.lat_deg, v.lon_deg = msg.lat / 1e7, msg.lon / 1e7
-        if msg.hdg != 65535:
-            v.heading_deg = msg.hdg / 100.0
-        col_f, row_f = self.georef.latlon_to_cell_frac(v.lat_deg, v.lon_deg)
-        self.see(v.index, col_f, row_f)
-        self.positions_applied += 1
-
-    def _refused_position(self, v: VehicleState, msg: Message, now_s: float) -> list[Action]:
-        """planner.serve.plausibility's position gate: [] when the position is plausible, else the refusal."""
-        why = self._gates[v.index].check(
-            msg.lat / 1e7,
-            msg.lon / 1e7,
-            int(msg.time_boot_ms),
-            now_s if self._planning_started else None,
-            airspeed_m_s=v.airspeed_m_s,
-            speedup=self.speedup,
-        )
-        if why is None:
-            return []
-        self.positions_refused += 1
-        data = {"sysid": v.sysid, "lat": msg.lat, "lon": msg.lon, "time_boot_ms": int(msg.time_boot_ms), "why": why}
-        return self._refusal(v, "position", why, Record("/planner/position_refused", data, "decsmu.Event"))
-
-    def _refusal(self, v: VehicleState, what: str, why: str, record: Record) -> list[Action]:
-        actions: list[Action] = [record]
-        if (v.index, what) not in self._warned_refused:  # said once per vehicle and kind; every one is counted
-            self._warned_refused.add((v.index, what))
-            actions.append(
-                Say(f"warning: {v.name} (sysid {v.sysid}): {what} refused, {why}; further ones are counted, not said")
-            )
-        return actions
-
-    def _implausible_progress(self, v: VehicleState, seq: int, now_s: float) -> str | None:
-        """Why reaching waypoint `seq` now is more than the vehicle can have flown (None: it can)."""
-        size = self.georef.cell_size_m
-        slack_m = (OFF_PLAN_CELLS * math.sqrt(2.0) + 1.0 + self.cfg.acceptance_radius_cells) * size
-        elapsed_s = (now_s - v.mission_planned_s) * self.speedup
-        if v.boot_ms is not None and v.mission_planned_boot_ms is not None and v.boot_ms >= v.mission_planned_boot_ms:
-            # its own clock, when it says more: a vehicle that lagged at the plan catches up after it
-            elapsed_s = max(elapsed_s, (v.boot_ms - v.mission_planned_boot_ms) / 1000.0)
-        return progress_refusal(
-            mission_distance_m(v.cells, seq, size),
-            elapsed_s,
-            airspeed_m_s=v.airspeed_m_s,
-            start_slack_m=slack_m,
-        )
-
-    def _reached(self, v: VehicleState, seq: int, now_s: float) -> list[Action]:
-        if not 0 <= seq < len(v.cells) or seq < v.target - 1:
-            return []  # a duplicate, the loiter at the end, or a report about a mission it no longer holds
-        if seq >= v.target:
-            why = self._implausible_progress(v, seq, now_s)
-            if why is not None:
-                self.progress_refused += 1
-                record = Record("/planner/progress_refused", {"sysid": v.sysid, "seq": seq, "why": why}, "decsmu.Event")
-                return self._refusal(v, "mission progress", why, record)
-        # Every item up to seq is behind it, including those whose reports the link lost.
-        ends = [v.item_stage[k] for k in range(v.target, seq + 1) if v.item_ends_stage[k]]
-        actions: list[Action] = []
-        if v.launched_at is not None and v.target == 0:  # the takeoff item: it is up
-            actions = self._climbed(v)
-        v.target = max(v.target, seq + 1)
-        v.progress_s = now_s
-        if seq == len(v.cells) - 1 and v.final_reached_s is None:
-            v.final_reached_s = now_s
-        return actions + self._end_stages(v, ends, now_s)
-
-    def _climbed(self, v: VehicleState) -> list[Action]:
-        """The takeoff item is reached: compare where it levelled off with the prediction; more than a
-        cell away, its first stage is planned again from where it really is."""
-        predicted, v.launched_at = v.launched_at, None
-        assert predicted is not None
-        off_cells = max(abs(a - b) for a, b in zip(predicted, v.cell)) if v.cell is not None else 0
-        replan = off_cells > 1
-        if replan:
-            v.replan_from_position, v.relaunch = True, True
-        return [
-            Record(
-                "/planner/climbed",
-                {
-                    "sysid": v.sysid,
-                    "predicted_cell": list(predicted),
-                    "reported_cell": list(v.cell) if v.cell is not None else None,
-                    "off_cells": off_cells,
-                    "replanned": replan,
-                },
-                "decsmu.Event",
-            ),
-            Say(
-                f"{v.name}: up at cell {v.cell} (predicted {predicted})"
-                + ("; first stage re-planned from there" if replan else ""),
-                detail=True,
-            ),
-        ]
-
-    def _end_stages(self, v: VehicleState, stages: Iterable[int], now_s: float) -> list[Action]:
-        stages = list(stages)
-        if not stages:
-            return []
-        coverage = self.coverage()
-        for stage in stages:
-            v.stage_ends.setdefault(stage, (now_s, self.positions_applied, coverage))
-        v.stages_done = max(v.stages_done, *stages)
-        return self._stage_progress(now_s)
-
-    # --- stages -------------------------------------------------------------------------------
-
-    def coverage(self) -> float:
-        return covered_fraction(self.grid.mission, self.covered)
-
-    def _stage_progress(self, now_s: float) -> list[Action]:
-        alive = self.alive()
-        swarm_stage = min((v.stages_done for v in alive), default=0)
-        actions: list[Action] = []
-        while len(self.stages) < min(swarm_stage, self.cfg.stages):
-            k = len(self.stages) + 1
-            # The stage ended when its last live vehicle ended it: its coverage then.
-            ends = [v.stage_ends.get(k) for v in alive]
-            if any(e is None for e in ends):  # ended without a report (rejoined, resumed): now
-                ended_s, positions, coverage = now_s, self.positions_applied, self.coverage()
-            else:  # messages of one batch share a time: the later snapshot has applied more positions
-                ended_s, positions, coverage = max(ends, key=lambda e: (e[1], e[0]))
-            for v in self.vehicles:
-                v.stage_ends.pop(k, None)  # memory stays flat over long runs
-            record = StageRecord(
-                k, coverage, ended_s, self._stage_plan_time.pop(k, 0.0), now_s - ended_s > 0.5, positions
-            )
-            self.stages.append(record)
-            actions.append(
-                Record(
-                    "/planner/stage",
-                    {
-                        "stage": k,
-                        "coverage": record.coverage,
-                        "vehicles_alive": len(alive),
-                        "stages_done": {str(v.sysid): v.stages_done for v in self.vehicles},
-                        "planning_time_s": record.planning_time_s,
-                        "ended_s": ended_s - (ended_s if self.t0_s is None else self.t0_s),
-                        "late": record.late,
-                        "positions": positions,
-                    },
-                    "decsmu.Stage",
-                )
-            )
-        return actions
-
-    @property
-    def finished(self) -> bool:
-        return len(self.stages) >= self.cfg.stages
 
     # --- planning -----------------------------------------------------------------------------
 
@@ -619,7 +187,7 @@ class Scheduler:
         stage = v.stages_planned + 1
         self._stage_plan_time[stage] = self._stage_plan_time.get(stage, 0.0) + planning_s
         cells = [(int(c), int(r)) for c, r in prefix] + [(int(c), int(r)) for c, r in plan.positions]
-        v.pending = _Pending(
+        v.pending = PendingMission(
             cells,
             list(prefix_stage) + [stage] * cfg.horizon_steps,
             list(prefix_ends) + [False] * (cfg.horizon_steps - 1) + [True],
@@ -764,17 +332,6 @@ class Scheduler:
             Say(f"{v.name}: the mission it holds is not the one sent ({why}); re-planned from where it is"),
             Record("/planner/mission_mismatch", {"sysid": v.sysid, "why": why}, "decsmu.Event"),
         ]
-
-    # --- resume -------------------------------------------------------------------------------
-
-    def resume(self, stages: list[tuple[int, float]], now_s: float) -> None:
-        """Continue a mission a crashed planner recorded: `stages` [(stage, coverage)] were flown;
-        the maps were rebuilt with `see`; every vehicle is re-planned from where it is."""
-        for k, cov in stages:
-            self.stages.append(StageRecord(k, cov, now_s, 0.0, False))
-        for v in self.vehicles:
-            v.stages_done = v.stages_planned = len(self.stages)
-            v.replan_from_position = True
 
     def paths_geojson(self) -> dict[str, Any]:
         features = []

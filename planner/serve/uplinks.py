@@ -24,7 +24,8 @@ from mission_io.link import mavlink2
 from mission_io.missions import MissionItem, same_mission
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from planner.config import PlannerConfig
-from planner.serve.scheduler import Action, Record, Scheduler, SetCurrent, Upload
+from planner.serve.actions import Action, Record, SetCurrent, Upload
+from planner.serve.scheduler import Scheduler
 
 __all__ = ["Send", "Uplink", "Uplinks", "item_timeouts_s"]
 
