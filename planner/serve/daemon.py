@@ -4,8 +4,13 @@ The thin I/O shell around the parts that tests drive on their own:
 
 - `planner.serve.fleet`: the vehicles (started here on OS-assigned ports, or connected to by
   udpout / udpin / tcp URLs), told apart by sysid, their processes watched;
+- `planner.serve.relay`: every frame received recorded and forwarded to the ground stations (--out),
+  theirs to the vehicle they are for;
+- `planner.serve.lives`: each vehicle's lifecycle before the first stage (parameters, fix, fence,
+  takeoff) and after the last (--on-finish);
 - `planner.serve.scheduler`: the sans-IO DMPC loop (fed a vehicle, a message and the time; returns
-  uploads, set-currents, log events and lines for the user);
+  uploads, set-currents, log events and lines for the user), on what `planner.serve.tracking`
+  knows of each vehicle;
 - `planner.serve.uplinks`: the mission transfers (`mission_io.client`), one at a time per vehicle,
   with the vehicle's own timeout waited out after a cancelled one, and the read-back;
 - `planner.serve.log` and `planner.serve.report`: the frames and events recorded, the
@@ -25,7 +30,6 @@ threads of its own, so the loop never waits for a viewer.
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import sys
@@ -35,10 +39,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from decsmu_base.headings import compass_deg_to_heading
 from decsmu_base.text import plural
 from mission_io.client import MissionClient
-from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, mavlink2, target_of
+from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, mavlink2
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from mission_io.recorder import (
     GEOJSON_SCHEMA,
@@ -55,7 +58,7 @@ from planner.core.decsmu import Grid
 from planner.core.maps import MissionMap
 from planner.errors import PlannerError
 from planner.serve.fleet import Fleet, FleetVehicle, expected_vehicles, own_vehicle_specs
-from planner.serve.lifecycle import VehicleLife, climb_out_m, fence_items
+from planner.serve.lives import HEARTBEAT_PERIOD_S, Lives
 from planner.serve.log import (
     SEARCHED_TOPIC,
     STATUS_TOPIC,
@@ -64,13 +67,13 @@ from planner.serve.log import (
     read_resume_state,
     write_header,
 )
+from planner.serve.relay import Relay
 from planner.serve.report import ServeResult, StageReporter
 from planner.serve.scheduler import Record, Say, Scheduler, SetCurrent, Upload
 from planner.serve.uplinks import Send, Uplinks, item_timeouts_s
 
 __all__ = ["Daemon", "ServeResult", "check_not_resumed_log", "resolve_speedup", "serve"]
 
-HEARTBEAT_PERIOD_S = 1.0
 UNSIGNED_WARNING = (
     "warning: telemetry is unauthenticated (no --signing-key): anyone who can reach these links can forge "
     "what the vehicles report; implausible positions and progress are refused, forgery is stopped by "
@@ -165,16 +168,11 @@ class Daemon:
             else None
         )
         self.result = ServeResult(cfg, mission_map.n_mission_cells, str(log_path))
-        self._heard_any = False
-        self.gcs: list[Link] = []
         self.scheduler: Scheduler | None = None
         self._stop_signalled = False  # set by SIGINT or SIGTERM (_signals_stop)
         self.uplinks: Uplinks | None = None
         self.reporter: StageReporter | None = None
-        self.lives: list[VehicleLife | None] = []
-        self._clients: dict[
-            int, MissionClient
-        ] = {}  # per vehicle index (_client)  # planner.serve.lifecycle, per vehicle (None: own, airborne)
+        self._clients: dict[int, MissionClient] = {}  # per vehicle index (_client)
         # The vehicle URLs first, then the live view: a bad URL or a port in use fails here, before
         # a vehicle starts or a log is made.
         expected = expected_vehicles(self.vehicle_urls, cfg.n_uavs)
@@ -198,18 +196,32 @@ class Daemon:
             raise
         self.frame_recorder = FrameRecorder(self.recorder, self.result.frames, cfg, self.signing, self._say)
         self.fleet = Fleet(self.frame_recorder.open_link, expected=expected, warn=self._say)
+        self.relay = Relay(self.fleet, self.frame_recorder, self.recorder)
+        self.lives = Lives(
+            cfg,
+            self.grid,
+            self.georef,
+            self.relay,
+            self.recorder,
+            self.result,
+            say=self._say,
+            check_stop=self._check_stop,
+        )
+
+    @property
+    def gcs(self) -> list[Link]:
+        """The watching ground stations' links (--out)."""
+        return self.relay.gcs
+
+    def _check_stop(self) -> None:
+        if self._stop_signalled:
+            raise _Stop()
 
     # --- recording ----------------------------------------------------------------------------
 
     def _log_failed(self, error: RecorderError) -> None:
         self.result.log_error = str(error)
         self._say(f"warning: recording stopped, the mission goes on: {error}")
-
-    def _links(self) -> list[Link]:
-        return [*self.fleet.links, *self.gcs]
-
-    def _frames_rejected(self) -> int:
-        return sum(sum(link.rejected.values()) for link in self._links())
 
     def _say(self, text: str, detail: bool = False) -> None:
         """A line for the user: warnings always, details with -v."""
@@ -239,149 +251,11 @@ class Daemon:
             self.georef.cell_size_m / self.cfg.airspeed_m_s / self.cfg.positions_per_cell / self.speedup
         )
         self.fleet.wait_until_complete(
-            self._received,
+            self.relay.received,
             position_interval_s=position_interval_s,
             fix_timeout_s=self.cfg.ready_timeout_s if self.vehicle_urls else 0.0,
         )
         self.fleet.check_starts(self.grid, self.georef)
-
-    # --- the vehicle lifecycle (planner.serve.lifecycle) ----------------------------------------------
-
-    def _prepare(self) -> None:
-        """Each vehicle's parameters, fix, fence and readiness (takeoff) or flight (no takeoff),
-        before the first stage is planned. Serve's own airborne vehicles need none of it."""
-        cfg = self.cfg
-        fence = fence_items(self.grid, self.georef) if cfg.fence_on else None
-        for v in self.fleet.vehicles:
-            if v.own and not cfg.takeoff and fence is None:
-                self.lives.append(None)
-                continue
-            life = VehicleLife(
-                v.index, v.name, v.sysid, v.heartbeat, cfg, self.georef,
-                takeoff=cfg.takeoff, read_params=not v.own, fence_items=fence, client=self._client(v), fix=v.fix,
-            )  # fmt: skip
-            life.position = v.early_positions[-1]
-            self.lives.append(life)
-        lives = [life for life in self.lives if life is not None]
-
-        def waiting() -> list[VehicleLife]:
-            for v, code in self.fleet.exited():
-                raise PlannerError(f"{v.name} exited with code {code} before its mission")
-            return [life for life in lives if not life.prepared]
-
-        late = self._run_lives(lives, waiting)
-        if late:
-            raise PlannerError(
-                f"{late[0].name} (sysid {late[0].sysid}): not ready within {cfg.ready_timeout_s:g} s: "
-                f"waiting for {late[0].waiting_for()}"
-            )
-        for life in lives:
-            v = self.fleet.vehicles[life.index]
-            # Where it stands or what it flew before serve took it over is not the search.
-            v.early_positions = [] if cfg.takeoff else [life.position]
-            self.result.vehicles.append(self._describe(life))
-
-    def _describe(self, life: VehicleLife) -> dict[str, Any]:
-        """The start line of one vehicle (what it is, what it flies and where each figure came from), logged."""
-        frame = "fixed wing" if life.autopilot.fixed_wing else f"MAV_TYPE {life.heartbeat.type}"
-        self._say(f"{life.name} (sysid {life.sysid}): {life.autopilot.name}, {frame}; {life.airframe.describe()}")
-        turn_radius_m, cell_m = life.airframe.turn_radius_m, self.georef.cell_size_m
-        if turn_radius_m * math.tan(math.radians(22.5)) > 0.5 * cell_m:
-            self._say(
-                f"warning: {life.name} turns on a radius of {turn_radius_m:.0f} m: a 45-degree grid turn needs more "
-                f"than half a {cell_m:g} m cell"
-            )
-        data = {"sysid": life.sysid, "autopilot": life.autopilot.name, "fixed_wing": life.autopilot.fixed_wing}
-        data.update(life.airframe.to_json())
-        self.recorder.record_event("/planner/vehicle", data, time.time_ns())
-        return data
-
-    def _configure_scheduler(self, scheduler: Scheduler) -> None:
-        """The lifecycle's figures and conventions into the scheduler, and the takeoffs' first stages."""
-        for life in self.lives:
-            if life is None:
-                continue
-            scheduler.set_airspeed(life.index, life.airframe.airspeed_m_s)
-            scheduler.set_conventions(
-                life.index,
-                home_is_item0=life.autopilot.home_is_item0,
-                keeps_current=life.autopilot.keeps_current_on_upload,
-                home=life.home,
-            )
-            if self.cfg.takeoff:
-                col, row, heading = self._climb_out(life)
-                scheduler.set_launch(life.index, col, row, heading)
-
-    def _climb_out(self, life: VehicleLife) -> tuple[int, int, int]:
-        """Where a takeoff along the vehicle's heading levels off at the mission's altitude (the cell
-        and the grid heading its first stage starts with)."""
-        p = life.position
-        compass_deg = p.hdg / 100.0 if p.hdg != 65535 else 0.0
-        col_f, row_f = self.georef.latlon_to_cell_frac(p.lat / 1e7, p.lon / 1e7)
-        d_cells = climb_out_m(self.georef.altitude_m) / self.georef.cell_size_m
-        col_f += d_cells * math.sin(math.radians(compass_deg))
-        row_f -= d_cells * math.cos(math.radians(compass_deg))
-        col, row = self.grid.clamp_flyable(math.floor(col_f), math.floor(row_f))
-        return col, row, compass_deg_to_heading(compass_deg)
-
-    def _apply_life(self, life: VehicleLife, actions: list) -> None:
-        now_ns = time.time_ns()
-        for action in actions:
-            if isinstance(action, Send):
-                life.client.send_all(action.messages)
-            elif isinstance(action, Record):
-                self.recorder.record_event(action.topic, action.data, now_ns, schema_name=action.schema)
-                if action.topic == "/planner/vehicle_auto" and self.scheduler is not None:
-                    self.scheduler.progress(life.index, time.monotonic())  # it starts flying its mission now
-                if action.topic == "/planner/fence_breach":
-                    self.result.fence_breaches += 1
-            elif isinstance(action, Say):
-                self._say(action.text, action.detail)
-
-    def _finish(self) -> None:
-        """After the last stage: each vehicle with a lifecycle does what --on-finish says, until done."""
-        lives = [life for life in self.lives if life is not None]
-        how = self.cfg.on_finish
-        if how == "loiter" or not lives:
-            return
-        now = time.monotonic()
-        for send in self.uplinks.cancel(now):  # a read-back still running: the vehicle holds its mission
-            self.uplinks[send.index].client.send_all(send.messages)
-        for life in lives:
-            self._apply_life(life, life.finish(how, now))
-
-        late = self._run_lives(lives, lambda: [life for life in lives if life.phase != "done"])
-        if late:
-            names = ", ".join(life.name for life in late)
-            self._say(f"warning: --on-finish {how}: {names} not done within {self.cfg.ready_timeout_s:g} s")
-            return
-        self._say(f"--on-finish {how}: every vehicle done", detail=True)
-
-    def _run_lives(self, lives: list[VehicleLife], waiting: Callable[[], list[VehicleLife]]) -> list[VehicleLife]:
-        """Feed the lifecycles the vehicles' frames (recorded, forwarded) and the time until
-        `waiting()` is empty, or ready_timeout_s of wall time passed: those still waiting then."""
-        deadline = time.monotonic() + self.cfg.ready_timeout_s
-        next_beat = 0.0
-        while late := waiting():
-            if self._stop_signalled:
-                raise _Stop()
-            now = time.monotonic()
-            if now > deadline:
-                return late
-            if now >= next_beat:
-                self.fleet.heartbeat()
-                next_beat = now + HEARTBEAT_PERIOD_S
-            for life in lives:
-                self._apply_life(life, life.poll(now))
-            self.fleet.select(0.01, also=self.gcs)
-            now = time.monotonic()
-            for v, _link, msg in self.fleet.poll():
-                self._received(v, msg)
-                life = self.lives[v.index] if v is not None else None
-                if life is not None:
-                    self._apply_life(life, life.on_message(msg, now))
-            self._pump_gcs()
-        return []
 
     def _client(self, v: FleetVehicle) -> MissionClient:
         """Vehicle v's one mission client (lifecycle and stage loop alike): one transfer at a time,
@@ -415,12 +289,12 @@ class Daemon:
             verify=self.cfg.upload_verify,
             horizon_steps=self.cfg.horizon_steps,
         )
-        self._configure_scheduler(scheduler)
+        self.lives.configure(scheduler)
         self.reporter = StageReporter(
             scheduler,
             self.recorder,
             self.result,
-            frames_rejected=self._frames_rejected,
+            frames_rejected=self.relay.frames_rejected,
             on_status=self.on_status,
         )
         self.scheduler = scheduler
@@ -474,48 +348,18 @@ class Daemon:
                 self.recorder.record_event(action.topic, action.data, now_ns, schema_name=action.schema)
                 if action.topic == "/planner/upload" and action.data.get("ok"):
                     self.recorder.record_geojson("/plan/paths", self.scheduler.paths_geojson(), now_ns)
-                    index = self.scheduler.index_of(action.data["sysid"])
-                    life = self.lives[index] if self.lives else None
-                    if life is not None:  # its first mission (the takeoff) is on board: arm it
-                        self._apply_life(life, life.mission_uploaded(time.monotonic()))
+                    self.lives.mission_uploaded(self.scheduler.index_of(action.data["sysid"]))
             elif isinstance(action, Say):
                 self._say(action.text, action.detail)
         self.reporter.report()
 
     def _pump(self, timeout_s: float) -> None:
-        self.fleet.select(timeout_s, also=self.gcs)
-        now = time.monotonic()
-        for v, link, msg in self.fleet.poll():
-            self._received(v, msg)
+        for v, msg, now in self.relay.frames(timeout_s):
             if v is None:
                 continue
             self._apply(self.uplinks.handle(v.index, msg, now))
             self._apply(self.scheduler.on_message(v.index, msg, now))
-            life = self.lives[v.index] if self.lives else None
-            if life is not None:
-                self._apply_life(life, life.on_message(msg, now))
-        self._pump_gcs()
-
-    def _received(self, v: FleetVehicle | None, msg: mavlink2.MAVLink_message) -> None:
-        """Every frame received from a vehicle link: logged, forwarded to the ground stations (--out)."""
-        raw = bytes(msg.get_msgbuf())
-        self.frame_recorder.record(msg, "rx", v.name if v else "unknown", raw)
-        for gcs in self.gcs:
-            gcs.send_raw(raw, target_system=0)  # a watching ground station sees everything
-        if v is not None and msg.get_srcSystem() == v.sysid:
-            self._heard_any = True
-            if msg.get_type() == "GLOBAL_POSITION_INT":
-                self.recorder.record_location(v.sysid, msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000.0, time.time_ns())
-
-    def _pump_gcs(self) -> None:
-        """Frames from a watching ground station (--out) go to the vehicle they are for."""
-        for gcs in self.gcs:
-            for msg in gcs.poll():
-                raw = bytes(msg.get_msgbuf())
-                self.frame_recorder.record(msg, "rx", "gcs", raw)
-                target = target_of(msg)
-                for link in {id(v.link): v.link for v in self.fleet.vehicles if target in (0, v.sysid)}.values():
-                    link.send_raw(raw, target_system=target)
+            self.lives.on_message(v.index, msg, now)
 
     def _check_liveness(self, now: float) -> None:
         scheduler = self.scheduler
@@ -528,8 +372,7 @@ class Daemon:
     def _loop(self) -> None:
         next_beat = 0.0
         while True:
-            if self._stop_signalled:
-                raise _Stop()
+            self._check_stop()
             now = time.monotonic()
             if now >= next_beat:
                 self.fleet.heartbeat()
@@ -541,9 +384,7 @@ class Daemon:
             self._apply(self.uplinks.poll(now))
             self._apply(self.scheduler.tick(now))
             self._apply(self.uplinks.poll(now))
-            for life in self.lives:
-                if life is not None:
-                    self._apply_life(life, life.poll(now))
+            self.lives.poll(now)
             if self.scheduler.finished:
                 return
             self._pump(0.005)
@@ -569,12 +410,12 @@ class Daemon:
                 },
             )
             for url in self.out_urls:
-                self.gcs.append(self.frame_recorder.open_link(url, "gcs"))
+                self.relay.open_gcs(url)
             self._start_vehicles()
-            self._prepare()
+            self.lives.prepare(self._client)
             self._make_scheduler(time.monotonic())
             self._loop()
-            self._finish()
+            self.lives.finish(self.uplinks)
         except (KeyboardInterrupt, _Stop):
             self.result.interrupted = True
         finally:
@@ -595,7 +436,7 @@ class Daemon:
             # Cancel a transfer still running: the vehicle keeps the mission it holds (ending in a loiter).
             for send in self.uplinks.cancel(time.monotonic()):
                 self.uplinks[send.index].client.send_all(send.messages)
-        for link in self._links():
+        for link in self.relay.links():
             r.frames_rejected.update(link.rejected)
         r.signing = self.signing is not None
         if self.signing is not None:
@@ -617,7 +458,7 @@ class Daemon:
             self.recorder.close()
         except RecorderError as exc:  # --log-errors stop: the mission stopped with the log
             r.log_error = str(exc)
-        if not self._heard_any:  # nobody ever answered: a log of our own heartbeats helps no one
+        if not self.relay.heard_any:  # nobody ever answered: a log of our own heartbeats helps no one
             self._remove_own_log()
 
     def _remove_own_log(self) -> None:
