@@ -1,7 +1,7 @@
 """The brain of `planner serve`, without I/O: fed a vehicle, a message and the time, it returns actions.
 
-`Scheduler` is what the planner knows of each vehicle (position, the mission it holds, its
-progress, its map: planner.serve.tracking's `VehicleTracker`), and decides, per vehicle and
+`Scheduler` builds on what the planner knows of each vehicle (planner.serve.tracking's
+`VehicleTracker`: its position, the mission it holds, its progress, its map) and decides, per vehicle and
 asynchronously (DMPC in its distributed form: vehicles drift apart in time since a diagonal cell
 is 1.41 times longer than a straight one, and a non-hoverable vehicle cannot wait for the others):
 

@@ -7,7 +7,8 @@ and MISSION_CURRENT for a lost one), the set-current a new mission waits for, an
 it uploads.
 
 Reports a vehicle cannot have flown (planner.serve.plausibility) are refused, counted and logged:
-a position too far from its last one, or a waypoint reached sooner than its mission allows.
+a position farther from its last one than it can have flown, or a waypoint reached sooner than its
+mission allows.
 
 A vehicle's stage k ends when it reaches the last waypoint of its k-th plan; the swarm's stage k
 ends when every live vehicle has ended its stage k. Stage k's coverage is the coverage at the
