@@ -1,7 +1,7 @@
 """Physical plausibility of what a vehicle reports, signing or not: a fixed-wing vehicle cannot
 jump kilometres between two positions, nor finish its mission faster than it flies.
 
-Pure, no I/O, no clock: the scheduler (planner/serve/scheduler.py) hands each check the time it has.
+Pure, no I/O, no clock: the vehicle tracker (planner/serve/tracking.py) hands each check the time it has.
 
 - `PositionGate` (one per vehicle): a GLOBAL_POSITION_INT whose distance from the last accepted
   one implies a ground speed over ``factor * airspeed + margin_m_s`` (twice the airspeed plus
