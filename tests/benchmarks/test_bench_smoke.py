@@ -94,9 +94,12 @@ def test_an_installed_wheel_finds_its_maps(tmp_path):
     shutil.copytree(
         ROOT,
         source,
-        ignore=shutil.ignore_patterns(
-            ".git", "build", "dist", "*.egg-info", "__pycache__", ".*cache", ".hypothesis", "logs"
-        ),
+        ignore=lambda folder, names: [
+            *shutil.ignore_patterns(".git", "build", "dist", "*.egg-info", "__pycache__", ".*cache", ".hypothesis", ".venv")(
+                folder, names
+            ),
+            *(["logs"] if Path(folder) == ROOT else []),  # the recordings, not mission_io/logs
+        ],
     )
     build = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(tmp_path / "dist"), str(source)],
