@@ -1,6 +1,7 @@
 import math
 
 import pytest
+from pyproj import Geod
 
 from decsmu_base.georef import Georef, GeorefError, georef_from_mapping, load_georef
 from decsmu_base.headings import (
@@ -33,13 +34,17 @@ def test_rows_run_south_and_columns_east():
 
 
 def test_adjacent_cells_are_one_cell_size_apart_on_the_ground():
+    geod = Geod(ellps="WGS84")
     lat0, lon0 = OAHU.cell_to_latlon(40, 40)
-    lat1, lon1 = OAHU.cell_to_latlon(41, 40)
-    # The projection is equirectangular about the north-west corner, so east-west scale is that latitude's.
-    east_m = math.radians(lon1 - lon0) * 6_371_008.8 * math.cos(math.radians(OAHU.north_west_corner_lat_deg))
-    assert east_m == pytest.approx(800.0, rel=1e-9)
-    lat2, _ = OAHU.cell_to_latlon(40, 41)
-    assert math.radians(lat0 - lat2) * 6_371_008.8 == pytest.approx(800.0, rel=1e-9)
+    for col, row in ((41, 40), (40, 41)):
+        lat1, lon1 = OAHU.cell_to_latlon(col, row)
+        # the azimuthal equidistant frame on WGS84: 32-45 km from its centre, scale within 1e-5
+        assert geod.inv(lon0, lat0, lon1, lat1)[2] == pytest.approx(800.0, rel=1e-5)
+    # and the distance from the north-west corner (the frame's centre) is exact
+    lat, lon = OAHU.xy_m_to_latlon(30_000.0, 40_000.0)
+    assert geod.inv(OAHU.north_west_corner_lon_deg, OAHU.north_west_corner_lat_deg, lon, lat)[2] == pytest.approx(
+        50_000.0, abs=1e-6
+    )
 
 
 def test_north_west_corner_is_the_corner_of_cell_zero():
