@@ -23,6 +23,9 @@ Large fleets and maps: nothing a UAV does in a stage touches the whole map.
 A vehicle that leaves the flyable area (a fallback path: every path infeasible) is planned for
 where it is: patches beyond the raster read as searched non-mission cells and distances stay
 exact, so the steps outside count as violations and the least-violating path leads it back.
+No-fly zones (Grid.forbidden) reach planning the same way: the forbidden cells of a UAV's patch
+go into its PlanContext and a step onto one is a violation, so a path into a zone is taken only
+when every path violates and it violates least.
 """
 
 from __future__ import annotations
@@ -356,6 +359,11 @@ def _patch_context(
     radius = unsearched.shape[0] // 2
     width = 2 * radius + 1
     inside = 0 <= row < grid.mission.shape[0] and 0 <= col < grid.mission.shape[1]
+    forbidden = None  # the no-fly cells of the patch, when it holds any (fitness.base.violations)
+    if grid.forbidden is not None:
+        patch = cut_patch(grid.forbidden, row - radius, col - radius, width)
+        if patch.any():
+            forbidden = np.append(patch.ravel(), False).view(np.uint8)
     return PlanContext(
         unsearched_flat=np.append(unsearched.ravel(), False).view(np.uint8),
         distance_flat=distance_flat,
@@ -369,6 +377,7 @@ def _patch_context(
         flyable_max=grid.flyable_max,
         others=others,
         territory=territory,
+        forbidden_flat=forbidden,
     )
 
 

@@ -1,5 +1,5 @@
-"""The mission grid at the bottom of the core: the raster, its flyable margin, the padded layout the
-fitness gathers from, and cutting square patches out of a raster."""
+"""The mission grid at the bottom of the core: the raster, its flyable margin, its no-fly cells, the
+padded layout the fitness gathers from, and cutting square patches out of a raster."""
 
 from __future__ import annotations
 
@@ -19,16 +19,34 @@ class Grid:
 
     mission: (rows, cols) bool. The flyable area is the raster plus `margin_cells` on every side;
     the padded grids add enough beyond that for any window of any H-step path from a flyable cell.
+    forbidden: (rows, cols) bool or None, the no-fly cells (an area map's zones, planner.core.areas):
+    a step onto one is a violation like a step out of the flyable area (fitness.base.violations),
+    and none is a mission cell. None (every raster and shape map): nothing is forbidden.
     """
 
     mission: np.ndarray
     margin_cells: int
     pad_cells: int
+    forbidden: np.ndarray | None = None
 
     @classmethod
-    def for_config(cls, mission: np.ndarray, cfg: PlannerConfig) -> "Grid":
+    def for_config(cls, mission, cfg: PlannerConfig, forbidden: np.ndarray | None = None) -> "Grid":
+        """The grid of `mission`, a (rows, cols) bool array, or a map (planner.core.maps.MissionMap:
+        anything with `mission` and `forbidden`), whose forbidden cells come with it."""
+        if hasattr(mission, "mission"):
+            forbidden = getattr(mission, "forbidden", None) if forbidden is None else forbidden
+            mission = mission.mission
+        mission = np.asarray(mission, dtype=bool)
+        if forbidden is not None:
+            forbidden = np.asarray(forbidden, dtype=bool)
+            if forbidden.shape != mission.shape:
+                raise ValueError(f"forbidden {forbidden.shape} and mission {mission.shape} differ in shape")
+            if not forbidden.any():
+                forbidden = None
+            elif (mission & forbidden).any():
+                mission = mission & ~forbidden
         margin = cfg.flyable_margin_cells
-        return cls(np.asarray(mission, dtype=bool), margin, margin + cfg.horizon_steps + cfg.view_radius_cells + 1)
+        return cls(mission, margin, margin + cfg.horizon_steps + cfg.view_radius_cells + 1, forbidden)
 
     @property
     def width(self) -> int:
@@ -44,8 +62,16 @@ class Grid:
         return (cols - 1 + self.margin_cells, rows - 1 + self.margin_cells)
 
     def is_flyable(self, col: int, row: int) -> bool:
+        """Inside the flyable area's bounds (a forbidden cell there is too: see is_forbidden)."""
         (c0, r0), (c1, r1) = self.flyable_min, self.flyable_max
         return c0 <= col <= c1 and r0 <= row <= r1
+
+    def is_forbidden(self, col: int, row: int) -> bool:
+        """A no-fly cell (never one beyond the raster)."""
+        if self.forbidden is None:
+            return False
+        rows, cols = self.forbidden.shape
+        return 0 <= col < cols and 0 <= row < rows and bool(self.forbidden[row, col])
 
     def clamp_flyable(self, col: int, row: int) -> tuple[int, int]:
         """The nearest flyable cell (a real vehicle may report a position beyond the margin)."""

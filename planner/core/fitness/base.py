@@ -2,8 +2,8 @@
 
 `score_paths` gives one number per path that both optimisers maximise:
     score = fitness - INFEASIBLE_PENALTY * violations
-where violations counts the steps outside the flyable area plus the steps within sd of another
-UAV's predicted position. Any feasible path beats any infeasible one, and when none is feasible
+where violations counts the steps outside the flyable area, the steps onto a forbidden (no-fly)
+cell, and the steps within sd of another UAV's predicted position. Any feasible path beats any infeasible one, and when none is feasible
 the least-violating path wins (the fallback: a UAV at the edge heading out never stalls).
 The fitness itself is the mode's (config key `fitness`): `paper` (planner.core.fitness.paper),
 `guided` (the paper's, steered by planner.core.fitness.guided) or `territory`
@@ -43,7 +43,9 @@ class PlanContext:
     fitness only, and only while there is one, else None), sentinel distance_max (far);
     start: the UAV's (col, row); flyable_min / flyable_max: inclusive (col, row) bounds of the
     flyable area; others: (m, H, 2) predicted positions of the UAVs in range, for the sd check;
-    territory: the territory fitness's own context (that mode only, else None).
+    territory: the territory fitness's own context (that mode only, else None);
+    forbidden_flat: uint8, 1 on the forbidden cells of the patch (grid.Grid.forbidden), sentinel 0;
+    None when the patch holds none (every map without no-fly zones).
     """
 
     unsearched_flat: np.ndarray
@@ -58,10 +60,11 @@ class PlanContext:
     flyable_max: tuple[int, int]
     others: np.ndarray
     territory: TerritoryContext | None = None
+    forbidden_flat: np.ndarray | None = None
 
 
 def violations(geom: PathGeometry, ctx: PlanContext, cfg: PlannerConfig) -> np.ndarray:
-    """Per path: its steps outside the flyable area plus its steps within sd of another UAV."""
+    """Per path: its steps outside the flyable area, onto a forbidden cell, or within sd of another UAV."""
     horizon = cfg.horizon_steps
     count = np.zeros(len(geom.end_flat), dtype=np.int64)
     start = np.asarray(ctx.start)
@@ -70,6 +73,11 @@ def violations(geom: PathGeometry, ctx: PlanContext, cfg: PlannerConfig) -> np.n
     if (start - lo).min() < horizon or (hi - start).min() < horizon:
         positions = geom.steps + start
         count += np.count_nonzero(((positions < lo) | (positions > hi)).any(axis=2), axis=1)
+    if ctx.forbidden_flat is not None:  # every step of an H-step path lies in the patch
+        step_flat = geom.steps[..., 1] * ctx.width
+        step_flat += geom.steps[..., 0]
+        step_flat += ctx.base_flat
+        count += ctx.forbidden_flat.take(step_flat, mode="clip").sum(axis=1, dtype=np.int64)
     reach = horizon + cfg.safety_distance_cells
     for track in ctx.others:
         if np.abs(track - start).max(axis=1).min() <= reach:
