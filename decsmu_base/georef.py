@@ -51,6 +51,7 @@ __all__ = [
     "GeorefError",
     "georef_from_mapping",
     "load_georef",
+    "local_frame",
     "read_georef_yaml",
 ]
 
@@ -65,9 +66,10 @@ _INVERSE = TransformDirection.INVERSE
 
 
 @lru_cache(maxsize=256)
-def _transformer(lat_deg: float, lon_deg: float) -> Transformer:
+def local_frame(lat_deg: float, lon_deg: float) -> Transformer:
     """lon/lat (degrees, WGS84) -> x east, y north (metres) of the azimuthal equidistant frame
-    centred at (lat_deg, lon_deg); built once per centre."""
+    centred at (lat_deg, lon_deg), the one projection of every map (``transform(lon, lat)``, and
+    ``direction=INVERSE`` back); built once per centre."""
     return Transformer.from_pipeline(
         "+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad "
         f"+step +proj=aeqd +lat_0={lat_deg!r} +lon_0={lon_deg!r} +ellps=WGS84"
@@ -77,7 +79,7 @@ def _transformer(lat_deg: float, lon_deg: float) -> Transformer:
 @lru_cache(maxsize=256)
 def _frame(centre_lat: float, centre_lon: float, nw_lat: float, nw_lon: float) -> tuple[Transformer, float, float]:
     """The frame's transformer and the north-west corner's (x, y) in it (cached: a Georef is frozen)."""
-    transformer = _transformer(centre_lat, centre_lon)
+    transformer = local_frame(centre_lat, centre_lon)
     x0, y0 = transformer.transform(nw_lon, nw_lat)
     return transformer, float(x0), float(y0)
 

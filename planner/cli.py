@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -15,7 +16,7 @@ from decsmu_base.text import plural
 from mission_io.errors import MissionIoError
 from planner.config import FITNESSES, OPTIMIZERS, PlannerConfig, load_config
 from planner.core.maps import DEFAULT_THRESHOLD, MissionMap, load_map
-from planner.errors import ConfigError, PlannerError
+from planner.errors import ConfigError, PlannerError, ResourceError
 from planner.outputs import check_not_input, check_output_path, write_json
 from planner.study.engine import add_engine_options
 
@@ -63,7 +64,9 @@ def _add_map_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--map",
         required=True,
-        help="the mission map: PNG raster or shape YAML (maps/island.png, maps/circle.yaml); required",
+        help="the mission map: PNG raster, shape YAML, or an area: GeoJSON, KML or QGroundControl .plan (with "
+        "--cell-m or --altitude-m/--fov-deg; docs/maps.md) (maps/island.png, maps/circle.yaml, "
+        "maps/example-area.geojson); required",
     )
     p.add_argument(
         "--invert", action="store_true", help="PNG: light pixels are the mission area (default: dark pixels are)"
@@ -76,6 +79,26 @@ def _add_map_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--grid-size", type=_grid_size, help="resample the map to COLSxROWS cells (default: the map's own grid)"
+    )
+    p.add_argument(
+        "--cell-m",
+        type=float,
+        metavar="M",
+        help="area maps: the side of a cell in metres (required unless --altitude-m and --fov-deg give it)",
+    )
+    p.add_argument(
+        "--altitude-m",
+        type=float,
+        metavar="A",
+        help="flight altitude in metres: the georeference's (default: the map's, else 120); with --fov-deg, an "
+        "area map's cell size 2 A tan(F/2) / (2r + 1), the camera footprint over the 2r + 1 cells of the view window",
+    )
+    p.add_argument(
+        "--fov-deg",
+        type=float,
+        metavar="F",
+        help="area maps: the camera's field of view in degrees (square footprint), with --altitude-m: sets the "
+        "cell size (default: none, give --cell-m)",
     )
 
 
@@ -117,6 +140,27 @@ def _config(args: argparse.Namespace) -> PlannerConfig:
         raise
 
 
+def sensor_cell_m(altitude_m: float, fov_deg: float, view_radius_cells: int) -> float:
+    """The cell whose view window (2r + 1 cells) spans the camera's footprint, 2 A tan(F/2)."""
+    return 2.0 * altitude_m * math.tan(math.radians(fov_deg) / 2.0) / (2 * view_radius_cells + 1)
+
+
+def _cell_m(args: argparse.Namespace, cfg: PlannerConfig) -> float | None:
+    """--cell-m, or the cell --altitude-m and --fov-deg give; None when neither."""
+    for option, value in (("--cell-m", args.cell_m), ("--altitude-m", args.altitude_m), ("--fov-deg", args.fov_deg)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise PlannerError(f"{option} {value:g} must be a finite number > 0")
+    if args.fov_deg is None:
+        return args.cell_m
+    if args.cell_m is not None:
+        raise PlannerError("--cell-m and --fov-deg both set the cell size: give one of them")
+    if args.altitude_m is None:
+        raise PlannerError("--fov-deg needs --altitude-m: the cell size is 2 A tan(F/2) / (2r + 1)")
+    if not args.fov_deg < 180.0:
+        raise PlannerError(f"--fov-deg {args.fov_deg:g} must be under 180")
+    return sensor_cell_m(args.altitude_m, args.fov_deg, cfg.view_radius_cells)
+
+
 def _map(args: argparse.Namespace, cfg: PlannerConfig) -> MissionMap:
     """Load --map; a grid the planner could not hold is refused before a pixel is decoded, and a
     run whose planning is estimated long says so on stderr (planner.budget)."""
@@ -124,12 +168,26 @@ def _map(args: argparse.Namespace, cfg: PlannerConfig) -> MissionMap:
 
     available_bytes = budget.available_memory_bytes()
 
+    cell_m = _cell_m(args, cfg)
+
     def check_grid(cols: int, rows: int) -> None:
         what = f"--grid-size {cols}x{rows}" if args.grid_size else f"map {args.map} ({cols}x{rows} cells)"
-        budget.check_memory(cols, rows, cfg, what, available_bytes)
+        if cell_m is None:
+            budget.check_memory(cols, rows, cfg, what, available_bytes)
+            return
+        try:  # an area map: its grid comes from the cell size
+            budget.check_memory(cols, rows, cfg, f"{what[:-1]} of {cell_m:g} m)", available_bytes)
+        except ResourceError as exc:
+            raise ResourceError(str(exc).replace("a smaller --grid-size", "a larger --cell-m")) from None
 
     mission_map = load_map(
-        args.map, invert=args.invert, threshold=args.threshold, grid_size=args.grid_size, check_grid=check_grid
+        args.map,
+        invert=args.invert,
+        threshold=args.threshold,
+        grid_size=args.grid_size,
+        check_grid=check_grid,
+        cell_m=cell_m,
+        altitude_m=args.altitude_m,
     )
     estimate = budget.estimate_line(*mission_map.grid_size_cells, cfg)
     if estimate:
@@ -180,10 +238,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
             bar.set_postfix_str(f"coverage {100 * cov:.2f} %", refresh=False)
             bar.update(1)
 
-        result = run_offline(mission_map.mission, starts, cfg, on_stage)
+        # the map itself, not its mission array: Grid.for_config takes its forbidden (no-fly) cells with it
+        result = run_offline(mission_map, starts, cfg, on_stage)
     times_ms = 1000.0 * np.asarray(result.planning_time_per_stage_s)
+    no_fly = f" ({plural(mission_map.n_forbidden_cells, 'no-fly cell')})" if mission_map.forbidden is not None else ""
     print(
-        f"map {mission_map.source}: {plural(result.mission_cells, 'mission cell')}, {plural(cfg.n_uavs, 'UAV')}, "
+        f"map {mission_map.source}: {plural(result.mission_cells, 'mission cell')}{no_fly}, {plural(cfg.n_uavs, 'UAV')}, "
         f"{plural(cfg.stages, 'stage')}, "
         f"optimizer {cfg.optimizer}, fitness {cfg.fitness}, seed {cfg.seed}"
     )

@@ -4,7 +4,10 @@ This is the one planner module (besides the daemon) that reads files. The pure c
 ``MissionMap.mission`` only: a boolean array of shape (rows, cols), row 0 at the top (north),
 ``True`` for a mission cell (docs/maps.md; the grid: docs/design/algorithm.md).
 
-Two kinds of map file are accepted, chosen by suffix.
+Three kinds of map file are accepted, chosen by suffix: PNG rasters, shape YAML, and areas on the
+Earth (GeoJSON ``.geojson`` / ``.json``, KML ``.kml``, QGroundControl ``.plan``), read and
+rasterised by planner.core.areas at ``cell_m`` metres a cell, with their no-fly zones
+(``MissionMap.forbidden``) and launch point.
 
 PNG raster (``.png``), any mode Pillow opens (1-bit, grey, grey+alpha, RGB, RGBA, palette with
 or without transparency, 16-bit grey). One pixel is one cell. A pixel is mission when it is dark,
@@ -65,7 +68,7 @@ import numbers
 import struct
 import zlib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -75,9 +78,10 @@ import yaml
 from PIL import Image
 from scipy import sparse
 
-from decsmu_base.georef import GEOREF_KEYS, Georef, GeorefError, georef_from_mapping
+from decsmu_base.georef import GEOREF_KEYS, GEOREF_OPTIONAL_KEYS, Georef, GeorefError, georef_from_mapping
 from decsmu_base.headings import HEADING_NAMES, heading_of_step, parse_heading
 from decsmu_base.text import plural
+from planner.core import areas
 from planner.errors import MapError
 
 __all__ = ["DEFAULT_THRESHOLD", "MissionMap", "Start", "load_map"]
@@ -88,7 +92,7 @@ MAX_GRID_CELLS = 16_000_000
 _OPAQUE_ALPHA = 128
 _PNG_SUFFIXES = (".png",)
 _YAML_SUFFIXES = (".yaml", ".yml")
-_SIDECAR_KEYS = frozenset(GEOREF_KEYS) | {"altitude_m", "starts"}
+_SIDECAR_KEYS = frozenset(GEOREF_KEYS) | frozenset(GEOREF_OPTIONAL_KEYS) | {"starts"}
 _SHAPE_MAP_KEYS = _SIDECAR_KEYS | {"grid_size_cells", "region"}
 _SIXTEEN_BIT_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")
 _REGION_KEYS = {
@@ -115,13 +119,24 @@ class Start:
 
 @dataclass(frozen=True, eq=False)
 class MissionMap:
-    """A loaded map. ``mission`` is read-only bool (rows, cols), row 0 north; equality is identity."""
+    """A loaded map. ``mission`` is read-only bool (rows, cols), row 0 north; equality is identity.
+
+    An area map (GeoJSON, KML, .plan) also has ``forbidden``, read-only bool (rows, cols): the
+    cells that touch a no-fly zone, never mission cells (None on every other map: nothing is);
+    ``area_lonlat`` and ``zones_lonlat``, the area (holes not in it) and the no-fly zones as
+    shapely geometries in lon/lat (x lon, y lat; circles as 64-gons), for a fence or an export;
+    ``launch_latlon``, the file's launch point (lat, lon) or None.
+    """
 
     name: str
     mission: np.ndarray
     georef: Georef | None
     starts: tuple[Start, ...]
     source: str
+    forbidden: np.ndarray | None = None
+    area_lonlat: Any = None
+    zones_lonlat: tuple[Any, ...] = ()
+    launch_latlon: tuple[float, float] | None = None
 
     @property
     def n_mission_cells(self) -> int:
@@ -169,10 +184,29 @@ class MissionMap:
         """``default_starts(n)`` as the (n, 3) int array (col, row, heading) the planner core takes."""
         return np.array([(s.col, s.row, s.heading) for s in self.default_starts(n)], dtype=np.int64).reshape(-1, 3)
 
+    @property
+    def n_forbidden_cells(self) -> int:
+        return 0 if self.forbidden is None else int(np.count_nonzero(self.forbidden))
+
+    def launch_starts(self, n: int) -> tuple[Start, ...]:
+        """``n`` starts spread around the launch point's cell, by sysid (planner.core.areas.launch_starts),
+        never on a forbidden cell; MapError when the map has no launch point."""
+        if self.launch_latlon is None or self.georef is None:
+            raise MapError(f"map {self.source}: has no launch point")
+        cell = self.georef.latlon_to_cell(*self.launch_latlon)
+        try:
+            picked = areas.launch_starts(cell, n, self.mission, self.forbidden)
+        except MapError as exc:
+            raise MapError(f"map {self.source}: {exc}") from None
+        return tuple(Start(col, row, heading) for col, row, heading in picked)
+
     def default_starts(self, n: int) -> tuple[Start, ...]:
-        """The map file's first ``n`` starts when it gives at least ``n``, else ``corner_starts(n)``."""
+        """The map file's first ``n`` starts when it gives at least ``n``; else, when it gives a
+        launch point, ``launch_starts(n)``; else ``corner_starts(n)``."""
         if len(self.starts) >= n:
             return self.starts[:n]
+        if self.launch_latlon is not None:
+            return self.launch_starts(n)
         return self.corner_starts(n)
 
 
@@ -183,13 +217,17 @@ def load_map(
     threshold: int = DEFAULT_THRESHOLD,
     grid_size: tuple[int, int] | None = None,
     check_grid: Callable[[int, int], None] | None = None,
+    cell_m: float | None = None,
+    altitude_m: float | None = None,
 ) -> MissionMap:
-    """Load a PNG or shape-YAML map (see the module docstring); ``grid_size`` is (cols, rows).
+    """Load a PNG, shape-YAML or area map (see the module docstring); ``grid_size`` is (cols, rows).
 
     ``check_grid(cols, rows)``, when given, is called with the grid the map will have once its
-    size is known (a PNG's from its header) and before any pixel is decoded or cell sampled; it
-    may raise to refuse the grid (the CLI's memory check), and it replaces the fixed
-    ``MAX_GRID_CELLS`` cap on ``grid_size`` and ``grid_size_cells``.
+    size is known (a PNG's from its header, an area's from its bounds and ``cell_m``) and before
+    any pixel is decoded or cell sampled; it may raise to refuse the grid (the CLI's memory
+    check), and it replaces the fixed ``MAX_GRID_CELLS`` cap on ``grid_size`` and
+    ``grid_size_cells``. ``cell_m``: an area map's cell size in metres (required for one, refused
+    for the others); ``altitude_m``: the georeference's altitude (default the file's, else 120 m).
     """
     path = Path(path)
     where = f"map {path}"
@@ -197,9 +235,22 @@ def load_map(
         raise MapError(f"{where}: is a directory")
     if isinstance(threshold, bool) or not isinstance(threshold, int) or not 1 <= threshold <= 255:
         raise MapError(f"{where}: threshold {threshold!r} must be an integer 1..255")
+    if altitude_m is not None and not (_number(altitude_m, f"{where}: altitude {altitude_m!r}") > 0):
+        raise MapError(f"{where}: altitude {altitude_m!r} m must be > 0")
+    suffix = path.suffix.lower()
+    if suffix in areas.AREA_SUFFIXES:  # GeoJSON, KML, .plan: read and rasterised by planner.core.areas
+        raster = areas.load_area(
+            path, cell_m=cell_m, altitude_m=altitude_m, check_grid=check_grid, max_cells=MAX_GRID_CELLS,
+            grid_size=grid_size, invert=invert,
+        )  # fmt: skip
+        return MissionMap(name=path.stem, starts=(), source=str(path), **raster.map_fields())
+    if cell_m is not None:
+        raise MapError(
+            f"{where}: a cell size (cell_m, --cell-m, --fov-deg) is for area maps (GeoJSON, KML, .plan); "
+            "a raster's cells are its own (--grid-size resamples them)"
+        )
     if grid_size is not None:
         grid_size = _grid_size(grid_size, f"{where}: grid_size", capped=check_grid is None)
-    suffix = path.suffix.lower()
     if suffix in _PNG_SUFFIXES:
         header = _png_header(path)
         if header is not None and _over_decoding_limit(header):
@@ -227,10 +278,17 @@ def load_map(
         if invert:
             mission = ~mission
     else:
-        raise MapError(f"{where}: not a PNG or YAML map (suffix {path.suffix or 'missing'!r})")
+        raise MapError(
+            f"{where}: not a map file (suffix {path.suffix or 'missing'!r}; known: .png, .yaml, .yml, "
+            f"{', '.join(areas.AREA_SUFFIXES)})"
+        )
 
     cols, rows = grid_size or native_size
     georef = _parse_georef(meta, meta_where, cell_scale=native_size[0] / cols)
+    if altitude_m is not None:
+        if georef is None:
+            raise MapError(f"{where}: an altitude is given but the map has no georeference")
+        georef = replace(georef, altitude_m=float(altitude_m))
     if georef is not None and native_size[0] * rows != native_size[1] * cols:
         raise MapError(
             f"{where}: grid_size {cols}x{rows} would make the cells of a georeferenced "
