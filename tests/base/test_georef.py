@@ -140,3 +140,70 @@ def test_heading_steps_and_angles_agree():
             (dcol / math.hypot(dcol, drow), drow / math.hypot(dcol, drow))
         )
     assert heading_of_step(0, 0) == 0
+
+
+# --- the pyproj frame: a projection centre, arrays, and how far it moved the islands --------------
+
+CENTRED = Georef(46.95, 6.85, 200.0, 120.0, projection_centre_lat_deg=46.9, projection_centre_lon_deg=6.9)
+
+
+@pytest.mark.parametrize("georef", [OAHU, CENTRED], ids=["nw-corner", "centred"])
+def test_cells_round_trip_exactly_in_either_frame(georef):
+    for col in range(-20, 140, 7):
+        for row in range(-20, 140, 11):
+            lat, lon = georef.cell_to_latlon(col, row)
+            assert georef.latlon_to_cell(lat, lon) == (col, row)
+    assert georef.latlon_to_xy_m(georef.north_west_corner_lat_deg, georef.north_west_corner_lon_deg) == pytest.approx(
+        (0.0, 0.0), abs=1e-6
+    )
+
+
+def test_the_projection_centre_is_the_frame_s_and_comes_as_a_pair(tmp_path):
+    geod = Geod(ellps="WGS84")
+    # distances from the centre are exact in an azimuthal equidistant frame
+    east, south = CENTRED.latlon_to_xy_m(46.9, 6.9)
+    lat, lon = CENTRED.xy_m_to_latlon(east + 3000.0, south - 4000.0)
+    assert geod.inv(6.9, 46.9, lon, lat)[2] == pytest.approx(5000.0, abs=1e-6)
+    assert CENTRED.projection_centre == (46.9, 6.9) and OAHU.projection_centre == (21.829324, -158.366117)
+    with pytest.raises(GeorefError, match="projection_centre_lat_deg given without projection_centre_lon_deg"):
+        Georef(46.95, 6.85, 200.0, projection_centre_lat_deg=46.9)
+    with pytest.raises(GeorefError, match="projection_centre_lon_deg 200.0 is outside"):
+        Georef(46.95, 6.85, 200.0, projection_centre_lat_deg=46.9, projection_centre_lon_deg=200.0)
+    with pytest.raises(GeorefError, match="projection_centre_lat_deg given without north_west"):
+        georef_from_mapping({"projection_centre_lat_deg": 1.0})
+    path = tmp_path / "g.yaml"
+    path.write_text("".join(f"{k}: {v!r}\n" for k, v in CENTRED.to_mapping().items()))
+    assert load_georef(path) == CENTRED
+    assert set(OAHU.to_mapping()) == {
+        "north_west_corner_lat_deg",
+        "north_west_corner_lon_deg",
+        "cell_size_m",
+        "altitude_m",
+    }
+
+
+def test_conversions_take_arrays():
+    import numpy as np
+
+    lat, lon = OAHU.xy_m_to_latlon(np.array([0.0, 800.0]), np.array([0.0, 1600.0]))
+    assert (lat[1], lon[1]) == pytest.approx(OAHU.cell_to_latlon(0.5, 1.5))
+
+
+def _old_equirectangular(georef, east_m, south_m):
+    m_per_deg_lat = 6_371_008.8 * math.pi / 180.0
+    m_per_deg_lon = m_per_deg_lat * math.cos(math.radians(georef.north_west_corner_lat_deg))
+    return (
+        georef.north_west_corner_lat_deg - south_m / m_per_deg_lat,
+        georef.north_west_corner_lon_deg + east_m / m_per_deg_lon,
+    )
+
+
+@pytest.mark.parametrize(("name", "far_corner_m"), [("island", (740, 760)), ("malta", (345, 360))])
+def test_how_far_the_frame_moved_the_islands_far_corners(name, far_corner_m):
+    """docs/maps.md, "Georeference": the pyproj frame against the old spherical equirectangular one."""
+    georef = load_georef(f"maps/{name}.yaml")
+    side = 100 * georef.cell_size_m
+    old_lat, old_lon = _old_equirectangular(georef, side, side)
+    lat, lon = georef.xy_m_to_latlon(side, side)
+    shift = Geod(ellps="WGS84").inv(old_lon, old_lat, lon, lat)[2]
+    assert far_corner_m[0] < shift < far_corner_m[1]
