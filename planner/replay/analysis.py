@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from decsmu_base.georef import GEOREF_KEYS, Georef, GeorefError, georef_from_mapping
+from decsmu_base.georef import GEOREF_KEYS, GEOREF_OPTIONAL_KEYS, Georef, GeorefError, georef_from_mapping
 from mission_io.logs import LogReader, LostRange, damage_text, iter_log
 from mission_io.recorder import BAD_DATA_TOPIC
 from planner.core.decsmu import covered_fraction
@@ -361,16 +361,12 @@ class _MapBounds:
     """The raster's extent, and how far (metres) a position lies outside it."""
 
     def __init__(self, georef: Georef, rows: int, cols: int) -> None:
-        # Georef.latlon_to_xy_m, with its constants taken out of the per-position path.
-        self.lat0, self.lon0 = georef.north_west_corner_lat_deg, georef.north_west_corner_lon_deg
-        self.m_per_deg_lat = georef.latlon_to_xy_m(self.lat0 - 1.0, self.lon0)[1]
-        self.m_per_deg_lon = georef.latlon_to_xy_m(self.lat0, self.lon0 + 1.0)[0]
+        self.to_xy_m = georef.latlon_to_xy_m  # the map's frame, exactly (a few us a position)
         self.width_m, self.height_m = cols * georef.cell_size_m, rows * georef.cell_size_m
 
     def outside_m(self, lat: float, lon: float) -> float:
         """Distance from (lat, lon) to the raster's rectangle; 0 inside or on its edge."""
-        east = (lon - self.lon0) * self.m_per_deg_lon
-        south = (self.lat0 - lat) * self.m_per_deg_lat
+        east, south = self.to_xy_m(lat, lon)
         dx = -east if east < 0.0 else (east - self.width_m if east > self.width_m else 0.0)
         dy = -south if south < 0.0 else (south - self.height_m if south > self.height_m else 0.0)
         return math.hypot(dx, dy)
@@ -734,7 +730,8 @@ def _log_georef(path: str | Path, map_meta: dict[str, str]) -> Georef:
     """The georeference serve_log.write_header recorded (its fields as text) -> Georef; PlannerError
     in one line when the log's map metadata lacks it or holds something else than numbers."""
     try:
-        georef = georef_from_mapping({k: float(v) for k, v in map_meta.items() if k in (*GEOREF_KEYS, "altitude_m")})
+        keys = (*GEOREF_KEYS, *GEOREF_OPTIONAL_KEYS)  # serve records None for a centre not given
+        georef = georef_from_mapping({k: float(v) for k, v in map_meta.items() if k in keys and v != "None"})
     except (ValueError, GeorefError) as exc:
         raise PlannerError(f"{path}: the log's map metadata: {exc}") from None
     if georef is None:

@@ -81,7 +81,12 @@ def test_a_straight_leg_is_eq4_exactly(flight):
     f.set_mission([f.item(0, 100_000.0, 0.0)])
     f.fly(60.0)
     for i, (x, y, rate) in enumerate(f.track, start=1):
-        assert (x, y, rate) == (pytest.approx(V * i * f.vehicle.dt_s, abs=0.02), pytest.approx(0.0, abs=0.02), 0.0)
+        # rate: the waypoint's 1e-7 deg (~1 cm) rounding, 100 km off, bends the leg by < 1e-6 deg/s
+        assert (x, y, rate) == (
+            pytest.approx(V * i * f.vehicle.dt_s, abs=0.02),
+            pytest.approx(0.0, abs=0.02),
+            pytest.approx(0.0, abs=1e-6),
+        )
 
 
 def test_after_the_last_waypoint_it_orbits_it_for_120_s(flight):
