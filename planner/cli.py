@@ -305,13 +305,6 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         raise PlannerError(f"--log {args.log}: exists; it is not overwritten (give another path, or remove it)")
     cfg = _config(args)
     mission_map = _map(args, cfg)
-    if mission_map.forbidden is not None:
-        # The daemon's scheduler plans on the mission array alone (Grid.for_config(mission_map.mission)):
-        # until it takes the map's forbidden cells (Grid.for_config(mission_map, cfg)), no zone is safe in serve.
-        raise PlannerError(
-            f"map {mission_map.source}: {plural(mission_map.n_forbidden_cells, 'no-fly cell')}: planner serve does "
-            "not keep out of no-fly zones yet (planner run does); fly it without them"
-        )
     log_path = (
         Path(args.log)
         if args.log

@@ -28,6 +28,7 @@ SLOW = (
     "tests/e2e/test_replay_agrees.py::test_lossy_links",
     "tests/e2e/test_replay_agrees.py::test_lost_and_rejoined",
     "tests/e2e/test_serve_takeoff.py",
+    "tests/e2e/test_serve_areas.py",
     "tests/planner/test_cli_polish.py::test_an_error_inside_the_progress_block_is_the_only_line",
     "tests/planner/test_served.py::test_territory_covers_faster_than_guided_in_serves_loop",
     "tests/planner/test_fleet_scale.py::test_random_small_maps_never_crash_and_only_fallbacks_leave_the_flyable_area",

@@ -146,7 +146,7 @@ class Daemon:
         self.map = mission_map
         self.georef = mission_map.georef
         self.cfg = cfg
-        self.grid = Grid.for_config(mission_map.mission, cfg)
+        self.grid = Grid.for_config(mission_map, cfg)  # its no-fly cells with it
         self.speedup = resolve_speedup(cfg, self.georef.cell_size_m)
         cell_wall_s = self.georef.cell_size_m / cfg.airspeed_m_s / self.speedup
         self.own_item_timeout_s, self.other_item_timeout_s = item_timeouts_s(cfg, cell_wall_s)
@@ -206,6 +206,7 @@ class Daemon:
             self.result,
             say=self._say,
             check_stop=self._check_stop,
+            zones_lonlat=getattr(mission_map, "zones_lonlat", None) or (),
         )
 
     @property

@@ -36,6 +36,7 @@ vehicle) and the scheduler's `Record` and `Say`.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -143,14 +144,20 @@ class Airframe:
         }
 
 
-def fence_items(grid: Grid, georef: Georef) -> list[MissionItem]:
+def fence_items(grid: Grid, georef: Georef, zones_lonlat: Sequence[Any] = ()) -> list[MissionItem]:
     """The flyable area (the raster plus its margin), its outer cell edges, as an inclusion polygon
-    (MAV_MISSION_TYPE_FENCE, MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, param1 the vertex count)."""
+    (MAV_MISSION_TYPE_FENCE, MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, param1 the vertex count),
+    then each no-fly zone (shapely, lon/lat; a circle comes as a polygon) as an exclusion polygon."""
     (c0, r0), (c1, r1) = grid.flyable_min, grid.flyable_max
     cs = georef.cell_size_m
     corners = [(c0, r0), (c1 + 1, r0), (c1 + 1, r1 + 1), (c0, r1 + 1)]
     vertices = [georef.xy_m_to_latlon(c * cs, r * cs) for c, r in corners]
-    return fence_polygon_items(vertices, inclusion=True)
+    items = fence_polygon_items(vertices, inclusion=True)
+    for zone in zones_lonlat:
+        for part in getattr(zone, "geoms", [zone]):  # a MultiPolygon: each of its polygons
+            ring = list(part.exterior.coords)[:-1]  # shapely closes the ring; a fence polygon does not
+            items += fence_polygon_items([(lat, lon) for lon, lat in ring], inclusion=False, seq0=len(items))
+    return items
 
 
 def climb_out_m(altitude_m: float) -> float:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from decsmu_base.georef import Georef
@@ -48,8 +48,10 @@ class Lives:
         *,
         say: Callable[..., None],
         check_stop: Callable[[], None],
+        zones_lonlat: Sequence[Any] = (),
     ) -> None:
         self.cfg = cfg
+        self.zones_lonlat = zones_lonlat  # the map's no-fly zones: exclusion polygons of the fence
         self.grid = grid
         self.georef = georef
         self.relay = relay
@@ -73,7 +75,7 @@ class Lives:
         """Each vehicle's parameters, fix, fence and readiness (takeoff) or flight (no takeoff),
         before the first stage is planned; `client_of(v)` is vehicle v's one mission client."""
         cfg = self.cfg
-        fence = fence_items(self.grid, self.georef) if cfg.fence_on else None
+        fence = fence_items(self.grid, self.georef, self.zones_lonlat) if cfg.fence_on else None
         for v in self.fleet.vehicles:
             if v.own and not cfg.takeoff and fence is None:
                 self.by_index.append(None)

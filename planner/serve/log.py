@@ -187,7 +187,7 @@ def write_header(recorder: Recorder, mission_map: MissionMap, cfg: PlannerConfig
             "speedup": str(speedup),
             "rows": str(mission_map.shape[0]),
             "cols": str(mission_map.shape[1]),
-            **{k: str(v) for k, v in vars(georef).items()},
+            **{k: str(v) for k, v in georef.to_mapping().items()},
         },
     )
     recorder.add_attachment(

@@ -110,7 +110,7 @@ def served_run(
     a latency drawn uniformly from `upload_latency_cells` (cells of flight; (0, 0): at once) by a
     generator seeded with `latency_seed`."""
     georef = mission_map.georef
-    grid = Grid.for_config(mission_map.mission, cfg)
+    grid = Grid.for_config(mission_map, cfg)
     speedup = resolve_speedup(cfg, georef.cell_size_m)
     starts = mission_map.start_array(cfg.n_uavs) if starts is None else np.asarray(starts)
     scheduler = Scheduler(grid, georef, cfg, len(starts), speedup=speedup, keep_tracks=False)
