@@ -1,4 +1,4 @@
-# Oahu, Hawaii: GLOBE 30-arc-second land mask, 100 x 100 cells of 800 m (../shared/maps/islands.json).
+# Oahu, Hawaii: GLOBE 30-arc-second land mask, 100 x 100 cells of 800 m.
 north_west_corner_lat_deg: 21.829324
 north_west_corner_lon_deg: -158.366117
 cell_size_m: 800.0

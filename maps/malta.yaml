@@ -1,4 +1,4 @@
-# Malta, Gozo and Comino: GLOBE 30-arc-second land mask, 100 x 100 cells of 420 m (../shared/maps/islands.json).
+# Malta, Gozo and Comino: GLOBE 30-arc-second land mask, 100 x 100 cells of 420 m.
 north_west_corner_lat_deg: 36.118645
 north_west_corner_lon_deg: 14.137028
 cell_size_m: 420.0

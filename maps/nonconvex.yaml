@@ -1,4 +1,4 @@
-# Canonical non-convex polygon (DECSMU.md Sec. 6) -> 4,983 mission cells.
+# Canonical non-convex polygon -> 4,983 mission cells.
 # Shape map in grid units (x east, y south, origin at the north-west corner); format: planner/maps.py.
 grid_size_cells: [100, 100]
 region:
@@ -12,7 +12,7 @@ north_west_corner_lat_deg: 47.0
 north_west_corner_lon_deg: 8.0
 cell_size_m: 200.0
 altitude_m: 120.0
-# Paper-protocol starts (DECSMU.md Sec. 6, paper Fig. 8): UAV1-3 inside the region, UAV4 outside.
+# Paper-protocol starts (the paper's Fig. 8): UAV1-3 inside the region, UAV4 outside.
 starts:
   - {cell: [30, 30], heading: E}
   - {cell: [70, 30], heading: S}

@@ -1,6 +1,6 @@
 """`python -m tools.gen_islands`: real island maps for held-out tests, from the GLOBE land mask.
 
-The same recipe as ../shared/maps (oahu.png, malta.png): the GLOBE 30-arc-second global land
+The recipe of the island maps (maps/island.png, maps/malta.png): the GLOBE 30-arc-second global land
 mask (the `global-land-mask` package) sampled at the centre of each cell of a 100 x 100 raster of
 square cells (sampled through decsmu_base.georef.Georef, the one georeference), land black (0, mission), sea
 white (255); a YAML sidecar with the north-west corner, the cell size and the four corner starts
