@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
@@ -77,8 +78,12 @@ def local_frame(lat_deg: float, lon_deg: float) -> Transformer:
 
 
 @lru_cache(maxsize=256)
-def _frame(centre_lat: float, centre_lon: float, nw_lat: float, nw_lon: float) -> tuple[Transformer, float, float]:
-    """The frame's transformer and the north-west corner's (x, y) in it (cached: a Georef is frozen)."""
+def _frame(
+    thread_id: int, centre_lat: float, centre_lon: float, nw_lat: float, nw_lon: float
+) -> tuple[Transformer, float, float]:
+    """The frame's transformer and the north-west corner's (x, y) in it, cached per thread (a Georef
+    is frozen; a pyproj Transformer is not thread-safe: shared by two threads it returns wrong
+    points, tens of metres off)."""
     transformer = local_frame(centre_lat, centre_lon)
     x0, y0 = transformer.transform(nw_lon, nw_lat)
     return transformer, float(x0), float(y0)
@@ -126,7 +131,9 @@ class Georef:
 
     @property
     def _frame(self) -> tuple[Transformer, float, float]:
-        return _frame(*self.projection_centre, self.north_west_corner_lat_deg, self.north_west_corner_lon_deg)
+        return _frame(
+            threading.get_ident(), *self.projection_centre, self.north_west_corner_lat_deg, self.north_west_corner_lon_deg
+        )
 
     def xy_m_to_latlon(self, east_m: float, south_m: float) -> tuple[float, float]:
         """Metres east and south of the north-west corner -> (lat_deg, lon_deg)."""

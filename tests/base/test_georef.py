@@ -207,3 +207,27 @@ def test_how_far_the_frame_moved_the_islands_far_corners(name, far_corner_m):
     lat, lon = georef.xy_m_to_latlon(side, side)
     shift = Geod(ellps="WGS84").inv(old_lon, old_lat, lon, lat)[2]
     assert far_corner_m[0] < shift < far_corner_m[1]
+
+
+def test_conversions_from_many_threads_at_once_agree_with_one_thread():
+    """A pyproj Transformer shared by threads returns wrong points; each thread gets its own."""
+    import threading
+
+    georef = Georef(21.829324, -158.366117, 800.0, 120.0)
+    points = [(37.0 * i, 53.0 * i) for i in range(2000)]
+    expected = [georef.xy_m_to_latlon(*p) for p in points]
+    wrong: list[int] = []
+    start = threading.Barrier(4)
+
+    def convert() -> None:
+        start.wait()
+        for _ in range(5):
+            got = [georef.xy_m_to_latlon(*p) for p in points]
+            wrong.append(sum(g != e for g, e in zip(got, expected)))
+
+    threads = [threading.Thread(target=convert) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert wrong == [0] * 20
