@@ -88,7 +88,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
-from decsmu_base.georef import Georef
+from decsmu_base.georef import EARTH_RADIUS_M
 from sim_vehicle.dynamics import State, compass_deg_to_theta, step, theta_to_compass_deg
 from sim_vehicle.guidance import default_acceptance_radius_m, distance_m, turn_rate_command
 
@@ -223,13 +223,32 @@ def listen_udpin(system: Any, host: str, port: int = 0) -> int:
     raise VehicleError(f"no free UDP port on {host} after {tries} tries ({last})")
 
 
+
+class _HomeFrame:
+    """Metres east and south of home <-> lat/lon, the vehicle's own geodesy: flat earth around home,
+    as an autopilot keeps it (ArduPilot's location offsets). A vehicle we did not write does not
+    share the planner's georeference; and this one runs inside MAVSDK's callback threads, where a
+    pyproj call stalled the server (uploads timed out, heartbeats stopped)."""
+
+    def __init__(self, lat_deg: float, lon_deg: float) -> None:
+        self.lat_deg, self.lon_deg = lat_deg, lon_deg
+        self.m_per_deg_lat = EARTH_RADIUS_M * math.pi / 180.0
+        self.m_per_deg_lon = self.m_per_deg_lat * math.cos(math.radians(lat_deg))
+
+    def xy_m_to_latlon(self, east_m: float, south_m: float) -> tuple[float, float]:
+        return self.lat_deg - south_m / self.m_per_deg_lat, self.lon_deg + east_m / self.m_per_deg_lon
+
+    def latlon_to_xy_m(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        return (lon_deg - self.lon_deg) * self.m_per_deg_lon, (self.lat_deg - lat_deg) * self.m_per_deg_lat
+
+
 class MavsdkVehicle:
     """One vehicle: `open()` binds (see the module docstring), `run(stop)` flies, `close()` ends."""
 
     def __init__(self, options: VehicleOptions) -> None:
         self.options = options.validate()
         o = self.options
-        self.home = Georef(o.lat_deg, o.lon_deg, 1.0, o.altitude_m)
+        self.home = _HomeFrame(o.lat_deg, o.lon_deg)
         self.radius_m = o.effective_acceptance_radius_m
         self.state = State(0.0, 0.0, compass_deg_to_theta(o.heading_deg))
         self.altitude_m = o.altitude_m
