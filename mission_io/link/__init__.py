@@ -1,8 +1,9 @@
-"""MAVLink 2 over UDP or TCP: one `Link` per endpoint, with hooks that see every frame in and out.
+"""MAVLink 2 over UDP, TCP or serial: one `Link` per endpoint, with hooks that see every frame in and out.
 
 `Link(url, ...)` makes the class of the URL's transport, as pymavlink's mavutil has one per
 transport: `UdpOutLink`, `UdpInLink` (`mission_io.link.udp`), `TcpLink`, `TcpInLink`
-(`mission_io.link.tcp`), all subclasses of `Link` (`mission_io.link.base`); `parse_endpoint`
+(`mission_io.link.tcp`), `SerialLink` (`mission_io.link.serial`), all subclasses of `Link`
+(`mission_io.link.base`); `parse_endpoint`
 (`mission_io.link.endpoint`) reads the URL and `mission_io.link.frames` holds the codec and
 the parsers.
 
@@ -19,6 +20,10 @@ Endpoint URLs (SITL / MAVProxy style; ``MODE://HOST:PORT`` is accepted too, as M
   (SITL's ``--out``, the ground-station convention of port 14550): see "udpin" below.
 - ``tcp:HOST:PORT`` - connect to a TCP server (SITL's 5760), as MAVProxy and QGC do: see "tcp".
 - ``tcpin:HOST:PORT`` - listen for TCP clients (one or more), e.g. for a ground station to connect.
+- ``serial:DEVICE:BAUD`` (MAVProxy's ``DEVICE,BAUD`` too: ``/dev/ttyUSB0,57600``) - a serial
+  device through pyserial (a telemetry radio, a USB autopilot), one peer: see
+  `mission_io.link.serial` (reopening a device that went away, the send queue, the rate).
+  `Link.describe()` says the link in words and, for serial, its rate (`bytes_per_s`, `rate_text`).
 
 For the listening modes (udpin, tcpin) PORT 0 binds an OS-assigned port (read it back from
 `Link.local_address`) and an empty HOST (``udp://:14540``, MAVSDK's old form) means 127.0.0.1:
@@ -139,6 +144,7 @@ from mission_io.link.frames import (
     parse_datagram,
     target_of,
 )
+from mission_io.link.serial import MAX_SERIAL_QUEUE, SerialLink, check_serial_device, serial_bytes_per_s
 from mission_io.link.tcp import CONNECT_TIMEOUT_S, MAX_TCP_CLIENTS, MAX_TCP_QUEUE, TcpInLink, TcpLink
 from mission_io.link.udp import MAX_DATAGRAMS_PER_POLL, UdpInLink, UdpOutLink
 
@@ -151,6 +157,7 @@ __all__ = [
     "Link",
     "LinkError",
     "MAX_DATAGRAMS_PER_POLL",
+    "MAX_SERIAL_QUEUE",
     "MAX_TCP_CLIENTS",
     "MAX_TCP_QUEUE",
     "MODES",
@@ -158,6 +165,7 @@ __all__ = [
     "Peer",
     "ROUTE_HOLD_S",
     "SequenceCounter",
+    "SerialLink",
     "TcpInLink",
     "TcpLink",
     "UDP_MODES",
@@ -165,9 +173,11 @@ __all__ = [
     "UdpOutLink",
     "_StreamParser",
     "_verified",
+    "check_serial_device",
     "mavlink2",
     "new_codec",
     "parse_datagram",
     "parse_endpoint",
+    "serial_bytes_per_s",
     "target_of",
 ]

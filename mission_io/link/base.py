@@ -1,7 +1,8 @@
 """`Link`: what every transport shares (hooks, signing, trust, routes, loss, the blocking helpers).
 
 ``Link(url, ...)`` is the factory: it parses the URL and makes the transport's class
-(`mission_io.link.udp.UdpOutLink`, `UdpInLink`, `mission_io.link.tcp.TcpLink`, `TcpInLink`),
+(`mission_io.link.udp.UdpOutLink`, `UdpInLink`, `mission_io.link.tcp.TcpLink`, `TcpInLink`,
+`mission_io.link.serial.SerialLink`),
 each a subclass that registers itself here by its `mode`. The behaviour: `mission_io.link`.
 """
 
@@ -39,7 +40,7 @@ _IDLE_WAKE_S = 3600.0  # how long a select may sleep when poll() has no timer wo
 
 
 class Link:
-    """One MAVLink 2 endpoint over UDP or TCP (see `mission_io.link` for URLs, routing, TCP
+    """One MAVLink 2 endpoint over UDP, TCP or a serial device (see `mission_io.link` for URLs, routing, TCP
     reconnection, hooks, ``sequence`` and forwarding). ``Link(url, ...)`` makes the subclass of
     the URL's mode."""
 
@@ -163,6 +164,22 @@ class Link:
         """What wait_connected does between its selects (udpin: read, to hear a peer)."""
 
     # --- properties -------------------------------------------------------------------------
+
+    @property
+    def bytes_per_s(self) -> int | None:
+        """What the link carries, bytes per second, when it is known (serial: baud / 10); None for
+        the network transports."""
+        return None
+
+    @property
+    def rate_text(self) -> str | None:
+        """The link rate in words ("57600 baud (5,760 bytes/s)"), or None when it is not known."""
+        return None
+
+    def describe(self) -> str:
+        """The link in words, for a status line: "udpout 127.0.0.1:14560", "serial /dev/ttyUSB0 at
+        57600 baud (5,760 bytes/s)"."""
+        return f"{self.endpoint.mode} {self.endpoint.host}:{self.endpoint.port}"
 
     @property
     def source_system(self) -> int:

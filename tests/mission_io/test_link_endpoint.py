@@ -40,7 +40,7 @@ def test_every_mode_parses_with_colon_or_slashes(url, expected):
         ("", "is not MODE:HOST:PORT"),
         ("udpin", "is not MODE:HOST:PORT"),
         (":127.0.0.1:14550", "is not MODE:HOST:PORT"),
-        ("serial:/dev/ttyUSB0:57600", "mode 'serial' is not one of tcp, tcpin, udp, udpin, udpout"),
+        ("serialx:/dev/ttyUSB0:57600", "mode 'serialx' is not one of serial, tcp, tcpin, udp, udpin, udpout"),
         ("tcpout://127.0.0.1:5760", "mode 'tcpout'"),
         ("udpin:14550", "is not udpin:HOST:PORT"),
         ("tcp://:5760", "has no host"),
