@@ -411,7 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="URL",
         help="connect to running vehicles instead of starting them (repeatable): udpout:127.0.0.1:14560 (one vehicle), "
-        "udpin:0.0.0.0:14550 (every vehicle sending there, told apart by sysid; waits for --uavs), tcp:127.0.0.1:5760 "
+        "udpin:0.0.0.0:14550 (every vehicle sending there, told apart by sysid; waits for --uavs), tcp:127.0.0.1:5760, "
+        "serial:/dev/ttyUSB0:57600 or MAVProxy's /dev/ttyUSB0,57600 (a radio or USB autopilot, one vehicle) "
         "(default: start one sim_vehicle per UAV)",
     )
     srv.add_argument(

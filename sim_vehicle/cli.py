@@ -6,10 +6,12 @@
     sim_vehicle --out udpout:127.0.0.1:14550       # also send to a listening ground station
     sim_vehicle --sysid 3 --port 0 --uid 77       # the OS picks a free port; stdout says which
     sim_vehicle --start ground --conventions ardupilot   # on the ground, disarmed, as ArduPlane
+    sim_vehicle --serial /dev/ttyUSB0:57600        # over a serial device (a radio, a pty), not UDP
 
 As soon as the socket is bound, stdout gets exactly one line (flushed), the only one it ever gets:
     sim_vehicle: sysid N listening on udp HOST:PORT
-which is how `sim_vehicle.launch.spawn_vehicle` learns the port (no race for a "free" port).
+which is how `sim_vehicle.launch.spawn_vehicle` learns the port (no race for a "free" port);
+with --serial it is ``sim_vehicle: sysid N listening on serial DEVICE at BAUD baud``.
 Everything else goes to stderr. Any value a user can get wrong is reported in one line on
 stderr with exit code 2.
 """
@@ -49,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = _OneLineParser(
         prog=PROG,
         description="A SITL-style simulated non-hoverable (fixed-wing) "
-        "vehicle flying Eq. 4 kinematics, speaking MAVLink 2 over UDP. It flies mission items in "
+        "vehicle flying Eq. 4 kinematics, speaking MAVLink 2 over UDP (or a serial device: --serial). It flies mission items in "
         "order: NAV_WAYPOINT (16) and NAV_LOITER_UNLIM (17: orbit at |param3| m, clockwise for "
         "param3 >= 0, for ever). After the last item, or with no mission, it never flies off: it "
         "orbits the last waypoint (or where it is) at max(1.5 turn radii, acceptance radius) and "
@@ -92,6 +94,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="URL",
         help="also send to a listening ground station, e.g. udpout:127.0.0.1:14550 (as SITL --out)",
+    )
+    p.add_argument(
+        "--serial",
+        default=None,
+        metavar="DEVICE:BAUD",
+        help="speak MAVLink on this serial device instead of a UDP port, e.g. /dev/ttyUSB0:57600 (also "
+        "serial:DEVICE:BAUD or MAVProxy's DEVICE,BAUD); the device is its one peer, sent to from the start "
+        "(default: UDP)",
     )
     p.add_argument("--lat", type=float, default=None, help=f"start latitude, deg (default {d.lat_deg})")
     p.add_argument("--lon", type=float, default=None, help=f"start longitude, deg (default {d.lon_deg})")
@@ -240,6 +250,8 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
     if not 0 <= args.instance <= MAX_INSTANCE:
         raise SimVehicleError(f"--instance {args.instance} is outside 0..{MAX_INSTANCE} (sysid N+1 <= 255)")
     sysid = args.instance + 1 if args.sysid is None else args.sysid
+    if args.serial is not None and args.port is not None:
+        raise SimVehicleError("give either --port (UDP) or --serial (a serial device), not both")
     port = DEFAULT_PORT_BASE + PORT_STRIDE * args.instance if args.port is None else args.port
     defaults = VehicleConfig()
     lat, lon, altitude, acceptance = defaults.lat_deg, defaults.lon_deg, defaults.altitude_m, None
@@ -264,6 +276,7 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         host=args.host,
         port=port,
         out=args.out,
+        serial=args.serial,
         lat_deg=lat,
         lon_deg=lon,
         heading_deg=args.heading_deg,
@@ -316,10 +329,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(vehicle.listening_line(), flush=True)
     except OSError:
         pass  # nobody reads stdout (closed): the vehicle flies on regardless
-    where = f"UDP {c.host}:{vehicle.port}" + (f", sending to {c.out}" if c.out else "")
     print(
         f"{PROG}: sysid {c.sysid} at {c.lat_deg:.7f}, {c.lon_deg:.7f} heading {c.heading_deg:g} deg, "
-        f"{where}, speedup {c.speedup:g}"
+        f"{vehicle.where()}, speedup {c.speedup:g}"
         + (f", start {c.start}, {c.conventions} conventions" if c.autopilot_life else ""),
         file=sys.stderr,
         flush=True,

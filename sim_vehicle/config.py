@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from decsmu_base.flight import AIRSPEED_M_S, MAX_TELEMETRY_WALL_HZ, MAX_TURN_RATE_DEG_S
 from decsmu_base.limits import item_timeout_problem
-from mission_io.link import LinkError, parse_endpoint
+from mission_io.link import Endpoint, LinkError, parse_endpoint
 from sim_vehicle.errors import VehicleConfigError
 from sim_vehicle.guidance import default_acceptance_radius_m
 
@@ -25,6 +25,7 @@ __all__ = [
     "PREARM_S",
     "STARTS",
     "VehicleConfig",
+    "serial_endpoint",
 ]
 
 DEFAULT_PORT_BASE = 14560
@@ -37,6 +38,14 @@ PREARM_S = 1.0  # --start ground: simulated seconds until the vehicle is ready t
 UINT64_MAX = (1 << 64) - 1
 
 
+def serial_endpoint(text: str) -> Endpoint:
+    """--serial DEVICE:BAUD (or serial:DEVICE:BAUD, or MAVProxy's DEVICE,BAUD) -> its serial Endpoint;
+    LinkError naming the bad part."""
+    text = text.strip()
+    url = text if text.lower().startswith("serial:") or "," in text else f"serial:{text}"
+    return parse_endpoint(url, modes=("serial",))
+
+
 @dataclass
 class VehicleConfig:
     """Everything one vehicle needs; `validate()` raises VehicleConfigError naming the option."""
@@ -45,6 +54,7 @@ class VehicleConfig:
     host: str = "127.0.0.1"
     port: int = DEFAULT_PORT_BASE
     out: str | None = None
+    serial: str | None = None  # DEVICE:BAUD: speak on this serial device instead of the UDP port
     lat_deg: float = -35.363262
     lon_deg: float = 149.165237
     heading_deg: float = 0.0
@@ -151,6 +161,12 @@ class VehicleConfig:
             "--duration-s",
             f"{self.duration_s} must be > 0",
         )
+        if self.serial is not None:
+            try:
+                serial_endpoint(self.serial)
+            except LinkError as exc:
+                raise VehicleConfigError(f"--serial {exc}") from None
+            need(self.out is None, "--out", "is a UDP output: with --serial the vehicle speaks on the device only")
         if self.out is not None:
             try:
                 endpoint = parse_endpoint(self.out)

@@ -1,4 +1,4 @@
-"""One simulated fixed-wing vehicle on a MAVLink 2 UDP endpoint: the socket loop around VehicleCore.
+"""One simulated fixed-wing vehicle on a MAVLink 2 UDP endpoint (or a serial device): the socket loop around VehicleCore.
 
 Network (SITL-style): the vehicle binds UDP host:port (default 127.0.0.1, port 14560 + 10 *
 instance; port 0 lets the OS choose, `SimVehicle.port` is the port bound, and the command line
@@ -9,6 +9,13 @@ as SITL's --out. At most MAX_DATAGRAMS_PER_WAKE datagrams are read per wake, so 
 the clock's catch-up by one batch, never stops it. On Linux the socket's error queue tells which
 peer's port is closed (sim_vehicle.peers: its owner is released at once; not with a signing key).
 What is sent is signed with --signing-key (mission_io.signing), and what is received must be.
+
+Serial (--serial DEVICE:BAUD): the vehicle speaks on a serial device (a pty, a radio) instead of
+its UDP port; nothing is bound. The device is a `mission_io.link.SerialLink` (pyserial, non-blocking;
+the byte stream is parsed into frames by the TCP stream parser; a device that goes away is opened
+again after a back-off) and the one peer, at the address ``(DEVICE, BAUD)``: as --out's, it is
+sent to from the start (heartbeats while --wait-for-gcs waits) and owns the vehicle until someone
+speaks. The stdout line is ``sim_vehicle: sysid N listening on serial DEVICE at BAUD baud``.
 
 The parts, each with its rules in its docstring:
 - sim_vehicle.core: VehicleCore, the vehicle without a socket (handle / receive / tick), and how it flies;
@@ -33,7 +40,7 @@ import sys
 import time
 
 from decsmu_base.georef import Georef
-from mission_io.link import mavlink2, new_codec, parse_endpoint
+from mission_io.link import SerialLink, mavlink2, new_codec, parse_endpoint
 from mission_io.server import MissionServer
 from mission_io.signing import Signing
 from sim_vehicle.config import (
@@ -45,6 +52,7 @@ from sim_vehicle.config import (
     PREARM_S,
     STARTS,
     VehicleConfig,
+    serial_endpoint,
 )
 from sim_vehicle.core import Outgoing, VehicleCore
 from sim_vehicle.errors import VehicleConfigError
@@ -112,6 +120,12 @@ class SimVehicle:
         except OSError as exc:
             raise VehicleConfigError(f"--out {c.out}: cannot resolve: {exc}") from None
         self._running = True
+        self.serial: SerialLink | None = None  # --serial: the device, instead of the UDP socket
+        self.port: int = 0
+        self._port_reports = False
+        if c.serial is not None:
+            self._open_serial()
+            return
         self.core = VehicleCore(c, now_s=time.monotonic(), fixed_peer=self._fixed_peer, signing=self.signing)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -128,11 +142,36 @@ class SimVehicle:
                 self.sock.setsockopt(socket.IPPROTO_IP, _IP_RECVERR, 1)
             except OSError:
                 pass
-        self.port: int = self.sock.getsockname()[1]  # the port bound (the OS's choice for --port 0)
+        self.port = self.sock.getsockname()[1]  # the port bound (the OS's choice for --port 0)
+
+    def _open_serial(self) -> None:
+        """--serial: open the device (VehicleConfigError naming it and the OS's reason if it cannot)."""
+        endpoint = serial_endpoint(self.config.serial or "")
+        try:
+            self.serial = SerialLink(str(endpoint), source_system=self.config.sysid, source_component=COMPONENT_ID)
+        except OSError as exc:
+            raise VehicleConfigError(f"--serial {exc}") from None
+        self.serial_address: Address = (endpoint.device, endpoint.baud)
+        self._fixed_peer = self.serial_address  # the wire's other end: sent to from the start
+        self._serial_bad = 0
+        self.core = VehicleCore(self.config, now_s=time.monotonic(), fixed_peer=self._fixed_peer, signing=self.signing)
 
     def listening_line(self) -> str:
         """The one stdout line a launcher waits for (sim_vehicle.launch reads it)."""
+        if self.serial is not None:
+            e = self.serial.endpoint
+            return f"sim_vehicle: sysid {self.config.sysid} listening on serial {e.device} at {e.baud} baud"
         return f"sim_vehicle: sysid {self.config.sysid} listening on udp {self.config.host}:{self.port}"
+
+    def where(self) -> str:
+        """What it speaks on, for its start line: "UDP 127.0.0.1:14560", "serial /dev/ttyUSB0 at 57600 baud ..."."""
+        if self.serial is not None:
+            return self.serial.describe()
+        return f"UDP {self.config.host}:{self.port}" + (f", sending to {self.config.out}" if self.config.out else "")
+
+    def _channel(self) -> socket.socket | SerialLink:
+        """What select waits on: the UDP socket or the serial link."""
+        return self.serial if self.serial is not None else self.sock
 
     # -- sending -------------------------------------------------------------------------------
 
@@ -147,6 +186,10 @@ class SimVehicle:
     def _transmit(self, outgoing: list[Outgoing]) -> None:
         for msg, addrs in outgoing:
             raw = self._encode(msg)  # encoded (its seq taken) even when it goes to nobody
+            if self.serial is not None:
+                if addrs:
+                    self.serial.send_raw(raw)  # one wire: once, whoever it is for
+                continue
             for addr in addrs:
                 for _ in range(2):
                     try:
@@ -178,6 +221,9 @@ class SimVehicle:
                 self._transmit(self.core.peer_gone((addr[0], addr[1])))
 
     def _receive(self, now_s: float) -> None:
+        if self.serial is not None:
+            self._receive_serial(now_s)
+            return
         if self._port_reports:
             self._read_port_closed()
         for _ in range(MAX_DATAGRAMS_PER_WAKE):
@@ -190,6 +236,14 @@ class SimVehicle:
             except OSError:
                 return
             self._transmit(self.core.receive(data, now_s, addr))
+
+    def _receive_serial(self, now_s: float) -> None:
+        """The frames that arrived on the device (parsed from its byte stream), each from the device."""
+        assert self.serial is not None
+        for msg in self.serial.poll():
+            self._transmit(self.core.handle(msg, now_s, self.serial_address))
+        self.core.state.bad_frames += self.serial.bad_frames - self._serial_bad
+        self._serial_bad = self.serial.bad_frames
 
     # -- the loop ------------------------------------------------------------------------------
 
@@ -205,7 +259,7 @@ class SimVehicle:
             if self._fixed_peer is not None and now >= next_beat:
                 self.send(self.heartbeat())
                 next_beat = now + 1.0
-            ready, _, _ = select.select([self.sock], [], [], 0.1)
+            ready, _, _ = select.select([self._channel()], [], [], 0.1)
             if ready:
                 self._receive(time.monotonic())
 
@@ -224,10 +278,10 @@ class SimVehicle:
             wait = max(0.0, min(core.next_tick_s(), end) - time.monotonic())
             if 0.0 < wait < MIN_WAKE_S:
                 wait = MIN_WAKE_S
-            ready, _, _ = select.select([self.sock], [], [], wait)
+            ready, _, _ = select.select([self._channel()], [], [], wait)
             if ready:
                 self._receive(time.monotonic())
-        self.sock.close()
+        self._channel().close()
         if self.signing is not None:
             self.signing.save()
             for text in self.signing.warnings:

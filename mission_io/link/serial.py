@@ -33,6 +33,7 @@ from __future__ import annotations
 import errno
 import os
 import selectors
+import stat
 import time
 from typing import Any
 
@@ -60,7 +61,10 @@ def _reason(exc: BaseException) -> str:
         if code in (errno.EACCES, errno.EPERM):
             text += " (read and write permission needed: on Linux, is the user in the dialout group?)"
         return text
-    return str(exc) or type(exc).__name__
+    text = str(exc) or type(exc).__name__
+    if "Inappropriate ioctl" in text:  # pyserial's termios failure: no terminal behind the path
+        return f"not a serial port ({text})"
+    return text
 
 
 def _open_error(endpoint: Endpoint, exc: BaseException) -> LinkError:
@@ -69,14 +73,19 @@ def _open_error(endpoint: Endpoint, exc: BaseException) -> LinkError:
 
 def check_serial_device(url: str | Endpoint) -> None:
     """LinkError (one line, naming the device and the OS's reason) when a serial endpoint's device is
-    missing or not readable and writable; nothing for other endpoints. The device is not opened."""
+    missing, not a character device, or not readable and writable; nothing for other endpoints. The
+    device is not opened."""
     endpoint = url if isinstance(url, Endpoint) else parse_endpoint(url)
-    if endpoint.mode != "serial":
+    if endpoint.mode != "serial" or os.name != "posix":  # COM3 is no file to stat: the open tells
         return
     try:
-        os.stat(endpoint.device)
+        mode = os.stat(endpoint.device).st_mode
     except OSError as exc:
         raise _open_error(endpoint, exc) from None
+    if not stat.S_ISCHR(mode):
+        raise LinkError(
+            f"cannot open serial device {endpoint.device} ({endpoint}): not a serial port (not a character device)"
+        )
     if not os.access(endpoint.device, os.R_OK | os.W_OK):
         raise _open_error(endpoint, PermissionError(errno.EACCES, os.strerror(errno.EACCES)))
 
@@ -114,6 +123,7 @@ class SerialLink(Link):
             import serial  # pyserial
         except ImportError:
             raise LinkError(f"cannot open {self.endpoint}: serial links need pyserial (pip install pyserial)") from None
+        check_serial_device(self.endpoint)
         try:
             port = serial.Serial(self.endpoint.device, self.endpoint.baud, timeout=0, write_timeout=0)
         except (serial.SerialException, OSError, ValueError) as exc:

@@ -4,9 +4,12 @@
   reports on its stdout (no port races between planners on one machine), started with a random
   uid that it reports in AUTOPILOT_VERSION; only that sysid, on that port, is taken for it.
 - Vehicles started elsewhere: ``udpout:HOST:PORT`` (one vehicle per URL, known by the sysid of the
-  first autopilot heartbeat), ``tcp:HOST:PORT`` (SITL's 5760) and ``udpin:HOST:PORT`` (one
-  listening port for every vehicle that sends to it, told apart by sysid: SITL's --out and the
-  ground-station convention).
+  first autopilot heartbeat), ``tcp:HOST:PORT`` (SITL's 5760), ``serial:DEVICE:BAUD`` or
+  ``DEVICE,BAUD`` (a telemetry radio or a USB autopilot: one vehicle per device; serve says the
+  link's rate when it opens it) and ``udpin:HOST:PORT`` (one listening port for every vehicle that
+  sends to it, told apart by sysid: SITL's --out and the ground-station convention). The URLs are
+  read, and the serial devices checked (there, readable and writable), by `expected_vehicles`,
+  before anything starts.
 - Liveness: a vehicle whose process exited is lost with its exit code; the scheduler judges
   silence (no heartbeat for vehicle_timeout_s).
 - Trust: a udpout link hears only its vehicle's address (a connected socket); on udpin a sysid
@@ -33,7 +36,7 @@ from decsmu_base.georef import Georef
 from decsmu_base.headings import heading_to_compass_deg
 from decsmu_base.limits import ITEM_TIMEOUT_RANGE_S
 from decsmu_base.text import plural
-from mission_io.link import Link, mavlink2, parse_endpoint
+from mission_io.link import Link, check_serial_device, mavlink2, parse_endpoint
 from planner.config import PlannerConfig
 from planner.core.decsmu import Grid
 from planner.core.maps import MissionMap
@@ -136,8 +139,14 @@ def own_vehicle_specs(
 
 def expected_vehicles(vehicle_urls: Sequence[str], n_uavs: int) -> int:
     """How many vehicles serve waits for: one per direct URL (or n_uavs of its own, without URLs);
-    a listening URL brings as many as send to it, so with one serve waits for n_uavs in all."""
-    n_listening = sum(1 for u in vehicle_urls if parse_endpoint(u).listens)
+    a listening URL brings as many as send to it, so with one serve waits for n_uavs in all.
+
+    LinkError (one line) for a bad URL, or a serial device that is missing or not readable and
+    writable: serve calls this first, so that fails before a log is made or anything starts."""
+    endpoints = [parse_endpoint(u) for u in vehicle_urls]
+    for endpoint in endpoints:
+        check_serial_device(endpoint)
+    n_listening = sum(1 for e in endpoints if e.listens)
     n_direct = len(vehicle_urls) - n_listening
     return max(n_uavs, n_direct) if n_listening else (n_direct or n_uavs)
 
@@ -196,6 +205,8 @@ class Fleet:
         for i, url in enumerate(urls):
             link = self._open_link(url, f"link{i + 1}")
             self.links.append(link)
+            if link.rate_text is not None:  # a slow link (a radio): what it carries bounds telemetry and uploads
+                self.warn(f"link{i + 1}: {link.describe()}")
             if link.endpoint.listens:
                 self._multi.append(link)
             else:
