@@ -5,9 +5,10 @@ stream, parsed as TCP's are (`_StreamParser`: a frame may span reads, a corrupt 
 resynchronised one byte after its start). One peer, the device: every frame goes there, whatever
 its target, and `address_of(sysid)` / `peers` name it as ``(device, baud)``.
 
-- Opening: ``serial.Serial(device, baud, timeout=0)`` (8N1, no flow control). A device that is
-  missing or cannot be opened raises `LinkError` naming the device and the OS's reason, before the
-  Link exists; `check_serial_device` says the same from the file alone, without opening it (an
+- Opening: ``serial.Serial(device, baud, timeout=0, exclusive=True)`` (8N1, no flow control; the
+  lock, flock on POSIX, keeps two programs from sharing one radio, each reading half of its bytes).
+  A device that is missing, not a serial port, locked or cannot be opened raises `LinkError`
+  naming the device and the OS's reason, before the Link exists; `check_serial_device` says the same from the file alone, without opening it (an
   open toggles DTR, which resets some boards), for a caller that checks its URLs before anything
   starts.
 - Reading: non-blocking (timeout=0), at most `_MAX_SERIAL_READ` bytes a poll.
@@ -60,6 +61,8 @@ def _reason(exc: BaseException) -> str:
         text = os.strerror(code)
         if code in (errno.EACCES, errno.EPERM):
             text += " (read and write permission needed: on Linux, is the user in the dialout group?)"
+        elif code in (errno.EAGAIN, errno.EWOULDBLOCK):
+            text = "in use: another program holds its lock (MAVProxy, a ground station, another planner?)"
         return text
     text = str(exc) or type(exc).__name__
     if "Inappropriate ioctl" in text:  # pyserial's termios failure: no terminal behind the path
@@ -125,7 +128,13 @@ class SerialLink(Link):
             raise LinkError(f"cannot open {self.endpoint}: serial links need pyserial (pip install pyserial)") from None
         check_serial_device(self.endpoint)
         try:
-            port = serial.Serial(self.endpoint.device, self.endpoint.baud, timeout=0, write_timeout=0)
+            port = serial.Serial(
+                self.endpoint.device,
+                self.endpoint.baud,
+                timeout=0,
+                write_timeout=0,
+                exclusive=True if os.name == "posix" else None,
+            )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise _open_error(self.endpoint, exc) from None
         self._port = port
@@ -201,6 +210,11 @@ class SerialLink(Link):
 
     def describe(self) -> str:
         return f"serial {self.endpoint.device} at {self.rate_text}"
+
+    @property
+    def queued_bytes(self) -> int:
+        """Bytes waiting for the device to take them (at most MAX_SERIAL_QUEUE)."""
+        return len(self._queue)
 
     @property
     def local_address(self) -> Peer | None:
