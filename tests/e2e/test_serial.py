@@ -112,6 +112,13 @@ def test_serve_flies_three_stages_over_a_57600_baud_radio(tmp_path):
     uploads = [n for k, n in item_bytes.items() if k > 0]
     assert uploads and result["upload_latency_median_s"] >= min(uploads) / RATE
     assert " 0 bad frames" in vehicle_stderr, vehicle_stderr
+    print(
+        f"serial {BAUD} baud, --speedup {SPEEDUP:g}: {result['uploads']} uploads, {result['upload_failures']} failed, "
+        f"{result['upload_retries']} retries, upload median {1000 * result['upload_latency_median_s']:.0f} ms "
+        f"({min(uploads)}..{max(uploads)} item bytes each); radio {sum(forwarded.values()) / wall_s:.0f} bytes/s "
+        f"on average (a->b {forwarded['a->b']}, b->a {forwarded['b->a']} bytes in {wall_s:.1f} s), "
+        f"peak {peak} in one second of {RATE}"
+    )
 
 
 def test_a_missing_device_is_one_line_and_exit_2_before_anything_starts(tmp_path, capsys):
