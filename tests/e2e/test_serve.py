@@ -30,14 +30,18 @@ def read_log(path):
 
 
 def uploads_from_frames(messages):
-    """Per target sysid, the item lists our client sent, one list per MISSION_COUNT."""
+    """Per target sysid, the item lists our client sent, one per upload. A MISSION_COUNT sent
+    again before any item (the spec's retry when no request came in time, as under load) is the
+    same upload, not a new one."""
     uploads = defaultdict(list)
     for m in messages:
         if m.data.get("_direction") != "tx" if isinstance(m.data, dict) else True:
             continue
         name = m.topic.rsplit("/", 1)[-1]
         if name == "MISSION_COUNT":
-            uploads[m.data["target_system"]].append({})
+            sent = uploads[m.data["target_system"]]
+            if not sent or sent[-1]:
+                sent.append({})
         elif name == "MISSION_ITEM_INT":
             uploads[m.data["target_system"]][-1][m.data["seq"]] = (m.data["x"], m.data["y"])
     return uploads
