@@ -1,5 +1,9 @@
-"""The one error root of decsmu_base."""
+"""The one error root of decsmu_base: BaseError."""
 
 
-class GeorefError(ValueError):
+class BaseError(Exception):
+    """Anything decsmu_base refuses."""
+
+
+class GeorefError(BaseError, ValueError):
     """A georeference or heading value that is out of range or of the wrong kind."""

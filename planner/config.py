@@ -63,10 +63,14 @@ class TerritoryWeights:
                 object.__setattr__(self, f.name, value := float(value))
             if not isinstance(value, expected) or (expected is not bool and isinstance(value, bool)):
                 raise ConfigError(
-                    f"config key 'territory': {f.name} expected {expected.__name__}, got {_short(value)}", key="territory"
+                    f"config key 'territory': {f.name} expected {expected.__name__}, got {_short(value)}",
+                    key="territory",
                 )
             if expected in (int, float) and not (math.isfinite(value) and value >= 0):
-                raise ConfigError(f"config key 'territory': {f.name} must be a finite number >= 0 (got {_short(value)})", key="territory")
+                raise ConfigError(
+                    f"config key 'territory': {f.name} must be a finite number >= 0 (got {_short(value)})",
+                    key="territory",
+                )
         if self.end_game not in END_GAMES:
             raise ConfigError(
                 f"config key 'territory': end_game must be one of {', '.join(END_GAMES)} (got {_short(self.end_game)})",
@@ -76,7 +80,9 @@ class TerritoryWeights:
     @classmethod
     def from_mapping(cls, data: Any) -> "TerritoryWeights":
         if not isinstance(data, dict):
-            raise ConfigError(f"config key 'territory': expected a mapping of weights, got {_short(data)}", key="territory")
+            raise ConfigError(
+                f"config key 'territory': expected a mapping of weights, got {_short(data)}", key="territory"
+            )
         names = {f.name for f in fields(cls)}
         unknown = sorted((k for k in data if k not in names), key=str)
         if unknown:
@@ -111,7 +117,8 @@ class PlannerConfig:
     fitness: str = "territory"  # "territory" (planner/core/fitness/territory.py), "guided" (paper + frontier attraction), "paper" (Eq. 19 exactly)
     seed: int = 0
     # planner serve: the simulated vehicles and the link (wall-clock seconds unless said otherwise)
-    speedup: float | None = None  # simulated / wall time; None: one cell of flight takes 50 ms of wall time
+    speedup: float | None = None  # simulated / wall time, a ceiling; None: one cell of flight takes 50 ms of wall time
+    vehicles_per_process: int = 64  # serve's own vehicles: sim_vehicles per process (sim_vehicle --count), 1: one each
     # flight: the defaults a hand-started sim_vehicle has too (decsmu_base.flight)
     airspeed_m_s: float = AIRSPEED_M_S
     max_turn_rate_deg_s: float = MAX_TURN_RATE_DEG_S
@@ -195,6 +202,7 @@ class PlannerConfig:
         need("max_turn_rate_deg_s", self.max_turn_rate_deg_s <= 360.0, "must be <= 360")
         need("sim_rate_hz", 1.0 <= self.sim_rate_hz <= 1000.0, "must be in [1, 1000]")
         need("n_uavs", self.n_uavs <= 250, "must be <= 250 (one MAVLink sysid each)")
+        need("vehicles_per_process", 1 <= self.vehicles_per_process <= 250, "must be in [1, 250]")
         for key in (
             "airspeed_m_s",
             "max_turn_rate_deg_s",
@@ -259,6 +267,7 @@ _FIELD_TYPES: dict[str, type] = {
     "fitness": str,
     "seed": int,
     "speedup": float,
+    "vehicles_per_process": int,
     "airspeed_m_s": float,
     "max_turn_rate_deg_s": float,
     "acceptance_radius_cells": float,

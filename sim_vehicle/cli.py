@@ -7,8 +7,10 @@
     sim_vehicle --sysid 3 --port 0 --uid 77       # the OS picks a free port; stdout says which
     sim_vehicle --start ground --conventions ardupilot   # on the ground, disarmed, as ArduPlane
     sim_vehicle --serial /dev/ttyUSB0:57600        # over a serial device (a radio, a pty), not UDP
+    sim_vehicle -I 0 --count 16 --out udpout:10.0.0.5:14550   # 16 vehicles in one process (sysid 1-16)
 
-As soon as the socket is bound, stdout gets exactly one line (flushed), the only one it ever gets:
+As soon as the socket is bound, stdout gets exactly one line (flushed), the only one it ever gets
+(with --count N, N lines, one per vehicle in sysid order: sim_vehicle.swarm):
     sim_vehicle: sysid N listening on udp HOST:PORT
 which is how `sim_vehicle.launch.spawn_vehicle` learns the port (no race for a "free" port);
 with --serial it is ``sim_vehicle: sysid N listening on serial DEVICE at BAUD baud``.
@@ -19,19 +21,23 @@ stderr with exit code 2.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
-from decsmu_base.errors import GeorefError
+from decsmu_base.clock import ClockFile, SimClock
+from decsmu_base.errors import BaseError
 from decsmu_base.flight import ACCEPTANCE_RADIUS_CELLS
-from decsmu_base.georef import read_georef_yaml
+from decsmu_base.georef import Georef, read_georef_yaml
 from mission_io.errors import MissionIoError
 from sim_vehicle.config import CONVENTIONS, DEFAULT_PORT_BASE, GCS_WRITES, PORT_STRIDE, PREARM_S, STARTS, VehicleConfig
 from sim_vehicle.errors import SimVehicleError
+from sim_vehicle.swarm import Swarm
 from sim_vehicle.vehicle import SimVehicle, main_loop
 
 __all__ = ["build_parser", "config_from_args", "main"]
@@ -67,6 +73,37 @@ def build_parser() -> argparse.ArgumentParser:
         % (MAX_INSTANCE, DEFAULT_PORT_BASE, PORT_STRIDE),
     )
     p.add_argument("--sysid", type=int, default=None, help="MAVLink system id (default instance+1)")
+    p.add_argument(
+        "--count",
+        type=int,
+        default=None,
+        help="simulate N vehicles in this process, as ArduPilot's multi-instance SITL: instances I..I+N-1, "
+        "sysid (--sysid or I+1) + k, UDP port (--port or %d + %d*I) + %d*k (--port 0: each the OS's choice); "
+        "one clock for all (default 1, or as many as --starts lists)" % (DEFAULT_PORT_BASE, PORT_STRIDE, PORT_STRIDE),
+    )
+    p.add_argument(
+        "--starts",
+        default=None,
+        metavar="FILE",
+        help="with --count: a JSON list, an object per vehicle with any of lat_deg, lon_deg, heading_deg, uid "
+        "(- reads standard input); default: vehicle k starts k x --spacing-m east of the start",
+    )
+    p.add_argument(
+        "--spacing-m",
+        type=float,
+        default=50.0,
+        help="with --count and no --starts: metres east between one vehicle's start and the next (default %(default)s)",
+    )
+    p.add_argument(
+        "--clock",
+        default=None,
+        metavar="FILE",
+        help="run in lockstep with the planner that made this clock file (planner serve's own vehicles; "
+        "decsmu_base.clock); default: a clock of its own, which slows down when the CPU cannot keep up",
+    )
+    p.add_argument(
+        "--clock-slot", type=int, default=0, help="this process's slot in --clock's file (default %(default)s)"
+    )
     p.add_argument("--host", default=d.host, help="address to bind (default %(default)s, loopback)")
     p.add_argument(
         "--port",
@@ -315,28 +352,117 @@ def _exit_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def _starts(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """--starts: one object per vehicle (SimVehicleError naming what is wrong)."""
+    if args.starts is None:
+        return []
+    where = "standard input" if args.starts == "-" else args.starts
+    try:
+        text = sys.stdin.read() if args.starts == "-" else Path(args.starts).read_text(encoding="utf-8")
+        starts = json.loads(text)
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise SimVehicleError(f"--starts {where}: {getattr(exc, 'strerror', None) or exc}") from None
+    keys = {"lat_deg", "lon_deg", "heading_deg", "uid"}
+    if not isinstance(starts, list) or not starts or not all(isinstance(x, dict) for x in starts):
+        raise SimVehicleError(f"--starts {where}: expected a JSON list of objects, one per vehicle")
+    for k, start in enumerate(starts):
+        unknown = set(start) - keys
+        if unknown:
+            raise SimVehicleError(
+                f"--starts {where}: vehicle {k}: unknown key {sorted(unknown)[0]!r} (known: {', '.join(sorted(keys))})"
+            )
+        for key, value in start.items():
+            if isinstance(value, bool) or not isinstance(value, int if key == "uid" else (int, float)):
+                raise SimVehicleError(f"--starts {where}: vehicle {k}: {key} must be a number, not {value!r}")
+    return starts
+
+
+def swarm_configs(args: argparse.Namespace) -> list[VehicleConfig]:
+    """The one vehicle's config, or with --count / --starts each vehicle's (sim_vehicle.swarm's numbering)."""
+    first = config_from_args(args)
+    starts = _starts(args)
+    count = args.count if args.count is not None else max(1, len(starts))
+    if count < 1:
+        raise SimVehicleError(f"--count {count} must be at least 1")
+    if starts and len(starts) != count:
+        raise SimVehicleError(f"--starts lists {len(starts)} vehicles, --count says {count}")
+    if count == 1 and not starts:
+        return [first]
+    if first.serial is not None:
+        raise SimVehicleError("--serial carries one vehicle: --count needs UDP ports")
+    if first.sysid + count - 1 > 255:
+        raise SimVehicleError(f"--count {count} from sysid {first.sysid} goes past sysid 255")
+    if first.port and first.port + PORT_STRIDE * (count - 1) > 65535:
+        raise SimVehicleError(f"--count {count} from UDP port {first.port} goes past port 65535")
+    home = Georef(first.lat_deg, first.lon_deg, 1.0, first.altitude_m)
+    configs = []
+    for k in range(count):
+        start = starts[k] if starts else {}
+        lat, lon = home.xy_m_to_latlon(k * args.spacing_m, 0.0) if not starts else (first.lat_deg, first.lon_deg)
+        configs.append(
+            replace(
+                first,
+                sysid=first.sysid + k,
+                port=first.port + PORT_STRIDE * k if first.port else 0,
+                lat_deg=start.get("lat_deg", lat),
+                lon_deg=start.get("lon_deg", lon),
+                heading_deg=start.get("heading_deg", first.heading_deg),
+                uid=start.get("uid", first.uid + k if first.uid else 0),
+            ).validate()
+        )
+    return configs
+
+
+def _clock(args: argparse.Namespace) -> SimClock:
+    return SimClock(shared=ClockFile.open(args.clock), slot=args.clock_slot) if args.clock else SimClock()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    vehicles: list[SimVehicle] = []
     try:
-        vehicle = SimVehicle(config_from_args(args))
-    except (SimVehicleError, MissionIoError, GeorefError) as exc:
+        configs = swarm_configs(args)
+        clock = _clock(args)
+        for config in configs:
+            vehicles.append(SimVehicle(config, clock))
+    except (SimVehicleError, MissionIoError, BaseError) as exc:
+        for vehicle in vehicles:
+            vehicle.close()
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     if args.exit_with_parent:
         _exit_with_parent()
-    c = vehicle.config
     try:
-        print(vehicle.listening_line(), flush=True)
+        for vehicle in vehicles:
+            print(vehicle.listening_line(), flush=True)
     except OSError:
-        pass  # nobody reads stdout (closed): the vehicle flies on regardless
+        pass  # nobody reads stdout (closed): the vehicles fly on regardless
+    c = vehicles[0].config
+    if len(vehicles) == 1:
+        where = f"{c.lat_deg:.7f}, {c.lon_deg:.7f} heading {c.heading_deg:g} deg, {vehicles[0].where()}"
+        print(
+            f"{PROG}: sysid {c.sysid} at {where}, speedup {c.speedup:g}"
+            + (f", start {c.start}, {c.conventions} conventions" if c.autopilot_life else ""),
+            file=sys.stderr,
+            flush=True,
+        )
+        main_loop(vehicles[0])
+        return 0
     print(
-        f"{PROG}: sysid {c.sysid} at {c.lat_deg:.7f}, {c.lon_deg:.7f} heading {c.heading_deg:g} deg, "
-        f"{vehicle.where()}, speedup {c.speedup:g}"
-        + (f", start {c.start}, {c.conventions} conventions" if c.autopilot_life else ""),
+        f"{PROG}: {len(vehicles)} vehicles, sysid {c.sysid}-{vehicles[-1].config.sysid}, UDP {c.host} ports "
+        + (f"{c.port}+{PORT_STRIDE}k" if c.port else "of the OS's choice")
+        + f", speedup {c.speedup:g} (a ceiling)"
+        + (", in lockstep with " + args.clock if args.clock else ""),
         file=sys.stderr,
         flush=True,
     )
-    main_loop(vehicle)
+    swarm = Swarm(vehicles, clock, duration_s=c.duration_s)
+    signal.signal(signal.SIGTERM, swarm.stop)
+    signal.signal(signal.SIGINT, swarm.stop)
+    swarm.run()
+    for vehicle in vehicles:
+        print(vehicle.summary(), file=sys.stderr, flush=True)
+    print(f"{PROG}: paced time ran at {clock.speedup_ratio():.3f} of the wall clock", file=sys.stderr, flush=True)
     return 0
 
 

@@ -21,30 +21,40 @@ times overlap.
 is the vehicle it started. `VehicleProcess.stop()` ends the process it started (SIGTERM, then
 SIGKILL) and returns its one-line summary from stderr; `exit_code` is None while it runs.
 
+Many in one process: `spawn_swarm(specs)` starts one ``sim_vehicle --count N`` (sim_vehicle.swarm)
+for consecutive sysids, their starts and uids given on its stdin (--starts -), optionally on a
+lockstep clock file (decsmu_base.clock); it waits for the N listening lines, and
+`VehicleProcess.members()` gives a per-vehicle view (`SwarmMember`: url, exit_code, stop) of it.
+Stderr goes to an unnamed temporary file, so a chatty process never blocks on a full pipe.
+
 `free_udp_port` / `udp_port_is_free` stay for compatibility only: a port found free can be taken
 before the vehicle binds it; pass port=0 instead.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import select
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import IO, Any
 
 from sim_vehicle.errors import SimVehicleError
 
 __all__ = [
     "DEFAULT_READY_TIMEOUT_S",
+    "SwarmMember",
     "VehicleProcess",
     "VehicleStartError",
     "free_udp_port",
+    "spawn_swarm",
     "spawn_vehicle",
     "spawn_vehicles",
     "udp_port_is_free",
@@ -92,8 +102,15 @@ class VehicleProcess:
     host: str = "127.0.0.1"
     uid: int = 0
     ready: bool = False
+    count: int = 1  # vehicles in the process (spawn_swarm): sysid .. sysid + count - 1
+    addresses: dict[int, tuple[str, int]] = field(default_factory=dict)  # sysid -> (host, port) bound
+    stderr_file: IO[bytes] | None = None
     _stderr: str | None = None
     _stdout_buffer: bytes = b""
+
+    def members(self) -> list[SwarmMember]:
+        """One view per vehicle of the process, in sysid order."""
+        return [SwarmMember(self, self.sysid + k) for k in range(self.count)]
 
     @property
     def url(self) -> str:
@@ -108,6 +125,8 @@ class VehicleProcess:
 
     @property
     def name(self) -> str:
+        if self.count > 1:
+            return f"sim_vehicle sysid {self.sysid}-{self.sysid + self.count - 1} (pid {self.pid})"
         return f"sim_vehicle sysid {self.sysid} (pid {self.pid})"
 
     @property
@@ -130,35 +149,41 @@ class VehicleProcess:
             raise VehicleStartError(f"{self.name}: started without a stdout pipe", self.sysid, self.exit_code, "")
         fd = stdout.fileno()
         deadline = time.monotonic() + timeout_s
-        while b"\n" not in self._stdout_buffer:
-            left = deadline - time.monotonic()
-            if left <= 0:
+        while len(self.addresses) < self.count:
+            while b"\n" not in self._stdout_buffer:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    err = self.stop()
+                    raise VehicleStartError(
+                        f"{self.name} did not say it was listening within {timeout_s:g} s; stopped it"
+                        + _stderr_tail(err),
+                        self.sysid,
+                        self.exit_code,
+                        err,
+                    )
+                ready, _, _ = select.select([fd], [], [], min(left, 0.1))
+                if not ready:
+                    continue
+                chunk = os.read(fd, 4096)
+                if not chunk:  # end of file: the process is gone (or closed stdout)
+                    self._failed_at_start()
+                self._stdout_buffer += chunk
+            raw, self._stdout_buffer = self._stdout_buffer.split(b"\n", 1)
+            line = raw.decode("utf-8", "replace").strip()
+            match = _LISTENING.match(line)
+            expected = self.sysid + len(self.addresses)
+            if match is None or int(match.group(1)) != expected:
                 err = self.stop()
                 raise VehicleStartError(
-                    f"{self.name} did not say it was listening within {timeout_s:g} s; stopped it" + _stderr_tail(err),
+                    f"{self.name}: expected 'sim_vehicle: sysid {expected} listening on udp HOST:PORT' on stdout, "
+                    f"got {line!r}; stopped it" + _stderr_tail(err),
                     self.sysid,
                     self.exit_code,
                     err,
                 )
-            ready, _, _ = select.select([fd], [], [], min(left, 0.1))
-            if not ready:
-                continue
-            chunk = os.read(fd, 4096)
-            if not chunk:  # end of file: the process is gone (or closed stdout)
-                self._failed_at_start()
-            self._stdout_buffer += chunk
-        line = self._stdout_buffer.split(b"\n", 1)[0].decode("utf-8", "replace").strip()
-        match = _LISTENING.match(line)
-        if match is None:
-            err = self.stop()
-            raise VehicleStartError(
-                f"{self.name}: expected 'sim_vehicle: sysid N listening on udp HOST:PORT' on stdout, "
-                f"got {line!r}; stopped it" + _stderr_tail(err),
-                self.sysid,
-                self.exit_code,
-                err,
-            )
-        self.host, self.port, self.ready = match.group(2), int(match.group(3)), True
+            self.addresses[expected] = (match.group(2), int(match.group(3)))
+        self.host, self.port = self.addresses[self.sysid]
+        self.ready = True
         return self.port
 
     def _failed_at_start(self) -> None:
@@ -186,6 +211,10 @@ class VehicleProcess:
                 self.process.kill()
                 self.process.wait(timeout_s)
         _, err = self.process.communicate()
+        if self.stderr_file is not None:
+            self.stderr_file.seek(0)
+            err = self.stderr_file.read().decode("utf-8", "replace")
+            self.stderr_file.close()
         self._stderr = err or ""
         return self._stderr
 
@@ -194,6 +223,38 @@ class VehicleProcess:
 
     def __exit__(self, *_exc: object) -> None:
         self.stop()
+
+
+@dataclass
+class SwarmMember:
+    """One vehicle of a `VehicleProcess` that flies several (spawn_swarm): its address, and the
+    process it shares (stopping one stops them all)."""
+
+    swarm: VehicleProcess
+    sysid: int
+
+    @property
+    def url(self) -> str:
+        host, port = self.swarm.addresses[self.sysid]
+        return f"udpout:{host}:{port}"
+
+    @property
+    def process(self) -> subprocess.Popen[str]:
+        return self.swarm.process
+
+    @property
+    def pid(self) -> int:
+        return self.swarm.pid
+
+    @property
+    def exit_code(self) -> int | None:
+        return self.swarm.exit_code
+
+    def alive(self) -> bool:
+        return self.swarm.alive()
+
+    def stop(self, timeout_s: float = 5.0) -> str:
+        return self.swarm.stop(timeout_s)
 
 
 def _stderr_tail(err: str, max_chars: int = 2000) -> str:
@@ -265,3 +326,56 @@ def spawn_vehicles(
             vehicle.stop()
         raise
     return fleet
+
+
+def spawn_swarm(
+    specs: Sequence[Mapping[str, Any]],
+    *,
+    speedup: float = 1.0,
+    extra_args: Sequence[str] = (),
+    host: str = "127.0.0.1",
+    clock_path: str | None = None,
+    clock_slot: int = 0,
+    wait: bool = True,
+    ready_timeout_s: float = DEFAULT_READY_TIMEOUT_S,
+) -> VehicleProcess:
+    """One ``sim_vehicle --count len(specs)`` for specs of consecutive sysids (keys sysid, lat_deg,
+    lon_deg, heading_deg, uid), each on a port of the OS's choice; on `clock_path`'s lockstep clock
+    (slot `clock_slot`) if given. Raises VehicleStartError as spawn_vehicle."""
+    first = int(specs[0]["sysid"])
+    if [int(spec["sysid"]) for spec in specs] != list(range(first, first + len(specs))):
+        raise ValueError("spawn_swarm: the sysids must be consecutive")
+    starts = [{k: spec[k] for k in ("lat_deg", "lon_deg", "heading_deg", "uid") if k in spec} for spec in specs]
+    args = [
+        sys.executable,
+        "-m",
+        "sim_vehicle",
+        "--sysid",
+        str(first),
+        "--count",
+        str(len(specs)),
+        "--port",
+        "0",
+        "--host",
+        host,
+        "--speedup",
+        repr(speedup),
+        "--starts",
+        "-",
+    ]
+    if clock_path is not None:
+        args += ["--clock", clock_path, "--clock-slot", str(clock_slot)]
+    args += list(extra_args)
+    stderr_file = tempfile.TemporaryFile()
+    process = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr_file, text=True)
+    vehicle = VehicleProcess(process, first, 0, host, count=len(specs), stderr_file=stderr_file)
+    try:
+        assert process.stdin is not None
+        process.stdin.write(json.dumps(starts))
+        process.stdin.close()
+        process.stdin = None  # closed: communicate() must not flush it
+    except OSError:
+        pass  # it exited already: wait_ready says why
+    if wait:
+        vehicle.wait_ready(ready_timeout_s)
+    return vehicle

@@ -24,21 +24,24 @@ The parts, each with its rules in its docstring:
 - sim_vehicle.commands: the commands, arming and modes; sim_vehicle.fence: the geofence;
 - sim_vehicle.config: VehicleConfig; sim_vehicle.state: the state they share.
 
-Clocks: simulated time = speedup * wall time since start (sim_vehicle.state). Telemetry rates are
-simulated, capped in wall time; HEARTBEAT, SYS_STATUS and MISSION_CURRENT, peer and mission
-protocol timeouts are wall time (time.monotonic(), read only here).
+Clocks: simulated time = speedup * paced time since start (sim_vehicle.state); paced time is wall
+time that yields (decsmu_base.clock.SimClock): a wake that comes late because the CPU was elsewhere
+counts at most 20 ms of its lateness, so a starved vehicle slows down instead of timing out, and
+serve's own vehicles run in lockstep with serve. Telemetry rates are simulated, capped in paced
+time; HEARTBEAT, SYS_STATUS and MISSION_CURRENT, peer and mission protocol timeouts are paced time.
+`run()` is sim_vehicle.swarm's loop with this one vehicle (--count runs many in one process).
 """
 
 from __future__ import annotations
 
 import errno
 import math
-import select
 import signal
 import socket
 import sys
 import time
 
+from decsmu_base.clock import SimClock
 from decsmu_base.georef import Georef
 from mission_io.link import SerialLink, mavlink2, new_codec, parse_endpoint
 from mission_io.server import MissionServer
@@ -109,9 +112,10 @@ class SimVehicle:
     """The vehicle process body: its socket and clock around `core`; `run()` loops until duration_s
     (wall) or SIGINT / SIGTERM."""
 
-    def __init__(self, config: VehicleConfig) -> None:
+    def __init__(self, config: VehicleConfig, clock: SimClock | None = None) -> None:
         self.config = config.validate()
         c = self.config
+        self.clock = clock if clock is not None else SimClock()  # paced time (decsmu_base.clock)
         self.codec = new_codec(c.sysid, COMPONENT_ID)  # encodes what we send (`_encode`)
         # Signing: the key's state (timestamps, streams) is kept beside it, per sysid (mission_io.signing).
         self.signing = Signing.from_key_file(c.signing_key, sysid=c.sysid) if c.signing_key else None
@@ -120,13 +124,15 @@ class SimVehicle:
         except OSError as exc:
             raise VehicleConfigError(f"--out {c.out}: cannot resolve: {exc}") from None
         self._running = True
+        self.started = False  # simulated time runs (`begin`)
+        self._next_beat_s = 0.0  # before the start, with --out: the next heartbeat there
         self.serial: SerialLink | None = None  # --serial: the device, instead of the UDP socket
         self.port: int = 0
         self._port_reports = False
         if c.serial is not None:
             self._open_serial()
             return
-        self.core = VehicleCore(c, now_s=time.monotonic(), fixed_peer=self._fixed_peer, signing=self.signing)
+        self.core = VehicleCore(c, now_s=self.clock.now(), fixed_peer=self._fixed_peer, signing=self.signing)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             # A burst from a ground station (or a fuzzer) must not drop the frames behind it.
@@ -154,7 +160,7 @@ class SimVehicle:
         self.serial_address: Address = (endpoint.device, endpoint.baud)
         self._fixed_peer = self.serial_address  # the wire's other end: sent to from the start
         self._serial_bad = 0
-        self.core = VehicleCore(self.config, now_s=time.monotonic(), fixed_peer=self._fixed_peer, signing=self.signing)
+        self.core = VehicleCore(self.config, now_s=self.clock.now(), fixed_peer=self._fixed_peer, signing=self.signing)
 
     def listening_line(self) -> str:
         """The one stdout line a launcher waits for (sim_vehicle.launch reads it)."""
@@ -250,45 +256,48 @@ class SimVehicle:
     def stop(self, *_args: object) -> None:
         self._running = False
 
-    def _wait_for_gcs(self) -> None:
-        """Block until someone speaks MAVLink to us, so a vehicle does not fly off before its planner is there.
-        With --out, heartbeats go there meanwhile (1 Hz), so a listening planner (udpin) hears us first."""
-        next_beat = 0.0
-        while self._running and not self.core.peers.contacted:
-            now = time.monotonic()
-            if self._fixed_peer is not None and now >= next_beat:
-                self.send(self.heartbeat())
-                next_beat = now + 1.0
-            ready, _, _ = select.select([self._channel()], [], [], 0.1)
-            if ready:
-                self._receive(time.monotonic())
+    def begin(self, now_s: float) -> None:
+        """Simulated time 0 is paced time `now_s` (at once, or when a ground station first speaks: --wait-for-gcs)."""
+        self.started = True
+        self.core.start(now_s)
 
-    def run(self) -> None:
-        c, core = self.config, self.core
-        if c.wait_for_gcs:
-            self._wait_for_gcs()
-        wall0 = time.monotonic()
-        core.start(wall0)
-        end = wall0 + c.duration_s if c.duration_s is not None else math.inf
-        while self._running:
-            now = time.monotonic()
-            if now >= end:
-                break
-            self._transmit(core.tick(now))
-            wait = max(0.0, min(core.next_tick_s(), end) - time.monotonic())
-            if 0.0 < wait < MIN_WAKE_S:
-                wait = MIN_WAKE_S
-            ready, _, _ = select.select([self._channel()], [], [], wait)
-            if ready:
-                self._receive(time.monotonic())
+    def due_s(self) -> float:
+        """The paced time this vehicle next needs `service` (before its start: the next heartbeat to --out)."""
+        if self.started:
+            return self.core.next_tick_s()
+        if self.core.peers.contacted:
+            return -math.inf  # it starts now
+        return self._next_beat_s if self._fixed_peer is not None else math.inf
+
+    def service(self, now_s: float) -> None:
+        """What is due at paced time `now_s`. Before the start (--wait-for-gcs) the clock is held at 0
+        until someone speaks MAVLink to it, so a vehicle does not fly off before its planner is
+        there; with --out, heartbeats go there meanwhile (1 Hz), so a listening planner hears it first."""
+        if not self.started:
+            if self.core.peers.contacted:
+                self.begin(now_s)
+            elif self._fixed_peer is not None and now_s >= self._next_beat_s:
+                self.send(self.heartbeat())
+                self._next_beat_s = now_s + 1.0
+            if not self.started:
+                return
+        self._transmit(self.core.tick(now_s))
+
+    def close(self) -> None:
         self._channel().close()
         if self.signing is not None:
             self.signing.save()
             for text in self.signing.warnings:
                 print(f"sim_vehicle: warning: {text}", file=sys.stderr, flush=True)
 
+    def run(self) -> None:
+        """Until duration_s (wall) or stop(): the one-vehicle swarm (sim_vehicle.swarm)."""
+        from sim_vehicle.swarm import Swarm
+
+        Swarm([self], self.clock, duration_s=self.config.duration_s).run()
+
     def summary(self) -> str:
-        wall = time.monotonic() - self.core.wall0_s
+        wall = time.monotonic() - self.clock.wall0_s
         return (
             f"sim_vehicle: sysid {self.config.sysid} stopped after {wall:.1f} s wall, {self.sim_time_s:.1f} s "
             f"simulated, max lag {self.max_lag_s:.3f} s simulated, {self.bad_frames} bad frames, "

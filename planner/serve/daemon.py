@@ -16,10 +16,15 @@ The thin I/O shell around the parts that tests drive on their own:
 - `planner.serve.log` and `planner.serve.report`: the frames and events recorded, the
   ServeResult, the per-stage status.
 
-One thread, one select loop. Timeouts: for vehicles serve started, the mission protocol's item
-timeout is scaled to the speed-up (they run their timers at it too); for every other vehicle it
-is the spec's 1500 ms of wall time (`upload_item_timeout_s` to change it), whatever speed-up the
-simulation runs at. Every mission ends with NAV_LOITER_UNLIM at its last cell, so a vehicle
+One thread, one select loop. Clocks: serve's own vehicles (sim_vehicle processes of up to
+`vehicles_per_process` each) run in lockstep with serve on a shared clock file
+(decsmu_base.clock): serve times them on their paced time, and they never run more than half an
+item timeout ahead of serve's last look at it. So a busy or starved machine slows the simulation
+down (the speed-up is a ceiling; the result's `effective_speedup` says what it reached) instead of
+turning into lost frames, failed uploads or lost vehicles. For them the mission protocol's item
+timeout is scaled to the speed-up (they run their timers at it too); every other vehicle keeps
+its own clock, and serve times it on the wall clock, with the spec's 1500 ms item timeout
+(`upload_item_timeout_s` to change it), whatever speed-up the simulation runs at. Every mission ends with NAV_LOITER_UNLIM at its last cell, so a vehicle
 whose planner falls behind or dies circles inside the flyable area; at the end (or Ctrl-C)
 vehicles serve connected to are left loitering there, its own are stopped.
 
@@ -39,6 +44,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from decsmu_base.clock import ClockFile, FollowerClock
 from decsmu_base.text import plural
 from mission_io.client import MissionClient
 from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, mavlink2
@@ -57,7 +63,7 @@ from planner.config import MAX_SPEEDUP, PlannerConfig
 from planner.core.decsmu import Grid
 from planner.core.maps import MissionMap
 from planner.errors import PlannerError
-from planner.serve.fleet import Fleet, FleetVehicle, expected_vehicles, own_vehicle_specs
+from planner.serve.fleet import Fleet, FleetVehicle, expected_vehicles, own_vehicle_args, own_vehicle_specs
 from planner.serve.lives import HEARTBEAT_PERIOD_S, Lives
 from planner.serve.log import (
     SEARCHED_TOPIC,
@@ -73,6 +79,10 @@ from planner.serve.scheduler import Record, Say, Scheduler, SetCurrent, Upload
 from planner.serve.uplinks import Send, Uplinks, item_timeouts_s
 
 __all__ = ["Daemon", "ServeResult", "check_not_resumed_log", "resolve_speedup", "serve"]
+
+# Own vehicles whose lockstep clock has not moved for this long (wall) are lost: their process is
+# stopped or hung (a starved one still moves it, slowly).
+CLOCK_STALL_S = 30.0
 
 UNSIGNED_WARNING = (
     "warning: telemetry is unauthenticated (no --signing-key): anyone who can reach these links can forge "
@@ -173,6 +183,7 @@ class Daemon:
         self.uplinks: Uplinks | None = None
         self.reporter: StageReporter | None = None
         self._clients: dict[int, MissionClient] = {}  # per vehicle index (_client)
+        self.clock: FollowerClock | None = None  # own vehicles' lockstep clock (_start_vehicles)
         # The vehicle URLs first, then the live view: a bad URL or a port in use fails here, before
         # a vehicle starts or a log is made.
         expected = expected_vehicles(self.vehicle_urls, cfg.n_uavs)
@@ -196,7 +207,7 @@ class Daemon:
             raise
         self.frame_recorder = FrameRecorder(self.recorder, self.result.frames, cfg, self.signing, self._say)
         self.fleet = Fleet(self.frame_recorder.open_link, expected=expected, warn=self._say)
-        self.relay = Relay(self.fleet, self.frame_recorder, self.recorder)
+        self.relay = Relay(self.fleet, self.frame_recorder, self.recorder, now=self.now)
         self.lives = Lives(
             cfg,
             self.grid,
@@ -207,12 +218,17 @@ class Daemon:
             say=self._say,
             check_stop=self._check_stop,
             zones_lonlat=getattr(mission_map, "zones_lonlat", None) or (),
+            now=self.now,
         )
 
     @property
     def gcs(self) -> list[Link]:
         """The watching ground stations' links (--out)."""
         return self.relay.gcs
+
+    def now(self) -> float:
+        """The time the loop runs on: own vehicles' paced time (lockstep), else the wall clock."""
+        return self.clock.now() if self.clock is not None else time.monotonic()
 
     def _check_stop(self) -> None:
         if self._stop_signalled:
@@ -239,15 +255,26 @@ class Daemon:
         if self.vehicle_urls:
             self.fleet.connect(self.vehicle_urls)
         else:
-            self.fleet.start_own(
-                own_vehicle_specs(
-                    self.map,
-                    self.cfg,
-                    self.speedup,
-                    item_timeout_s=self.own_item_timeout_s,
-                    signing_key=self.signing_key,
+            n_processes = -(-self.cfg.n_uavs // self.cfg.vehicles_per_process)
+            shared = ClockFile.create(0.5 * self.own_item_timeout_s, slots=n_processes)
+            try:
+                self.fleet.start_own(
+                    own_vehicle_specs(self.map, self.cfg),
+                    speedup=self.speedup,
+                    extra_args=own_vehicle_args(
+                        self.cfg,
+                        self.georef,
+                        self.speedup,
+                        item_timeout_s=self.own_item_timeout_s,
+                        signing_key=self.signing_key,
+                    ),
+                    per_process=self.cfg.vehicles_per_process,
+                    clock_path=str(shared.path),
                 )
-            )
+            finally:
+                shared.unlink()  # opened by every process that started (or none did): the name is not needed
+            self.clock = FollowerClock(shared)
+            self.result.clock = "lockstep"
         position_interval_s = (
             self.georef.cell_size_m / self.cfg.airspeed_m_s / self.cfg.positions_per_cell / self.speedup
         )
@@ -365,7 +392,13 @@ class Daemon:
     def _check_liveness(self, now: float) -> None:
         scheduler = self.scheduler
         for v, code in self.fleet.exited():
+            if self.clock is not None and v.clock_slot is not None:
+                self.clock.shared.drop(v.clock_slot)  # the others' time no longer waits for it
             self._apply(scheduler.vehicle_lost(v.index, f"its process exited with code {code}", now))
+        if self.clock is not None and self.clock.stalled_s() > CLOCK_STALL_S:
+            for v in self.fleet.vehicles:
+                cause = f"its simulation clock has not moved for {self.clock.stalled_s():.0f} s of wall time"
+                self._apply(scheduler.vehicle_lost(v.index, cause, now))
         self._apply(scheduler.check_silence(now))
         if not scheduler.alive():
             raise PlannerError("every vehicle is lost")
@@ -374,7 +407,7 @@ class Daemon:
         next_beat = 0.0
         while True:
             self._check_stop()
-            now = time.monotonic()
+            now = self.now()
             if now >= next_beat:
                 self.fleet.heartbeat()
                 for gcs in self.gcs:
@@ -414,7 +447,7 @@ class Daemon:
                 self.relay.open_gcs(url)
             self._start_vehicles()
             self.lives.prepare(self._client)
-            self._make_scheduler(time.monotonic())
+            self._make_scheduler(self.now())
             self._loop()
             self.lives.finish(self.uplinks)
         except (KeyboardInterrupt, _Stop):
@@ -435,11 +468,13 @@ class Daemon:
         if self.scheduler is not None:
             r.take(self.scheduler, self.uplinks)
             # Cancel a transfer still running: the vehicle keeps the mission it holds (ending in a loiter).
-            for send in self.uplinks.cancel(time.monotonic()):
+            for send in self.uplinks.cancel(self.now()):
                 self.uplinks[send.index].client.send_all(send.messages)
         for link in self.relay.links():
             r.frames_rejected.update(link.rejected)
         r.signing = self.signing is not None
+        if self.clock is not None:
+            r.effective_speedup = round(self.speedup * self.clock.speedup_ratio(), 3)
         if self.signing is not None:
             self.signing.save()
             for text in self.signing.warnings:

@@ -1,8 +1,10 @@
 """The vehicles of `planner serve`: start them or connect to them, tell them apart, notice when they go.
 
-- Own vehicles: one `sim_vehicle` process per UAV, each binding an OS-assigned UDP port that it
-  reports on its stdout (no port races between planners on one machine), started with a random
-  uid that it reports in AUTOPILOT_VERSION; only that sysid, on that port, is taken for it.
+- Own vehicles: `sim_vehicle --count K` processes of at most `vehicles_per_process` UAVs each
+  (sim_vehicle.swarm), every vehicle binding an OS-assigned UDP port that its process reports on
+  stdout (no port races between planners on one machine), started with a random uid that it
+  reports in AUTOPILOT_VERSION; only that sysid, on that port, is taken for it. They run on
+  serve's lockstep clock (decsmu_base.clock): process k advances slot k of the clock file.
 - Vehicles started elsewhere: ``udpout:HOST:PORT`` (one vehicle per URL, known by the sysid of the
   first autopilot heartbeat), ``tcp:HOST:PORT`` (SITL's 5760), ``serial:DEVICE:BAUD`` or
   ``DEVICE,BAUD`` (a telemetry radio or a USB autopilot: one vehicle per device; serve says the
@@ -44,10 +46,11 @@ from planner.errors import PlannerError
 from planner.serve.conventions import Autopilot
 from planner.serve.fix import FixState
 
-__all__ = ["Fleet", "FleetVehicle", "expected_vehicles", "own_vehicle_specs", "sim_vehicle_args"]
+__all__ = ["Fleet", "FleetVehicle", "expected_vehicles", "own_vehicle_args", "own_vehicle_specs", "sim_vehicle_args"]
 
 Message = mavlink2.MAVLink_message
 START_TIMEOUT_S = 15.0
+OWN_READY_TIMEOUT_S = 30.0  # wall time a sim_vehicle process may take to bind its ports (a loaded machine)
 
 
 @dataclass
@@ -58,7 +61,8 @@ class FleetVehicle:
     sysid: int | None = None  # None until its first heartbeat (connected vehicles)
     expected_sysid: int | None = None  # own vehicles: the sysid we gave it
     uid: int | None = None  # own vehicles: the uid we gave it (AUTOPILOT_VERSION.uid)
-    process: Any = None  # sim_vehicle.launch.VehicleProcess when we started it
+    process: Any = None  # sim_vehicle.launch.SwarmMember when we started it
+    clock_slot: int | None = None  # own vehicles: its process's slot in the lockstep clock file
     early_positions: list[Message] = field(default_factory=list)  # reported before the fleet was complete
     uid_confirmed: bool = False
     warned: set[str] = field(default_factory=set)
@@ -105,35 +109,30 @@ def sim_vehicle_args(cfg: PlannerConfig, georef: Georef, speedup: float | None =
     )
 
 
-def own_vehicle_specs(
-    mission_map: MissionMap,
-    cfg: PlannerConfig,
-    speedup: float,
-    *,
-    item_timeout_s: float,
-    signing_key: Path | None = None,
-) -> list[dict[str, Any]]:
-    """`Fleet.start_own` specs for cfg.n_uavs sim_vehicles at the map's default starts, their
+def own_vehicle_args(
+    cfg: PlannerConfig, georef: Georef, speedup: float, *, item_timeout_s: float, signing_key: Path | None = None
+) -> list[str]:
+    """The sim_vehicle options every one of serve's own vehicles gets: its flight (sim_vehicle_args),
     mission protocol timers at `item_timeout_s`, signing with `signing_key` if given."""
-    georef = mission_map.georef
-    flight = sim_vehicle_args(cfg, georef, speedup)
-    protocol = ["--attitude-rate-hz", "0", "--mission-item-timeout-s", repr(max(ITEM_TIMEOUT_RANGE_S[0], item_timeout_s))]
+    protocol = [
+        "--attitude-rate-hz",
+        "0",
+        "--mission-item-timeout-s",
+        repr(max(ITEM_TIMEOUT_RANGE_S[0], item_timeout_s)),
+    ]
     if cfg.takeoff:  # on the ground, disarmed: serve's lifecycle takes it up (planner.serve.lifecycle)
         protocol += ["--start", "ground"]
     signing = ["--signing-key", str(signing_key)] if signing_key is not None else []
+    return sim_vehicle_args(cfg, georef, speedup) + protocol + ["--wait-for-gcs", "--exit-with-parent"] + signing
+
+
+def own_vehicle_specs(mission_map: MissionMap, cfg: PlannerConfig) -> list[dict[str, Any]]:
+    """`Fleet.start_own` specs (sysid, start) for cfg.n_uavs sim_vehicles at the map's default starts."""
+    georef = mission_map.georef
     specs = []
     for i, start in enumerate(mission_map.default_starts(cfg.n_uavs)):
         lat, lon = georef.cell_to_latlon(start.col, start.row)
-        specs.append(
-            dict(
-                sysid=i + 1,
-                lat_deg=lat,
-                lon_deg=lon,
-                heading_deg=heading_to_compass_deg(start.heading),
-                speedup=speedup,
-                extra_args=flight + protocol + ["--wait-for-gcs", "--exit-with-parent"] + signing,
-            )
-        )
+        specs.append(dict(sysid=i + 1, lat_deg=lat, lon_deg=lon, heading_deg=heading_to_compass_deg(start.heading)))
     return specs
 
 
@@ -178,28 +177,56 @@ class Fleet:
 
     # --- building -----------------------------------------------------------------------------
 
-    def start_own(self, specs: Sequence[dict[str, Any]]) -> None:
-        """Start one sim_vehicle per spec (spawn_vehicle keyword arguments, sysid included)."""
-        from sim_vehicle.launch import VehicleStartError, spawn_vehicles
+    def start_own(
+        self,
+        specs: Sequence[dict[str, Any]],
+        *,
+        speedup: float,
+        extra_args: Sequence[str],
+        per_process: int,
+        clock_path: str | None = None,
+    ) -> None:
+        """Start the vehicles of `specs` (sysid, lat_deg, lon_deg, heading_deg) in sim_vehicle
+        processes of at most `per_process` each, all at once (each binds ports of the OS's choice),
+        process k on slot k of the clock file `clock_path`."""
+        from sim_vehicle.launch import VehicleStartError, spawn_swarm
 
         rng = random.SystemRandom()
         specs = [{**spec, "uid": rng.getrandbits(63) or 1} for spec in specs]
+        groups = [specs[i : i + per_process] for i in range(0, len(specs), per_process)]
+        processes = []
         try:
-            processes = spawn_vehicles(specs)  # all at once; each binds a port of the OS's choice
+            for slot, group in enumerate(groups):
+                processes.append(
+                    spawn_swarm(
+                        group,
+                        speedup=speedup,
+                        extra_args=extra_args,
+                        clock_path=clock_path,
+                        clock_slot=slot,
+                        wait=False,
+                    )
+                )
+            for process in processes:
+                process.wait_ready(OWN_READY_TIMEOUT_S)
         except VehicleStartError as exc:
+            for process in processes:
+                process.stop()
             raise PlannerError(f"vehicle{exc.sysid}: cannot start sim_vehicle: {exc}") from None
-        for spec, process in zip(specs, processes):
-            name = f"vehicle{spec['sysid']}"
-            vehicle = FleetVehicle(
-                len(self.vehicles),
-                name,
-                self._open_link(process.url, name),
-                expected_sysid=spec["sysid"],
-                uid=spec["uid"],
-                process=process,
-            )
-            self.vehicles.append(vehicle)
-            self.links.append(vehicle.link)
+        for slot, (group, process) in enumerate(zip(groups, processes)):
+            for spec, member in zip(group, process.members()):
+                name = f"vehicle{spec['sysid']}"
+                vehicle = FleetVehicle(
+                    len(self.vehicles),
+                    name,
+                    self._open_link(member.url, name),
+                    expected_sysid=spec["sysid"],
+                    uid=spec["uid"],
+                    process=member,
+                    clock_slot=slot,
+                )
+                self.vehicles.append(vehicle)
+                self.links.append(vehicle.link)
 
     def connect(self, urls: Sequence[str]) -> None:
         for i, url in enumerate(urls):

@@ -49,8 +49,10 @@ class Lives:
         say: Callable[..., None],
         check_stop: Callable[[], None],
         zones_lonlat: Sequence[Any] = (),
+        now: Callable[[], float] = time.monotonic,
     ) -> None:
         self.cfg = cfg
+        self.now = now  # the loop's clock (the daemon's); deadlines of ready_timeout_s are wall time
         self.zones_lonlat = zones_lonlat  # the map's no-fly zones: exclusion polygons of the fence
         self.grid = grid
         self.georef = georef
@@ -160,7 +162,7 @@ class Lives:
             elif isinstance(action, Record):
                 self.recorder.record_event(action.topic, action.data, now_ns, schema_name=action.schema)
                 if action.topic == "/planner/vehicle_auto" and self.scheduler is not None:
-                    self.scheduler.progress(life.index, time.monotonic())  # it starts flying its mission now
+                    self.scheduler.progress(life.index, self.now())  # it starts flying its mission now
                 if action.topic == "/planner/fence_breach":
                     self.result.fence_breaches += 1
             elif isinstance(action, Say):
@@ -179,7 +181,7 @@ class Lives:
     def mission_uploaded(self, index: int) -> None:
         life = self.of(index)
         if life is not None:  # its first mission (the takeoff) is on board: arm it
-            self.apply(life, life.mission_uploaded(time.monotonic()))
+            self.apply(life, life.mission_uploaded(self.now()))
 
     # --- after the last stage -----------------------------------------------------------------
 
@@ -189,7 +191,7 @@ class Lives:
         how = self.cfg.on_finish
         if how == "loiter" or not lives:
             return
-        now = time.monotonic()
+        now = self.now()
         for send in uplinks.cancel(now):  # a read-back still running: the vehicle holds its mission
             uplinks[send.index].client.send_all(send.messages)
         for life in lives:
@@ -209,9 +211,9 @@ class Lives:
         next_beat = 0.0
         while late := waiting():
             self._check_stop()
-            now = time.monotonic()
-            if now > deadline:
+            if time.monotonic() > deadline:
                 return late
+            now = self.now()
             if now >= next_beat:
                 self.fleet.heartbeat()
                 next_beat = now + HEARTBEAT_PERIOD_S

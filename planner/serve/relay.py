@@ -7,7 +7,7 @@ Used by the daemon's stage loop and by the lifecycles before and after it (plann
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from mission_io.link import Link, mavlink2, target_of
 from mission_io.recorder import Recorder
@@ -22,8 +22,15 @@ Message = mavlink2.MAVLink_message
 class Relay:
     """The vehicle links (`fleet`) and the ground stations' (`gcs`), their frames recorded."""
 
-    def __init__(self, fleet: Fleet, frame_recorder: FrameRecorder, recorder: Recorder) -> None:
+    def __init__(
+        self,
+        fleet: Fleet,
+        frame_recorder: FrameRecorder,
+        recorder: Recorder,
+        now: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.fleet = fleet
+        self.now = now  # the loop's clock (the daemon's: own vehicles' paced time, or wall time)
         self.frame_recorder = frame_recorder
         self.recorder = recorder
         self.gcs: list[Link] = []
@@ -43,7 +50,7 @@ class Relay:
         """Wait at most timeout_s for frames; yield each one from a vehicle link once it is received
         (`received`), with the time after the wait; then pass on the ground stations' frames."""
         self.fleet.select(timeout_s, also=self.gcs)
-        now = time.monotonic()
+        now = self.now()
         for v, _link, msg in self.fleet.poll():
             self.received(v, msg)
             yield v, msg, now

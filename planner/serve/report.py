@@ -59,6 +59,9 @@ class ServeResult:
     # planner.serve.lifecycle: each vehicle's autopilot and airframe (and where each figure came from)
     vehicles: list[dict[str, Any]] = field(default_factory=list)
     fence_breaches: int = 0
+    # serve's own vehicles run on a lockstep clock (decsmu_base.clock): the speed-up they reached
+    clock: str = "wall"  # "lockstep" (own vehicles) or "wall" (vehicles serve connected to)
+    effective_speedup: float | None = None
 
     def take(self, s: Scheduler, uplinks: Uplinks) -> None:
         """The figures of the scheduler and the transfers, at the end of the run."""
@@ -87,6 +90,8 @@ class ServeResult:
             "upload_latency_median_s": float(np.median(self.upload_latency_s)) if self.upload_latency_s else None,
             "vehicles": self.vehicles,
             "fence_breaches": self.fence_breaches,
+            "clock": self.clock,
+            "effective_speedup": self.effective_speedup,
             "signing": self.signing,
             "frames_rejected": dict(sorted(self.frames_rejected.items())),
             "interrupted": self.interrupted,

@@ -202,7 +202,7 @@ def test_a_dead_vehicle_and_garbage_packets_do_not_stop_the_daemon(tmp_path):
     from planner.serve.daemon import Daemon
 
     mission_map = load_map(MAPS / "circle.yaml")
-    cfg = PlannerConfig(stages=5, n_uavs=2)
+    cfg = PlannerConfig(stages=5, n_uavs=2, vehicles_per_process=1)  # a process each: one can die alone
     daemon = None
 
     def on_status(text, stage):

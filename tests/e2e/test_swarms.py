@@ -1,0 +1,137 @@
+"""Swarms in the closed loop: serve's own vehicles in shared processes on its lockstep clock, a
+starved process that slows the simulation instead of breaking it, and one swarm spread over two
+fleet processes (two hosts, here on loopback) sending to one udpin port."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from planner.config import PlannerConfig
+from planner.core.maps import load_map
+from planner.serve.daemon import Daemon, resolve_speedup
+from tests.e2e.test_replay_agrees import assert_replay_agrees
+
+MAPS = Path(__file__).resolve().parents[2] / "maps"
+ISLAND = load_map(MAPS / "island.png")
+
+
+def test_own_vehicles_share_processes_and_run_on_serves_clock(tmp_path):
+    cfg = PlannerConfig(stages=6, n_uavs=6, vehicles_per_process=4)
+    daemon = Daemon(ISLAND, cfg, log_path=tmp_path / "six.mcap", on_message=lambda t: None)
+    result = daemon.run()
+    pids = [v.process.pid for v in daemon.fleet.vehicles]
+    assert len(set(pids)) == 2 and pids.count(pids[0]) == 4  # sysid 1-4 in one process, 5-6 in the next
+    assert [v.sysid for v in daemon.fleet.vehicles] == [1, 2, 3, 4, 5, 6]
+    assert result.clock == "lockstep" and 0 < result.effective_speedup <= daemon.speedup * 1.001
+    assert (result.upload_failures, result.vehicles_lost) == (0, 0)
+    assert len(result.coverage_per_stage) == 6
+    assert_replay_agrees(result, tmp_path / "six.mcap")
+
+
+def _stop_for(pid, seconds, when):
+    """SIGSTOP `pid` for `seconds` once `when()` holds: a process the machine did not run."""
+
+    def run():
+        while not when():
+            time.sleep(0.01)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(seconds)
+        os.kill(pid, signal.SIGCONT)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_a_vehicle_process_that_gets_no_cpu_for_two_seconds_costs_time_not_uploads(tmp_path):
+    # Two seconds of wall time are 1,280 s of flight at this map's speed-up: without the yielding clock
+    # the vehicles' protocol timers (50 ms) expired, serve's too, and uploads were retried or failed.
+    cfg = PlannerConfig(stages=6, n_uavs=3)
+    daemon = None
+    stopped = []
+
+    def on_status(text, stage):
+        if stage == 2 and not stopped:
+            stopped.append(_stop_for(daemon.fleet.vehicles[0].process.pid, 2.0, lambda: True))
+
+    daemon = Daemon(ISLAND, cfg, log_path=tmp_path / "stopped.mcap", on_status=on_status, on_message=lambda t: None)
+    t0 = time.monotonic()
+    result = daemon.run()
+    assert stopped and time.monotonic() - t0 > 2.0
+    assert (result.upload_retries, result.upload_failures, result.vehicles_lost) == (0, 0, 0)
+    assert len(result.coverage_per_stage) == 6
+    assert result.effective_speedup < daemon.speedup  # the two seconds were not flown
+
+
+def test_a_planner_that_gets_no_cpu_holds_its_vehicles(tmp_path):
+    # serve itself stopped for two seconds (as a long stage plan, or a loaded machine, would): its
+    # vehicles wait for it instead of flying past their waypoints and timing out its transfers.
+    log, out = tmp_path / "held.mcap", tmp_path / "held.json"
+    command = [sys.executable, "-m", "planner", "serve", "--map", str(MAPS / "island.png"), "--uavs", "3",
+               "--stages", "8", "--log", str(log), "--json", str(out)]  # fmt: skip
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not log.exists() or log.stat().st_size < 200_000:  # a few stages flown
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+            time.sleep(0.05)
+        _stop_for(proc.pid, 2.0, lambda: True).join()
+        assert proc.wait(120) == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    import json
+
+    result = json.loads(out.read_text())
+    assert (result["upload_failures"], result["vehicles_lost"]) == (0, 0)
+    assert result["upload_retries"] == 0
+    assert len(result["coverage_per_stage"]) == 8
+
+
+def test_one_swarm_from_two_fleet_processes_standing_in_for_two_hosts(tmp_path):
+    # Host A runs serve on a udpin port; hosts B and C each run `sim_vehicle --count 3 --out` to it,
+    # instances 0-2 and 3-5 (sysid 1-3 and 4-6), on their own clocks; 5 % of the datagrams are lost.
+    cfg = PlannerConfig(stages=5, n_uavs=6, link_loss_rate=0.05)
+    log = tmp_path / "hosts.mcap"
+    daemon = Daemon(ISLAND, cfg, log_path=log, vehicle_urls=["udpin:127.0.0.1:0"], on_message=lambda t: None)
+    box = {}
+    thread = threading.Thread(target=lambda: box.update(result=daemon.run()))
+    thread.start()
+    fleets = []
+    try:
+        while not daemon.fleet.links and thread.is_alive():
+            thread.join(0.01)
+        port = daemon.fleet.links[0].local_address[1]
+        speedup = resolve_speedup(cfg, ISLAND.georef.cell_size_m)
+        starts = ISLAND.default_starts(6)
+        for instance in (0, 3):
+            cell = (str(starts[instance].col), str(starts[instance].row))
+            fleets.append(
+                subprocess.Popen(
+                    [sys.executable, "-m", "sim_vehicle", "-I", str(instance), "--count", "3", "--port", "0",
+                     "--cell", *cell, "--map-georef", str(MAPS / "island.yaml"), "--spacing-m", "400",
+                     "--speedup", repr(speedup), "--wait-for-gcs", "--out", f"udpout:127.0.0.1:{port}"],
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+            )  # fmt: skip
+        thread.join(180)
+        assert not thread.is_alive()
+    finally:
+        for fleet in fleets:
+            fleet.terminate()
+        for fleet in fleets:
+            fleet.wait(10)
+    result = box["result"]
+    assert result.clock == "wall" and result.effective_speedup is None  # their own clocks
+    assert sorted(v.sysid for v in daemon.fleet.vehicles) == [1, 2, 3, 4, 5, 6]
+    assert (result.upload_failures, result.vehicles_lost) == (0, 0)
+    assert len(result.coverage_per_stage) == 5 and result.coverage > 0.01  # from the border, over the sea first
+    assert_replay_agrees(result, log)
+    for fleet in fleets:
+        assert fleet.stderr.read().count("stopped after") == 3
