@@ -139,7 +139,7 @@ def soak_main(args: argparse.Namespace) -> int:
             "stage": stage,
             "wall_s": time.perf_counter() - t0,
             "rss": rss_bytes(),
-            "vehicles_rss": sum(rss_bytes(v.process.pid) for v in daemon.fleet.vehicles if v.process is not None),
+            "vehicles_rss": sum(rss_bytes(pid) for pid in {v.process.pid for v in daemon.fleet.vehicles if v.process}),
             "gc_objects": len(gc.get_objects()),
             "log_messages": daemon.recorder.message_count,
             "structures": _soak_structures(daemon),
@@ -172,7 +172,8 @@ def soak_main(args: argparse.Namespace) -> int:
         result = daemon.run()
         wall = time.perf_counter() - t0
         log_mb = log_path.stat().st_size / 2**20 if log_path.exists() else 0.0
-        lags = [v.process.stop().strip() for v in daemon.fleet.vehicles if v.process is not None]
+        swarms = {v.process.pid: v.process for v in daemon.fleet.vehicles if v.process is not None}
+        lags = [process.stop().strip() for process in swarms.values()]
     if use_tracemalloc:
         tracemalloc.stop()
     if not samples:
@@ -281,8 +282,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", help="keep the MCAP log here (default: a temporary file, deleted)")
     p.add_argument("--json", help="write the samples to this JSON file")
     return p
-
-
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -177,13 +177,14 @@ class Daemon:
             if signing_key is not None
             else None
         )
-        self.result = ServeResult(cfg, mission_map.n_mission_cells, str(log_path))
+        self.result = ServeResult(cfg, mission_map.n_mission_cells, str(log_path), speedup=self.speedup)
         self.scheduler: Scheduler | None = None
         self._stop_signalled = False  # set by SIGINT or SIGTERM (_signals_stop)
         self.uplinks: Uplinks | None = None
         self.reporter: StageReporter | None = None
         self._clients: dict[int, MissionClient] = {}  # per vehicle index (_client)
         self.clock: FollowerClock | None = None  # own vehicles' lockstep clock (_start_vehicles)
+        self._next_exit_check_s = 0.0
         # The vehicle URLs first, then the live view: a bad URL or a port in use fails here, before
         # a vehicle starts or a log is made.
         expected = expected_vehicles(self.vehicle_urls, cfg.n_uavs)
@@ -227,8 +228,17 @@ class Daemon:
         return self.relay.gcs
 
     def now(self) -> float:
-        """The time the loop runs on: own vehicles' paced time (lockstep), else the wall clock."""
-        return self.clock.now() if self.clock is not None else time.monotonic()
+        """The time the loop runs on: own vehicles' paced time (lockstep), else the wall clock. A
+        vehicle process that exited no longer holds the others' time (checked every 0.1 s)."""
+        if self.clock is None:
+            return time.monotonic()
+        wall = time.monotonic()
+        if wall >= self._next_exit_check_s:
+            self._next_exit_check_s = wall + 0.1
+            for v, _ in self.fleet.exited():
+                if v.clock_slot is not None:
+                    self.clock.shared.drop(v.clock_slot)
+        return self.clock.now()
 
     def _check_stop(self) -> None:
         if self._stop_signalled:
@@ -392,13 +402,7 @@ class Daemon:
     def _check_liveness(self, now: float) -> None:
         scheduler = self.scheduler
         for v, code in self.fleet.exited():
-            if self.clock is not None and v.clock_slot is not None:
-                self.clock.shared.drop(v.clock_slot)  # the others' time no longer waits for it
             self._apply(scheduler.vehicle_lost(v.index, f"its process exited with code {code}", now))
-        if self.clock is not None and self.clock.stalled_s() > CLOCK_STALL_S:
-            for v in self.fleet.vehicles:
-                cause = f"its simulation clock has not moved for {self.clock.stalled_s():.0f} s of wall time"
-                self._apply(scheduler.vehicle_lost(v.index, cause, now))
         self._apply(scheduler.check_silence(now))
         if not scheduler.alive():
             raise PlannerError("every vehicle is lost")
@@ -408,6 +412,11 @@ class Daemon:
         while True:
             self._check_stop()
             now = self.now()
+            if self.clock is not None and self.clock.stalled_s() > CLOCK_STALL_S:
+                stalled = f"its simulation clock has not moved for {self.clock.stalled_s():.0f} s of wall time"
+                for v in self.fleet.vehicles:  # stopped or hung: paced time stands still, its silence never counts
+                    self._apply(self.scheduler.vehicle_lost(v.index, stalled, now))
+                self._check_liveness(now)
             if now >= next_beat:
                 self.fleet.heartbeat()
                 for gcs in self.gcs:

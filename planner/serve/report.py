@@ -61,6 +61,7 @@ class ServeResult:
     fence_breaches: int = 0
     # serve's own vehicles run on a lockstep clock (decsmu_base.clock): the speed-up they reached
     clock: str = "wall"  # "lockstep" (own vehicles) or "wall" (vehicles serve connected to)
+    speedup: float | None = None  # the speed-up asked for (a ceiling)
     effective_speedup: float | None = None
 
     def take(self, s: Scheduler, uplinks: Uplinks) -> None:
@@ -91,6 +92,7 @@ class ServeResult:
             "vehicles": self.vehicles,
             "fence_breaches": self.fence_breaches,
             "clock": self.clock,
+            "speedup": self.speedup,
             "effective_speedup": self.effective_speedup,
             "signing": self.signing,
             "frames_rejected": dict(sorted(self.frames_rejected.items())),

@@ -135,3 +135,26 @@ def test_one_swarm_from_two_fleet_processes_standing_in_for_two_hosts(tmp_path):
     assert_replay_agrees(result, log)
     for fleet in fleets:
         assert fleet.stderr.read().count("stopped after") == 3
+
+
+def test_a_vehicle_process_stopped_for_good_is_lost_by_its_clock_not_waited_for(tmp_path, monkeypatch):
+    import pytest
+
+    import planner.serve.daemon
+    from planner.errors import PlannerError
+
+    monkeypatch.setattr(planner.serve.daemon, "CLOCK_STALL_S", 1.0)
+    cfg = PlannerConfig(stages=20, n_uavs=2)
+    daemon = None
+    messages, stopped = [], []
+
+    def on_status(text, stage):
+        if stage == 2 and not stopped:
+            stopped.append(True)
+            os.kill(daemon.fleet.vehicles[0].process.pid, signal.SIGSTOP)  # never continued: fleet.close kills it
+
+    daemon = Daemon(ISLAND, cfg, log_path=tmp_path / "gone.mcap", on_status=on_status, on_message=messages.append)
+    with pytest.raises(PlannerError, match="every vehicle is lost"):
+        daemon.run()
+    assert any("its simulation clock has not moved for" in m for m in messages), messages
+    assert all(v.process.exit_code is not None for v in daemon.fleet.vehicles)  # stopped, not left behind
