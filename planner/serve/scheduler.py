@@ -13,10 +13,11 @@ is 1.41 times longer than a straight one, and a non-hoverable vehicle cannot wai
    stuck: no waypoint reached within 8 diagonal cells of flight, or just rejoined) it plans from
    where it really is: the cell ahead of its reported position, along its reported heading.
 2. The planner (the pure core's `plan_one`) sees what this vehicle knows: its map, built from
-   the positions it reported and fused (the core's `fuse_maps`) with the maps of vehicles within
-   cd of its real position; the not-yet-flown waypoints of those vehicles count as searched and
-   are kept farther than sd, step by step, at the same times: if the vehicle still has k
-   waypoints to fly before its new stage starts, a neighbour's track starts k waypoints later.
+   the positions it reported and fused with the maps of vehicles within cd of its real position
+   (Eq. 7 on bit-packed maps, incrementally: the core's `PackedMaps`, as `planner run` keeps
+   them); the not-yet-flown waypoints of those vehicles count as searched and are kept farther
+   than sd, step by step, at the same times: if the vehicle still has k waypoints to fly before
+   its new stage starts, a neighbour's track starts k waypoints later.
 3. The new mission is the not-yet-reached waypoints of the current one, the H new cells, and a
    NAV_LOITER_UNLIM at the last cell (`Upload` action): a vehicle whose next mission does not
    come circles instead of flying away. If it reached waypoints during the upload, a
@@ -44,7 +45,7 @@ from decsmu_base.text import plural
 from mission_io.missions import path_to_mission
 from planner.config import PlannerConfig
 from planner.core.decsmu import Grid, plan_one
-from planner.core.fusion import comm_matrix, fuse_maps
+from planner.core.fusion import comm_matrix
 from planner.core.motion import HEADING_VECTORS, straight_positions
 from planner.serve.actions import Action, Record, Say, SetCurrent, Upload
 from planner.serve.conventions import vehicle_items
@@ -161,7 +162,7 @@ class Scheduler(VehicleTracker):
         alive = [u for u in self.alive() if u.cell is not None]
         linked = comm_matrix(np.array([u.cell for u in alive]), cfg.comm_distance_cells)
         indices = [u.index for u in alive]
-        self.local[indices] = fuse_maps(self.local[indices], linked, cfg.multi_hop_fusion)
+        self.fuse(indices, linked)
         me = alive.index(v)
         published = [np.array(prefix, dtype=np.int64)]
         tracks = []
@@ -174,7 +175,7 @@ class Scheduler(VehicleTracker):
         t0 = time.perf_counter()
         plan = plan_one(
             self.grid,
-            self.local[v.index],
+            self.map_of(v.index),
             int(col),
             int(row),
             int(heading),

@@ -33,8 +33,9 @@ import numpy as np
 from decsmu_base.georef import Georef
 from mission_io.link import mavlink2
 from planner.config import PlannerConfig
-from planner.core.decsmu import Grid, UavPlan, covered_fraction
-from planner.core.motion import mark_windows
+from planner.core.decsmu import Grid, MapView, UavPlan, UnpackedMaps, covered_fraction
+from planner.core.fusion import PackedMaps
+from planner.core.motion import mark_windows, window_offsets
 from planner.serve.actions import Action, Record, Say
 from planner.serve.plausibility import PositionGate, mission_distance_m, progress_refusal
 
@@ -50,6 +51,7 @@ __all__ = [
 
 OFF_PLAN_CELLS = 3  # farther than this from its next waypoint, a vehicle is off its plan
 STALL_CELLS = 8  # a vehicle that reaches no waypoint within 8 diagonal cells of flight is re-planned
+MARK_BATCH = 4096  # reported positions queued before their windows are marked in the maps (at most)
 
 Message = mavlink2.MAVLink_message
 
@@ -152,7 +154,11 @@ class VehicleTracker:
         self.speedup = speedup
         self.keep_tracks = keep_tracks  # every reported position, for plots (16 bytes each)
         shape = grid.mission.shape
-        self.local = np.zeros((n_vehicles,) + shape, dtype=bool)
+        # Each vehicle's map at a bit a cell, fused incrementally (planner.core.fusion.PackedMaps, as
+        # `planner run` keeps them); the windows of reported positions are marked in it in batches
+        # (`_unmarked`, vehicle, col, row), before anything reads it (`maps`).
+        self._maps = PackedMaps(n_vehicles, shape)
+        self._unmarked = array("q")
         self.covered = np.zeros(shape, dtype=bool)
         self.vehicles = [
             VehicleState(i, (names or [f"vehicle{k + 1}" for k in range(n_vehicles)])[i]) for i in range(n_vehicles)
@@ -300,7 +306,57 @@ class VehicleTracker:
         v.cell = (int(cell[0, 0]), int(cell[0, 1]))
         if self.keep_tracks:
             v.track.extend((col_f, row_f))
-        mark_windows(self.local[v.index], self.grid.mission, cell, self.cfg.view_radius_cells)
+        self._mark(v.index, v.cell[0], v.cell[1])
+
+    # --- maps ---------------------------------------------------------------------------------
+
+    def _mark(self, index: int, col: int, row: int) -> None:
+        """Vehicle `index` saw the window around (col, row): marked in its map before the map is read."""
+        self._unmarked.extend((index, col, row))
+        if len(self._unmarked) >= 3 * MARK_BATCH:  # bounded memory when nobody plans for a while
+            self._mark_unmarked()
+
+    def _mark_unmarked(self) -> None:
+        """Eq. 5 for the windows queued by `_mark`, all at once (a union: the order does not matter)."""
+        if not self._unmarked:
+            return
+        queued = np.array(self._unmarked, dtype=np.int64).reshape(-1, 3)
+        self._unmarked = array("q")
+        offsets = window_offsets(self.cfg.view_radius_cells)
+        cells = (queued[:, None, 1:] + offsets[None]).reshape(-1, 2)
+        uavs = np.repeat(queued[:, 0], len(offsets))
+        mission = self.grid.mission
+        rows, cols = mission.shape
+        keep = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
+        keep[keep] = mission[cells[keep, 1], cells[keep, 0]]
+        self._maps.mark(uavs[keep], cells[keep, 1] * cols + cells[keep, 0])
+
+    @property
+    def maps(self) -> PackedMaps:
+        """Every vehicle's map (bit-packed), with every position reported so far marked."""
+        self._mark_unmarked()
+        return self._maps
+
+    @property
+    def local(self) -> UnpackedMaps:
+        """Every vehicle's map as dense (rows, cols) bool, read-only and on demand: local[i] unpacks
+        vehicle i's (tests, plots); np.asarray(local) gives (n_vehicles, rows, cols)."""
+        return UnpackedMaps(self.maps)
+
+    def map_of(self, index: int) -> MapView:
+        """Vehicle `index`'s map as planning reads it (a box at a time)."""
+        return MapView(self.maps, index)
+
+    def fuse(self, indices: list[int], linked: np.ndarray) -> None:
+        """Eq. 7 among vehicles `indices` (linked: their (k, k) communication graph), in place and
+        incrementally (only what changed since two vehicles last shared); the others keep their maps.
+        The same maps as fusion.fuse_maps on the dense maps of `indices`."""
+        n = len(self.vehicles)
+        graph = np.zeros((n, n), dtype=bool)
+        if len(indices):
+            at = np.asarray(indices, dtype=np.int64)
+            graph[at[:, None], at[None, :]] = linked
+        self.maps.fuse(graph, self.cfg.multi_hop_fusion)
 
     def _position(self, v: VehicleState, msg: Message) -> None:
         v.lat_deg, v.lon_deg = msg.lat / 1e7, msg.lon / 1e7
