@@ -86,6 +86,7 @@ class Scheduler(VehicleTracker):
         self.upload_failures = 0
         self.upload_latency_s = array("d")
         self.gaps_s = array("d")  # simulated seconds, one per vehicle-stage after its first
+        self._linked: tuple[tuple, np.ndarray] | None = None  # (live vehicles and cells, their comm_matrix)
 
     # --- planning -----------------------------------------------------------------------------
 
@@ -106,6 +107,17 @@ class Scheduler(VehicleTracker):
         else:
             track = remaining
         return remaining, track[offset : offset + horizon]
+
+    def _comm_graph(self, indices: list[int], cells: list[tuple[int, int]]) -> np.ndarray:
+        """comm_matrix of the live vehicles' cells; the last one again while none has moved (the
+        vehicles planned in one tick)."""
+        key = (tuple(indices), tuple(cells))
+        if self._linked is None or self._linked[0] != key:
+            self._linked = (
+                key,
+                comm_matrix(np.array(cells, dtype=np.int64).reshape(-1, 2), self.cfg.comm_distance_cells),
+            )
+        return self._linked[1]
 
     def tick(self, now_s: float) -> list[Action]:
         """Plan whoever is due (see the module docstring)."""
@@ -160,10 +172,10 @@ class Scheduler(VehicleTracker):
             # or about a mission it switched to meanwhile) must not hold the swarm's stages back.
             ended = self._end_stages(v, range(v.stages_done + 1, v.stages_planned + 1), now_s)
         alive = [u for u in self.alive() if u.cell is not None]
-        linked = comm_matrix(np.array([u.cell for u in alive]), cfg.comm_distance_cells)
         indices = [u.index for u in alive]
+        linked = self._comm_graph(indices, [u.cell for u in alive])
         self.fuse(indices, linked)
-        me = alive.index(v)
+        me = indices.index(v.index)
         published = [np.array(prefix, dtype=np.int64)]
         tracks = []
         # Our new stage starts after the prefix: the neighbours' positions at those same times.

@@ -35,7 +35,7 @@ from mission_io.link import mavlink2
 from planner.config import PlannerConfig
 from planner.core.decsmu import Grid, MapView, UavPlan, UnpackedMaps, covered_fraction
 from planner.core.fusion import PackedMaps
-from planner.core.motion import mark_windows, window_offsets
+from planner.core.motion import window_offsets
 from planner.serve.actions import Action, Record, Say
 from planner.serve.plausibility import PositionGate, mission_distance_m, progress_refusal
 
@@ -155,11 +155,12 @@ class VehicleTracker:
         self.keep_tracks = keep_tracks  # every reported position, for plots (16 bytes each)
         shape = grid.mission.shape
         # Each vehicle's map at a bit a cell, fused incrementally (planner.core.fusion.PackedMaps, as
-        # `planner run` keeps them); the windows of reported positions are marked in it in batches
-        # (`_unmarked`, vehicle, col, row), before anything reads it (`maps`).
+        # `planner run` keeps them), and the swarm's searched map: the windows of reported positions
+        # are marked in them in batches (`_unmarked`: vehicle or -1, col, row), before anything
+        # reads them (`maps`, `covered`).
         self._maps = PackedMaps(n_vehicles, shape)
+        self._covered = np.zeros(shape, dtype=bool)
         self._unmarked = array("q")
-        self.covered = np.zeros(shape, dtype=bool)
         self.vehicles = [
             VehicleState(i, (names or [f"vehicle{k + 1}" for k in range(n_vehicles)])[i]) for i in range(n_vehicles)
         ]
@@ -298,22 +299,23 @@ class VehicleTracker:
     def see(self, index: int | None, col_f: float, row_f: float) -> None:
         """Vehicle `index` was at this (fractional) cell: mark its view window. index None (--resume:
         a vehicle of the crashed run that is not here): what it searched counts for coverage only."""
-        cell = np.array([[int(np.floor(col_f)), int(np.floor(row_f))]])
-        mark_windows(self.covered, self.grid.mission, cell, self.cfg.view_radius_cells)
+        col, row = math.floor(col_f), math.floor(row_f)
         if index is None:
+            self._mark(-1, col, row)
             return
         v = self.vehicles[index]
-        v.cell = (int(cell[0, 0]), int(cell[0, 1]))
+        v.cell = (col, row)
         if self.keep_tracks:
             v.track.extend((col_f, row_f))
-        self._mark(v.index, v.cell[0], v.cell[1])
+        self._mark(v.index, col, row)
 
     # --- maps ---------------------------------------------------------------------------------
 
     def _mark(self, index: int, col: int, row: int) -> None:
-        """Vehicle `index` saw the window around (col, row): marked in its map before the map is read."""
+        """Vehicle `index` (-1: none, coverage only) saw the window around (col, row): marked in its
+        map and in `covered` before either is read."""
         self._unmarked.extend((index, col, row))
-        if len(self._unmarked) >= 3 * MARK_BATCH:  # bounded memory when nobody plans for a while
+        if len(self._unmarked) >= 3 * MARK_BATCH:  # bounded memory when nothing is read for a while
             self._mark_unmarked()
 
     def _mark_unmarked(self) -> None:
@@ -329,7 +331,17 @@ class VehicleTracker:
         rows, cols = mission.shape
         keep = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
         keep[keep] = mission[cells[keep, 1], cells[keep, 0]]
-        self._maps.mark(uavs[keep], cells[keep, 1] * cols + cells[keep, 0])
+        flat, uavs = cells[keep, 1] * cols + cells[keep, 0], uavs[keep]
+        self._covered.reshape(-1)[flat] = True
+        own = uavs >= 0
+        self._maps.mark(uavs[own], flat[own])
+
+    @property
+    def covered(self) -> np.ndarray:
+        """The swarm's searched map (rows, cols) bool: the union of every window reported (what
+        coverage counts), every position reported so far marked."""
+        self._mark_unmarked()
+        return self._covered
 
     @property
     def maps(self) -> PackedMaps:
@@ -352,10 +364,11 @@ class VehicleTracker:
         incrementally (only what changed since two vehicles last shared); the others keep their maps.
         The same maps as fusion.fuse_maps on the dense maps of `indices`."""
         n = len(self.vehicles)
-        graph = np.zeros((n, n), dtype=bool)
-        if len(indices):
-            at = np.asarray(indices, dtype=np.int64)
-            graph[at[:, None], at[None, :]] = linked
+        if list(indices) == list(range(n)):
+            graph = np.asarray(linked, dtype=bool)
+        else:
+            graph = np.zeros((n, n), dtype=bool)
+            graph[np.ix_(indices, indices)] = linked
         self.maps.fuse(graph, self.cfg.multi_hop_fusion)
 
     def _position(self, v: VehicleState, msg: Message) -> None:
