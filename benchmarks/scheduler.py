@@ -279,6 +279,18 @@ def _run_cell(
     return row
 
 
+def _load(map_arg: str) -> Any:
+    """A map file, or "square:SIZE": an all-mission square of SIZE x SIZE cells of 100 m."""
+    if map_arg.startswith("square:"):
+        from decsmu_base.georef import Georef
+        from planner.core.maps import MissionMap
+
+        size = int(map_arg.split(":", 1)[1])
+        mission = np.ones((size, size), dtype=bool)
+        return MissionMap(f"square {size} x {size}", mission, Georef(28.0, -15.8, 100.0), (), map_arg)
+    return load_map(map_arg)
+
+
 def _config(path: str | None) -> PlannerConfig:
     from planner.config import load_config
 
@@ -288,7 +300,7 @@ def _config(path: str | None) -> PlannerConfig:
 def scheduler_main(args: argparse.Namespace) -> int:
     if args.child:
         map_path, n, kind, stages = args.child
-        mission_map, cfg = load_map(map_path), _config(args.config)
+        mission_map, cfg = _load(map_path), _config(args.config)
         runs = [run_scheduler(mission_map, cfg, int(n), kind, stages=int(stages)) for _ in range(args.repeat)]
         if len({r["digest"] for r in runs}) > 1:
             raise PlannerError(f"{kind} scheduler, {n} vehicles: the runs uploaded different missions")
@@ -298,8 +310,11 @@ def scheduler_main(args: argparse.Namespace) -> int:
         return 0
     if args.stages < 1 or args.repeat < 1 or min(args.vehicles) < 1:
         raise PlannerError(f"--stages {args.stages}, --repeat {args.repeat}, --vehicles {args.vehicles}: need >= 1")
-    map_path = str(resolve_map(args.map)) if args.map else str(DEFAULT_MAP)
-    mission_map = load_map(map_path)
+    if args.square:
+        map_path = f"square:{args.square}"
+    else:
+        map_path = str(resolve_map(args.map)) if args.map else str(DEFAULT_MAP)
+    mission_map = _load(map_path)
     cfg = _config(args.config)
     kinds = ("packed",) if args.no_dense else SCHEDULERS
     started = time.perf_counter()
@@ -363,6 +378,7 @@ def _ints(text: str) -> list[int]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m benchmarks.scheduler", description=__doc__.splitlines()[0])
     p.add_argument("--map", help="map name in maps/ or a path (default maps/generated/gran_canaria.png)")
+    p.add_argument("--square", type=int, metavar="SIZE", help="instead: an all-mission square of SIZE^2 cells")
     p.add_argument("--vehicles", type=_ints, default=[16, 64, 250], help="fleet sizes (default 16,64,250)")
     p.add_argument("--stages", type=int, default=6, help="stages a run (default 6)")
     p.add_argument("--repeat", type=int, default=3, help="runs a cell, the figures their medians (default 3)")
