@@ -33,6 +33,7 @@ import numpy as np
 
 from benchmarks.common import bench_main, machine
 from decsmu_base.headings import heading_to_compass_deg
+from decsmu_base.text import plural
 from mission_io.link import mavlink2, new_codec
 from planner.catalogue import resolve_map
 from planner.config import PlannerConfig
@@ -360,7 +361,7 @@ def scheduler_main(args: argparse.Namespace) -> int:
     for n in args.vehicles:
         row = results[n, "packed"]
         print(
-            f"{n} vehicles: {row['stages']} stages, {row['plans']} plans, {row['positions']} positions "
+            f"{n} vehicles: {plural(row['stages'], 'stage')}, {plural(row['plans'], 'plan')}, {row['positions']} positions "
             f"({row['refused']} refused), coverage {100 * row['coverage']:.2f} %"
         )
     if any(results[n, "packed"]["digest"] != results[n, "dense"]["digest"] for n in args.vehicles if not args.no_dense):
