@@ -121,7 +121,7 @@ def run_killing(tmp_path, name, cfg, vehicles=None, *, at_stage=2, restart=False
 
 
 def test_own_vehicle_killed(tmp_path):
-    cfg = PlannerConfig(stages=6, n_uavs=2)
+    cfg = PlannerConfig(stages=6, n_uavs=2, vehicles_per_process=1)  # a process each: one dies alone
     result, log, _ = run_killing(tmp_path, "own-killed", cfg)
     assert result.vehicles_lost == 1 and result.vehicles_lost_sysids == [2]
     assert len(result.coverage_per_stage) == 6

@@ -293,10 +293,10 @@ def test_a_killed_planner_leaves_no_vehicles_flying(tmp_path):
     try:
         deadline = time.monotonic() + 20
         kids = set()
-        while time.monotonic() < deadline and len(kids) < 4:
+        while time.monotonic() < deadline and len(kids) < 1:
             time.sleep(0.2)
             kids = _children(proc.pid)
-        assert len(kids) == 4
+        assert len(kids) == 1  # its four vehicles fly in one sim_vehicle process (vehicles_per_process 64)
         time.sleep(1.0)
         proc.kill()  # SIGKILL: no chance to stop them itself
         proc.wait(10)
