@@ -82,6 +82,9 @@ class MapView:
     def get(self, flat: np.ndarray) -> np.ndarray:
         return self.maps.get(self.index, flat)
 
+    def box_any(self, row0: int, row1: int, col0: int, col1: int) -> bool:
+        return self.maps.box_any(self.index, row0, row1, col0, col1)
+
     def unsearched_cells(self, grid: "Grid") -> int:
         return grid.n_mission_cells - int(self.maps.known[self.index])
 
@@ -97,6 +100,10 @@ class _DenseMap:
 
     def get(self, flat: np.ndarray) -> np.ndarray:
         return self.searched.ravel()[flat]
+
+    def box_any(self, row0: int, row1: int, col0: int, col1: int) -> bool:
+        rows, cols = self.searched.shape
+        return bool(self.searched[max(row0, 0) : max(min(row1, rows), 0), max(col0, 0) : max(min(col1, cols), 0)].any())
 
     def unsearched_cells(self, grid: "Grid") -> int:
         return int(np.count_nonzero(grid.mission & ~self.searched))
@@ -262,6 +269,39 @@ def _reader(
     return lambda rect: _unsearched_box(grid, known, extra, rect)
 
 
+def _searched_any(
+    known: MapView | _DenseMap, extra: np.ndarray, cols: int
+) -> Callable[[tuple[int, int, int, int]], bool]:
+    """rect -> whether any cell of it is searched in the predicted map (`known` or `extra`, flat cells)."""
+
+    def any_in(rect: tuple[int, int, int, int]) -> bool:
+        row0, row1, col0, col1 = rect
+        if known.box_any(row0, row1, col0, col1):
+            return True
+        er, ec = divmod(extra, cols)
+        return bool(((er >= row0) & (er < row1) & (ec >= col0) & (ec < col1)).any())
+
+    return any_in
+
+
+def _mission_distance_at(grid: Grid, row: int, col: int, reach: int) -> tuple[int, np.ndarray] | None:
+    """(the chessboard distance of (col, row) to the nearest mission cell, those of the
+    (2 reach + 1)^2 cells around it) from Grid.mission_distance; None when the square is not all
+    inside its padded field (or the raster has no mission cell)."""
+    pad = grid.pad_cells
+    r0, c0 = row - reach + pad, col - reach + pad
+    rows, cols = grid.mission.shape
+    if (
+        not grid.n_mission_cells
+        or min(r0, c0) < 0
+        or r0 + 2 * reach >= rows + 2 * pad
+        or c0 + 2 * reach >= cols + 2 * pad
+    ):
+        return None
+    field = grid.mission_distance
+    return int(field[row + pad, col + pad]), field[r0 : r0 + 2 * reach + 1, c0 : c0 + 2 * reach + 1]
+
+
 def _outward_distances(
     grid: Grid,
     read: Callable[[tuple[int, int, int, int]], np.ndarray],
@@ -271,14 +311,34 @@ def _outward_distances(
     radius: int,
     select: Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None = None,
     first: tuple[tuple[int, int, int, int], np.ndarray] | None = None,
+    searched_any: Callable[[tuple[int, int, int, int]], bool] | None = None,
 ) -> np.ndarray | None:
     """Exact chessboard distances, at the (2 reach + 1)^2 cells around (col, row), to the nearest
     target cell (module docstring): the targets are select(box, rect) of each unsearched box
     read(rect) (default: the box's cells); boxes doubling from `radius` (`first`: the first one,
     already read) until one holds a target, then one box of d0 + 2 reach. None when no cell of the
-    raster is a target."""
+    raster is a target.
+
+    No target is nearer than the nearest mission cell, m0 away (Grid.mission_distance, computed
+    once for the map): the search starts at m0. And when every unsearched cell is a target (no
+    `select`) and `searched_any(rect)` says no cell within m0 + 2 reach is searched, the mission's
+    distances are the answer, read from that field: each cell of the square is within m0 + reach
+    of its nearest mission cell, which is then within m0 + 2 reach of (col, row), so unsearched.
+    A UAV in transit to the mission, far from it, then costs a box test of its packed map (N / 8
+    bytes for N cells) instead of boxes of (2 d0)^2 cells."""
     pick = (lambda b, _: b) if select is None else select
     rows, cols = grid.mission.shape
+    mission = _mission_distance_at(grid, row, col, reach)
+    if mission is not None:
+        m0, near = mission
+        if (
+            select is None
+            and searched_any is not None
+            and not searched_any(_box_around(grid, row, col, m0 + 2 * reach, reach))
+        ):
+            return near.astype(np.int32)
+        if m0 > radius:  # no mission cell, so no target, in a smaller box
+            radius, first = m0, None
     if first is None:
         rect = _box_around(grid, row, col, radius, reach)
         first = rect, read(rect)
@@ -338,7 +398,16 @@ def _context(
     unsearched = box[patch]
     distance = None
     if guided:
-        near = _outward_distances(grid, _reader(grid, known, extra), row, col, reach, search, first=(rect, box))
+        near = _outward_distances(
+            grid,
+            _reader(grid, known, extra),
+            row,
+            col,
+            reach,
+            search,
+            first=(rect, box),
+            searched_any=_searched_any(known, extra, grid.mission.shape[1]),
+        )
         if near is None:
             raise AssertionError("unsearched cells counted but none found")
         distance = np.append(near.ravel(), int(grid.distance_max))
@@ -394,12 +463,13 @@ def _territory_context(
     cut from the UAV's predicted map (its map and the published windows `extra`) square by square;
     in its flat landscape the distances come from the outward search guided uses."""
     read = _reader(grid, known, extra)
+    searched_any = _searched_any(known, extra, grid.mission.shape[1])
 
     def around(radius: int) -> np.ndarray:
         return read((row - radius, row + radius + 1, col - radius, col + radius + 1))
 
     def nearest(reach: int, select: Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None):
-        return _outward_distances(grid, read, row, col, reach, reach, select)
+        return _outward_distances(grid, read, row, col, reach, reach, select, searched_any=searched_any)
 
     territory = territory_context(
         around, col, row, others, cfg, grid, unsearched_left=known.unsearched_cells(grid) > len(extra), nearest=nearest

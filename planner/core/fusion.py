@@ -126,6 +126,20 @@ class PackedMaps:
             out[r0 - row0 : r1 - row0, c0 - col0 : c1 - col0] = part[:, c0 - 8 * b0 : c1 - 8 * b0].view(bool)
         return out
 
+    def box_any(self, i: int, row0: int, row1: int, col0: int, col1: int) -> bool:
+        """Whether UAV i's map has a cell set on rows row0..row1-1, cols col0..col1-1 (read as
+        packed bytes, the partial ones at the box's sides masked)."""
+        rows, cols = self.shape
+        r0, r1, c0, c1 = max(row0, 0), min(row1, rows), max(col0, 0), min(col1, cols)
+        if r0 >= r1 or c0 >= c1:
+            return False
+        b0, b1 = c0 >> 3, (c1 - 1) >> 3
+        part = self.bits[i, r0:r1, b0 : b1 + 1]
+        first, last = np.uint8(0xFF >> (c0 & 7)), np.uint8((0xFF << (7 - ((c1 - 1) & 7))) & 0xFF)
+        if b0 == b1:
+            return bool((part[:, 0] & (first & last)).any())
+        return bool((part[:, 0] & first).any() or (part[:, -1] & last).any() or part[:, 1:-1].any())
+
     def dense(self, i: int) -> np.ndarray:
         """UAV i's whole map as (rows, cols) bool (for tests and plots, not the stage loop)."""
         return np.unpackbits(self.bits[i], axis=1, count=self.shape[1]).view(bool)

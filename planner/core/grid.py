@@ -88,6 +88,17 @@ class Grid:
     def n_mission_cells(self) -> int:
         return int(np.count_nonzero(self.mission))
 
+    @cached_property
+    def mission_distance(self) -> np.ndarray:
+        """(rows + 2 pad, cols + 2 pad): the chessboard distance of every padded cell to the
+        nearest mission cell (the raster plus pad_cells a side, as `padded` lays it out), uint16
+        (int32 beyond its range); computed once, on first use. Needs a mission cell."""
+        padded = self.padded(self.mission)
+        if not padded.any():
+            raise ValueError("no mission cell to measure distances to")
+        dtype = np.uint16 if sum(padded.shape) < np.iinfo(np.uint16).max else np.int32
+        return _chessboard_transform(padded, dtype)
+
     @property
     def distance_max(self) -> float:
         """The guided fitness's d_max: the padded grid's rows + cols (kept from the whole-map transform)."""
@@ -106,4 +117,29 @@ def cut(raster: np.ndarray, row0: int, row1: int, col0: int, col1: int, fill: bo
     r0, r1, c0, c1 = max(row0, 0), min(row1, rows), max(col0, 0), min(col1, cols)
     if r0 < r1 and c0 < c1:
         out[r0 - row0 : r1 - row0, c0 - col0 : c1 - col0] = raster[r0:r1, c0:c1]
+    return out
+
+
+def _chessboard_transform(target: np.ndarray, dtype: type) -> np.ndarray:
+    """scipy.ndimage.distance_transform_cdt(~target, "chessboard") as `dtype`, a row at a time:
+    the same two raster passes of the 3 x 3 mask (exact for the chessboard metric), the one
+    along a row as a running minimum, so nothing beyond the result and a few rows is held."""
+    rows, cols = target.shape
+    out = np.empty(target.shape, dtype=dtype)
+    idx = np.arange(cols, dtype=np.int32)
+    far = np.int32(rows + cols)  # beyond any distance: no target yet
+    for downward in (True, False):
+        prev = None
+        for r in range(rows) if downward else range(rows - 1, -1, -1):
+            e = np.where(target[r], np.int32(0), far) if downward else out[r].astype(np.int32)
+            if prev is not None:  # the row before: straight and diagonal steps
+                np.minimum(e, prev + 1, out=e)
+                np.minimum(e[1:], prev[:-1] + 1, out=e[1:])
+                np.minimum(e[:-1], prev[1:] + 1, out=e[:-1])
+            if downward:  # left to right: min over k <= c of e[k] + (c - k)
+                e = np.minimum.accumulate(e - idx) + idx
+            else:  # right to left: min over k >= c of e[k] + (k - c)
+                e = np.minimum.accumulate((e + idx)[::-1])[::-1] - idx
+            out[r] = e
+            prev = e
     return out
