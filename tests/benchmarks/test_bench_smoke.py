@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import serve, speed, table1
+from benchmarks import linear, serve, speed, table1
 from benchmarks.table1 import VARIANTS
 from planner.catalogue import maps_dir
 
@@ -46,6 +46,15 @@ def test_bench_runs_1_with_few_stages(tmp_path, capsys):
     assert [row[:2] for row in table[2:]] == [["circle", v] for v in VARIANTS]
     for row in table[2:]:
         assert 0.0 < float(row[2]) < 100.0 and row[3] == "0.00"  # one run: no spread
+
+
+def test_bench_linear_with_one_stage(capsys):
+    assert linear.main(["--stages", "1", "--repeats", "1"]) == 0
+    printed = capsys.readouterr().out
+    (table,) = _markdown_tables(printed)
+    assert [(row[0], row[2]) for row in table[2:]] == [("100 x 100", "4"), ("400 x 400", "16"), ("1,000 x 1,000", "64")]
+    assert "(target <= 16x:" in printed
+    assert linear.main(["--stages", "0"]) == 2
 
 
 def test_bench_speed_prints_the_tables_of_benchmarks_md(capsys):
