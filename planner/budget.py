@@ -6,12 +6,15 @@ Memory, measured with tracemalloc (peak of ``run_offline`` over 2 stages on disc
 to 3,000^2 cells, 1 to 128 UAVs, 2 cores), per padded cell of the grid (the raster
 plus ``decsmu.Grid.pad_cells`` on every side), for ``planner run``:
 
-    bytes a cell, planner run = n / 8 + 2.5          n = UAVs
+    bytes a cell, planner run = n / 8 + 4.5          n = UAVs
 
-- every UAV's map at one bit a cell (``fusion.PackedMaps``), the covered map (1 B), and the
-  transients of a stage (a packed map's difference when two UAVs first link, the search box of a
-  UAV far from the unsearched cells). Measured 1.5-4.0 B at n = 1 (1,400^2; the high figure with
-  the path tables' temporaries, ~5 MB), 3.4-7.2 at n = 6, 17.1-18.5 at n = 128 (3,000^2).
+- every UAV's map at one bit a cell (``fusion.PackedMaps``), the covered map (1 B), the
+  mission's distance field (``Grid.mission_distance``, uint16: 2 B, once a UAV is far from the
+  unsearched cells), and the transients of a stage (a packed map's difference when two UAVs
+  first link, the search box of a UAV far from the unsearched cells). Measured 1.5-4.0 B at
+  n = 1 (1,400^2; the high figure with the path tables' temporaries, ~5 MB), 3.4-7.2 at n = 6,
+  17.1-18.5 at n = 128 (3,000^2), before the field; with it (2026-12-24, disc maps, corner
+  starts) 4.8 at n = 1 and 7.7 at n = 6 (1,400^2), 19.7 at n = 128 (3,000^2): 2.0-2.1 B more.
 
 ``planner serve`` (``scheduler``) keeps every vehicle's map as a bool array and fuses whole maps,
 so it needs what the whole-map core needed (measured the same way, 500^2 to 3,000^2):
@@ -72,7 +75,7 @@ def bytes_per_cell(n_uavs: int) -> float:
 
 def offline_bytes_per_cell(n_uavs: int) -> float:
     """Peak memory a padded cell of ``planner run`` (bit-packed maps), measured (module docstring)."""
-    return n_uavs / 8.0 + 2.5
+    return n_uavs / 8.0 + 4.5
 
 
 def planner_bytes(cols: int, rows: int, cfg: PlannerConfig) -> int:
