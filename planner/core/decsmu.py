@@ -251,14 +251,15 @@ def _unsearched_box(grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, r
 
 
 def _box_around(grid: Grid, row: int, col: int, radius: int, reach: int) -> tuple[int, int, int, int]:
-    """The cells within `radius` of (col, row) that can be unsearched (the raster's part: nothing
-    beyond it can), with the patch of `reach` around it always inside: (row0, row1, col0, col1)."""
-    rows, cols = grid.mission.shape
+    """The cells within `radius` of (col, row) that can be unsearched (those in the mission's
+    bounding box: nothing beyond it can), with the patch of `reach` around it always inside:
+    (row0, row1, col0, col1)."""
+    row0, row1, col0, col1 = grid.mission_bounds
     return (
-        max(row - radius, min(0, row - reach)),
-        min(row + radius + 1, max(rows, row + reach + 1)),
-        max(col - radius, min(0, col - reach)),
-        min(col + radius + 1, max(cols, col + reach + 1)),
+        max(row - radius, min(row0, row - reach)),
+        min(row + radius + 1, max(row1, row + reach + 1)),
+        max(col - radius, min(col0, col - reach)),
+        min(col + radius + 1, max(col1, col + reach + 1)),
     )
 
 
@@ -327,7 +328,6 @@ def _outward_distances(
     A UAV in transit to the mission, far from it, then costs a box test of its packed map (N / 8
     bytes for N cells) instead of boxes of (2 d0)^2 cells."""
     pick = (lambda b, _: b) if select is None else select
-    rows, cols = grid.mission.shape
     mission = _mission_distance_at(grid, row, col, reach)
     if mission is not None:
         m0, near = mission
@@ -344,7 +344,8 @@ def _outward_distances(
         first = rect, read(rect)
     rect, box = first[0], pick(first[1], first[0])
     while not box.any():  # outward: boxes doubling until one holds a target
-        if rect[0] <= 0 and rect[2] <= 0 and rect[1] >= rows and rect[3] >= cols:
+        bounds = grid.mission_bounds
+        if rect[0] <= bounds[0] and rect[1] >= bounds[1] and rect[2] <= bounds[2] and rect[3] >= bounds[3]:
             return None
         radius *= 2
         rect = _box_around(grid, row, col, radius, reach)

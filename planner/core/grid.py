@@ -89,6 +89,14 @@ class Grid:
         return int(np.count_nonzero(self.mission))
 
     @cached_property
+    def mission_bounds(self) -> tuple[int, int, int, int]:
+        """(row0, row1, col0, col1): the bounding box of the mission cells, half-open ((0, 0, 0, 0): none)."""
+        rows, cols = np.flatnonzero(self.mission.any(axis=1)), np.flatnonzero(self.mission.any(axis=0))
+        if not len(rows):
+            return (0, 0, 0, 0)
+        return (int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1)
+
+    @cached_property
     def mission_distance(self) -> np.ndarray:
         """(rows + 2 pad, cols + 2 pad): the chessboard distance of every padded cell to the
         nearest mission cell (the raster plus pad_cells a side, as `padded` lays it out), uint16
