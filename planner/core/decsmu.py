@@ -38,7 +38,7 @@ import numpy as np
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
 from planner.core.de import run_de
 from planner.core.fitness import PlanContext, score_paths
-from planner.core.fitness.territory import TerritoryContext, territory_context
+from planner.core.fitness.territory import Territory, TerritoryContext, territory_context
 from planner.core.fusion import PackedMaps, comm_matrix, unique_cells
 from planner.core.grid import Grid, cut, cut_patch
 from planner.core.motion import fly, straight_positions, window_cells, window_offsets
@@ -285,6 +285,36 @@ def _searched_any(
     return any_in
 
 
+_BLOCK_CELLS = 8  # the side of the squares _territory_empty tests at once (a packed byte's width)
+
+
+def _territory_empty(grid: Grid, known: MapView, row: int, col: int, territory: Territory) -> bool:
+    """Whether no unsearched cell of UAV `known`'s map (published cells not counted) lies in
+    `territory` anywhere (False: maybe one does). Squares of 8 x 8 cells (8 rows of a packed byte)
+    holding an unsearched mission cell, those the territory may reach (Territory.may_hold), and
+    their cells one by one: work in the mission's cells / 64 and the territory's border, not in
+    the cells of a box around the UAV."""
+    b = _BLOCK_CELLS
+    row0, row1, col0, col1 = grid.mission_bounds
+    row1 = row0 + -(-(row1 - row0) // b) * b  # whole squares: the rows beyond the raster read as searched
+    byte0, byte1 = col0 // b, -(-col1 // b)
+    unsearched = np.zeros((row1 - row0, byte1 - byte0), dtype=np.uint8)
+    end = min(row1, grid.mission.shape[0])
+    mission = grid.mission_bits[row0:end, byte0:byte1]
+    unsearched[: end - row0] = mission & ~known.maps.bits[known.index, row0:end, byte0:byte1]
+    squares = unsearched.reshape(-1, b, byte1 - byte0)  # (square rows, 8 rows, bytes)
+    rows, bytes_ = np.nonzero(squares.any(axis=1))
+    near = territory.may_hold(row0 + b * rows - row, b * (byte0 + bytes_) - col, b)
+    rows, bytes_ = rows[near], bytes_[near]
+    if not len(rows):
+        return True
+    cells = np.unpackbits(squares[rows, :, bytes_][:, :, None], axis=-1).view(bool)  # (squares, 8 rows, 8 cols)
+    offsets = np.arange(b)
+    cell_rows = (row0 + b * rows - row)[:, None, None] + offsets[None, :, None]
+    cell_cols = (b * (byte0 + bytes_) - col)[:, None, None] + offsets[None, None, :]
+    return not (cells & territory.holds(cell_rows, cell_cols)).any()
+
+
 def _mission_distance_at(grid: Grid, row: int, col: int, reach: int) -> tuple[int, np.ndarray] | None:
     """(the chessboard distance of (col, row) to the nearest mission cell, those of the
     (2 reach + 1)^2 cells around it) from Grid.mission_distance; None when the square is not all
@@ -313,6 +343,7 @@ def _outward_distances(
     select: Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None = None,
     first: tuple[tuple[int, int, int, int], np.ndarray] | None = None,
     searched_any: Callable[[tuple[int, int, int, int]], bool] | None = None,
+    none_anywhere: Callable[[], bool] | None = None,
 ) -> np.ndarray | None:
     """Exact chessboard distances, at the (2 reach + 1)^2 cells around (col, row), to the nearest
     target cell (module docstring): the targets are select(box, rect) of each unsearched box
@@ -326,7 +357,9 @@ def _outward_distances(
     distances are the answer, read from that field: each cell of the square is within m0 + reach
     of its nearest mission cell, which is then within m0 + 2 reach of (col, row), so unsearched.
     A UAV in transit to the mission, far from it, then costs a box test of its packed map (N / 8
-    bytes for N cells) instead of boxes of (2 d0)^2 cells."""
+    bytes for N cells) instead of boxes of (2 d0)^2 cells. `none_anywhere()`, asked once the first
+    box holds no target, may tell that no cell is one (True): None at once, not after boxes out to
+    the whole mission (_territory_empty)."""
     pick = (lambda b, _: b) if select is None else select
     mission = _mission_distance_at(grid, row, col, reach)
     if mission is not None:
@@ -347,6 +380,9 @@ def _outward_distances(
         bounds = grid.mission_bounds
         if rect[0] <= bounds[0] and rect[1] >= bounds[1] and rect[2] <= bounds[2] and rect[3] >= bounds[3]:
             return None
+        if none_anywhere is not None and none_anywhere():
+            return None
+        none_anywhere = None  # asked once
         radius *= 2
         rect = _box_around(grid, row, col, radius, reach)
         box = pick(read(rect), rect)
@@ -470,7 +506,12 @@ def _territory_context(
         return read((row - radius, row + radius + 1, col - radius, col + radius + 1))
 
     def nearest(reach: int, select: Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None):
-        return _outward_distances(grid, read, row, col, reach, reach, select, searched_any=searched_any)
+        none_anywhere = None
+        if isinstance(select, Territory) and isinstance(known, MapView):
+            none_anywhere = lambda: _territory_empty(grid, known, row, col, select)  # noqa: E731
+        return _outward_distances(
+            grid, read, row, col, reach, reach, select, searched_any=searched_any, none_anywhere=none_anywhere
+        )
 
     territory = territory_context(
         around, col, row, others, cfg, grid, unsearched_left=known.unsearched_cells(grid) > len(extra), nearest=nearest

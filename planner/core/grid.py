@@ -97,6 +97,11 @@ class Grid:
         return (int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1)
 
     @cached_property
+    def mission_bits(self) -> np.ndarray:
+        """The mission packed as fusion.PackedMaps packs a map: (rows, ceil(cols / 8)) uint8."""
+        return np.packbits(self.mission, axis=-1)
+
+    @cached_property
     def mission_distance(self) -> np.ndarray:
         """(rows + 2 pad, cols + 2 pad): the chessboard distance of every padded cell to the
         nearest mission cell (the raster plus pad_cells a side, as `padded` lays it out), uint16

@@ -10,6 +10,7 @@ from scipy.ndimage import distance_transform_cdt
 from planner.config import PlannerConfig
 from planner.core import decsmu
 from planner.core.decsmu import Grid, fly_stage, initial_state, plan_stage
+from planner.core.fitness.territory import Territory, _own
 from planner.core.fusion import PackedMaps
 from planner.core.maps import MissionMap
 
@@ -103,9 +104,49 @@ def test_plans_are_those_of_the_search_without_the_mission_field(monkeypatch, fi
         test = searched_any(*args)
         return lambda rect: clear.append(not test(rect)) or not clear[-1]
 
+    empty = []  # own-territory searches told at once that no target is anywhere
+    territory_empty = decsmu._territory_empty
+
+    def told(*args):
+        empty.append(territory_empty(*args))
+        return empty[-1]
+
     monkeypatch.setattr(decsmu, "_searched_any", counted)
+    monkeypatch.setattr(decsmu, "_territory_empty", told)
     fast = _run(mission, 12, cfg, 8)
     assert sum(clear) > 10 and not all(clear), clear  # the field answered many, not all
+    if fitness == "territory":
+        assert any(empty) and not all(empty), empty
     monkeypatch.setattr(decsmu, "_mission_distance_at", lambda *args: None)
+    monkeypatch.setattr(decsmu, "_territory_empty", lambda *args: False)
     slow = _run(mission, 12, cfg, 8)
     assert all(np.array_equal(a, b) for a, b in zip(fast, slow, strict=True))
+
+
+def test_territory_may_hold_a_square_exactly_with_one_neighbour_and_never_misses_with_more():
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        neighbours = tuple((int(c), int(r)) for c, r in rng.integers(-20, 21, (rng.integers(1, 4), 2)))
+        territory = Territory(0, 0, neighbours)
+        size = int(rng.choice([1, 3, 8]))
+        rows, cols = rng.integers(-60, 60, 40), rng.integers(-60, 60, 40)
+        may = territory.may_hold(rows, cols, size)
+        for r, c, m in zip(rows, cols, may):
+            holds = _own(np.arange(r, r + size)[:, None], np.arange(c, c + size)[None, :], list(neighbours)).any()
+            assert m == holds if len(neighbours) == 1 else (m or not holds), (neighbours, r, c, size)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_territory_empty_is_whether_no_unsearched_cell_is_the_uavs(seed):
+    rng = np.random.default_rng(seed)
+    mission = _blobs(rng, (45, 61), 4)
+    searched = mission & (rng.random(mission.shape) < rng.choice([0.3, 0.9, 1.0]))
+    maps = PackedMaps.from_dense(searched[None])
+    grid = Grid.for_config(mission, PlannerConfig())
+    for _ in range(20):
+        col, row = int(rng.integers(-5, 66)), int(rng.integers(-5, 50))
+        neighbours = tuple((int(c), int(r)) for c, r in rng.integers(-20, 21, (rng.integers(1, 4), 2)))
+        rows, cols = np.nonzero(mission & ~searched)
+        none = not _own(rows - row, cols - col, list(neighbours)).any()
+        got = decsmu._territory_empty(grid, decsmu.MapView(maps, 0), row, col, Territory(row, col, neighbours))
+        assert got == none, (row, col, neighbours)  # the squares may_hold keeps are then read cell by cell

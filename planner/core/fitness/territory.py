@@ -35,12 +35,13 @@ from planner.core.grid import Grid
 from planner.core.motion import HEADING_VECTORS
 from planner.core.paths import PathGeometry
 
-__all__ = ["TerritoryContext", "territory_context", "territory_radius_cells"]
+__all__ = ["Territory", "TerritoryContext", "territory_context", "territory_radius_cells"]
 
 
 # nearest(reach, select): exact chessboard distances ((2 reach + 1)^2, the UAV at the centre) to the
 # nearest cell of select(unsearched box, its rect (row0, row1, col0, col1)) (None: every unsearched
-# cell), by an outward search (decsmu._outward_distances); None when no cell is one
+# cell; territory's is a Territory, whose block test lets the search tell early that none is
+# anywhere), by an outward search (decsmu._outward_distances); None when no cell is one
 Nearest = Callable[[int, Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None], np.ndarray | None]
 _EIGHT = np.ones((3, 3), dtype=bool)  # 8-connectivity for scipy.ndimage.label
 _AHEAD: dict[tuple[int, int, int], tuple[PathGeometry, np.ndarray]] = {}
@@ -252,7 +253,7 @@ def territory_context(
         # outward search: boxes around the UAV, not the whole raster)
         distance = None
         if neighbours:
-            distance = nearest(radius, lambda box, rect: box & _own(*_relative(rect, row, col), neighbours))
+            distance = nearest(radius, Territory(row, col, tuple(neighbours)))
         if distance is None:
             distance = nearest(radius, None)
         if distance is None:  # counted as left but none found: nothing to head for
@@ -295,6 +296,44 @@ def territory_context(
         gain_any,
         value_any,
     )
+
+
+@dataclass(frozen=True)
+class Territory:
+    """The territory (_own) of the UAV at (col, row) among its neighbours (relative (dcol, drow)),
+    as the outward search's `select`: select(box, rect) keeps the box's cells in it."""
+
+    row: int
+    col: int
+    neighbours: tuple[tuple[int, int], ...]
+
+    def __call__(self, box: np.ndarray, rect: tuple[int, int, int, int]) -> np.ndarray:
+        return box & _own(*_relative(rect, self.row, self.col), list(self.neighbours))
+
+    def holds(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Whether cells at (rows, cols), relative to the UAV (broadcast), are in it."""
+        return _own(rows, cols, list(self.neighbours))
+
+    def may_hold(self, rows: np.ndarray, cols: np.ndarray, size: int) -> np.ndarray:
+        """Whether the squares of size x size cells with first (top left) cells at (rows, cols),
+        relative to the UAV, may hold a cell of it: False only when none does. A cell is in it
+        when g = (its distance to a neighbour) - (its distance to the UAV) >= 0 for each
+        neighbour. Between the diagonals through the UAV its distance is linear and g convex, so
+        on a square g is greatest at a corner, where such a diagonal crosses an edge, or at the
+        UAV: 13 cells of the square (each clipped into it), where each neighbour's g is tried."""
+        r0, c0 = np.asarray(rows)[:, None], np.asarray(cols)[:, None]
+        r1, c1 = r0 + (size - 1), c0 + (size - 1)
+        at_rows = np.concatenate([r0, r0, r1, r1], axis=1)  # the edges r = r0, r1 ...
+        cross_cols = np.clip(np.concatenate([r0, -r0, r1, -r1], axis=1), c0, c1)  # ... crossed where c = +-r
+        at_cols = np.concatenate([c0, c0, c1, c1], axis=1)  # the edges c = c0, c1 ...
+        cross_rows = np.clip(np.concatenate([c0, -c0, c1, -c1], axis=1), r0, r1)  # ... crossed where r = +-c
+        pts_r = np.concatenate([r0, r0, r1, r1, at_rows, cross_rows, np.clip(0, r0, r1)], axis=1)
+        pts_c = np.concatenate([c0, c1, c0, c1, cross_cols, at_cols, np.clip(0, c0, c1)], axis=1)
+        mine = np.maximum(np.abs(pts_r), np.abs(pts_c))
+        may = np.ones(len(r0), dtype=bool)
+        for dc, dr in self.neighbours:
+            may &= (np.maximum(np.abs(pts_r - dr), np.abs(pts_c - dc)) - mine).max(axis=1) >= 0
+        return may
 
 
 def _relative(rect: tuple[int, int, int, int], row: int, col: int) -> tuple[np.ndarray, np.ndarray]:
