@@ -291,9 +291,9 @@ _BLOCK_CELLS = 8  # the side of the squares _territory_empty tests at once (a pa
 def _territory_empty(grid: Grid, known: MapView, row: int, col: int, territory: Territory) -> bool:
     """Whether no unsearched cell of UAV `known`'s map (published cells not counted) lies in
     `territory` anywhere (False: maybe one does). Squares of 8 x 8 cells (8 rows of a packed byte)
-    holding an unsearched mission cell, those the territory may reach (Territory.may_hold), and
-    their cells one by one: work in the mission's cells / 64 and the territory's border, not in
-    the cells of a box around the UAV."""
+    holding an unsearched mission cell, those the territory may reach (Territory.may_hold, asked
+    of squares of 64 x 64 cells first), and their cells one by one: work in the mission's cells
+    / 64 and the territory's border, not in the cells of a box around the UAV."""
     b = _BLOCK_CELLS
     row0, row1, col0, col1 = grid.mission_bounds
     row1 = row0 + -(-(row1 - row0) // b) * b  # whole squares: the rows beyond the raster read as searched
@@ -304,8 +304,11 @@ def _territory_empty(grid: Grid, known: MapView, row: int, col: int, territory: 
     unsearched[: end - row0] = mission & ~known.maps.bits[known.index, row0:end, byte0:byte1]
     squares = unsearched.reshape(-1, b, byte1 - byte0)  # (square rows, 8 rows, bytes)
     rows, bytes_ = np.nonzero(squares.any(axis=1))
-    near = territory.may_hold(row0 + b * rows - row, b * (byte0 + bytes_) - col, b)
-    rows, bytes_ = rows[near], bytes_[near]
+    for per in (b, 1):  # squares of 64 x 64 cells first, then the squares of 8 x 8 in the ones kept
+        keys, which = np.unique((rows // per) * squares.shape[2] + bytes_ // per, return_inverse=True)
+        first_rows, first_bytes = np.divmod(keys, squares.shape[2])
+        near = territory.may_hold(row0 + b * per * first_rows - row, b * (byte0 + per * first_bytes) - col, b * per)
+        rows, bytes_ = rows[near[which]], bytes_[near[which]]
     if not len(rows):
         return True
     cells = np.unpackbits(squares[rows, :, bytes_][:, :, None], axis=-1).view(bool)  # (squares, 8 rows, 8 cols)
