@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import bench_main, machine
+from decsmu_base.text import plural
 from planner.config import PlannerConfig
 from planner.core.decsmu import plan_stage
 from planner.core.maps import load_map
@@ -82,7 +83,7 @@ def _run(args: argparse.Namespace) -> int:
     )
     print(
         f"map {args.map.name}, default config (territory, exact, H = 7), default starts, seed {args.seed}, "
-        f"{args.stages} stages x {args.repeats} runs a case (interleaved); medians over the stages; "
+        f"{plural(args.stages, 'stage')} x {plural(args.repeats, 'run')} a case (interleaved); medians over the stages; "
         "CPU: time.thread_time of the planning thread"
     )
     print("")
