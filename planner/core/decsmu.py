@@ -17,6 +17,10 @@ Large fleets and maps: nothing a UAV does in a stage touches the whole map.
     is within d0 + 2 (H + r) of the start, so distances computed on that box alone are exact on
     the patch (min over the box's rows of max(row gap, gap along the row): `_chessboard`).
     The work grows with d0 (the end game, when the nearest unsearched cell is far), not the map.
+    And a UAV in transit (no searched cell within m0 + 2 (H + r), m0 its distance to the
+    mission) reads its distances from the mission's own field (`Grid.mission_distance`, once a
+    map): a byte test of its packed map, whatever d0. The territory fitness's search of a UAV's
+    own territory learns from squares of 8 x 8 cells when it holds nothing (`_territory_empty`).
   - The predicted map (the UAV's map plus its neighbours' published windows) is never built: the
     published cells not in the UAV's map are a short list laid over each box read.
   - `fly_stage` marks the flown windows and updates `covered` and its count in place.
