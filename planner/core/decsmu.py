@@ -307,12 +307,16 @@ def _territory_empty(grid: Grid, known: MapView, row: int, col: int, territory: 
     mission = grid.mission_bits[row0:end, byte0:byte1]
     unsearched[: end - row0] = mission & ~known.maps.bits[known.index, row0:end, byte0:byte1]
     squares = unsearched.reshape(-1, b, byte1 - byte0)  # (square rows, 8 rows, bytes)
-    rows, bytes_ = np.nonzero(squares.any(axis=1))
-    for per in (b, 1):  # squares of 64 x 64 cells first, then the squares of 8 x 8 in the ones kept
-        keys, which = np.unique((rows // per) * squares.shape[2] + bytes_ // per, return_inverse=True)
-        first_rows, first_bytes = np.divmod(keys, squares.shape[2])
-        near = territory.may_hold(row0 + b * per * first_rows - row, b * (byte0 + per * first_bytes) - col, b * per)
-        rows, bytes_ = rows[near[which]], bytes_[near[which]]
+    holding = squares.any(axis=1)  # (square rows, bytes): the squares with an unsearched cell
+    wide = np.zeros((-(-holding.shape[0] // b) * b, -(-holding.shape[1] // b) * b), dtype=bool)
+    wide[: holding.shape[0], : holding.shape[1]] = holding
+    wide = wide.reshape(wide.shape[0] // b, b, wide.shape[1] // b, b).any(axis=(1, 3))  # squares of 64 x 64
+    rows, bytes_ = np.nonzero(wide)
+    wide[rows, bytes_] = territory.may_hold(row0 + b * b * rows - row, b * (byte0 + b * bytes_) - col, b * b)
+    holding &= np.repeat(np.repeat(wide, b, axis=0), b, axis=1)[: holding.shape[0], : holding.shape[1]]
+    rows, bytes_ = np.nonzero(holding)
+    near = territory.may_hold(row0 + b * rows - row, b * (byte0 + bytes_) - col, b)
+    rows, bytes_ = rows[near], bytes_[near]
     if not len(rows):
         return True
     cells = np.unpackbits(squares[rows, :, bytes_][:, :, None], axis=-1).view(bool)  # (squares, 8 rows, 8 cols)
