@@ -83,8 +83,8 @@ def _run(args: argparse.Namespace) -> int:
     )
     print(
         f"map {args.map.name}, default config (territory, exact, H = 7), default starts, seed {args.seed}, "
-        f"{plural(args.stages, 'stage')} x {plural(args.repeats, 'run')} a case (interleaved); medians over the stages; "
-        "CPU: time.thread_time of the planning thread"
+        f"{plural(args.stages, 'stage')} x {plural(args.repeats, 'run')} a case (interleaved); "
+        "medians over the stages; CPU: time.thread_time of the planning thread"
     )
     print("")
     print("| grid | mission cells | UAVs | stage ms CPU | stage ms wall | ms CPU a UAV | / 4 UAVs (CPU) |")

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import partial
 
 import numpy as np
 
@@ -106,8 +107,7 @@ class _DenseMap:
         return self.searched.ravel()[flat]
 
     def box_any(self, row0: int, row1: int, col0: int, col1: int) -> bool:
-        rows, cols = self.searched.shape
-        return bool(self.searched[max(row0, 0) : max(min(row1, rows), 0), max(col0, 0) : max(min(col1, cols), 0)].any())
+        return bool(cut(self.searched, row0, row1, col0, col1).any())
 
     def unsearched_cells(self, grid: "Grid") -> int:
         return int(np.count_nonzero(grid.mission & ~self.searched))
@@ -519,7 +519,7 @@ def _territory_context(
     def nearest(reach: int, select: Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None):
         none_anywhere = None
         if isinstance(select, Territory) and isinstance(known, MapView):
-            none_anywhere = lambda: _territory_empty(grid, known, row, col, select)  # noqa: E731
+            none_anywhere = partial(_territory_empty, grid, known, row, col, select)
         return _outward_distances(
             grid, read, row, col, reach, reach, select, searched_any=searched_any, none_anywhere=none_anywhere
         )
