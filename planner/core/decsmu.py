@@ -17,6 +17,10 @@ Large fleets and maps: nothing a UAV does in a stage touches the whole map.
     is within d0 + 2 (H + r) of the start, so distances computed on that box alone are exact on
     the patch (min over the box's rows of max(row gap, gap along the row): `_chessboard`).
     The work grows with d0 (the end game, when the nearest unsearched cell is far), not the map.
+    And a UAV in transit (no searched cell within m0 + 2 (H + r), m0 its distance to the
+    mission) reads its distances from the mission's own field (`Grid.mission_distance`, once a
+    map): a byte test of its packed map, whatever d0. The territory fitness's search of a UAV's
+    own territory learns from squares of 8 x 8 cells when it holds nothing (`_territory_empty`).
   - The predicted map (the UAV's map plus its neighbours' published windows) is never built: the
     published cells not in the UAV's map are a short list laid over each box read.
   - `fly_stage` marks the flown windows and updates `covered` and its count in place.
@@ -32,13 +36,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import partial
 
 import numpy as np
 
 from planner.config import EXACT_MAX_HORIZON_STEPS, PlannerConfig
 from planner.core.de import run_de
 from planner.core.fitness import PlanContext, score_paths
-from planner.core.fitness.territory import TerritoryContext, territory_context
+from planner.core.fitness.territory import Territory, TerritoryContext, territory_context
 from planner.core.fusion import PackedMaps, comm_matrix, unique_cells
 from planner.core.grid import Grid, cut, cut_patch
 from planner.core.motion import fly, straight_positions, window_cells, window_offsets
@@ -82,6 +87,9 @@ class MapView:
     def get(self, flat: np.ndarray) -> np.ndarray:
         return self.maps.get(self.index, flat)
 
+    def box_any(self, row0: int, row1: int, col0: int, col1: int) -> bool:
+        return self.maps.box_any(self.index, row0, row1, col0, col1)
+
     def unsearched_cells(self, grid: "Grid") -> int:
         return grid.n_mission_cells - int(self.maps.known[self.index])
 
@@ -97,6 +105,9 @@ class _DenseMap:
 
     def get(self, flat: np.ndarray) -> np.ndarray:
         return self.searched.ravel()[flat]
+
+    def box_any(self, row0: int, row1: int, col0: int, col1: int) -> bool:
+        return bool(cut(self.searched, row0, row1, col0, col1).any())
 
     def unsearched_cells(self, grid: "Grid") -> int:
         return int(np.count_nonzero(grid.mission & ~self.searched))
@@ -244,14 +255,15 @@ def _unsearched_box(grid: Grid, known: MapView | _DenseMap, extra: np.ndarray, r
 
 
 def _box_around(grid: Grid, row: int, col: int, radius: int, reach: int) -> tuple[int, int, int, int]:
-    """The cells within `radius` of (col, row) that can be unsearched (the raster's part: nothing
-    beyond it can), with the patch of `reach` around it always inside: (row0, row1, col0, col1)."""
-    rows, cols = grid.mission.shape
+    """The cells within `radius` of (col, row) that can be unsearched (those in the mission's
+    bounding box: nothing beyond it can), with the patch of `reach` around it always inside:
+    (row0, row1, col0, col1)."""
+    row0, row1, col0, col1 = grid.mission_bounds
     return (
-        max(row - radius, min(0, row - reach)),
-        min(row + radius + 1, max(rows, row + reach + 1)),
-        max(col - radius, min(0, col - reach)),
-        min(col + radius + 1, max(cols, col + reach + 1)),
+        max(row - radius, min(row0, row - reach)),
+        min(row + radius + 1, max(row1, row + reach + 1)),
+        max(col - radius, min(col0, col - reach)),
+        min(col + radius + 1, max(col1, col + reach + 1)),
     )
 
 
@@ -260,6 +272,76 @@ def _reader(
 ) -> Callable[[tuple[int, int, int, int]], np.ndarray]:
     """rect -> the unsearched mission cells of the predicted map on it (_unsearched_box)."""
     return lambda rect: _unsearched_box(grid, known, extra, rect)
+
+
+def _searched_any(
+    known: MapView | _DenseMap, extra: np.ndarray, cols: int
+) -> Callable[[tuple[int, int, int, int]], bool]:
+    """rect -> whether any cell of it is searched in the predicted map (`known` or `extra`, flat cells)."""
+
+    def any_in(rect: tuple[int, int, int, int]) -> bool:
+        row0, row1, col0, col1 = rect
+        if known.box_any(row0, row1, col0, col1):
+            return True
+        er, ec = divmod(extra, cols)
+        return bool(((er >= row0) & (er < row1) & (ec >= col0) & (ec < col1)).any())
+
+    return any_in
+
+
+_BLOCK_CELLS = 8  # the side of the squares _territory_empty tests at once (a packed byte's width)
+
+
+def _territory_empty(grid: Grid, known: MapView, row: int, col: int, territory: Territory) -> bool:
+    """Whether no unsearched cell of UAV `known`'s map (published cells not counted) lies in
+    `territory` anywhere (False: maybe one does). Squares of 8 x 8 cells (8 rows of a packed byte)
+    holding an unsearched mission cell, those the territory may reach (Territory.may_hold, asked
+    of squares of 64 x 64 cells first), and their cells one by one: work in the mission's cells
+    / 64 and the territory's border, not in the cells of a box around the UAV."""
+    b = _BLOCK_CELLS
+    row0, row1, col0, col1 = grid.mission_bounds
+    row1 = row0 + -(-(row1 - row0) // b) * b  # whole squares: the rows beyond the raster read as searched
+    byte0, byte1 = col0 // b, -(-col1 // b)
+    unsearched = np.zeros((row1 - row0, byte1 - byte0), dtype=np.uint8)
+    end = min(row1, grid.mission.shape[0])
+    mission = grid.mission_bits[row0:end, byte0:byte1]
+    unsearched[: end - row0] = mission & ~known.maps.bits[known.index, row0:end, byte0:byte1]
+    squares = unsearched.reshape(-1, b, byte1 - byte0)  # (square rows, 8 rows, bytes)
+    holding = squares.any(axis=1)  # (square rows, bytes): the squares with an unsearched cell
+    wide = np.zeros((-(-holding.shape[0] // b) * b, -(-holding.shape[1] // b) * b), dtype=bool)
+    wide[: holding.shape[0], : holding.shape[1]] = holding
+    wide = wide.reshape(wide.shape[0] // b, b, wide.shape[1] // b, b).any(axis=(1, 3))  # squares of 64 x 64
+    rows, bytes_ = np.nonzero(wide)
+    wide[rows, bytes_] = territory.may_hold(row0 + b * b * rows - row, b * (byte0 + b * bytes_) - col, b * b)
+    holding &= np.repeat(np.repeat(wide, b, axis=0), b, axis=1)[: holding.shape[0], : holding.shape[1]]
+    rows, bytes_ = np.nonzero(holding)
+    near = territory.may_hold(row0 + b * rows - row, b * (byte0 + bytes_) - col, b)
+    rows, bytes_ = rows[near], bytes_[near]
+    if not len(rows):
+        return True
+    cells = np.unpackbits(squares[rows, :, bytes_][:, :, None], axis=-1).view(bool)  # (squares, 8 rows, 8 cols)
+    offsets = np.arange(b)
+    cell_rows = (row0 + b * rows - row)[:, None, None] + offsets[None, :, None]
+    cell_cols = (b * (byte0 + bytes_) - col)[:, None, None] + offsets[None, None, :]
+    return not (cells & territory.holds(cell_rows, cell_cols)).any()
+
+
+def _mission_distance_at(grid: Grid, row: int, col: int, reach: int) -> tuple[int, np.ndarray] | None:
+    """(the chessboard distance of (col, row) to the nearest mission cell, those of the
+    (2 reach + 1)^2 cells around it) from Grid.mission_distance; None when the square is not all
+    inside its padded field (or the raster has no mission cell)."""
+    pad = grid.pad_cells
+    r0, c0 = row - reach + pad, col - reach + pad
+    rows, cols = grid.mission.shape
+    if (
+        not grid.n_mission_cells
+        or min(r0, c0) < 0
+        or r0 + 2 * reach >= rows + 2 * pad
+        or c0 + 2 * reach >= cols + 2 * pad
+    ):
+        return None
+    field = grid.mission_distance
+    return int(field[row + pad, col + pad]), field[r0 : r0 + 2 * reach + 1, c0 : c0 + 2 * reach + 1]
 
 
 def _outward_distances(
@@ -271,21 +353,47 @@ def _outward_distances(
     radius: int,
     select: Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None = None,
     first: tuple[tuple[int, int, int, int], np.ndarray] | None = None,
+    searched_any: Callable[[tuple[int, int, int, int]], bool] | None = None,
+    none_anywhere: Callable[[], bool] | None = None,
 ) -> np.ndarray | None:
     """Exact chessboard distances, at the (2 reach + 1)^2 cells around (col, row), to the nearest
     target cell (module docstring): the targets are select(box, rect) of each unsearched box
     read(rect) (default: the box's cells); boxes doubling from `radius` (`first`: the first one,
     already read) until one holds a target, then one box of d0 + 2 reach. None when no cell of the
-    raster is a target."""
+    raster is a target.
+
+    No target is nearer than the nearest mission cell, m0 away (Grid.mission_distance, computed
+    once for the map): the search starts at m0. And when every unsearched cell is a target (no
+    `select`) and `searched_any(rect)` says no cell within m0 + 2 reach is searched, the mission's
+    distances are the answer, read from that field: each cell of the square is within m0 + reach
+    of its nearest mission cell, which is then within m0 + 2 reach of (col, row), so unsearched.
+    A UAV in transit to the mission, far from it, then costs a box test of its packed map (N / 8
+    bytes for N cells) instead of boxes of (2 d0)^2 cells. `none_anywhere()`, asked once the first
+    box holds no target, may tell that no cell is one (True): None at once, not after boxes out to
+    the whole mission (_territory_empty)."""
     pick = (lambda b, _: b) if select is None else select
-    rows, cols = grid.mission.shape
+    mission = _mission_distance_at(grid, row, col, reach)
+    if mission is not None:
+        m0, near = mission
+        if (
+            select is None
+            and searched_any is not None
+            and not searched_any(_box_around(grid, row, col, m0 + 2 * reach, reach))
+        ):
+            return near.astype(np.int32)
+        if m0 > radius:  # no mission cell, so no target, in a smaller box
+            radius, first = m0, None
     if first is None:
         rect = _box_around(grid, row, col, radius, reach)
         first = rect, read(rect)
     rect, box = first[0], pick(first[1], first[0])
     while not box.any():  # outward: boxes doubling until one holds a target
-        if rect[0] <= 0 and rect[2] <= 0 and rect[1] >= rows and rect[3] >= cols:
+        bounds = grid.mission_bounds
+        if rect[0] <= bounds[0] and rect[1] >= bounds[1] and rect[2] <= bounds[2] and rect[3] >= bounds[3]:
             return None
+        if none_anywhere is not None and none_anywhere():
+            return None
+        none_anywhere = None  # asked once
         radius *= 2
         rect = _box_around(grid, row, col, radius, reach)
         box = pick(read(rect), rect)
@@ -338,7 +446,16 @@ def _context(
     unsearched = box[patch]
     distance = None
     if guided:
-        near = _outward_distances(grid, _reader(grid, known, extra), row, col, reach, search, first=(rect, box))
+        near = _outward_distances(
+            grid,
+            _reader(grid, known, extra),
+            row,
+            col,
+            reach,
+            search,
+            first=(rect, box),
+            searched_any=_searched_any(known, extra, grid.mission.shape[1]),
+        )
         if near is None:
             raise AssertionError("unsearched cells counted but none found")
         distance = np.append(near.ravel(), int(grid.distance_max))
@@ -394,12 +511,18 @@ def _territory_context(
     cut from the UAV's predicted map (its map and the published windows `extra`) square by square;
     in its flat landscape the distances come from the outward search guided uses."""
     read = _reader(grid, known, extra)
+    searched_any = _searched_any(known, extra, grid.mission.shape[1])
 
     def around(radius: int) -> np.ndarray:
         return read((row - radius, row + radius + 1, col - radius, col + radius + 1))
 
     def nearest(reach: int, select: Callable[[np.ndarray, tuple[int, int, int, int]], np.ndarray] | None):
-        return _outward_distances(grid, read, row, col, reach, reach, select)
+        none_anywhere = None
+        if isinstance(select, Territory) and isinstance(known, MapView):
+            none_anywhere = partial(_territory_empty, grid, known, row, col, select)
+        return _outward_distances(
+            grid, read, row, col, reach, reach, select, searched_any=searched_any, none_anywhere=none_anywhere
+        )
 
     territory = territory_context(
         around, col, row, others, cfg, grid, unsearched_left=known.unsearched_cells(grid) > len(extra), nearest=nearest
