@@ -68,8 +68,9 @@ def serve_swarm(map_path: str, n_uavs: int, stages: int, seed: int, spinners: in
             while proc.poll() is None:
                 for pid in [proc.pid, *_children(proc.pid)]:
                     sample = _proc_sample(pid)
-                    if sample is not None:
-                        samples[pid] = sample
+                    if sample is not None:  # the largest seen: an exiting process reads as 0 kB
+                        old = samples.get(pid, (0.0, 0))
+                        samples[pid] = (max(old[0], sample[0]), max(old[1], sample[1]))
                 time.sleep(0.1)
             wall_s = time.monotonic() - t0
             err = proc.stderr.read() if proc.stderr else ""

@@ -121,6 +121,10 @@ class ClockFile:
         """The slowest live slot's time (the last one's when none is live)."""
         return min((self.slot_s(k) for k in self.live), default=self.slot_s(self.slots - 1))
 
+    def slowest(self) -> int:
+        """The live slot that holds serve's time (the last slot when none is live)."""
+        return min(self.live, key=self.slot_s, default=self.slots - 1)
+
     def drop(self, slot: int) -> None:
         """Slot `slot`'s process is gone: serve's time no longer waits for it."""
         self.live.discard(slot)

@@ -189,7 +189,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=d.sim_rate_hz,
         help="simulation steps per simulated second (default %(default)s)",
     )
-    p.add_argument("--speedup", type=float, default=d.speedup, help="simulated time / wall time (default %(default)s)")
+    p.add_argument(
+        "--speedup",
+        type=float,
+        default=d.speedup,
+        help="simulated time / wall time, a ceiling: a machine that cannot keep up slows the clock (default %(default)s)",
+    )
     p.add_argument(
         "--position-rate-hz",
         type=float,
@@ -213,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--mission-item-timeout-s",
         type=float,
         default=1.5,
-        help="mission upload: wait per item before re-requesting, wall s (default %(default)s)",
+        help="mission upload: wait per item before re-requesting, s of paced time (wall time while the machine "
+        "keeps up: decsmu_base.clock) (default %(default)s)",
     )
     p.add_argument(
         "--mission-retries",

@@ -1,11 +1,12 @@
-"""The vehicle without its socket (sans-IO, as mission_io's MissionServer): messages and the wall
-clock go in, the messages to send come out, each with the addresses it goes to.
+"""The vehicle without its socket (sans-IO, as mission_io's MissionServer): messages and the time go
+in (the socket loop's paced time, decsmu_base.clock: wall time while the machine keeps up), the
+messages to send come out, each with the addresses it goes to.
 
     core = VehicleCore(config, now_s=time.monotonic())
     core.receive(datagram, now_s, source) / core.handle(msg, now_s, source) -> [Outgoing]
     core.start(now_s); then core.tick(now_s) -> [Outgoing] whenever now_s >= core.next_tick_s()
 
-`tick` flies the simulation steps due (simulated time = speedup * wall time since `start`, in fixed
+`tick` flies the simulation steps due (simulated time = speedup * (paced) time since `start`, in fixed
 steps of 1 / sim_rate_hz), sends the telemetry due, and runs the mission and parameter protocols'
 timers. Nothing here reads a clock or touches a socket (sim_vehicle.vehicle does).
 

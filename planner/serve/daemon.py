@@ -413,9 +413,14 @@ class Daemon:
             self._check_stop()
             now = self.now()
             if self.clock is not None and self.clock.stalled_s() > CLOCK_STALL_S:
+                # A process stopped or hung holds paced time still, so its silence would never count:
+                # its vehicles are lost, and the others' time runs on without it.
                 stalled = f"its simulation clock has not moved for {self.clock.stalled_s():.0f} s of wall time"
-                for v in self.fleet.vehicles:  # stopped or hung: paced time stands still, its silence never counts
-                    self._apply(self.scheduler.vehicle_lost(v.index, stalled, now))
+                slot = self.clock.shared.slowest()
+                self.clock.shared.drop(slot)
+                for v in self.fleet.vehicles:
+                    if v.clock_slot == slot:
+                        self._apply(self.scheduler.vehicle_lost(v.index, stalled, now))
                 self._check_liveness(now)
             if now >= next_beat:
                 self.fleet.heartbeat()

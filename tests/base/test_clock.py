@@ -61,6 +61,7 @@ def test_lockstep_holds_the_vehicles_within_slack_of_the_follower_and_never_goes
         wall.t += 0.01
         assert vehicles[0].now() == pytest.approx(0.135)
         assert follower.now() == pytest.approx(0.125)  # the slowest live slot is serve's time
+        assert shared.slowest() == 1
         shared.drop(1)
         assert follower.now() == pytest.approx(0.135)
         wall.t += 40.0

@@ -141,14 +141,11 @@ def test_one_swarm_from_two_fleet_processes_standing_in_for_two_hosts(tmp_path):
         assert fleet.stderr.read().count("stopped after") == 3
 
 
-def test_a_vehicle_process_stopped_for_good_is_lost_by_its_clock_not_waited_for(tmp_path, monkeypatch):
-    import pytest
-
+def test_a_vehicle_process_stopped_for_good_is_lost_by_its_clock_and_the_others_fly_on(tmp_path, monkeypatch):
     import planner.serve.daemon
-    from planner.errors import PlannerError
 
     monkeypatch.setattr(planner.serve.daemon, "CLOCK_STALL_S", 1.0)
-    cfg = PlannerConfig(stages=20, n_uavs=2)
+    cfg = PlannerConfig(stages=8, n_uavs=2, vehicles_per_process=1)
     daemon = None
     messages, stopped = [], []
 
@@ -158,7 +155,8 @@ def test_a_vehicle_process_stopped_for_good_is_lost_by_its_clock_not_waited_for(
             os.kill(daemon.fleet.vehicles[0].process.pid, signal.SIGSTOP)  # never continued: fleet.close kills it
 
     daemon = Daemon(ISLAND, cfg, log_path=tmp_path / "gone.mcap", on_status=on_status, on_message=messages.append)
-    with pytest.raises(PlannerError, match="every vehicle is lost"):
-        daemon.run()
-    assert any("its simulation clock has not moved for" in m for m in messages), messages
+    result = daemon.run()
+    assert result.vehicles_lost_sysids == [1]
+    assert any("sysid 1) lost: its simulation clock has not moved for" in m for m in messages), messages
+    assert len(result.coverage_per_stage) == 8  # the other flew every stage, on a clock no longer held
     assert all(v.process.exit_code is not None for v in daemon.fleet.vehicles)  # stopped, not left behind
