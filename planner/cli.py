@@ -381,6 +381,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     print(
         f"gaps            median {np.median(gaps):.2f} s, max {gaps.max():.2f} s (simulated) between a stage's last waypoint and the next"
     )
+    if result.effective_speedup is not None:
+        print(
+            f"speed-up        {result.effective_speedup:.0f}x reached of {result.speedup:.0f}x (its own vehicles "
+            "in lockstep with serve: a machine that cannot keep up slows them)"
+        )
     if result.vehicles_lost:
         rejoined = f", {result.vehicles_rejoined} rejoined" if result.vehicles_rejoined else ""
         print(
@@ -411,13 +416,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 130 if result.interrupted else 0
 
 
-
-
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from planner.study.sweep import sweep_main
 
     return sweep_main(args)
-
 
 
 def _cmd_keygen(args: argparse.Namespace) -> int:
@@ -560,7 +562,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     keygen.add_argument("--force", action="store_true", help="overwrite FILE if it exists (default: refuse)")
     keygen.set_defaults(func=_cmd_keygen)
-
 
     sw = sub.add_parser(
         "sweep", help="the paper's Fig. 6: coverage and turns over NU x H x seeds, to a CSV (resumable), table, plots"

@@ -30,6 +30,9 @@ __all__ = ["Swarm"]
 # Between the vehicles' turns the sockets are read every this many vehicles, so a frame waits for
 # at most that many vehicles' simulation steps, not all of them (a reply's delay in paced time).
 POLL_EVERY = 8
+# The longest sleep: a stop signal's handler only sets a flag, and select is resumed after it (PEP 475),
+# so the loop must look at the flag again soon even when nothing is due (waiting for a ground station).
+MAX_WAIT_S = 0.2
 
 
 class Swarm:
@@ -72,8 +75,8 @@ class Swarm:
                     ):  # what came meanwhile is answered at this time, not a turn later
                         for key, _ in selector.select(0):
                             key.data._receive(now)
-                wait = min(clock.wait_s(due, min_s=MIN_WAKE_S), max(0.0, wall_end - time.monotonic()))
-                ready = selector.select(None if math.isinf(wait) else wait)
+                wait = min(clock.wait_s(due, min_s=MIN_WAKE_S), max(0.0, wall_end - time.monotonic()), MAX_WAIT_S)
+                ready = selector.select(wait)
                 if ready:
                     now = clock.now()
                     for key, _ in ready:

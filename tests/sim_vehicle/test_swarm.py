@@ -100,3 +100,12 @@ def test_serve_s_clock_holds_its_vehicles_while_serve_does_not_look():
         if swarm is not None:
             assert "in lockstep with" in swarm.stop()
         shared.unlink()
+
+
+def test_sigterm_stops_a_swarm_still_waiting_for_its_ground_station():
+    # nothing is due while it waits (--wait-for-gcs, no --out): the stop must not wait for a datagram
+    swarm = spawn_swarm([dict(sysid=1), dict(sysid=2)], extra_args=["--wait-for-gcs"])
+    time.sleep(0.3)
+    swarm.process.terminate()
+    swarm.process.wait(5)  # TimeoutExpired: it slept through the signal
+    assert swarm.exit_code == 0 and swarm.stop().count("stopped after") == 2
