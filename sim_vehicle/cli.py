@@ -38,7 +38,7 @@ from mission_io.errors import MissionIoError
 from sim_vehicle.config import CONVENTIONS, DEFAULT_PORT_BASE, GCS_WRITES, PORT_STRIDE, PREARM_S, STARTS, VehicleConfig
 from sim_vehicle.errors import SimVehicleError
 from sim_vehicle.swarm import Swarm
-from sim_vehicle.vehicle import SimVehicle, main_loop
+from sim_vehicle.vehicle import SimVehicle
 
 __all__ = ["build_parser", "config_from_args", "main"]
 
@@ -445,30 +445,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         pass  # nobody reads stdout (closed): the vehicles fly on regardless
     c = vehicles[0].config
     if len(vehicles) == 1:
-        where = f"{c.lat_deg:.7f}, {c.lon_deg:.7f} heading {c.heading_deg:g} deg, {vehicles[0].where()}"
         print(
-            f"{PROG}: sysid {c.sysid} at {where}, speedup {c.speedup:g}"
+            f"{PROG}: sysid {c.sysid} at {c.lat_deg:.7f}, {c.lon_deg:.7f} heading {c.heading_deg:g} deg, "
+            f"{vehicles[0].where()}, speedup {c.speedup:g}"
             + (f", start {c.start}, {c.conventions} conventions" if c.autopilot_life else ""),
             file=sys.stderr,
             flush=True,
         )
-        main_loop(vehicles[0])
-        return 0
-    print(
-        f"{PROG}: {len(vehicles)} vehicles, sysid {c.sysid}-{vehicles[-1].config.sysid}, UDP {c.host} ports "
-        + (f"{c.port}+{PORT_STRIDE}k" if c.port else "of the OS's choice")
-        + f", speedup {c.speedup:g} (a ceiling)"
-        + (", in lockstep with " + args.clock if args.clock else ""),
-        file=sys.stderr,
-        flush=True,
-    )
+    else:
+        print(
+            f"{PROG}: {len(vehicles)} vehicles, sysid {c.sysid}-{vehicles[-1].config.sysid}, UDP {c.host} ports "
+            + (f"{c.port}+{PORT_STRIDE}k" if c.port else "of the OS's choice")
+            + f", speedup {c.speedup:g} (a ceiling)"
+            + (", in lockstep with " + args.clock if args.clock else ""),
+            file=sys.stderr,
+            flush=True,
+        )
     swarm = Swarm(vehicles, clock, duration_s=c.duration_s)
     signal.signal(signal.SIGTERM, swarm.stop)
     signal.signal(signal.SIGINT, swarm.stop)
     swarm.run()
     for vehicle in vehicles:
         print(vehicle.summary(), file=sys.stderr, flush=True)
-    print(f"{PROG}: paced time ran at {clock.speedup_ratio():.3f} of the wall clock", file=sys.stderr, flush=True)
+    if len(vehicles) > 1:
+        print(f"{PROG}: paced time ran at {clock.speedup_ratio():.3f} of the wall clock", file=sys.stderr, flush=True)
     return 0
 
 

@@ -70,9 +70,7 @@ class Swarm:
                     if v.due_s() <= now:
                         v.service(now)
                     due = min(due, v.due_s())
-                    if (
-                        k % POLL_EVERY == POLL_EVERY - 1
-                    ):  # what came meanwhile is answered at this time, not a turn later
+                    if k % POLL_EVERY == POLL_EVERY - 1:  # what came meanwhile is answered now, not a turn later
                         for key, _ in selector.select(0):
                             key.data._receive(now)
                 wait = min(clock.wait_s(due, min_s=MIN_WAKE_S), max(0.0, wall_end - time.monotonic()), MAX_WAIT_S)

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import errno
 import math
-import signal
 import socket
 import sys
 import time
@@ -84,7 +83,6 @@ __all__ = [
     "Orbit",
     "SimVehicle",
     "VehicleConfig",
-    "main_loop",
     "position_message",
 ]
 
@@ -391,14 +389,3 @@ class SimVehicle:
 
     def statustext(self, text: str, severity: int = mavlink2.MAV_SEVERITY_INFO) -> mavlink2.MAVLink_message:
         return statustext(text, severity)
-
-
-def install_signal_handlers(vehicle: SimVehicle) -> None:
-    signal.signal(signal.SIGTERM, vehicle.stop)
-    signal.signal(signal.SIGINT, vehicle.stop)
-
-
-def main_loop(vehicle: SimVehicle) -> None:
-    install_signal_handlers(vehicle)
-    vehicle.run()
-    print(vehicle.summary(), file=sys.stderr, flush=True)

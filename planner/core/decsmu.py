@@ -46,7 +46,7 @@ from planner.core.fitness import PlanContext, score_paths
 from planner.core.fitness.territory import Territory, TerritoryContext, territory_context
 from planner.core.fusion import PackedMaps, comm_matrix, unique_cells
 from planner.core.grid import Grid, cut, cut_patch
-from planner.core.motion import fly, straight_positions, window_cells, window_offsets
+from planner.core.motion import fly, straight_positions, window_cells, window_pairs
 from planner.core.paths import (
     INDEX_MAX_HORIZON_STEPS,
     all_sequences,
@@ -207,17 +207,12 @@ def initial_state(grid: Grid, starts: np.ndarray, cfg: PlannerConfig) -> SwarmSt
 
 def _flown_cells(grid: Grid, flown_positions, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
     """(uav, flat cell) of every mission cell in the windows each UAV flew (pairs may repeat)."""
-    offsets = window_offsets(cfg.view_radius_cells)
     lengths = [len(cells) for cells in flown_positions]
     if not sum(lengths):
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     positions = np.concatenate([np.asarray(c, dtype=np.int64).reshape(-1, 2) for c in flown_positions])
-    uavs = np.repeat(np.repeat(np.arange(len(lengths)), lengths), len(offsets))
-    cells = (positions[:, None, :] + offsets[None]).reshape(-1, 2)
-    rows, cols = grid.mission.shape
-    keep = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
-    keep[keep] = grid.mission[cells[keep, 1], cells[keep, 0]]
-    return uavs[keep], cells[keep, 1] * cols + cells[keep, 0]
+    owners = np.repeat(np.arange(len(lengths)), lengths)
+    return window_pairs(grid.mission, owners, positions, cfg.view_radius_cells)
 
 
 _FAR = 2**29  # beyond any distance (int32): a row of a box with no unsearched cell

@@ -13,7 +13,15 @@ import numpy as np
 
 from decsmu_base.headings import HEADING_STEPS
 
-__all__ = ["HEADING_VECTORS", "fly", "mark_windows", "straight_positions", "window_cells", "window_offsets"]
+__all__ = [
+    "HEADING_VECTORS",
+    "fly",
+    "mark_windows",
+    "straight_positions",
+    "window_cells",
+    "window_offsets",
+    "window_pairs",
+]
 
 # (dcol, drow) per heading: E, NE, N, NW, W, SW, S, SE (north is row - 1).
 HEADING_VECTORS = np.array(HEADING_STEPS, dtype=np.int64)
@@ -51,6 +59,20 @@ def mark_windows(searched: np.ndarray, mission: np.ndarray, positions: np.ndarra
     inside = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
     c, r = cells[inside, 0], cells[inside, 1]
     searched[r, c] |= mission[r, c]
+
+
+def window_pairs(
+    mission: np.ndarray, owners: np.ndarray, positions: np.ndarray, radius_cells: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(owner, flat cell) of every mission cell in the window around positions[k] (k, 2), owned by
+    owners[k] (a UAV index): what Eq. 5 marks in each owner's map (pairs may repeat)."""
+    offsets = window_offsets(radius_cells)
+    cells = (np.asarray(positions, dtype=np.int64).reshape(-1, 1, 2) + offsets[None]).reshape(-1, 2)
+    owned = np.repeat(np.asarray(owners, dtype=np.int64), len(offsets))
+    rows, cols = mission.shape
+    keep = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
+    keep[keep] = mission[cells[keep, 1], cells[keep, 0]]
+    return owned[keep], cells[keep, 1] * cols + cells[keep, 0]
 
 
 def window_cells(mission: np.ndarray, positions: np.ndarray, radius_cells: int) -> np.ndarray:

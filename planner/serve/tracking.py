@@ -35,7 +35,7 @@ from mission_io.link import mavlink2
 from planner.config import PlannerConfig
 from planner.core.decsmu import Grid, MapView, UavPlan, UnpackedMaps, covered_fraction
 from planner.core.fusion import PackedMaps
-from planner.core.motion import window_offsets
+from planner.core.motion import window_pairs
 from planner.serve.actions import Action, Record, Say
 from planner.serve.plausibility import PositionGate, mission_distance_m, progress_refusal
 
@@ -324,14 +324,7 @@ class VehicleTracker:
             return
         queued = np.array(self._unmarked, dtype=np.int64).reshape(-1, 3)
         self._unmarked = array("q")
-        offsets = window_offsets(self.cfg.view_radius_cells)
-        cells = (queued[:, None, 1:] + offsets[None]).reshape(-1, 2)
-        uavs = np.repeat(queued[:, 0], len(offsets))
-        mission = self.grid.mission
-        rows, cols = mission.shape
-        keep = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
-        keep[keep] = mission[cells[keep, 1], cells[keep, 0]]
-        flat, uavs = cells[keep, 1] * cols + cells[keep, 0], uavs[keep]
+        uavs, flat = window_pairs(self.grid.mission, queued[:, 0], queued[:, 1:], self.cfg.view_radius_cells)
         self._covered.reshape(-1)[flat] = True
         own = uavs >= 0
         self._maps.mark(uavs[own], flat[own])
