@@ -218,20 +218,32 @@ def test_an_arduplane_flown_up_by_its_operator_is_taken_over_in_the_air(arduplan
 
 
 def test_two_arduplanes_through_a_lossy_radio_take_off_and_fly_every_stage(arduplanes, tmp_path):
-    """10 % of the datagrams lost each way between the autopilots and serve (one proxy: the planes
-    send to it, it forwards to serve's port); ArduPlane's protocol timers run at its own speed-up."""
+    """10 % of the datagrams lost each way between each autopilot and serve: a radio per plane (a
+    proxy each: its plane sends to it, it forwards to serve's port, serve answers each sysid
+    through the proxy it heard it from); ArduPlane's protocol timers run at its own speed-up.
+
+    One proxy for both planes would be a different link: it sends what serve says back to the last
+    plane it heard, so half of each plane's replies would go to the other plane."""
+    from contextlib import ExitStack
+
     from mission_io.proxy import Impairment, LossyProxy
 
     port = _free_port()
-    with LossyProxy(("127.0.0.1", port), impairment=Impairment(drop=0.1), seed=3) as proxy:
-        arduplanes(_homes(2), gcs_port=proxy.port, speedup=SPEEDUP)
+    with ExitStack() as radios:
+        proxies = [
+            radios.enter_context(LossyProxy(("127.0.0.1", port), impairment=Impairment(drop=0.1), seed=3 + i))
+            for i in range(2)
+        ]
+        for i, (home, proxy) in enumerate(zip(_homes(2), proxies, strict=True)):
+            arduplanes([home], gcs_port=proxy.port, speedup=SPEEDUP, first_sysid=i + 1)
         _, flown = _serve(
             tmp_path,
             ["--uavs", "2", "--vehicle", f"udpin:127.0.0.1:{port}", "--speedup", str(SPEEDUP), "--stages", "4", "--takeoff",
              "-v"],
         )  # fmt: skip
         assert len(flown["coverage_per_stage"]) == 4
-        assert proxy.stats.up.dropped > 0 and proxy.stats.down.dropped > 0
+        for proxy in proxies:
+            assert proxy.stats.up.dropped > 0 and proxy.stats.down.dropped > 0
         state = _listen(port, [1, 2], seconds=30.0)
     for sysid, s in state.items():
         assert s["hb"].base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED and s["hb"].custom_mode == ARDUPLANE_AUTO
