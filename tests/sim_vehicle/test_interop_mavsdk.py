@@ -112,3 +112,52 @@ def test_mavsdk_mission_raw_upload_download_identical_then_clear(station):
     assert [_fields(d) for d in downloaded] == [_fields(i) for i in items]
     mission_raw.clear_mission()
     assert mission_raw.download_mission() == []
+
+
+def test_mavsdk_flies_one_vehicle_of_a_swarm_process_through_a_lossy_radio():
+    """`sim_vehicle --count 3`: MAVSDK, through a radio losing 10 % each way, talks to vehicle 2
+    on its own port as to a lone vehicle (its sysid, its position, a mission round trip), and
+    vehicles 1 and 3, which share the process, hold no mission of it."""
+    from mission_io.client import MissionClient
+    from mission_io.link import Link
+    from mission_io.proxy import Impairment, LossyProxy
+    from sim_vehicle.launch import spawn_swarm
+
+    starts = {s: (START_LAT, START_LON + 0.02 * (s - 2)) for s in (1, 2, 3)}
+    swarm = spawn_swarm(
+        [{"sysid": s, "lat_deg": lat, "lon_deg": lon, "heading_deg": 90.0} for s, (lat, lon) in starts.items()],
+        speedup=5.0,
+    )
+    gcs = None
+    try:
+        assert sorted(swarm.addresses) == [1, 2, 3] and len({p for _, p in swarm.addresses.values()}) == 3
+        with LossyProxy(swarm.addresses[2], impairment=Impairment(drop=0.1), seed=11) as proxy:
+            gcs = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+            assert int(gcs.add_any_connection(f"udpout://127.0.0.1:{proxy.port}")) == 0
+            system = gcs.first_autopilot(15.0)
+            assert system is not None, "MAVSDK did not discover vehicle 2 of the swarm"
+            assert system.get_system_id() == 2
+            telemetry = Telemetry(system)
+            end = time.monotonic() + 10.0
+            p = telemetry.position()
+            while p.latitude_deg != p.latitude_deg and time.monotonic() < end:  # NaN until the first one
+                time.sleep(0.1)
+                p = telemetry.position()
+            # it orbits its own start (within 2 turn radii at serve's 45 deg/s, plus a margin), not another's
+            here = Georef(*starts[2], 1.0).latlon_to_xy_m(p.latitude_deg, p.longitude_deg)
+            assert math.hypot(*here) < 300.0, here
+            mission_raw = MissionRaw(system)
+            georef = Georef(START_LAT + 0.01, START_LON, 800.0, 120.0)
+            items = [_raw(it) for it in path_to_items([(0, 0), (1, 1), (2, 2), (3, 2), (4, 2)], georef)]
+            mission_raw.upload_mission(items)
+            assert [_fields(d) for d in mission_raw.download_mission()] == [_fields(i) for i in items]
+            assert proxy.stats.up.dropped + proxy.stats.down.dropped > 0
+        for sysid in (1, 3):
+            host, port = swarm.addresses[sysid]
+            with Link(f"udpout:{host}:{port}") as link:
+                assert link.wait_heartbeat(sysid, 10.0) is not None
+                assert MissionClient(link, sysid).download() == []
+    finally:
+        if gcs is not None:
+            gcs.destroy()
+        swarm.stop()
