@@ -20,7 +20,9 @@ serve times them on the wall clock, as the MAVLink spec says.
 
 Serve's vehicles may run in several processes (`planner serve`'s `vehicles_per_process`): each
 advances its own slot of the file, and serve's time is the slowest live slot's (a process that
-exits is dropped). The file is little-endian int64s: a magic number, slack (ns), serve's last
+exits is dropped). The file has no name: serve creates it, removes its name at once and passes
+its open descriptor to the vehicle processes it starts (``--clock /dev/fd/N``), so a serve killed
+at any moment leaves nothing behind. The file is little-endian int64s: a magic number, slack (ns), serve's last
 reading (ns; -1 before serve follows), the number of slots, then each slot's time (ns). Each
 is written whole, by one side only.
 """
@@ -60,29 +62,33 @@ class ClockError(BaseError):
 class ClockFile:
     """The shared lockstep clock (module docstring): created by the follower (serve), opened by the vehicles."""
 
-    def __init__(self, path: Path, fd: int, size: int) -> None:
+    def __init__(self, path: Path, fd: int, size: int, *, keep_fd: bool = False) -> None:
         self.path = path
+        self.fd: int | None = fd if keep_fd else None  # held open for children to inherit (`create`)
         try:
             self._map = mmap.mmap(fd, size)
         finally:
-            os.close(fd)
+            if not keep_fd:
+                os.close(fd)
         self.slots = self._read(_SLOTS)
         self.live = set(range(self.slots))  # the slots serve's time is the minimum of (`drop`)
 
     @classmethod
     def create(cls, slack_s: float, slots: int = 1) -> ClockFile:
-        """A new clock file of `slots` vehicle processes (created exclusively, in /dev/shm where there is one)."""
+        """A new clock file of `slots` vehicle processes, without a name: created exclusively (in
+        /dev/shm where there is one) and unlinked at once. `fd` stays open until `release()`: a
+        child given it (Popen's ``pass_fds``) opens the file as `path`, ``/dev/fd/<fd>``."""
         shm = "/dev/shm"
         directory = shm if os.path.isdir(shm) and os.access(shm, os.W_OK) else None
         fd, name = tempfile.mkstemp(prefix="decsmu-clock-", dir=directory)
+        os.unlink(name)
         data = struct.pack(_HEADER, _MAGIC, int(slack_s * 1e9), _NOT_FOLLOWED, slots) + bytes(8 * slots)
         try:
             os.write(fd, data)
         except OSError:
             os.close(fd)
-            os.unlink(name)
             raise
-        return cls(Path(name), fd, len(data))
+        return cls(Path(f"/dev/fd/{fd}"), fd, len(data), keep_fd=True)
 
     @classmethod
     def open(cls, path: str | Path) -> ClockFile:
@@ -138,11 +144,14 @@ class ClockFile:
     def follower_s(self, value: float) -> None:
         self._write(2, int(value * 1e9))
 
-    def unlink(self) -> None:
-        """Remove the file's name (both sides keep their mapping)."""
-        self.path.unlink(missing_ok=True)
+    def release(self) -> None:
+        """Close the descriptor `create` kept for the children (every side keeps its mapping)."""
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
 
     def close(self) -> None:
+        self.release()
         self._map.close()
 
 

@@ -98,8 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--clock",
         default=None,
         metavar="FILE",
-        help="run in lockstep with the planner that made this clock file (planner serve's own vehicles; "
-        "decsmu_base.clock); default: a clock of its own, which slows down when the CPU cannot keep up",
+        help="run in lockstep with the planner that made this clock file (planner serve's own vehicles, "
+        "given /dev/fd/N of an inherited descriptor; decsmu_base.clock); default: a clock of its own, which slows down when the CPU cannot keep up",
     )
     p.add_argument(
         "--clock-slot", type=int, default=0, help="this process's slot in --clock's file (default %(default)s)"

@@ -46,6 +46,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import IO, Any
 
+from decsmu_base.clock import ClockFile
 from sim_vehicle.errors import SimVehicleError
 
 __all__ = [
@@ -334,14 +335,14 @@ def spawn_swarm(
     speedup: float = 1.0,
     extra_args: Sequence[str] = (),
     host: str = "127.0.0.1",
-    clock_path: str | None = None,
+    clock: ClockFile | None = None,
     clock_slot: int = 0,
     wait: bool = True,
     ready_timeout_s: float = DEFAULT_READY_TIMEOUT_S,
 ) -> VehicleProcess:
     """One ``sim_vehicle --count len(specs)`` for specs of consecutive sysids (keys sysid, lat_deg,
-    lon_deg, heading_deg, uid), each on a port of the OS's choice; on `clock_path`'s lockstep clock
-    (slot `clock_slot`) if given. Raises VehicleStartError as spawn_vehicle."""
+    lon_deg, heading_deg, uid), each on a port of the OS's choice; on the lockstep `clock` (slot
+    `clock_slot`; the process inherits its descriptor) if given. Raises VehicleStartError as spawn_vehicle."""
     first = int(specs[0]["sysid"])
     if [int(spec["sysid"]) for spec in specs] != list(range(first, first + len(specs))):
         raise ValueError("spawn_swarm: the sysids must be consecutive")
@@ -363,11 +364,17 @@ def spawn_swarm(
         "--starts",
         "-",
     ]
-    if clock_path is not None:
-        args += ["--clock", clock_path, "--clock-slot", str(clock_slot)]
+    pass_fds: tuple[int, ...] = ()
+    if clock is not None:
+        if clock.fd is None:
+            raise ValueError("spawn_swarm: the clock's descriptor was released (ClockFile.create's, before release())")
+        args += ["--clock", str(clock.path), "--clock-slot", str(clock_slot)]
+        pass_fds = (clock.fd,)
     args += list(extra_args)
     stderr_file = tempfile.TemporaryFile()
-    process = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr_file, text=True)
+    process = subprocess.Popen(
+        args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr_file, text=True, pass_fds=pass_fds
+    )
     vehicle = VehicleProcess(process, first, 0, host, count=len(specs), stderr_file=stderr_file)
     try:
         assert process.stdin is not None

@@ -279,10 +279,10 @@ class Daemon:
                         signing_key=self.signing_key,
                     ),
                     per_process=self.cfg.vehicles_per_process,
-                    clock_path=str(shared.path),
+                    clock=shared,
                 )
             finally:
-                shared.unlink()  # opened by every process that started (or none did): the name is not needed
+                shared.release()  # inherited by every process that started (or none did)
             self.clock = FollowerClock(shared)
             self.result.clock = "lockstep"
         position_interval_s = (

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from decsmu_base.clock import ClockFile
 from decsmu_base.flight import MAX_TELEMETRY_WALL_HZ
 from decsmu_base.georef import Georef
 from decsmu_base.headings import heading_to_compass_deg
@@ -184,11 +185,11 @@ class Fleet:
         speedup: float,
         extra_args: Sequence[str],
         per_process: int,
-        clock_path: str | None = None,
+        clock: ClockFile | None = None,
     ) -> None:
         """Start the vehicles of `specs` (sysid, lat_deg, lon_deg, heading_deg) in sim_vehicle
         processes of at most `per_process` each, all at once (each binds ports of the OS's choice),
-        process k on slot k of the clock file `clock_path`."""
+        process k on slot k of the lockstep `clock`."""
         from sim_vehicle.launch import VehicleStartError, spawn_swarm
 
         rng = random.SystemRandom()
@@ -202,7 +203,7 @@ class Fleet:
                         group,
                         speedup=speedup,
                         extra_args=extra_args,
-                        clock_path=clock_path,
+                        clock=clock,
                         clock_slot=slot,
                         wait=False,
                     )

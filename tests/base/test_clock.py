@@ -67,8 +67,7 @@ def test_lockstep_holds_the_vehicles_within_slack_of_the_follower_and_never_goes
         wall.t += 40.0
         assert follower.stalled_s() == pytest.approx(40.0)
     finally:
-        shared.unlink()
-    assert not shared.path.exists()
+        shared.close()
 
 
 def test_a_file_that_is_not_a_clock_is_refused_by_name(tmp_path):
@@ -82,6 +81,8 @@ def test_a_file_that_is_not_a_clock_is_refused_by_name(tmp_path):
     try:
         with pytest.raises(ClockError, match="slot 3"):
             SimClock(shared=shared, slot=3)
-        assert oct(os.stat(shared.path).st_mode & 0o777) == "0o600"  # mkstemp's: only its owner
+        assert oct(os.fstat(shared.fd).st_mode & 0o777) == "0o600"  # mkstemp's: only its owner
+        # no name: a serve killed while its vehicles start leaves nothing in /dev/shm
+        assert os.fstat(shared.fd).st_nlink == 0 and str(shared.path) == f"/dev/fd/{shared.fd}"
     finally:
-        shared.unlink()
+        shared.close()

@@ -83,7 +83,7 @@ def test_serve_s_clock_holds_its_vehicles_while_serve_does_not_look():
         swarm = spawn_swarm(
             [dict(sysid=1, lat_deg=LAT, lon_deg=LON), dict(sysid=2, lat_deg=LAT, lon_deg=LON + 0.01)],
             speedup=20.0,
-            clock_path=str(shared.path),
+            clock=shared,
         )
         follower = FollowerClock(shared)
         time.sleep(0.5)  # free running until serve first looks
@@ -99,7 +99,7 @@ def test_serve_s_clock_holds_its_vehicles_while_serve_does_not_look():
     finally:
         if swarm is not None:
             assert "in lockstep with" in swarm.stop()
-        shared.unlink()
+        shared.close()
 
 
 def test_sigterm_stops_a_swarm_still_waiting_for_its_ground_station():
