@@ -72,14 +72,22 @@ def test_mavproxy_wp_load_of_our_wpl_then_wp_list_shows_the_same_items(tmp_path)
         vehicle.stop()
 
 
-def _wp_load_then_list(child, wpl: Path, count: int) -> None:
-    """MAVProxy `wp load` of a WPL file (all items sent, ACCEPTED), then `wp list` asks for them all."""
+def _wp_load_then_list(child, wpl: Path, count: int, list_tries: int = 1) -> None:
+    """MAVProxy `wp load` of a WPL file (all items sent, ACCEPTED), then `wp list` asks for them all.
+
+    MAVProxy re-requests missing items but not a MISSION_COUNT lost on the way back: on a lossy
+    link `wp list` is typed again after 3 s, as its user would (`list_tries` times at most)."""
     child.sendline(f"wp load {wpl}")
     child.expect(r"Sent all (\d+) waypoints")
     assert int(child.match.group(1)) == count
     child.expect("ACCEPTED")
-    child.sendline("wp list")
-    child.expect(r"Requesting (\d+) waypoints")
+    for _ in range(list_tries - 1):
+        child.sendline("wp list")
+        if child.expect([r"Requesting (\d+) waypoints", pexpect.TIMEOUT], timeout=3.0) == 0:
+            break
+    else:
+        child.sendline("wp list")
+        child.expect(r"Requesting (\d+) waypoints")
     assert int(child.match.group(1)) == count
 
 
@@ -125,3 +133,37 @@ def test_mavproxy_with_the_fleet_passphrase_flies_a_signed_vehicle_and_without_i
         child.close(force=True)
         summary = vehicle.stop()
     assert "signing refused" in summary and "0 unsigned" not in summary, summary
+
+
+def test_mavproxy_loads_a_mission_into_one_vehicle_of_a_swarm_process_through_a_lossy_radio(tmp_path):
+    """`sim_vehicle --count 3`: MAVProxy, through a radio losing 5 % each way, sees vehicle 3 on its
+    own port as a lone vehicle and loads our WPL into it; vehicle 1, in the same process, keeps none."""
+    from mission_io.proxy import Impairment, LossyProxy
+    from sim_vehicle.launch import spawn_swarm
+
+    mavproxy = _mavproxy()
+    items = path_to_items(PATH, OAHU)
+    wpl = tmp_path / "stage.waypoints"
+    write_wpl(wpl, items)
+    swarm = spawn_swarm(
+        [dict(sysid=s, lat_deg=21.5, lon_deg=-158.0 + 0.02 * s, heading_deg=90.0) for s in (1, 2, 3)], speedup=5.0
+    )
+    try:
+        with LossyProxy(swarm.addresses[3], impairment=Impairment(drop=0.05), seed=7) as proxy:
+            child = _mavproxy_on(mavproxy, proxy.port, tmp_path)
+            try:
+                child.expect("online system 3")
+                child.expect(r"Received \d+ parameters")
+                _wp_load_then_list(child, wpl, len(items), list_tries=5)
+                child.sendline("exit")
+            finally:
+                child.close(force=True)
+            assert proxy.stats.up.dropped + proxy.stats.down.dropped > 0
+        for sysid, expected in ((3, len(items)), (1, 0)):
+            with Link("udpout:%s:%d" % swarm.addresses[sysid]) as link:
+                assert link.wait_heartbeat(sysid, 10.0) is not None
+                held = MissionClient(link, sysid).download()
+            assert len(held) == expected, (sysid, len(held))
+        assert swarm.exit_code is None
+    finally:
+        swarm.stop()
