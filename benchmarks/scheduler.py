@@ -258,11 +258,12 @@ def _fly(
 
 
 def _run_cell(
-    map_path: str, n_vehicles: int, kind: str, stages: int, config: str | None, repeat: int
+    map_path: str, n_vehicles: int, kind: str, stages: int, config: str | None, repeat: int, trace: bool = False
 ) -> dict[str, Any]:
-    """One cell in a fresh child; its peak RSS from os.wait4 (that child's own)."""
+    """One cell in a fresh child; its peak RSS from os.wait4 (that child's own); with `trace`, the
+    peak of what Python allocated while the scheduler ran (tracemalloc: the maps, the transients)."""
     argv = [sys.executable, "-m", "benchmarks.scheduler", "--child", map_path, str(n_vehicles), kind, str(stages)]
-    argv += ["--repeat", str(repeat)]
+    argv += ["--repeat", str(repeat)] + (["--memory"] if trace else [])
     if config:
         argv += ["--config", config]
     with tempfile.TemporaryFile(mode="w+") as err:
@@ -302,6 +303,15 @@ def scheduler_main(args: argparse.Namespace) -> int:
     if args.child:
         map_path, n, kind, stages = args.child
         mission_map, cfg = _load(map_path), _config(args.config)
+        if args.memory:
+            import tracemalloc
+
+            tracemalloc.start()
+            row = run_scheduler(mission_map, cfg, int(n), kind, stages=int(stages))
+            row["traced_peak_b"] = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+            print(json.dumps(row))
+            return 0
         runs = [run_scheduler(mission_map, cfg, int(n), kind, stages=int(stages)) for _ in range(args.repeat)]
         if len({r["digest"] for r in runs}) > 1:
             raise PlannerError(f"{kind} scheduler, {n} vehicles: the runs uploaded different missions")
@@ -317,6 +327,8 @@ def scheduler_main(args: argparse.Namespace) -> int:
         map_path = str(resolve_map(args.map)) if args.map else str(DEFAULT_MAP)
     mission_map = _load(map_path)
     cfg = _config(args.config)
+    if args.memory:
+        return _memory_table(mission_map, map_path, cfg, args)
     kinds = ("packed",) if args.no_dense else SCHEDULERS
     started = time.perf_counter()
     results = {}
@@ -369,6 +381,33 @@ def scheduler_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _memory_table(mission_map: Any, map_path: str, cfg: PlannerConfig, args: argparse.Namespace) -> int:
+    """--memory: the packed scheduler's traced peak against planner.budget's formula; what is over
+    it does not grow with the map (budget.PROCESS_BYTES holds it)."""
+    from planner import budget
+
+    rows, cols = mission_map.mission.shape
+    padded = budget.padded_cells(cols, rows, cfg)
+    print(
+        f"serve's scheduler, memory: {machine()}; {time.strftime('%Y-%m-%d')}; map {mission_map.name} ({cols} x {rows}, "
+        f"{padded:,} padded cells), {args.stages} stages; tracemalloc's peak while the scheduler ran"
+    )
+    print("")
+    print(
+        "| vehicles | traced peak MB | bytes a padded cell | formula MB (n / 8 + 4.5 B a cell) | peak - formula MB | peak RSS MB |"
+    )
+    print("|---|---|---|---|---|---|")
+    for n in args.vehicles:
+        row = _run_cell(map_path, n, "packed", args.stages, args.config, 1, trace=True)
+        peak_mb, formula_mb = row["traced_peak_b"] / 1e6, padded * budget.bytes_per_cell(n) / 1e6
+        print(
+            f"| {n} | {peak_mb:.1f} | {row['traced_peak_b'] / padded:.2f} | {formula_mb:.1f} | "
+            f"{peak_mb - formula_mb:+.1f} | {row['rss_mb']:.0f} |",
+            flush=True,
+        )
+    return 0
+
+
 def _ints(text: str) -> list[int]:
     try:
         return [int(v) for v in text.split(",")]
@@ -385,6 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeat", type=int, default=3, help="runs a cell, the figures their medians (default 3)")
     p.add_argument("--config", help="YAML config (default: the defaults)")
     p.add_argument("--no-dense", action="store_true", help="skip the dense reference scheduler")
+    p.add_argument(
+        "--memory", action="store_true", help="instead: the packed scheduler's traced peak a cell (planner.budget)"
+    )
     p.add_argument("--child", nargs=4, metavar=("MAP", "N", "KIND", "STAGES"), help=argparse.SUPPRESS)
     return p
 

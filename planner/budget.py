@@ -16,13 +16,20 @@ plus ``decsmu.Grid.pad_cells`` on every side), for ``planner run``:
   17.1-18.5 at n = 128 (3,000^2), before the field; with it (2026-12-24, disc maps, corner
   starts) 4.8 at n = 1 and 7.7 at n = 6 (1,400^2), 19.7 at n = 128 (3,000^2): 2.0-2.1 B more.
 
-``planner serve`` (``scheduler``) keeps every vehicle's map as a bool array and fuses whole maps,
-so it needs what the whole-map core needed (measured the same way, 500^2 to 3,000^2):
+``planner serve``'s scheduler keeps the same bit-packed maps (``tracking.PackedMaps``) and fuses
+incrementally; its traced peak (``python -m benchmarks.scheduler --memory``, 2 stages, all-mission
+squares, 2026-12-24) is within the same formula: 4.5 B at n = 1, 14.3 at n = 16, 28.2 at n = 128
+(1,000^2), 2.4 at n = 1 and 6.3 at n = 16 (2,000^2), each with a part that does not grow with the
+map (3 MB at n = 1, about 12 MB from n = 16 on, up to 28 MB at n = 250: tracks, decoders, the path
+tables) that ``PROCESS_BYTES`` holds. A whole serve, its own vehicles flying, peaked at 324 MB RSS
+for 64 UAVs and 484 MB for 250 on 4,000^2 (formula: 403 MB and 781 MB). Until the packed
+scheduler, serve needed max(n + 17, 4.5 n + 2) B a cell (dense maps fused whole): 4.9 GB for those
+64 UAVs.
 
-    bytes a cell, planner serve = max(n + 17, 4.5 n + 2)
+    bytes a cell, planner serve = n / 8 + 4.5
 
-``check_memory`` refuses a grid by the larger (serve's): one formula for both commands, never
-too small. Plus ``PROCESS_BYTES`` for the interpreter, numpy, scipy, Pillow and the path tables.
+``check_memory`` refuses a grid by that one formula (``bytes_per_cell``), for either command.
+Plus ``PROCESS_BYTES`` for the interpreter, numpy, scipy, Pillow and the path tables.
 
 Planning time per stage, measured the same way (median of the stages):
 
@@ -49,7 +56,6 @@ __all__ = [
     "available_memory_bytes",
     "bytes_per_cell",
     "check_memory",
-    "offline_bytes_per_cell",
     "estimate_line",
     "padded_cells",
     "planner_bytes",
@@ -69,12 +75,8 @@ def padded_cells(cols: int, rows: int, cfg: PlannerConfig) -> int:
 
 
 def bytes_per_cell(n_uavs: int) -> float:
-    """Peak planner memory a padded cell, measured (module docstring): serve's, the larger."""
-    return max(n_uavs + 17.0, 4.5 * n_uavs + 2.0, offline_bytes_per_cell(n_uavs))
-
-
-def offline_bytes_per_cell(n_uavs: int) -> float:
-    """Peak memory a padded cell of ``planner run`` (bit-packed maps), measured (module docstring)."""
+    """Peak planner memory a padded cell of ``planner run`` and ``planner serve`` (both on bit-packed
+    maps), measured (module docstring)."""
     return n_uavs / 8.0 + 4.5
 
 

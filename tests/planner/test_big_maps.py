@@ -251,7 +251,7 @@ def test_a_grid_too_large_for_memory_is_refused_before_decoding(bomb, capsys, mo
     assert exc_info.value.code == 2 and not decoded
     line = _error_line(capsys)
     assert line.startswith("planner: error: --grid-size 200000x200000: the planner would need ~")
-    assert "21 bytes a cell x 40,012,801,024 cells" in line and "for 4 UAVs" in line
+    assert "5 bytes a cell x 40,012,801,024 cells" in line and "for 4 UAVs" in line
     assert "GB this machine has available" in line
 
 
@@ -285,10 +285,11 @@ def test_memory_formula_bounds_what_the_planner_holds(fitness):
         run_offline(mission, starts, cfg)
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        formula = budget.padded_cells(side, side, cfg) * budget.offline_bytes_per_cell(n_uavs)
-        # 10 MB: path tables; the maps are bits, so the transients weigh more: a looser lower bound
+        formula = budget.padded_cells(side, side, cfg) * budget.bytes_per_cell(n_uavs)
+        # 10 MB: path tables, held by budget.PROCESS_BYTES (check_memory asks formula + it); the maps
+        # are bits, so the transients weigh more: a looser lower bound
         assert 0.5 * formula < peak < formula + 10_000_000, (n_uavs, peak, formula)
-        assert peak < budget.planner_bytes(side, side, cfg) - budget.PROCESS_BYTES  # what check_memory asks
+        assert budget.planner_bytes(side, side, cfg) == int(formula) + budget.PROCESS_BYTES
 
 
 # --- the estimate of a long run --------------------------------------------------------------------
