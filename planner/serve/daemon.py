@@ -292,6 +292,7 @@ class Daemon:
             self.relay.received,
             position_interval_s=position_interval_s,
             fix_timeout_s=self.cfg.ready_timeout_s if self.vehicle_urls else 0.0,
+            follow_clock=self.now if self.clock is not None else None,
         )
         self.fleet.check_starts(self.grid, self.georef)
 

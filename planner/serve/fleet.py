@@ -25,6 +25,7 @@ of unknown systems on a udpin link become new vehicles while the fleet is still 
 
 from __future__ import annotations
 
+import math
 import random
 import select
 import time
@@ -51,6 +52,10 @@ __all__ = ["Fleet", "FleetVehicle", "expected_vehicles", "own_vehicle_args", "ow
 
 Message = mavlink2.MAVLink_message
 START_TIMEOUT_S = 15.0
+# At start, heartbeats (they tell a vehicle where serve is; serve's own vehicles start their clocks
+# when they first hear it) and AUTOPILOT_VERSION requests are re-sent this often (wall): every
+# 50 ms, 250 own vehicles' 10,000 frames a second starved the machine they were to start on.
+START_RESEND_S = 0.5
 OWN_READY_TIMEOUT_S = 30.0  # wall time a sim_vehicle process may take to bind its ports (a loaded machine)
 
 
@@ -66,6 +71,7 @@ class FleetVehicle:
     clock_slot: int | None = None  # own vehicles: its process's slot in the lockstep clock file
     early_positions: list[Message] = field(default_factory=list)  # reported before the fleet was complete
     uid_confirmed: bool = False
+    identity_asked_s: float = -math.inf  # when AUTOPILOT_VERSION was last asked for (start)
     warned: set[str] = field(default_factory=set)
     heartbeat: Message | None = None  # its last autopilot HEARTBEAT
     fix: FixState = field(default_factory=lambda: FixState(needs_home=False))  # a position is a fix
@@ -305,9 +311,11 @@ class Fleet:
                 )
             v.uid_confirmed = True
 
-    def request_identity(self) -> None:
+    def request_identity(self, now_s: float) -> None:
+        """AUTOPILOT_VERSION, asked of each own vehicle not confirmed yet, at most every START_RESEND_S."""
         for v in self.vehicles:
-            if v.own and v.sysid is not None and not v.uid_confirmed:
+            if v.own and v.sysid is not None and not v.uid_confirmed and now_s - v.identity_asked_s >= START_RESEND_S:
+                v.identity_asked_s = now_s
                 v.link.send(
                     mavlink2.MAVLink_command_long_message(
                         v.sysid,
@@ -369,8 +377,12 @@ class Fleet:
         *,
         position_interval_s: float,
         fix_timeout_s: float = START_TIMEOUT_S,
+        follow_clock: Callable[[], float] | None = None,
     ) -> None:
-        """Heartbeat, ask for identities and read until `complete()`; `on_frame` sees every frame.
+        """Heartbeat, ask for identities and read until `complete()`; `on_frame` sees every frame;
+        `follow_clock` (serve's lockstep clock) is read every turn, so that its own vehicles run
+        only as fast as serve reads what they send, from the start (free running, 250 of them
+        flooded it: none was heard within the start timeout).
 
         Positions count for coverage once planning starts (`early_positions`), those heard before
         their vehicle's heartbeat said who it is too. PlannerError: a vehicle exited, two share a
@@ -383,6 +395,8 @@ class Fleet:
         next_beat = next_home = 0.0
         unclaimed: list[tuple[Link, Message]] = []
         while not self.complete():
+            if follow_clock is not None:
+                follow_clock()
             now = time.monotonic()
             for v, code in self.exited():
                 raise PlannerError(
@@ -394,8 +408,8 @@ class Fleet:
                 raise PlannerError(f"no heartbeat and position fix within {waited:.0f} s from {self.missing()}")
             if now >= next_beat:
                 self.heartbeat()  # vehicles start their clocks when they first hear us
-                self.request_identity()
-                next_beat = now + 0.05
+                next_beat = now + START_RESEND_S
+            self.request_identity(now)  # each as soon as its heartbeat said who it is, then again
             if now >= next_home:
                 self.request_home()
                 next_home = now + 1.0

@@ -34,6 +34,30 @@ def test_own_vehicles_share_processes_and_run_on_serves_clock(tmp_path):
     assert_replay_agrees(result, tmp_path / "six.mcap")
 
 
+def test_serve_follows_its_own_vehicles_clock_from_their_start(tmp_path, monkeypatch):
+    """Free running until planning began, 250 of serve's own vehicles on a 4,000^2 grid flooded it
+    (100 positions a second each): two such serves beside each other heard none of them within the
+    start timeout. Serve reads the lockstep clock from the start on, so they run as fast as it reads."""
+    from planner.serve.fleet import Fleet
+
+    real = Fleet.wait_until_complete
+    seen = {}
+
+    def spy(fleet, on_frame, **kwargs):
+        real(fleet, on_frame, **kwargs)
+        shared = daemon.clock.shared
+        seen.update(follow=kwargs.get("follow_clock"), follower=shared.follower_s, slack=shared.slack_s)
+        seen["ahead"] = max(shared.slot_s(k) for k in range(shared.slots)) - shared.follower_s
+
+    monkeypatch.setattr(Fleet, "wait_until_complete", spy)
+    cfg = PlannerConfig(stages=2, n_uavs=4, vehicles_per_process=2)
+    daemon = Daemon(ISLAND, cfg, log_path=tmp_path / "start.mcap", on_message=lambda t: None)
+    result = daemon.run()
+    assert seen["follow"] is not None and seen["follower"] is not None  # followed before planning began
+    assert seen["ahead"] <= seen["slack"] + 1e-9
+    assert (result.upload_failures, result.vehicles_lost) == (0, 0)
+
+
 def _stop_for(pid, seconds, when):
     """SIGSTOP `pid` for `seconds` once `when()` holds: a process the machine did not run."""
 
