@@ -53,15 +53,17 @@ def _spinner() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
-def serve_swarm(map_path: str, n_uavs: int, stages: int, seed: int, spinners: int = 0) -> dict[str, Any]:
-    """One `planner serve` run and its figures (the module docstring)."""
+def serve_swarm(
+    map_path: str, n_uavs: int, stages: int, seed: int, spinners: int = 0, grid_size: str | None = None
+) -> dict[str, Any]:
+    """One `planner serve` run and its figures (the module docstring); `grid_size` "COLSxROWS" resamples the map."""
     load = [_spinner() for _ in range(spinners)]
     try:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "serve.json"
             command = [sys.executable, "-m", "planner", "serve", "--map", map_path, "--uavs", str(n_uavs),
                        "--stages", str(stages), "--seed", str(seed), "--log", str(Path(tmp) / "serve.mcap"),
-                       "--json", str(out)]  # fmt: skip
+                       "--json", str(out)] + (["--grid-size", grid_size] if grid_size else [])  # fmt: skip
             t0 = time.monotonic()
             proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             samples: dict[int, tuple[float, int]] = {}
@@ -122,7 +124,8 @@ def _row(r: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     sizes = [int(n) for n in args.sizes.split(",")]
-    print(f"planner serve --map {args.map} --stages {args.stages} --seed {args.seed}, own vehicles; {machine()}")
+    grid = f" --grid-size {args.grid_size}" if args.grid_size else ""
+    print(f"planner serve --map {args.map}{grid} --stages {args.stages} --seed {args.seed}, own vehicles; {machine()}")
     print()
     print(
         "| UAVs | spinners | exit | wall s | serve CPU s | serve peak MB | vehicle processes | their CPU s | "
@@ -131,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     print("|" + "---|" * 16)
     rows = []
     for n in sizes:
-        r = serve_swarm(args.map, n, args.stages, args.seed, args.spinners)
+        r = serve_swarm(args.map, n, args.stages, args.seed, args.spinners, args.grid_size)
         rows.append(r)
         print(_row(r), flush=True)
         if r["error"]:
@@ -148,6 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stages", type=int, default=20, help="stages per run (default %(default)s)")
     p.add_argument("--spinners", type=int, default=0, help="busy loops beside each run (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="planner seed (default %(default)s)")
+    p.add_argument(
+        "--grid-size", default=None, metavar="COLSxROWS", help="resample the map to this grid (serve's own option)"
+    )
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
     return bench_main(p, run, argv)
 
