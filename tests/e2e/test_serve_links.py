@@ -161,12 +161,16 @@ def test_out_forwards_the_flight_to_a_ground_station_which_can_talk_to_the_vehic
         port = sock.getsockname()[1]
     seen = Counter()
     answered = {}
+    served = threading.Event()
 
-    def watch():
+    def watch():  # the whole flight (until serve returns), not only until its answer came
         deadline = time.monotonic() + 60
         asked = False
-        while time.monotonic() < deadline and "count" not in answered:
-            for msg in gcs.recv(0.05):
+        while time.monotonic() < deadline:
+            msgs = gcs.recv(0.05)
+            if served.is_set() and not msgs:
+                break  # serve is done and its relay quiet
+            for msg in msgs:
                 seen[(msg.get_srcSystem(), msg.get_type())] += 1
                 if msg.get_type() == "MISSION_COUNT" and msg.target_system == 255:
                     answered["count"] = msg.count
@@ -176,7 +180,10 @@ def test_out_forwards_the_flight_to_a_ground_station_which_can_talk_to_the_vehic
 
     watcher = threading.Thread(target=watch)
     watcher.start()
-    result = serve(CIRCLE, cfg, log_path=tmp_path / "out.mcap", out_urls=[f"udpout:127.0.0.1:{port}"])
+    try:
+        result = serve(CIRCLE, cfg, log_path=tmp_path / "out.mcap", out_urls=[f"udpout:127.0.0.1:{port}"])
+    finally:
+        served.set()
     watcher.join(70)
     gcs.close()
     assert len(result.coverage_per_stage) == 4
@@ -495,7 +502,7 @@ def test_an_own_vehicle_that_answers_with_another_uid_is_refused():
                 deadline = time.monotonic() + 10
                 version = None
                 while version is None and time.monotonic() < deadline:
-                    fleet.request_identity()
+                    fleet.request_identity(time.monotonic())
                     version = v.link.wait_for(lambda m: m.get_type() == "AUTOPILOT_VERSION", 0.5)
                 assert version is not None and version.uid == 4242
                 if refused:
