@@ -1,11 +1,15 @@
 """What the benchmarks share: the machine line, the serve benchmarks' options and figures, process
-memory (RSS) and deep object sizes, and the one way a benchmark's command reports a bad value."""
+memory (RSS) and deep object sizes, a measured cell in a child of its own, and the one way a
+benchmark's command reports a bad value."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +20,16 @@ from planner.core.maps import load_map
 from planner.errors import PlannerError
 from planner.study.offline import run_offline
 
-__all__ = ["bench_main", "deep_sizeof", "machine", "median_stage_ms", "rss_bytes", "serve_bench_parser", "serve_figures"]
+__all__ = [
+    "bench_main",
+    "child_json",
+    "deep_sizeof",
+    "machine",
+    "median_stage_ms",
+    "rss_bytes",
+    "serve_bench_parser",
+    "serve_figures",
+]
 
 
 def bench_main(parser: argparse.ArgumentParser, run: Any, argv: list[str] | None = None) -> int:
@@ -57,12 +70,31 @@ def serve_figures(result: Any, cpu_s: float, wall_s: float) -> dict[str, Any]:
     }
 
 
-
 def median_stage_ms(map_path: Path, n_uavs: int, stages: int, **cfg_keys) -> float:
     cfg = PlannerConfig(n_uavs=n_uavs, stages=stages, **cfg_keys)
     mission_map = load_map(map_path)
     result = run_offline(mission_map.mission, mission_map.start_array(n_uavs), cfg)
     return 1000.0 * float(np.median(result.planning_time_per_stage_s))
+
+
+def child_json(argv: list[str], what: str) -> dict[str, Any]:
+    """Run `argv` (a benchmark's child) and read the JSON object it prints, with "rss_mb": that
+    child's own peak RSS (os.wait4's ru_maxrss, not the max over all children). PlannerError
+    naming `what` and the child's last stderr line if it fails."""
+    with tempfile.TemporaryFile(mode="w+") as err:
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
+        assert proc.stdout is not None
+        out = proc.stdout.read()
+        proc.stdout.close()
+        _, status, usage = os.wait4(proc.pid, 0)
+        code = os.waitstatus_to_exitcode(status)
+        if code:
+            err.seek(0)
+            last = (err.read().strip().splitlines() or ["no output"])[-1]
+            raise PlannerError(f"{what}: exit code {code}: {last}")
+    row = json.loads(out)
+    row["rss_mb"] = usage.ru_maxrss / 1024.0
+    return row
 
 
 def rss_bytes(pid: int | str = "self") -> int:
@@ -122,4 +154,3 @@ def deep_sizeof(obj: object, _seen: set[int] | None = None) -> int:
                     if hasattr(o, slot):
                         stack.append(getattr(o, slot))
     return total
-

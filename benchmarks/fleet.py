@@ -19,14 +19,13 @@ import argparse
 import hashlib
 import json
 import os
-import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
 from scipy.ndimage import distance_transform_cdt
 
+from benchmarks.common import child_json
 from planner.config import EXACT_MAX_HORIZON_STEPS, FITNESSES, PlannerConfig
 from planner.core.de import run_de
 from planner.core.fitness import INFEASIBLE_PENALTY, paper_fitness
@@ -248,34 +247,8 @@ def crash_search(runs: int, cfg: PlannerConfig) -> dict[str, dict]:
 
 def _run_cell(core: str, size: int, n_uavs: int, stages: int, fitness: str = "guided") -> dict:
     """One cell in a fresh child; its peak RSS from os.wait4 (that child's own, not all children's)."""
-    with tempfile.TemporaryFile(mode="w+") as err:
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "benchmarks.fleet",
-                "--child",
-                core,
-                str(size),
-                str(n_uavs),
-                str(stages),
-                fitness,
-            ],
-            stdout=subprocess.PIPE,
-            stderr=err,
-            text=True,
-        )
-        out = proc.stdout.read()
-        proc.stdout.close()
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        if proc.returncode:
-            err.seek(0)
-            last = (err.read().strip().splitlines() or ["no output"])[-1]
-            raise PlannerError(f"{core} core, {n_uavs} UAVs on {size} x {size}: exit code {proc.returncode}: {last}")
-    row = json.loads(out)
-    row["rss_mb"] = usage.ru_maxrss / 1024.0
-    return row
+    argv = [sys.executable, "-m", "benchmarks.fleet", "--child", core, str(size), str(n_uavs), str(stages), fitness]
+    return child_json(argv, f"{core} core, {n_uavs} UAVs on {size} x {size}")
 
 
 def _ints(text: str) -> list[int]:

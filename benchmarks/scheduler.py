@@ -22,16 +22,14 @@ import hashlib
 import json
 import math
 import os
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from benchmarks.common import bench_main, machine
+from benchmarks.common import bench_main, child_json, machine
 from decsmu_base.headings import heading_to_compass_deg
 from decsmu_base.text import plural
 from mission_io.link import mavlink2, new_codec
@@ -266,19 +264,7 @@ def _run_cell(
     argv += ["--repeat", str(repeat)] + (["--memory"] if trace else [])
     if config:
         argv += ["--config", config]
-    with tempfile.TemporaryFile(mode="w+") as err:
-        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, text=True)
-        out = proc.stdout.read()  # type: ignore[union-attr]
-        proc.stdout.close()  # type: ignore[union-attr]
-        _, status, usage = os.wait4(proc.pid, 0)
-        code = os.waitstatus_to_exitcode(status)
-        if code:
-            err.seek(0)
-            last = (err.read().strip().splitlines() or ["no output"])[-1]
-            raise PlannerError(f"{kind} scheduler, {n_vehicles} vehicles: exit code {code}: {last}")
-    row = json.loads(out)
-    row["rss_mb"] = usage.ru_maxrss / 1024.0
-    return row
+    return child_json(argv, f"{kind} scheduler, {n_vehicles} vehicles")
 
 
 def _load(map_arg: str) -> Any:
