@@ -3,5 +3,6 @@
 - `georef`: grid cell <-> WGS84 latitude/longitude (one conversion for planner, vehicles and replay);
 - `headings`: the eight grid headings and their compass bearings;
 - `flight`: the flight defaults a hand-started vehicle and serve's own vehicles both use;
+- `signals`: stop signals that wait for a write to finish (a log record is never cut in half);
 - `text`: words for messages (plurals).
 """

@@ -18,6 +18,7 @@ from typing import Any, BinaryIO, Literal, TypeVar
 from mcap.data_stream import RecordBuilder
 from mcap.writer import CompressionType, Writer
 
+from decsmu_base.signals import held
 from mission_io.errors import MissionIoError
 
 __all__ = ["Compression", "DEFAULT_CHUNK_SIZE_BYTES", "MAX_SUFFIX", "RecorderError"]
@@ -52,7 +53,8 @@ def _stoppable(method: _Method) -> _Method:
             self._count_dropped()
             return
         try:
-            method(self, *args, **kwargs)
+            with held():  # a stop signal waits for the record to be whole (decsmu_base.signals)
+                method(self, *args, **kwargs)
         except _Stopped:
             self._notify()
 
@@ -157,8 +159,9 @@ class _RecordingFile:
         self._stop_timer = threading.Event()
         self._timer: threading.Thread | None = None
         try:
-            self._writer.start(profile=profile, library="decsmu mission_io.recorder")
-            self._stream.flush()
+            with held():
+                self._writer.start(profile=profile, library="decsmu mission_io.recorder")
+                self._stream.flush()
         except OSError as error:
             if on_error is None:
                 with suppress(OSError):
@@ -202,7 +205,7 @@ class _RecordingFile:
     def flush(self) -> None:
         """Close the open chunk and hand everything written so far to the operating system."""
         try:
-            with self._lock:
+            with held(), self._lock:
                 if not self._closed and not self._stopped:
                     self._raise_failure_locked()
                     self._flush_locked()
@@ -218,7 +221,7 @@ class _RecordingFile:
         ``on_error`` the failure is raised here only if no earlier call has raised it; with it,
         close is quiet (a failure while finishing the file calls ``on_error``, once).
         """
-        with self._lock:
+        with held(), self._lock:
             if self._closed:
                 return
             self._closed = True

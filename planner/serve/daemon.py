@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from decsmu_base.clock import ClockFile, FollowerClock
+from decsmu_base.signals import deferrable
 from decsmu_base.text import plural
 from mission_io.client import MissionClient
 from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, mavlink2
@@ -557,11 +558,13 @@ def _signals_stop(daemon: Daemon) -> Iterator[None]:
     """Inside (on the main thread), SIGINT raises KeyboardInterrupt (where Python's own handler had
     it) and SIGTERM `_Stop`, and both set daemon._stop_signalled, which its loop checks each turn:
     Python prints and drops an exception raised while it runs a finalizer (__del__, a weakref
-    callback), and a signal's handler can run there. Both handlers are restored after."""
+    callback), and a signal's handler can run there. A signal during a write of the log waits for
+    the write to end. Both handlers are restored after."""
     if not _main_thread():
         yield
         return
 
+    @deferrable  # never inside a write of the log (decsmu_base.signals): it stays whole
     def stop(signum: int, _frame: object) -> None:
         daemon._stop_signalled = True
         raise KeyboardInterrupt() if signum == signal.SIGINT else _Stop()

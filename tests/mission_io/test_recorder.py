@@ -18,11 +18,14 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from benchmarks.recorder import message_pool
+from decsmu_base.signals import deferrable
 from mission_io.errors import MissionIoError
 from mission_io.logs import iter_log
 from mission_io.recorder import Recorder, RecorderError
@@ -494,3 +497,42 @@ def test_a_signing_key_never_reaches_the_log(tmp_path):
         (record,) = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
     assert record["secret_key"] == [0] * 32 and record["initial_timestamp"] == 123456
     assert key not in base64.b64decode(record["_raw_base64"])
+
+
+@pytest.mark.parametrize("wrapped", [True, False], ids=["deferrable", "plain-handler"])
+def test_a_stop_signal_mid_record_waits_for_the_record_to_be_whole(tmp_path, monkeypatch, wrapped):
+    # serve's stop raises from a signal handler, which Python runs between any two bytecodes: here
+    # just after an MCAP record's placeholder length was written. Its handler is `deferrable`, so
+    # the record is finished first; a plain handler (the control) cuts it and damages the chunk.
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    original = RecordBuilder.start_record
+    fired = []
+
+    def start_record(builder, opcode):
+        original(builder, opcode)
+        if opcode == Opcode.MESSAGE and not fired:
+            fired.append(opcode)
+            signal.raise_signal(signal.SIGINT)
+
+    path = tmp_path / "cut.mcap"
+    old = signal.signal(signal.SIGINT, deferrable(stop) if wrapped else stop)
+    rec = Recorder(path, flush_interval_s=None)
+    try:
+        monkeypatch.setattr(RecordBuilder, "start_record", start_record)
+        with pytest.raises(KeyboardInterrupt):
+            for i in range(10):
+                rec.record_event("/seq", {"i": i}, T0 + i)
+    finally:
+        signal.signal(signal.SIGINT, old)
+        monkeypatch.undo()
+        rec.close()
+    assert fired
+    log = iter_log(path)
+    seqs = [data["i"] for _, _, _, data in log]
+    if wrapped:
+        assert log.complete, log.damage
+        assert seqs == [0]  # the record being written when the signal came, and nothing after
+    else:
+        assert not log.complete and "1 chunk skipped" in log.damage
