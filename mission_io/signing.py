@@ -44,6 +44,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from decsmu_base.signals import held
 from mission_io.errors import MissionIoError
 
 __all__ = [
@@ -262,12 +263,13 @@ class Signing:
         }
         tmp = self.state_path.with_name(self.state_path.name + f".{os.getpid()}.tmp")
         try:
-            tmp.unlink(missing_ok=True)
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
-            with os.fdopen(fd, "w", encoding="utf-8") as out:
-                json.dump(data, out)
-            os.replace(tmp, self.state_path)
-            self._dirty = False
+            with held():  # a stop signal waits: no temporary file is left behind
+                tmp.unlink(missing_ok=True)
+                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o600)
+                with os.fdopen(fd, "w", encoding="utf-8") as out:
+                    json.dump(data, out)
+                os.replace(tmp, self.state_path)
+                self._dirty = False
         except OSError as exc:
             tmp.unlink(missing_ok=True)
             if not self.warnings:
