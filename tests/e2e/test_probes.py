@@ -206,11 +206,13 @@ def test_a_forger_on_the_host_has_no_effect(runs, probe):
     assert abs(result.coverage - clean[0].coverage) <= max(0.03, 2 * spread), (result.coverage, clean)
     gaps = max(max(c.gaps_s, default=0.0) for c in clean)
     # No stage waited on a stalled upload (5 re-sent steps: 2.5 s of wall time, 400 s of flight at 160x).
-    # Serve's own vehicles run in lockstep with it, so a loaded machine costs them no gap; the udpin
-    # probe's vehicles were started by hand and keep the wall clock, where one step re-sent under the
-    # flood (0.5 s: 80 s of flight) is allowed twice.
-    allowed_s = max(2 * gaps, 60.0) + (2 * 0.5 * result.speedup if probe.endswith("udpin") else 0.0)
-    assert max(result.gaps_s, default=0.0) <= allowed_s
+    # Allowed: what a loaded machine costs without a stall, twice one step's 0.5 s (80 s of flight).
+    # Serve's own vehicles run in lockstep with it, but up to half a step ahead of its last reading,
+    # so each stall of serve's process (four serves share one GIL here, beside the flood) lets them
+    # circle up to 40 s more; CI saw 82 and 92 s with the signed floods. The udpin probe's vehicles
+    # were started by hand and keep the wall clock, where a step is re-sent under the flood.
+    allowed_s = max(2 * gaps, 60.0) + 2 * 0.5 * result.speedup
+    assert max(result.gaps_s, default=0.0) <= allowed_s, (result.gaps_s, result.upload_retries, gaps)
     assert result.signing == probe.endswith("signed")
     # positions reached the planner as often as in a clean run (no starvation by the flood): per
     # second of the run, since a loaded machine stretches every run (positions come at a wall rate)
