@@ -13,7 +13,9 @@ up. Two rules slow it down instead of letting a starved CPU break a protocol tim
   reading is published; the vehicles' clock never runs more than the file's `slack_s` ahead of
   it. So when serve is busy (planning a stage, writing its log, starved), its vehicles wait for it,
   as ArduPilot's SITL physics waits for its autopilot in lockstep, and serve times its own
-  vehicles on the same clock (`FollowerClock`).
+  vehicles on the same clock (`FollowerClock`). Both sides read their time and then handle
+  every frame received by then before reading again; with a slack under half the shortest step
+  timer, no timer of either side can then expire while an answer is on its way.
 
 Vehicles serve did not start (an ArduPilot, MAVSDK, a fleet on another host) keep their own clocks;
 serve times them on the wall clock, as the MAVLink spec says.

@@ -90,6 +90,7 @@ from mission_io.protocol import (
 __all__ = [
     "ClearTransfer",
     "DownloadTransfer",
+    "MAX_READ_TIMEOUT_S",
     "MissionClient",
     "MissionTransfer",
     "SetCurrentTransfer",
@@ -98,6 +99,7 @@ __all__ = [
     "upload_missions",
 ]
 
+MAX_READ_TIMEOUT_S = 0.25  # a download's step timeout is at most this (TransferSettings.read_timeout_s)
 _REQUESTS = ("MISSION_REQUEST_INT", "MISSION_REQUEST")
 _ITEMS = ("MISSION_ITEM_INT", "MISSION_ITEM")
 
@@ -138,7 +140,7 @@ class TransferSettings:
         if self.vehicle_timeout_s is None:
             object.__setattr__(self, "vehicle_timeout_s", self.item_timeout_s * (self.retries + 1))
         if self.read_timeout_s is None:
-            object.__setattr__(self, "read_timeout_s", min(self.item_timeout_s, 0.25))
+            object.__setattr__(self, "read_timeout_s", min(self.item_timeout_s, MAX_READ_TIMEOUT_S))
 
 
 class MissionTransfer:

@@ -64,7 +64,12 @@ class Swarm:
             while self._running_all():
                 if time.monotonic() >= wall_end:
                     break
+                # Each reading of the clock (in lockstep: published to serve) is followed at once by
+                # the frames received by then, answered before the next reading: so a frame and its
+                # answer see at most one reading of this side between them.
                 now = clock.now()
+                for key, _ in selector.select(0):
+                    key.data._receive(now)
                 due = math.inf
                 for k, v in enumerate(vehicles):
                     if v.due_s() <= now:
@@ -74,11 +79,7 @@ class Swarm:
                         for key, _ in selector.select(0):
                             key.data._receive(now)
                 wait = min(clock.wait_s(due, min_s=MIN_WAKE_S), max(0.0, wall_end - time.monotonic()), MAX_WAIT_S)
-                ready = selector.select(wait)
-                if ready:
-                    now = clock.now()
-                    for key, _ in ready:
-                        key.data._receive(now)
+                selector.select(wait)  # woken by a frame or the next due step: the next turn reads both
         finally:
             selector.close()
             for v in vehicles:

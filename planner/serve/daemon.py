@@ -47,7 +47,7 @@ from typing import Any
 from decsmu_base.clock import ClockFile, FollowerClock
 from decsmu_base.signals import deferrable
 from decsmu_base.text import plural
-from mission_io.client import MissionClient
+from mission_io.client import MAX_READ_TIMEOUT_S, MissionClient
 from mission_io.link import GCS_COMPONENT_ID, GCS_SYSTEM_ID, Link, mavlink2
 from mission_io.protocol import DEFAULT_ITEM_TIMEOUT_S
 from mission_io.recorder import (
@@ -84,6 +84,9 @@ __all__ = ["Daemon", "ServeResult", "check_not_resumed_log", "resolve_speedup", 
 # Own vehicles whose lockstep clock has not moved for this long (wall) are lost: their process is
 # stopped or hung (a starved one still moves it, slowly).
 CLOCK_STALL_S = 30.0
+# The lockstep clock's slack, as a share of the shortest step timer (lockstep_slack_s):
+# below a half, with a margin for the reading each side may take while a frame is on its way.
+LOCKSTEP_SLACK = 0.4
 
 UNSIGNED_WARNING = (
     "warning: telemetry is unauthenticated (no --signing-key): anyone who can reach these links can forge "
@@ -267,7 +270,7 @@ class Daemon:
             self.fleet.connect(self.vehicle_urls)
         else:
             n_processes = -(-self.cfg.n_uavs // self.cfg.vehicles_per_process)
-            shared = ClockFile.create(0.5 * self.own_item_timeout_s, slots=n_processes)
+            shared = ClockFile.create(lockstep_slack_s(self.own_item_timeout_s), slots=n_processes)
             try:
                 self.fleet.start_own(
                     own_vehicle_specs(self.map, self.cfg),
@@ -393,13 +396,17 @@ class Daemon:
                 self._say(action.text, action.detail)
         self.reporter.report()
 
-    def _pump(self, timeout_s: float) -> None:
-        for v, msg, now in self.relay.frames(timeout_s):
+    def _pump(self, timeout_s: float) -> float:
+        """Wait at most timeout_s, read the clock, then handle every frame received by then; the
+        reading, for the loop's next turn (its timers never see a time whose frames are unread)."""
+        now = self.relay.wait(timeout_s)
+        for v, msg in self.relay.frames():
             if v is None:
                 continue
             self._apply(self.uplinks.handle(v.index, msg, now))
             self._apply(self.scheduler.on_message(v.index, msg, now))
             self.lives.on_message(v.index, msg, now)
+        return now
 
     def _check_liveness(self, now: float) -> None:
         scheduler = self.scheduler
@@ -411,9 +418,9 @@ class Daemon:
 
     def _loop(self) -> None:
         next_beat = 0.0
+        now = self._pump(0.0)
         while True:
             self._check_stop()
-            now = self.now()
             if self.clock is not None and self.clock.stalled_s() > CLOCK_STALL_S:
                 # A process stopped or hung holds paced time still, so its silence would never count:
                 # its vehicles are lost, and the others' time runs on without it.
@@ -437,7 +444,7 @@ class Daemon:
             self.lives.poll(now)
             if self.scheduler.finished:
                 return
-            self._pump(0.005)
+            now = self._pump(0.005)
 
     def run(self) -> ServeResult:
         with _signals_stop(self):
@@ -519,6 +526,15 @@ class Daemon:
         path = Path(self.result.log_path)
         if self._log_created is not None and _file_identity(path) == self._log_created:
             path.unlink(missing_ok=True)
+
+
+def lockstep_slack_s(own_item_timeout_s: float) -> float:
+    """How far (paced seconds) serve's own vehicles may run ahead of serve's last reading of their
+    clock. A frame and its answer see at most one reading between them on each side (each side
+    reads, or publishes, its time and then drains its sockets), so the shortest step timer serve
+    and its vehicles run (a download's) is never reached while the answer is on its way, as long
+    as 2 x slack is under it. So a starved process costs time, never a re-sent step."""
+    return LOCKSTEP_SLACK * min(own_item_timeout_s, MAX_READ_TIMEOUT_S)
 
 
 def _file_identity(path: str | Path) -> tuple[int, int] | None:

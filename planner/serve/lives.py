@@ -209,17 +209,18 @@ class Lives:
         `waiting()` is empty, or ready_timeout_s of wall time passed: those still waiting then."""
         deadline = time.monotonic() + self.cfg.ready_timeout_s
         next_beat = 0.0
+        now = self.relay.wait(0.0)
         while late := waiting():
             self._check_stop()
             if time.monotonic() > deadline:
                 return late
-            now = self.now()
             if now >= next_beat:
                 self.fleet.heartbeat()
                 next_beat = now + HEARTBEAT_PERIOD_S
             for life in lives:
                 self.apply(life, life.poll(now))
-            for v, msg, now in self.relay.frames(0.01):
+            now = self.relay.wait(0.01)  # then every frame received by this time (Relay.wait)
+            for v, msg in self.relay.frames():
                 life = self.by_index[v.index] if v is not None else None
                 if life is not None:
                     self.apply(life, life.on_message(msg, now))

@@ -46,14 +46,18 @@ class Relay:
     def frames_rejected(self) -> int:
         return sum(sum(link.rejected.values()) for link in self.links())
 
-    def frames(self, timeout_s: float) -> Iterator[tuple[FleetVehicle | None, Message, float]]:
-        """Wait at most timeout_s for frames; yield each one from a vehicle link once it is received
-        (`received`), with the time after the wait; then pass on the ground stations' frames."""
+    def wait(self, timeout_s: float) -> float:
+        """Wait at most timeout_s for frames, then read the loop's clock: every frame sent before
+        that time is in the sockets for `frames` (own vehicles answer before their clock moves on)."""
         self.fleet.select(timeout_s, also=self.gcs)
-        now = self.now()
+        return self.now()
+
+    def frames(self) -> Iterator[tuple[FleetVehicle | None, Message]]:
+        """Each frame from a vehicle link, once it is received (`received`); then pass on the
+        ground stations' frames."""
         for v, _link, msg in self.fleet.poll():
             self.received(v, msg)
-            yield v, msg, now
+            yield v, msg
         self.pump_gcs()
 
     def received(self, v: FleetVehicle | None, msg: Message) -> None:

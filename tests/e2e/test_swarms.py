@@ -118,6 +118,65 @@ def test_a_planner_that_gets_no_cpu_holds_its_vehicles(tmp_path):
     assert len(result["coverage_per_stage"]) == 8
 
 
+def _children(pid):
+    """The processes whose parent is `pid` (Linux /proc)."""
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def _starve_at_random(pids, seed, stop):
+    """Until `stop`: SIGSTOP each of `pids()` in turn for 1-20 ms, with up to 10 ms between."""
+    rng = np.random.default_rng(seed)
+    while not stop.is_set():
+        for pid in pids():
+            try:
+                os.kill(pid, signal.SIGSTOP)
+                time.sleep(rng.uniform(0.001, 0.02))
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        time.sleep(rng.uniform(0.0, 0.01))
+
+
+def test_serve_and_its_vehicles_starved_at_random_moments_never_re_send_a_step(tmp_path):
+    # Each side reads its lockstep time and then drains its sockets, and the clock's slack is under
+    # half the shortest step timer: a starved process, at any moment, costs time and never a timer.
+    # Before, a frame could see two readings on one side (the loop read the clock, then slept, then
+    # read it again before draining), and a stop at that moment re-sent a step: this test failed in
+    # 2 of 3 runs of the old loop (2 and 4 re-sent steps).
+    log, out = tmp_path / "starved.mcap", tmp_path / "starved.json"
+    command = [sys.executable, "-m", "planner", "serve", "--map", str(MAPS / "island.png"), "--uavs", "4",
+               "--stages", "30", "--log", str(log), "--json", str(out)]  # fmt: skip
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    stop = threading.Event()
+    starvers = [
+        threading.Thread(target=_starve_at_random, args=(lambda: [proc.pid], 1, stop), daemon=True),
+        threading.Thread(target=_starve_at_random, args=(lambda: _children(proc.pid), 2, stop), daemon=True),
+    ]
+    try:
+        for t in starvers:
+            t.start()
+        assert proc.wait(300) == 0, proc.stderr.read()
+    finally:
+        stop.set()
+        for t in starvers:
+            t.join(5)
+        if proc.poll() is None:
+            proc.kill()
+    import json
+
+    result = json.loads(out.read_text())
+    assert (result["upload_retries"], result["upload_failures"], result["vehicles_lost"]) == (0, 0, 0)
+    assert result["uploads"] == 4 * 30 and result["clock"] == "lockstep"
+
+
 def test_one_swarm_from_two_fleet_processes_standing_in_for_two_hosts(tmp_path):
     # Host A runs serve on a udpin port; hosts B and C each run `sim_vehicle --count 3 --out` to it,
     # instances 0-2 and 3-5 (sysid 1-3 and 4-6), on their own clocks; 5 % of the datagrams are lost.

@@ -113,7 +113,8 @@ def test_a_bad_value_is_refused_with_the_unchanged_value_and_a_statustext(vehicl
     param_set(link, name, value, param_type)
     msgs = collect(link, 0.5, {"PARAM_VALUE", "STATUSTEXT"})
     assert values(msgs) == [(name, before[name], NAMES.index(name))]
-    [text] = [m.text for _, m in msgs if m.get_type() == "STATUSTEXT"]
+    # the refusal; not the start's "loitering at ..." notice, which may come after a quick first reply
+    [text] = [m.text for _, m in msgs if m.get_type() == "STATUSTEXT" and not m.text.startswith("loitering")]
     assert text.startswith(name) and why in text
 
 

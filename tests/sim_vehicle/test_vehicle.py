@@ -371,6 +371,8 @@ def test_hooks_see_every_frame_in_and_out(vehicles):
     )
     _, items = grid_near_start([(0, 0), (1, 1)])
     MissionClient(link, 1).upload(items)
+    # the upload may be over before the first position (a few ms at this speed-up): wait for one
+    assert link.wait_for(lambda m: m.get_type() == "GLOBAL_POSITION_INT", 5.0) is not None
     kinds = {m.get_type() for m, _ in received}
     assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "MISSION_REQUEST_INT", "MISSION_ACK", "MISSION_COUNT"} <= kinds
     assert all(raw[0] == 0xFD and bytes(m.get_msgbuf()) == raw for m, raw in received)  # MAVLink 2 frames
