@@ -1,5 +1,5 @@
 """What the benchmarks share: the machine line, the serve benchmarks' options and figures, process
-memory (RSS) and deep object sizes, a measured cell in a child of its own, and the one way a
+memory (RSS), child processes and deep object sizes, a measured cell in a child of its own, and the one way a
 benchmark's command reports a bad value."""
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from planner.study.offline import run_offline
 __all__ = [
     "bench_main",
     "child_json",
+    "child_pids",
     "deep_sizeof",
     "machine",
     "median_stage_ms",
@@ -95,6 +96,15 @@ def child_json(argv: list[str], what: str) -> dict[str, Any]:
     row = json.loads(out)
     row["rss_mb"] = usage.ru_maxrss / 1024.0
     return row
+
+
+def child_pids(pid: int) -> list[int]:
+    """The live children of process `pid` (/proc/PID/task/PID/children); [] if it is gone."""
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children", encoding="ascii") as f:
+            return [int(p) for p in f.read().split()]
+    except (OSError, ValueError):
+        return []
 
 
 def rss_bytes(pid: int | str = "self") -> int:

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks.common import bench_main, machine
+from benchmarks.common import bench_main, child_pids, machine
 
 __all__ = ["main", "serve_swarm"]
 
@@ -39,14 +39,6 @@ def _proc_sample(pid: int) -> tuple[float, int] | None:
     except (OSError, ValueError, IndexError):
         return None
     return (int(fields[11]) + int(fields[12])) / _TICKS_S, hwm
-
-
-def _children(pid: int) -> list[int]:
-    try:
-        with open(f"/proc/{pid}/task/{pid}/children", encoding="ascii") as f:
-            return [int(p) for p in f.read().split()]
-    except (OSError, ValueError):
-        return []
 
 
 def _spinner() -> subprocess.Popen:
@@ -68,7 +60,7 @@ def serve_swarm(
             proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
             samples: dict[int, tuple[float, int]] = {}
             while proc.poll() is None:
-                for pid in [proc.pid, *_children(proc.pid)]:
+                for pid in [proc.pid, *child_pids(proc.pid)]:
                     sample = _proc_sample(pid)
                     if sample is not None:  # the largest seen: an exiting process reads as 0 kB
                         old = samples.get(pid, (0.0, 0))

@@ -15,6 +15,7 @@ it is kept, and runs (and raises) when the outermost `held()` ends, with the wri
 
 from __future__ import annotations
 
+import functools
 import threading
 from collections.abc import Callable
 from types import FrameType, TracebackType
@@ -26,7 +27,7 @@ Handler = Callable[[int, "FrameType | None"], Any]
 
 _MAIN = threading.main_thread()
 _depth = 0  # main thread only: how many held() are open
-_pending: list[tuple[Handler, int, FrameType | None]] = []
+_pending: tuple[Handler, int, FrameType | None] | None = None  # the first stop signal held
 
 
 class _Held:
@@ -42,13 +43,13 @@ class _Held:
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
-        global _depth
+        global _depth, _pending
         if threading.current_thread() is not _MAIN:
             return
         _depth -= 1
-        if _depth == 0 and _pending:
-            handler, signum, frame = _pending[0]
-            _pending.clear()  # one stop is enough: a second signal meanwhile asks the same
+        if _depth == 0 and _pending is not None:
+            handler, signum, frame = _pending
+            _pending = None
             handler(signum, frame)
 
 
@@ -63,11 +64,13 @@ def held() -> _Held:
 def deferrable(handler: Handler) -> Handler:
     """`handler`, made to wait while a `held()` block runs on the main thread."""
 
+    @functools.wraps(handler)
     def run(signum: int, frame: FrameType | None) -> Any:
+        global _pending
         if _depth:
-            _pending.append((handler, signum, frame))
+            if _pending is None:  # one stop is enough: a second signal meanwhile asks the same
+                _pending = (handler, signum, frame)
             return None
         return handler(signum, frame)
 
-    run.__wrapped__ = handler  # type: ignore[attr-defined]
     return run

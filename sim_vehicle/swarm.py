@@ -68,19 +68,23 @@ class Swarm:
                 # the frames received by then, answered before the next reading: so a frame and its
                 # answer see at most one reading of this side between them.
                 now = clock.now()
-                for key, _ in selector.select(0):
-                    key.data._receive(now)
+                _drain(selector, now)
                 due = math.inf
                 for k, v in enumerate(vehicles):
                     if v.due_s() <= now:
                         v.service(now)
                     due = min(due, v.due_s())
                     if k % POLL_EVERY == POLL_EVERY - 1:  # what came meanwhile is answered now, not a turn later
-                        for key, _ in selector.select(0):
-                            key.data._receive(now)
+                        _drain(selector, now)
                 wait = min(clock.wait_s(due, min_s=MIN_WAKE_S), max(0.0, wall_end - time.monotonic()), MAX_WAIT_S)
                 selector.select(wait)  # woken by a frame or the next due step: the next turn reads both
         finally:
             selector.close()
             for v in vehicles:
                 v.close()
+
+
+def _drain(selector: selectors.BaseSelector, now: float) -> None:
+    """Every vehicle whose socket holds frames reads and answers them at paced time `now`."""
+    for key, _ in selector.select(0):
+        key.data._receive(now)

@@ -207,9 +207,9 @@ def test_a_forger_on_the_host_has_no_effect(runs, probe):
     gaps = max(max(c.gaps_s, default=0.0) for c in clean)
     # No stage waited on a stalled upload (5 re-sent steps: 2.5 s of wall time, 400 s of flight at 160x).
     # Allowed: what a loaded machine costs without a stall, twice one step's 0.5 s (80 s of flight).
-    # Serve's own vehicles run in lockstep with it, but up to half a step ahead of its last reading,
-    # so each stall of serve's process (four serves share one GIL here, beside the flood) lets them
-    # circle up to 40 s more; CI saw 82 and 92 s with the signed floods. The udpin probe's vehicles
+    # Serve's own vehicles run in lockstep with it, but a little ahead of its last reading (the
+    # clock's slack), so each stall of serve's process (four serves share one GIL here, beside the
+    # flood) lets them circle longer; CI saw 82 and 92 s with the signed floods. The udpin probe's vehicles
     # were started by hand and keep the wall clock, where a step is re-sent under the flood.
     allowed_s = max(2 * gaps, 60.0) + 2 * 0.5 * result.speedup
     assert max(result.gaps_s, default=0.0) <= allowed_s, (result.gaps_s, result.upload_retries, gaps)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import child_pids
 from planner.config import PlannerConfig
 from planner.core.maps import load_map
 from planner.serve.daemon import Daemon, resolve_speedup
@@ -118,19 +119,6 @@ def test_a_planner_that_gets_no_cpu_holds_its_vehicles(tmp_path):
     assert len(result["coverage_per_stage"]) == 8
 
 
-def _children(pid):
-    """The processes whose parent is `pid` (Linux /proc)."""
-    kids = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid:
-            kids.append(int(stat.parent.name))
-    return kids
-
-
 def _starve_at_random(pids, seed, stop):
     """Until `stop`: SIGSTOP each of `pids()` in turn for 1-20 ms, with up to 10 ms between."""
     rng = np.random.default_rng(seed)
@@ -158,7 +146,7 @@ def test_serve_and_its_vehicles_starved_at_random_moments_never_re_send_a_step(t
     stop = threading.Event()
     starvers = [
         threading.Thread(target=_starve_at_random, args=(lambda: [proc.pid], 1, stop), daemon=True),
-        threading.Thread(target=_starve_at_random, args=(lambda: _children(proc.pid), 2, stop), daemon=True),
+        threading.Thread(target=_starve_at_random, args=(lambda: child_pids(proc.pid), 2, stop), daemon=True),
     ]
     try:
         for t in starvers:
